@@ -1,0 +1,40 @@
+# make demo: set up .venv and ruin the bundled sample town (out/town.ruin.usda + a contact sheet)
+# make test: set up .venv and run the whole test suite
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: demo test bench system-deps clean
+
+$(STAMP): pyproject.toml constraints.txt
+	$(MAKE) system-deps
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev]"
+	touch $(STAMP)
+
+# Headless OpenGL (EGL + Mesa llvmpipe) for previews, ffmpeg-free: Debian packages, installed
+# only when missing and only when we can (root with apt-get).
+system-deps:
+	@missing=""; for p in libegl1 libgl1-mesa-dri libgl1; do \
+	  dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing$$missing"; apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	  else echo "warning: missing system packages:$$missing (previews need them)"; fi; \
+	fi
+
+demo: $(STAMP)
+	$(BIN)/ruinkit apply samples/town/town.usda -o out/town.ruin.usda
+	$(BIN)/ruinkit inspect out/town.ruin.usda
+	$(BIN)/ruinkit render out/town.ruin.usda --frames 0,10,25,50 -o out/town.contact.png
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done
+
+clean:
+	rm -rf $(VENV) out

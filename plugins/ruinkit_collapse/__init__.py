@@ -1,0 +1,1 @@
+"""ruinkit's collapse processor (in progress)."""

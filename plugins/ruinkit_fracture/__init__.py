@@ -1,0 +1,1 @@
+"""ruinkit's fracture processor (in progress)."""

@@ -1,0 +1,1 @@
+"""ruinkit's ivy processor (in progress)."""

@@ -1,0 +1,1 @@
+"""ruinkit's moss processor (in progress)."""

@@ -1,0 +1,1 @@
+"""ruinkit's trees processor (in progress)."""

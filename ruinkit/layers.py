@@ -1,0 +1,123 @@
+"""Processor layers: creation with the metadata every layer carries, and atomic writes.
+
+Every layer ruinkit writes carries ``timeCodesPerSecond`` and ``framesPerSecond`` (USD
+retimes a sublayer without them as 24 fps) and a ``customLayerData["ruinkit"]`` record of
+who wrote it with which parameters, so a ruin explains itself. Nothing time- or
+machine-dependent goes into a layer: the same inputs give the same bytes.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+from pxr import Sdf, Vt
+
+from ruinkit.errors import RuinkitError
+from ruinkit.timeline import Timeline
+from ruinkit.tokens import LAYER_DATA_KEY
+
+
+def plain_value(value: Any) -> Any:
+    """A parameter value as something a USD dictionary holds (tuples become lists)."""
+    if isinstance(value, dict):
+        return {str(k): plain_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        items = [plain_value(v) for v in value]
+        if items and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items):
+            return Vt.DoubleArray([float(v) for v in items])
+        if all(isinstance(v, str) for v in items):
+            return Vt.StringArray(items)
+        return Vt.StringArray([repr(v) for v in items])
+    if value is None:
+        return ""
+    return value
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()  # what open() would give; mkstemp makes 0600
+
+
+def new_layer(timeline: Timeline, record: Mapping[str, Any], ext: str = ".usdc") -> Sdf.Layer:
+    """An anonymous layer with the timing metadata and the ``ruinkit`` record."""
+    layer = Sdf.Layer.CreateAnonymous(ext)
+    set_timing(layer, timeline)
+    data = dict(layer.customLayerData)
+    data[LAYER_DATA_KEY] = plain_value(dict(record))
+    layer.customLayerData = data
+    return layer
+
+
+def set_timing(layer: Sdf.Layer, timeline: Timeline) -> None:
+    layer.timeCodesPerSecond = timeline.fps
+    layer.framesPerSecond = timeline.fps
+    layer.startTimeCode = timeline.start
+    layer.endTimeCode = timeline.end
+
+
+def layer_record(layer: Sdf.Layer) -> dict:
+    """The ``ruinkit`` record of a layer (empty when it has none)."""
+    return dict(layer.customLayerData.get(LAYER_DATA_KEY, {}))
+
+
+def relative_path(target: str | Path, start_dir: str | Path) -> str:
+    """``target`` relative to ``start_dir``, with forward slashes (USD asset paths)."""
+    return Path(os.path.relpath(Path(target).resolve(), Path(start_dir).resolve())).as_posix()
+
+
+def check_writable(path: Path) -> None:
+    """Fail early, before any work, if ``path`` cannot be created."""
+    folder = path.parent
+    probe_dir = folder
+    while not probe_dir.exists():
+        probe_dir = probe_dir.parent
+    if not os.access(probe_dir, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise RuinkitError(f"cannot write {path}: permission denied")
+    if path.exists() and path.is_dir():
+        raise RuinkitError(f"cannot write {path}: it is a folder")
+
+
+def export_to_temp(layer: Sdf.Layer, final: Path) -> Path:
+    """Export ``layer`` next to ``final`` under a temporary name; return that name.
+
+    The caller renames it into place (:func:`commit`), so readers never see half a file.
+    """
+    final.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=final.suffix, dir=final.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    os.chmod(tmp_path, _FILE_MODE)
+    try:
+        if not layer.Export(str(tmp_path)):
+            raise RuinkitError(f"USD could not write {final}")
+    except Exception:
+        tmp_path.unlink(missing_ok=True)
+        raise
+    return tmp_path
+
+
+def commit(pending: list[tuple[Path, Path]]) -> None:
+    """Rename every (temporary, final) pair into place; the root layer goes last."""
+    for tmp, final in pending:
+        os.replace(tmp, final)
+
+
+def discard(pending: list[tuple[Path, Path]]) -> None:
+    for tmp, _ in pending:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.chmod(tmp, _FILE_MODE)
+    os.replace(tmp, path)

@@ -1,0 +1,240 @@
+"""The processor contract: the one file a plugin author reads.
+
+A processor is one step of the ruin (fracture, collapse, ivy, ...). It declares a name, a
+version, the processors it must run after, and typed parameters; ``run`` gets a
+:class:`Context` whose stage composes the base scene with the layers of the processors
+before it, and whose edit target is this processor's own layer. A processor writes only to
+``ctx.layer``.
+
+A whole plugin, in a package of its own::
+
+    # my_dust/__init__.py
+    from pxr import Sdf
+    from ruinkit import Param, Processor
+
+    class DustProcessor(Processor):
+        '''Greys every building a little more each year.'''
+
+        name = "dust"
+        version = "1.0"
+        requires = ("fracture",)      # must run after fracture, and needs its layer
+        params = (
+            Param("amount", float, 0.5, "Grey reached at the last year.", min=0, max=1),
+        )
+
+        def run(self, ctx):
+            amount = ctx.params["amount"]
+            with Sdf.ChangeBlock():
+                for building in ctx.scene.buildings:
+                    spec = Sdf.CreatePrimInLayer(ctx.layer, building.path)
+                    ...  # Sdf-level writes only
+
+    # pyproject.toml
+    [project.entry-points."ruinkit.processors"]
+    dust = "my_dust:DustProcessor"
+
+Work that is independent per building goes through ``ctx.map(func, tasks)``: ``func`` is a
+module-level function of plain (picklable) data that never touches USD, so the pipeline can
+run it in a local process pool (``--jobs N``) or, later, a distributed engine, and results
+come back in task order so the layer stays deterministic. Seed per-task randomness with
+``ctx.seed_for(key)`` (key: usually a prim path), never from shared state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from ruinkit.errors import ParameterError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pxr import Sdf, Usd
+
+    from ruinkit.progress import Progress
+    from ruinkit.scene import SceneInfo
+    from ruinkit.timeline import Timeline
+
+
+class Vec3(tuple):
+    """Parameter type of a 3-vector (written ``x,y,z`` on the command line)."""
+
+
+_TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+               Vec3: "three numbers x,y,z", list: "a list (JSON/TOML)"}
+
+
+@dataclass(frozen=True)
+class Param:
+    """A typed processor parameter with its default, range and documentation.
+
+    ``schema_attr`` names the ``ruin:`` attribute that overrides it per prim (the nearest
+    authored value on the prim or its ancestors wins over global settings).
+    ``check`` validates composite values (``list``), returning an error message or None.
+    """
+
+    name: str
+    type: type
+    default: Any
+    doc: str
+    min: float | None = None
+    max: float | None = None
+    choices: tuple | None = None
+    schema_attr: str | None = None
+    check: Callable[[Any], str | None] | None = None
+
+    def accepts(self) -> str:
+        """What values are accepted, in words, for error messages and listings."""
+        words = _TYPE_NAMES.get(self.type, self.type.__name__)
+        if self.choices:
+            words = "one of " + ", ".join(map(str, self.choices))
+        if self.min is not None and self.max is not None:
+            words += f" in [{self.min}, {self.max}]"
+        elif self.min is not None:
+            words += f" >= {self.min}"
+        elif self.max is not None:
+            words += f" <= {self.max}"
+        return words
+
+    def coerce(self, value: Any, where: str) -> Any:
+        """Convert ``value`` (a string from --set, a TOML value, a USD value) and validate it."""
+        label = f"{where}: {value!r} is not valid; it accepts {self.accepts()}"
+        try:
+            value = _convert(self.type, value)
+        except (TypeError, ValueError):
+            raise ParameterError(label) from None
+        if self.choices and value not in self.choices:
+            raise ParameterError(label)
+        if self.type in (int, float):
+            if not np.isfinite(value) or (self.min is not None and value < self.min) or (
+                self.max is not None and value > self.max
+            ):
+                raise ParameterError(label)
+        if self.check is not None:
+            problem = self.check(value)
+            if problem:
+                raise ParameterError(f"{where}: {problem}")
+        return value
+
+
+def _convert(kind: type, value: Any) -> Any:
+    if kind is bool:
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
+        text = str(value).strip().lower()
+        if text in ("1", "true", "yes", "on"):
+            return True
+        if text in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(value)
+    if kind is int:
+        if isinstance(value, bool):
+            raise TypeError(value)
+        if isinstance(value, (float, np.floating)) and not float(value).is_integer():
+            raise ValueError(value)
+        return int(str(value).strip()) if isinstance(value, str) else int(value)
+    if kind is float:
+        if isinstance(value, bool):
+            raise TypeError(value)
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str):
+            raise TypeError(value)
+        return value
+    if kind is Vec3:
+        if isinstance(value, str):
+            value = value.replace("(", "").replace(")", "").split(",")
+        items = [float(v) for v in value]
+        if len(items) != 3 or not all(np.isfinite(items)):
+            raise ValueError(value)
+        return Vec3(items)
+    if kind is list:
+        if isinstance(value, str):
+            import json
+
+            value = json.loads(value)
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(value)
+        return list(value)
+    raise TypeError(f"unsupported parameter type {kind}")
+
+
+class Processor:
+    """Base class of every processor. Subclass it, set the class attributes, write ``run``."""
+
+    #: Unique name, used on the command line (``--only fracture``) and for the layer file.
+    name: ClassVar[str] = ""
+    #: Version of the processor's output; recorded in its layer.
+    version: ClassVar[str] = "0"
+    #: Processors that must run before this one and whose layers it reads.
+    requires: ClassVar[tuple[str, ...]] = ()
+    #: Processors that, when present, run before this one (ordering only).
+    after: ClassVar[tuple[str, ...]] = ()
+    #: Typed parameters with defaults.
+    params: ClassVar[tuple[Param, ...]] = ()
+    #: One line shown by ``ruinkit processors``; defaults to the first docstring line.
+    summary: ClassVar[str] = ""
+
+    def run(self, ctx: "Context") -> None:  # pragma: no cover - abstract
+        """Write this processor's contribution into ``ctx.layer``."""
+        raise NotImplementedError
+
+    def describe(self, ctx: "Context") -> list[str]:
+        """What ``run`` would do, for ``ruinkit apply --dry-run``; one line per item."""
+        return [f"{len(ctx.scene.buildings)} building(s)"]
+
+    @classmethod
+    def param(cls, name: str) -> Param:
+        for p in cls.params:
+            if p.name == name:
+                return p
+        raise KeyError(name)
+
+    @classmethod
+    def one_line(cls) -> str:
+        if cls.summary:
+            return cls.summary
+        doc = (cls.__doc__ or "").strip()
+        return doc.splitlines()[0] if doc else ""
+
+
+@dataclass
+class Context:
+    """Everything a processor's ``run`` gets. Read the composed ``stage``; write ``layer``."""
+
+    processor: Processor
+    stage: "Usd.Stage"
+    layer: "Sdf.Layer"
+    params: Mapping[str, Any]
+    seed: int
+    timeline: "Timeline"
+    scene: "SceneInfo"
+    progress: "Progress"
+    mapper: Callable[[Callable, Sequence], list] = dataclasses.field(repr=False, default=None)
+
+    def seed_for(self, key: str) -> int:
+        """A 63-bit seed from the global seed, this processor's name and ``key`` (a prim path):
+        adding or removing other buildings never changes this one's randomness."""
+        from ruinkit.rng import derive_seed
+
+        return derive_seed(self.seed, self.processor.name, key)
+
+    def rng(self, key: str) -> np.random.Generator:
+        """A deterministic random generator for ``key`` (see :meth:`seed_for`)."""
+        return np.random.default_rng(self.seed_for(key))
+
+    def param_for(self, prim: "Usd.Prim", name: str) -> Any:
+        """Parameter ``name`` for ``prim``: the nearest authored schema attribute on the prim
+        or its ancestors, else the global value."""
+        from ruinkit.params import resolve_for_prim
+
+        return resolve_for_prim(self.processor, prim, name, self.params)
+
+    def map(self, func: Callable, tasks: Iterable) -> list:
+        """``[func(t) for t in tasks]``, possibly in parallel workers; results in task order."""
+        tasks = list(tasks)
+        if self.mapper is None:
+            return [func(t) for t in tasks]
+        return self.mapper(func, tasks)
