@@ -91,11 +91,19 @@ def open_base(scene: str | Path) -> Sdf.Layer:
     try:
         layer = Sdf.Layer.FindOrOpen(str(path.resolve()))
     except Tf.ErrorException as exc:
-        first = str(exc).strip().splitlines()
-        raise RuinkitError(f"{path} is not a readable USD file ({first[-1].strip() if first else 'unknown error'})") from None
+        raise RuinkitError(f"{path} is not a readable USD file ({tf_message(exc)})") from None
     if layer is None:
         raise RuinkitError(f"{path} is not a readable USD file")
     return layer
+
+
+def tf_message(exc: Exception) -> str:
+    """The human part of a Tf.ErrorException ("Error in 'pxr::...' at line N in file F : 'msg'")."""
+    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+    text = lines[-1] if lines else "unknown error"
+    if " : '" in text:
+        text = text.split(" : '", 1)[1].rstrip("'")
+    return text
 
 
 def _check_stage(stage: Usd.Stage, path) -> None:

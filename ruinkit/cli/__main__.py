@@ -1,0 +1,5 @@
+import sys
+
+from ruinkit.cli import main
+
+sys.exit(main())
