@@ -289,7 +289,8 @@ def apply(
             stage.SetEditTarget(Usd.EditTarget(layer))
             extra: dict[str, Sdf.Layer] = {}
             ctx = _ProcessorContext(proc, stage, layer, dict(resolved[name]), seed, timeline, info,
-                                    reporter.child(f"{name}: "), mapper, extra_layers=extra, make_layer=make_layer)
+                                    reporter.child(f"{name}: "), mapper, extra_layers=extra, make_layer=make_layer,
+                                    output_dir=layers_dir(out_path) if out_path is not None else None)
             if dry_run:
                 result.plan.extend(f"{name}: {line}" for line in proc.describe(ctx))
                 continue

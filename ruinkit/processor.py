@@ -51,6 +51,8 @@ import numpy as np
 from ruinkit.errors import ParameterError
 
 if TYPE_CHECKING:  # pragma: no cover
+    from pathlib import Path
+
     from pxr import Sdf, Usd
 
     from ruinkit.progress import Progress
@@ -213,6 +215,9 @@ class Context:
     scene: "SceneInfo"
     progress: "Progress"
     mapper: Callable[[Callable, Sequence], list] = dataclasses.field(repr=False, default=None)
+    #: Folder the processor's layer will be written to (``OUT_layers/``), for side files such
+    #: as baked textures, referenced from the layer by paths relative to it. None in a dry run.
+    output_dir: "Path | None" = None
 
     def seed_for(self, key: str) -> int:
         """A 63-bit seed from the global seed, this processor's name and ``key`` (a prim path):
