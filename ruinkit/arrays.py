@@ -120,10 +120,14 @@ def _cross2(a, b, c) -> float:
 
 
 def _any_inside(pts, a, b, c) -> bool:
-    d1 = (pts[:, 0] - b[0]) * (a[1] - b[1]) - (a[0] - b[0]) * (pts[:, 1] - b[1])
-    d2 = (pts[:, 0] - c[0]) * (b[1] - c[1]) - (b[0] - c[0]) * (pts[:, 1] - c[1])
-    d3 = (pts[:, 0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (pts[:, 1] - a[1])
-    inside = (d1 > 0) & (d2 > 0) & (d3 > 0)
+    """Whether any point lies in the CCW triangle abc or on its edges (vertices equal to a
+    corner do not count: they are the same vertex repeated)."""
+    def side(p, q):
+        return (q[0] - p[0]) * (pts[:, 1] - p[1]) - (q[1] - p[1]) * (pts[:, 0] - p[0])
+
+    inside = (side(a, b) >= 0) & (side(b, c) >= 0) & (side(c, a) >= 0)
+    for corner in (a, b, c):
+        inside &= ~((pts[:, 0] == corner[0]) & (pts[:, 1] == corner[1]))
     return bool(inside.any())
 
 

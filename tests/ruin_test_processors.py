@@ -1,0 +1,89 @@
+"""Processors defined by the tests themselves, to test the core without the real ones."""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Sdf
+
+from ruinkit import Param, Processor
+from ruinkit.processor import Vec3
+
+
+def _lift_task(task):
+    """Per-building work of Lift: plain data in, plain data out (runs in workers with --jobs)."""
+    path, seed, height = task
+    rng = np.random.default_rng(seed)
+    return path, float(height * (0.5 + rng.random()))
+
+
+class Lift(Processor):
+    """Raises every building over the years (a stand-in for collapse)."""
+
+    name = "lift"
+    version = "1.2"
+    params = (
+        Param("height", float, 1.0, "Height reached at the last year.", min=0, max=100,
+              schema_attr="ruin:test:height"),
+        Param("mode", str, "linear", "How it rises.", choices=("linear", "step")),
+        Param("offset", Vec3, Vec3((0.0, 0.0, 0.0)), "Added to every lift."),
+        Param("enabled", bool, True, "Whether anything happens."),
+    )
+
+    def run(self, ctx):
+        tasks = [(b.path, ctx.seed_for(b.path), ctx.param_for(ctx.stage.GetPrimAtPath(b.path), "height"))
+                 for b in ctx.scene.buildings]
+        task = ctx.progress.task("lifting", total=len(tasks))
+        results = ctx.map(_lift_task, tasks)
+        task.advance(len(results))
+        task.close()
+        if not ctx.params["enabled"]:
+            return
+        off = ctx.params["offset"]
+        with Sdf.ChangeBlock():
+            for path, h in results:
+                spec = Sdf.CreatePrimInLayer(ctx.layer, path)
+                attr = Sdf.AttributeSpec(spec, "xformOp:translate:lift", Sdf.ValueTypeNames.Double3)
+                ctx.layer.SetTimeSample(attr.path, ctx.timeline.start, (off[0], off[1], off[2]))
+                ctx.layer.SetTimeSample(attr.path, ctx.timeline.end, (off[0], off[1], off[2] + h))
+                order = Sdf.AttributeSpec(spec, "xformOpOrder", Sdf.ValueTypeNames.TokenArray,
+                                          Sdf.VariabilityUniform)
+                order.default = ["xformOp:translate:lift"]
+
+    def describe(self, ctx):
+        return [f"lift {b.path}" for b in ctx.scene.buildings]
+
+
+class Paint(Processor):
+    """Reads what Lift wrote and paints the lifted buildings (a stand-in for moss)."""
+
+    name = "paint"
+    version = "1"
+    requires = ("lift",)
+    params = (Param("color", Vec3, Vec3((0.2, 0.4, 0.1)), "Paint colour."),)
+
+    def run(self, ctx):
+        for b in ctx.scene.buildings:
+            prim = ctx.stage.GetPrimAtPath(b.path)
+            lifted = prim.GetAttribute("xformOp:translate:lift").GetNumTimeSamples()
+            spec = Sdf.CreatePrimInLayer(ctx.layer, b.path)
+            attr = Sdf.AttributeSpec(spec, "ruin:test:sawLift", Sdf.ValueTypeNames.Int)
+            attr.default = int(lifted)
+        phys = ctx.sublayer("physics")
+        scene = Sdf.CreatePrimInLayer(phys, "/PhysicsScene")
+        scene.specifier = Sdf.SpecifierDef
+        scene.typeName = "PhysicsScene"
+
+
+class Boom(Processor):
+    """Always fails: checks that a failed run leaves earlier outputs intact."""
+
+    name = "boom"
+    version = "0"
+    after = ("lift", "paint")
+
+    def run(self, ctx):
+        Sdf.CreatePrimInLayer(ctx.layer, "/Half/Written")
+        raise RuntimeError("kaboom")
+
+
+ALL = {"lift": Lift, "paint": Paint}
