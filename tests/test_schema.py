@@ -63,3 +63,13 @@ def test_every_schema_attribute_is_documented():
         assert prim.customData.get("userDocBrief"), prim.name
         for prop in prim.properties:
             assert prop.documentation, f"{prim.name}.{prop.name}"
+
+
+def test_schema_reference_doc_is_in_sync():
+    sys.path.insert(0, str(REPO / "usd_schemas"))
+    try:
+        import build_schema
+    finally:
+        sys.path.pop(0)
+    assert (REPO / "docs" / "schema.md").read_text() == build_schema.reference_markdown() + "\n", (
+        "docs/schema.md is stale: run python usd_schemas/build_schema.py")

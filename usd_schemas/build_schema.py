@@ -33,6 +33,43 @@ def _copy_property(src: Sdf.PropertySpec, dst_prim: Sdf.PrimSpec) -> None:
         dst.documentation = " ".join(src.documentation.split())
 
 
+def _show(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, str):
+        return f"`{value}`"
+    if hasattr(value, "__len__"):
+        return "(" + ", ".join(_show(v) for v in value) + ")"
+    return str(value)
+
+
+def reference_markdown(schema_path: Path = HERE / "schema.usda") -> str:
+    """docs/schema.md: every API schema with its attributes, fallbacks and docs."""
+    src = Sdf.Layer.FindOrOpen(str(schema_path))
+    lines = ["# Schema reference", "",
+             "Generated from `usd_schemas/schema.usda` by `python usd_schemas/build_schema.py`; do not edit.",
+             "All are single-apply API schemas (`prim.ApplyAPI(\"RuinDestructibleAPI\")`, or",
+             "`prepend apiSchemas = [\"RuinDestructibleAPI\"]` in .usda). Register the plugin first:",
+             "`import ruinkit`, or `PXR_PLUGINPATH_NAME=<ruinkit>/usd_schemas` for any USD tool.", ""]
+    for prim in src.rootPrims:
+        if prim.name == "GLOBAL":
+            continue
+        lines += [f"## {prim.name}", "", " ".join(prim.documentation.split()), "",
+                  "| attribute | type | fallback | meaning |", "|---|---|---|---|"]
+        for prop in prim.properties:
+            if isinstance(prop, Sdf.AttributeSpec):
+                kind = str(prop.typeName)
+                fallback = _show(prop.default) if prop.HasDefaultValue() else ""
+                if prop.HasInfo("allowedTokens"):
+                    kind += " (" + ", ".join(prop.GetInfo("allowedTokens")) + ")"
+            else:
+                kind, fallback = "rel", ""
+            doc = " ".join(prop.documentation.split()).replace("|", "\\|")
+            lines.append(f"| `{prop.name}` | {kind} | {fallback} | {doc} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def build(schema_path: Path = HERE / "schema.usda", out_dir: Path = HERE) -> list[str]:
     """Write generatedSchema.usda and plugInfo.json; return the schema names."""
     src = Sdf.Layer.FindOrOpen(str(schema_path))
@@ -72,3 +109,5 @@ def build(schema_path: Path = HERE / "schema.usda", out_dir: Path = HERE) -> lis
 
 if __name__ == "__main__":
     print("generated:", ", ".join(build()))
+    (HERE.parent / "docs" / "schema.md").write_text(reference_markdown() + "\n")
+    print("wrote docs/schema.md")
