@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -264,6 +266,11 @@ def apply(
         lyr.SetPermissionToEdit(False)
     mapper = _Mapper(jobs)
     result = RunResult(out=out_path, scene=info)
+    staging = created_dir = None
+    if not dry_run:
+        created_dir = None if layers_dir(out_path).exists() else layers_dir(out_path)
+        layers_dir(out_path).mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=layers_dir(out_path)))
     written: list[tuple[Sdf.Layer, Path]] = []
     reporter = Progress(progress)
     try:
@@ -290,7 +297,7 @@ def apply(
             extra: dict[str, Sdf.Layer] = {}
             ctx = _ProcessorContext(proc, stage, layer, dict(resolved[name]), seed, timeline, info,
                                     reporter.child(f"{name}: "), mapper, extra_layers=extra, make_layer=make_layer,
-                                    output_dir=layers_dir(out_path) if out_path is not None else None)
+                                    output_dir=staging)
             if dry_run:
                 result.plan.extend(f"{name}: {line}" for line in proc.describe(ctx))
                 continue
@@ -311,9 +318,14 @@ def apply(
         if dry_run:
             return result
         result.seconds = time.perf_counter() - t_start
-        _write_outputs(out_path, root, base_layer, written, result, timeline, seed)
+        _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging)
+        created_dir = None
     finally:
         mapper.close()
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        if created_dir is not None and created_dir.exists() and not any(created_dir.iterdir()):
+            created_dir.rmdir()
         for lyr in locked:
             lyr.SetPermissionToEdit(True)
     return result
@@ -331,7 +343,7 @@ def _copy_stage_metadata(stage: Usd.Stage, root: Sdf.Layer) -> None:
 
 
 def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result: RunResult,
-                   timeline: Timeline, seed: int) -> None:
+                   timeline: Timeline, seed: int, staging: Path) -> None:
     pending: list[tuple[Path, Path]] = []
     try:
         for lyr, path in written:
@@ -358,7 +370,10 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
     except BaseException:
         L.discard(pending)
         raise
-    L.commit(pending)
+    side_files = [(f, layers_dir(out) / f.relative_to(staging)) for f in sorted(staging.rglob("*")) if f.is_file()]
+    for _, final in side_files:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    L.commit(side_files + pending)  # side files first, so no layer points at a missing file
     record = {
         "ruinkitVersion": ruinkit.__version__,
         "scene": str(Path(base.realPath)),

@@ -215,8 +215,10 @@ class Context:
     scene: "SceneInfo"
     progress: "Progress"
     mapper: Callable[[Callable, Sequence], list] = dataclasses.field(repr=False, default=None)
-    #: Folder the processor's layer will be written to (``OUT_layers/``), for side files such
-    #: as baked textures, referenced from the layer by paths relative to it. None in a dry run.
+    #: Folder for side files such as baked textures: write them under it and reference them
+    #: from the layer by paths relative to it, as if the layer were ``output_dir/<name>.usdc``.
+    #: It is a staging folder: its files move beside the layer (``OUT_layers/``) only when the
+    #: whole run succeeds, so a failed run leaves the previous outputs whole. None in a dry run.
     output_dir: "Path | None" = None
 
     def seed_for(self, key: str) -> int:

@@ -68,6 +68,12 @@ class Paint(Processor):
             spec = Sdf.CreatePrimInLayer(ctx.layer, b.path)
             attr = Sdf.AttributeSpec(spec, "ruin:test:sawLift", Sdf.ValueTypeNames.Int)
             attr.default = int(lifted)
+        swatch = ctx.output_dir / "paint_textures" / "swatch.txt"  # a side file, like a baked texture
+        swatch.parent.mkdir(parents=True, exist_ok=True)
+        swatch.write_text(repr(tuple(ctx.params["color"])))
+        spec = Sdf.CreatePrimInLayer(ctx.layer, "/World")
+        asset = Sdf.AttributeSpec(spec, "ruin:test:swatch", Sdf.ValueTypeNames.Asset)
+        asset.default = Sdf.AssetPath("./paint_textures/swatch.txt")
         phys = ctx.sublayer("physics")
         scene = Sdf.CreatePrimInLayer(phys, "/PhysicsScene")
         scene.specifier = Sdf.SpecifierDef

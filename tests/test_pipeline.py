@@ -155,6 +155,27 @@ def test_failed_run_leaves_previous_outputs_intact(small_town, tmp_path):
     assert not [p for p in out.parent.rglob(".*") if p.is_file()], "temporary files left behind"
 
 
+def test_side_files_land_beside_the_layer_only_when_the_run_succeeds(small_town, tmp_path):
+    out = tmp_path / "r.usda"
+    _apply(small_town, out, settings={"paint": {"color": "1,0,0"}})
+    swatch = layers_dir(out) / "paint_textures" / "swatch.txt"
+    assert swatch.read_text() == "(1.0, 0.0, 0.0)"
+    stage = Usd.Stage.Open(str(out))
+    attr = stage.GetPrimAtPath("/World").GetAttribute("ruin:test:swatch")
+    assert Path(attr.Get().resolvedPath) == swatch.resolve()
+    with pytest.raises(RuinkitError):
+        _apply(small_town, out, settings={"paint": {"color": "0,1,0"}}, processors={**ALL, "boom": Boom})
+    assert swatch.read_text() == "(1.0, 0.0, 0.0)"
+    assert [p.name for p in layers_dir(out).iterdir()] and not list(layers_dir(out).glob(".staging-*"))
+
+
+def test_failed_first_run_leaves_no_folder(small_town, tmp_path):
+    out = tmp_path / "r.usda"
+    with pytest.raises(RuinkitError):
+        _apply(small_town, out, processors={**ALL, "boom": Boom})
+    assert not out.exists() and not layers_dir(out).exists()
+
+
 def test_base_layers_are_read_only_while_processors_run(small_town, tmp_path):
     class Vandal(Lift):
         name = "vandal"
