@@ -21,7 +21,8 @@ class Terminal:
         self._started: dict[str, float] = {}
 
     def print(self, text: str = "", level: int = 0) -> None:
-        if self.verbosity >= level:
+        """The command's own output (stdout): always shown, unless ``level`` asks for -v."""
+        if level <= 0 or self.verbosity >= level:
             self._clear()
             print(text, file=self.out, flush=True)
 
