@@ -1,0 +1,415 @@
+"""Headless preview renders of the composed ruin with OpenGL (moderngl on EGL).
+
+On a machine with no display and no GPU, EGL with Mesa's llvmpipe renders on the CPU
+(Debian packages libegl1 and libgl1-mesa-dri; ``make system-deps`` installs them).
+
+One frame: read the stage at the time code (:mod:`ruinkit.preview.scene_data`), build a
+triangle soup per texture (ivy stems become camera-facing ribbons at least a pixel wide),
+draw a shadow map from the scene's DistantLight (or a default sun), then the lit pass with
+multisampling, and read the pixels back. Colours are linear in the shader and written as sRGB.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ruinkit.errors import RuinkitError
+from ruinkit.preview.scene_data import SceneData
+
+FOVY_DEG = 35.0
+SKY = (0.74, 0.80, 0.86)
+
+
+# --------------------------------------------------------------------------------------------
+# matrices (column-vector convention; uploaded transposed)
+
+
+def perspective(fovy: float, aspect: float, near: float, far: float) -> np.ndarray:
+    f = 1.0 / math.tan(fovy / 2.0)
+    m = np.zeros((4, 4))
+    m[0, 0] = f / aspect
+    m[1, 1] = f
+    m[2, 2] = (far + near) / (near - far)
+    m[2, 3] = 2 * far * near / (near - far)
+    m[3, 2] = -1.0
+    return m
+
+
+def orthographic(l, r, b, t, n, f) -> np.ndarray:
+    m = np.eye(4)
+    m[0, 0], m[1, 1], m[2, 2] = 2 / (r - l), 2 / (t - b), -2 / (f - n)
+    m[0, 3], m[1, 3], m[2, 3] = -(r + l) / (r - l), -(t + b) / (t - b), -(f + n) / (f - n)
+    return m
+
+
+def look_at(eye, target, up) -> np.ndarray:
+    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    s = np.cross(f, up)
+    if np.linalg.norm(s) < 1e-9:
+        s = np.cross(f, np.roll(up, 1))
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+@dataclass
+class View:
+    """A perspective camera: column-vector view matrix (4, 4), vertical field of view (radians)."""
+
+    view: np.ndarray
+    fovy: float
+    near: float
+    far: float
+
+    @property
+    def eye(self) -> np.ndarray:
+        return np.linalg.inv(self.view)[:3, 3]
+
+    def projection(self, aspect: float) -> np.ndarray:
+        return perspective(self.fovy, aspect, self.near, self.far)
+
+
+def up_vector(up_axis: str) -> np.ndarray:
+    return np.array([0.0, 1.0, 0.0]) if up_axis == "Y" else np.array([0.0, 0.0, 1.0])
+
+
+def auto_view(lo: np.ndarray, hi: np.ndarray, up_axis: str, aspect: float, fovy_deg: float = FOVY_DEG) -> View:
+    """Frame the box (lo, hi) from a 3/4 view above: every corner inside the picture."""
+    up = up_vector(up_axis)
+    if up_axis == "Y":
+        direction = np.array([1.0, 0.75, 1.0])
+    else:
+        direction = np.array([1.0, -1.0, 0.75])
+    direction /= np.linalg.norm(direction)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    center = (lo + hi) / 2
+    f = -direction
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    fovy = math.radians(fovy_deg)
+    ty = math.tan(fovy / 2)
+    tx = ty * aspect
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]) - center
+    dist = np.max(np.maximum(np.abs(corners @ s) / tx, np.abs(corners @ u) / ty) - corners @ f)
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    dist = max(float(dist) * 1.06, radius * 0.5, 1e-2)
+    eye = center - f * dist
+    near = max(dist - 2 * radius, dist * 1e-3)
+    return View(look_at(eye, center, up), fovy, near, dist + 2 * radius)
+
+
+def camera_view(world: np.ndarray, h_aperture: float, v_aperture: float, focal: float, clip, aspect: float) -> View:
+    """A UsdGeom.Camera (row-vector world matrix) fitted horizontally to the image, as USD does."""
+    cam_to_world = world.T
+    fovx = 2 * math.atan(h_aperture / (2 * focal))
+    fovy = 2 * math.atan(math.tan(fovx / 2) / aspect)
+    return View(np.linalg.inv(cam_to_world), fovy, max(float(clip[0]), 1e-4), float(clip[1]))
+
+
+# --------------------------------------------------------------------------------------------
+# geometry to vertex arrays
+
+
+def _flat_normals(corners: np.ndarray) -> np.ndarray:
+    tri = corners.reshape(-1, 3, 3)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(length > 0, n / np.where(length > 0, length, 1), 0.0)
+    return np.repeat(n, 3, axis=0).astype(np.float32)
+
+
+def ribbons(data: SceneData, eye: np.ndarray, px_per_unit_at_1: float) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-facing ribbons for every curve segment: (corners (6k, 3), colours (6k, 3)).
+
+    A ribbon is at least 1.2 pixels wide so thin ivy stems stay visible from afar.
+    """
+    out_p, out_c = [], []
+    for c in data.curves:
+        if len(c.points) < 2:
+            continue
+        ends = np.cumsum(c.counts)
+        valid = np.ones(len(c.points), bool)
+        valid[ends - 1] = False  # the last point of a curve starts no segment
+        i0 = np.nonzero(valid)[0]
+        i0 = i0[i0 + 1 < len(c.points)]
+        p0, p1 = c.points[i0], c.points[i0 + 1]
+        w0, w1 = c.widths[i0], c.widths[i0 + 1]
+        mid = (p0 + p1) / 2
+        t = p1 - p0
+        v = eye - mid
+        side = np.cross(t, v)
+        norm = np.linalg.norm(side, axis=1, keepdims=True)
+        ok = norm[:, 0] > 1e-12
+        side = side[ok] / norm[ok]
+        p0, p1, w0, w1, v = p0[ok], p1[ok], w0[ok], w1[ok], v[ok]
+        dist = np.linalg.norm(v, axis=1)
+        min_w = 1.2 * dist / px_per_unit_at_1
+        h0 = (np.maximum(w0, min_w) / 2)[:, None] * side
+        h1 = (np.maximum(w1, min_w) / 2)[:, None] * side
+        a, b, cc, d = p0 - h0, p0 + h0, p1 + h1, p1 - h1
+        quad = np.stack([a, b, cc, a, cc, d], axis=1).reshape(-1, 3)
+        col0, col1 = c.colors[i0][ok], c.colors[i0 + 1][ok]
+        cols = np.stack([col0, col0, col1, col0, col1, col1], axis=1).reshape(-1, 3)
+        out_p.append(quad)
+        out_c.append(cols)
+    if not out_p:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+    return np.concatenate(out_p).astype(np.float32), np.concatenate(out_c).astype(np.float32)
+
+
+def batches(data: SceneData, eye: np.ndarray, px_per_unit_at_1: float) -> dict:
+    """Interleaved vertex arrays (n, 11) float32 [pos, normal, colour, uv] keyed by texture path (or None)."""
+    groups: dict = {}
+    for m in data.meshes:
+        if not len(m.triangles):
+            continue
+        corners = m.corners
+        uv = m.corner_uvs.reshape(-1, 2) if (m.texture and m.corner_uvs is not None) else np.zeros((len(corners), 2))
+        arr = np.concatenate([corners, _flat_normals(corners), m.corner_colors.reshape(-1, 3), uv], axis=1)
+        groups.setdefault(m.texture if m.corner_uvs is not None else None, []).append(arr.astype(np.float32))
+    rp, rc = ribbons(data, eye, px_per_unit_at_1)
+    if len(rp):
+        arr = np.concatenate([rp, _flat_normals(rp), rc, np.zeros((len(rp), 2), np.float32)], axis=1)
+        groups.setdefault(None, []).append(arr)
+    out = {}
+    for key, parts in groups.items():
+        arr = np.concatenate(parts)
+        finite = np.isfinite(arr.reshape(-1, 3, 11)).all(axis=(1, 2))
+        out[key] = np.ascontiguousarray(arr.reshape(-1, 3, 11)[finite].reshape(-1, 11))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# GL
+
+_VS = """
+#version 330
+uniform mat4 mvp;
+uniform mat4 light_mvp;
+in vec3 in_pos; in vec3 in_normal; in vec3 in_color; in vec2 in_uv;
+out vec3 v_pos; out vec3 v_normal; out vec3 v_color; out vec2 v_uv; out vec4 v_light;
+void main() {
+    gl_Position = mvp * vec4(in_pos, 1.0);
+    v_pos = in_pos; v_normal = in_normal; v_color = in_color; v_uv = in_uv;
+    v_light = light_mvp * vec4(in_pos, 1.0);
+}
+"""
+
+_FS = """
+#version 330
+uniform vec3 light_dir; uniform vec3 light_color; uniform vec3 eye; uniform vec3 up;
+uniform sampler2DShadow shadow_map; uniform sampler2D tex; uniform bool use_tex;
+uniform vec2 texel; uniform bool use_shadow;
+in vec3 v_pos; in vec3 v_normal; in vec3 v_color; in vec2 v_uv; in vec4 v_light;
+out vec4 f_color;
+void main() {
+    vec3 n = v_normal;
+    if (dot(n, n) < 1e-12) n = up;
+    n = normalize(n);
+    if (dot(n, eye - v_pos) < 0.0) n = -n;
+    vec3 base = v_color;
+    if (use_tex) base *= pow(texture(tex, v_uv).rgb, vec3(2.2));
+    float ndl = max(dot(n, -light_dir), 0.0);
+    float lit = 1.0;
+    if (use_shadow) {
+        vec3 p = v_light.xyz / v_light.w * 0.5 + 0.5;
+        if (p.x > 0.0 && p.x < 1.0 && p.y > 0.0 && p.y < 1.0 && p.z < 1.0) {
+            float bias = 0.0015 + 0.004 * (1.0 - ndl);
+            lit = 0.0;
+            for (int i = -1; i <= 1; ++i)
+                for (int j = -1; j <= 1; ++j)
+                    lit += texture(shadow_map, vec3(p.xy + vec2(i, j) * texel, p.z - bias));
+            lit /= 9.0;
+        }
+    }
+    float hemi = 0.5 + 0.5 * dot(n, up);
+    vec3 ambient = mix(vec3(0.32, 0.30, 0.27), vec3(0.58, 0.64, 0.74), hemi) * 0.5;
+    vec3 c = base * (ambient + light_color * ndl * lit * 0.95);
+    f_color = vec4(pow(clamp(c, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
+}
+"""
+
+_SHADOW_VS = """
+#version 330
+uniform mat4 light_mvp;
+in vec3 in_pos;
+void main() { gl_Position = light_mvp * vec4(in_pos, 1.0); }
+"""
+_SHADOW_FS = """
+#version 330
+void main() { }
+"""
+
+
+def _gl(m: np.ndarray) -> bytes:
+    return np.ascontiguousarray(m.T, dtype="f4").tobytes()
+
+
+def create_context():
+    """A headless OpenGL 3.3+ context through EGL, or a clear error saying what to install."""
+    try:
+        import moderngl
+    except ImportError as exc:  # pragma: no cover - a declared dependency
+        raise RuinkitError(f"moderngl is not installed ({exc}); pip install moderngl") from None
+    try:
+        return moderngl.create_standalone_context(backend="egl")
+    except Exception as exc:
+        raise RuinkitError(f"no headless OpenGL (EGL) here: {exc}; install Debian's libegl1 and "
+                           "libgl1-mesa-dri (make system-deps)") from None
+
+
+@dataclass
+class FrameStats:
+    read_s: float = 0.0
+    build_s: float = 0.0
+    draw_s: float = 0.0
+    readback_s: float = 0.0
+    triangles: int = 0
+
+    def add(self, other: "FrameStats") -> None:
+        self.read_s += other.read_s
+        self.build_s += other.build_s
+        self.draw_s += other.draw_s
+        self.readback_s += other.readback_s
+        self.triangles = max(self.triangles, other.triangles)
+
+
+class Renderer:
+    """Draws :class:`SceneData` into (h, w, 3) uint8 images; one GL context, reused."""
+
+    def __init__(self, width: int, height: int, samples: int = 4, shadow_size: int = 2048):
+        import moderngl
+
+        self.moderngl = moderngl
+        self.width, self.height = int(width), int(height)
+        self.ctx = create_context()
+        self.samples = max(0, min(int(samples), self.ctx.max_samples))
+        if self.samples == 1:
+            self.samples = 0
+        ctx = self.ctx
+        self.prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
+        self.shadow_prog = ctx.program(vertex_shader=_SHADOW_VS, fragment_shader=_SHADOW_FS)
+        size = (self.width, self.height)
+        self.fbo_ms = ctx.framebuffer(
+            color_attachments=[ctx.renderbuffer(size, 4, samples=self.samples)],
+            depth_attachment=ctx.depth_renderbuffer(size, samples=self.samples))
+        self.fbo = ctx.framebuffer(color_attachments=[ctx.renderbuffer(size, 4)]) if self.samples else self.fbo_ms
+        self.shadow_size = int(shadow_size)
+        self.shadow_tex = ctx.depth_texture((self.shadow_size, self.shadow_size))
+        self.shadow_tex.compare_func = "<="
+        self.shadow_tex.repeat_x = self.shadow_tex.repeat_y = False
+        self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
+        self._textures: dict[str, object] = {}
+        self._white = ctx.texture((1, 1), 3, b"\xff\xff\xff")
+
+    def close(self) -> None:
+        self.ctx.release()
+
+    def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _texture(self, path: str):
+        tex = self._textures.get(path)
+        if tex is None:
+            from ruinkit.preview.images import read_image
+
+            pixels = read_image(path, max_size=1024)
+            tex = self.ctx.texture((pixels.shape[1], pixels.shape[0]), 3, np.ascontiguousarray(pixels[::-1]).tobytes())
+            tex.build_mipmaps()
+            tex.filter = (self.moderngl.LINEAR_MIPMAP_LINEAR, self.moderngl.LINEAR)
+            self._textures[path] = tex
+        return tex
+
+    def render(self, data: SceneData, view: View, bounds=None) -> tuple[np.ndarray, FrameStats]:
+        """The picture of ``data`` seen through ``view``: ((h, w, 3) uint8 top row first, stats)."""
+        stats = FrameStats(triangles=data.triangle_count)
+        t0 = _time.perf_counter()
+        ctx = self.ctx
+        aspect = self.width / self.height
+        eye = view.eye
+        px_per_unit = self.height / (2 * math.tan(view.fovy / 2))
+        arrays = batches(data, eye, px_per_unit)
+        bounds = bounds or data.bounds()
+        up = up_vector(data.up_axis)
+        light_dir = data.light.direction if data.light is not None else default_sun(data.up_axis)
+        light_color = data.light.color if data.light is not None else np.ones(3, np.float32)
+        vaos = []
+        for key, arr in arrays.items():
+            vbo = ctx.buffer(arr.tobytes())
+            vao = ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_uv")])
+            svao = ctx.vertex_array(self.shadow_prog, [(vbo, "3f 32x", "in_pos")])
+            vaos.append((key, vbo, vao, svao))
+        stats.build_s = _time.perf_counter() - t0
+
+        t0 = _time.perf_counter()
+        mvp = view.projection(aspect) @ view.view
+        light_mvp = np.eye(4)
+        use_shadow = bounds is not None and bool(vaos)
+        if use_shadow:
+            lo, hi = (np.asarray(b, float) for b in bounds)
+            center, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+            light_up = up if abs(np.dot(up, light_dir)) < 0.95 else np.roll(up, 1)
+            light_view = look_at(center - light_dir * 2 * radius, center, light_up)
+            light_mvp = orthographic(-radius, radius, -radius, radius, radius * 0.5, radius * 3.5) @ light_view
+            self.shadow_fbo.use()
+            self.shadow_fbo.clear(depth=1.0)
+            ctx.enable(self.moderngl.DEPTH_TEST)
+            ctx.disable(self.moderngl.CULL_FACE)
+            ctx.polygon_offset = (1.5, 4.0)
+            self.shadow_prog["light_mvp"].write(_gl(light_mvp))
+            for _, _, _, svao in vaos:
+                svao.render()
+            ctx.polygon_offset = (0.0, 0.0)
+        self.fbo_ms.use()
+        self.fbo_ms.clear(*SKY, 1.0, depth=1.0)
+        ctx.enable(self.moderngl.DEPTH_TEST)
+        prog = self.prog
+        prog["mvp"].write(_gl(mvp))
+        prog["light_mvp"].write(_gl(light_mvp))
+        prog["light_dir"].value = tuple(float(x) for x in light_dir)
+        prog["light_color"].value = tuple(float(x) for x in light_color)
+        prog["eye"].value = tuple(float(x) for x in eye)
+        prog["up"].value = tuple(float(x) for x in up)
+        prog["texel"].value = (1.0 / self.shadow_size, 1.0 / self.shadow_size)
+        prog["use_shadow"].value = use_shadow
+        prog["shadow_map"].value = 0
+        prog["tex"].value = 1
+        self.shadow_tex.use(location=0)
+        for key, _, vao, _ in vaos:
+            tex = self._texture(key) if key else self._white
+            tex.use(location=1)
+            prog["use_tex"].value = bool(key)
+            vao.render()
+        ctx.finish()
+        stats.draw_s = _time.perf_counter() - t0
+
+        t0 = _time.perf_counter()
+        if self.samples:
+            ctx.copy_framebuffer(self.fbo, self.fbo_ms)
+        raw = self.fbo.read(components=3, alignment=1)
+        image = np.frombuffer(raw, np.uint8).reshape(self.height, self.width, 3)[::-1].copy()
+        for _, vbo, vao, svao in vaos:
+            vao.release()
+            svao.release()
+            vbo.release()
+        stats.readback_s = _time.perf_counter() - t0
+        return image, stats
+
+
+def default_sun(up_axis: str) -> np.ndarray:
+    """Direction of a default afternoon sun (travelling down, from the viewer's left)."""
+    d = np.array([0.35, 0.55, -1.0]) if up_axis != "Y" else np.array([0.35, -1.0, -0.55])
+    return d / np.linalg.norm(d)

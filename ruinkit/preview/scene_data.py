@@ -1,0 +1,553 @@
+"""The composed ruin at one time code as plain arrays: what the preview renderer and the
+exporters draw from.
+
+:class:`SceneReader` walks the stage once per time code and returns a :class:`SceneData`:
+
+- ``meshes``: one :class:`MeshPiece` per (Mesh prim, bound material) in world space,
+  triangulated, with per-corner colours (material diffuse colour, ``displayColor``, moss tint)
+  and per-corner UVs where a texture is bound;
+- ``curves``: one :class:`CurveSet` per BasisCurves prim (world points, per-vertex widths);
+- PointInstancer prototypes expanded into mesh pieces with the instance matrices of that time;
+- the scene's first ``UsdLux.DistantLight`` and the up axis.
+
+Geometry that does not vary over time (fracture fragments only move) is read and triangulated
+once and cached in local space; per time code only the transforms and time-varying primvars
+are read again, so a contact sheet or a video costs one full read plus cheap updates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
+
+from ruinkit.errors import RuinkitError
+
+DEFAULT_COLOR = np.array([0.62, 0.60, 0.56], np.float32)
+DEFAULT_CURVE_COLOR = np.array([0.20, 0.27, 0.10], np.float32)
+DEFAULT_MOSS_COLOR = np.array([0.22, 0.32, 0.12], np.float32)
+MOSS_COLOR_ATTR = "ruin:moss:color"
+
+
+@dataclass
+class MeshPiece:
+    """Triangles of one mesh prim (or one material subset of it), world space.
+
+    points : (v, 3) float64 world positions of the prim's points
+    triangles : (t, 3) int32 indices into ``points``
+    corner_colors : (t, 3, 3) float32 linear RGB per triangle corner
+    corner_uvs : (t, 3, 2) float32 or None (only with a texture)
+    texture : resolved path of the diffuse texture, or None
+    """
+
+    path: str
+    points: np.ndarray
+    triangles: np.ndarray
+    corner_colors: np.ndarray
+    corner_uvs: np.ndarray | None = None
+    texture: str | None = None
+    material: str | None = None
+    diffuse: tuple = tuple(DEFAULT_COLOR)
+    opacity: float = 1.0
+    instanced: bool = False  # expanded from a PointInstancer
+
+    @property
+    def corners(self) -> np.ndarray:
+        """(t * 3, 3) float32 triangle soup."""
+        return self.points[self.triangles].reshape(-1, 3).astype(np.float32)
+
+
+@dataclass
+class CurveSet:
+    """A BasisCurves prim as polylines through its control points, world space.
+
+    points : (n, 3) float64; counts : (c,) int; widths : (n,) float64; colors : (n, 3) float32
+    """
+
+    path: str
+    points: np.ndarray
+    counts: np.ndarray
+    widths: np.ndarray
+    colors: np.ndarray
+
+
+@dataclass
+class Light:
+    direction: np.ndarray  # (3,) unit vector the light travels along, world space
+    color: np.ndarray
+    path: str | None = None
+
+
+@dataclass
+class SceneData:
+    time: float
+    meshes: list[MeshPiece] = field(default_factory=list)
+    curves: list[CurveSet] = field(default_factory=list)
+    light: Light | None = None
+    up_axis: str = "Z"
+
+    @property
+    def triangle_count(self) -> int:
+        return int(sum(len(m.triangles) for m in self.meshes))
+
+    def is_empty(self) -> bool:
+        return not any(len(m.triangles) for m in self.meshes) and not any(len(c.points) for c in self.curves)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo, hi) world-space bounds of everything drawn, or None when empty."""
+        parts = [m.points[np.unique(m.triangles)] for m in self.meshes if len(m.triangles)]
+        parts += [c.points for c in self.curves if len(c.points)]
+        if not parts:
+            return None
+        pts = np.concatenate(parts)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if not len(pts):
+            return None
+        return pts.min(axis=0), pts.max(axis=0)
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def fan_triangulate(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fan triangulation of polygons given their vertex counts (convex faces assumed).
+
+    Returns (corner (t, 3) int64 positions into faceVertexIndices, tri_face (t,) int64).
+    Faces with fewer than three vertices are dropped.
+    """
+    counts = np.asarray(counts, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else np.zeros(0, np.int64)
+    ntri = np.maximum(counts - 2, 0)
+    total = int(ntri.sum())
+    if total == 0:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    tri_face = np.repeat(np.arange(len(counts)), ntri)
+    first = np.cumsum(ntri) - ntri
+    k = np.arange(total) - np.repeat(first, ntri) + 1
+    s = starts[tri_face]
+    corner = np.stack([s, s + k, s + k + 1], axis=1)
+    return corner, tri_face
+
+
+def _np(value, dtype=np.float64, width: int | None = None) -> np.ndarray:
+    if value is None:
+        return np.zeros((0, width) if width else 0, dtype)
+    a = np.asarray(value, dtype=dtype)
+    return a.reshape(-1, width) if width else a.reshape(-1)
+
+
+def _corner_values(values: np.ndarray, interp: str, face_indices: np.ndarray, corner: np.ndarray,
+                   tri_face: np.ndarray, n_points: int, n_faces: int) -> np.ndarray | None:
+    """Primvar values (k, d) -> per-corner (t, 3, d), or None when the size does not fit."""
+    n = len(values)
+    if n == 0:
+        return None
+    if interp == UsdGeom.Tokens.constant:
+        return np.broadcast_to(values[0], corner.shape + values.shape[1:])
+    if interp == UsdGeom.Tokens.uniform:
+        return np.repeat(values[tri_face][:, None], 3, axis=1) if n == n_faces else None
+    if interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        return values[face_indices[corner]] if n == n_points else None
+    if interp == UsdGeom.Tokens.faceVarying:
+        return values[corner] if n == len(face_indices) else None
+    return None
+
+
+def _flattened(primvar: UsdGeom.Primvar, time) -> np.ndarray | None:
+    value = primvar.ComputeFlattened(time)
+    return None if value is None else np.asarray(value)
+
+
+def _time_varying(attr: Usd.Attribute) -> bool:
+    return bool(attr) and attr.ValueMightBeTimeVarying()
+
+
+# --------------------------------------------------------------------------------------------
+# materials
+
+
+@dataclass(frozen=True)
+class _Material:
+    path: str | None
+    diffuse: tuple = tuple(DEFAULT_COLOR)
+    texture: str | None = None
+    st_name: str = "st"
+    opacity: float = 1.0
+
+
+def _input_value(shader: UsdShade.Shader, name: str):
+    inp = shader.GetInput(name)
+    if not inp:
+        return None
+    source = inp.GetConnectedSources()[0] if inp.HasConnectedSource() else []
+    if source:  # a material interface input, maybe
+        src = source[0]
+        prim_inp = UsdShade.ConnectableAPI(src.source.GetPrim()).GetInput(src.sourceName)
+        if prim_inp and not UsdShade.Shader(src.source.GetPrim()).GetShaderId():
+            return prim_inp.Get()
+        return None
+    return inp.Get()
+
+
+def _read_material(material: UsdShade.Material | None) -> _Material:
+    if not material:
+        return _Material(None)
+    path = str(material.GetPath())
+    shader, _, _ = material.ComputeSurfaceSource()
+    if not shader or shader.GetShaderId() != "UsdPreviewSurface":
+        return _Material(path)
+    diffuse = tuple(DEFAULT_COLOR)
+    texture = None
+    st_name = "st"
+    opacity = _input_value(shader, "opacity")
+    inp = shader.GetInput("diffuseColor")
+    if inp:
+        sources = inp.GetConnectedSources()[0] if inp.HasConnectedSource() else []
+        if sources:
+            tex = UsdShade.Shader(sources[0].source.GetPrim())
+            if tex and tex.GetShaderId() == "UsdUVTexture":
+                file_attr = tex.GetInput("file")
+                asset = file_attr.Get() if file_attr else None
+                resolved = asset.resolvedPath if asset is not None else ""
+                if resolved and Path(resolved).exists():
+                    texture = resolved
+                st_name = _st_name(tex) or st_name
+                fallback = _input_value(tex, "fallback")
+                if fallback is not None and texture is None:
+                    diffuse = tuple(float(x) for x in list(fallback)[:3])
+        else:
+            value = inp.Get()
+            if value is not None:
+                diffuse = tuple(float(x) for x in value)
+    return _Material(path, diffuse, texture, st_name, float(opacity) if opacity is not None else 1.0)
+
+
+def _st_name(tex: UsdShade.Shader) -> str | None:
+    st = tex.GetInput("st")
+    if not st or not st.HasConnectedSource():
+        return None
+    reader = UsdShade.Shader(st.GetConnectedSources()[0][0].source.GetPrim())
+    if not reader:
+        return None
+    value = _input_value(reader, "varname")
+    return str(value) if value else None
+
+
+# --------------------------------------------------------------------------------------------
+# the reader
+
+
+@dataclass
+class _StaticMesh:
+    """What does not change over time for one mesh prim (local space)."""
+
+    points: np.ndarray | None  # None when points are time-varying
+    face_indices: np.ndarray
+    corner: np.ndarray
+    tri_face: np.ndarray
+    n_faces: int
+    groups: list  # [(triangle mask or None, _Material)]
+    color_static: tuple | None  # (display, moss) per corner once known not to vary, else None
+    uv_static: dict  # st name -> per-corner uv (or None)
+    varying: bool  # points/topology time-varying
+
+
+class SceneReader:
+    """Reads a composed stage at any time code; caches what does not vary over time."""
+
+    def __init__(self, stage: Usd.Stage):
+        self.stage = stage
+        self.up_axis = str(UsdGeom.GetStageUpAxis(stage))
+        self._static: dict[str, _StaticMesh] = {}
+        self._materials: dict[str, _Material] = {}
+        self._bindings: dict[str, list] = {}
+        self._protos: dict[tuple, list[MeshPiece]] = {}
+
+    # materials -------------------------------------------------------------------------------
+    def _material(self, mat: UsdShade.Material | None) -> _Material:
+        key = str(mat.GetPath()) if mat else ""
+        if key not in self._materials:
+            self._materials[key] = _read_material(mat)
+        return self._materials[key]
+
+    def _groups(self, prim: Usd.Prim, n_faces: int, tri_face: np.ndarray) -> list:
+        mat = self._material(UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0])
+        subsets = UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets()
+        if not subsets:
+            return [(None, mat)]
+        owner = np.full(n_faces, -1, np.int64)
+        mats = []
+        for i, subset in enumerate(subsets):
+            idx = _np(subset.GetIndicesAttr().Get(), np.int64)
+            idx = idx[(idx >= 0) & (idx < n_faces)]
+            owner[idx] = i
+            mats.append(self._material(UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]))
+        tri_owner = owner[tri_face]
+        groups = []
+        rest = tri_owner < 0
+        if rest.any():
+            groups.append((rest, mat))
+        for i, m in enumerate(mats):
+            mask = tri_owner == i
+            if mask.any():
+                groups.append((mask, m))
+        return groups
+
+    # meshes ----------------------------------------------------------------------------------
+    def _mesh_static(self, prim: Usd.Prim, time) -> _StaticMesh | None:
+        path = str(prim.GetPath())
+        cached = self._static.get(path)
+        if cached is not None and not cached.varying:
+            return cached
+        mesh = UsdGeom.Mesh(prim)
+        pts_attr, cnt_attr, idx_attr = mesh.GetPointsAttr(), mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()
+        varying = _time_varying(pts_attr) or _time_varying(cnt_attr) or _time_varying(idx_attr)
+        points = _np(pts_attr.Get(time), np.float64, 3)
+        counts = _np(cnt_attr.Get(time), np.int64)
+        indices = _np(idx_attr.Get(time), np.int64)
+        if counts.sum() != len(indices) or (len(indices) and (indices.min() < 0 or indices.max() >= len(points))):
+            raise RuinkitError(f"{path}: faceVertexCounts/faceVertexIndices do not match its points")
+        corner, tri_face = fan_triangulate(counts)
+        groups = self._groups(prim, len(counts), tri_face)
+        static = _StaticMesh(None if varying else points, indices, corner, tri_face, len(counts),
+                             groups, None, {}, varying)
+        if not varying:
+            self._static[path] = static
+        static._points_now = points  # type: ignore[attr-defined]
+        return static
+
+    def _mesh_colors(self, prim: Usd.Prim, st: _StaticMesh, n_points: int, time) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+        """(display colour per corner or None, moss coverage per corner or None, varies)."""
+        api = UsdGeom.PrimvarsAPI(prim)
+        display = api.GetPrimvar("displayColor")
+        colors = None
+        varies = False
+        if display and display.HasAuthoredValue():
+            values = _flattened(display, time)
+            if values is not None and len(values):
+                colors = _corner_values(np.asarray(values, np.float32).reshape(-1, 3), display.GetInterpolation(),
+                                        st.face_indices, st.corner, st.tri_face, n_points, st.n_faces)
+            varies = _time_varying(display.GetAttr())
+        moss = None
+        for pv in api.GetPrimvars():
+            name = pv.GetPrimvarName()
+            if "moss" not in name.lower() or pv.GetTypeName().scalarType not in (Sdf.ValueTypeNames.Float, Sdf.ValueTypeNames.Double):
+                continue
+            values = _flattened(pv, time)
+            if values is not None and len(values):
+                moss = _corner_values(np.asarray(values, np.float32).reshape(-1, 1), pv.GetInterpolation(),
+                                      st.face_indices, st.corner, st.tri_face, n_points, st.n_faces)
+                varies = varies or _time_varying(pv.GetAttr())
+            break
+        return colors, moss, varies
+
+    def _uvs(self, prim: Usd.Prim, st: _StaticMesh, name: str, n_points: int, time) -> np.ndarray | None:
+        if name in st.uv_static:
+            return st.uv_static[name]
+        pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
+        uv = None
+        if pv and pv.HasAuthoredValue():
+            values = _flattened(pv, time)
+            if values is not None and len(values):
+                uv = _corner_values(np.asarray(values, np.float32).reshape(-1, 2), pv.GetInterpolation(),
+                                    st.face_indices, st.corner, st.tri_face, n_points, st.n_faces)
+        if not st.varying:
+            st.uv_static[name] = uv
+        return uv
+
+    def _mesh_pieces(self, prim: Usd.Prim, world: np.ndarray, time, moss_color: np.ndarray) -> list[MeshPiece]:
+        st = self._mesh_static(prim, time)
+        points_local = st.points if st.points is not None else st._points_now  # type: ignore[attr-defined]
+        if not len(st.corner):
+            return []
+        n_points = len(points_local)
+        if st.color_static is not None:
+            (display, moss), varies = st.color_static, False
+        else:
+            display, moss, varies = self._mesh_colors(prim, st, n_points, time)
+        tris = st.face_indices[st.corner].astype(np.int32)
+        points = points_local @ world[:3, :3] + world[3, :3]
+        pieces = []
+        path = str(prim.GetPath())
+        display_varies = varies and display is not None
+        for mask, mat in st.groups:
+            t = tris if mask is None else tris[mask]
+            uv = None
+            if mat.texture:
+                uv = self._uvs(prim, st, mat.st_name, n_points, time)
+                if uv is not None and mask is not None:
+                    uv = uv[mask]
+            texture = mat.texture if uv is not None else None
+            if display is not None and (display_varies or mat.path is None):
+                base = display if mask is None else display[mask]  # time-sampled displayColor wins
+                texture, uv = (None, None) if display_varies else (texture, uv)
+            elif texture:
+                base = np.ones((len(t), 3, 3), np.float32)
+            else:
+                base = np.broadcast_to(np.asarray(mat.diffuse, np.float32), (len(t), 3, 3))
+            colors = np.array(base, np.float32, copy=True)
+            if moss is not None:
+                c = np.clip(moss if mask is None else moss[mask], 0.0, 1.0)
+                colors = colors * (1.0 - c) + moss_color * c
+            name = path if len(st.groups) == 1 else f"{path}:{Path(mat.path or 'default').name}"
+            pieces.append(MeshPiece(name, points, t, colors, uv, texture, mat.path, mat.diffuse, mat.opacity))
+        if not varies and not st.varying and st.color_static is None:
+            st.color_static = (display, moss)
+        return pieces
+
+    # curves ----------------------------------------------------------------------------------
+    @staticmethod
+    def _curves(prim: Usd.Prim, world: np.ndarray, time) -> CurveSet | None:
+        curves = UsdGeom.BasisCurves(prim)
+        points = _np(curves.GetPointsAttr().Get(time), np.float64, 3)
+        counts = _np(curves.GetCurveVertexCountsAttr().Get(time), np.int64)
+        if not len(points) or counts.sum() != len(points):
+            return None
+        widths = _np(curves.GetWidthsAttr().Get(time), np.float64)
+        interp = curves.GetWidthsInterpolation()
+        if len(widths) == len(points):
+            w = widths
+        elif len(widths) == len(counts) and interp == UsdGeom.Tokens.uniform:
+            w = np.repeat(widths, counts)
+        elif len(widths):
+            w = np.full(len(points), widths[0])
+        else:
+            w = np.full(len(points), 0.01)
+        scale = float(np.cbrt(abs(np.linalg.det(world[:3, :3])))) or 1.0
+        colors = np.broadcast_to(DEFAULT_CURVE_COLOR, (len(points), 3))
+        display = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+        if display and display.HasAuthoredValue():
+            flat = _flattened(display, time)
+            values = np.zeros((0, 3), np.float32) if flat is None else np.asarray(flat, np.float32).reshape(-1, 3)
+            if len(values) == len(points):
+                colors = values
+            elif len(values) == len(counts):
+                colors = np.repeat(values, counts, axis=0)
+            elif len(values):
+                colors = np.broadcast_to(values[0], (len(points), 3))
+        return CurveSet(str(prim.GetPath()), points @ world[:3, :3] + world[3, :3], counts, w * scale,
+                        np.asarray(colors, np.float32))
+
+    # point instancers ------------------------------------------------------------------------
+    def _prototype_pieces(self, proto: Usd.Prim, time, moss_color) -> list[MeshPiece]:
+        """Mesh pieces of one prototype in the prototype root's space (before its own xform)."""
+        key = (str(proto.GetPath()),)
+        if key in self._protos:
+            return self._protos[key]
+        cache = UsdGeom.XformCache(time)
+        pieces = []
+        for prim in Usd.PrimRange(proto, Usd.TraverseInstanceProxies()):
+            if prim.IsA(UsdGeom.Mesh):
+                rel = np.array(cache.ComputeRelativeTransform(prim, proto)[0], np.float64).reshape(4, 4) \
+                    if prim != proto else np.eye(4)
+                pieces.extend(self._mesh_pieces(prim, rel, time, moss_color))
+        self._protos[key] = pieces
+        return pieces
+
+    def _instances(self, prim: Usd.Prim, world: np.ndarray, time, moss_color) -> list[MeshPiece]:
+        inst = UsdGeom.PointInstancer(prim)
+        proto_paths = inst.GetPrototypesRel().GetForwardedTargets()
+        indices = _np(inst.GetProtoIndicesAttr().Get(time), np.int64)
+        if not len(indices) or not proto_paths:
+            return []
+        xforms = inst.ComputeInstanceTransformsAtTime(time, time, UsdGeom.PointInstancer.IncludeProtoXform,
+                                                      UsdGeom.PointInstancer.IgnoreMask)
+        mats = np.array(xforms, np.float64).reshape(-1, 4, 4)
+        if len(mats) != len(indices):
+            raise RuinkitError(f"{prim.GetPath()}: PointInstancer arrays do not match its protoIndices")
+        mask = inst.ComputeMaskAtTime(time)
+        keep = np.asarray(mask, bool) if mask else np.ones(len(indices), bool)
+        pieces = []
+        for p, proto_path in enumerate(proto_paths):
+            sel = keep & (indices == p)
+            proto = self.stage.GetPrimAtPath(proto_path)
+            if not sel.any() or not proto:
+                continue
+            m = mats[sel] @ world  # (k, 4, 4) row-vector convention
+            for piece in self._prototype_pieces(proto, time, moss_color):
+                pts = np.einsum("vi,kij->kvj", piece.points, m[:, :3, :3]) + m[:, None, 3, :3]
+                n_pts = len(piece.points)
+                offs = (np.arange(len(m)) * n_pts)[:, None, None]
+                tris = (piece.triangles[None] + offs).reshape(-1, 3).astype(np.int32)
+                k = len(m)
+                colors = np.broadcast_to(piece.corner_colors, (k,) + piece.corner_colors.shape).reshape(-1, 3, 3)
+                uvs = None if piece.corner_uvs is None else \
+                    np.broadcast_to(piece.corner_uvs, (k,) + piece.corner_uvs.shape).reshape(-1, 3, 2)
+                pieces.append(MeshPiece(f"{prim.GetPath()}[{proto_path.name}/{Path(piece.path).name}]",
+                                        pts.reshape(-1, 3), tris, colors, uvs, piece.texture, piece.material,
+                                        piece.diffuse, piece.opacity, instanced=True))
+        return pieces
+
+    # lights ----------------------------------------------------------------------------------
+    def _light(self, prim: Usd.Prim, world: np.ndarray) -> Light:
+        direction = -world[2, :3]
+        n = np.linalg.norm(direction)
+        light = UsdLux.DistantLight(prim)
+        color = light.GetColorAttr().Get() if light.GetColorAttr() else None
+        return Light(direction / n if n else np.array([0.0, 0.0, -1.0]),
+                     np.asarray(color if color is not None else (1, 1, 1), np.float32), str(prim.GetPath()))
+
+    # the walk --------------------------------------------------------------------------------
+    def read(self, time: float) -> SceneData:
+        """Everything visible at ``time`` (a USD time code)."""
+        tc = Usd.TimeCode(time)
+        cache = UsdGeom.XformCache(tc)
+        data = SceneData(float(time), up_axis=self.up_axis)
+        moss_color = DEFAULT_MOSS_COLOR
+        it = iter(Usd.PrimRange(self.stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+        for prim in it:
+            if prim.IsPseudoRoot():
+                continue
+            imageable = UsdGeom.Imageable(prim)
+            if imageable:
+                vis = imageable.GetVisibilityAttr().Get(tc)
+                purpose = imageable.GetPurposeAttr().Get()
+                if vis == UsdGeom.Tokens.invisible or purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+                    it.PruneChildren()
+                    continue
+            attr = prim.GetAttribute(MOSS_COLOR_ATTR) if prim.HasAPI("RuinMossAPI") or prim.HasAttribute(MOSS_COLOR_ATTR) else None
+            if attr and attr.HasAuthoredValue():
+                moss_color = np.asarray(attr.Get(), np.float32)
+            if prim.IsA(UsdGeom.PointInstancer):
+                world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
+                data.meshes.extend(self._instances(prim, world, tc, moss_color))
+                it.PruneChildren()
+            elif prim.IsA(UsdGeom.Mesh):
+                world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
+                data.meshes.extend(self._mesh_pieces(prim, world, tc, moss_color))
+            elif prim.IsA(UsdGeom.BasisCurves):
+                world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
+                c = self._curves(prim, world, tc)
+                if c is not None:
+                    data.curves.append(c)
+            elif prim.IsA(UsdLux.DistantLight) and data.light is None:
+                world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
+                data.light = self._light(prim, world)
+        return data
+
+
+def find_camera(stage: Usd.Stage, path: str) -> UsdGeom.Camera:
+    """The UsdGeom.Camera at ``path``, or a clear error naming what is there instead."""
+    try:
+        sdf_path = Sdf.Path(path)
+    except Exception:
+        sdf_path = None
+    prim = stage.GetPrimAtPath(sdf_path) if sdf_path is not None and sdf_path.IsAbsolutePath() else None
+    if not prim:
+        cams = [str(p.GetPath()) for p in stage.Traverse() if p.IsA(UsdGeom.Camera)]
+        hint = f"; cameras in the scene: {', '.join(cams[:5])}" if cams else "; the scene has no cameras"
+        raise RuinkitError(f"camera {path!r} not found{hint}")
+    if not prim.IsA(UsdGeom.Camera):
+        raise RuinkitError(f"{path} is a {prim.GetTypeName() or 'typeless prim'}, not a UsdGeom.Camera")
+    return UsdGeom.Camera(prim)
+
+
+def camera_at(camera: UsdGeom.Camera, time: float) -> tuple[np.ndarray, float, float, float, tuple[float, float]]:
+    """(world (4, 4) row-vector matrix, horizontal aperture, vertical aperture, focal length, clipping)."""
+    gf: Gf.Camera = camera.GetCamera(Usd.TimeCode(time))
+    world = np.array(gf.transform, np.float64).reshape(4, 4)
+    clip = gf.clippingRange
+    return world, gf.horizontalAperture, gf.verticalAperture, gf.focalLength, (clip.min, clip.max)
