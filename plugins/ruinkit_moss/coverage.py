@@ -1,0 +1,163 @@
+"""Moss coverage: pure numpy, no USD.
+
+The reference model (the thesis) is ``f = s * t * (1 - hn)`` with ``hn`` the height of a point
+normalised over its object along the up axis. We keep it as the special case
+``height_weight = 1`` with every other cue at 0, and improve it with exposure cues that
+multiply a per-vertex growth *rate*; coverage is the clamped integral of that rate over the
+years, so it never decreases however the cues change (a fragment that falls switches to the
+rate of its resting pose from its break year on).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CoverageModel:
+    """Weights of the exposure cues (all >= 0; 0 switches a cue off).
+
+    full_years : years a reference surface (bottom of a vertical, open wall, strength 1)
+        takes to be fully covered. Favourable surfaces get there sooner.
+    height_weight : beta in ``(1 - beta) + beta * (1 - hn)``; 1 is the reference formula.
+    up_weight, down_weight : gain on up-facing and loss on down-facing surfaces (|n . up|).
+    occlusion_weight : gain in crevices, times the ambient occlusion in [0, 1].
+    ground_weight, ground_distance : gain near the ground, fading over ``ground_distance``
+        metres (e-folding length).
+    vegetation_weight, vegetation_distance : the same near trees and other vegetation.
+    """
+
+    full_years: float = 40.0
+    height_weight: float = 0.7
+    up_weight: float = 0.8
+    down_weight: float = 0.7
+    occlusion_weight: float = 0.8
+    ground_weight: float = 0.6
+    ground_distance: float = 1.5
+    vegetation_weight: float = 0.4
+    vegetation_distance: float = 3.0
+
+
+def height_fraction(heights: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``(h - lo) / (hi - lo)`` clipped to [0, 1]; 0 everywhere for a zero-height object.
+
+    heights : (n,) float, along the up axis
+    """
+    heights = np.asarray(heights, dtype=np.float64)
+    span = float(hi) - float(lo)
+    if not np.isfinite(span) or span <= 1e-12 * max(1.0, abs(float(hi)), abs(float(lo))):
+        return np.zeros(len(heights))
+    return np.clip((heights - lo) / span, 0.0, 1.0)
+
+
+def exposure_weight(height01: np.ndarray, normals: np.ndarray, up: np.ndarray,
+                    occlusion: np.ndarray | None, ground_dist_m: np.ndarray | None,
+                    vegetation_dist_m: np.ndarray | None, model: CoverageModel) -> np.ndarray:
+    """Per-vertex growth-rate multiplier (>= 0), 1 on the reference surface.
+
+    height01 : (n,) float in [0, 1], normalised height over the object
+    normals : (n, 3) float, unit (zero rows allowed: treated as vertical)
+    up : (3,) float, unit up axis
+    occlusion : (n,) float in [0, 1] or None (no occlusion cue)
+    ground_dist_m, vegetation_dist_m : (n,) float metres or None
+    """
+    b = model.height_weight
+    w = (1.0 - b) + b * (1.0 - np.asarray(height01, dtype=np.float64))
+    facing = np.asarray(normals, dtype=np.float64) @ np.asarray(up, dtype=np.float64)
+    w = w * np.maximum(1.0 + model.up_weight * np.maximum(facing, 0.0)
+                       - model.down_weight * np.maximum(-facing, 0.0), 0.0)
+    if occlusion is not None:
+        w = w * (1.0 + model.occlusion_weight * np.clip(occlusion, 0.0, 1.0))
+    if ground_dist_m is not None and model.ground_distance > 0:
+        w = w * (1.0 + model.ground_weight * np.exp(-np.maximum(ground_dist_m, 0.0) / model.ground_distance))
+    if vegetation_dist_m is not None and model.vegetation_distance > 0:
+        w = w * (1.0 + model.vegetation_weight
+                 * np.exp(-np.maximum(vegetation_dist_m, 0.0) / model.vegetation_distance))
+    return np.where(np.isfinite(w), w, 0.0)
+
+
+def coverage_over_time(years: np.ndarray, start: np.ndarray, phase_years: np.ndarray,
+                       weights: np.ndarray, strength, full_years: float) -> np.ndarray:
+    """Coverage of each vertex at each year: ``clip(s / T * integral of w over time, 0, 1)``.
+
+    years : (k,) float, the sampled years
+    start : (n,) float, the year each vertex starts to gather moss (inf: never)
+    phase_years : (p,) float, increasing: phase j's weights apply from phase_years[j] on
+    weights : (p, n) float >= 0
+    strength : float or (n,) float >= 0
+    Returns (k, n) float32 in [0, 1], non-decreasing along k when ``years`` increases.
+    """
+    years = np.asarray(years, dtype=np.float64).reshape(-1, 1)
+    start = np.asarray(start, dtype=np.float64).reshape(1, -1)
+    phase_years = np.asarray(phase_years, dtype=np.float64).ravel()
+    weights = np.asarray(weights, dtype=np.float64).reshape(len(phase_years), -1)
+    if weights.shape[1] != start.shape[1]:
+        raise ValueError(f"weights have {weights.shape[1]} vertices, start {start.shape[1]}")
+    acc = np.zeros((years.shape[0], start.shape[1]))
+    for j in range(len(phase_years)):
+        lo = np.maximum(phase_years[j], start)
+        hi = phase_years[j + 1] if j + 1 < len(phase_years) else np.inf
+        acc += np.clip(np.minimum(years, hi) - lo, 0.0, None) * np.maximum(weights[j], 0.0)
+    rate = np.asarray(strength, dtype=np.float64) / max(float(full_years), 1e-9)
+    out = np.clip(acc * rate, 0.0, 1.0)
+    out[~np.isfinite(out)] = 0.0
+    return out.astype(np.float32)
+
+
+def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (unit; zero rows for unused vertices).
+
+    points : (n, 3) float; triangles : (t, 3) int
+    """
+    n = np.zeros((len(points), 3))
+    if len(triangles):
+        p = points[triangles]
+        fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        for k in range(3):
+            np.add.at(n, triangles[:, k], fn)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+def fan_triangulate(face_counts: np.ndarray, face_indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fan triangulation of every polygon, vectorised (enough for normals, rays and baking).
+
+    Returns (triangles (t, 3) int64 into the points, corners (t, 3) int64 into face_indices,
+    i.e. face-vertex positions, for faceVarying primvars).
+    """
+    counts = np.asarray(face_counts, dtype=np.int64)
+    counts = np.where(counts >= 3, counts, 0) if len(counts) else counts
+    raw = np.asarray(face_counts, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(raw)[:-1]]) if len(raw) else np.zeros(0, np.int64)
+    ntri = np.maximum(counts - 2, 0)
+    total = int(ntri.sum())
+    if total == 0:
+        return np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
+    face = np.repeat(np.arange(len(counts)), ntri)
+    k = np.arange(total) - np.repeat(np.cumsum(ntri) - ntri, ntri)
+    s = starts[face]
+    corners = np.stack([s, s + k + 1, s + k + 2], axis=1)
+    idx = np.asarray(face_indices, dtype=np.int64)
+    return idx[corners], corners
+
+
+def hemisphere_directions(count: int) -> np.ndarray:
+    """``count`` cosine-weighted unit directions about +Z (a Fibonacci spiral; deterministic).
+
+    Returns (count, 3) float64.
+    """
+    i = np.arange(count) + 0.5
+    r = np.sqrt(i / count)
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(1.0 - r * r, 0.0))], axis=1)
+
+
+def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangents per normal (n, 3) -> ((n, 3), (n, 3)); any basis, deterministic."""
+    n = np.asarray(normals, dtype=np.float64)
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t = np.cross(n, helper)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
+    return t, np.cross(n, t)

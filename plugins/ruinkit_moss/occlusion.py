@@ -1,0 +1,93 @@
+"""Ambient occlusion by ray casting through Embree (embreex): crevices and shade gather moss.
+
+All rays of a call go to Embree in one batch. A ray budget caps the work: above it the rays
+per vertex drop (down to 2), then occlusion is cast from a deterministic subset of vertices
+and spread to the others from their nearest cast neighbour.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ruinkit_moss.coverage import hemisphere_directions, tangent_frames
+
+try:  # a real ray engine; ships with ruinkit's dependencies
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
+except ImportError:  # pragma: no cover - depends on the install
+    rtcs = TriangleMesh = None
+
+MIN_RAYS = 2
+
+
+def have_embree() -> bool:
+    return rtcs is not None
+
+
+class Occluders:
+    """An Embree scene of world-space triangles.
+
+    triangles : (t, 3, 3) float, world-space corner positions
+    """
+
+    def __init__(self, triangles: np.ndarray):
+        if rtcs is None:  # pragma: no cover
+            raise ImportError("embreex is missing: pip install embreex (or set moss.occlusion=false)")
+        tris = np.ascontiguousarray(np.asarray(triangles, dtype=np.float32).reshape(-1, 3, 3))
+        self.count = len(tris)
+        self.scene = rtcs.EmbreeScene()
+        if self.count:
+            self._mesh = TriangleMesh(self.scene, tris)
+
+    def hits(self, origins: np.ndarray, directions: np.ndarray, max_dist: float,
+             chunk: int = 1 << 21) -> np.ndarray:
+        """Whether each ray hits something within ``max_dist``: (r,) bool."""
+        out = np.zeros(len(origins), dtype=bool)
+        if not self.count or not len(origins):
+            return out
+        for a in range(0, len(origins), chunk):
+            o = np.ascontiguousarray(origins[a:a + chunk], dtype=np.float32)
+            d = np.ascontiguousarray(directions[a:a + chunk], dtype=np.float32)
+            dist = np.full(len(o), max_dist, dtype=np.float32)
+            out[a:a + chunk] = self.scene.run(o, d, dists=dist, query="OCCLUDED") >= 0
+        return out
+
+
+def ambient_occlusion(occluders: Occluders, points: np.ndarray, normals: np.ndarray, *,
+                      rays: int, radius: float, offset: float, budget: int,
+                      rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """Fraction of cosine-weighted hemisphere rays that hit within ``radius``.
+
+    points, normals : (n, 3) float (world, unit normals; zero normals give 0)
+    Returns ((n,) float in [0, 1], rays cast).
+    """
+    n = len(points)
+    occ = np.zeros(n)
+    valid = np.linalg.norm(normals, axis=1) > 0.5
+    idx = np.nonzero(valid)[0]
+    if not len(idx) or rays <= 0 or occluders.count == 0:
+        return occ, 0
+    k = int(min(rays, max(MIN_RAYS, budget // max(len(idx), 1))))
+    cast = idx
+    if len(idx) * k > budget:
+        m = max(1, budget // k)
+        cast = np.sort(rng.choice(idx, size=m, replace=False))
+    base = hemisphere_directions(k)
+    nrm = normals[cast]
+    t1, t2 = tangent_frames(nrm)
+    # a random spin of the spiral per vertex, so neighbours do not share the same ray pattern
+    spin = rng.uniform(0, 2 * np.pi, size=len(cast))
+    c, s = np.cos(spin)[:, None], np.sin(spin)[:, None]
+    a1, a2 = c * t1 + s * t2, -s * t1 + c * t2
+    dirs = (base[None, :, 0:1] * a1[:, None, :] + base[None, :, 1:2] * a2[:, None, :]
+            + base[None, :, 2:3] * nrm[:, None, :]).reshape(-1, 3)
+    origins = np.repeat(points[cast] + nrm * offset, k, axis=0)
+    hit = occluders.hits(origins, dirs, radius).reshape(len(cast), k)
+    occ[cast] = hit.mean(axis=1)
+    if len(cast) < len(idx):
+        from scipy.spatial import cKDTree
+
+        rest = np.setdiff1d(idx, cast, assume_unique=True)
+        _, near = cKDTree(points[cast]).query(points[rest])
+        occ[rest] = occ[cast][near]
+    return occ, len(cast) * k

@@ -1,0 +1,409 @@
+"""The moss processor on small real stages: coverage, material, primvars, textures, bad input."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ruinkit
+from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
+from ruinkit.errors import RuinkitError
+from ruinkit_moss import MossProcessor
+from ruinkit_moss.coverage import CoverageModel, coverage_over_time, exposure_weight, height_fraction
+from test_moss_scenes import box_faces, grid_wall, write_wall_scene
+
+PROCS = {"moss": MossProcessor}
+WALL = "/World/House/Wall_Front"
+
+
+def run_moss(scene: Path, out: Path, **settings):
+    return ruinkit.apply(scene, out, processors=PROCS, settings={"moss": settings} if settings else None)
+
+
+def samples(stage, path, name):
+    attr = stage.GetPrimAtPath(path).GetAttribute(name)
+    times = attr.GetTimeSamples()
+    return times, np.array([np.asarray(attr.Get(t)) for t in times])
+
+
+@pytest.fixture(scope="module")
+def wall_run(tmp_path_factory):
+    base = tmp_path_factory.mktemp("moss_wall")
+    scene = write_wall_scene(base / "scene" / "wall.usda")
+    out = base / "out" / "wall.ruin.usda"
+    run_moss(scene, out)
+    return scene, out
+
+
+# ---------------------------------------------------------------- the model itself
+
+def test_reference_formula_is_the_special_case():
+    h = np.linspace(0, 3, 7)
+    h01 = height_fraction(h, 0, 3)
+    model = CoverageModel(full_years=10, height_weight=1, up_weight=0, down_weight=0, occlusion_weight=0,
+                          ground_weight=0, vegetation_weight=0)
+    w = exposure_weight(h01, np.zeros((7, 3)), np.array([0, 0, 1.0]), None, None, None, model)
+    years = np.array([0.0, 2.0, 5.0])
+    f = coverage_over_time(years, np.zeros(7), np.array([0.0]), w[None], 0.8, 10)
+    expected = np.clip(0.8 * (years[:, None] / 10) * (1 - h01[None]), 0, 1)
+    np.testing.assert_allclose(f, expected, atol=1e-6)
+
+
+def test_coverage_clamped_and_monotone_through_phase_changes():
+    rng = np.random.default_rng(3)
+    n = 500
+    weights = rng.uniform(0, 5, size=(3, n))
+    start = rng.uniform(0, 30, size=n)
+    start[:10] = np.inf  # never exposed
+    years = np.linspace(0, 60, 61)
+    f = coverage_over_time(years, start, np.array([0.0, 12.0, 31.5]), weights, 2.0, 20)
+    assert f.min() >= 0 and f.max() <= 1
+    assert (np.diff(f, axis=0) >= 0).all()
+    assert (f[:, :10] == 0).all()
+    assert f[-1].max() == 1.0
+
+
+def test_zero_height_object_does_not_divide_by_zero():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        h = height_fraction(np.full(5, 2.0), 2.0, 2.0)
+    np.testing.assert_array_equal(h, 0.0)
+
+
+# ---------------------------------------------------------------- through the pipeline
+
+def test_coverage_in_range_and_monotone_at_every_vertex(wall_run):
+    _, out = wall_run
+    stage = Usd.Stage.Open(str(out))
+    for path in (WALL, "/World/House/Ledge"):
+        times, f = samples(stage, path, "primvars:ruin:moss")
+        assert len(times) >= 3 and times[0] == 0.0 and times[-1] == stage.GetEndTimeCode()
+        assert f.min() >= 0.0 and f.max() <= 1.0
+        assert (np.diff(f, axis=0) >= 0).all(), path
+        assert f[0].max() == 0.0 and f[-1].max() > 0.5
+
+
+def test_plain_wall_bottom_gathers_more_than_top(tmp_path):
+    scene = write_wall_scene(tmp_path / "s" / "plain.usda", ledge=False, textured=False)
+    out = tmp_path / "o" / "plain.ruin.usda"
+    run_moss(scene, out)
+    stage = Usd.Stage.Open(str(out))
+    _, f = samples(stage, WALL, "primvars:ruin:moss")
+    z = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(WALL)).GetPointsAttr().Get())[:, 2]
+    mid = f[len(f) // 2]
+    assert mid[z < 0.01].mean() > mid[z > 2.99].mean() + 0.2
+    # inside the wall (away from its borders), coverage falls with height at every sample
+    x = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(WALL)).GetPointsAttr().Get())[:, 0]
+    inner = (x > 0.5) & (x < 3.5)
+    rows = [mid[inner & np.isclose(z, zz)].mean() for zz in np.unique(z)]
+    assert all(a >= b - 1e-6 for a, b in zip(rows, rows[1:]))
+
+
+def test_up_facing_ledge_gathers_more_than_under_it(wall_run):
+    _, out = wall_run
+    stage = Usd.Stage.Open(str(out))
+    _, f = samples(stage, "/World/House/Ledge", "primvars:ruin:moss")
+    # box_faces: 4 vertices per face; face 0 is the bottom (down), face 1 the top (up)
+    for k in range(1, len(f)):
+        assert f[k][4:8].mean() > f[k][0:4].mean()
+
+
+def assert_valid_except_mtlx_ids(stage):
+    """UsdValidation errors, except that usd-core has no MaterialX plugin to know ND_ ids."""
+    from ruinkit.validation import validate_stage
+
+    errors = [str(f) for f in validate_stage(stage) if f.severity == "error"]
+    errors = [e for e in errors if not ("shaderId 'ND_" in e and "not found in sdrRegistry" in e)]
+    assert not errors, "\n".join(errors)
+
+
+def test_material_parameter_and_primvars_round_trip(wall_run):
+    _, out = wall_run
+    stage = Usd.Stage.Open(str(out))
+    assert_valid_except_mtlx_ids(stage)
+    mesh = stage.GetPrimAtPath(WALL)
+    pv = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("ruin:moss")
+    assert pv.GetInterpolation() == UsdGeom.Tokens.vertex
+    n = len(UsdGeom.Mesh(mesh).GetPointsAttr().Get())
+    assert len(pv.Get(100.0)) == n
+    dc = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("displayColor")
+    assert dc.GetInterpolation() == UsdGeom.Tokens.vertex and len(dc.GetAttr().GetTimeSamples()) >= 3
+    c0, c1 = np.asarray(dc.Get(0.0)), np.asarray(dc.Get(stage.GetEndTimeCode()))
+    moss = np.array([0.22, 0.32, 0.12])
+    assert np.linalg.norm(c1 - moss, axis=1).mean() < np.linalg.norm(c0 - moss, axis=1).mean()
+    mat = UsdShade.MaterialBindingAPI(mesh).ComputeBoundMaterial()[0]
+    assert str(mat.GetPath()) == "/World/RuinMaterials/Moss_Brick"
+    assert mesh.HasAPI("RuinMossAPI")
+    amount = mat.GetInput("mossAmount").GetAttr()
+    times = amount.GetTimeSamples()
+    values = [amount.Get(t) for t in times]
+    assert values[0] == 0 and values[-1] > 0.3 and all(b >= a for a, b in zip(values, values[1:]))
+    # the two surface outputs and the MaterialX nodes
+    assert mat.GetSurfaceOutput().HasConnectedSource()
+    assert mat.GetSurfaceOutput("mtlx").HasConnectedSource()
+    ids = {UsdShade.Shader(c).GetIdAttr().Get() for c in mat.GetPrim().GetChildren()}
+    assert {"UsdPreviewSurface", "UsdUVTexture", "ND_geompropvalue_float", "ND_mix_color3",
+            "ND_standard_surface_surfaceshader", "ND_image_color3"} <= ids
+    mask = UsdShade.Shader(stage.GetPrimAtPath("/World/RuinMaterials/Moss_Brick/MtlxMossMask"))
+    assert mask.GetInput("geomprop").Get() == "ruin:moss"
+    # the base scene is untouched: its wall has no moss of its own
+    base = Usd.Stage.Open(str(wall_run[0]))
+    assert not base.GetPrimAtPath(WALL).GetAttribute("primvars:ruin:moss")
+
+
+def test_baked_textures_exist_and_differ_from_source(wall_run):
+    import OpenImageIO as oiio
+
+    scene, out = wall_run
+    layer = Sdf.Layer.FindOrOpen(str(out.parent / "wall.ruin_layers" / "moss.usdc"))
+    attr = layer.GetAttributeAtPath("/World/RuinMaterials/Moss_Brick/PreviewTexture.inputs:file")
+    times = layer.ListTimeSamplesForPath(attr.path)
+    assert len(times) == 3
+    src = oiio.ImageBuf(str(scene.parent / "tex" / "brick.png")).get_pixels(oiio.FLOAT)
+    prev = None
+    for t in times:
+        rel = layer.QueryTimeSample(attr.path, t).path
+        assert not Path(rel).is_absolute()
+        path = Path(layer.ComputeAbsolutePath(rel))
+        assert path.is_file()
+        buf = oiio.ImageBuf(str(path))
+        assert not buf.has_error
+        img = buf.get_pixels(oiio.FLOAT)
+        assert img.shape == src.shape
+        diff = np.abs(img - src).max(axis=2)
+        # the wall's UVs cover the whole texture and its coverage is positive from year 0+
+        assert (diff > 1.5 / 255).mean() > 0.9
+        if prev is not None:  # later epochs carry more moss: closer to green
+            assert img[..., 1].mean() - img[..., 0].mean() >= prev[..., 1].mean() - prev[..., 0].mean()
+        prev = img
+    assert (out.parent / "wall.ruin_layers" / "moss_textures" / "moss_tile.png").is_file()
+    default = attr.default.path
+    assert Path(layer.ComputeAbsolutePath(default)).resolve() == (scene.parent / "tex" / "brick.png").resolve()
+
+
+def test_generated_moss_tile_is_tileable(wall_run):
+    import OpenImageIO as oiio
+
+    _, out = wall_run
+    tile = oiio.ImageBuf(str(out.parent / "wall.ruin_layers" / "moss_textures" / "moss_tile.png")).get_pixels(oiio.FLOAT)
+    inner = np.abs(np.diff(tile, axis=1)).mean()
+    seam = np.abs(tile[:, 0] - tile[:, -1]).mean()
+    assert seam < 3 * inner + 1e-3
+    assert tile[..., 1].mean() > tile[..., 2].mean()  # green, not grey
+
+
+def test_same_seed_same_bytes(tmp_path):
+    scene = write_wall_scene(tmp_path / "s" / "wall.usda")
+    a, b = tmp_path / "a" / "w.ruin.usda", tmp_path / "b" / "w.ruin.usda"
+    run_moss(scene, a)
+    run_moss(scene, b)
+    la, lb = a.parent / "w.ruin_layers", b.parent / "w.ruin_layers"
+    files = sorted(p.relative_to(la) for p in la.rglob("*") if p.is_file())
+    assert Path("moss.usdc") in files and len(files) >= 5
+    for f in files:
+        assert (la / f).read_bytes() == (lb / f).read_bytes(), f
+
+
+def test_y_up_stage(tmp_path):
+    scene = write_wall_scene(tmp_path / "s" / "wall.usda", up="Y", ledge=False, textured=False)
+    out = tmp_path / "o" / "w.ruin.usda"
+    run_moss(scene, out)
+    stage = Usd.Stage.Open(str(out))
+    _, f = samples(stage, WALL, "primvars:ruin:moss")
+    y = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(WALL)).GetPointsAttr().Get())[:, 1]
+    assert f[5][y < 0.01].mean() > f[5][y > 2.99].mean() + 0.2
+
+
+def test_per_prim_override_through_ruin_moss_api(tmp_path):
+    scene = write_wall_scene(tmp_path / "s" / "wall.usda", textured=False)
+    stage = Usd.Stage.Open(str(scene))
+    ledge = stage.GetPrimAtPath("/World/House/Ledge")
+    ledge.ApplyAPI("RuinMossAPI")
+    ledge.GetAttribute("ruin:moss:enabled").Set(False)
+    wall = stage.GetPrimAtPath(WALL)
+    wall.ApplyAPI("RuinMossAPI")
+    wall.GetAttribute("ruin:moss:onset").Set(20.0)
+    stage.Save()
+    out = tmp_path / "o" / "w.ruin.usda"
+    run_moss(scene, out)
+    ruin = Usd.Stage.Open(str(out))
+    assert not ruin.GetPrimAtPath("/World/House/Ledge").GetAttribute("primvars:ruin:moss")
+    attr = ruin.GetPrimAtPath(WALL).GetAttribute("primvars:ruin:moss")
+    assert np.asarray(attr.Get(ruin.GetTimeCodesPerSecond() * 4)).max() == 0  # year 20
+    assert np.asarray(attr.Get(ruin.GetEndTimeCode())).max() > 0
+
+
+# ---------------------------------------------------------------- fragments from fracture/collapse
+
+def _write_fractured(path: Path) -> Path:
+    """A wall already fractured and collapsed the way the contract says: two fragments,
+    frag_0001 breaks at year 20 and falls; its cut face is in an interior subset."""
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, "Z")
+    world = UsdGeom.Xform.Define(stage, "/World").GetPrim()
+    stage.SetDefaultPrim(world)
+    UsdGeom.Xform.Define(stage, "/World/House")
+    src = UsdGeom.Mesh.Define(stage, "/World/House/Wall")
+    src.GetPrim().SetActive(False)
+    UsdGeom.Xform.Define(stage, "/World/House/Wall_fragments")
+    outer = UsdShade.Material.Define(stage, "/World/Looks/Stone")
+    inner = UsdShade.Material.Define(stage, "/World/Looks/Interior")
+    for i, (lo, hi) in enumerate((((0, 0, 0), (2, 0.3, 1.5)), ((0, 0, 1.5), (2, 0.3, 3.0)))):
+        pts, counts, idx = box_faces(lo, hi)
+        c = pts.mean(axis=0)
+        m = UsdGeom.Mesh.Define(stage, f"/World/House/Wall_fragments/frag_{i:04d}")
+        m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy((pts - c).astype(np.float32)))
+        m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts.astype(np.int32)))
+        m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
+        prim = m.GetPrim()
+        prim.ApplyAPI("RuinFragmentAPI")
+        prim.CreateRelationship("ruin:fragment:source").SetTargets([src.GetPath()])
+        UsdShade.MaterialBindingAPI.Apply(prim).Bind(outer)
+        cut = UsdGeom.Subset.CreateGeomSubset(m, "interior", UsdGeom.Tokens.face, [1 if i == 0 else 0],
+                                              UsdShade.Tokens.materialBind)
+        UsdShade.MaterialBindingAPI.Apply(cut.GetPrim()).Bind(inner)
+        xf = UsdGeom.Xformable(m)
+        xf.AddTranslateOp(opSuffix="fracture").Set(tuple(map(float, c)))
+        if i == 1:
+            prim.GetAttribute("ruin:fragment:breakYear").Set(20.0)
+            op = xf.AddTranslateOp(opSuffix="collapse")
+            op.Set((0.0, 0.0, 0.0), 0.0)
+            op.Set((0.0, 0.0, 0.0), 96.0)  # year 20
+            op.Set((0.0, -2.0, -2.25), 110.0)
+        else:
+            prim.GetAttribute("ruin:fragment:breakYear").Set(-1.0)
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_cut_faces_of_falling_fragments_start_at_their_break_year(tmp_path):
+    scene = _write_fractured(tmp_path / "s" / "frac.usda")
+    out = tmp_path / "o" / "frac.ruin.usda"
+    run_moss(scene, out, bake=False)
+    stage = Usd.Stage.Open(str(out))
+    times, f = samples(stage, "/World/House/Wall_fragments/frag_0001", "primvars:ruin:moss")
+    years = np.asarray(times) / 240.0 * 50.0
+    cut = slice(0, 4)  # face 0 (bottom of the upper fragment) is its cut face
+    assert (f[years <= 20, cut] == 0).all()
+    assert (f[years >= 30, cut] > 0).all()
+    assert (f[years > 0, 4:] > 0).all()  # its outer faces grow from year 0
+    assert (np.diff(f, axis=0) >= 0).all()
+    # both fragments share their source's height range: the lower one gathers more
+    _, g = samples(stage, "/World/House/Wall_fragments/frag_0000", "primvars:ruin:moss")
+    assert g[2, 8:].mean() > f[2, 8:].mean()
+    # the interior subset is rebound to a moss variant of its own material
+    sub = stage.GetPrimAtPath("/World/House/Wall_fragments/frag_0001/interior")
+    bound = UsdShade.MaterialBindingAPI(sub).GetDirectBinding().GetMaterialPath()
+    assert str(bound) == "/World/RuinMaterials/Moss_Interior"
+
+
+# ---------------------------------------------------------------- bad input
+
+def test_meshes_without_normals_or_uvs(tmp_path):
+    scene = write_wall_scene(tmp_path / "s" / "w.usda", with_normals=False, with_uvs=False)
+    out = tmp_path / "o" / "w.ruin.usda"
+    run_moss(scene, out)
+    stage = Usd.Stage.Open(str(out))
+    _, f = samples(stage, WALL, "primvars:ruin:moss")
+    assert f.max() > 0 and f.max() <= 1
+    assert not list((out.parent / "w.ruin_layers" / "moss_textures").glob("Moss_Brick_e*.png"))
+
+
+@pytest.mark.parametrize("kind", ["missing", "unreadable"])
+def test_missing_or_unreadable_base_texture(tmp_path, kind):
+    scene = write_wall_scene(tmp_path / "s" / "w.usda", make_texture=False)
+    if kind == "unreadable":
+        (scene.parent / "tex").mkdir()
+        (scene.parent / "tex" / "brick.png").write_bytes(b"not a png at all")
+    out = tmp_path / "o" / "w.ruin.usda"
+    with pytest.warns(UserWarning, match="missing or unreadable"):
+        run_moss(scene, out)
+    stage = Usd.Stage.Open(str(out))
+    _, f = samples(stage, WALL, "primvars:ruin:moss")
+    assert f[-1].max() > 0
+    assert not list((out.parent / "w.ruin_layers" / "moss_textures").glob("Moss_Brick_e*.png"))
+    mat = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath(WALL)).ComputeBoundMaterial()[0]
+    assert mat.GetSurfaceOutput().HasConnectedSource()
+
+
+def test_missing_user_moss_texture_is_a_clear_error(tmp_path):
+    scene = write_wall_scene(tmp_path / "s" / "w.usda", textured=False)
+    with pytest.raises(RuinkitError, match="moss.texture .* missing"):
+        run_moss(scene, tmp_path / "o" / "w.ruin.usda", texture=str(tmp_path / "nope.png"))
+
+
+def test_user_moss_texture_is_used(tmp_path):
+    from test_moss_scenes import write_texture
+
+    scene = write_wall_scene(tmp_path / "s" / "w.usda")
+    tile = write_texture(tmp_path / "mine.png", size=32)
+    out = tmp_path / "o" / "w.ruin.usda"
+    run_moss(scene, out, texture=str(tile))
+    import OpenImageIO as oiio
+
+    written = oiio.ImageBuf(str(out.parent / "w.ruin_layers" / "moss_textures" / "moss_tile.png")).get_pixels(oiio.FLOAT)
+    mine = oiio.ImageBuf(str(tile)).get_pixels(oiio.FLOAT)
+    np.testing.assert_allclose(written, mine, atol=1 / 255)
+
+
+def test_zero_height_object_in_a_scene(tmp_path):
+    path = tmp_path / "s" / "flat.usda"
+    path.parent.mkdir(parents=True)
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, "Z")
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    UsdGeom.Xform.Define(stage, "/World/House")
+    m = UsdGeom.Mesh.Define(stage, "/World/House/Floor")
+    m.CreatePointsAttr([(0, 0, 1), (2, 0, 1), (2, 2, 1), (0, 2, 1)])
+    m.CreateFaceVertexCountsAttr([4])
+    m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    stage.Save()
+    out = tmp_path / "o" / "flat.ruin.usda"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        run_moss(path, out)
+    ruin = Usd.Stage.Open(str(out))
+    _, f = samples(ruin, "/World/House/Floor", "primvars:ruin:moss")
+    assert np.isfinite(f).all() and f[-1].min() > 0 and f.max() <= 1
+
+
+def test_broken_topology_is_a_clear_error(tmp_path):
+    path = tmp_path / "s" / "bad.usda"
+    path.parent.mkdir(parents=True)
+    stage = Usd.Stage.CreateNew(str(path))
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    UsdGeom.Xform.Define(stage, "/World/House")
+    m = UsdGeom.Mesh.Define(stage, "/World/House/Wall")
+    m.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (1, 0, 1)])
+    m.CreateFaceVertexCountsAttr([4])
+    m.CreateFaceVertexIndicesAttr([0, 1, 2, 7])
+    stage.Save()
+    with pytest.raises(RuinkitError, match="/World/House/Wall"):
+        run_moss(path, tmp_path / "o" / "bad.ruin.usda")
+
+
+def test_a_million_faces(tmp_path):
+    """A 1,000,000-triangle wall: a result within a ray budget, no crash."""
+    pts, counts, idx, _ = grid_wall(1000, 500, size=(40.0, 20.0))
+    quads = idx.reshape(-1, 4)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1).reshape(-1, 3)
+    assert len(tris) == 1_000_000
+    path = tmp_path / "s" / "big.usda"
+    path.parent.mkdir(parents=True)
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, "Z")
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    UsdGeom.Xform.Define(stage, "/World/House")
+    m = UsdGeom.Mesh.Define(stage, "/World/House/Wall")
+    m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts.astype(np.float32)))
+    m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(tris), 3, np.int32)))
+    m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(tris.astype(np.int32).ravel()))
+    stage.Save()
+    out = tmp_path / "o" / "big.ruin.usda"
+    run_moss(path, out, ray_budget=100_000, sample_years=50.0, bake=False)
+    ruin = Usd.Stage.Open(str(out))
+    _, f = samples(ruin, "/World/House/Wall", "primvars:ruin:moss")
+    assert f.shape == (2, len(pts)) and f.min() >= 0 and f.max() <= 1 and f[-1].max() > 0
