@@ -1,0 +1,141 @@
+"""Sdf-level authoring of the fracture layer (call inside one ``Sdf.ChangeBlock``, no Usd calls).
+
+What it writes is the fracture output contract of ruinkit (docs/fracture.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Gf, Sdf, Vt
+
+from ruinkit import tokens
+
+INTERIOR_MATERIAL = "FractureInterior"
+
+_T = Sdf.ValueTypeNames
+
+
+def attr(spec: Sdf.PrimSpec, name: str, type_name, value, uniform: bool = False, interpolation: str | None = None):
+    a = Sdf.AttributeSpec(spec, name, type_name,
+                          Sdf.VariabilityUniform if uniform else Sdf.VariabilityVarying)
+    a.default = value
+    if interpolation:
+        a.SetInfo("interpolation", interpolation)
+    return a
+
+
+def rel(spec: Sdf.PrimSpec, name: str, targets) -> Sdf.RelationshipSpec:
+    r = Sdf.RelationshipSpec(spec, name, custom=False)
+    r.targetPathList.explicitItems = [Sdf.Path(t) for t in targets]
+    return r
+
+
+def api_schemas(spec: Sdf.PrimSpec, names) -> None:
+    op = Sdf.TokenListOp()
+    op.prependedItems = list(names)
+    spec.SetInfo("apiSchemas", op)
+
+
+def define(layer: Sdf.Layer, path: str, type_name: str) -> Sdf.PrimSpec:
+    spec = Sdf.CreatePrimInLayer(layer, path)
+    spec.specifier = Sdf.SpecifierDef
+    spec.typeName = type_name
+    return spec
+
+
+def interior_material(layer: Sdf.Layer, root: str, color, texture: str) -> str:
+    """A concrete-like UsdPreviewSurface at ``<root>/RuinMaterials/FractureInterior``."""
+    scope = f"{root}/RuinMaterials" if root else "/RuinMaterials"
+    define(layer, scope, "Scope")
+    mat_path = f"{scope}/{INTERIOR_MATERIAL}"
+    mat = define(layer, mat_path, "Material")
+    shader = define(layer, f"{mat_path}/PreviewSurface", "Shader")
+    attr(shader, "info:id", _T.Token, "UsdPreviewSurface", uniform=True)
+    attr(shader, "inputs:roughness", _T.Float, 0.92)
+    attr(shader, "inputs:metallic", _T.Float, 0.0)
+    diffuse = attr(shader, "inputs:diffuseColor", _T.Color3f, Gf.Vec3f(*[float(c) for c in color]))
+    attr(shader, "outputs:surface", _T.Token, None)
+    out = Sdf.AttributeSpec(mat, "outputs:surface", _T.Token)
+    out.connectionPathList.explicitItems = [Sdf.Path(f"{mat_path}/PreviewSurface.outputs:surface")]
+    if texture:
+        reader = define(layer, f"{mat_path}/StReader", "Shader")
+        attr(reader, "info:id", _T.Token, "UsdPrimvarReader_float2", uniform=True)
+        attr(reader, "inputs:varname", _T.String, "st")
+        attr(reader, "outputs:result", _T.Float2, None)
+        tex = define(layer, f"{mat_path}/Texture", "Shader")
+        attr(tex, "info:id", _T.Token, "UsdUVTexture", uniform=True)
+        attr(tex, "inputs:file", _T.Asset, Sdf.AssetPath(texture))
+        attr(tex, "inputs:wrapS", _T.Token, "repeat")
+        attr(tex, "inputs:wrapT", _T.Token, "repeat")
+        st = Sdf.AttributeSpec(tex, "inputs:st", _T.Float2)
+        st.connectionPathList.explicitItems = [Sdf.Path(f"{mat_path}/StReader.outputs:result")]
+        attr(tex, "outputs:rgb", _T.Float3, None)
+        diffuse.connectionPathList.explicitItems = [Sdf.Path(f"{mat_path}/Texture.outputs:rgb")]
+    return mat_path
+
+
+def deactivate(layer: Sdf.Layer, path: str) -> None:
+    spec = Sdf.CreatePrimInLayer(layer, path)
+    spec.active = False
+
+
+def deinstance(layer: Sdf.Layer, path: str) -> None:
+    spec = Sdf.CreatePrimInLayer(layer, path)
+    spec.instanceable = False
+
+
+def fragments_xform(layer: Sdf.Layer, path: str, local_matrix: np.ndarray | None) -> Sdf.PrimSpec:
+    spec = define(layer, path, "Xform")
+    if local_matrix is not None:
+        attr(spec, "xformOp:transform", _T.Matrix4d, Gf.Matrix4d(local_matrix.tolist()))
+        attr(spec, "xformOpOrder", _T.TokenArray, Vt.TokenArray(["xformOp:transform"]), uniform=True)
+    return spec
+
+
+def fragment_mesh(layer: Sdf.Layer, path: str, frag, *, source: str, frag_id: int, volume: float,
+                  anchored: bool, material: str | None, subsets: list, interior_mat: str,
+                  extra_uv_name: str | None, neighbors: list, areas: list) -> None:
+    """One fragment Mesh prim. ``subsets``: [(name, material path, face indices)] for exterior
+    faces of per-face materials; cut faces always get the ``interior`` subset."""
+    spec = define(layer, path, "Mesh")
+    api_schemas(spec, ["MaterialBindingAPI", tokens.FRAGMENT_API])
+    c = frag.centroid
+    pts = frag.points - c
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    attr(spec, "points", _T.Point3fArray, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pts, np.float32)))
+    attr(spec, "faceVertexCounts", _T.IntArray, Vt.IntArray.FromNumpy(np.ascontiguousarray(frag.face_counts, np.int32)))
+    attr(spec, "faceVertexIndices", _T.IntArray, Vt.IntArray.FromNumpy(np.ascontiguousarray(frag.face_indices, np.int32)))
+    attr(spec, "normals", _T.Normal3fArray, Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(frag.normals, np.float32)),
+         interpolation="faceVarying")
+    st = Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(frag.st, np.float32))
+    attr(spec, "primvars:st", _T.TexCoord2fArray, st, interpolation="faceVarying")
+    if extra_uv_name and extra_uv_name != "st":
+        attr(spec, f"primvars:{extra_uv_name}", _T.TexCoord2fArray, st, interpolation="faceVarying")
+    attr(spec, "extent", _T.Float3Array, Vt.Vec3fArray.FromNumpy(np.array([lo, hi], np.float32)))
+    attr(spec, "subdivisionScheme", _T.Token, "none", uniform=True)
+    attr(spec, "xformOp:translate:fracture", _T.Double3, Gf.Vec3d(*[float(x) for x in c]))
+    attr(spec, "xformOpOrder", _T.TokenArray, Vt.TokenArray(["xformOp:translate:fracture"]), uniform=True)
+    if material:
+        rel(spec, "material:binding", [material])
+    rel(spec, tokens.FRAGMENT_SOURCE, [source])
+    attr(spec, tokens.FRAGMENT_ID, _T.Int, int(frag_id), uniform=True)
+    attr(spec, tokens.FRAGMENT_METHOD, _T.Token, frag.method, uniform=True)
+    attr(spec, tokens.FRAGMENT_VOLUME, _T.Float, float(volume), uniform=True)
+    attr(spec, tokens.FRAGMENT_ANCHORED, _T.Bool, bool(anchored), uniform=True)
+    rel(spec, tokens.FRAGMENT_NEIGHBORS, neighbors)
+    attr(spec, tokens.FRAGMENT_CONTACT_AREAS, _T.FloatArray,
+         Vt.FloatArray.FromNumpy(np.asarray(areas, np.float32)), uniform=True)
+    interior = np.nonzero(frag.interior)[0]
+    all_subsets = list(subsets)
+    if len(interior):
+        all_subsets.append(("interior", interior_mat, interior))
+    if all_subsets:
+        attr(spec, "subsetFamily:materialBind:familyType", _T.Token, "nonOverlapping", uniform=True)
+    for name, mat, faces in all_subsets:
+        sub = define(layer, f"{path}/{name}", "GeomSubset")
+        api_schemas(sub, ["MaterialBindingAPI"])
+        attr(sub, "elementType", _T.Token, "face", uniform=True)
+        attr(sub, "familyName", _T.Token, "materialBind", uniform=True)
+        attr(sub, "indices", _T.IntArray, Vt.IntArray.FromNumpy(np.ascontiguousarray(faces, np.int32)))
+        if mat:
+            rel(sub, "material:binding", [mat])

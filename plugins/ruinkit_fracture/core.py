@@ -1,0 +1,536 @@
+"""Fracture of one part: plain data in, fragments out (runs in ``ctx.map`` workers).
+
+``fracture_part(task)`` takes a :class:`PartTask` (the part's local-space mesh, corner UVs
+and normals, the resolved parameters converted to local units and a seed) and returns a
+:class:`PartResult`. Nothing here touches USD, so it pickles and runs in any worker.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ruinkit.arrays import triangulate
+
+from . import polytope as PT
+from . import prep, shell, volume
+
+
+@dataclass
+class PartTask:
+    path: str
+    points: np.ndarray            # (n, 3) float64, local space
+    face_counts: np.ndarray       # (f,) int
+    face_indices: np.ndarray      # (sum counts,) int
+    corner_uv: np.ndarray | None  # (sum counts, 2) or None
+    corner_normals: np.ndarray | None  # (sum counts, 3) or None
+    left_handed: bool
+    method: str                   # auto | shell | volume
+    sites: int
+    site_points: np.ndarray | None  # (m, 3) local, or None
+    fragment_size: float          # local units
+    density_volume: float         # sites per local unit^3 (0: use fragment_size)
+    density_area: float           # sites per local unit^2
+    thickness: float              # local units
+    shrink: float
+    min_fragment_size: float      # local units
+    impact_point: np.ndarray | None  # (3,) local
+    impact_radius: float          # local units
+    max_fragments: int
+    unit_m: float                 # metres per local unit (interior UV scale)
+    seed: int
+
+
+@dataclass
+class Fragment:
+    """One fragment, in the part's local space (authoring re-centres it).
+
+    points (n, 3); face_counts (f,); face_indices; interior (f,) bool; st (c, 2) and
+    normals (c, 3) per face corner; contacts: (fragment index in the part, area) pairs found
+    inside the part by construction (shared cut faces and shell edges).
+    """
+
+    points: np.ndarray
+    face_counts: np.ndarray
+    face_indices: np.ndarray
+    interior: np.ndarray
+    st: np.ndarray
+    normals: np.ndarray
+    volume: float
+    centroid: np.ndarray
+    method: str
+    piece: int
+    convex: bool
+    face_tri: np.ndarray = None   # (f,) a source triangle under each exterior face, -1 for cut faces
+    contacts: list = field(default_factory=list)
+
+
+@dataclass
+class PartResult:
+    path: str
+    fragments: list
+    messages: list
+    pieces: int = 0
+    closed_pieces: int = 0
+    tri_face: np.ndarray | None = None  # (t,) source face of each source triangle
+
+
+class _Source:
+    """Source triangles with their corner UVs/normals for interpolation onto fragment corners."""
+
+    def __init__(self, points, tri_v, tri_uv, tri_n):
+        self.points = points
+        self.tri_v = tri_v
+        self.tri_uv = tri_uv
+        self.tri_n = tri_n
+
+    def corner_values(self, X: np.ndarray, tri: np.ndarray):
+        """UVs and normals at points X (m, 3) lying on source triangles ``tri`` (m,)."""
+        A = self.points[self.tri_v[tri, 0]]
+        B = self.points[self.tri_v[tri, 1]]
+        C = self.points[self.tri_v[tri, 2]]
+        v0, v1, v2 = B - A, C - A, X - A
+        d00 = np.einsum("ij,ij->i", v0, v0)
+        d01 = np.einsum("ij,ij->i", v0, v1)
+        d11 = np.einsum("ij,ij->i", v1, v1)
+        d20 = np.einsum("ij,ij->i", v2, v0)
+        d21 = np.einsum("ij,ij->i", v2, v1)
+        den = d00 * d11 - d01 * d01
+        den = np.where(np.abs(den) > 0, den, 1.0)
+        b1 = (d11 * d20 - d01 * d21) / den
+        b2 = (d00 * d21 - d01 * d20) / den
+        bary = np.stack([1 - b1 - b2, b1, b2], axis=1)
+        uv = None if self.tri_uv is None else np.einsum("ij,ijk->ik", bary, self.tri_uv[tri])
+        n = None
+        if self.tri_n is not None:
+            n = np.einsum("ij,ijk->ik", bary, self.tri_n[tri])
+        return uv, n
+
+
+def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Source, unit_m: float,
+                   method: str, piece: int, convex: bool) -> Fragment:
+    """Mesh arrays for a polyhedron: exterior corners (corner_tri >= 0) take the source's UVs
+    and normals; interior corners get flat normals and box-projected UVs in metres."""
+    counts = np.array([len(f) for f in loops], dtype=np.int32)
+    idx = np.fromiter((i for f in loops for i in f), dtype=np.int32, count=int(counts.sum()))
+    nf = len(loops)
+    corner_face = np.repeat(np.arange(nf), counts)
+    P = V[idx]
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    nxt = np.arange(len(idx)) + 1
+    ends = starts + counts
+    nxt[ends - 1] = starts
+    Q = P[nxt]
+    newell = np.stack([(P[:, 1] - Q[:, 1]) * (P[:, 2] + Q[:, 2]),
+                       (P[:, 2] - Q[:, 2]) * (P[:, 0] + Q[:, 0]),
+                       (P[:, 0] - Q[:, 0]) * (P[:, 1] + Q[:, 1])], axis=1)
+    fn = np.zeros((nf, 3))
+    np.add.at(fn, corner_face, newell)
+    fn /= np.maximum(np.linalg.norm(fn, axis=1), 1e-300)[:, None]
+    normals = fn[corner_face].copy()
+    ext = corner_tri >= 0
+    interior_face = np.ones(nf, bool)
+    interior_face[corner_face[ext]] = False
+    st = np.zeros((len(idx), 2))
+    if ext.any():
+        uv, n = src.corner_values(P[ext], corner_tri[ext])
+        if uv is not None:
+            st[ext] = uv
+        if n is not None:
+            ln = np.linalg.norm(n, axis=1)
+            good = ln > 1e-12
+            sub = normals[ext]
+            sub[good] = n[good] / ln[good, None]
+            normals[ext] = sub
+    inn = ~ext
+    if inn.any():
+        axis = np.argmax(np.abs(fn[corner_face[inn]]), axis=1)
+        keep = np.array([[1, 2], [0, 2], [0, 1]])[axis]
+        Pi = P[inn]
+        st[inn] = np.take_along_axis(Pi, keep, axis=1) * unit_m
+    face_tri = np.full(nf, -1, dtype=np.int64)
+    face_tri[corner_face[ext]] = corner_tri[ext]
+    vol, cen = PT.mass_properties(V, loops)
+    return Fragment(V, counts, idx, interior_face, st.astype(np.float32), normals.astype(np.float32),
+                    vol, cen, method, piece, convex, face_tri)
+
+
+def _thin(sites: np.ndarray, min_dist: float) -> np.ndarray:
+    """Drop sites closer than ``min_dist`` to an earlier one (cells below the minimum size)."""
+    if len(sites) < 2 or min_dist <= 0:
+        return sites
+    pairs = cKDTree(sites).query_pairs(min_dist, output_type="ndarray")
+    if len(pairs) == 0:
+        return sites
+    drop = np.zeros(len(sites), bool)
+    for a, b in sorted(map(tuple, pairs.tolist())):
+        if not drop[a]:
+            drop[b] = True
+    return sites[~drop]
+
+
+def _impact_weights(X: np.ndarray, task: PartTask) -> np.ndarray | None:
+    if task.impact_point is None or task.impact_radius <= 0:
+        return None
+    d = np.linalg.norm(X - task.impact_point, axis=1) / task.impact_radius
+    return (1.0 + d * d) ** -1.5
+
+
+def _count(explicit: int, density: float, measure: float, size: float, dim: int, budget: int) -> int:
+    if explicit > 0:
+        n = explicit
+    elif density > 0:
+        n = density * measure
+    else:
+        n = measure / size ** dim
+    return int(min(max(round(n), 1), budget))
+
+
+def _winding_inside(X: np.ndarray, P: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Generalised winding number > 0.5: points inside a closed mesh."""
+    A, B, C = P[tris[:, 0]], P[tris[:, 1]], P[tris[:, 2]]
+    out = np.zeros(len(X), bool)
+    step = max(1, 2_000_000 // max(len(tris), 1))
+    for s in range(0, len(X), step):
+        x = X[s:s + step, None, :]
+        a, b, c = A[None] - x, B[None] - x, C[None] - x
+        la, lb, lc = (np.linalg.norm(v, axis=2) for v in (a, b, c))
+        num = np.einsum("ijk,ijk->ij", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("ijk,ijk->ij", a, b) * lc + np.einsum("ijk,ijk->ij", b, c) * la
+               + np.einsum("ijk,ijk->ij", c, a) * lb)
+        w = np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
+        out[s:s + step] = w > 0.5
+    return out
+
+
+def _volume_sites(wp, closed: list, task: PartTask, rng: np.random.Generator) -> np.ndarray:
+    total = sum(p.volume for p in closed)
+    n = _count(task.sites, task.density_volume, total, task.fragment_size, 3, task.max_fragments)
+    weights = np.array([p.volume for p in closed])
+    per = rng.multinomial(n * (4 if task.impact_radius > 0 else 1), weights / weights.sum())
+    chunks = []
+    for piece, k in zip(closed, per):
+        if k == 0:
+            continue
+        V = wp[np.unique(piece.tris)]
+        lo, hi = V.min(axis=0), V.max(axis=0)
+        got, tries = [], 0
+        need = int(k)
+        while need > 0 and tries < 20:
+            tries += 1
+            X = lo + rng.random((max(need * 3, 8), 3)) * (hi - lo)
+            X = X[_winding_inside(X, wp, piece.tris)][:need]
+            got.append(X)
+            need -= len(X)
+        if got:
+            chunks.append(np.concatenate(got))
+    sites = np.concatenate(chunks) if chunks else np.zeros((0, 3))
+    w = _impact_weights(sites, task)
+    if w is not None and len(sites) > n:
+        pick = rng.choice(len(sites), size=n, replace=False, p=w / w.sum())
+        sites = sites[np.sort(pick)]
+    return sites
+
+
+def fracture_part(task: PartTask) -> PartResult:
+    """Fracture one mesh part (see the module docstring)."""
+    msgs: list = []
+    pts = np.asarray(task.points, dtype=np.float64).reshape(-1, 3)
+    counts = np.asarray(task.face_counts, dtype=np.int64)
+    indices = np.asarray(task.face_indices, dtype=np.int64)
+    if len(indices) and not np.isfinite(pts[np.unique(indices)]).all():
+        return PartResult(task.path, [], [f"{task.path}: left whole: it has NaN or infinite points"])
+    tri_c, tri_face = triangulate(pts[indices] if len(indices) else pts[:0], counts, np.arange(len(indices)))
+    tri_c = tri_c.astype(np.int64)
+    if task.left_handed:
+        tri_c = tri_c[:, ::-1]
+    if len(tri_c) == 0:
+        return PartResult(task.path, [], [f"{task.path}: left whole: it has no faces with area"])
+    tri_v = indices[tri_c]
+    tri_uv = None if task.corner_uv is None else np.asarray(task.corner_uv, np.float64)[tri_c]
+    tri_n = None if task.corner_normals is None else np.asarray(task.corner_normals, np.float64)[tri_c]
+    src = _Source(pts, tri_v, tri_uv, tri_n)
+    used = pts[np.unique(tri_v)]
+    diag = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
+    if diag <= 0:
+        return PartResult(task.path, [], [f"{task.path}: left whole: all its points coincide"])
+    tol = diag * prep.REL_TOL
+    wp, pieces = prep.split_pieces(pts, tri_v, np.arange(len(tri_v)), tol)
+    if not pieces:
+        return PartResult(task.path, [], [f"{task.path}: left whole: it has no faces with area"])
+    rng = np.random.default_rng(task.seed)
+    want_volume = []
+    for k, p in enumerate(pieces):
+        if task.method == "shell":
+            want_volume.append(False)
+        elif task.method == "volume" and not p.closed:
+            want_volume.append(False)
+        else:
+            want_volume.append(p.closed)
+    if task.method == "volume" and not all(want_volume):
+        n_open = sum(1 for w in want_volume if not w)
+        msgs.append(f"{task.path}: {n_open} of {len(pieces)} piece(s) are not closed; "
+                    "they use the shell method instead of volume")
+    frags: list = []
+    closed = [p for p, w in zip(pieces, want_volume) if w]
+    if closed:
+        frags.extend(_volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs))
+    open_idx = [k for k, w in enumerate(want_volume) if not w]
+    if open_idx:
+        frags.extend(_shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv))
+    result = PartResult(task.path, frags, msgs, len(pieces), sum(p.closed for p in pieces), tri_face)
+    return result
+
+
+def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
+    if task.site_points is not None and len(task.site_points):
+        sites = np.asarray(task.site_points, dtype=np.float64).reshape(-1, 3)
+        sites = sites[np.isfinite(sites).all(axis=1)]
+    else:
+        sites = _volume_sites(wp, closed, task, rng)
+    if len(sites) == 0:
+        sites = np.array([wp[np.unique(closed[0].tris)].mean(axis=0)])
+    sites = np.unique(sites, axis=0) if len(sites) > 1 else sites
+    sites = _thin(sites, task.min_fragment_size)
+    vor = volume.Voronoi(sites)
+    raw = []
+    for k, (p, w) in enumerate(zip(pieces, want_volume)):
+        if not w:
+            continue
+        if p.convex:
+            raw.extend(volume.fracture_convex(wp, p, k, vor, tol))
+        else:
+            try:
+                raw.extend(volume.fracture_manifold(wp, p, k, vor, tol))
+            except ImportError:
+                raise
+    out = []
+    index = {}
+    for c in raw:
+        labels = np.asarray(c.labels, dtype=np.int64)
+        ct = np.repeat(labels, [len(f) for f in c.faces])
+        ct = np.where(ct >= 0, ct, -1)
+        f = build_fragment(c.V, c.faces, ct, src, task.unit_m, "volume", c.piece, c.convex)
+        if c.convex:
+            cut = [(-int(lab) - 1, k) for k, lab in enumerate(c.labels) if lab < 0]
+            f._cuts = cut  # (neighbour site, face) pairs, resolved below
+        index[(c.piece, c.cell)] = len(out) if c.convex else None
+        out.append((c, f))
+    frags = []
+    for pos, (c, f) in enumerate(out):
+        if c.convex:
+            areas = PT.face_areas(c.V, c.faces)
+            for j, face in f._cuts:
+                other = index.get((c.piece, j))
+                if other is not None:
+                    f.contacts.append((other, float(areas[face])))
+            del f._cuts
+        frags.append(f)
+    return frags
+
+
+def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
+    """Shell fragments of the open pieces (see :mod:`shell`)."""
+    per_piece = []
+    total_area = 0.0
+    for k in open_idx:
+        p = pieces[k]
+        uv = None if tri_uv is None else tri_uv[p.tri_ids]
+        patches = shell.build_patches(wp, p.tris, uv, tol)
+        per_piece.append((k, p, patches))
+        total_area += sum(pa.area for _, _, pl in per_piece[-1:] for pa in pl)
+    n_total = _count(task.sites, task.density_area, total_area, task.fragment_size, 2, task.max_fragments)
+    frags: list = []
+    edge_recs: list = []  # (edge key, t0, t1, fragment, edge length)
+    for k, p, patches in per_piece:
+        # sites per patch by area (stochastic rounding, deterministic from the seed)
+        expect = np.array([pa.area for pa in patches]) / max(total_area, 1e-300) * n_total
+        n_p = np.floor(expect + rng.random(len(patches))).astype(int)
+        piece_sites = []
+        patch_sites = []
+        for pa, n in zip(patches, n_p):
+            X = np.zeros((0, 3))
+            if n > 0:
+                rows = pa.tris
+                if task.impact_radius > 0 and task.impact_point is not None:
+                    X = shell.sample_on_triangles(wp, p.tris[rows], 4 * n, rng)
+                    w = _impact_weights(X, task)
+                    X = X[np.sort(rng.choice(len(X), size=n, replace=False, p=w / w.sum()))]
+                else:
+                    X = shell.sample_on_triangles(wp, p.tris[rows], n, rng)
+                X = _thin(X, task.min_fragment_size)
+            patch_sites.append(X)
+            piece_sites.append(X)
+        all_sites = np.concatenate(piece_sites) if piece_sites else np.zeros((0, 3))
+        groups: dict = {}
+        tree = cKDTree(all_sites) if len(all_sites) else None
+        for pi, (pa, X) in enumerate(zip(patches, patch_sites)):
+            if len(X) == 0:
+                c = wp[p.tris[pa.tris]].mean(axis=(0, 1))
+                g = int(tree.query(c)[1]) if tree is not None else 0
+                groups.setdefault(g, []).append(pi)
+                continue
+            _cut_patch(wp, p, pa, X, task, src, k, tol, frags, edge_recs)
+        for g in sorted(groups):
+            parts = []
+            for pi in groups[g]:
+                pa = patches[pi]
+                for li, loop in enumerate(pa.loops):
+                    P2 = _to2d(wp, pa, loop)
+                    labels = [("e", int(loop[i]), int(loop[(i + 1) % len(loop)])) for i in range(len(loop))]
+                    parts.append((pa, P2, labels, pa.loop_tris[li]))
+            _emit(wp, p, parts, task, src, k, tol, frags, edge_recs, convex=len(parts) == 1)
+    _edge_contacts(edge_recs, frags, task.thickness, tol)
+    return frags
+
+
+def _to2d(wp, pa, loop):
+    q = wp[loop] - pa.origin
+    return np.stack([q @ pa.u, q @ pa.v], axis=1)
+
+
+def _cut_patch(wp, p, pa, X, task, src, k, tol, frags, edge_recs):
+    S2 = np.stack([(X - pa.origin) @ pa.u, (X - pa.origin) @ pa.v], axis=1)
+    ns = len(S2)
+    for li, loop in enumerate(pa.loops):
+        P2 = _to2d(wp, pa, loop)
+        labels0 = [("e", int(loop[i]), int(loop[(i + 1) % len(loop)])) for i in range(len(loop))]
+        made = {}
+        for i in range(ns):
+            poly = (P2, labels0)
+            if ns > 1:
+                D = S2 - S2[i]
+                L = np.linalg.norm(D, axis=1)
+                D[i] = 0
+                L[i] = 1
+                N = D / L[:, None]
+                d = np.einsum("ij,ij->i", N, (S2 + S2[i]) * 0.5)
+                dist = P2 @ N.T - d
+                dist[:, i] = -1.0  # a site is no bisector of itself
+                if (dist.min(axis=0) > -tol).any():
+                    continue
+                for j in np.argsort(-dist.max(axis=0), kind="stable"):
+                    if j == i or dist[:, j].max() <= tol:
+                        continue
+                    poly = shell.clip2(poly[0], poly[1], N[j], d[j], ("s", int(j)), tol)
+                    if poly is None:
+                        break
+                if poly is None:
+                    continue
+            if shell.polygon_area2(poly[0]) <= tol * tol:
+                continue
+            made[i] = len(frags)
+            _emit(wp, p, [(pa, poly[0], poly[1], pa.loop_tris[li])], task, src, k, tol, frags, edge_recs,
+                  convex=True, site=i)
+        # contacts across bisectors inside this convex polygon
+        for i, fi in made.items():
+            f = frags[fi]
+            for j, length in getattr(f, "_bis", []):
+                if j in made:
+                    f.contacts.append((made[j], length * task.thickness))
+            if hasattr(f, "_bis"):
+                del f._bis
+
+
+def _emit(wp, p, parts, task, src, k, tol, frags, edge_recs, convex: bool, site: int = -1):
+    """Extrude 2D outlines into frusta and add them as one fragment."""
+    V_all, loops_all, ct_all = [], [], []
+    base = 0
+    fi = len(frags)
+    bis = []
+    for pa, P2, labels, rows in parts:
+        O = pa.origin + P2[:, :1] * pa.u + P2[:, 1:2] * pa.v
+        trisP = p.tris[rows]
+        # locate each outline vertex in its source triangle (exact position on the surface)
+        A, B, C = wp[trisP[:, 0]], wp[trisP[:, 1]], wp[trisP[:, 2]]
+        a2 = np.stack([(A - pa.origin) @ pa.u, (A - pa.origin) @ pa.v], axis=1)
+        b2 = np.stack([(B - pa.origin) @ pa.u, (B - pa.origin) @ pa.v], axis=1)
+        c2 = np.stack([(C - pa.origin) @ pa.u, (C - pa.origin) @ pa.v], axis=1)
+        bary = _bary2(P2, a2, b2, c2)  # (m, t, 3)
+        best = np.argmax(bary.min(axis=2), axis=1)
+        bb = bary[np.arange(len(P2)), best]
+        O = bb[:, :1] * A[best] + bb[:, 1:2] * B[best] + bb[:, 2:3] * C[best]
+        src_tri = p.tri_ids[np.asarray(rows)[best]]
+        n = pa.normal
+        area_w = _poly_centroid(O, n)
+        Bk = area_w + (O - area_w) * (1.0 - task.shrink) - n * task.thickness
+        m = len(O)
+        V_all.append(np.vstack([O, Bk]))
+        outer = list(range(base, base + m))
+        back = list(range(base + 2 * m - 1, base + m - 1, -1))
+        loops_all.append(outer)
+        ct_all.append(src_tri)
+        loops_all.append(back)
+        ct_all.append(np.full(m, -1))
+        for i in range(m):
+            j = (i + 1) % m
+            loops_all.append([base + j, base + i, base + m + i, base + m + j])
+            ct_all.append(np.full(4, -1))
+            lab = labels[i]
+            length = float(np.linalg.norm(O[j] - O[i]))
+            if lab[0] == "e":
+                a, b = lab[1], lab[2]
+                pa_, pb_ = wp[a], wp[b]
+                e = pb_ - pa_
+                ee = float(e @ e)
+                if ee > 0:
+                    t0 = float((O[i] - pa_) @ e / ee)
+                    t1 = float((O[j] - pa_) @ e / ee)
+                    edge_recs.append(((k, min(a, b), max(a, b)), min(t0, t1), max(t0, t1), fi, np.sqrt(ee)))
+            else:
+                bis.append((lab[1], length))
+        base += 2 * m
+    V = np.vstack(V_all)
+    ct = np.concatenate(ct_all)
+    f = build_fragment(V, loops_all, ct, src, task.unit_m, "shell", k, convex)
+    if bis:
+        f._bis = bis
+    frags.append(f)
+
+
+def _bary2(P, a, b, c):
+    """Barycentric coordinates of points P (m, 2) in triangles (t, 2 each): (m, t, 3)."""
+    v0, v1 = b - a, c - a
+    den = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    den = np.where(np.abs(den) > 0, den, 1e-300)
+    w = P[:, None, :] - a[None]
+    l1 = (w[..., 0] * v1[None, :, 1] - w[..., 1] * v1[None, :, 0]) / den
+    l2 = (v0[None, :, 0] * w[..., 1] - v0[None, :, 1] * w[..., 0]) / den
+    return np.stack([1 - l1 - l2, l1, l2], axis=2)
+
+
+def _poly_centroid(O: np.ndarray, n: np.ndarray) -> np.ndarray:
+    c0 = O.mean(axis=0)
+    a = O - c0
+    b = np.roll(O, -1, axis=0) - c0
+    w = np.cross(a, b) @ n
+    if abs(w.sum()) <= 0:
+        return c0
+    return c0 + ((a + b) * w[:, None]).sum(axis=0) / (3 * w.sum())
+
+
+def _edge_contacts(recs, frags, thickness, tol):
+    """Shell fragments sharing a stretch of a mesh edge touch along it (length x thickness)."""
+    if not recs:
+        return
+    recs.sort(key=lambda r: (r[0], r[3], r[1]))
+    by_key: dict = {}
+    for r in recs:
+        by_key.setdefault(r[0], []).append(r)
+    pairs: dict = {}
+    for key in sorted(by_key):
+        rs = by_key[key]
+        for x in range(len(rs)):
+            for y in range(x + 1, len(rs)):
+                a, b = rs[x], rs[y]
+                if a[3] == b[3]:
+                    continue
+                over = (min(a[2], b[2]) - max(a[1], b[1])) * a[4]
+                if over > tol:
+                    k = (min(a[3], b[3]), max(a[3], b[3]))
+                    pairs[k] = pairs.get(k, 0.0) + over * thickness
+    for (i, j), area in sorted(pairs.items()):
+        frags[i].contacts.append((j, area))
+        frags[j].contacts.append((i, area))

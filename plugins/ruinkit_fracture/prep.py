@@ -1,0 +1,163 @@
+"""Mesh preparation: weld, drop degenerate triangles, split into pieces, tell closed from open.
+
+Everything here is plain numpy on triangle soups; tolerances are relative to the mesh's size
+so the same code works from millimetres to kilometres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+#: Relative tolerance (times the bounding-box diagonal) for welding and plane tests.
+REL_TOL = 1e-7
+
+
+@dataclass
+class Piece:
+    """One connected piece of a mesh.
+
+    tris : (t, 3) int, indices into the welded points
+    tri_ids : (t,) int, the source triangle each came from
+    closed : bool, every edge has exactly two faces with opposite winding
+    convex : bool, closed and convex (exact half-space clipping applies)
+    volume : float, signed volume (>0 once oriented outward) for closed pieces
+    """
+
+    tris: np.ndarray
+    tri_ids: np.ndarray
+    closed: bool
+    convex: bool = False
+    volume: float = 0.0
+
+
+def weld(points: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge points closer than ``tol``.
+
+    Returns (index (n,) int into unique, unique (m, 3) float). The first point of each
+    cluster (in input order) represents it, so the result is deterministic.
+    """
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, np.int64), points.reshape(0, 3)
+    tree = cKDTree(points)
+    pairs = tree.query_pairs(tol, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.arange(n), points.copy()
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    # representative: smallest original index of each label, relabelled in input order
+    first = np.full(labels.max() + 1, n, dtype=np.int64)
+    np.minimum.at(first, labels, np.arange(n))
+    order = np.argsort(first, kind="stable")
+    remap = np.empty_like(order)
+    remap[order] = np.arange(len(order))
+    index = remap[labels]
+    return index, points[first[order]]
+
+
+def triangle_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    a, b, c = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def signed_volume(points: np.ndarray, tris: np.ndarray) -> float:
+    a, b, c = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def split_pieces(points: np.ndarray, tris: np.ndarray, tri_ids: np.ndarray, weld_tol: float
+                 ) -> tuple[np.ndarray, list[Piece]]:
+    """Weld the points and split the triangles into connected pieces.
+
+    Two triangles belong together when they share an edge in the authored indexing, or a
+    welded edge that has exactly two faces. Touching solids (coplanar faces, separate
+    vertices, as in the bench buildings) therefore stay separate pieces even where their
+    corners coincide.
+
+    points : (n, 3) float; tris : (t, 3) int into points; tri_ids : (t,) int
+    Returns (welded points (m, 3), pieces sorted by their first triangle).
+    """
+    index, wp = weld(points, weld_tol)
+    wt = index[tris]
+    keep = (wt[:, 0] != wt[:, 1]) & (wt[:, 1] != wt[:, 2]) & (wt[:, 2] != wt[:, 0])
+    keep &= triangle_areas(wp, wt) > (weld_tol * weld_tol)
+    tris, wt, tri_ids = tris[keep], wt[keep], tri_ids[keep]
+    t = len(wt)
+    if t == 0:
+        return wp, []
+    fid = np.repeat(np.arange(t), 3)
+    links = []
+    for edges in (wt, tris):
+        a = edges[:, [0, 1, 2]].ravel()
+        b = edges[:, [1, 2, 0]].ravel()
+        key = np.minimum(a, b).astype(np.int64) * (int(max(a.max(), b.max())) + 1) + np.maximum(a, b)
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        starts = np.concatenate([[0], np.nonzero(np.diff(ks))[0] + 1])
+        counts = np.diff(np.concatenate([starts, [len(ks)]]))
+        if edges is wt:
+            sel = counts == 2
+        else:
+            sel = counts >= 2
+        s = starts[sel]
+        # link consecutive faces of each selected edge group
+        for k in range(1, int(counts[sel].max()) if sel.any() else 1):
+            ok = counts[sel] > k
+            links.append(np.stack([fid[order[s[ok]]], fid[order[s[ok] + k]]], axis=1))
+    links = np.concatenate(links) if links else np.zeros((0, 2), np.int64)
+    graph = coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(t, t))
+    ncomp, labels = connected_components(graph, directed=False)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.concatenate([[0], np.nonzero(np.diff(labels[order]))[0] + 1, [t]])
+    pieces = []
+    for k in range(ncomp):
+        sel = order[bounds[k]:bounds[k + 1]]
+        pieces.append(_classify(wp, wt[sel], tri_ids[sel], weld_tol))
+    pieces.sort(key=lambda p: int(p.tri_ids.min()))
+    return wp, pieces
+
+
+def _classify(points: np.ndarray, tris: np.ndarray, tri_ids: np.ndarray, tol: float) -> Piece:
+    """Closed (manifold, consistently wound) or not; orient closed pieces outward; test convexity."""
+    a = tris.ravel()
+    b = tris[:, [1, 2, 0]].ravel()
+    m = int(points.shape[0]) + 1
+    directed = a.astype(np.int64) * m + b
+    undirected = np.minimum(a, b).astype(np.int64) * m + np.maximum(a, b)
+    closed = (len(np.unique(directed)) == len(directed)
+              and np.all(np.unique(undirected, return_counts=True)[1] == 2))
+    piece = Piece(tris, tri_ids, bool(closed))
+    if not closed:
+        return piece
+    vol = signed_volume(points, tris)
+    if vol < 0:
+        piece.tris = tris[:, ::-1].copy()
+        vol = -vol
+    piece.volume = vol
+    if vol <= tol ** 3:
+        piece.closed = False
+        return piece
+    piece.convex = is_convex(points, piece.tris, tol)
+    return piece
+
+
+def is_convex(points: np.ndarray, tris: np.ndarray, tol: float) -> bool:
+    """Every vertex of the piece lies behind every face plane (within ``tol``)."""
+    used = np.unique(tris)
+    v = points[used]
+    a, b, c = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    n = np.cross(b - a, c - a)
+    length = np.linalg.norm(n, axis=1)
+    good = length > 0
+    n = n[good] / length[good, None]
+    d = np.einsum("ij,ij->i", n, a[good])
+    step = max(1, 4_000_000 // max(len(v), 1))
+    for s in range(0, len(n), step):
+        if (v @ n[s:s + step].T - d[s:s + step] > tol * 10).any():
+            return False
+    return True

@@ -1,0 +1,336 @@
+"""The ``fracture`` processor: every destructible part becomes sibling fragment prims."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from pxr import Sdf, Usd, UsdGeom, UsdShade
+
+from ruinkit import Param, Processor
+from ruinkit.arrays import matrix_to_numpy
+from ruinkit.errors import RuinkitError
+from ruinkit.processor import Vec3
+
+from . import adjacency, author
+from .core import PartTask, fracture_part
+
+log = logging.getLogger("ruinkit.fracture")
+
+_D = "ruin:destructible:"
+
+
+def _check_points(value):
+    for p in value:
+        if not (isinstance(p, (list, tuple)) and len(p) == 3):
+            return "site points must be a list of [x, y, z] triples"
+    return None
+
+
+class FractureProcessor(Processor):
+    """Shell and volume Voronoi fracture of building parts into fragment prims."""
+
+    name = "fracture"
+    version = "1.0"
+    params = (
+        Param("method", str, "auto", "auto (volume for closed pieces, shell otherwise), shell, volume or none.",
+              choices=("auto", "shell", "volume", "none"), schema_attr=_D + "method"),
+        Param("sites", int, 0, "Voronoi sites per part; 0 derives the count from fragment_size or density.",
+              min=0, schema_attr=_D + "sites"),
+        Param("site_points", list, [], "Explicit sites [[x, y, z], ...] in the part's local space (volume).",
+              schema_attr=_D + "sitePoints", check=_check_points),
+        Param("fragment_size", float, 0.6, "Typical fragment size in metres.", min=1e-9,
+              schema_attr=_D + "fragmentSize"),
+        Param("density", float, 0.0, "Sites per m^2 (shell) or m^3 (volume); 0 uses fragment_size.", min=0,
+              schema_attr=_D + "density"),
+        Param("thickness", float, 0.1, "Shell fragments' thickness in metres.", min=1e-12,
+              schema_attr=_D + "thickness"),
+        Param("shrink", float, 0.02, "Shell: fraction by which a fragment's back face is shrunk.", min=0, max=0.9,
+              schema_attr=_D + "shrink"),
+        Param("min_fragment_size", float, 0.05, "Sites closer than this (metres) are dropped.", min=0,
+              schema_attr=_D + "minFragmentSize"),
+        Param("impact_point", Vec3, Vec3((0.0, 0.0, 0.0)), "World point around which sites cluster.",
+              schema_attr=_D + "impactPoint"),
+        Param("impact_radius", float, 0.0, "Radius (metres) of the impact cluster; 0 disables.", min=0,
+              schema_attr=_D + "impactRadius"),
+        Param("max_fragments", int, 400, "Budget: most sites per part (and so about the most fragments).", min=1,
+              max=100000),
+        Param("interior_color", Vec3, Vec3((0.56, 0.54, 0.51)), "Colour of the cut faces' material."),
+        Param("interior_texture", str, "", "Optional texture file for the cut faces (UVs in metres)."),
+        Param("contact_gap", float, 0.01, "Faces this close (metres) and facing count as touching.", min=0),
+        Param("anchor_tolerance", float, 0.05, "Fragments this close (metres) to a building's base are anchored.",
+              min=0),
+    )
+
+    def describe(self, ctx) -> list[str]:
+        return [f"{b.path}: {len(b.parts)} part(s)" for b in ctx.scene.buildings]
+
+    def run(self, ctx) -> None:
+        stage = ctx.stage
+        mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) or 1.0
+        up = ctx.scene.up_index
+        xcache = UsdGeom.XformCache(Usd.TimeCode.Default())
+        tasks, infos, messages = [], [], []
+        for b in ctx.scene.buildings:
+            for part in b.parts:
+                prim = stage.GetPrimAtPath(part.path)
+                if not prim or not prim.IsA(UsdGeom.Mesh):
+                    continue
+                info = self._plan(ctx, prim, b.path, mpu, xcache, messages)
+                if info is None:
+                    continue
+                tasks.append(info.pop("task"))
+                infos.append(info)
+        task = ctx.progress.task("fracturing parts", total=len(tasks))
+        results = ctx.map(fracture_part, tasks)
+        task.advance(len(tasks))
+        task.close()
+        for r in results:
+            messages.extend(r.messages)
+        plans = self._adjacency(ctx, infos, results, mpu, up)
+        root = stage.GetDefaultPrim()
+        root_path = str(root.GetPath()) if root else ""
+        layer = ctx.layer
+        with Sdf.ChangeBlock():
+            interior = author.interior_material(layer, root_path, ctx.params["interior_color"],
+                                                ctx.params["interior_texture"])
+            for inst in sorted({i["instance_root"] for i in infos if i["instance_root"]}):
+                author.deinstance(layer, inst)
+            for info, r, plan in zip(infos, results, plans):
+                if not r.fragments:
+                    continue
+                self._author_part(layer, info, r, plan, interior)
+        if messages:
+            for m in messages:
+                log.warning(m)
+            data = dict(layer.customLayerData)
+            data["ruinkitFractureMessages"] = list(messages)
+            layer.customLayerData = data
+
+    # -- planning -------------------------------------------------------------------------------
+
+    def _plan(self, ctx, prim: Usd.Prim, building: str, mpu: float, xcache, messages):
+        path = str(prim.GetPath())
+        method = ctx.param_for(prim, "method")
+        if method == "none":
+            return None
+        instance_root = None
+        if prim.IsInstanceProxy():
+            p = prim.GetParent()
+            while p and not p.IsInstance():
+                p = p.GetParent()
+            instance_root = str(p.GetPath()) if p else None
+        if any(c.IsA(UsdGeom.Mesh) for c in Usd.PrimRange(prim) if c != prim):
+            messages.append(f"{path}: left whole: a Mesh with Mesh descendants cannot be switched off alone")
+            return None
+        mesh = UsdGeom.Mesh(prim)
+        try:
+            pts = np.asarray(mesh.GetPointsAttr().Get() or [], dtype=np.float64).reshape(-1, 3)
+            counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], dtype=np.int64)
+            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+        except Exception as exc:  # unreadable attribute values
+            messages.append(f"{path}: left whole: its mesh cannot be read ({exc})")
+            return None
+        if len(pts) == 0 or len(counts) == 0:
+            messages.append(f"{path}: left whole: it has no points or faces")
+            return None
+        if counts.sum() != len(idx) or (len(idx) and (idx.min() < 0 or idx.max() >= len(pts))) or (counts < 0).any():
+            raise RuinkitError(f"{path}: faceVertexCounts/faceVertexIndices do not match its points")
+        world = matrix_to_numpy(xcache.GetLocalToWorldTransform(prim))
+        local, _ = xcache.GetLocalTransformation(prim)
+        local = matrix_to_numpy(local)
+        det = abs(float(np.linalg.det(world[:3, :3])))
+        if not np.isfinite(det) or det <= 1e-300:
+            messages.append(f"{path}: left whole: its transform is singular")
+            return None
+        scale = det ** (1.0 / 3.0)
+        unit_m = mpu * scale  # metres per local unit
+        uv_name, corner_uv = _corner_uv(prim, counts, idx)
+        corner_n = _corner_normals(mesh, counts, idx)
+        left = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+        p = lambda name: ctx.param_for(prim, name)  # noqa: E731
+        sites_pts = p("site_points")
+        site_points = np.asarray(sites_pts, dtype=np.float64).reshape(-1, 3) if sites_pts else None
+        radius = float(p("impact_radius"))
+        impact = None
+        if radius > 0:
+            ip = np.append(np.asarray(p("impact_point"), dtype=np.float64), 1.0)
+            impact = (ip @ np.linalg.inv(world))[:3]
+        requested_sites = int(p("sites"))
+        budget = int(ctx.params["max_fragments"])
+        if requested_sites > budget:
+            messages.append(f"{path}: sites = {requested_sites} is over the budget max_fragments = {budget}; "
+                            f"using {budget}")
+        task = PartTask(
+            path=path, points=pts, face_counts=counts, face_indices=idx, corner_uv=corner_uv,
+            corner_normals=corner_n, left_handed=left, method=method,
+            sites=min(requested_sites, budget), site_points=site_points,
+            fragment_size=float(p("fragment_size")) / unit_m,
+            density_volume=float(p("density")) * unit_m ** 3,
+            density_area=float(p("density")) * unit_m ** 2,
+            thickness=float(p("thickness")) / unit_m, shrink=float(p("shrink")),
+            min_fragment_size=float(p("min_fragment_size")) / unit_m,
+            impact_point=impact, impact_radius=radius / unit_m, max_fragments=budget,
+            unit_m=unit_m, seed=ctx.seed_for(path),
+        )
+        material = None
+        binding = UsdShade.MaterialBindingAPI(prim)
+        mat, _ = binding.ComputeBoundMaterial()
+        if mat:
+            material = str(mat.GetPath())
+        face_mat = None
+        subsets = UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets()
+        if subsets:
+            face_mat = np.full(len(counts), -1, dtype=np.int64)
+            mats = []
+            for s in subsets:
+                m, _ = UsdShade.MaterialBindingAPI(s.GetPrim()).ComputeBoundMaterial()
+                if not m:
+                    continue
+                ids = np.asarray(s.GetIndicesAttr().Get() or [], dtype=np.int64)
+                ids = ids[(ids >= 0) & (ids < len(counts))]
+                mats.append(str(m.GetPath()))
+                face_mat[ids] = len(mats) - 1
+            face_mat = (face_mat, mats)
+        return {"task": task, "path": path, "building": building, "world": world, "local": local,
+                "material": material, "face_mat": face_mat, "uv_name": uv_name,
+                "instance_root": instance_root, "scale": scale, "mpu": mpu}
+
+    # -- adjacency and anchoring ------------------------------------------------------------------
+
+    def _adjacency(self, ctx, infos, results, mpu, up):
+        """Per building: neighbour lists (global fragment keys) and anchored flags."""
+        plans = [{"neighbor_paths": [[] for _ in r.fragments], "anchored": [False] * len(r.fragments)}
+                 for r in results]
+        by_building: dict = {}
+        for k, info in enumerate(infos):
+            by_building.setdefault(info["building"], []).append(k)
+        gap = ctx.params["contact_gap"] / mpu
+        tol_anchor = ctx.params["anchor_tolerance"] / mpu
+        for bpath in sorted(by_building):
+            ks = by_building[bpath]
+            entries = []  # (part k, fragment i)
+            worlds = []
+            pair_area: dict = {}
+            for k in ks:
+                r, info = results[k], infos[k]
+                M = info["world"]
+                area_scale = info["scale"] ** 2
+                base = len(entries)
+                for i, f in enumerate(r.fragments):
+                    P = f.points @ M[:3, :3] + M[3, :3]
+                    # exterior faces meet other pieces and parts; cut faces of non-convex pieces
+                    # (several fragments per cell) are matched here too
+                    mask = ~f.interior if f.convex else np.ones(len(f.face_counts), bool)
+                    worlds.append((P, f.face_counts, f.face_indices, mask))
+                    entries.append((k, i))
+                    for j, a in f.contacts:
+                        key = (min(base + i, base + j), max(base + i, base + j))
+                        pair_area[key] = max(pair_area.get(key, 0.0), a * area_scale)
+            if not entries:
+                continue
+            table = adjacency.face_table(worlds, None)
+            for key, a in adjacency.plane_contacts(table, max(gap, 1e-12)).items():
+                pair_area[key] = pair_area.get(key, 0.0) + a
+            neighbors = [[] for _ in entries]
+            for (i, j), a in sorted(pair_area.items()):
+                if a <= 0:
+                    continue
+                neighbors[i].append((j, a))
+                neighbors[j].append((i, a))
+            lows = np.array([w[0][:, up].min() for w in worlds])
+            base_level = lows.min()
+            for g, (k, i) in enumerate(entries):
+                plans[k]["neighbor_paths"][i] = [
+                    (f"{fragments_path(infos[entries[j][0]]['path'])}/{_frag_name(entries[j][1])}", a)
+                    for j, a in sorted(neighbors[g])]
+                plans[k]["anchored"][i] = bool(lows[g] <= base_level + tol_anchor)
+        return plans
+
+    # -- authoring ---------------------------------------------------------------------------------
+
+    def _author_part(self, layer, info, r, plan, interior):
+        path = info["path"]
+        xf_path = fragments_path(path)
+        author.deactivate(layer, path)
+        author.fragments_xform(layer, xf_path, info["local"])
+        det = info["scale"] ** 3
+        face_mat = info["face_mat"]
+        for i, f in enumerate(r.fragments):
+            subsets = []
+            if face_mat is not None and r.tri_face is not None:
+                fm, mats = face_mat
+                src_face = np.where(f.face_tri >= 0, r.tri_face[np.maximum(f.face_tri, 0)], -1)
+                m_of = np.where(src_face >= 0, fm[np.maximum(src_face, 0)], -1)
+                for mi in range(len(mats)):
+                    faces = np.nonzero((m_of == mi) & ~f.interior)[0]
+                    if len(faces):
+                        subsets.append((f"material_{mi}", mats[mi], faces))
+            author.fragment_mesh(
+                layer, f"{xf_path}/{_frag_name(i)}", f, source=path, frag_id=i,
+                volume=abs(f.volume) * det, anchored=plan["anchored"][i], material=info["material"],
+                subsets=subsets, interior_mat=interior, extra_uv_name=info["uv_name"],
+                neighbors=[p for p, _ in plan["neighbor_paths"][i]],
+                areas=[a for _, a in plan["neighbor_paths"][i]])
+
+
+def _frag_name(i: int) -> str:
+    return f"frag_{i:04d}"
+
+
+def fragments_path(part_path: str) -> str:
+    """Path of the Xform holding the fragments of ``part_path``."""
+    parent, name = part_path.rsplit("/", 1)
+    return f"{parent}/{name}_fragments"
+
+
+def _corner_uv(prim, counts, idx):
+    api = UsdGeom.PrimvarsAPI(prim)
+    pv = api.GetPrimvar("st")
+    if not pv or not pv.HasValue():
+        pv = None
+        for cand in api.GetPrimvarsWithValues():
+            if cand.GetTypeName() in (Sdf.ValueTypeNames.TexCoord2fArray, Sdf.ValueTypeNames.Float2Array,
+                                      Sdf.ValueTypeNames.TexCoord2dArray, Sdf.ValueTypeNames.Double2Array):
+                pv = cand
+                break
+    if pv is None:
+        return None, None
+    vals = pv.ComputeFlattened()
+    if vals is None:
+        return None, None
+    vals = np.asarray(vals, dtype=np.float64).reshape(-1, 2)
+    out = _expand(vals, pv.GetInterpolation(), counts, idx)
+    return pv.GetPrimvarName(), out
+
+
+def _corner_normals(mesh, counts, idx):
+    api = UsdGeom.PrimvarsAPI(mesh.GetPrim())
+    pv = api.GetPrimvar("normals")
+    if pv and pv.HasValue():
+        vals, interp = pv.ComputeFlattened(), pv.GetInterpolation()
+    else:
+        attr = mesh.GetNormalsAttr()
+        vals = attr.Get() if attr.HasValue() else None
+        interp = mesh.GetNormalsInterpolation()
+    if vals is None or len(vals) == 0:
+        return None
+    vals = np.asarray(vals, dtype=np.float64).reshape(-1, 3)
+    out = _expand(vals, interp, counts, idx)
+    if out is not None and not np.isfinite(out).all():
+        return None
+    return out
+
+
+def _expand(vals, interp, counts, idx):
+    """A primvar's values, one per face corner (None when its size does not fit)."""
+    nc = len(idx)
+    if interp == UsdGeom.Tokens.faceVarying:
+        return vals if len(vals) == nc else None
+    if interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        return vals[idx] if len(idx) and idx.max() < len(vals) else None
+    if interp == UsdGeom.Tokens.uniform:
+        return np.repeat(vals, counts, axis=0) if len(vals) == len(counts) else None
+    if interp == UsdGeom.Tokens.constant and len(vals) >= 1:
+        return np.repeat(vals[:1], nc, axis=0)
+    return None

@@ -1,0 +1,234 @@
+"""Shell fracture: 2D Voronoi cells on the surface, extruded inward into thin frusta.
+
+The triangles of a piece are grouped into *patches* (edge-connected, coplanar within a
+tight angle, UV-continuous), and each patch is split into convex polygons by greedily
+merging its triangles (Hertel-Mehlhorn). Sites are sampled by area; a patch's sites cut
+each of its convex polygons along 2D bisectors. Every (cell, convex polygon) piece becomes
+one fragment: the outer face lies exactly on the source surface, the back face is a copy
+moved inward by the thickness and shrunk about its centroid, so the fragment is a closed
+convex frustum and neighbours never z-fight. Patches that got no site of their own (small
+faces, slivers) are joined whole to the fragment group of the nearest site of their piece,
+which keeps the fragment count at about the number of sites.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+ANGLE_TOL = 1e-4  # radians between normals of triangles fractured as one flat patch
+
+
+@dataclass
+class Patch:
+    """Coplanar triangles of one piece, with a 2D frame and a convex decomposition.
+
+    tris : (t,) int, rows into the piece's triangles; loops : convex polygons as lists of
+    welded vertex ids, counter-clockwise about ``normal``; loop_tris : the triangles (rows)
+    inside each loop.
+    """
+
+    tris: np.ndarray
+    normal: np.ndarray
+    origin: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    area: float
+    loops: list = field(default_factory=list)
+    loop_tris: list = field(default_factory=list)
+
+
+def frame(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(a, normal)
+    u /= np.linalg.norm(u)
+    return u, np.cross(normal, u)
+
+
+def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | None, tol: float) -> list:
+    """Group a piece's triangles into flat patches and split each into convex polygons.
+
+    points : (n, 3) welded; tris : (t, 3) into points; tri_uv : (t, 3, 2) corner UVs or None.
+    """
+    t = len(tris)
+    A, B, C = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    nrm = np.cross(B - A, C - A)
+    area2 = np.linalg.norm(nrm, axis=1)
+    nrm = nrm / np.maximum(area2, 1e-300)[:, None]
+    offs = np.einsum("ij,ij->i", nrm, A)
+    a = tris.ravel()
+    b = tris[:, [1, 2, 0]].ravel()
+    m = len(points) + 1
+    key = np.minimum(a, b).astype(np.int64) * m + np.maximum(a, b)
+    fid = np.repeat(np.arange(t), 3)
+    corner = np.tile(np.arange(3), t)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    same = ks[1:] == ks[:-1]
+    f1, f2 = fid[order[:-1]][same], fid[order[1:]][same]
+    c1, c2 = corner[order[:-1]][same], corner[order[1:]][same]
+    ok = np.einsum("ij,ij->i", nrm[f1], nrm[f2]) > np.cos(ANGLE_TOL)
+    # the far vertex of each triangle lies on the other's plane
+    ok &= np.abs(np.einsum("ij,ij->i", nrm[f1], points[tris[f2]].mean(axis=1)) - offs[f1]) < tol
+    if tri_uv is not None:
+        # UV continuity: the shared edge's endpoints carry the same UVs on both sides
+        va1, vb1 = tris[f1, c1], tris[f1, (c1 + 1) % 3]
+        ua1, ub1 = tri_uv[f1, c1], tri_uv[f1, (c1 + 1) % 3]
+        # in f2 find the corners of va1 and vb1
+        r2 = tris[f2]
+        ia = np.argmax(r2 == va1[:, None], axis=1)
+        ib = np.argmax(r2 == vb1[:, None], axis=1)
+        ua2, ub2 = tri_uv[f2, ia], tri_uv[f2, ib]
+        ok &= (np.abs(ua1 - ua2).max(axis=1) < 1e-5) & (np.abs(ub1 - ub2).max(axis=1) < 1e-5)
+    graph = coo_matrix((np.ones(int(ok.sum())), (f1[ok], f2[ok])), shape=(t, t))
+    ncomp, labels = connected_components(graph, directed=False)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.concatenate([[0], np.nonzero(np.diff(labels[order]))[0] + 1, [t]])
+    patches = []
+    for k in range(ncomp):
+        rows = np.sort(order[bounds[k]:bounds[k + 1]])
+        w = area2[rows]
+        n = (nrm[rows] * w[:, None]).sum(axis=0)
+        ln = np.linalg.norm(n)
+        n = n / ln if ln > 0 else nrm[rows[0]]
+        u, v = frame(n)
+        p = Patch(rows, n, points[tris[rows[0], 0]].copy(), u, v, float(w.sum() / 2))
+        _convex_split(points, tris, p)
+        patches.append(p)
+    return patches
+
+
+def _convex_split(points: np.ndarray, tris: np.ndarray, patch: Patch) -> None:
+    """Greedy merge of the patch's triangles into convex polygons, across the longest edges first."""
+    rows = patch.tris
+    loops = {k: list(tris[r]) for k, r in enumerate(rows)}
+    members = {k: [int(r)] for k, r in enumerate(rows)}
+    if len(rows) == 1:
+        patch.loops = [loops[0]]
+        patch.loop_tris = [members[0]]
+        return
+    uv = {}
+    for r in rows:
+        for i in tris[r]:
+            if i not in uv:
+                q = points[i] - patch.origin
+                uv[i] = (float(q @ patch.u), float(q @ patch.v))
+    owner = list(range(len(rows)))
+
+    def find(x):
+        while owner[x] != x:
+            owner[x] = owner[owner[x]]
+            x = owner[x]
+        return x
+
+    edges = {}
+    for k, r in enumerate(rows):
+        tri = tris[r]
+        for j in range(3):
+            a, b = int(tri[j]), int(tri[(j + 1) % 3])
+            edges.setdefault((min(a, b), max(a, b)), []).append(k)
+    shared = [(e, ks) for e, ks in edges.items() if len(ks) == 2]
+    shared.sort(key=lambda item: -((uv[item[0][0]][0] - uv[item[0][1]][0]) ** 2
+                                   + (uv[item[0][0]][1] - uv[item[0][1]][1]) ** 2))
+    scale = max(max(abs(x) for x, _ in uv.values()), max(abs(y) for _, y in uv.values()), 1e-300)
+    for (a, b), (k1, k2) in shared:
+        p1, p2 = find(k1), find(k2)
+        if p1 == p2:
+            continue
+        merged = _merge(loops[p1], loops[p2], a, b)
+        if merged is None or not _is_convex(merged, uv, scale):
+            continue
+        owner[p2] = p1
+        loops[p1] = merged
+        members[p1].extend(members.pop(p2))
+        del loops[p2]
+    keys = sorted(loops)
+    patch.loops = [loops[k] for k in keys]
+    patch.loop_tris = [sorted(members[k]) for k in keys]
+
+
+def _merge(L1: list, L2: list, a: int, b: int):
+    """Join two loops across their shared edge, or None when it is not a simple shared edge."""
+    def rotate_to(L, x, y):
+        n = len(L)
+        for i in range(n):
+            if L[i] == x and L[(i + 1) % n] == y:
+                return L[i + 1:] + L[:i + 1]  # starts at y, ends at x
+        return None
+    r1 = rotate_to(L1, a, b) or rotate_to(L1, b, a)
+    if r1 is None:
+        return None
+    y, x = r1[0], r1[-1]  # L1 traverses x -> y
+    r2 = rotate_to(L2, y, x)  # L2 traverses y -> x: starts at x, ends at y
+    if r2 is None:
+        return None
+    merged = r1 + r2[1:-1]
+    if len(set(merged)) != len(merged):
+        return None
+    return merged
+
+
+def _is_convex(loop: list, uv: dict, scale: float) -> bool:
+    P = np.array([uv[i] for i in loop])
+    d1 = np.roll(P, -1, axis=0) - P
+    d0 = P - np.roll(P, 1, axis=0)
+    cross = d0[:, 0] * d1[:, 1] - d0[:, 1] * d1[:, 0]
+    return bool((cross >= -1e-12 * scale * scale).all())
+
+
+def clip2(P: np.ndarray, labels: list, n: np.ndarray, d: float, label, eps: float):
+    """Keep the part of the convex 2D polygon where ``n . x <= d``; ``labels[k]`` names edge k -> k+1.
+
+    Returns (P, labels) or None when nothing of positive area is left.
+    """
+    dist = P @ n - d
+    if (dist <= eps).all():
+        return P, labels
+    if (dist >= -eps).all():
+        return None
+    out_p, out_l = [], []
+    m = len(P)
+    for k in range(m):
+        j = k + 1 if k + 1 < m else 0
+        da, db = dist[k], dist[j]
+        a_kept = da <= eps
+        if a_kept:
+            out_p.append(P[k])
+            if db <= eps:
+                out_l.append(labels[k])
+            elif da < -eps:
+                out_l.append(labels[k])
+                out_p.append(P[k] + (da / (da - db)) * (P[j] - P[k]))
+                out_l.append(label)
+            else:
+                out_l.append(label)
+        elif db < -eps:
+            out_p.append(P[k] + (da / (da - db)) * (P[j] - P[k]))
+            out_l.append(labels[k])
+    if len(out_p) < 3:
+        return None
+    return np.asarray(out_p), out_l
+
+
+def polygon_area2(P: np.ndarray) -> float:
+    x, y = P[:, 0], P[:, 1]
+    return float(0.5 * (x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+
+
+def sample_on_triangles(points: np.ndarray, tris: np.ndarray, count: int, rng: np.random.Generator,
+                        weights: np.ndarray | None = None) -> np.ndarray:
+    """``count`` points uniform by area on the triangles (optionally reweighted)."""
+    if count <= 0 or len(tris) == 0:
+        return np.zeros((0, 3))
+    A, B, C = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(B - A, C - A), axis=1)
+    p = area if weights is None else area * weights
+    if p.sum() <= 0:
+        return np.zeros((0, 3))
+    pick = rng.choice(len(tris), size=count, p=p / p.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    return (1 - s)[:, None] * A[pick] + (s * (1 - r2))[:, None] * B[pick] + (s * r2)[:, None] * C[pick]

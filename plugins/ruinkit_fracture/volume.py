@@ -1,0 +1,226 @@
+"""Volume fracture: 3D Voronoi cells of the sites, intersected with each closed piece.
+
+Convex pieces (most walls, slabs and frames are boxes) are clipped exactly by the cell's
+bisector half-spaces with :mod:`polytope`; a breadth-first walk over the Voronoi neighbours
+visits only the cells that really cut the piece, starting from the cells of its vertices.
+A piece that lies inside one cell is taken whole without any clipping. Non-convex closed
+pieces go through manifold3d's exact trim by plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import Delaunay, cKDTree
+
+from . import polytope as PT
+from .prep import Piece
+
+
+@dataclass
+class RawCell:
+    """A fragment before authoring: a closed polyhedron in the part's local space.
+
+    V : (n, 3) float; faces: vertex loops, outward CCW; labels: per face, >= 0 source
+    triangle index (exterior), < 0 cut face ``-(j + 1)`` against site ``j``.
+    """
+
+    V: np.ndarray
+    faces: list
+    labels: list
+    piece: int
+    cell: int
+    convex: bool
+
+
+class Voronoi:
+    """Sites with their Voronoi (Delaunay) neighbours and unit bisector planes."""
+
+    def __init__(self, sites: np.ndarray):
+        self.sites = np.asarray(sites, dtype=np.float64).reshape(-1, 3)
+        n = len(self.sites)
+        self.tree = cKDTree(self.sites)
+        self.neighbors = _neighbors(self.sites)
+        self._planes: dict = {}
+        self.n = n
+
+    def planes(self, i: int):
+        """(J, normals (k, 3) unit, offsets (k,)) of the bisectors around site ``i``."""
+        got = self._planes.get(i)
+        if got is None:
+            J = self.neighbors[i]
+            if len(J) == 0:
+                got = (J, np.zeros((0, 3)), np.zeros(0))
+            else:
+                s = self.sites
+                N = s[J] - s[i]
+                length = np.linalg.norm(N, axis=1)
+                N = N / length[:, None]
+                d = np.einsum("ij,ij->i", N, (s[J] + s[i]) * 0.5)
+                got = (J, N, d)
+            self._planes[i] = got
+        return got
+
+
+def _neighbors(sites: np.ndarray) -> list:
+    n = len(sites)
+    if n <= 1:
+        return [np.zeros(0, np.int64) for _ in range(n)]
+    if n <= 24:
+        return [np.array([j for j in range(n) if j != i], dtype=np.int64) for i in range(n)]
+    try:
+        tri = Delaunay(sites)
+    except Exception:  # degenerate (coplanar) site sets: every pair is a candidate
+        return [np.array([j for j in range(n) if j != i], dtype=np.int64) for i in range(n)]
+    indptr, indices = tri.vertex_neighbor_vertices
+    nb = [np.sort(indices[indptr[i]:indptr[i + 1]]).astype(np.int64) for i in range(n)]
+    # sites qhull left out of the triangulation (coincident) see everybody
+    missing = set(range(n)) - set(np.unique(tri.simplices).tolist())
+    for i in sorted(missing):
+        nb[i] = np.array([j for j in range(n) if j != i], dtype=np.int64)
+    return nb
+
+
+def fracture_convex(points: np.ndarray, piece: Piece, piece_index: int, vor: Voronoi, eps: float) -> list:
+    """Cells of ``vor`` intersected with one convex closed piece, exactly."""
+    used = np.unique(piece.tris)
+    remap = np.full(len(points), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    V0 = points[used]
+    faces0 = remap[piece.tris].tolist()
+    labels0 = piece.tri_ids.tolist()
+    _, near = vor.tree.query(V0)
+    seeds = sorted(set(near.tolist()))
+    if len(seeds) == 1:
+        only = seeds[0]
+        # the piece is convex and all its vertices are in one convex cell: it is inside it
+        return [RawCell(V0, faces0, labels0, piece_index, only, True)]
+    out = []
+    queue = list(reversed(seeds))
+    seen = set(seeds)
+    while queue:
+        i = queue.pop()
+        J, N, d = vor.planes(i)
+        if len(J):
+            dist = V0 @ N.T - d
+            if (dist.min(axis=0) > -eps).any():
+                continue  # some bisector has the whole piece outside: empty
+            cut = np.nonzero(dist.max(axis=0) > eps)[0]
+            # clip by the deepest-cutting planes first: the polytope shrinks fastest
+            cut = cut[np.argsort(-dist.max(axis=0)[cut], kind="stable")]
+        else:
+            cut = []
+        poly = (V0, faces0, labels0)
+        for k in cut:
+            poly = PT.clip(poly[0], poly[1], poly[2], N[k], d[k], -(int(J[k]) + 1), eps)
+            if poly is None:
+                break
+        if poly is None:
+            continue
+        V, faces = PT.compact(poly[0], poly[1])
+        labels = poly[2]
+        vol, _ = PT.mass_properties(V, faces)
+        if vol <= eps ** 3:
+            continue
+        out.append(RawCell(V, faces, list(labels), piece_index, i, True))
+        for lab in labels:
+            if lab < 0:
+                j = -lab - 1
+                if j not in seen:
+                    seen.add(j)
+                    queue.append(j)
+        queue.sort(reverse=True)
+    out.sort(key=lambda c: c.cell)
+    return out
+
+
+def fracture_manifold(points: np.ndarray, piece: Piece, piece_index: int, vor: Voronoi, eps: float) -> list:
+    """Cells intersected with a non-convex closed piece through manifold3d's exact trims."""
+    import manifold3d as m3d
+
+    used = np.unique(piece.tris)
+    remap = np.full(len(points), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    V0 = points[used]
+    T0 = remap[piece.tris]
+    mesh = m3d.Mesh(vert_properties=np.ascontiguousarray(V0, dtype=np.float32),
+                    tri_verts=np.ascontiguousarray(T0, dtype=np.uint32))
+    solid = m3d.Manifold(mesh)
+    if solid.status() != m3d.Error.NoError or solid.is_empty():
+        return []
+    solid = solid.as_original()
+    base_id = solid.original_id()
+    lo, hi = V0.min(axis=0), V0.max(axis=0)
+    pad = (hi - lo).max() * 0.01 + eps
+    cands = _cells_near_box(vor, lo - pad, hi + pad, eps)
+    out = []
+    for i in cands:
+        J, N, d = vor.planes(i)
+        if len(J):
+            dist = V0 @ N.T - d
+            if (dist.min(axis=0) > -eps).any():
+                continue
+            cut = np.nonzero(dist.max(axis=0) > eps)[0]
+        else:
+            cut = []
+        part = solid
+        for k in cut:
+            # trim_by_plane keeps normal . x >= offset
+            part = part.trim_by_plane((-N[k]).tolist(), float(-d[k]))
+            if part.is_empty():
+                break
+        if part.is_empty():
+            continue
+        for comp in part.decompose():
+            if comp.volume() <= eps ** 3:
+                continue
+            mg = comp.to_mesh()
+            V = np.asarray(mg.vert_properties, dtype=np.float64)[:, :3]
+            T = np.asarray(mg.tri_verts, dtype=np.int64)
+            faces = T.tolist()
+            labels = _manifold_labels(mg, T, V, base_id, piece, J, N, d, len(faces))
+            out.append(RawCell(V, faces, labels, piece_index, i, False))
+    return out
+
+
+def _manifold_labels(mg, T, V, base_id, piece, J, N, d, nt) -> list:
+    """Per output triangle: source triangle id (exterior) or cut label from the nearest bisector."""
+    labels = np.full(nt, -1, dtype=np.int64)
+    run_index = np.asarray(mg.run_index, dtype=np.int64)
+    run_ids = np.asarray(mg.run_original_id, dtype=np.int64)
+    face_id = np.asarray(mg.face_id, dtype=np.int64) if len(mg.face_id) else np.full(nt, -1)
+    from_source = np.zeros(nt, bool)
+    for r in range(len(run_ids)):
+        if run_ids[r] == base_id:
+            from_source[run_index[r] // 3: run_index[r + 1] // 3] = True
+    ext = from_source & (face_id >= 0) & (face_id < len(piece.tri_ids))
+    labels[ext] = piece.tri_ids[face_id[ext]]
+    cut = ~ext
+    if cut.any() and len(J):
+        c = V[T[cut]].mean(axis=1)
+        k = np.argmin(np.abs(c @ N.T - d), axis=1)
+        labels[cut] = -(J[k] + 1)
+    return labels.tolist()
+
+
+def _cells_near_box(vor: Voronoi, lo: np.ndarray, hi: np.ndarray, eps: float) -> list:
+    """Sites whose cell meets the box [lo, hi] (exact: each cell is clipped to the box)."""
+    out = []
+    B = PT.box(lo, hi)
+    corners = B[0]
+    for i in range(vor.n):
+        J, N, d = vor.planes(i)
+        if len(J):
+            dist = corners @ N.T - d
+            if (dist.min(axis=0) > -eps).any():
+                continue
+            poly = B
+            for k in np.nonzero(dist.max(axis=0) > eps)[0]:
+                poly = PT.clip(poly[0], poly[1], poly[2], N[k], d[k], -1, eps)
+                if poly is None:
+                    break
+            if poly is None:
+                continue
+        out.append(i)
+    return out
