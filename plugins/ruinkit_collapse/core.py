@@ -1,0 +1,198 @@
+"""The collapse of one building over the years: events, support graph, falls. No USD here.
+
+:func:`collapse_building` takes a :class:`BuildingTask` (plain arrays, picklable, so
+``ctx.map`` can run buildings in parallel) and returns a :class:`BuildingResult`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+
+from ruinkit_collapse import graph, schedule
+from ruinkit_collapse.simulate import Body, SimSettings, fall
+
+
+@dataclass
+class BuildingTask:
+    """One building's fragments in world space (scene units unless said otherwise).
+
+    shapes : list of (k, 3) float, vertices relative to the centroid, world orientation
+    centres : (n, 3) float; volume : (n,) float (scene units^3)
+    part : (n,) int index into ``parts`` (list of (path, category))
+    edges : (e, 2) int, i < j; areas : (e,) float m^2; edge_scale : (e,) float strength multiplier
+    anchored : (n,) bool; up : (3,) float; ground_h : float
+    """
+
+    path: str
+    seed: int
+    shapes: list
+    centres: np.ndarray
+    volume: np.ndarray
+    part: np.ndarray
+    parts: list
+    edges: np.ndarray
+    areas: np.ndarray
+    edge_scale: np.ndarray
+    anchored: np.ndarray
+    up: np.ndarray
+    ground_h: float
+    years: float
+    onset: float  # authored onset year, or -1
+    destruction: list  # per part
+    explosions: list
+    params: dict
+    sim: SimSettings
+
+
+@dataclass
+class Motion:
+    """A fragment's fall: ``start`` year, centroid positions (k, 3) and rotations (k, 4) wxyz,
+    one per frame (1/fps simulated seconds apart), world."""
+
+    year: float
+    pos: np.ndarray
+    quat: np.ndarray
+
+
+@dataclass
+class BuildingResult:
+    path: str
+    onset: float
+    break_year: np.ndarray
+    standing: np.ndarray
+    edge_alive: np.ndarray
+    motions: dict = field(default_factory=dict)  # frag index -> Motion
+    final_pos: np.ndarray | None = None
+    final_rot: np.ndarray | None = None
+    events: list = field(default_factory=list)  # (year, kind, removed, fell, sim seconds, at rest)
+    sim_seconds: float = 0.0
+
+
+def collapse_building(task: BuildingTask) -> BuildingResult:
+    """Run the building's schedule: see schedule.py for the events, graph.py for what stands."""
+    p = task.params
+    rng = np.random.default_rng(task.seed)
+    n = len(task.centres)
+    mpu = task.sim.meters_per_unit
+    up = np.asarray(task.up, float)
+    mass = np.asarray(task.volume, float) * mpu ** 3 * task.sim.density
+    tensile = p["strength"] * task.edge_scale
+    compressive = tensile * p["compressionRatio"]
+    members = [np.nonzero(task.part == k)[0] for k in range(len(task.parts))]
+    small = [k for k, (_, cat) in enumerate(task.parts) if cat == "small" and len(members[k])]
+    large = [k for k, (_, cat) in enumerate(task.parts) if cat != "small" and len(members[k])]
+    onset = schedule.draw_onset(rng, task.onset, task.years, p["onsetFrom"], p["onsetTo"])
+    events = schedule.plan(rng, onset, task.years, small, large, members, small_years=p["smallYears"],
+                           small_speed=p["smallSpeed"], events=p["events"], last_year=p["lastYear"],
+                           explosions=[dict(e, year=onset if e["year"] is None else e["year"])
+                                       for e in task.explosions])
+    alive = np.ones(n, bool)
+    edge_alive = np.ones(len(task.edges), bool)
+    rubble = np.zeros(n, bool)
+    pose_pos = np.asarray(task.centres, float).copy()
+    pose_rot = np.repeat(np.eye(3)[None], n, axis=0)
+    result = BuildingResult(task.path, onset, np.full(n, -1.0), alive, edge_alive)
+    centre = pose_pos.mean(0) if n else np.zeros(3)
+    size = float(np.ptp(pose_pos, axis=0).max()) if n else 0.0
+    for ev in events:
+        if not alive.any():
+            break
+        if ev.kind == "blast":
+            gone = 1.0 - alive[members[ev.part]].mean()
+            if not schedule.resolve_blast(rng, ev, task.centres, members[ev.part], alive, gone,
+                                          task.destruction[ev.part], p["events"], p["blastSpeed"]):
+                continue
+        if ev.fragments is not None:
+            removed = ev.fragments[alive[ev.fragments]]
+        else:
+            dist = np.linalg.norm(task.centres - ev.point, axis=1)
+            removed = np.nonzero(alive & (dist <= ev.radius))[0]
+        bodies = []
+        side = _blast_side(rng, ev, task.centres, alive, centre, up, size)
+        for i in removed:
+            if ev.fragments is not None:  # blown out of the facade: outwards, a little up
+                d = task.centres[i] - centre
+                d -= (d @ up) * up
+                d = d / max(np.linalg.norm(d), 1e-12) + 0.3 * up
+                speed = ev.strength
+            else:
+                d = task.centres[i] - ev.point
+                dist_i = np.linalg.norm(d)
+                d = d / dist_i if dist_i > 1e-12 else up.copy()
+                d = d + 1.5 * side + 0.3 * up
+                speed = ev.strength * (1.0 - min(dist_i / max(ev.radius, 1e-12), 1.0) * 0.7)
+            d = d / np.linalg.norm(d)
+            v = d * speed * rng.uniform(0.8, 1.2)
+            w = rng.normal(0.0, 1.0, 3) * min(speed, 5.0) * 0.5
+            bodies.append(Body(np.array([i]), v, w))
+        alive[removed] = False
+        edge_alive, standing = graph.settle(alive, task.anchored, task.edges, edge_alive, task.centres, mass, up,
+                                            task.areas, tensile, compressive)
+        loose = alive & ~standing
+        alive = standing
+        if loose.any():
+            ok = edge_alive & loose[task.edges[:, 0]] & loose[task.edges[:, 1]]
+            _, labels = connected_components(graph.adjacency(n, task.edges, ok), directed=False)
+            for lab in np.unique(labels[loose]):
+                bodies.append(Body(np.nonzero(loose & (labels == lab))[0]))
+        if not bodies:
+            result.events.append((ev.year, ev.kind, 0, 0, 0.0, True))
+            continue
+        statics = np.nonzero(alive | rubble)[0]
+        f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
+        for i in np.concatenate([b.frags for b in bodies]):
+            i = int(i)
+            result.motions[i] = Motion(ev.year, f.pos[i], f.quat[i])
+            result.break_year[i] = ev.year
+            pose_pos[i] = f.pos[i][-1]
+            pose_rot[i] = _quat_matrix(f.quat[i][-1])
+            rubble[i] = True
+        result.sim_seconds += f.seconds
+        result.events.append((ev.year, ev.kind, len(removed), int(loose.sum()), f.seconds, f.at_rest))
+    result.standing = alive
+    result.edge_alive = edge_alive
+    result.final_pos = pose_pos
+    result.final_rot = pose_rot
+    return result
+
+
+def _quat_matrix(q):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+
+
+def _perp(v):
+    a = np.array([1.0, 0, 0]) if abs(v[0]) < 0.9 else np.array([0, 1.0, 0])
+    p = np.cross(v, a)
+    return p / np.linalg.norm(p)
+
+
+def _blast_side(rng, ev, centres, alive, centre, up, size):
+    """Direction a blast throws fragments: out of the wall it hits (the normal of the nearby
+    fragments' best-fit plane, pointing away from the building's centre), down for floors
+    and roofs; small parts are thrown away from the centre."""
+    if ev.point is None:
+        return np.zeros(3)
+    near = alive & (np.linalg.norm(centres - ev.point, axis=1) <= max(2 * ev.radius, 0.1 * size))
+    normal = None
+    if near.sum() >= 3:
+        c = centres[near] - centres[near].mean(0)
+        w, v = np.linalg.eigh(c.T @ c)
+        if w[1] > 1e-9 * max(w[2], 1e-30):
+            normal = v[:, 0]
+    if normal is None:
+        a = rng.uniform(0, 2 * np.pi)
+        normal = np.cross(up, _perp(up)) * np.cos(a) + _perp(up) * np.sin(a)
+    if abs(normal @ up) > 0.7:
+        return -0.5 * up
+    normal = normal - (normal @ up) * up
+    normal /= np.linalg.norm(normal)
+    out = ev.point - centre
+    s = normal @ (out - (out @ up) * up)
+    if abs(s) < 1e-6 * max(size, 1e-12):
+        s = rng.choice([-1.0, 1.0])
+    return normal * np.sign(s)
