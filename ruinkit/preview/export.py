@@ -256,7 +256,7 @@ def scene_meshes(stage, timecode: float, keep_axes: bool = False) -> list[tuple[
         if not len(piece.triangles):
             continue
         points = piece.points @ axes
-        colors = piece.corner_colors.reshape(-1, 3)
+        colors = piece.shaded_colors().reshape(-1, 3)
         uniform = np.allclose(colors, np.asarray(piece.diffuse, np.float32), atol=1e-4)
         if piece.texture and piece.corner_uvs is not None:
             verts = points[piece.triangles].reshape(-1, 3)

@@ -167,25 +167,35 @@ def ribbons(data: SceneData, eye: np.ndarray, px_per_unit_at_1: float) -> tuple[
     return np.concatenate(out_p).astype(np.float32), np.concatenate(out_c).astype(np.float32)
 
 
+FLOATS = 15  # pos 3, normal 3, colour 3, uv 2, moss colour 3 + coverage 1
+
+
 def batches(data: SceneData, eye: np.ndarray, px_per_unit_at_1: float) -> dict:
-    """Interleaved vertex arrays (n, 11) float32 [pos, normal, colour, uv] keyed by texture path (or None)."""
+    """Interleaved vertex arrays (n, 15) float32 [pos, normal, colour, uv, moss rgba] keyed by
+    texture path (or None)."""
     groups: dict = {}
     for m in data.meshes:
         if not len(m.triangles):
             continue
         corners = m.corners
-        uv = m.corner_uvs.reshape(-1, 2) if (m.texture and m.corner_uvs is not None) else np.zeros((len(corners), 2))
-        arr = np.concatenate([corners, _flat_normals(corners), m.corner_colors.reshape(-1, 3), uv], axis=1)
-        groups.setdefault(m.texture if m.corner_uvs is not None else None, []).append(arr.astype(np.float32))
+        n = len(corners)
+        textured = bool(m.texture and m.corner_uvs is not None)
+        uv = m.corner_uvs.reshape(-1, 2) if textured else np.zeros((n, 2), np.float32)
+        moss = np.zeros((n, 4), np.float32)
+        if m.corner_moss is not None:
+            moss[:, :3] = m.moss_color
+            moss[:, 3] = m.corner_moss.reshape(-1)
+        arr = np.concatenate([corners, _flat_normals(corners), m.corner_colors.reshape(-1, 3), uv, moss], axis=1)
+        groups.setdefault(m.texture if textured else None, []).append(arr.astype(np.float32))
     rp, rc = ribbons(data, eye, px_per_unit_at_1)
     if len(rp):
-        arr = np.concatenate([rp, _flat_normals(rp), rc, np.zeros((len(rp), 2), np.float32)], axis=1)
+        arr = np.concatenate([rp, _flat_normals(rp), rc, np.zeros((len(rp), 6), np.float32)], axis=1)
         groups.setdefault(None, []).append(arr)
     out = {}
     for key, parts in groups.items():
-        arr = np.concatenate(parts)
-        finite = np.isfinite(arr.reshape(-1, 3, 11)).all(axis=(1, 2))
-        out[key] = np.ascontiguousarray(arr.reshape(-1, 3, 11)[finite].reshape(-1, 11))
+        arr = np.concatenate(parts).reshape(-1, 3, FLOATS)
+        finite = np.isfinite(arr).all(axis=(1, 2))
+        out[key] = np.ascontiguousarray(arr[finite].reshape(-1, FLOATS))
     return out
 
 
@@ -196,11 +206,11 @@ _VS = """
 #version 330
 uniform mat4 mvp;
 uniform mat4 light_mvp;
-in vec3 in_pos; in vec3 in_normal; in vec3 in_color; in vec2 in_uv;
-out vec3 v_pos; out vec3 v_normal; out vec3 v_color; out vec2 v_uv; out vec4 v_light;
+in vec3 in_pos; in vec3 in_normal; in vec3 in_color; in vec2 in_uv; in vec4 in_moss;
+out vec3 v_pos; out vec3 v_normal; out vec3 v_color; out vec2 v_uv; out vec4 v_light; out vec4 v_moss;
 void main() {
     gl_Position = mvp * vec4(in_pos, 1.0);
-    v_pos = in_pos; v_normal = in_normal; v_color = in_color; v_uv = in_uv;
+    v_pos = in_pos; v_normal = in_normal; v_color = in_color; v_uv = in_uv; v_moss = in_moss;
     v_light = light_mvp * vec4(in_pos, 1.0);
 }
 """
@@ -210,7 +220,7 @@ _FS = """
 uniform vec3 light_dir; uniform vec3 light_color; uniform vec3 eye; uniform vec3 up;
 uniform sampler2DShadow shadow_map; uniform sampler2D tex; uniform bool use_tex;
 uniform vec2 texel; uniform bool use_shadow;
-in vec3 v_pos; in vec3 v_normal; in vec3 v_color; in vec2 v_uv; in vec4 v_light;
+in vec3 v_pos; in vec3 v_normal; in vec3 v_color; in vec2 v_uv; in vec4 v_light; in vec4 v_moss;
 out vec4 f_color;
 void main() {
     vec3 n = v_normal;
@@ -219,6 +229,7 @@ void main() {
     if (dot(n, eye - v_pos) < 0.0) n = -n;
     vec3 base = v_color;
     if (use_tex) base *= pow(texture(tex, v_uv).rgb, vec3(2.2));
+    base = mix(base, v_moss.rgb, clamp(v_moss.a, 0.0, 1.0));
     float ndl = max(dot(n, -light_dir), 0.0);
     float lit = 1.0;
     if (use_shadow) {
@@ -349,8 +360,8 @@ class Renderer:
         vaos = []
         for key, arr in arrays.items():
             vbo = ctx.buffer(arr.tobytes())
-            vao = ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_uv")])
-            svao = ctx.vertex_array(self.shadow_prog, [(vbo, "3f 32x", "in_pos")])
+            vao = ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 4f", "in_pos", "in_normal", "in_color", "in_uv", "in_moss")])
+            svao = ctx.vertex_array(self.shadow_prog, [(vbo, "3f 48x", "in_pos")])
             vaos.append((key, vbo, vao, svao))
         stats.build_s = _time.perf_counter() - t0
 

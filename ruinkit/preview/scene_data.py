@@ -39,6 +39,7 @@ class MeshPiece:
     triangles : (t, 3) int32 indices into ``points``
     corner_colors : (t, 3, 3) float32 linear RGB per triangle corner
     corner_uvs : (t, 3, 2) float32 or None (only with a texture)
+    corner_moss : (t, 3) float32 or None, moss coverage mixed over the colour (and texture)
     texture : resolved path of the diffuse texture, or None
     """
 
@@ -52,6 +53,15 @@ class MeshPiece:
     diffuse: tuple = tuple(DEFAULT_COLOR)
     opacity: float = 1.0
     instanced: bool = False  # expanded from a PointInstancer
+    corner_moss: np.ndarray | None = None  # (t, 3) float32 moss coverage per corner, to mix in
+    moss_color: np.ndarray = field(default_factory=lambda: DEFAULT_MOSS_COLOR.copy())
+
+    def shaded_colors(self) -> np.ndarray:
+        """(t, 3, 3) corner colours with the moss mixed in (what an untextured viewer shows)."""
+        if self.corner_moss is None:
+            return self.corner_colors
+        c = self.corner_moss[..., None]
+        return self.corner_colors * (1.0 - c) + self.moss_color * c
 
     @property
     def corners(self) -> np.ndarray:
@@ -176,9 +186,14 @@ class _Material:
     texture: str | None = None
     st_name: str = "st"
     opacity: float = 1.0
+    uses_display: bool = False  # diffuseColor reads the displayColor primvar
+    tex_scale: tuple = (1.0, 1.0, 1.0)
+    texture_baked: bool = False  # the texture file is time-sampled (moss baked in)
+    moss_color: tuple | None = None  # the material's inputs:mossColor (moss materials)
+    varying: bool = False
 
 
-def _input_value(shader: UsdShade.Shader, name: str):
+def _input_value(shader: UsdShade.Shader, name: str, time=Usd.TimeCode.Default()):
     inp = shader.GetInput(name)
     if not inp:
         return None
@@ -187,42 +202,61 @@ def _input_value(shader: UsdShade.Shader, name: str):
         src = source[0]
         prim_inp = UsdShade.ConnectableAPI(src.source.GetPrim()).GetInput(src.sourceName)
         if prim_inp and not UsdShade.Shader(src.source.GetPrim()).GetShaderId():
-            return prim_inp.Get()
+            return prim_inp.Get(time)
         return None
-    return inp.Get()
+    return inp.Get(time)
 
 
-def _read_material(material: UsdShade.Material | None) -> _Material:
+def _read_material(material: UsdShade.Material | None, time=Usd.TimeCode.Default()) -> _Material:
+    """The preview look of a material at ``time``: its UsdPreviewSurface diffuse colour or
+    texture (``UsdUVTexture`` file resolved, ``scale`` as a tint), or a displayColor reader."""
     if not material:
         return _Material(None)
     path = str(material.GetPath())
+    moss_in = material.GetInput("mossColor")
+    moss_color = tuple(float(c) for c in moss_in.Get()) if moss_in and moss_in.Get() is not None else None
     shader, _, _ = material.ComputeSurfaceSource()
     if not shader or shader.GetShaderId() != "UsdPreviewSurface":
-        return _Material(path)
+        return _Material(path, moss_color=moss_color)
     diffuse = tuple(DEFAULT_COLOR)
     texture = None
     st_name = "st"
-    opacity = _input_value(shader, "opacity")
+    uses_display = False
+    scale = (1.0, 1.0, 1.0)
+    baked = varying = False
+    opacity = _input_value(shader, "opacity", time)
     inp = shader.GetInput("diffuseColor")
     if inp:
         sources = inp.GetConnectedSources()[0] if inp.HasConnectedSource() else []
         if sources:
-            tex = UsdShade.Shader(sources[0].source.GetPrim())
-            if tex and tex.GetShaderId() == "UsdUVTexture":
-                file_attr = tex.GetInput("file")
-                asset = file_attr.Get() if file_attr else None
+            src = UsdShade.Shader(sources[0].source.GetPrim())
+            shader_id = src.GetShaderId() if src else None
+            if shader_id == "UsdUVTexture":
+                file_in = src.GetInput("file")
+                asset = file_in.Get(time) if file_in else None
                 resolved = asset.resolvedPath if asset is not None else ""
                 if resolved and Path(resolved).exists():
                     texture = resolved
-                st_name = _st_name(tex) or st_name
-                fallback = _input_value(tex, "fallback")
+                baked = varying = bool(file_in) and file_in.GetAttr().ValueMightBeTimeVarying()
+                st_name = _st_name(src) or st_name
+                fallback = _input_value(src, "fallback", time)
                 if fallback is not None and texture is None:
                     diffuse = tuple(float(x) for x in list(fallback)[:3])
+                sc = _input_value(src, "scale", time)
+                if sc is not None:
+                    scale = tuple(float(x) for x in list(sc)[:3])
+            elif shader_id and shader_id.startswith("UsdPrimvarReader"):
+                uses_display = str(_input_value(src, "varname") or "") == "displayColor"
+                fallback = _input_value(src, "fallback", time)
+                if fallback is not None:
+                    diffuse = tuple(float(x) for x in list(fallback)[:3])
         else:
-            value = inp.Get()
+            value = inp.Get(time)
             if value is not None:
                 diffuse = tuple(float(x) for x in value)
-    return _Material(path, diffuse, texture, st_name, float(opacity) if opacity is not None else 1.0)
+            varying = inp.GetAttr().ValueMightBeTimeVarying()
+    return _Material(path, diffuse, texture, st_name, float(opacity) if opacity is not None else 1.0,
+                     uses_display, scale, baked, moss_color, varying)
 
 
 def _st_name(tex: UsdShade.Shader) -> str | None:
@@ -249,7 +283,7 @@ class _StaticMesh:
     corner: np.ndarray
     tri_face: np.ndarray
     n_faces: int
-    groups: list  # [(triangle mask or None, _Material)]
+    groups: list  # [(triangle mask or None, UsdShade.Material)]
     color_static: tuple | None  # (display, moss) per corner once known not to vary, else None
     uv_static: dict  # st name -> per-corner uv (or None)
     varying: bool  # points/topology time-varying
@@ -262,19 +296,22 @@ class SceneReader:
         self.stage = stage
         self.up_axis = str(UsdGeom.GetStageUpAxis(stage))
         self._static: dict[str, _StaticMesh] = {}
-        self._materials: dict[str, _Material] = {}
+        self._materials: dict = {}
         self._bindings: dict[str, list] = {}
         self._protos: dict[tuple, list[MeshPiece]] = {}
 
     # materials -------------------------------------------------------------------------------
-    def _material(self, mat: UsdShade.Material | None) -> _Material:
+    def _material(self, mat: UsdShade.Material | None, time) -> _Material:
         key = str(mat.GetPath()) if mat else ""
-        if key not in self._materials:
-            self._materials[key] = _read_material(mat)
-        return self._materials[key]
+        found = self._materials.get(key)
+        if found is None or (found.varying and self._materials.get((key, "time")) != time):
+            found = _read_material(mat, time)
+            self._materials[key] = found
+            self._materials[(key, "time")] = time
+        return found
 
     def _groups(self, prim: Usd.Prim, n_faces: int, tri_face: np.ndarray) -> list:
-        mat = self._material(UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0])
+        mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
         subsets = UsdShade.MaterialBindingAPI(prim).GetMaterialBindSubsets()
         if not subsets:
             return [(None, mat)]
@@ -284,7 +321,7 @@ class SceneReader:
             idx = _np(subset.GetIndicesAttr().Get(), np.int64)
             idx = idx[(idx >= 0) & (idx < n_faces)]
             owner[idx] = i
-            mats.append(self._material(UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]))
+            mats.append(UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0])
         tri_owner = owner[tri_face]
         groups = []
         rest = tri_owner < 0
@@ -358,7 +395,13 @@ class SceneReader:
             st.uv_static[name] = uv
         return uv
 
-    def _mesh_pieces(self, prim: Usd.Prim, world: np.ndarray, time, moss_color: np.ndarray) -> list[MeshPiece]:
+    def _mesh_pieces(self, prim: Usd.Prim, world: np.ndarray, time) -> list[MeshPiece]:
+        """World-space pieces of one mesh: one per bound material (GeomSubsets split it).
+
+        Colour: a texture (tinted by its ``scale``), else ``displayColor`` where it is
+        time-sampled, read by the material or there is no material, else the diffuse colour.
+        The moss coverage primvar tints what does not already show moss (time-sampled
+        displayColor and baked, time-sampled textures do)."""
         st = self._mesh_static(prim, time)
         points_local = st.points if st.points is not None else st._points_now  # type: ignore[attr-defined]
         if not len(st.corner):
@@ -372,8 +415,12 @@ class SceneReader:
         points = points_local @ world[:3, :3] + world[3, :3]
         pieces = []
         path = str(prim.GetPath())
-        display_varies = varies and display is not None
-        for mask, mat in st.groups:
+        display_varies = varies and display is not None and _time_varying(
+            UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor").GetAttr())
+        prim_moss = prim.GetAttribute(MOSS_COLOR_ATTR)
+        prim_moss = prim_moss.Get() if prim_moss and prim_moss.HasAuthoredValue() else None
+        for mask, usd_mat in st.groups:
+            mat = self._material(usd_mat, time)
             t = tris if mask is None else tris[mask]
             uv = None
             if mat.texture:
@@ -381,19 +428,23 @@ class SceneReader:
                 if uv is not None and mask is not None:
                     uv = uv[mask]
             texture = mat.texture if uv is not None else None
-            if display is not None and (display_varies or mat.path is None):
-                base = display if mask is None else display[mask]  # time-sampled displayColor wins
-                texture, uv = (None, None) if display_varies else (texture, uv)
-            elif texture:
-                base = np.ones((len(t), 3, 3), np.float32)
+            if texture:
+                base = np.broadcast_to(np.asarray(mat.tex_scale, np.float32), (len(t), 3, 3))
+                blend = not mat.texture_baked
+            elif display is not None and (display_varies or mat.uses_display or mat.path is None):
+                base = display if mask is None else display[mask]
+                blend = not display_varies
             else:
                 base = np.broadcast_to(np.asarray(mat.diffuse, np.float32), (len(t), 3, 3))
-            colors = np.array(base, np.float32, copy=True)
-            if moss is not None:
-                c = np.clip(moss if mask is None else moss[mask], 0.0, 1.0)
-                colors = colors * (1.0 - c) + moss_color * c
+                blend = True
+            corner_moss = None
+            if blend and moss is not None:
+                corner_moss = np.clip(moss if mask is None else moss[mask], 0.0, 1.0)[..., 0].astype(np.float32)
+            moss_color = np.asarray(mat.moss_color if mat.moss_color is not None else
+                                    (prim_moss if prim_moss is not None else DEFAULT_MOSS_COLOR), np.float32)
             name = path if len(st.groups) == 1 else f"{path}:{Path(mat.path or 'default').name}"
-            pieces.append(MeshPiece(name, points, t, colors, uv, texture, mat.path, mat.diffuse, mat.opacity))
+            pieces.append(MeshPiece(name, points, t, np.asarray(base, np.float32), uv, texture, mat.path,
+                                    mat.diffuse, mat.opacity, corner_moss=corner_moss, moss_color=moss_color))
         if not varies and not st.varying and st.color_static is None:
             st.color_static = (display, moss)
         return pieces
@@ -432,7 +483,7 @@ class SceneReader:
                         np.asarray(colors, np.float32))
 
     # point instancers ------------------------------------------------------------------------
-    def _prototype_pieces(self, proto: Usd.Prim, time, moss_color) -> list[MeshPiece]:
+    def _prototype_pieces(self, proto: Usd.Prim, time) -> list[MeshPiece]:
         """Mesh pieces of one prototype in the prototype root's space (before its own xform)."""
         key = (str(proto.GetPath()),)
         if key in self._protos:
@@ -443,11 +494,11 @@ class SceneReader:
             if prim.IsA(UsdGeom.Mesh):
                 rel = np.array(cache.ComputeRelativeTransform(prim, proto)[0], np.float64).reshape(4, 4) \
                     if prim != proto else np.eye(4)
-                pieces.extend(self._mesh_pieces(prim, rel, time, moss_color))
+                pieces.extend(self._mesh_pieces(prim, rel, time))
         self._protos[key] = pieces
         return pieces
 
-    def _instances(self, prim: Usd.Prim, world: np.ndarray, time, moss_color) -> list[MeshPiece]:
+    def _instances(self, prim: Usd.Prim, world: np.ndarray, time) -> list[MeshPiece]:
         inst = UsdGeom.PointInstancer(prim)
         proto_paths = inst.GetPrototypesRel().GetForwardedTargets()
         indices = _np(inst.GetProtoIndicesAttr().Get(time), np.int64)
@@ -467,7 +518,7 @@ class SceneReader:
             if not sel.any() or not proto:
                 continue
             m = mats[sel] @ world  # (k, 4, 4) row-vector convention
-            for piece in self._prototype_pieces(proto, time, moss_color):
+            for piece in self._prototype_pieces(proto, time):
                 pts = np.einsum("vi,kij->kvj", piece.points, m[:, :3, :3]) + m[:, None, 3, :3]
                 n_pts = len(piece.points)
                 offs = (np.arange(len(m)) * n_pts)[:, None, None]
@@ -476,9 +527,12 @@ class SceneReader:
                 colors = np.broadcast_to(piece.corner_colors, (k,) + piece.corner_colors.shape).reshape(-1, 3, 3)
                 uvs = None if piece.corner_uvs is None else \
                     np.broadcast_to(piece.corner_uvs, (k,) + piece.corner_uvs.shape).reshape(-1, 3, 2)
+                moss = None if piece.corner_moss is None else \
+                    np.broadcast_to(piece.corner_moss, (k,) + piece.corner_moss.shape).reshape(-1, 3)
                 pieces.append(MeshPiece(f"{prim.GetPath()}[{proto_path.name}/{Path(piece.path).name}]",
                                         pts.reshape(-1, 3), tris, colors, uvs, piece.texture, piece.material,
-                                        piece.diffuse, piece.opacity, instanced=True))
+                                        piece.diffuse, piece.opacity, instanced=True, corner_moss=moss,
+                                        moss_color=piece.moss_color))
         return pieces
 
     # lights ----------------------------------------------------------------------------------
@@ -496,7 +550,6 @@ class SceneReader:
         tc = Usd.TimeCode(time)
         cache = UsdGeom.XformCache(tc)
         data = SceneData(float(time), up_axis=self.up_axis)
-        moss_color = DEFAULT_MOSS_COLOR
         it = iter(Usd.PrimRange(self.stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
         for prim in it:
             if prim.IsPseudoRoot():
@@ -508,16 +561,13 @@ class SceneReader:
                 if vis == UsdGeom.Tokens.invisible or purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
                     it.PruneChildren()
                     continue
-            attr = prim.GetAttribute(MOSS_COLOR_ATTR) if prim.HasAPI("RuinMossAPI") or prim.HasAttribute(MOSS_COLOR_ATTR) else None
-            if attr and attr.HasAuthoredValue():
-                moss_color = np.asarray(attr.Get(), np.float32)
             if prim.IsA(UsdGeom.PointInstancer):
                 world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
-                data.meshes.extend(self._instances(prim, world, tc, moss_color))
+                data.meshes.extend(self._instances(prim, world, tc))
                 it.PruneChildren()
             elif prim.IsA(UsdGeom.Mesh):
                 world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
-                data.meshes.extend(self._mesh_pieces(prim, world, tc, moss_color))
+                data.meshes.extend(self._mesh_pieces(prim, world, tc))
             elif prim.IsA(UsdGeom.BasisCurves):
                 world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
                 c = self._curves(prim, world, tc)
