@@ -1,1 +1,278 @@
-"""ruinkit's ivy processor (in progress)."""
+"""ruinkit's ivy processor: Thomas Luft's ivy growing over the ruin as it stands.
+
+Roots at the foot of outer walls (or on prims with RuinIvyAPI) grow, epoch by epoch, over
+the triangles standing at that time (Embree rays for every query, batched over all tips),
+and are written as one linear BasisCurves and one leaf PointInstancer per plant, with
+time samples that make the plant grow in any viewer. See docs/ivy.md.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Sdf, Usd, UsdGeom
+
+from ruinkit import Param, Processor
+from ruinkit.arrays import matrix_to_numpy
+from ruinkit.errors import ParameterError, RuinkitError
+from ruinkit_ivy import author, growth, leaves as leafmod, roots as rootmod, scene_io
+from ruinkit_ivy.geometry import EmbreeIndex
+
+__all__ = ["IvyProcessor"]
+
+_A = "ruin:ivy:"
+
+# (param name, schema attribute suffix, Sdf type) of the per-plant parameters
+_PLANT_PARAMS = (
+    ("size", "size", Sdf.ValueTypeNames.Float),
+    ("primaryWeight", "primaryWeight", Sdf.ValueTypeNames.Float),
+    ("randomWeight", "randomWeight", Sdf.ValueTypeNames.Float),
+    ("adhesionWeight", "adhesionWeight", Sdf.ValueTypeNames.Float),
+    ("gravityWeight", "gravityWeight", Sdf.ValueTypeNames.Float),
+    ("branchingProbability", "branchingProbability", Sdf.ValueTypeNames.Float),
+    ("maxFloatLength", "maxFloatLength", Sdf.ValueTypeNames.Float),
+    ("maxAdhesionDistance", "maxAdhesionDistance", Sdf.ValueTypeNames.Float),
+    ("maxLength", "maxLength", Sdf.ValueTypeNames.Float),
+    ("leafSize", "leafSize", Sdf.ValueTypeNames.Float),
+    ("leafDensity", "leafDensity", Sdf.ValueTypeNames.Float),
+    ("growthSpeed", "growthSpeed", Sdf.ValueTypeNames.Float),
+    ("startYear", "startYear", Sdf.ValueTypeNames.Float),
+    ("lightBias", "lightBias", Sdf.ValueTypeNames.Float),
+    ("maxBranches", "maxBranches", Sdf.ValueTypeNames.Int),
+    ("stemWidth", "stemWidth", Sdf.ValueTypeNames.Float),
+)
+
+
+class IvyProcessor(Processor):
+    """Climbing ivy (Luft's model) that grows over what stands, as BasisCurves with leaves."""
+
+    name = "ivy"
+    version = "1.0"
+    after = ("fracture", "collapse")
+    params = (
+        Param("size", float, 0.02, "Ivy size (m): the step of the growth; everything scales with it.",
+              min=1e-4, max=10.0, schema_attr=_A + "size"),
+        Param("primaryWeight", float, 0.5, "Weight of the tip's previous direction.", min=0.0,
+              schema_attr=_A + "primaryWeight"),
+        Param("randomWeight", float, 0.2, "Weight of the random direction.", min=0.0,
+              schema_attr=_A + "randomWeight"),
+        Param("adhesionWeight", float, 0.1, "Weight of the pull towards the nearest surface.", min=0.0,
+              schema_attr=_A + "adhesionWeight"),
+        Param("gravityWeight", float, 1.0, "Weight of gravity on a floating tip.", min=0.0,
+              schema_attr=_A + "gravityWeight"),
+        Param("branchingProbability", float, 0.05, "Chance per step that a branch sprouts a new one.",
+              min=0.0, max=1.0, schema_attr=_A + "branchingProbability"),
+        Param("maxFloatLength", float, 0.5, "Length a tip may float away from surfaces before it dies (m).",
+              min=0.0, schema_attr=_A + "maxFloatLength"),
+        Param("maxAdhesionDistance", float, 1.0, "Distance within which a surface attracts a tip and it clings (m).",
+              min=1e-4, schema_attr=_A + "maxAdhesionDistance"),
+        Param("maxLength", float, 6.0, "Longest stem from the root (m).", min=1e-3,
+              schema_attr=_A + "maxLength"),
+        Param("leafSize", float, 1.5, "Leaf length relative to the ivy size.", min=0.0,
+              schema_attr=_A + "leafSize"),
+        Param("leafDensity", float, 1.0, "Leaves per clinging node on average (half on floating nodes).",
+              min=0.0, max=20.0, schema_attr=_A + "leafDensity"),
+        Param("growthSpeed", float, 0.3, "Stem length a tip grows per year (m).", min=1e-4,
+              schema_attr=_A + "growthSpeed"),
+        Param("startYear", float, -1.0, "Year a plant starts; -1 draws it from the seed in the first tenth of the timeline (at most 5 years).",
+              min=-1.0, schema_attr=_A + "startYear"),
+        Param("lightBias", float, 0.2, "Bend towards the light (DistantLight, else the sky).", min=0.0,
+              schema_attr=_A + "lightBias"),
+        Param("maxBranches", int, 32, "Most branches per plant.", min=1, max=100000,
+              schema_attr=_A + "maxBranches"),
+        Param("stemWidth", float, 0.012, "Stem diameter at maturity (m).", min=0.0,
+              schema_attr=_A + "stemWidth"),
+        Param("autoRoots", bool, True, "Place roots at the foot of every building's outer walls."),
+        Param("rootsPerBuilding", int, 4, "Automatic roots per building, spread along its facades.", min=0, max=1000),
+        Param("rootHeight", float, 0.02, "Height of automatic roots above the building's lowest point (m).", min=0.0),
+        Param("epochYears", float, 1.0, "Years between updates of the standing geometry.", min=0.01),
+        Param("sampleYears", float, 2.0, "Years between time samples of the output.", min=0.01),
+        Param("witherYears", float, 2.0, "Years over which ivy withers after its support falls.", min=0.0),
+        Param("maxNodes", int, 2_000_000, "Cap on the total nodes grown (a guard against absurd settings).",
+              min=1, max=100_000_000),
+    )
+
+    def describe(self, ctx):
+        n = len(ctx.scene.buildings) * (ctx.params["rootsPerBuilding"] if ctx.params["autoRoots"] else 0)
+        return [f"about {n} automatic root(s) on {len(ctx.scene.buildings)} building(s)"]
+
+    def run(self, ctx) -> None:
+        result = grow_stage(ctx)
+        ctx.progress.task(f"{result['nodes']} nodes, {result['leaves']} leaves in {result['plants']} plant(s)").close()
+
+
+def _plant_values(ctx, prim) -> dict:
+    vals = {}
+    for name, _, _ in _PLANT_PARAMS:
+        vals[name] = ctx.param_for(prim, name) if prim is not None else ctx.params[name]
+    if vals["primaryWeight"] + vals["randomWeight"] + vals["adhesionWeight"] <= 0:
+        where = str(prim.GetPath()) if prim is not None else "ivy"
+        raise ParameterError(f"{where}: primaryWeight, randomWeight and adhesionWeight are all 0, "
+                             "so the ivy has no direction to grow; make one of them positive")
+    return vals
+
+
+def _unique_name(name: str, used: set) -> str:
+    base = name or "Plant"
+    out, i = base, 1
+    while out in used:
+        out = f"{base}_{i}"
+        i += 1
+    used.add(out)
+    return out
+
+
+def grow_stage(ctx) -> dict:
+    """The whole processor on a context: returns counts and timings (for the benchmark)."""
+    import time as _time
+
+    t0 = _time.perf_counter()
+    stage = ctx.stage
+    root = scene_io.default_prim(stage)
+    if root is None:
+        raise RuinkitError("the scene has no root prim to put the ivy under")
+    root_path = str(root.GetPath())
+    ivy_path = f"{root_path}/Ivy"
+    up_index = 2 if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else 1
+    up = np.zeros(3)
+    up[up_index] = 1.0
+    mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) or 1.0
+    u = 1.0 / mpu  # stage units per metre
+    notes: list[str] = []
+
+    geometry = scene_io.collect_geometry(stage, skip_prefixes=(ivy_path,))
+    to_light, light_from = scene_io.light_direction(stage, up)
+    if np.dot(to_light, up) < 0:
+        notes.append(f"the light {light_from} shines from below the horizon; ivy bends towards it anyway")
+    t_read = _time.perf_counter()
+    index0 = EmbreeIndex(geometry, geometry.standing_mask(0.0))
+
+    # roots: (name, prim for parameters, position)
+    plants_in: list[tuple[str, Usd.Prim | None, np.ndarray]] = []
+    used: set = set()
+    for prim, pos in scene_io.user_roots(stage, skip_prefixes=(ivy_path,)):
+        plants_in.append((_unique_name(prim.GetName(), used), prim, pos))
+    if ctx.params["autoRoots"] and ctx.params["rootsPerBuilding"] > 0:
+        for b in ctx.scene.buildings:
+            bprim = stage.GetPrimAtPath(b.path)
+            prefix = b.path + "/"
+            sel = [i for i, s in enumerate(geometry.supports) if s.startswith(prefix)]
+            if not sel:
+                notes.append(f"{b.path}: no standing meshes, no roots")
+                continue
+            mask = np.isin(geometry.tri_support, sel) & geometry.standing_mask(0.0)
+            vals = _plant_values(ctx, bprim)
+            size = vals["size"] * u
+            pts = rootmod.place_roots(geometry.triangles[mask], index0, up, ctx.params["rootsPerBuilding"],
+                                      height=max(ctx.params["rootHeight"] * u, 0.5 * size), offset=size,
+                                      spacing=0.25 * u, reach=3.0 * u, rng=ctx.rng(b.path))
+            if not len(pts):
+                notes.append(f"{b.path}: no outer wall foot found, no roots")
+            bname = b.path.rsplit("/", 1)[-1]
+            for i, p in enumerate(pts):
+                plants_in.append((_unique_name(f"{bname}_{i:02d}", used), bprim, p))
+    if not plants_in:
+        notes.append("no roots: no buildings with outer walls and no prims with RuinIvyAPI; no ivy written")
+
+    values = [_plant_values(ctx, prim) for _, prim, _ in plants_in]
+    P = len(plants_in)
+    years = float(ctx.timeline.years)
+
+    def arr(key, scale=1.0):
+        return np.array([v[key] * scale for v in values], float) if P else np.zeros(0)
+
+    starts = []
+    for (name, _, _), v in zip(plants_in, values):
+        key = f"{ivy_path}/{name}:start"
+        if v["startYear"] >= 0:
+            starts.append(float(v["startYear"]))
+        else:
+            starts.append(float(ctx.rng(key + ":start").uniform(0.0, min(5.0, 0.1 * years))))
+    seeds = np.array([ctx.seed_for(f"{ivy_path}/{name}") for name, _, _ in plants_in], np.uint64)
+    spec = growth.PlantSpec(
+        root=np.array([p for _, _, p in plants_in], float).reshape(-1, 3),
+        start=np.array(starts, float), seed=seeds,
+        size=arr("size", u), primary=arr("primaryWeight"), random=arr("randomWeight"),
+        adhesion=arr("adhesionWeight"), gravity=arr("gravityWeight"), branching=arr("branchingProbability"),
+        max_float=arr("maxFloatLength", u), max_adhesion=arr("maxAdhesionDistance", u),
+        max_length=arr("maxLength", u), speed=arr("growthSpeed", u), light_bias=arr("lightBias"),
+        max_branches=np.array([v["maxBranches"] for v in values], np.int64))
+
+    # bad roots: inside a solid or out of reach of every surface (documented results)
+    if P:
+        d, _, _ = index0.nearest(spec.root, _fan_dirs(), spec.max_adhesion)
+        for i in np.nonzero(~np.isfinite(d))[0]:
+            notes.append(f"root {plants_in[i][0]} at {tuple(np.round(spec.root[i], 3))} is farther than "
+                         "maxAdhesionDistance from every surface: it floats, droops and dies within maxFloatLength")
+        inside = _inside(index0, spec.root)
+        if inside.any():
+            bad = [plants_in[i][0] for i in np.nonzero(inside)[0]]
+            notes.append("root(s) inside a closed solid, not grown: " + ", ".join(bad))
+            spec = _drop(spec, ~inside)
+            plants_in = [p for p, ok in zip(plants_in, ~inside) if ok]
+            values = [v for v, ok in zip(values, ~inside) if ok]
+            seeds = spec.seed
+
+    task = ctx.progress.task("growing", total=max(1, int(np.ceil(years / ctx.params["epochYears"]))))
+    g = growth.grow(geometry, spec, up=up, to_light=to_light, end_year=years,
+                    epoch_years=ctx.params["epochYears"], max_nodes=ctx.params["maxNodes"],
+                    progress=lambda e, n: task.advance())
+    task.close()
+    if g.truncated:
+        notes.append(f"growth stopped at maxNodes = {ctx.params['maxNodes']} nodes")
+    t_grow = _time.perf_counter()
+
+    lv = leafmod.place_leaves(g, spec.seed, arr_from(values, "leafDensity"),
+                              arr_from(values, "leafSize") * arr_from(values, "size") * u,
+                              arr_from(values, "lightBias"), up, to_light)
+    sample_years = list(np.arange(0.0, years, ctx.params["sampleYears"])) + [years]
+    timecodes = [float(ctx.timeline.timecode(y)) for y in sample_years]
+    outs = []
+    for i, ((name, _, _), v) in enumerate(zip(plants_in, values)):
+        attrs = {}
+        for pname, suffix, tname in _PLANT_PARAMS:
+            value = v[pname]
+            if pname == "startYear":
+                value = float(spec.start[i])
+            attrs[_A + suffix] = (tname, int(value) if tname == Sdf.ValueTypeNames.Int else float(value))
+        outs.append(author.PlantOut(name, i, attrs, v["stemWidth"] * u, ctx.params["witherYears"]))
+    dp_world = matrix_to_numpy(UsdGeom.Xformable(root).ComputeLocalToWorldTransform(Usd.TimeCode.Default())) \
+        if root.IsA(UsdGeom.Xformable) else np.eye(4)
+    ivy_xform = None if np.allclose(dp_world, np.eye(4)) else np.linalg.inv(dp_world)
+    stats = author.write(ctx.layer, root_path, ivy_xform, outs, g, lv, sample_years, timecodes)
+    t_write = _time.perf_counter()
+    for line in notes:
+        ctx.progress.task("note: " + line).close()
+    return {"plants": stats["plants"], "nodes": int(g.count), "leaves": stats["leaves"], "curves": stats["curves"],
+            "notes": notes, "growth": g, "light": light_from,
+            "seconds": {"read": t_read - t0, "grow": t_grow - t_read, "write": t_write - t_grow,
+                        "total": t_write - t0, **{f"grow.{k}": v for k, v in g.timings.items()}}}
+
+
+def arr_from(values, key):
+    return np.array([v[key] for v in values], float) if values else np.zeros(0)
+
+
+def _fan_dirs():
+    from ruinkit_ivy.geometry import fan_directions
+
+    return fan_directions()
+
+
+def _inside(index: EmbreeIndex, points: np.ndarray) -> np.ndarray:
+    """(n,) bool: the point is enclosed, i.e. rays in all 14 fan directions hit a face from
+    behind (the back of a closed, outward-facing solid)."""
+    if index.empty or not len(points):
+        return np.zeros(len(points), bool)
+    fan = _fan_dirs()
+    n = len(points)
+    origins = np.repeat(points, len(fan), axis=0)
+    dirs = np.tile(fan, (n, 1))
+    res = index.scene.run(origins.astype(np.float32), dirs.astype(np.float32), output=1)
+    hit = res["primID"] >= 0
+    ng = res["Ng"].astype(np.float64)
+    back = hit & (np.einsum("ij,ij->i", ng, dirs) > 0)
+    return back.reshape(n, len(fan)).all(axis=1)
+
+
+def _drop(spec: growth.PlantSpec, keep: np.ndarray) -> growth.PlantSpec:
+    return growth.PlantSpec(**{f: getattr(spec, f)[keep] for f in spec.__dataclass_fields__})

@@ -1,0 +1,265 @@
+"""Writing the plants: Sdf-level specs in one change block, arrays through Vt.FromNumpy.
+
+Per plant ``/<defaultPrim>/Ivy/<Plant>`` (Xform with RuinIvyAPI and the values it grew with):
+
+* ``Stems``: a linear ``BasisCurves``, one curve per branch, constant ``curveVertexCounts``;
+  ``points`` and ``widths`` (vertex) are time-sampled every ``sampleYears``: the points not
+  yet grown sit at the growing tip (interpolated between nodes), their widths are 0, a
+  stem thickens with age and thins to 0 when it withers; static ``primvars:growth``
+  (stem length from the root over the plant's longest, 0 to 1).
+* ``Leaves``: a ``PointInstancer`` of three leaf meshes (children ``Prototypes/Leaf_0..2``),
+  constant positions, orientations and protoIndices, time-sampled ``scales`` from 0. A plant
+  without leaves gets no instancer (never an empty array).
+
+Materials ``/<defaultPrim>/RuinMaterials/IvyStem`` and ``IvyLeaf`` (UsdPreviewSurface).
+Runs of identical samples keep only their ends (USD holds and interpolates the same).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pxr import Gf, Sdf, Vt
+
+from ruinkit.arrays import float_array, int_array, vec3f_array
+from ruinkit_ivy.growth import GrowthResult
+from ruinkit_ivy.leaves import LEAF_GROW_YEARS, PROTOTYPES, Leaves, leaf_outline, leaf_scale, wither
+
+STEM_COLOR = (0.30, 0.22, 0.13)
+LEAF_COLOR = (0.13, 0.30, 0.08)
+MATURE_YEARS = 8.0
+
+
+@dataclass
+class PlantOut:
+    """What the writer needs of one plant."""
+
+    name: str
+    index: int  # plant index in the growth
+    attrs: dict  # ruin:ivy:* name -> (Sdf type, value)
+    stem_width: float  # stage units
+    wither_years: float
+
+
+def _spec(layer, path: str, type_name: str = "", specifier=Sdf.SpecifierDef) -> Sdf.PrimSpec:
+    spec = Sdf.CreatePrimInLayer(layer, path)
+    spec.specifier = specifier
+    if type_name:
+        spec.typeName = type_name
+    return spec
+
+
+def _attr(spec, name, type_name, value=None, uniform=False, interpolation=None):
+    a = Sdf.AttributeSpec(spec, name, type_name,
+                          Sdf.VariabilityUniform if uniform else Sdf.VariabilityVarying)
+    if value is not None:
+        a.default = value
+    if interpolation:
+        a.SetInfo("interpolation", interpolation)
+    return a
+
+
+def _rel(spec, name, targets):
+    r = Sdf.RelationshipSpec(spec, name)
+    for t in targets:
+        r.targetPathList.Prepend(Sdf.Path(t))
+    return r
+
+
+def _apply_api(spec, *names):
+    items = list(spec.GetInfo("apiSchemas").prependedItems) if spec.HasInfo("apiSchemas") else []
+    spec.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=items + [n for n in names if n not in items]))
+
+
+def _material(layer, path: str, color) -> None:
+    mat = _spec(layer, path, "Material")
+    shader = _spec(layer, path + "/Surface", "Shader")
+    _attr(shader, "info:id", Sdf.ValueTypeNames.Token, "UsdPreviewSurface", uniform=True)
+    _attr(shader, "inputs:diffuseColor", Sdf.ValueTypeNames.Color3f, Gf.Vec3f(*color))
+    _attr(shader, "inputs:roughness", Sdf.ValueTypeNames.Float, 0.8)
+    _attr(shader, "outputs:surface", Sdf.ValueTypeNames.Token)
+    out = _attr(mat, "outputs:surface", Sdf.ValueTypeNames.Token)
+    out.connectionPathList.Prepend(Sdf.Path(path + "/Surface.outputs:surface"))
+
+
+def _settled(births: np.ndarray, dooms: np.ndarray, grow_years: float, wither_years: float) -> float:
+    """Year after which nothing of these nodes changes any more."""
+    end = float(births.max()) + grow_years if len(births) else 0.0
+    fallen = dooms[np.isfinite(dooms)]
+    if len(fallen):
+        end = max(end, float(fallen.max()) + wither_years)
+    return end
+
+
+def _years_until(years, timecodes, settled: float):
+    """The sample (year, timecode) pairs up to the first one at or after ``settled``."""
+    out = []
+    for y, tc in zip(years, timecodes):
+        out.append((y, tc))
+        if y >= settled:
+            break
+    return out
+
+
+def _dedupe(samples):
+    """Drop samples equal to both neighbours. samples: list of (time, key bytes, value)."""
+    keep = []
+    for i, s in enumerate(samples):
+        if 0 < i < len(samples) - 1 and samples[i - 1][1] == s[1] == samples[i + 1][1]:
+            continue
+        keep.append(s)
+    # a trailing run of equal values needs only its first sample
+    while len(keep) >= 2 and keep[-1][1] == keep[-2][1]:
+        keep.pop()
+    return keep
+
+
+def curve_layout(g: GrowthResult, plant: int):
+    """Node indices of a plant's curves, in order, and their vertex counts (branches of
+    at least two nodes). Returns (nodes (n,), counts (c,))."""
+    sel = np.nonzero(g.plant == plant)[0]
+    if not len(sel):
+        return sel, np.zeros(0, np.int64)
+    br = g.branch[sel]
+    starts = np.concatenate([[0], np.nonzero(np.diff(br))[0] + 1])
+    counts = np.diff(np.concatenate([starts, [len(sel)]]))
+    keep = np.repeat(counts >= 2, counts)
+    sel = sel[keep]
+    counts = counts[counts >= 2]
+    return sel, counts
+
+
+def stems_at(g: GrowthResult, nodes: np.ndarray, counts: np.ndarray, year: float,
+             stem_width: float, wither_years: float):
+    """Points (n, 3) and widths (n,) of a plant's curves at ``year``."""
+    birth = g.birth[nodes]
+    pos = g.pos[nodes]
+    born = birth <= year
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    curve = np.repeat(np.arange(len(counts)), counts)
+    n_born = np.add.reduceat(born.astype(np.int64), starts)
+    last = starts + np.maximum(n_born - 1, 0)
+    nxt = np.minimum(last + 1, starts + counts - 1)
+    span = birth[nxt] - birth[last]
+    frac = np.where((n_born > 0) & (nxt > last) & (span > 0),
+                    np.clip((year - birth[last]) / np.where(span > 0, span, 1.0), 0.0, 1.0), 0.0)
+    tipc = pos[last] + (pos[nxt] - pos[last]) * frac[:, None]
+    points = np.where(born[:, None], pos, tipc[curve])
+    age = np.where(born, year - birth, 0.0)
+    widths = stem_width * np.sqrt(np.clip(age / MATURE_YEARS, 0.0, 1.0))
+    widths *= wither(g.doom[nodes], year, wither_years)
+    return points, widths
+
+
+def write(layer: Sdf.Layer, root: str, ivy_xform: np.ndarray | None, plants: list[PlantOut],
+          g: GrowthResult, leaves: Leaves, years: list[float], timecodes: list[float]) -> dict:
+    """Author every plant into ``layer``. Returns counts for the report."""
+    mats = f"{root}/RuinMaterials"
+    ivy = f"{root}/Ivy"
+    stats = {"plants": 0, "curves": 0, "points": 0, "leaves": 0, "samples": 0}
+    leaf_plant = g.plant[leaves.node] if len(leaves.node) else np.zeros(0, np.int64)
+    with Sdf.ChangeBlock():
+        _spec(layer, mats, "Scope")
+        _material(layer, f"{mats}/IvyStem", STEM_COLOR)
+        _material(layer, f"{mats}/IvyLeaf", LEAF_COLOR)
+        ivy_spec = _spec(layer, ivy, "Xform")
+        if ivy_xform is not None:
+            _attr(ivy_spec, "xformOp:transform", Sdf.ValueTypeNames.Matrix4d, Gf.Matrix4d(ivy_xform.tolist()))
+            _attr(ivy_spec, "xformOpOrder", Sdf.ValueTypeNames.TokenArray,
+                  Vt.TokenArray(["xformOp:transform"]), uniform=True)
+        for plant in plants:
+            nodes, counts = curve_layout(g, plant.index)
+            if not len(counts):
+                continue
+            ppath = f"{ivy}/{plant.name}"
+            pspec = _spec(layer, ppath, "Xform")
+            _apply_api(pspec, "RuinIvyAPI")
+            for name, (tname, value) in plant.attrs.items():
+                _attr(pspec, name, tname, value, uniform=True)
+            stats["plants"] += 1
+            _write_stems(layer, f"{ppath}/Stems", g, nodes, counts, plant, years, timecodes, mats, stats)
+            sel = np.nonzero(leaf_plant == plant.index)[0]
+            if len(sel):
+                _write_leaves(layer, f"{ppath}/Leaves", g, leaves, sel, plant, years, timecodes, mats, stats)
+    return stats
+
+
+def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, stats):
+    spec = _spec(layer, path, "BasisCurves")
+    _apply_api(spec, "MaterialBindingAPI")
+    _attr(spec, "type", Sdf.ValueTypeNames.Token, "linear", uniform=True)
+    _attr(spec, "wrap", Sdf.ValueTypeNames.Token, "nonperiodic", uniform=True)
+    _attr(spec, "curveVertexCounts", Sdf.ValueTypeNames.IntArray, int_array(counts))
+    path_len = g.path[nodes]
+    growth = path_len / path_len.max() if path_len.max() > 0 else np.zeros(len(nodes))
+    _attr(spec, "primvars:growth", Sdf.ValueTypeNames.FloatArray, float_array(growth), interpolation="vertex")
+    _attr(spec, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray,
+          Vt.Vec3fArray([Gf.Vec3f(*STEM_COLOR)]), interpolation="constant")
+    pos = g.pos[nodes]
+    pad = plant.stem_width * 0.5
+    lo, hi = pos.min(axis=0) - pad, pos.max(axis=0) + pad
+    _attr(spec, "extent", Sdf.ValueTypeNames.Float3Array, vec3f_array(np.stack([lo, hi])))
+    _rel(spec, "material:binding", [f"{mats}/IvyStem"])
+    pts_attr = _attr(spec, "points", Sdf.ValueTypeNames.Point3fArray)
+    w_attr = _attr(spec, "widths", Sdf.ValueTypeNames.FloatArray, interpolation="vertex")
+    p_samples, w_samples = [], []
+    settled = _settled(g.birth[nodes], g.doom[nodes], MATURE_YEARS, plant.wither_years)
+    for year, tc in _years_until(years, timecodes, settled):
+        pts, widths = stems_at(g, nodes, counts, year, plant.stem_width, plant.wither_years)
+        pts = np.ascontiguousarray(pts, np.float32)
+        widths = np.ascontiguousarray(widths, np.float32)
+        p_samples.append((tc, pts.tobytes(), pts))
+        w_samples.append((tc, widths.tobytes(), widths))
+    for tc, _, value in _dedupe(p_samples):
+        layer.SetTimeSample(pts_attr.path, tc, vec3f_array(value))
+        stats["samples"] += 1
+    for tc, _, value in _dedupe(w_samples):
+        layer.SetTimeSample(w_attr.path, tc, float_array(value))
+    stats["curves"] += len(counts)
+    stats["points"] += len(nodes)
+
+
+def _write_leaves(layer, path, g, leaves, sel, plant, years, timecodes, mats, stats):
+    spec = _spec(layer, path, "PointInstancer")
+    protos = []
+    _spec(layer, f"{path}/Prototypes", "Scope")
+    for v in range(PROTOTYPES):
+        ppath = f"{path}/Prototypes/Leaf_{v}"
+        pts, fcounts, fidx = leaf_outline(v)
+        m = _spec(layer, ppath, "Mesh")
+        _apply_api(m, "MaterialBindingAPI")
+        _attr(m, "points", Sdf.ValueTypeNames.Point3fArray, vec3f_array(pts))
+        _attr(m, "faceVertexCounts", Sdf.ValueTypeNames.IntArray, int_array(fcounts))
+        _attr(m, "faceVertexIndices", Sdf.ValueTypeNames.IntArray, int_array(fidx))
+        _attr(m, "normals", Sdf.ValueTypeNames.Normal3fArray, vec3f_array(np.tile([0.0, 0.0, 1.0], (len(pts), 1))),
+              interpolation="vertex")
+        _attr(m, "doubleSided", Sdf.ValueTypeNames.Bool, True, uniform=True)
+        _attr(m, "subdivisionScheme", Sdf.ValueTypeNames.Token, "none", uniform=True)
+        _attr(m, "extent", Sdf.ValueTypeNames.Float3Array, vec3f_array(np.stack([pts.min(0), pts.max(0)])))
+        _attr(m, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray,
+              Vt.Vec3fArray([Gf.Vec3f(*LEAF_COLOR)]), interpolation="constant")
+        _rel(m, "material:binding", [f"{mats}/IvyLeaf"])
+        protos.append(ppath)
+    _rel(spec, "prototypes", protos)
+    _attr(spec, "protoIndices", Sdf.ValueTypeNames.IntArray, int_array(leaves.proto[sel]))
+    pos = leaves.pos[sel]
+    _attr(spec, "positions", Sdf.ValueTypeNames.Point3fArray, vec3f_array(pos))
+    quat = np.ascontiguousarray(leaves.quat[sel], np.float16)
+    _attr(spec, "orientations", Sdf.ValueTypeNames.QuathArray, Vt.QuathArray.FromNumpy(quat))
+    size = leaves.size[sel]
+    pad = float(size.max())
+    _attr(spec, "extent", Sdf.ValueTypeNames.Float3Array,
+          vec3f_array(np.stack([pos.min(axis=0) - pad, pos.max(axis=0) + pad])))
+    sc_attr = _attr(spec, "scales", Sdf.ValueTypeNames.Float3Array)
+    doom = g.doom[leaves.node[sel]]
+    sub = Leaves(leaves.node[sel], pos, leaves.quat[sel], size, leaves.birth[sel], leaves.proto[sel])
+    samples = []
+    settled = _settled(sub.birth, doom, LEAF_GROW_YEARS, plant.wither_years)
+    for year, tc in _years_until(years, timecodes, settled):
+        s = np.ascontiguousarray(np.repeat((size * leaf_scale(sub, doom, year, plant.wither_years))[:, None], 3, axis=1),
+                                 np.float32)
+        samples.append((tc, s.tobytes(), s))
+    for tc, _, value in _dedupe(samples):
+        layer.SetTimeSample(sc_attr.path, tc, vec3f_array(value))
+    stats["leaves"] += len(sel)

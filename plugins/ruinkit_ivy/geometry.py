@@ -1,0 +1,155 @@
+"""The scene as ivy sees it: triangles that stand over time, and Embree queries on them.
+
+Every mesh on the composed stage (fragments at their rest transform, unfractured meshes as
+they are) becomes a block of world-space triangles with a *support* id and the year its
+support breaks (``ruin:fragment:breakYear``; ``inf`` for meshes that never fall). An
+:class:`EmbreeIndex` over the triangles standing at a year answers the two queries of the
+growth: does a step cross a surface (one ray per tip) and where is the nearest surface (a
+fan of rays per tip). Both are batched over all tips in one call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+try:
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
+except ImportError as exc:  # pragma: no cover - embreex is a hard dependency
+    raise ImportError("the ivy processor needs embreex (pip install embreex)") from exc
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """World-space triangles with their supports.
+
+    triangles : (t, 3, 3) float64, world space
+    tri_support : (t,) int32, index into ``supports``
+    supports : (s,) str, prim paths
+    break_year : (s,) float64, year the support falls (inf: never)
+    """
+
+    triangles: np.ndarray
+    tri_support: np.ndarray
+    supports: tuple
+    break_year: np.ndarray
+
+    @classmethod
+    def from_blocks(cls, blocks) -> "Geometry":
+        """``blocks``: iterable of (path, triangles (t, 3, 3), break_year or None)."""
+        tris, owner, paths, years = [], [], [], []
+        for path, t, year in blocks:
+            t = np.asarray(t, dtype=np.float64).reshape(-1, 3, 3)
+            if not len(t):
+                continue
+            t = t[np.isfinite(t).all(axis=(1, 2))]
+            owner.append(np.full(len(t), len(paths), np.int32))
+            tris.append(t)
+            paths.append(path)
+            years.append(np.inf if year is None or year < 0 else float(year))
+        if not tris:
+            return cls(np.zeros((0, 3, 3)), np.zeros(0, np.int32), (), np.zeros(0))
+        return cls(np.concatenate(tris), np.concatenate(owner), tuple(paths), np.asarray(years, float))
+
+    def standing_mask(self, year: float) -> np.ndarray:
+        """(t,) bool: triangles whose support still stands at ``year`` (breakYear > year)."""
+        return self.break_year[self.tri_support] > year
+
+    def standing_key(self, year: float) -> bytes:
+        return np.packbits(self.break_year > year).tobytes()
+
+
+class EmbreeIndex:
+    """Embree BVH over a subset of a :class:`Geometry`'s triangles."""
+
+    def __init__(self, geometry: Geometry, mask: np.ndarray | None = None):
+        idx = np.arange(len(geometry.triangles)) if mask is None else np.nonzero(mask)[0]
+        self.tri_index = idx.astype(np.int64)
+        self.geometry = geometry
+        self.scene = rtcs.EmbreeScene()
+        self.empty = len(idx) == 0
+        if not self.empty:
+            TriangleMesh(self.scene, np.ascontiguousarray(geometry.triangles[idx], dtype=np.float32))
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray):
+        """First hit of each ray within ``tmax``.
+
+        origins, dirs : (n, 3); dirs unit length. tmax : (n,)
+        Returns (t (n,) with inf for a miss, normals (n, 3) unit, facing the ray origin,
+        triangle (n,) global triangle index or -1).
+        """
+        n = len(origins)
+        if self.empty or n == 0:
+            return np.full(n, np.inf), np.zeros((n, 3)), np.full(n, -1, np.int64)
+        res = self.scene.run(np.ascontiguousarray(origins, dtype=np.float32),
+                             np.ascontiguousarray(dirs, dtype=np.float32),
+                             dists=np.ascontiguousarray(tmax, dtype=np.float32), output=1)
+        prim = res["primID"].astype(np.int64)
+        hit = prim >= 0
+        t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
+        ng = res["Ng"].astype(np.float64)
+        length = np.linalg.norm(ng, axis=1)
+        ng = ng / np.where(length > 0, length, 1.0)[:, None]
+        flip = np.einsum("ij,ij->i", ng, dirs) > 0
+        ng[flip] *= -1.0
+        ng[~hit] = 0.0
+        tri = np.where(hit, self.tri_index[np.where(hit, prim, 0)], -1)
+        return t, ng, tri
+
+    def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
+        """Nearest surface seen from each point by a fan of rays, within ``reach``.
+
+        points : (n, 3); dirs : (k, 3) shared by all points or (n, k, 3) per point (unit
+        rows; zero rows are skipped); reach : (n,).
+        Returns (distance (n,) inf when nothing is in reach, normal (n, 3) facing the
+        point, triangle (n,) or -1). The distance is that of a real surface point, so the
+        true nearest surface is never farther.
+        """
+        n = len(points)
+        if dirs.ndim == 2:
+            dirs = np.broadcast_to(dirs[None], (n,) + dirs.shape)
+        k = dirs.shape[1]
+        flat = dirs.reshape(-1, 3)
+        valid = np.einsum("ij,ij->i", flat, flat) > 0.25
+        origins = np.repeat(points, k, axis=0)[valid]
+        t_v, ng_v, tri_v = self.cast(origins, flat[valid], np.repeat(reach, k)[valid])
+        t = np.full(n * k, np.inf)
+        t[valid] = t_v
+        t = t.reshape(n, k)
+        best = np.argmin(t, axis=1)
+        rows = np.arange(n)
+        pick = rows * k + best
+        # position of each picked ray among the valid ones
+        slot = np.cumsum(valid) - 1
+        dist = t[rows, best]
+        found = np.isfinite(dist)
+        normal = np.zeros((n, 3))
+        tri = np.full(n, -1, np.int64)
+        normal[found] = ng_v[slot[pick[found]]]
+        tri[found] = tri_v[slot[pick[found]]]
+        return dist, normal, tri
+
+
+def fan_directions() -> np.ndarray:
+    """(14, 3): the 6 axis directions and the 8 cube diagonals (every direction within
+    about 55 degrees of one of them)."""
+    axes = np.vstack([np.eye(3), -np.eye(3)])
+    diag = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) / np.sqrt(3)
+    return np.vstack([axes, diag])
+
+
+def fan_groups() -> np.ndarray:
+    """(3, 6, 3): the fan in three groups (the 6 axes; one tetrahedron of diagonals; the
+    other), zero-padded. A growing tip looks along one group per step, in turn, plus
+    towards the last surface it saw: a third of the rays of the full fan."""
+    fan = fan_directions()
+    diag = fan[6:]
+    tet_a = diag[np.prod(np.sign(diag), axis=1) > 0]
+    tet_b = diag[np.prod(np.sign(diag), axis=1) < 0]
+    out = np.zeros((3, 6, 3))
+    out[0] = fan[:6]
+    out[1, :4] = tet_a
+    out[2, :4] = tet_b
+    return out

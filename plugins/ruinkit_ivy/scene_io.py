@@ -1,0 +1,144 @@
+"""Reading what ivy needs from the composed stage: triangles with break years, the light,
+the user's roots. The only module of the plugin that reads USD."""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Usd, UsdGeom, UsdLux
+
+from ruinkit import tokens
+from ruinkit.arrays import matrix_to_numpy, triangulate
+from ruinkit_ivy.geometry import Geometry
+
+FRACTURE_TRANSLATE = "xformOp:translate:fracture"
+
+
+def default_prim(stage: Usd.Stage) -> Usd.Prim:
+    """The default prim, else the first root prim (sorted by name)."""
+    prim = stage.GetDefaultPrim()
+    if prim and prim.IsValid():
+        return prim
+    roots = sorted(stage.GetPseudoRoot().GetChildren(), key=lambda p: p.GetName())
+    return roots[0] if roots else None
+
+
+def _first_value(attr):
+    if not attr or not attr.HasAuthoredValue():
+        return None
+    return attr.Get(Usd.TimeCode.EarliestTime())
+
+
+def _fan(counts: np.ndarray, indices: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Triangles of every face: a vectorised fan for triangles and quads, ear clipping
+    (ruinkit.arrays) for larger polygons. Returns (t, 3) int."""
+    counts = counts.astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else np.zeros(0, np.int64)
+    out = []
+    for c in (3, 4):
+        s = starts[counts == c]
+        if len(s):
+            out.append(np.stack([indices[s], indices[s + 1], indices[s + 2]], axis=1))
+        if c == 4 and len(s):
+            out.append(np.stack([indices[s], indices[s + 2], indices[s + 3]], axis=1))
+    big = counts > 4
+    if big.any():
+        sel = np.nonzero(big)[0]
+        sub_counts = counts[sel]
+        sub_idx = np.concatenate([indices[starts[f]: starts[f] + counts[f]] for f in sel])
+        tris, _ = triangulate(points, sub_counts, sub_idx)
+        out.append(tris)
+    return np.concatenate(out).astype(np.int64) if out else np.zeros((0, 3), np.int64)
+
+
+def _skip(prim: Usd.Prim) -> bool:
+    img = UsdGeom.Imageable(prim)
+    if not img:
+        return False
+    purpose = img.GetPurposeAttr().Get()
+    if purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+        return True
+    return img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible
+
+
+def collect_geometry(stage: Usd.Stage, skip_prefixes=()) -> Geometry:
+    """Every visible mesh as world triangles; fragments at their rest transform (their
+    parent's transform and ``xformOp:translate:fracture``, no collapse motion) with
+    ``ruin:fragment:breakYear``. Deactivated prims are not on the stage and not read."""
+    cache = UsdGeom.XformCache(Usd.TimeCode.Default())
+    blocks = []
+    it = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
+    next(it)
+    for prim in it:
+        path = str(prim.GetPath())
+        if any(path == s or path.startswith(s + "/") for s in skip_prefixes) or _skip(prim):
+            it.PruneChildren()
+            continue
+        if not prim.IsA(UsdGeom.Mesh):
+            continue
+        mesh = UsdGeom.Mesh(prim)
+        points = np.asarray(mesh.GetPointsAttr().Get() or [], np.float64).reshape(-1, 3)
+        counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], np.int64)
+        indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], np.int64)
+        if not len(points) or not len(counts) or counts.sum() != len(indices) or (
+                len(indices) and (indices.min() < 0 or indices.max() >= len(points))):
+            continue
+        break_year = None
+        translate = prim.GetAttribute(FRACTURE_TRANSLATE)
+        if translate and translate.HasAuthoredValue():
+            parent = matrix_to_numpy(cache.GetLocalToWorldTransform(prim.GetParent()))
+            offset = np.asarray(_first_value(translate), np.float64)
+            world = points + offset
+            world = world @ parent[:3, :3] + parent[3, :3]
+            year = _first_value(prim.GetAttribute(tokens.FRAGMENT_BREAK_YEAR))
+            break_year = None if year is None else float(year)
+        else:
+            m = matrix_to_numpy(cache.GetLocalToWorldTransform(prim))
+            world = points @ m[:3, :3] + m[3, :3]
+            year = _first_value(prim.GetAttribute(tokens.FRAGMENT_BREAK_YEAR))
+            break_year = None if year is None else float(year)
+        tris = _fan(counts, indices, world)
+        blocks.append((path, world[tris], break_year))
+    return Geometry.from_blocks(blocks)
+
+
+def light_direction(stage: Usd.Stage, up: np.ndarray) -> tuple[np.ndarray, str]:
+    """Unit vector towards the light: the strongest DistantLight (it shines along its -Z),
+    else the sky (``up``). Returns (direction, where it came from)."""
+    best, best_key = None, None
+    cache = UsdGeom.XformCache(Usd.TimeCode.Default())
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdLux.DistantLight):
+            continue
+        intensity = UsdLux.DistantLight(prim).GetIntensityAttr().Get()
+        key = (-(float(intensity) if intensity is not None else 1.0), str(prim.GetPath()))
+        if best_key is None or key < best_key:
+            best, best_key = prim, key
+    if best is None:
+        return np.asarray(up, float), "sky"
+    m = matrix_to_numpy(cache.GetLocalToWorldTransform(best))
+    d = m[2, :3]
+    n = np.linalg.norm(d)
+    if n == 0:
+        return np.asarray(up, float), "sky"
+    return d / n, str(best.GetPath())
+
+
+def user_roots(stage: Usd.Stage, skip_prefixes=()) -> list[tuple[Usd.Prim, np.ndarray]]:
+    """Prims with RuinIvyAPI that the user authored (not our own plants), with their world
+    origin, sorted by path."""
+    cache = UsdGeom.XformCache(Usd.TimeCode.Default())
+    out = []
+    for prim in stage.Traverse():
+        path = str(prim.GetPath())
+        if any(path == s or path.startswith(s + "/") for s in skip_prefixes):
+            continue
+        if tokens.IVY_API not in prim.GetAppliedSchemas():
+            continue
+        if prim.IsA(UsdGeom.Xformable):
+            m = matrix_to_numpy(cache.GetLocalToWorldTransform(prim))
+        else:
+            parent = prim.GetParent()
+            m = matrix_to_numpy(cache.GetLocalToWorldTransform(parent)) if parent else np.eye(4)
+        out.append((prim, m[3, :3].copy()))
+    out.sort(key=lambda item: str(item[0].GetPath()))
+    return out
