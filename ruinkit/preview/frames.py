@@ -133,6 +133,7 @@ class FrameRenderer:
         if not boxes:
             raise RuinkitError("nothing to render: the stage has no visible meshes, curves or point instancers")
         self._bounds = (np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0))
+        self._points = np.concatenate([d.sample_points() for d in datas])
         self.renderer = Renderer(size[0], size[1], samples)
 
     def read(self, timecode: float) -> SceneData:
@@ -146,7 +147,7 @@ class FrameRenderer:
         w, h = self.size
         if self.camera is not None:
             return camera_view(*camera_at(self.camera, timecode), aspect=w / h)
-        return auto_view(self._bounds[0], self._bounds[1], self.reader.up_axis, w / h)
+        return auto_view(self._bounds[0], self._bounds[1], self.reader.up_axis, w / h, points=self._points)
 
     def frame(self, year: float, label: bool = True) -> Frame:
         tc = float(self.timeline.timecode(year))

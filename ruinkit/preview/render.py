@@ -82,16 +82,16 @@ def up_vector(up_axis: str) -> np.ndarray:
     return np.array([0.0, 1.0, 0.0]) if up_axis == "Y" else np.array([0.0, 0.0, 1.0])
 
 
-def auto_view(lo: np.ndarray, hi: np.ndarray, up_axis: str, aspect: float, fovy_deg: float = FOVY_DEG) -> View:
-    """Frame the box (lo, hi) from a 3/4 view above: every corner inside the picture."""
+def auto_view(lo: np.ndarray, hi: np.ndarray, up_axis: str, aspect: float, fovy_deg: float = FOVY_DEG,
+              points: np.ndarray | None = None) -> View:
+    """Frame the scene from a 3/4 view above: every point (or, without ``points``, every corner
+    of the box (lo, hi)) inside the picture, centred on the picture."""
     up = up_vector(up_axis)
-    if up_axis == "Y":
-        direction = np.array([1.0, 0.75, 1.0])
-    else:
-        direction = np.array([1.0, -1.0, 0.75])
+    direction = np.array([1.0, 0.75, 1.0]) if up_axis == "Y" else np.array([1.0, -1.0, 0.75])
     direction /= np.linalg.norm(direction)
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    center = (lo + hi) / 2
+    if points is None or not len(points):
+        points = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     f = -direction
     s = np.cross(f, up)
     s /= np.linalg.norm(s)
@@ -99,10 +99,22 @@ def auto_view(lo: np.ndarray, hi: np.ndarray, up_axis: str, aspect: float, fovy_
     fovy = math.radians(fovy_deg)
     ty = math.tan(fovy / 2)
     tx = ty * aspect
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]) - center
-    dist = np.max(np.maximum(np.abs(corners @ s) / tx, np.abs(corners @ u) / ty) - corners @ f)
+    center = (lo + hi) / 2
     radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
-    dist = max(float(dist) * 1.06, radius * 0.5, 1e-2)
+    for _ in range(3):  # fit the distance, then move the centre to the middle of what is seen
+        rel = points - center
+        depth_off = rel @ f
+        dist = float(np.max(np.maximum(np.abs(rel @ s) / tx, np.abs(rel @ u) / ty) - depth_off))
+        dist = max(dist * 1.04, radius * 0.3, 1e-2)
+        depth = dist + depth_off
+        x = (rel @ s) / (depth * tx)
+        y = (rel @ u) / (depth * ty)
+        shift_x = (x.max() + x.min()) / 2 * dist * tx
+        shift_y = (y.max() + y.min()) / 2 * dist * ty
+        center = center + s * shift_x + u * shift_y
+    rel = points - center
+    dist = float(np.max(np.maximum(np.abs(rel @ s) / tx, np.abs(rel @ u) / ty) - rel @ f))
+    dist = max(dist * 1.04, radius * 0.3, 1e-2)
     eye = center - f * dist
     near = max(dist - 2 * radius, dist * 1e-3)
     return View(look_at(eye, center, up), fovy, near, dist + 2 * radius)

@@ -105,6 +105,17 @@ class SceneData:
     def is_empty(self) -> bool:
         return not any(len(m.triangles) for m in self.meshes) and not any(len(c.points) for c in self.curves)
 
+    def sample_points(self, limit: int = 50000) -> np.ndarray:
+        """(k, 3) up to ``limit`` of the drawn points (evenly strided), for framing."""
+        parts = [m.points[np.unique(m.triangles)] for m in self.meshes if len(m.triangles)]
+        parts += [c.points for c in self.curves if len(c.points)]
+        if not parts:
+            return np.zeros((0, 3))
+        pts = np.concatenate(parts)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        step = max(1, len(pts) // limit)
+        return pts[::step]
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(lo, hi) world-space bounds of everything drawn, or None when empty."""
         parts = [m.points[np.unique(m.triangles)] for m in self.meshes if len(m.triangles)]
