@@ -92,10 +92,10 @@ def test_auto_framing_and_shadow(gl_ok, cube, tmp_path):
     assert _red(img)[int(cy), int(cx)]
     # the ground behind the cube along the light is darker than the ground in front of it
     light = data.light.direction
-    assert light[2] < 0
-    top = np.array([0.0, 0.0, 0.75])
-    shadow_pt = top + light * (top[2] / -light[2])
-    lit_pt = -shadow_pt * np.array([1, 1, 0])
+    assert np.allclose(light, [0.296, -0.5, -0.814], atol=0.01)  # the stage's DistantLight
+    inside = np.array([0.0, -0.2, 0.95])  # a point in the cube: the ground behind it along the light is in shadow
+    shadow_pt = inside + light * (inside[2] / -light[2])
+    lit_pt = np.array([2.0, -0.5, 0.0])  # its light path misses the cube
     sx, sy = _project(view, 320 / 180, shadow_pt, (320, 180))
     lx, ly = _project(view, 320 / 180, lit_pt, (320, 180))
     assert img[int(sy), int(sx)].mean() < img[int(ly), int(lx)].mean() - 25

@@ -95,7 +95,7 @@ def _timeline(stage) -> None:
 
 
 def lit_cube(path: str | Path):
-    """A red unit cube resting on a 10 m grey plane, a sun from above-left, a camera at /World/Cam.
+    """A red unit cube resting on a 10 m grey plane, a sun from behind it, a camera at /World/Cam.
 
     Returns the stage (saved)."""
     from pxr import Gf, UsdGeom, UsdLux
@@ -107,7 +107,7 @@ def lit_cube(path: str | Path):
     _bind(plane.GetPrim(), _material(stage, "/World/Looks/Grey", (0.5, 0.5, 0.5)))
     _bind(cube.GetPrim(), _material(stage, "/World/Looks/Red", (0.8, 0.05, 0.05)))
     sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
-    sun.AddRotateXYZOp().Set(Gf.Vec3f(30, 20, 0))
+    sun.AddRotateXYZOp().Set(Gf.Vec3f(-30, -20, 0))  # travels along (0.30, -0.5, -0.81): shadow towards the camera
     cam = UsdGeom.Camera.Define(stage, "/World/Cam")
     cam.CreateFocalLengthAttr(35.0)
     cam.CreateHorizontalApertureAttr(36.0)
