@@ -62,7 +62,7 @@ class MeshData:
         """Add a planar polygon; with ``outward`` its winding is made to agree with it."""
         idx = [self.vert(p) for p in pts]
         if outward is not None:
-            n = _newell(np.array([self.points[i] for i in idx]))
+            n = _newell([self.points[i] for i in idx])
             if float(np.dot(n, outward)) < 0:
                 idx = idx[::-1]
         self.faces.append(idx)
@@ -77,13 +77,18 @@ class MeshData:
         return sum(len(f) - 2 for f in self.faces)
 
 
-def _newell(p: np.ndarray) -> np.ndarray:
-    q = np.roll(p, -1, axis=0)
-    n = np.array([np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),
-                  np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),
-                  np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1]))])
-    ln = np.linalg.norm(n)
-    return n / ln if ln > 0 else n
+def _newell(p) -> np.ndarray:
+    """Unit normal of a planar polygon ``(k, 3)`` (Newell's method; plain floats: k is small)."""
+    nx = ny = nz = 0.0
+    k = len(p)
+    for i in range(k):
+        x0, y0, z0 = p[i]
+        x1, y1, z1 = p[(i + 1) % k]
+        nx += (y0 - y1) * (z0 + z1)
+        ny += (z0 - z1) * (x0 + x1)
+        nz += (x0 - x1) * (y0 + y1)
+    ln = math.sqrt(nx * nx + ny * ny + nz * nz)
+    return np.round([nx / ln, ny / ln, nz / ln], 9) + 0.0 if ln > 0 else np.zeros(3)  # no -0, no 1e-16
 
 
 def slab(origin, u_dir, v_dir, w_dir, width, height, thick, openings=()) -> MeshData:
@@ -301,7 +306,6 @@ def write_png(path: Path, img: np.ndarray):
 
     data = np.ascontiguousarray(np.round(np.clip(img, 0, 1) * 255).astype(np.uint8))
     spec = oiio.ImageSpec(data.shape[1], data.shape[0], 3, oiio.UINT8)
-    spec.attribute("png:compressionLevel", 9)
     out = oiio.ImageOutput.create(str(path))
     if out is None:
         raise RuntimeError(f"cannot write {path}: {oiio.geterror()}")
@@ -389,19 +393,18 @@ class Writer:
         pts = np.array(data.points, dtype=np.float64)
         counts = np.array([len(f) for f in data.faces], dtype=np.int32)
         idx = np.array([i for f in data.faces for i in f], dtype=np.int32)
-        normals, st = [], []
-        for f in data.faces:
-            fp = pts[f]
-            n = _newell(fp)
-            normals.extend([n] * len(f))
-            a = int(np.argmax(np.abs(n)))
-            if a == 2:
-                uv = fp[:, [0, 1]] * (1 if n[2] >= 0 else np.array([1, -1]))
-            elif a == 0:
-                uv = np.stack([fp[:, 1] * (1 if n[0] >= 0 else -1), fp[:, 2]], axis=1)
-            else:
-                uv = np.stack([fp[:, 0] * (-1 if n[1] >= 0 else 1), fp[:, 2]], axis=1)
-            st.extend(uv / UV_METRES)
+        face_n = np.array([_newell([data.points[i] for i in f]) for f in data.faces])
+        normals = np.repeat(face_n, counts, axis=0)
+        corner = pts[idx]
+        # box projection on the dominant axis of each face, mirrored so textures read upright
+        axis = np.argmax(np.abs(normals), axis=1)
+        sign = np.where(normals[np.arange(len(normals)), axis] >= 0, 1.0, -1.0)
+        st = np.empty((len(idx), 2))
+        z, x, y = axis == 2, axis == 0, axis == 1
+        st[z] = np.stack([corner[z, 0], corner[z, 1] * sign[z]], axis=1)
+        st[x] = np.stack([corner[x, 1] * sign[x], corner[x, 2]], axis=1)
+        st[y] = np.stack([-corner[y, 0] * sign[y], corner[y, 2]], axis=1)
+        st /= UV_METRES
         m = UsdGeom.Mesh.Define(self.stage, path)
         m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts.astype(np.float32)))
         m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
@@ -511,6 +514,7 @@ def _window_openings(length, floor, is_front, shop=False):
 def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict) -> dict:
     """Write ``buildings/<name>.usda``; returns per-building counts."""
     path = out_dir / "buildings" / f"{spec.name.lower()}.usda"
+    path.parent.mkdir(parents=True, exist_ok=True)
     stage = new_stage(path)
     root = f"/{spec.name}"
     rp = xform(stage, root, kind=Kind.Tokens.component).GetPrim()
@@ -781,7 +785,7 @@ def build_town(out_dir: Path) -> dict:
     for name, species, x, y, h in TREES:
         t = xform(stage, f"/Town/Trees/{name}", kind=Kind.Tokens.component, translate=(x, y, 0.0))
         t.GetPrim().AddAppliedSchema("RuinGrowthAPI")
-        t.GetPrim().CreateAttribute("ruin:growth:species", Sdf.ValueTypeNames.Token,
+        t.GetPrim().CreateAttribute("ruin:growth:species", Sdf.ValueTypeNames.Token, custom=False,
                                     variability=Sdf.VariabilityUniform).Set(species)
         trunk, canopy = tree_meshes(species, h)
         w.mesh(f"/Town/Trees/{name}/Trunk", trunk, "Bark")
