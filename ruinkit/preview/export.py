@@ -191,7 +191,7 @@ def _curve_ribbons(curve) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     p0, p1 = curve.points[i0], curve.points[i0 + 1]
     t = p1 - p0
     tl = np.linalg.norm(t, axis=1, keepdims=True)
-    ok = tl[:, 0] > 1e-12
+    ok = (tl[:, 0] > 1e-12) & (np.maximum(curve.widths[i0], curve.widths[i0 + 1]) > 0)
     i0, p0, p1, t = i0[ok], p0[ok], p1[ok], t[ok] / tl[ok]
     helper = np.where(np.abs(t[:, 2:3]) < 0.9, np.array([[0, 0, 1.0]]), np.array([[1.0, 0, 0]]))
     a = np.cross(t, helper)

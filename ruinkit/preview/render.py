@@ -161,7 +161,7 @@ def ribbons(data: SceneData, eye: np.ndarray, px_per_unit_at_1: float) -> tuple[
         v = eye - mid
         side = np.cross(t, v)
         norm = np.linalg.norm(side, axis=1, keepdims=True)
-        ok = norm[:, 0] > 1e-12
+        ok = (norm[:, 0] > 1e-12) & (np.maximum(w0, w1) > 0)  # withered or not yet grown: nothing
         side = side[ok] / norm[ok]
         p0, p1, w0, w1, v = p0[ok], p1[ok], w0[ok], w1[ok], v[ok]
         dist = np.linalg.norm(v, axis=1)

@@ -479,7 +479,9 @@ class SceneReader:
         else:
             w = np.full(len(points), 0.01)
         scale = float(np.cbrt(abs(np.linalg.det(world[:3, :3])))) or 1.0
-        colors = np.broadcast_to(DEFAULT_CURVE_COLOR, (len(points), 3))
+        mat = _read_material(UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0], time)
+        base = np.asarray(mat.diffuse if mat.path else DEFAULT_CURVE_COLOR, np.float32)
+        colors = np.broadcast_to(base, (len(points), 3))
         display = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
         if display and display.HasAuthoredValue():
             flat = _flattened(display, time)
