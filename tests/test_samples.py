@@ -246,6 +246,15 @@ def test_town_passes_usd_validation(town):
     assert not errors, "\n".join(map(str, errors))
 
 
+@pytest.mark.parametrize("rel", ["samples/town/materials.usda", "samples/town/buildings/building_01.usda",
+                                 "samples/town/buildings/building_08.usda", "samples/kenney/assets/building-small-c.usda"])
+def test_each_asset_file_stands_on_its_own(rel):
+    stage = Usd.Stage.Open(str(REPO / rel))
+    assert stage.GetDefaultPrim()
+    errors = [f for f in validate_stage(stage) if f.severity == "error"]
+    assert not errors, "\n".join(map(str, errors))
+
+
 @pytest.mark.slow
 def test_town_generator_reproduces_the_checked_in_outputs(tmp_path):
     """One fresh run gives the checked-in bytes (usda) and pixels (png): deterministic and current."""

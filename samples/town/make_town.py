@@ -345,7 +345,7 @@ MATERIALS = {
 
 
 def write_materials(path: Path):
-    stage = Usd.Stage.CreateNew(str(path))
+    stage = new_stage(path)
     looks = UsdGeom.Scope.Define(stage, "/Looks")
     stage.SetDefaultPrim(looks.GetPrim())
     for name, (tex, tint, rough, metal, opacity) in MATERIALS.items():
@@ -750,10 +750,7 @@ def build_town(out_dir: Path) -> dict:
     rng = np.random.default_rng(20261214)
     for name, img in make_textures(rng).items():
         write_png(out_dir / "textures" / f"{name}.png", img)
-    mat_path = out_dir / "materials.usda"
-    if mat_path.exists():
-        mat_path.unlink()
-    write_materials(mat_path)
+    write_materials(out_dir / "materials.usda")
 
     stats: dict = {}
     per_building = [build_asset(spec, out_dir, stats) for spec in BUILDINGS]
