@@ -20,6 +20,8 @@ from ruinkit_ivy.geometry import EmbreeIndex
 __all__ = ["IvyProcessor"]
 
 _A = "ruin:ivy:"
+#: growth steps one plant may take (size / growthSpeed years each); a guard against absurd settings
+MAX_STEPS = 20000
 
 # (param name, schema attribute suffix, Sdf type) of the per-plant parameters
 _PLANT_PARAMS = (
@@ -164,7 +166,8 @@ def grow_stage(ctx) -> dict:
             size = vals["size"] * u
             pts = rootmod.place_roots(geometry.triangles[mask], index0, up, ctx.params["rootsPerBuilding"],
                                       height=max(ctx.params["rootHeight"] * u, 0.5 * size), offset=size,
-                                      spacing=0.25 * u, reach=3.0 * u, rng=ctx.rng(b.path))
+                                      spacing=0.25 * u, reach=_horizontal_size(geometry.triangles[mask], up) + 3.0 * u,
+                                      rng=ctx.rng(b.path))
             if not len(pts):
                 notes.append(f"{b.path}: no outer wall foot found, no roots")
             bname = b.path.rsplit("/", 1)[-1]
@@ -210,8 +213,17 @@ def grow_stage(ctx) -> dict:
             spec = _drop(spec, ~inside)
             plants_in = [p for p, ok in zip(plants_in, ~inside) if ok]
             values = [v for v, ok in zip(values, ~inside) if ok]
-            seeds = spec.seed
+            P = len(plants_in)
 
+    if P and len(spec.root):
+        steps = (years - spec.start) / (spec.size / spec.speed)
+        worst = int(np.argmax(steps))
+        if steps[worst] > MAX_STEPS:
+            name = plants_in[worst][0]
+            raise ParameterError(
+                f"ivy plant {name}: growthSpeed {values[worst]['growthSpeed']} m/yr with size {values[worst]['size']} m "
+                f"needs {int(steps[worst])} growth steps over {years:g} years (at most {MAX_STEPS}); "
+                "raise size or lower growthSpeed")
     task = ctx.progress.task("growing", total=max(1, int(np.ceil(years / ctx.params["epochYears"]))))
     g = growth.grow(geometry, spec, up=up, to_light=to_light, end_year=years,
                     epoch_years=ctx.params["epochYears"], max_nodes=ctx.params["maxNodes"],
@@ -238,14 +250,25 @@ def grow_stage(ctx) -> dict:
     dp_world = matrix_to_numpy(UsdGeom.Xformable(root).ComputeLocalToWorldTransform(Usd.TimeCode.Default())) \
         if root.IsA(UsdGeom.Xformable) else np.eye(4)
     ivy_xform = None if np.allclose(dp_world, np.eye(4)) else np.linalg.inv(dp_world)
-    stats = author.write(ctx.layer, root_path, ivy_xform, outs, g, lv, sample_years, timecodes)
+    if g.count:
+        stats = author.write(ctx.layer, root_path, ivy_xform, outs, g, lv, sample_years, timecodes)
+    else:
+        stats = {"plants": 0, "curves": 0, "points": 0, "leaves": 0, "samples": 0}
     t_write = _time.perf_counter()
     for line in notes:
         ctx.progress.task("note: " + line).close()
     return {"plants": stats["plants"], "nodes": int(g.count), "leaves": stats["leaves"], "curves": stats["curves"],
-            "notes": notes, "growth": g, "light": light_from,
+            "notes": notes, "growth": g, "light": light_from, "supports": list(geometry.supports),
             "seconds": {"read": t_read - t0, "grow": t_grow - t_read, "write": t_write - t_grow,
                         "total": t_write - t0, **{f"grow.{k}": v for k, v in g.timings.items()}}}
+
+
+def _horizontal_size(triangles: np.ndarray, up: np.ndarray) -> float:
+    """Diagonal of the triangles' bounds across the up axis (a ray from an inner wall
+    meets the opposite wall within it)."""
+    pts = triangles.reshape(-1, 3)
+    flat = pts - np.outer(pts @ up, up)
+    return float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))
 
 
 def arr_from(values, key):
@@ -259,8 +282,8 @@ def _fan_dirs():
 
 
 def _inside(index: EmbreeIndex, points: np.ndarray) -> np.ndarray:
-    """(n,) bool: the point is enclosed, i.e. rays in all 14 fan directions hit a face from
-    behind (the back of a closed, outward-facing solid)."""
+    """(n,) bool: the point is enclosed: rays in (nearly) all 14 fan directions hit a face
+    from behind (the back of a closed solid whose faces look outwards)."""
     if index.empty or not len(points):
         return np.zeros(len(points), bool)
     fan = _fan_dirs()
@@ -270,8 +293,9 @@ def _inside(index: EmbreeIndex, points: np.ndarray) -> np.ndarray:
     res = index.scene.run(origins.astype(np.float32), dirs.astype(np.float32), output=1)
     hit = res["primID"] >= 0
     ng = res["Ng"].astype(np.float64)
-    back = hit & (np.einsum("ij,ij->i", ng, dirs) > 0)
-    return back.reshape(n, len(fan)).all(axis=1)
+    back = (hit & (np.einsum("ij,ij->i", ng, dirs) > 0)).reshape(n, len(fan))
+    # most, not all: a face of a neighbour coplanar with the solid's own may answer first
+    return back.sum(axis=1) >= 0.75 * len(fan)
 
 
 def _drop(spec: growth.PlantSpec, keep: np.ndarray) -> growth.PlantSpec:

@@ -12,8 +12,11 @@ The model (Luft, "Ivy Generator", 2007), as we implement it:
 * A step that would cross a surface is deflected along it (its component into the surface
   is removed and the tip kept ``clearance`` off it), up to three times; a tip that still
   cannot move dies.
-* A node with a surface within ``maxAdhesion`` clings: its floating length is 0. Otherwise
-  the floating length adds up; a tip floating more than ``maxFloat`` dies.
+* A node with a surface within ``2.5 * size`` (and ``maxAdhesion``) clings: its floating
+  length is 0. Otherwise the floating length adds up, gravity grows with it, and a tip
+  floating more than ``maxFloat`` dies. (Luft counts a tip as climbing when it touches a
+  surface; a distance of a few sizes is our reading of "touching" for a tip that steps
+  ``size`` at a time.)
 * Each step a live branch sprouts a new branch with probability ``branching`` (times 0.3
   where the sprouting node does not cling) from one of its nodes, drawn towards the middle
   of the branch; at most ``maxBranches`` branches per plant.
@@ -43,6 +46,8 @@ _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _GOLD = np.uint64(0x9E3779B97F4A7C15)
 _INV53 = 1.0 / float(1 << 53)
+#: a node clings when a surface is this many ivy sizes away or closer (and within maxAdhesion)
+CLING_SIZES = 2.5
 
 
 def hash_uniform(seed: np.ndarray, a: np.ndarray, b: np.ndarray, channel: int) -> np.ndarray:
@@ -184,6 +189,7 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
     t_all = _time.perf_counter()
     dt = plants.size / plants.speed
     clearance = 0.05 * plants.size
+    cling_dist = np.minimum(CLING_SIZES * plants.size, plants.max_adhesion)
 
     nodes = _Buffer({"pos": ((3,), np.float64), "birth": ((), np.float64), "plant": ((), np.int32),
                      "branch": ((), np.int64), "k": ((), np.int32), "cling": ((), bool),
@@ -219,9 +225,10 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
             dirs = np.concatenate([groups[k % 3], -last_normal[:, None, :]], axis=1)
         d, n, tri = index.nearest(pts, dirs, plants.max_adhesion[plant_of])
         timings["rays"] += _time.perf_counter() - t0
-        cling = np.isfinite(d)
+        near = np.isfinite(d)
+        cling = d <= cling_dist[plant_of]
         support = np.where(cling, geometry.tri_support[np.maximum(tri, 0)], -1).astype(np.int32)
-        return d, n, cling, support
+        return d, n, near, cling, support
 
     iteration = 0
     truncated = False
@@ -231,7 +238,7 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
     idx0 = index_at(max(first_year, 0.0))
     pid = np.nonzero(alive_plants)[0].astype(np.int32)
     if len(pid):
-        d, n, cling, support = query(idx0, plants.root[pid], np.zeros((len(pid), 3)), pid)
+        d, n, near, cling, support = query(idx0, plants.root[pid], np.zeros((len(pid), 3)), pid)
         bids = np.arange(len(pid), dtype=np.int64)
         branch_plant.append(plant=pid, local=np.zeros(len(pid), np.int32), step=np.zeros(len(pid), np.int64))
         branch_count[pid] = 1
@@ -242,7 +249,8 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
                      key=bids)
         plant_iters[pid, 0] = 0
         plant_steps[pid] = 1
-        adh = np.where(cling[:, None], -n * (1.0 - np.minimum(d, plants.max_adhesion[pid]) / plants.max_adhesion[pid])[:, None], 0.0)
+        reach = plants.max_adhesion[pid]
+        adh = np.where(near[:, None], -n * (1.0 - np.minimum(d, reach) / reach)[:, None], 0.0)
         pdir = _unit(to_light[None] - np.einsum("ij,j->i", n, to_light)[:, None] * n,
                      np.broadcast_to(to_light, (len(pid), 3)))
         tip = dict(pos=plants.root[pid].astype(float), pdir=pdir, adh=adh, normal=n,
@@ -354,9 +362,9 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
     new = T["pos"] + disp
     seg = _norm(disp)
     pdir = _unit(0.5 * T["pdir"] + 0.5 * _unit(disp - grav, T["pdir"]), T["pdir"])
-    d, n, cling, support = query(index, new, T["normal"], p, T["k"] + 1)
+    d, n, near, cling, support = query(index, new, T["normal"], p, T["k"] + 1)
     reach = plants.max_adhesion[p]
-    adh = np.where(cling[:, None], -n * (1.0 - np.minimum(d, reach) / reach)[:, None], 0.0)
+    adh = np.where(near[:, None], -n * (1.0 - np.minimum(d, reach) / reach)[:, None], 0.0)
     floating = np.where(cling, 0.0, T["floating"] + seg)
     path = T["path"] + seg
     doom = np.where(cling, np.minimum(T["doom"], geometry.break_year[np.maximum(support, 0)]), T["doom"])
@@ -366,7 +374,7 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
     nodes.append(pos=new, birth=birth, plant=p.astype(np.int32), branch=T["branch"], k=k_new.astype(np.int32),
                  cling=cling, normal=n, doom=doom, path=path, floating=floating, support=support,
                  key=(np.int64(iteration) << np.int64(32)) + T["branch"])
-    grown = dict(pos=new, pdir=pdir, adh=adh, normal=np.where(cling[:, None], n, T["normal"]),
+    grown = dict(pos=new, pdir=pdir, adh=adh, normal=np.where(near[:, None], n, T["normal"]),
                  floating=floating, path=path, doom=doom, plant=p, branch=T["branch"],
                  local=T["local"], k=k_new, node=np.arange(first, first + m, dtype=np.int64))
     live = (floating <= plants.max_float[p]) & (path < plants.max_length[p])

@@ -1,0 +1,177 @@
+"""Ivy growth speed beside Blender's IvyGen, and ivy length over time.
+
+Prints nodes and leaves grown per second on the one-floor house and the 23,232-triangle
+facade of ``../shared/bench/buildings/`` (one root at the foot of the front wall, max length
+6 m, ivy size 0.02 m: IvyGen's settings in ../shared/README.md) and on the sample town
+(default settings), with where the time goes; writes a plot of ivy length over the years
+to ``benchmarks/results/ivy_length.png``.
+
+    .venv/bin/python benchmarks/bench_ivy.py [--repeat N] [--no-plot]
+
+Timings are wall-clock on whatever machine runs it; on a shared machine they vary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import ruinkit  # noqa: F401  (registers the schema)
+from pxr import Gf, Sdf, Usd, UsdGeom
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+BUILDINGS = SHARED / "bench" / "buildings"
+
+# Blender IvyGen (../shared/README.md): nodes, leaves, seconds
+BLENDER = {"a_house_1floor": (97_719, 99_530, 2.2), "c_facade_8floor": (85_314, 102_261, 2.3)}
+ROOTS = {"a_house_1floor": (2.8, -0.02, 0.02), "c_facade_8floor": (3.0, -0.35, 0.02)}
+
+
+def read_obj(path: Path):
+    """Vertices (n, 3) and triangles (t, 3) of a triangulated OBJ (v/f lines only)."""
+    verts, faces = [], []
+    for line in path.read_text().splitlines():
+        if line.startswith("v "):
+            verts.append([float(x) for x in line.split()[1:4]])
+        elif line.startswith("f "):
+            idx = [int(tok.split("/")[0]) - 1 for tok in line.split()[1:]]
+            for k in range(1, len(idx) - 1):
+                faces.append([idx[0], idx[k], idx[k + 1]])
+    return np.array(verts, float), np.array(faces, np.int64)
+
+
+def house_stage(obj: Path, root=None) -> Usd.Stage:
+    """An in-memory Z-up metre stage holding the OBJ as building ``/World/House`` and, if
+    ``root`` is given, a user ivy root ``/World/Root`` (RuinIvyAPI) there."""
+    verts, faces = read_obj(obj)
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    UsdGeom.Xform.Define(stage, "/World/House")
+    m = UsdGeom.Mesh.Define(stage, "/World/House/Walls")
+    m.CreatePointsAttr().Set(ruinkit.arrays.vec3f_array(verts))
+    m.CreateFaceVertexCountsAttr().Set(ruinkit.arrays.int_array(np.full(len(faces), 3)))
+    m.CreateFaceVertexIndicesAttr().Set(ruinkit.arrays.int_array(faces.ravel()))
+    if root is not None:
+        x = UsdGeom.Xform.Define(stage, "/World/Root")
+        x.AddTranslateOp().Set(Gf.Vec3d(*root))
+        x.GetPrim().AddAppliedSchema("RuinIvyAPI")
+    return stage
+
+
+def run(stage, years=50.0, seed=0, **settings):
+    """The ivy processor on ``stage`` (in memory); returns its result dict."""
+    from ruinkit import params as P
+    from ruinkit.processor import Context
+    from ruinkit.progress import Progress
+    from ruinkit.scene import discover
+    from ruinkit.timeline import Timeline
+    from ruinkit_ivy import IvyProcessor, grow_stage
+
+    layer = Sdf.Layer.CreateAnonymous(".usdc")
+    resolved = P.resolve({"ivy": IvyProcessor}, {"ivy": settings})["ivy"]
+    timeline = Timeline(years=years)
+    ctx = Context(IvyProcessor(), stage, layer, resolved, seed, timeline, discover(stage), Progress(None))
+    res = grow_stage(ctx)
+    res["layer"] = layer
+    res["timeline"] = timeline
+    return res
+
+
+def _line(label, res, blender=None):
+    s = res["seconds"]
+    grow = s["grow"]
+    rate = res["nodes"] / grow
+    text = (f"{label:<18} {res['nodes']:>8,} nodes {res['leaves']:>8,} leaves  grow {grow:6.2f} s "
+            f"({rate:>9,.0f} nodes/s, {res['leaves'] / grow:>9,.0f} leaves/s)  "
+            f"read {s['read']:.2f} s, write {s['write']:.2f} s; in growth: rays {s['grow.rays']:.2f} s, "
+            f"BVH {s['grow.index']:.2f} s, numpy {grow - s['grow.rays'] - s['grow.index']:.2f} s")
+    if blender:
+        bn, bl, bs = blender
+        text += f"\n{'':<18} Blender IvyGen {bn:,} nodes {bl:,} leaves in {bs} s ({bn / bs:,.0f} nodes/s): ours {rate / (bn / bs):.1f}x"
+    print(text, flush=True)
+
+
+def length_over_time(res):
+    """(years, metres of visible stem) from the authored layer."""
+    stage = Usd.Stage.Open(res["layer"])
+    tl = res["timeline"]
+    curves = [UsdGeom.BasisCurves(p) for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)]
+    ys = np.linspace(0, tl.years, 51)
+    total = []
+    for y in ys:
+        t = tl.timecode(y)
+        length = 0.0
+        for c in curves:
+            pts = np.asarray(c.GetPointsAttr().Get(t), float)
+            w = np.asarray(c.GetWidthsAttr().Get(t), float)
+            counts = np.asarray(c.GetCurveVertexCountsAttr().Get())
+            seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+            live = (w[1:] > 0) | (w[:-1] > 0)
+            ends = np.cumsum(counts)[:-1] - 1
+            seg[ends] = 0.0
+            length += float(seg[live].sum())
+        total.append(length)
+    return ys, np.array(total)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=1, help="runs per scene (the best is printed)")
+    ap.add_argument("--no-plot", action="store_true")
+    args = ap.parse_args(argv)
+    print("ivy benchmark (wall clock; on a shared machine the figures vary)")
+    curves = {}
+    for name in ("a_house_1floor", "c_facade_8floor"):
+        obj = BUILDINGS / f"{name}.obj"
+        if not obj.exists():
+            print(f"{name}: {obj} not found, skipped")
+            continue
+        best = None
+        for _ in range(args.repeat):
+            res = run(house_stage(obj, ROOTS[name]), autoRoots=False, maxLength=6.0, size=0.02,
+                      maxBranches=100000, startYear=0.0)
+            if best is None or res["seconds"]["grow"] < best["seconds"]["grow"]:
+                best = res
+        _line(name, best, BLENDER[name])
+        curves[name] = best
+    town = REPO / "samples" / "town" / "town.usda"
+    if town.exists():
+        best = None
+        for _ in range(args.repeat):
+            res = run(Usd.Stage.Open(str(town)))
+            if best is None or res["seconds"]["grow"] < best["seconds"]["grow"]:
+                best = res
+        _line("sample town", best)
+        print(f"{'':<18} {best['plants']} plants; whole processor {best['seconds']['total']:.2f} s "
+              f"(goal: 200,000 nodes in under 4 s)")
+        curves["sample town"] = best
+    if not args.no_plot and curves:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for label, res in curves.items():
+            ys, total = length_over_time(res)
+            ax.plot(ys, total, label=label)
+        ax.set_xlabel("year")
+        ax.set_ylabel("visible ivy stem (m)")
+        ax.set_title("ivy length over time")
+        ax.legend()
+        out = REPO / "benchmarks" / "results" / "ivy_length.png"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(out, dpi=100, bbox_inches="tight")
+        print(f"wrote {out.relative_to(REPO)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,547 @@
+"""Ivy processor: growth invariants, standing geometry over time, output contract, bad input.
+
+Scenes are small in-memory stages; invariants are checked against brute-force geometry
+(numpy over every triangle), not against the Embree index the growth uses.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ruinkit
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
+from ruinkit import params as P
+from ruinkit.errors import ParameterError, RuinkitError
+from ruinkit.processor import Context
+from ruinkit.progress import Progress
+from ruinkit.scene import discover
+from ruinkit.timeline import Timeline
+from ruinkit_ivy import IvyProcessor, grow_stage
+from ruinkit_ivy.growth import CLING_SIZES
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+
+# ----------------------------------------------------------------------------- scenes
+
+def _box_points(lo, hi):
+    x0, y0, z0 = lo
+    x1, y1, z1 = hi
+    return [(x0, y0, z0), (x1, y0, z0), (x1, y1, z0), (x0, y1, z0),
+            (x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)]
+
+
+_BOX_FACES = [0, 3, 2, 1, 4, 5, 6, 7, 0, 1, 5, 4, 1, 2, 6, 5, 2, 3, 7, 6, 3, 0, 4, 7]
+
+
+def _box(stage, path, lo, hi, up="Z"):
+    pts = _box_points(lo, hi)
+    if up == "Y":
+        pts = [(x, z, -y) for x, y, z in pts]
+    m = UsdGeom.Mesh.Define(stage, path)
+    m.CreatePointsAttr(pts)
+    m.CreateFaceVertexCountsAttr([4] * 6)
+    m.CreateFaceVertexIndicesAttr(_BOX_FACES)
+    return m
+
+
+def _stage(up="Z", mpu=1.0):
+    stage = Usd.Stage.CreateInMemory()
+    UsdGeom.SetStageUpAxis(stage, up)
+    UsdGeom.SetStageMetersPerUnit(stage, mpu)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    return stage
+
+
+def wall_scene(up="Z", mpu=1.0, ground=True):
+    """A 6 m x 3 m wall (0.3 m thick) on a ground slab, a building 'House'. In units of 1/mpu m."""
+    s = 1.0 / mpu
+    stage = _stage(up, mpu)
+    if ground:
+        _box(stage, "/World/Ground", (-10 * s, -10 * s, -0.1 * s), (10 * s, 10 * s, 0), up)
+    UsdGeom.Xform.Define(stage, "/World/House")
+    _box(stage, "/World/House/Wall", (0, 0, 0), (6 * s, 0.3 * s, 3 * s), up)
+    return stage
+
+
+def fragment_scene(break_years=(3.0, -1.0, 6.0, None)):
+    """A wall fractured per the fracture contract: the source deactivated, four fragments
+    side by side (1.5 m wide) under Wall_fragments, with breakYear values."""
+    stage = _stage()
+    _box(stage, "/World/Ground", (-10, -10, -0.1), (10, 10, 0))
+    UsdGeom.Xform.Define(stage, "/World/House")
+    src = _box(stage, "/World/House/Wall", (0, 0, 0), (6, 0.3, 3))
+    src.GetPrim().SetActive(False)
+    UsdGeom.Xform.Define(stage, "/World/House/Wall_fragments")
+    for i, year in enumerate(break_years):
+        path = f"/World/House/Wall_fragments/frag_{i:04d}"
+        c = np.array([1.5 * i + 0.75, 0.15, 1.5])
+        lo, hi = -np.array([0.75, 0.15, 1.5]), np.array([0.75, 0.15, 1.5])
+        m = _box(stage, path, tuple(lo), tuple(hi))
+        prim = m.GetPrim()
+        prim.AddAppliedSchema("RuinFragmentAPI")
+        op = m.AddTranslateOp(opSuffix="fracture")
+        op.Set(Gf.Vec3d(*c))
+        if year is not None:
+            prim.CreateAttribute("ruin:fragment:breakYear", Sdf.ValueTypeNames.Float).Set(float(year))
+    return stage
+
+
+def run_ivy(stage, years=20.0, seed=0, **settings):
+    """Run the processor on ``stage`` into a fresh layer (its own edit target, as the
+    pipeline does). Returns (result dict, composed stage with the ivy layer)."""
+    layer = Sdf.Layer.CreateAnonymous(".usda")
+    root = Sdf.Layer.CreateAnonymous(".usda")
+    root.subLayerPaths = [layer.identifier, stage.GetRootLayer().identifier]
+    root.pseudoRoot.SetInfo("upAxis", UsdGeom.GetStageUpAxis(stage))
+    root.pseudoRoot.SetInfo("metersPerUnit", UsdGeom.GetStageMetersPerUnit(stage))
+    root.defaultPrim = stage.GetRootLayer().defaultPrim
+    composed = Usd.Stage.Open(root)
+    composed.SetEditTarget(Usd.EditTarget(layer))
+    resolved = P.resolve({"ivy": IvyProcessor}, {"ivy": settings})["ivy"]
+    timeline = Timeline(years=years, seconds=years / 5.0, fps=24.0)
+    ctx = Context(IvyProcessor(), composed, layer, resolved, seed, timeline, discover(composed), Progress(None))
+    result = grow_stage(ctx)
+    result["layer"] = layer
+    result["timeline"] = timeline
+    return result, composed
+
+
+def world_triangles(stage, year=None):
+    """(t, 3, 3) triangles of the composed stage's meshes, fragments at rest, those standing
+    at ``year`` (None: all), the way a user would compute them (brute force, no Embree)."""
+    out = []
+    cache = UsdGeom.XformCache()
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdGeom.Mesh) or "/Ivy/" in str(prim.GetPath()):
+            continue
+        by = prim.GetAttribute("ruin:fragment:breakYear")
+        if year is not None and by and by.HasAuthoredValue() and 0 <= by.Get() <= year:
+            continue
+        m = np.array(cache.GetLocalToWorldTransform(prim)).reshape(4, 4)
+        pts = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(), float) @ m[:3, :3] + m[3, :3]
+        counts = UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get()
+        idx = np.array(UsdGeom.Mesh(prim).GetFaceVertexIndicesAttr().Get())
+        start = 0
+        for c in counts:
+            f = idx[start: start + c]
+            for k in range(1, c - 1):
+                out.append(pts[[f[0], f[k], f[k + 1]]])
+            start += c
+    return np.array(out)
+
+
+def segments_crossing(a, b, tris):
+    """(s,) bool: segment a->b crosses a triangle (brute force Moller-Trumbore, both
+    endpoints strictly on opposite sides)."""
+    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+    d = b - a
+    hit = np.zeros(len(a), bool)
+    for i in range(len(tris)):
+        p = np.cross(d, e2[i])
+        det = p @ e1[i]
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        t_vec = a - v0[i]
+        u = np.einsum("ij,ij->i", t_vec, p) * inv
+        q = np.cross(t_vec, e1[i])
+        v = np.einsum("ij,ij->i", q, d) * inv
+        t = (q @ e2[i]) * inv
+        hit |= ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6) & (t < 1 - 1e-6)
+    return hit
+
+
+def point_triangle_distance(points, tris):
+    """(n,) exact distance from each point to the nearest triangle (brute force)."""
+    import trimesh
+
+    best = np.full(len(points), np.inf)
+    for tri in tris:
+        cp = trimesh.triangles.closest_point(np.repeat(tri[None], len(points), axis=0), points)
+        best = np.minimum(best, np.linalg.norm(cp - points, axis=1))
+    return best
+
+
+def segments(g):
+    """Consecutive nodes of each branch: (start index, end index) arrays."""
+    same = g.branch[1:] == g.branch[:-1]
+    i = np.nonzero(same)[0]
+    return i, i + 1
+
+
+# ----------------------------------------------------------------------------- invariants
+
+@pytest.fixture(scope="module")
+def wall_run():
+    return run_ivy(wall_scene(), years=20.0, rootsPerBuilding=2)
+
+
+def test_grows_on_a_plain_wall(wall_run):
+    res, stage = wall_run
+    g = res["growth"]
+    assert res["plants"] == 2 and g.count > 2000
+    assert g.pos[:, 2].max() > 1.5  # it climbs
+    assert g.cling.mean() > 0.6
+
+
+def test_no_segment_crosses_standing_geometry(wall_run):
+    res, stage = wall_run
+    g = res["growth"]
+    a, b = segments(g)
+    tris = world_triangles(stage)
+    assert not segments_crossing(g.pos[a], g.pos[b], tris).any()
+
+
+def test_clinging_nodes_lie_near_a_surface(wall_run):
+    res, stage = wall_run
+    g = res["growth"]
+    tris = world_triangles(stage)
+    sel = np.nonzero(g.cling)[0][::7]
+    d = point_triangle_distance(g.pos[sel], tris)
+    params = IvyProcessor.param
+    assert d.max() <= params("maxAdhesionDistance").default + 1e-6
+    assert d.max() <= CLING_SIZES * params("size").default + 1e-6
+
+
+def test_no_node_floats_beyond_the_limits(wall_run):
+    res, stage = wall_run
+    g = res["growth"]
+    size, max_float = IvyProcessor.param("size").default, IvyProcessor.param("maxFloatLength").default
+    step = size * (1.0 + IvyProcessor.param("gravityWeight").default) + 1e-9
+    assert g.floating.max() <= max_float + step
+    tris = world_triangles(stage)
+    sel = np.nonzero(~g.cling)[0]
+    if len(sel):
+        d = point_triangle_distance(g.pos[sel], tris)
+        assert d.max() <= CLING_SIZES * size + max_float + step
+
+
+def test_length_never_decreases_while_support_stands(wall_run):
+    res, stage = wall_run
+    curves = [UsdGeom.BasisCurves(p) for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)]
+    assert curves
+    times = res["layer"].ListTimeSamplesForPath(curves[0].GetPointsAttr().GetPath())
+    assert len(times) >= 3
+    tl = res["timeline"]
+    for c in curves:
+        counts = np.array(c.GetCurveVertexCountsAttr().Get())
+        last, last_w = -1.0, None
+        for t in np.linspace(0, tl.end, 41):
+            pts = np.array(c.GetPointsAttr().Get(t))
+            w = np.array(c.GetWidthsAttr().Get(t))
+            assert len(pts) == counts.sum() == len(w)
+            seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            seg[starts[1:] - 1] = 0.0  # between curves
+            length = seg.sum()
+            assert length >= last - 1e-4
+            if last_w is not None:
+                assert (w >= last_w - 1e-6).all()  # nothing withers on a wall that stands
+            last, last_w = length, w
+        assert last > 1.0
+
+
+def test_leaves_grow_with_leaf_density():
+    counts = {}
+    for density in (0.5, 2.0):
+        res, _ = run_ivy(wall_scene(), years=10.0, rootsPerBuilding=1, leafDensity=density)
+        counts[density] = (res["leaves"], res["nodes"])
+    ratio = (counts[2.0][0] / counts[2.0][1]) / (counts[0.5][0] / counts[0.5][1])
+    assert 3.0 < ratio < 5.0
+    res, stage = run_ivy(wall_scene(), years=10.0, rootsPerBuilding=1, leafDensity=0.0)
+    assert res["leaves"] == 0
+    assert not [p for p in stage.Traverse() if p.IsA(UsdGeom.PointInstancer)]  # never an empty instancer
+
+
+def test_same_seed_same_bytes(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(REPO / "tests"))
+    from conftest import write_small_town
+
+    scene = write_small_town(tmp_path / "scene.usda", buildings=1)
+    outs = []
+    for i, seed in enumerate((3, 3, 4)):
+        out = tmp_path / f"run{i}" / "out.usda"
+        ruinkit.apply(scene, out, processors={"ivy": IvyProcessor}, seed=seed,
+                      settings={"ivy": {"rootsPerBuilding": 2}}, timeline=Timeline(years=10.0, seconds=2.0))
+        outs.append((out.parent / "out_layers" / "ivy.usdc").read_bytes())
+    assert outs[0] == outs[1]
+    assert outs[0] != outs[2]
+
+
+# ----------------------------------------------------------------------------- standing geometry over time
+
+@pytest.fixture(scope="module")
+def fragment_run():
+    stage = fragment_scene()
+    res, composed = run_ivy(stage, years=12.0, rootsPerBuilding=6, epochYears=0.5, witherYears=1.0)
+    return res, composed
+
+
+def test_fragment_scene_segments_avoid_what_stands_at_their_birth(fragment_run):
+    res, stage = fragment_run
+    g = res["growth"]
+    a, b = segments(g)
+    born = g.birth[b]
+    for year in (0.0, 3.0, 6.0):
+        upto = np.inf if year == 6.0 else (3.0 if year == 0.0 else 6.0)
+        sel = (born >= year) & (born < upto)
+        tris = world_triangles(stage, year=year if year > 0 else None)
+        assert not segments_crossing(g.pos[a[sel]], g.pos[b[sel]], tris).any()
+
+
+def test_ivy_on_a_falling_fragment_withers(fragment_run):
+    res, stage = fragment_run
+    g = res["growth"]
+    supports = res["supports"]
+    frag0 = supports.index("/World/House/Wall_fragments/frag_0000")
+    on0 = g.support == frag0
+    assert on0.any()
+    # nothing clings to it after it fell (3.0, an epoch boundary), but for the step under way
+    dt = IvyProcessor.param("size").default / IvyProcessor.param("growthSpeed").default
+    assert (g.birth[on0] <= 3.0 + dt + 1e-9).all()
+    assert (g.doom[on0] <= 3.0).all()
+    # nodes on fragments that never fall are not doomed by them
+    frag1 = supports.index("/World/House/Wall_fragments/frag_0001")
+    assert np.isinf(g.doom[(g.support == frag1) & (g.birth < 3.0) & np.isinf(g.doom)]).all()
+    # the authored stems: withered nodes have width 0 a witherYears after the fall
+    tl = res["timeline"]
+    doomed_width, living_width = 0.0, 0.0
+    for c in (UsdGeom.BasisCurves(p) for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)):
+        w = np.array(c.GetWidthsAttr().Get(tl.timecode(tl.years)))
+        doomed_width += w[w == 0].size
+        living_width += (w > 0).sum()
+    assert doomed_width > 0 and living_width > 0
+
+
+def test_ivy_reaches_where_a_fragment_stood(fragment_run):
+    res, _ = fragment_run
+    g = res["growth"]
+    inside = (g.pos[:, 0] > 0.0) & (g.pos[:, 0] < 1.5) & (g.pos[:, 1] > 0.0) & (g.pos[:, 1] < 0.3) \
+        & (g.pos[:, 2] > 0.0) & (g.pos[:, 2] < 3.0)
+    assert not (inside & (g.birth < 3.0)).any()  # solid before it fell
+    assert (inside & (g.birth > 3.0)).any()  # grown into the hole afterwards
+
+
+# ----------------------------------------------------------------------------- output contract
+
+def test_output_contract(wall_run, assert_valid_usd):
+    res, stage = wall_run
+    ivy = stage.GetPrimAtPath("/World/Ivy")
+    assert ivy and ivy.IsA(UsdGeom.Xform)
+    plants = ivy.GetChildren()
+    assert len(plants) == 2
+    for plant in plants:
+        assert "RuinIvyAPI" in plant.GetAppliedSchemas()
+        assert plant.GetAttribute("ruin:ivy:size").Get() == pytest.approx(0.02)
+        stems = UsdGeom.BasisCurves(plant.GetChild("Stems"))
+        assert stems.GetTypeAttr().Get() == "linear"
+        assert stems.GetWidthsInterpolation() == UsdGeom.Tokens.vertex
+        assert not stems.GetCurveVertexCountsAttr().ValueMightBeTimeVarying()
+        n = sum(stems.GetCurveVertexCountsAttr().Get())
+        assert np.all(np.array(stems.GetWidthsAttr().Get(0)) == 0)
+        growth = UsdGeom.PrimvarsAPI(stems).GetPrimvar("growth")
+        gv = np.array(growth.Get())
+        assert growth.GetInterpolation() == UsdGeom.Tokens.vertex and len(gv) == n
+        assert gv.min() == 0 and gv.max() == pytest.approx(1.0)
+        times = stems.GetPointsAttr().GetTimeSamples()
+        assert 3 <= len(times) <= 20  # a modest number of samples, not one per node
+        for t in times:
+            assert len(stems.GetPointsAttr().Get(t)) == n
+        assert stems.GetPrim().GetRelationship("material:binding").GetTargets() == \
+            [Sdf.Path("/World/RuinMaterials/IvyStem")]
+        leaves = UsdGeom.PointInstancer(plant.GetChild("Leaves"))
+        ids = leaves.GetProtoIndicesAttr().Get()
+        assert len(ids) > 0
+        scales = leaves.GetScalesAttr()
+        assert np.all(np.array(scales.Get(0)) == 0)
+        for t in scales.GetTimeSamples():
+            assert len(scales.Get(t)) == len(ids)
+        assert np.array(scales.Get(res["timeline"].end)).max() > 0
+        assert len(leaves.GetOrientationsAttr().Get()) == len(ids)
+        assert len(leaves.GetPrototypesRel().GetTargets()) == 3
+    for name in ("IvyStem", "IvyLeaf"):
+        assert stage.GetPrimAtPath(f"/World/RuinMaterials/{name}").IsA(UsdShade_Material())
+    # in-memory layers are "unresolvable" to this validator; everything else must pass
+    assert_valid_usd(stage, allow=("usdUtilsValidators:MissingReferenceValidator",))
+
+
+def UsdShade_Material():
+    from pxr import UsdShade
+
+    return UsdShade.Material
+
+
+def test_y_up_centimetres():
+    stage = wall_scene(up="Y", mpu=0.01)
+    res, _ = run_ivy(stage, years=6.0, rootsPerBuilding=1)
+    g = res["growth"]
+    assert g.count > 100
+    # a step is 2 cm = 2 units; the ivy climbs +Y
+    a, b = segments(g)
+    step = np.linalg.norm(g.pos[b] - g.pos[a], axis=1)
+    assert 1.0 < np.median(step) < 2.5
+    assert g.pos[:, 1].max() > 50.0
+
+
+def test_bends_towards_a_distant_light():
+    means = []
+    for angle in (-60.0, 60.0):
+        stage = wall_scene()
+        light = UsdLux.DistantLight.Define(stage, "/World/Sun")
+        # the light shines along its -Z; rotating about Y tilts where it comes from along X
+        light.AddRotateYOp().Set(angle)
+        res, _ = run_ivy(stage, years=8.0, rootsPerBuilding=1, lightBias=1.5)
+        g = res["growth"]
+        means.append(np.mean(g.pos[:, 0] - g.pos[0, 0]))
+        assert res["light"] == "/World/Sun"
+    assert means[0] < -0.1 and means[1] > 0.1
+
+
+def test_automatic_roots_sit_at_the_foot_of_outer_walls():
+    stage = _stage()
+    _box(stage, "/World/Ground", (-10, -10, -0.1), (10, 10, 0))
+    UsdGeom.Xform.Define(stage, "/World/House")
+    _box(stage, "/World/House/Wall_S", (0, 0, 0), (5, 0.3, 3))
+    _box(stage, "/World/House/Wall_N", (0, 4.7, 0), (5, 5, 3))
+    _box(stage, "/World/House/Wall_W", (0, 0.3, 0), (0.3, 4.7, 3))
+    _box(stage, "/World/House/Wall_E", (4.7, 0.3, 0), (5, 4.7, 3))
+    _box(stage, "/World/House/Roof", (0, 0, 3), (5, 5, 3.3))
+    res, _ = run_ivy(stage, years=1.0, rootsPerBuilding=6)
+    g = res["growth"]
+    roots = g.pos[g.k == 0][g.branch_local[g.branch[g.k == 0]] == 0]
+    assert len(roots) == 6
+    assert np.all(np.abs(roots[:, 2] - 0.02) < 0.02)
+    outside = (roots[:, 0] < 0) | (roots[:, 0] > 5) | (roots[:, 1] < 0) | (roots[:, 1] > 5)
+    assert outside.all()  # never in the room
+    # spread: not all on one facade
+    sides = {(int(r[0] < 0), int(r[0] > 5), int(r[1] < 0), int(r[1] > 5)) for r in roots}
+    assert len(sides) >= 3
+
+
+def test_user_root_with_its_own_parameters():
+    stage = wall_scene()
+    root = UsdGeom.Xform.Define(stage, "/World/MyIvy")
+    root.AddTranslateOp().Set(Gf.Vec3d(3.0, -0.03, 0.05))
+    prim = root.GetPrim()
+    prim.AddAppliedSchema("RuinIvyAPI")
+    prim.CreateAttribute("ruin:ivy:maxLength", Sdf.ValueTypeNames.Float).Set(1.0)
+    res, stage2 = run_ivy(stage, years=10.0, autoRoots=False)
+    g = res["growth"]
+    assert res["plants"] == 1
+    assert g.path.max() <= 1.0 + 0.05
+    plant = stage2.GetPrimAtPath("/World/Ivy/MyIvy")
+    assert plant and plant.GetAttribute("ruin:ivy:maxLength").Get() == pytest.approx(1.0)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+def _user_root(stage, name, pos):
+    x = UsdGeom.Xform.Define(stage, f"/World/{name}")
+    x.AddTranslateOp().Set(Gf.Vec3d(*pos))
+    x.GetPrim().AddAppliedSchema("RuinIvyAPI")
+
+
+def test_root_inside_a_wall_is_reported_and_skipped():
+    stage = wall_scene()
+    _user_root(stage, "Buried", (3.0, 0.15, 1.0))
+    res, st = run_ivy(stage, years=5.0, autoRoots=False)
+    assert res["plants"] == 0
+    assert any("inside a closed solid" in n and "Buried" in n for n in res["notes"])
+    assert not st.GetPrimAtPath("/World/Ivy")
+
+
+def test_floating_root_droops_and_dies():
+    stage = wall_scene()
+    _user_root(stage, "Balloon", (3.0, -5.0, 6.0))
+    res, _ = run_ivy(stage, years=10.0, autoRoots=False)
+    g = res["growth"]
+    assert any("Balloon" in n and "floats" in n for n in res["notes"])
+    max_float = IvyProcessor.param("maxFloatLength").default
+    assert g.path.max() <= max_float + 0.1
+    tip = g.pos[g.k == g.k.max()][0]
+    assert tip[2] < g.pos[:, 2].max()  # gravity took it
+
+
+def test_scene_without_walls_writes_no_ivy():
+    stage = _stage()
+    _box(stage, "/World/Ground", (-10, -10, -0.1), (10, 10, 0))
+    res, st = run_ivy(stage, years=5.0)
+    assert res["plants"] == 0 and res["nodes"] == 0
+    assert any("no roots" in n for n in res["notes"])
+    assert not st.GetPrimAtPath("/World/Ivy")
+
+
+def test_zero_and_negative_weights():
+    with pytest.raises(ParameterError, match="no direction"):
+        run_ivy(wall_scene(), years=2.0, primaryWeight=0, randomWeight=0, adhesionWeight=0)
+    with pytest.raises(ParameterError, match="randomWeight"):
+        run_ivy(wall_scene(), years=2.0, randomWeight=-1)
+    stage = wall_scene()
+    stage.GetPrimAtPath("/World/House").CreateAttribute("ruin:ivy:gravityWeight", Sdf.ValueTypeNames.Float).Set(-2.0)
+    with pytest.raises(ParameterError, match="/World/House.ruin:ivy:gravityWeight"):
+        run_ivy(stage, years=2.0)
+    # zero gravity and zero random are fine
+    res, _ = run_ivy(wall_scene(), years=3.0, rootsPerBuilding=1, gravityWeight=0, randomWeight=0)
+    assert res["nodes"] > 10
+
+
+def test_absurd_lengths_are_capped_not_hung():
+    res, _ = run_ivy(wall_scene(), years=10.0, rootsPerBuilding=1, maxLength=1e9, maxNodes=500)
+    assert res["nodes"] <= 500
+    assert any("maxNodes" in n for n in res["notes"])
+    with pytest.raises(ParameterError, match="growth steps"):
+        run_ivy(wall_scene(), years=50.0, rootsPerBuilding=1, size=1e-4, growthSpeed=100.0)
+
+
+def test_no_default_prim_roots():
+    stage = Usd.Stage.CreateInMemory()
+    with pytest.raises(RuinkitError, match="no root prim"):
+        run_ivy(stage, years=1.0)
+
+
+# ----------------------------------------------------------------------------- bench data and the town
+
+@pytest.mark.skipif(not (SHARED / "bench" / "buildings" / "a_house_1floor.obj").exists(),
+                    reason="shared bench data not found")
+def test_bench_house_from_obj():
+    import sys
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from bench_ivy import house_stage
+
+    stage = house_stage(SHARED / "bench" / "buildings" / "a_house_1floor.obj", root=(2.8, -0.02, 0.02))
+    res, composed = run_ivy(stage, years=10.0, autoRoots=False)
+    g = res["growth"]
+    assert res["plants"] == 1 and g.count > 300
+    a, b = segments(g)
+    assert not segments_crossing(g.pos[a], g.pos[b], world_triangles(composed)).any()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (REPO / "samples" / "town" / "town.usda").exists(), reason="no sample town")
+def test_town_end_to_end(tmp_path):
+    out = tmp_path / "town.ruin.usda"
+    ruinkit.apply(REPO / "samples" / "town" / "town.usda", out, processors={"ivy": IvyProcessor},
+                  settings={"ivy": {"rootsPerBuilding": 2}})
+    stage = Usd.Stage.Open(str(out))
+    plants = stage.GetPrimAtPath("/Town/Ivy").GetChildren()
+    assert len(plants) >= 10
+    heights, lengths = [], []
+    for t in (0.0, 48.0, 120.0, 240.0):
+        top, total = 0.0, 0.0
+        for p in plants:
+            c = UsdGeom.BasisCurves(p.GetChild("Stems"))
+            pts = np.array(c.GetPointsAttr().Get(t))
+            w = np.array(c.GetWidthsAttr().Get(t))
+            top = max(top, float(pts[w > 0, 2].max()) if (w > 0).any() else 0.0)
+            total += float((w > 0).sum())
+        heights.append(top)
+        lengths.append(total)
+    assert lengths == sorted(lengths) and lengths[-1] > lengths[1] > 0
+    assert heights[-1] > 2.0
