@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test bench system-deps clean
+.PHONY: demo test bench interop system-deps clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(MAKE) system-deps
@@ -35,6 +35,19 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done
+
+# Interoperability: Blender 5.0 as a Python module (bpy, GPL-3: a test tool in its own venv,
+# never a ruinkit dependency) plays the tiny test ruin and, when present, out/town.ruin.usda.
+BLENDER_VENV := .venv-blender
+PYTHON311 ?= python3.11
+
+$(BLENDER_VENV)/.installed-stamp:
+	$(PYTHON311) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/python -m pip install -q bpy==5.0.1 "numpy<2"
+	touch $@
+
+interop: $(STAMP) $(BLENDER_VENV)/.installed-stamp
+	$(BIN)/python -m pytest -q -m interop tests/test_interop_blender.py
 
 clean:
 	rm -rf $(VENV) out
