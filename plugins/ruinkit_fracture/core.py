@@ -152,9 +152,39 @@ def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Sou
         st[inn] = np.take_along_axis(Pi, keep, axis=1) * unit_m
     face_tri = np.full(nf, -1, dtype=np.int64)
     face_tri[corner_face[ext]] = corner_tri[ext]
-    vol, cen = PT.mass_properties(V, loops)
-    return Fragment(V, counts, idx, interior_face, st.astype(np.float32), normals.astype(np.float32),
-                    vol, cen, method, piece, convex, face_tri)
+    vol, cen = _mass(P, starts, counts, corner_face)
+    face_area = 0.5 * np.linalg.norm(_sum_rows(newell, corner_face, nf), axis=1)
+    f = Fragment(V, counts, idx, interior_face, st.astype(np.float32), normals.astype(np.float32),
+                 vol, cen, method, piece, convex, face_tri)
+    f.face_area = face_area
+    return f
+
+
+def _sum_rows(x, owner, n):
+    out = np.zeros((n, x.shape[1]))
+    np.add.at(out, owner, x)
+    return out
+
+
+def _mass(P, starts, counts, corner_face):
+    """Volume and centroid from a fan triangulation of every face (vectorised)."""
+    k = np.arange(len(P))
+    first = starts[corner_face]
+    last = first + counts[corner_face] - 1
+    sel = (k > first) & (k < last)
+    ref = P.mean(axis=0)
+    a = P[first[sel]] - ref
+    b = P[k[sel]] - ref
+    c = P[k[sel] + 1] - ref
+    cr = np.empty_like(b)
+    cr[:, 0] = b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1]
+    cr[:, 1] = b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2]
+    cr[:, 2] = b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]
+    vol6 = (a * cr).sum(axis=1)
+    total = vol6.sum()
+    if abs(total) < 1e-300:
+        return 0.0, ref
+    return float(total / 6.0), ref + (vol6[:, None] * (a + b + c)).sum(axis=0) / (4.0 * total)
 
 
 def _thin(sites: np.ndarray, min_dist: float) -> np.ndarray:
@@ -313,20 +343,19 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
         ct = np.repeat(labels, [len(f) for f in c.faces])
         ct = np.where(ct >= 0, ct, -1)
         f = build_fragment(c.V, c.faces, ct, src, task.unit_m, "volume", c.piece, c.convex)
+        if f.volume <= tol ** 3:
+            continue  # a sliver of no measurable volume where a cell grazes the piece
         if c.convex:
-            cut = [(-int(lab) - 1, k) for k, lab in enumerate(c.labels) if lab < 0]
-            f._cuts = cut  # (neighbour site, face) pairs, resolved below
-        index[(c.piece, c.cell)] = len(out) if c.convex else None
+            index[(c.piece, c.cell)] = len(out)
         out.append((c, f))
     frags = []
-    for pos, (c, f) in enumerate(out):
+    for c, f in out:
         if c.convex:
-            areas = PT.face_areas(c.V, c.faces)
-            for j, face in f._cuts:
-                other = index.get((c.piece, j))
-                if other is not None:
-                    f.contacts.append((other, float(areas[face])))
-            del f._cuts
+            for k, lab in enumerate(c.labels):
+                if lab < 0:
+                    other = index.get((c.piece, -int(lab) - 1))
+                    if other is not None:
+                        f.contacts.append((other, float(f.face_area[k])))
         frags.append(f)
     return frags
 

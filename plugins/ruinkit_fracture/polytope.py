@@ -77,7 +77,8 @@ def clip(V: np.ndarray, faces: list, labels: list, normal: np.ndarray, offset: f
         P = V[cap]
         c = P.mean(axis=0)
         u = _perpendicular(normal)
-        w = np.cross(normal, u)
+        w = np.array([normal[1] * u[2] - normal[2] * u[1], normal[2] * u[0] - normal[0] * u[2],
+                      normal[0] * u[1] - normal[1] * u[0]])
         ang = np.arctan2((P - c) @ w, (P - c) @ u)
         loop = [cap[i] for i in np.argsort(ang, kind="stable")]
         # a face already lying in the plane (all of its vertices on it) is the cap itself
@@ -91,9 +92,10 @@ def clip(V: np.ndarray, faces: list, labels: list, normal: np.ndarray, offset: f
 
 
 def _perpendicular(n: np.ndarray) -> np.ndarray:
-    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(n, a)
-    return u / np.linalg.norm(u)
+    x, y, z = float(n[0]), float(n[1]), float(n[2])
+    u = (0.0, z, -y) if abs(x) < 0.9 else (-z, 0.0, x)  # n x (1,0,0) or n x (0,1,0)
+    length = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    return np.array(u) / length
 
 
 def compact(V: np.ndarray, faces: list) -> tuple[np.ndarray, list]:

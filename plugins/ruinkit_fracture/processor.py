@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade
@@ -16,6 +17,9 @@ from . import adjacency, author
 from .core import PartTask, fracture_part
 
 log = logging.getLogger("ruinkit.fracture")
+
+#: Seconds spent in each stage of the last run (read by benchmarks/bench_fracture.py).
+last_timings: dict = {}
 
 _D = "ruin:destructible:"
 
@@ -66,6 +70,8 @@ class FractureProcessor(Processor):
         return [f"{b.path}: {len(b.parts)} part(s)" for b in ctx.scene.buildings]
 
     def run(self, ctx) -> None:
+        clock = time.perf_counter
+        t0 = clock()
         stage = ctx.stage
         mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) or 1.0
         up = ctx.scene.up_index
@@ -81,13 +87,16 @@ class FractureProcessor(Processor):
                     continue
                 tasks.append(info.pop("task"))
                 infos.append(info)
+        t1 = clock()
         task = ctx.progress.task("fracturing parts", total=len(tasks))
         results = ctx.map(fracture_part, tasks)
         task.advance(len(tasks))
         task.close()
         for r in results:
             messages.extend(r.messages)
+        t2 = clock()
         plans = self._adjacency(ctx, infos, results, mpu, up)
+        t3 = clock()
         root = stage.GetDefaultPrim()
         root_path = str(root.GetPath()) if root else ""
         layer = ctx.layer
@@ -100,6 +109,10 @@ class FractureProcessor(Processor):
                 if not r.fragments:
                     continue
                 self._author_part(layer, info, r, plan, interior)
+        t4 = clock()
+        last_timings.clear()
+        last_timings.update(read=t1 - t0, fracture=t2 - t1, adjacency=t3 - t2, author=t4 - t3,
+                            fragments=sum(len(r.fragments) for r in results))
         if messages:
             for m in messages:
                 log.warning(m)

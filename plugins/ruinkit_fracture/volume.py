@@ -120,9 +120,6 @@ def fracture_convex(points: np.ndarray, piece: Piece, piece_index: int, vor: Vor
             continue
         V, faces = PT.compact(poly[0], poly[1])
         labels = poly[2]
-        vol, _ = PT.mass_properties(V, faces)
-        if vol <= eps ** 3:
-            continue
         out.append(RawCell(V, faces, list(labels), piece_index, i, True))
         for lab in labels:
             if lab < 0:
