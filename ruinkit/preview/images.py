@@ -45,6 +45,7 @@ def write_image(path: Path, image: np.ndarray, metadata: dict | None = None) -> 
     h, w = image.shape[:2]
     spec = oiio.ImageSpec(w, h, image.shape[2], oiio.UINT8)
     spec.attribute("Software", "ruinkit")
+    spec.attribute("png:compressionLevel", 3)  # 2-3x faster than the default, files ~10 % larger
     if metadata is not None:
         text = json.dumps(metadata, sort_keys=True)
         spec.attribute(METADATA_KEY, text)
