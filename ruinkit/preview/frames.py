@@ -28,7 +28,7 @@ from ruinkit.progress import Progress, ProgressCallback
 DEFAULT_SIZE = (1280, 720)
 DEFAULT_TILE = (640, 360)
 GAP = 4
-MAX_VIDEO_FRAMES = 121
+MAX_VIDEO_FRAMES = 61
 
 
 def open_ruin(path: str | Path):
