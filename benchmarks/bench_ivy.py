@@ -23,6 +23,8 @@ import numpy as np
 import ruinkit  # noqa: F401  (registers the schema)
 from pxr import Gf, Sdf, Usd, UsdGeom
 
+from ruinkit.arrays import int_array, vec3f_array
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 BUILDINGS = SHARED / "bench" / "buildings"
@@ -55,9 +57,9 @@ def house_stage(obj: Path, root=None) -> Usd.Stage:
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
     UsdGeom.Xform.Define(stage, "/World/House")
     m = UsdGeom.Mesh.Define(stage, "/World/House/Walls")
-    m.CreatePointsAttr().Set(ruinkit.arrays.vec3f_array(verts))
-    m.CreateFaceVertexCountsAttr().Set(ruinkit.arrays.int_array(np.full(len(faces), 3)))
-    m.CreateFaceVertexIndicesAttr().Set(ruinkit.arrays.int_array(faces.ravel()))
+    m.CreatePointsAttr().Set(vec3f_array(verts))
+    m.CreateFaceVertexCountsAttr().Set(int_array(np.full(len(faces), 3)))
+    m.CreateFaceVertexIndicesAttr().Set(int_array(faces.ravel()))
     if root is not None:
         x = UsdGeom.Xform.Define(stage, "/World/Root")
         x.AddTranslateOp().Set(Gf.Vec3d(*root))

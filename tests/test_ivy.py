@@ -545,3 +545,13 @@ def test_town_end_to_end(tmp_path):
         lengths.append(total)
     assert lengths == sorted(lengths) and lengths[-1] > lengths[1] > 0
     assert heights[-1] > 2.0
+
+
+def test_leaf_orientation_quaternions_match_scipy():
+    from scipy.spatial.transform import Rotation
+
+    from ruinkit_ivy.leaves import matrix_to_quat
+
+    r = Rotation.random(500, random_state=3)
+    q = matrix_to_quat(r.as_matrix())
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", q, r.as_quat())), 1.0)

@@ -130,25 +130,26 @@ def curve_layout(g: GrowthResult, plant: int):
     return sel, counts
 
 
-def stems_at(g: GrowthResult, nodes: np.ndarray, counts: np.ndarray, year: float,
+def stems_at(g: GrowthResult, nodes: np.ndarray, counts: np.ndarray, years,
              stem_width: float, wither_years: float):
-    """Points (n, 3) and widths (n,) of a plant's curves at ``year``."""
+    """Points (s, n, 3) and widths (s, n) of a plant's curves at each of ``years`` (s,)."""
+    years = np.asarray(years, float).reshape(-1, 1)
     birth = g.birth[nodes]
     pos = g.pos[nodes]
-    born = birth <= year
+    born = birth[None, :] <= years  # (s, n)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     curve = np.repeat(np.arange(len(counts)), counts)
-    n_born = np.add.reduceat(born.astype(np.int64), starts)
-    last = starts + np.maximum(n_born - 1, 0)
-    nxt = np.minimum(last + 1, starts + counts - 1)
+    n_born = np.add.reduceat(born.astype(np.int64), starts, axis=1)  # (s, c)
+    last = starts[None, :] + np.maximum(n_born - 1, 0)
+    nxt = np.minimum(last + 1, (starts + counts - 1)[None, :])
     span = birth[nxt] - birth[last]
-    frac = np.where((n_born > 0) & (nxt > last) & (span > 0),
-                    np.clip((year - birth[last]) / np.where(span > 0, span, 1.0), 0.0, 1.0), 0.0)
-    tipc = pos[last] + (pos[nxt] - pos[last]) * frac[:, None]
-    points = np.where(born[:, None], pos, tipc[curve])
-    age = np.where(born, year - birth, 0.0)
+    ok = (n_born > 0) & (nxt > last) & (span > 0)
+    frac = np.where(ok, np.clip((years - birth[last]) / np.where(span > 0, span, 1.0), 0.0, 1.0), 0.0)
+    tip = pos[last] + (pos[nxt] - pos[last]) * frac[..., None]  # (s, c, 3)
+    points = np.where(born[..., None], pos[None], tip[:, curve])
+    age = np.where(born, years - birth[None, :], 0.0)
     widths = stem_width * np.sqrt(np.clip(age / MATURE_YEARS, 0.0, 1.0))
-    widths *= wither(g.doom[nodes], year, wither_years)
+    widths *= wither(g.doom[nodes][None, :], years, wither_years)
     return points, widths
 
 
@@ -205,12 +206,13 @@ def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, s
     w_attr = _attr(spec, "widths", Sdf.ValueTypeNames.FloatArray, interpolation="vertex")
     p_samples, w_samples = [], []
     settled = _settled(g.birth[nodes], g.doom[nodes], MATURE_YEARS, plant.wither_years)
-    for year, tc in _years_until(years, timecodes, settled):
-        pts, widths = stems_at(g, nodes, counts, year, plant.stem_width, plant.wither_years)
-        pts = np.ascontiguousarray(pts, np.float32)
-        widths = np.ascontiguousarray(widths, np.float32)
-        p_samples.append((tc, pts.tobytes(), pts))
-        w_samples.append((tc, widths.tobytes(), widths))
+    use = _years_until(years, timecodes, settled)
+    all_pts, all_w = stems_at(g, nodes, counts, [y for y, _ in use], plant.stem_width, plant.wither_years)
+    all_pts = all_pts.astype(np.float32)
+    all_w = all_w.astype(np.float32)
+    for i, (year, tc) in enumerate(use):
+        p_samples.append((tc, all_pts[i].tobytes(), all_pts[i]))
+        w_samples.append((tc, all_w[i].tobytes(), all_w[i]))
     for tc, _, value in _dedupe(p_samples):
         layer.SetTimeSample(pts_attr.path, tc, vec3f_array(value))
         stats["samples"] += 1

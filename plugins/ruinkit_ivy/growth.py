@@ -312,8 +312,11 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
 def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, clearance, up,
           to_light, plant_iters, plant_steps, branch_plant, branch_count, timings):
     """One growth step of the tips selected by ``go``; returns the new tip table."""
-    T = {k: v[go] for k, v in tip.items()}
-    rest = {k: v[~go] for k, v in tip.items()}
+    if go.all():  # the usual case: every plant on the same clock
+        T, rest = tip, None
+    else:
+        T = {k: v[go] for k, v in tip.items()}
+        rest = {k: v[~go] for k, v in tip.items()}
     p = T["plant"]
     m = len(p)
     seed = plants.seed[p]
@@ -324,7 +327,8 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
     g = (plants.primary[p][:, None] * T["pdir"] + plants.random[p][:, None] * rnd
          + plants.adhesion[p][:, None] * T["adh"])
     grow_v = size[:, None] * _unit(g, T["pdir"])
-    ratio = np.minimum(T["floating"] / plants.max_float[p], 1.0)
+    mf = plants.max_float[p]
+    ratio = np.where(mf > 0, np.minimum(T["floating"] / np.maximum(mf, 1e-12), 1.0), (T["floating"] > 0) * 1.0)
     grav = -(size * plants.gravity[p] * ratio ** 0.7)[:, None] * up[None]
     disp = grow_v + grav
 
@@ -354,11 +358,12 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
         along = dv - np.einsum("ij,ij->i", dv, n)[:, None] * n
         disp[pending] = along + n * (clr[pending] - h)[:, None]
     # tips that could not move die here
-    T = {k: v[ok] for k, v in T.items()}
-    disp, grav, p, size = disp[ok], grav[ok], p[ok], size[ok]
+    if not ok.all():
+        T = {k: v[ok] for k, v in T.items()}
+        disp, grav, p, size = disp[ok], grav[ok], p[ok], size[ok]
     m = len(p)
     if m == 0:
-        return _sorted(rest)
+        return _sorted(rest) if rest is not None else {k: v[:0] for k, v in tip.items()}
     new = T["pos"] + disp
     seg = _norm(disp)
     pdir = _unit(0.5 * T["pdir"] + 0.5 * _unit(disp - grav, T["pdir"]), T["pdir"])
@@ -378,12 +383,18 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
                  floating=floating, path=path, doom=doom, plant=p, branch=T["branch"],
                  local=T["local"], k=k_new, node=np.arange(first, first + m, dtype=np.int64))
     live = (floating <= plants.max_float[p]) & (path < plants.max_length[p])
-    grown = {k: v[live] for k, v in grown.items()}
+    if not live.all():
+        grown = {k: v[live] for k, v in grown.items()}
+        birth = birth[live]
 
     sprouts = _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_plant,
-                      branch_count, birth[live], to_light)
-    merged = {k: np.concatenate([rest[k], grown[k]] + ([sprouts[k]] if sprouts else [])) for k in rest}
-    return _sorted(merged)
+                      branch_count, birth, to_light)
+    parts = ([rest] if rest is not None else []) + [grown] + ([sprouts] if sprouts else [])
+    if len(parts) == 1:
+        return grown
+    merged = {k: np.concatenate([part[k] for part in parts]) for k in grown}
+    # sprouts have the newest branch ids: only waiting tips break the order
+    return _sorted(merged) if rest is not None else merged
 
 
 def _sorted(t):

@@ -12,8 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from ruinkit_ivy.growth import GrowthResult, hash_uniform, hash_unit_vectors
 
 LEAF_DELAY_YEARS = 0.5
@@ -66,7 +64,7 @@ def place_leaves(g: GrowthResult, seeds: np.ndarray, density: np.ndarray, leaf_l
     blade /= np.linalg.norm(blade, axis=1)[:, None]
     side = np.cross(face, blade)
     frame = np.stack([blade, side, face], axis=2)  # columns: leaf x, y, z in world
-    quat = Rotation.from_matrix(frame).as_quat()  # x, y, z, w
+    quat = matrix_to_quat(frame)
     size = leaf_len[p] * (0.6 + 0.8 * hash_uniform(s, key_a, key_b, 15))
     jitter = hash_unit_vectors(s, key_a, key_b, 16)
     jitter -= np.einsum("ij,ij->i", jitter, out)[:, None] * out
@@ -74,6 +72,32 @@ def place_leaves(g: GrowthResult, seeds: np.ndarray, density: np.ndarray, leaf_l
     birth = g.birth[node] + LEAF_DELAY_YEARS * (0.5 + hash_uniform(s, key_a, key_b, 17))
     proto = np.minimum((hash_uniform(s, key_a, key_b, 18) * PROTOTYPES).astype(np.int64), PROTOTYPES - 1)
     return Leaves(node, pos, quat, size, birth, proto)
+
+
+def matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotation matrices (columns: the rotated axes) to (n, 4) unit quaternions
+    x, y, z, w (Shepperd's method: divide by the largest of the four candidates)."""
+    t = np.trace(m, axis1=1, axis2=2)
+    cand = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], t], axis=1)
+    which = np.argmax(cand, axis=1)
+    q = np.empty((len(m), 4))
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        sel = which == i
+        if sel.any():
+            r = np.sqrt(np.maximum(1.0 + 2.0 * m[sel, i, i] - t[sel], 1e-300))
+            q[sel, i] = 0.5 * r
+            q[sel, j] = (m[sel, j, i] + m[sel, i, j]) / (2.0 * r)
+            q[sel, k] = (m[sel, k, i] + m[sel, i, k]) / (2.0 * r)
+            q[sel, 3] = (m[sel, k, j] - m[sel, j, k]) / (2.0 * r)
+    sel = which == 3
+    if sel.any():
+        r = np.sqrt(1.0 + t[sel])
+        q[sel, 3] = 0.5 * r
+        q[sel, 0] = (m[sel, 2, 1] - m[sel, 1, 2]) / (2.0 * r)
+        q[sel, 1] = (m[sel, 0, 2] - m[sel, 2, 0]) / (2.0 * r)
+        q[sel, 2] = (m[sel, 1, 0] - m[sel, 0, 1]) / (2.0 * r)
+    return q / np.linalg.norm(q, axis=1)[:, None]
 
 
 def leaf_scale(leaves: Leaves, doom: np.ndarray, year: float, wither_years: float) -> np.ndarray:
