@@ -102,7 +102,7 @@ def build_kenney(out_dir: Path, assets_dir: Path = DEFAULT_ASSETS) -> dict:
             x.AddRotateYOp().Set(float(rot))
         x.GetPrim().GetReferences().AddReference(f"./assets/{stem}.usda")
     cam = UsdGeom.Camera.Define(stage, "/Kenney/Camera")
-    cam.AddTransformOp().Set(_look_at((38.0, 26.0, 40.0), (0.0, 3.0, 0.0)))
+    cam.AddTransformOp().Set(_look_at((30.0, 19.0, 31.0), (0.0, 3.0, 0.0)))
     cam.CreateFocalLengthAttr(24.0)
     cam.CreateHorizontalApertureAttr(36.0)
     cam.CreateVerticalApertureAttr(20.25)
