@@ -10,7 +10,6 @@ contact area is the area of the overlap of the two convex faces in that plane.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def face_table(frags_world: list, select=None) -> dict:
@@ -72,21 +71,24 @@ def plane_contacts(table: dict, gap: float, angle: float = 2e-3) -> dict:
     if not table or len(table["normal"]) == 0:
         return {}
     n, d = table["normal"], table["offset"]
-    w = gap / angle
-    X = np.hstack([n * w, d[:, None]])
-    Y = np.hstack([-n * w, -d[:, None]])
-    pairs = cKDTree(X).sparse_distance_matrix(cKDTree(Y), gap * 1.5, output_type="ndarray")
-    if len(pairs) == 0:
-        return {}
-    i, j = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
-    owner = table["owner"]
     lo, hi = table["lo"], table["hi"]
-    keep = (i < j) & (owner[i] != owner[j])
+    owner = table["owner"]
+    # only faces with opposite normals can touch: class them by their normal up to sign
+    g = np.array([0.5773, 0.5891, 0.5651])
+    side = n @ g > 0
+    canon = np.where(side[:, None], n, -n)
+    q = np.floor(canon * 64 + 0.5).astype(np.int64) + 64
+    cls = (q[:, 0] * 129 + q[:, 1]) * 129 + q[:, 2]
+    i, j = box_pairs(lo - gap, hi + gap, cls, side)
+    # facing (opposite normals) and coplanar within the gap, different fragments
+    keep = (owner[i] != owner[j])
+    keep &= np.einsum("ij,ij->i", n[i], n[j]) < -np.cos(angle)
+    keep &= np.abs(d[i] + d[j]) <= gap * 1.0001 + 1e-12 * np.abs(d[i])
+    i, j = i[keep], j[keep]
     ov = np.minimum(hi[i], hi[j]) - np.maximum(lo[i], lo[j])
-    keep &= (ov > -gap).all(axis=1)
     # faces that only meet along an edge overlap in at most one direction of their plane
     span = np.maximum(hi[i] - lo[i], hi[j] - lo[j]).max(axis=1)
-    keep &= (ov > 1e-9 * span[:, None]).sum(axis=1) >= 2
+    keep = (ov > 1e-9 * span[:, None]).sum(axis=1) >= 2
     i, j = i[keep], j[keep]
     order = np.lexsort((j, i))
     out: dict = {}
@@ -97,6 +99,67 @@ def plane_contacts(table: dict, gap: float, angle: float = 2e-3) -> dict:
             key = (min(oa, ob), max(oa, ob))
             out[key] = out.get(key, 0.0) + a
     return out
+
+
+def box_pairs(lo: np.ndarray, hi: np.ndarray, cls: np.ndarray, side: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs i < j of overlapping boxes of the same class and opposite sides (grid hash).
+
+    lo, hi : (F, 3) float; cls : (F,) int; side : (F,) bool. Boxes spanning very many grid
+    cells are tested against every box directly, so one huge face never blows the grid up.
+    """
+    F = len(lo)
+    if F < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    ext = hi - lo
+    h = float(np.median(ext.max(axis=1))) * 2.0
+    if not np.isfinite(h) or h <= 0:
+        h = float(ext.max()) or 1.0
+    origin = lo.min(axis=0)
+    c0 = np.floor((lo - origin) / h).astype(np.int64)
+    c1 = np.floor((hi - origin) / h).astype(np.int64)
+    span = c1 - c0 + 1
+    ncell = span.prod(axis=1)
+    big = ncell > 64
+    small = np.nonzero(~big)[0]
+    # expand each small box into its cells
+    reps = ncell[small]
+    face = np.repeat(small, reps)
+    local = np.arange(len(face)) - np.repeat(np.cumsum(reps) - reps, reps)
+    sx, sy = span[face, 0], span[face, 1]
+    cx = c0[face, 0] + local % sx
+    cy = c0[face, 1] + (local // sx) % sy
+    cz = c0[face, 2] + local // (sx * sy)
+    dims = c1.max(axis=0) + 2
+    _, cls_id = np.unique(cls, return_inverse=True)
+    key = ((cls_id[face] * dims[0] + cx) * dims[1] + cy) * dims[2] + cz
+    order = np.lexsort((face, key))
+    key, face = key[order], face[order]
+    starts = np.concatenate([[0], np.nonzero(np.diff(key))[0] + 1])
+    sizes = np.diff(np.concatenate([starts, [len(key)]]))
+    I, J = [], []
+    for g in np.unique(sizes[sizes > 1]):
+        st = starts[sizes == g]
+        members = face[st[:, None] + np.arange(g)]  # (groups, g)
+        a, b = np.triu_indices(g, 1)
+        ma, mb = members[:, a].ravel(), members[:, b].ravel()
+        cross = side[ma] != side[mb]
+        I.append(ma[cross])
+        J.append(mb[cross])
+    for f in np.nonzero(big)[0]:
+        hit = np.nonzero((lo <= hi[f]).all(axis=1) & (hi >= lo[f]).all(axis=1))[0]
+        hit = hit[(hit != f) & (cls[hit] == cls[f]) & (side[hit] != side[f])]
+        I.append(np.full(len(hit), f))
+        J.append(hit)
+    if not I:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    I = np.concatenate(I)
+    J = np.concatenate(J)
+    a, b = np.minimum(I, J), np.maximum(I, J)
+    pair = np.unique(a * F + b)
+    a, b = pair // F, pair % F
+    ok = (lo[a] <= hi[b]).all(axis=1) & (lo[b] <= hi[a]).all(axis=1)
+    return a[ok], b[ok]
 
 
 def overlap_area(A: np.ndarray, B: np.ndarray, normal: np.ndarray) -> float:

@@ -6,7 +6,7 @@ import logging
 import time
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, UsdShade
+from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import Param, Processor
 from ruinkit.arrays import matrix_to_numpy
@@ -117,7 +117,7 @@ class FractureProcessor(Processor):
             for m in messages:
                 log.warning(m)
             data = dict(layer.customLayerData)
-            data["ruinkitFractureMessages"] = list(messages)
+            data["ruinkitFractureMessages"] = Vt.StringArray(list(messages))
             layer.customLayerData = data
 
     # -- planning -------------------------------------------------------------------------------
