@@ -407,3 +407,17 @@ def test_a_million_faces(tmp_path):
     ruin = Usd.Stage.Open(str(out))
     _, f = samples(ruin, "/World/House/Wall", "primvars:ruin:moss")
     assert f.shape == (2, len(pts)) and f.min() >= 0 and f.max() <= 1 and f[-1].max() > 0
+
+
+def test_rasterise_interpolates_inside_and_wraps():
+    from ruinkit_moss.textures import coverage_map, rasterise
+
+    uv = np.array([[[0, 0], [1, 0], [0, 1]], [[1.0, 1.0], [2.0, 1.0], [1.0, 2.0]]])  # second wraps
+    vals = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    total, count = rasterise(uv, vals, 32, 32)
+    cov = coverage_map(total, count, dilate=0)[..., 0]
+    assert count[31, 0] > 0 and count[0, 31] == 0  # lower-left half only (v up, row 0 at top)
+    # value = u inside the triangle: increases to the right along the bottom row
+    row = cov[31, :30]
+    assert (np.diff(row) >= -1e-9).all() and row[-1] > 0.8
+    assert count[31, 0] >= 2  # both triangles landed on the same texels

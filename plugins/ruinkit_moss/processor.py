@@ -28,6 +28,8 @@ MOSS_PRIMVAR = "primvars:ruin:moss"
 DISPLAY_COLOR = "primvars:displayColor"
 MOSS_AMOUNT = "inputs:mossAmount"
 TEXTURE_DIR = "moss_textures"
+COVERAGE_GRID = 256  # largest side of the grid coverage is rasterised into before baking
+BAKE_PIXELS = 1_000_000  # most texels rasterised per baked look
 SETTLE_YEARS = 1.0  # a falling fragment takes its resting pose's rate this long after it breaks
 
 
@@ -410,6 +412,15 @@ def _default_root(stage: Usd.Stage) -> str:
     raise RuinkitError("the stage has no root prim to hold the moss materials")
 
 
+def _look_key(look: BaseLook) -> tuple:
+    """Materials that look the same share one moss variant."""
+    if look.path is None:
+        return ("<none>",)
+    r = lambda v: tuple(round(float(x), 6) for x in v)  # noqa: E731
+    return (look.texture or "", r(look.scale), r(look.bias), r(look.color), round(look.roughness, 6),
+            look.st_name, look.color_space)
+
+
 def _safe_name(text: str) -> str:
     name = "".join(c if c.isalnum() or c == "_" else "_" for c in text)
     return name if name and not name[0].isdigit() else "M_" + name
@@ -449,32 +460,31 @@ def _author(ctx, targets: list[_Target]) -> None:
     root = _default_root(stage)
     t0 = Usd.TimeCode(0.0)
 
-    # materials: one moss variant per base material (None: meshes without a material)
+    # materials: one moss variant per distinct base look (the town's buildings reference the
+    # same library, so equal looks at different paths share one moss material)
     looks: dict[str | None, BaseLook] = {}
-    mats: dict[str | None, _MossMaterial] = {}
+    mat_key: dict[str | None, tuple] = {}
+    mats: dict[tuple, _MossMaterial] = {}
     used_names: set[str] = set()
-
-    def variant(mat_path: str | None) -> _MossMaterial:
-        if mat_path not in mats:
-            if mat_path not in looks:
-                m = UsdShade.Material(stage.GetPrimAtPath(mat_path)) if mat_path else None
-                looks[mat_path] = read_look(m)
-            base = Sdf.Path(mat_path).name if mat_path else "Default"
+    paths = sorted({t.material for t in targets} | {m for t in targets for _, m in t.subsets},
+                   key=lambda v: (v is not None, v or ""))
+    for mp in paths:
+        look = read_look(UsdShade.Material(stage.GetPrimAtPath(mp)) if mp else None)
+        looks[mp] = look
+        key = _look_key(look)
+        mat_key[mp] = key
+        if key not in mats:
+            base = Sdf.Path(mp).name if mp else "Default"
             name = "Moss_" + _safe_name(base)
             k, unique = 2, name
             while unique in used_names:
                 unique, k = f"{name}_{k}", k + 1
             used_names.add(unique)
-            mats[mat_path] = _MossMaterial(f"{root}/RuinMaterials/{unique}", looks[mat_path])
-        return mats[mat_path]
-
-    for mp in sorted({t.material for t in targets} | {m for t in targets for _, m in t.subsets},
-                     key=lambda v: (v is not None, v or "")):
-        variant(mp)
+            mats[key] = _MossMaterial(f"{root}/RuinMaterials/{unique}", look)
     for i, t in enumerate(targets):
-        mats[t.material].members.append((i, None))
+        mats[mat_key[t.material]].members.append((i, None))
         for sp, mp in t.subsets:
-            mats[mp].members.append((i, sp))
+            mats[mat_key[mp]].members.append((i, sp))
 
     # per-vertex base colours: displayColor, else the texture at the vertex's UV, else the colour
     images: dict[str, np.ndarray | None] = {}
@@ -485,13 +495,28 @@ def _author(ctx, targets: list[_Target]) -> None:
             if images[lk.texture] is None:
                 warnings.warn(f"moss: texture {lk.texture_asset!r} of {lk.path} is missing or unreadable; "
                               "no baked moss texture for it", stacklevel=2)
+    shown: dict[tuple, np.ndarray | None] = {}
+
+    def look_image(lk: BaseLook):
+        """The base texture as the material shows it (UsdUVTexture scale and bias applied)."""
+        key = _look_key(lk)
+        if key not in shown:
+            img = images.get(lk.texture) if lk.texture else None
+            if img is not None:
+                img = np.array(img, dtype=np.float32, copy=True)
+                ch = min(3, img.shape[2])
+                img[..., :ch] = (img[..., :ch] * np.asarray(lk.scale[:ch], np.float32)
+                                 + np.asarray(lk.bias[:ch], np.float32))
+            shown[key] = img
+        return shown[key]
+
     for i, t in enumerate(targets):
-        lk = mats[t.material].look
+        lk = looks[t.material]
         st, interp = read_primvar(stage.GetPrimAtPath(t.path), lk.st_name, t0)
         if st is not None and st.size % 2 == 0:
             t.st = (st.reshape(-1, 2), interp)
         if t.base_colors is None:
-            img = images.get(lk.texture) if lk.texture else None
+            img = look_image(lk)
             uv = to_vertex(t.st[0], t.st[1], t.geom) if (img is not None and t.st) else None
             if uv is not None:
                 t.base_colors = T.sample_nearest(img, uv)
@@ -523,7 +548,7 @@ def _author(ctx, targets: list[_Target]) -> None:
         T.write_image(tile_path, tile)
         tile_rel = f"./{TEXTURE_DIR}/moss_tile.png"
         if params["bake"]:
-            _bake(ctx, targets, mats, images, tile, tex_dir, model)
+            _bake(ctx, targets, mats, look_image, tile, tex_dir, model)
     for mm in mats.values():
         if mm.look.texture:
             mm.base_rel = (_rel_to(mm.look.texture, _final_dir(out_dir)) if out_dir is not None
@@ -552,7 +577,7 @@ def _author(ctx, targets: list[_Target]) -> None:
         scope = Sdf.CreatePrimInLayer(layer, f"{root}/RuinMaterials")
         scope.specifier = Sdf.SpecifierDef
         scope.typeName = "Scope"
-        for key in sorted(mats, key=lambda v: (v is not None, v or "")):
+        for key in sorted(mats, key=lambda k: mats[k].path):
             _write_material(layer, mats[key], amounts[key], codes, tl, tile_rel, params)
         for i, t in enumerate(targets):
             spec = Sdf.CreatePrimInLayer(layer, t.path)
@@ -566,20 +591,27 @@ def _author(ctx, targets: list[_Target]) -> None:
             for k, tc in enumerate(codes):
                 layer.SetTimeSample(a.path, tc, vt_cov[i][k])
                 layer.SetTimeSample(b.path, tc, vt_col[i][k])
-            _bind(spec, mats[t.material].path)
+            _bind(spec, mats[mat_key[t.material]].path)
             for sp, mp in t.subsets:
                 sub = Sdf.CreatePrimInLayer(layer, sp)
                 _prepend_api(sub, ["MaterialBindingAPI"])
-                _bind(sub, mats[mp].path)
+                _bind(sub, mats[mat_key[mp]].path)
 
 
-def _bake(ctx, targets, mats, images, tile, tex_dir: Path, model) -> None:
-    """Moss-blended copies of each textured base material's texture at a few epochs."""
+def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path, model) -> None:
+    """Moss-blended copies of each textured look's texture at a few epochs.
+
+    Coverage is rasterised over the UV triangles of every mesh of the look into a grid of at
+    most COVERAGE_GRID texels a side (coverage is smooth), then resized to the texture.
+    """
     params, tl = ctx.params, ctx.timeline
     n = params["bake_epochs"]
-    for key in sorted(k for k in mats if k is not None):
-        mm = mats[key]
-        img = images.get(mm.look.texture) if mm.look.texture else None
+    bake_years = [(k + 0.5) * tl.years / n for k in range(n)]
+    shown_from = [k * tl.years / n for k in range(n)]
+    task = ctx.progress.task("baking textures", total=len(mats))
+    for mm in sorted(mats.values(), key=lambda m: m.path):
+        task.advance()
+        img = look_image(mm.look)
         if img is None:
             continue
         h, w = img.shape[:2]
@@ -590,12 +622,8 @@ def _bake(ctx, targets, mats, images, tile, tex_dir: Path, model) -> None:
             xs = np.minimum((np.arange(ww) + 0.5) / ww * w, w - 1).astype(int)
             img = img[ys[:, None], xs[None, :]]
             h, w = hh, ww
-        moss = T.tile_to(tile, h, w, params["tile_repeats"])
-        bake_years = [(k + 0.5) * tl.years / n for k in range(n)]
-        shown_from = [k * tl.years / n for k in range(n)]
-        totals = [np.zeros((h, w)) for _ in range(n)]
-        counts = [np.zeros((h, w)) for _ in range(n)]
-        baked_any = False
+        uvs, vals = [], []
+        cache: dict[int, np.ndarray] = {}
         for i, subset in mm.members:
             t = targets[i]
             if not t.st:
@@ -603,24 +631,29 @@ def _bake(ctx, targets, mats, images, tile, tex_dir: Path, model) -> None:
             uv = corner_values(t.st[0], t.st[1], t.geom)
             if uv is None:
                 continue
-            baked_any = True
-            tri_sel = slice(None)
-            if subset is not None or any(s for s in t.subsets):
-                tri_sel = _triangles_of(ctx.stage, t, subset)
-            c = t.coverage(bake_years, model)
-            for k in range(n):
-                s, cnt = T.rasterise(uv[tri_sel], c[k][t.geom.triangles[tri_sel]], w, h)
-                totals[k] += s
-                counts[k] += cnt
-        if not baked_any:  # no mesh of this material has UVs: nothing to place in the texture
+            sel = _triangles_of(ctx.stage, t, subset) if t.subsets else slice(None)
+            if i not in cache:
+                cache[i] = t.coverage(bake_years, model).T  # (vertices, n)
+            uvs.append(uv[sel])
+            vals.append(cache[i][t.geom.triangles[sel]])
+        if not uvs:  # no mesh of this look has UVs: nothing to place in the texture
             continue
+        uv_all, val_all = np.concatenate(uvs), np.concatenate(vals)
+        # grid side: at most COVERAGE_GRID, and small enough that rasterising every triangle
+        # (tiled UVs cover the texture many times over) stays within BAKE_PIXELS
+        e1, e2 = uv_all[:, 1] - uv_all[:, 0], uv_all[:, 2] - uv_all[:, 0]
+        uv_area = float(np.minimum(0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]), 1.0).sum())
+        side = int(np.clip(np.sqrt(BAKE_PIXELS / max(uv_area, 1e-12)), 16, COVERAGE_GRID))
+        gh, gw = min(h, side), min(w, side)
+        total, count = T.rasterise(uv_all, val_all, gw, gh)
+        cov = T.coverage_map(total, count)
+        moss = T.tile_to(tile, h, w, params["tile_repeats"])
         name = Sdf.Path(mm.path).name
         for k in range(n):
-            f = T.coverage_map(totals[k], counts[k])
-            out = T.blend(img, moss, f)
-            rel = f"{TEXTURE_DIR}/{name}_e{k}.png"
+            out = T.blend(img, moss, T.upsample(cov[..., k], h, w))
             T.write_image(tex_dir / f"{name}_e{k}.png", out)
-            mm.baked.append((shown_from[k], "./" + rel))
+            mm.baked.append((shown_from[k], f"./{TEXTURE_DIR}/{name}_e{k}.png"))
+    task.close()
 
 
 def _triangles_of(stage, t: _Target, subset: str | None) -> np.ndarray:
@@ -720,7 +753,10 @@ def _write_material(layer, mm: _MossMaterial, amount: np.ndarray, codes, tl, til
         _input(tex, "st", V.Float2, connect=f"{p}/PreviewST.outputs:result")
         _input(tex, "wrapS", V.Token, value="repeat")
         _input(tex, "wrapT", V.Token, value="repeat")
-        _input(tex, "sourceColorSpace", V.Token, value="auto")
+        _input(tex, "sourceColorSpace", V.Token, value=look.color_space)
+        if not mm.baked:  # the base texture as it is: keep its tint (baked ones have it applied)
+            _input(tex, "scale", V.Float4, value=(*look.scale, 1.0))
+            _input(tex, "bias", V.Float4, value=(*look.bias, 0.0))
         _output(tex, "rgb", V.Float3)
         _input(ps, "diffuseColor", V.Color3f, connect=f"{p}/PreviewTexture.outputs:rgb")
     else:

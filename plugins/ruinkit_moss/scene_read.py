@@ -121,6 +121,9 @@ class BaseLook:
     texture_asset: str | None = None  # the asset path as authored
     texture_found: bool = False
     st_name: str = "st"
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)  # UsdUVTexture scale and bias on rgb
+    bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    color_space: str = "auto"
     notes: list[str] = field(default_factory=list)
 
 
@@ -170,6 +173,13 @@ def read_look(material: UsdShade.Material | None) -> BaseLook:
     fallback = tex.GetInput("fallback")
     if fallback and fallback.Get() is not None:
         look.color = tuple(float(v) for v in fallback.Get())[:3]
+    for name in ("scale", "bias"):
+        inp = tex.GetInput(name)
+        if inp and inp.Get() is not None:
+            setattr(look, name, tuple(float(v) for v in inp.Get())[:3])
+    space = tex.GetInput("sourceColorSpace")
+    if space and space.Get():
+        look.color_space = str(space.Get())
     asset = file_in.Get()
     if isinstance(asset, Sdf.AssetPath) and asset.path:
         look.texture_asset = asset.path

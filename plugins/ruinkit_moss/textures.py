@@ -80,39 +80,67 @@ def tile_to(tile: np.ndarray, height: int, width: int, repeats: float) -> np.nda
 
 
 def rasterise(uv: np.ndarray, values: np.ndarray, width: int, height: int,
-              chunk_pixels: int = 1 << 22) -> tuple[np.ndarray, np.ndarray]:
-    """Splat per-corner values of UV triangles into a (height, width) grid.
+              chunk_pixels: int = 1 << 19) -> tuple[np.ndarray, np.ndarray]:
+    """Splat per-corner values of UV triangles into a (height, width) grid, wrapping.
 
-    uv : (t, 3, 2) float texture coordinates (v up, wrapped into [0, 1))
-    values : (t, 3) float, interpolated barycentrically
-    Returns (sum (h, w) float64, count (h, w) float64). Triangles too small to cover a pixel
-    centre add their centroid value to the pixel under it, so none is lost.
+    uv : (t, 3, 2) float texture coordinates (v up; any range, the texture repeats)
+    values : (t, 3) or (t, 3, k) float, interpolated barycentrically
+    Returns (sum (h, w, k) float64, count (h, w) float64). Triangles too small to cover a
+    pixel centre add their centroid value to the pixel under it, so none is lost; triangles
+    that cover the whole tile once or more (tiled UVs) add their mean value evenly, weighted
+    by how many times they cover it, which keeps the work bounded.
     """
-    total = np.zeros(height * width)
-    count = np.zeros(height * width)
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 3, 2)
-    values = np.asarray(values, dtype=np.float64).reshape(-1, 3)
-    ok = np.isfinite(uv).all(axis=(1, 2)) & np.isfinite(values).all(axis=1)
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim == 2:
+        values = values[:, :, None]
+    k_ch = values.shape[2]
+    size = height * width
+    total = np.zeros((size, k_ch))
+    count = np.zeros(size)
+    ok = np.isfinite(uv).all(axis=(1, 2)) & np.isfinite(values).all(axis=(1, 2))
     uv, values = uv[ok], values[ok]
+
+    def add(flat, vals, weights=None):
+        count[:] += np.bincount(flat, weights=weights, minlength=size)
+        for c in range(k_ch):
+            w = vals[:, c] if weights is None else vals[:, c] * weights
+            total[:, c] += np.bincount(flat, weights=w, minlength=size)
+
     if not len(uv):
-        return total.reshape(height, width), count.reshape(height, width)
+        return total.reshape(height, width, k_ch), count.reshape(height, width)
     uv = uv - np.floor(uv.min(axis=1, keepdims=True))  # move each triangle into [0, 1)+
     px = np.stack([uv[..., 0] * width, (1.0 - uv[..., 1]) * height], axis=-1)  # row 0 at the top
+    px[..., 1] += np.ceil(-px[..., 1].min(axis=1, keepdims=True) / height) * height
     lo = np.floor(px.min(axis=1) - 0.5).astype(np.int64) + 1
     hi = np.floor(px.max(axis=1) - 0.5).astype(np.int64)
-    nx = np.clip(hi[:, 0] - lo[:, 0] + 1, 0, width)
-    ny = np.clip(hi[:, 1] - lo[:, 1] + 1, 0, height)
+    nx = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0)
+    ny = np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
     npx = nx * ny
+    e1, e2 = px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    big = area >= size
+    if big.any():  # tiled: spread evenly
+        times = area[big] / size
+        mean = values[big].mean(axis=1)
+        count[:] += times.sum()
+        total[:] += (mean * times[:, None]).sum(axis=0)[None, :]
+    small = ~big
     # centroid splat (covers sliver and sub-pixel triangles)
-    c = px.mean(axis=1)
-    cx = np.floor(c[:, 0]).astype(np.int64) % width
-    cy = np.floor(c[:, 1]).astype(np.int64) % height
-    flat = cy * width + cx
-    total += np.bincount(flat, weights=values.mean(axis=1), minlength=height * width)
-    count += np.bincount(flat, minlength=height * width)
-    order = np.nonzero(npx > 0)[0]
+    c = px[small].mean(axis=1)
+    flat = (np.floor(c[:, 1]).astype(np.int64) % height) * width + np.floor(c[:, 0]).astype(np.int64) % width
+    add(flat, values[small].mean(axis=1))
+    order = np.nonzero(small & (npx > 0))[0]
     if not len(order):
-        return total.reshape(height, width), count.reshape(height, width)
+        return total.reshape(height, width, k_ch), count.reshape(height, width)
+    # per triangle: the inverse of its edge matrix, so a texel's barycentrics cost 4 products
+    a_pt = px[:, 0]
+    v0, v1 = px[:, 1] - a_pt, px[:, 2] - a_pt
+    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+    good_tri = np.abs(den) > 1e-12
+    den = np.where(good_tri, den, 1.0)
+    inv = np.stack([v1[:, 1] / den, -v1[:, 0] / den, -v0[:, 1] / den, v0[:, 0] / den], axis=1)
+    order = order[good_tri[order]]
     bounds = np.cumsum(npx[order])
     start = 0
     while start < len(order):
@@ -121,46 +149,57 @@ def rasterise(uv: np.ndarray, values: np.ndarray, width: int, height: int,
         sel = order[start:stop]
         start = stop
         reps = npx[sel]
-        tri = np.repeat(np.arange(len(sel)), reps)
+        tri = np.repeat(sel, reps)
         k = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps)
-        ix = lo[sel, 0][tri] + k % nx[sel][tri]
-        iy = lo[sel, 1][tri] + k // nx[sel][tri]
-        p = np.stack([ix + 0.5, iy + 0.5], axis=1)
-        a, b, cc = px[sel, 0][tri], px[sel, 1][tri], px[sel, 2][tri]
-        v0, v1, v2 = b - a, cc - a, p - a
-        d00 = (v0 * v0).sum(1)
-        d01 = (v0 * v1).sum(1)
-        d11 = (v1 * v1).sum(1)
-        d20 = (v2 * v0).sum(1)
-        d21 = (v2 * v1).sum(1)
-        den = d00 * d11 - d01 * d01
-        good = np.abs(den) > 1e-18
-        den = np.where(good, den, 1.0)
-        w1 = (d11 * d20 - d01 * d21) / den
-        w2 = (d00 * d21 - d01 * d20) / den
-        w0 = 1.0 - w1 - w2
-        inside = good & (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
-        vals = values[sel][tri]
-        val = w0 * vals[:, 0] + w1 * vals[:, 1] + w2 * vals[:, 2]
-        flat = (iy % height) * width + (ix % width)
-        total += np.bincount(flat[inside], weights=val[inside], minlength=height * width)
-        count += np.bincount(flat[inside], minlength=height * width)
-    return total.reshape(height, width), count.reshape(height, width)
+        nxt = nx[tri]
+        ix = lo[tri, 0] + k % nxt
+        iy = lo[tri, 1] + k // nxt
+        dx = ix + 0.5 - a_pt[tri, 0]
+        dy = iy + 0.5 - a_pt[tri, 1]
+        m = inv[tri]
+        w1 = m[:, 0] * dx + m[:, 1] * dy
+        w2 = m[:, 2] * dx + m[:, 3] * dy
+        inside = (w1 >= -1e-9) & (w2 >= -1e-9) & (w1 + w2 <= 1 + 1e-9)
+        tri, w1, w2 = tri[inside], w1[inside][:, None], w2[inside][:, None]
+        vals = values[tri]
+        val = vals[:, 0] + w1 * (vals[:, 1] - vals[:, 0]) + w2 * (vals[:, 2] - vals[:, 0])
+        flat = (iy[inside] % height) * width + (ix[inside] % width)
+        add(flat, val)
+    return total.reshape(height, width, k_ch), count.reshape(height, width)
+
+
+def upsample(image: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Bilinear, wrapping resize of a (h, w) map to (height, width)."""
+    h, w = image.shape
+    if (h, w) == (height, width):
+        return image
+    ys = (np.arange(height) + 0.5) * h / height - 0.5
+    xs = (np.arange(width) + 0.5) * w / width - 0.5
+    y0, x0 = np.floor(ys).astype(np.int64), np.floor(xs).astype(np.int64)
+    fy, fx = (ys - y0)[:, None], (xs - x0)[None, :]
+    y0, y1 = y0 % h, (y0 + 1) % h
+    x0, x1 = x0 % w, (x0 + 1) % w
+    top = image[y0][:, x0] * (1 - fx) + image[y0][:, x1] * fx
+    bot = image[y1][:, x0] * (1 - fx) + image[y1][:, x1] * fx
+    return top * (1 - fy) + bot * fy
 
 
 def coverage_map(total: np.ndarray, count: np.ndarray, dilate: int = 2) -> np.ndarray:
-    """Mean coverage per texel (h, w) in [0, 1], grown ``dilate`` texels into empty ones so
-    filtering at UV-island borders does not pull in uncovered texels."""
-    cov = np.divide(total, count, out=np.zeros_like(total), where=count > 0)
+    """Mean coverage per texel, (h, w, k) in [0, 1], grown ``dilate`` texels into empty ones
+    so filtering at UV-island borders does not pull in uncovered texels.
+
+    total : (h, w, k) float, count : (h, w) float (from :func:`rasterise`)
+    """
     have = count > 0
+    cov = np.where(have[..., None], total / np.maximum(count, 1e-12)[..., None], 0.0)
     for _ in range(int(dilate)):
         acc = np.zeros_like(cov)
-        num = np.zeros_like(cov)
-        for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-            acc += np.roll(np.where(have, cov, 0.0), (dy, dx), axis=(0, 1))
-            num += np.roll(have, (dy, dx), axis=(0, 1))
+        num = np.zeros(count.shape)
+        for shift in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            acc += np.roll(np.where(have[..., None], cov, 0.0), shift, axis=(0, 1))
+            num += np.roll(have, shift, axis=(0, 1))
         grow = ~have & (num > 0)
-        cov[grow] = acc[grow] / num[grow]
+        cov[grow] = acc[grow] / num[grow][:, None]
         have = have | grow
     return np.clip(cov, 0.0, 1.0)
 
