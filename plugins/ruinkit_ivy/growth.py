@@ -251,8 +251,7 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         plant_steps[pid] = 1
         reach = plants.max_adhesion[pid]
         adh = np.where(near[:, None], -n * (1.0 - np.minimum(d, reach) / reach)[:, None], 0.0)
-        pdir = _unit(to_light[None] - np.einsum("ij,j->i", n, to_light)[:, None] * n,
-                     np.broadcast_to(to_light, (len(pid), 3)))
+        pdir = np.broadcast_to(up, (len(pid), 3)).copy()  # Luft: a root starts upwards
         tip = dict(pos=plants.root[pid].astype(float), pdir=pdir, adh=adh, normal=n,
                    floating=np.zeros(len(pid)), path=np.zeros(len(pid)), doom=doom,
                    plant=pid, branch=bids, local=np.zeros(len(pid), np.int64),
@@ -388,7 +387,7 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
         birth = birth[live]
 
     sprouts = _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_plant,
-                      branch_count, birth, to_light)
+                      branch_count, birth, up, to_light)
     parts = ([rest] if rest is not None else []) + [grown] + ([sprouts] if sprouts else [])
     if len(parts) == 1:
         return grown
@@ -403,7 +402,7 @@ def _sorted(t):
 
 
 def _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_plant, branch_count,
-            birth, to_light):
+            birth, up, to_light):
     """New branches sprouting from live branches (Luft: more in the middle of a branch)."""
     m = len(grown["plant"])
     if m == 0:
@@ -458,9 +457,10 @@ def _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_pl
     support = nodes.view("support")[src].copy()
     seed = plants.seed[pc]
     r = hash_unit_vectors(seed, local, np.zeros(n_new, np.int64), 6)
-    v = r + to_light[None]
+    # upwards (Luft), a little at random and towards the light, along the surface it is on
+    v = up[None] + 0.5 * r + plants.light_bias[pc][:, None] * to_light[None]
     v = v - np.where(scling, np.einsum("ij,ij->i", v, normal), 0.0)[:, None] * normal
-    pdir = _unit(v, np.broadcast_to(to_light, (n_new, 3)))
+    pdir = _unit(v, r)
     nb = birth[cand]
     first = nodes.n
     nodes.append(pos=pos, birth=nb, plant=pc.astype(np.int32), branch=bids, k=np.zeros(n_new, np.int32),
