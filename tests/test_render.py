@@ -156,7 +156,7 @@ def test_scene_data_reads_ivy_leaves_moss_and_textures(tiny):
     assert np.allclose(stem.points, np.array(curves.GetPointsAttr().Get(tc)), atol=1e-6)
     assert np.allclose(stem.widths, np.array(curves.GetWidthsAttr().Get(tc)), atol=1e-7)
     # leaves: one quad per instance, centred on the instancer's positions of that time
-    leaves = [m for m in data.meshes if m.instanced]
+    leaves = [m for m in data.all_meshes() if m.instanced]
     assert len(leaves) == 1 and len(leaves[0].triangles) == 6 * 2
     centres = leaves[0].points.reshape(6, 4, 3).mean(axis=1)
     positions = np.array(UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Ivy/Leaves")).GetPositionsAttr().Get(tc))

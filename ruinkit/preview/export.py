@@ -252,7 +252,7 @@ def scene_meshes(stage, timecode: float, keep_axes: bool = False) -> list[tuple[
                 baseColorTexture=image, metallicFactor=0.0, roughnessFactor=0.8)
         return materials[key]
 
-    for piece in data.meshes:
+    for piece in data.all_meshes():
         if not len(piece.triangles):
             continue
         points = piece.points @ axes

@@ -140,75 +140,76 @@ def _flat_normals(corners: np.ndarray) -> np.ndarray:
     return np.repeat(n, 3, axis=0).astype(np.float32)
 
 
-def ribbons(data: SceneData, eye: np.ndarray, px_per_unit_at_1: float) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-facing ribbons for every curve segment: (corners (6k, 3), colours (6k, 3)).
+FLOATS = 15  # pos 3, normal 3, colour 3, uv 2, moss colour 3 + coverage 1
+SEGMENT_FLOATS = 14  # p0 3, p1 3, widths 2, colour0 3, colour1 3
+_QUAD = np.array([[0, -1], [0, 1], [1, 1], [0, -1], [1, 1], [1, -1]], np.float32)  # (t, side)
 
-    A ribbon is at least 1.2 pixels wide so thin ivy stems stay visible from afar.
-    """
-    out_p, out_c = [], []
+
+def piece_vertices(m) -> tuple[str | None, np.ndarray]:
+    """(texture or None, (t * 3, 15) float32 interleaved corners) of one MeshPiece."""
+    corners = m.corners
+    n = len(corners)
+    textured = bool(m.texture and m.corner_uvs is not None)
+    uv = m.corner_uvs.reshape(-1, 2) if textured else np.zeros((n, 2), np.float32)
+    moss = np.zeros((n, 4), np.float32)
+    if m.corner_moss is not None:
+        moss[:, :3] = m.moss_color
+        moss[:, 3] = m.corner_moss.reshape(-1)
+    arr = np.concatenate([corners, _flat_normals(corners), m.corner_colors.reshape(-1, 3), uv, moss], axis=1)
+    arr = arr.astype(np.float32).reshape(-1, 3, FLOATS)
+    arr = arr[np.isfinite(arr).all(axis=(1, 2))]
+    return (m.texture if textured else None), np.ascontiguousarray(arr.reshape(-1, FLOATS))
+
+
+def batches(data: SceneData) -> dict:
+    """The non-instanced meshes as interleaved vertex arrays (n, 15) float32 [pos, normal,
+    colour, uv, moss rgba], keyed by texture path (or None)."""
+    groups: dict = {}
+    for m in data.meshes:
+        if len(m.triangles):
+            key, arr = piece_vertices(m)
+            groups.setdefault(key, []).append(arr)
+    return {k: np.concatenate(v) for k, v in groups.items()}
+
+
+def instance_batches(data: SceneData) -> list[tuple[str | None, np.ndarray, np.ndarray]]:
+    """(texture, prototype vertices (n, 15), instance matrices (k, 16) float32) per InstanceSet;
+    a matrix row-major as USD writes it is the column-major GL matrix of the same transform."""
+    out = []
+    for inst in data.instances:
+        if not len(inst.matrices) or not len(inst.piece.triangles):
+            continue
+        key, arr = piece_vertices(inst.piece)
+        mats = inst.matrices.reshape(-1, 16).astype(np.float32)
+        mats = mats[np.isfinite(mats).all(axis=1)]
+        if len(arr) and len(mats):
+            out.append((key, arr, np.ascontiguousarray(mats)))
+    return out
+
+
+def segments(data: SceneData) -> np.ndarray:
+    """Every curve segment as one ribbon instance: (k, 14) float32 [p0, p1, w0, w1, c0, c1].
+
+    Segments of zero length (points not grown yet sit at the tip) or zero width (withered)
+    are left out."""
+    out = []
     for c in data.curves:
         if len(c.points) < 2:
             continue
-        ends = np.cumsum(c.counts)
         valid = np.ones(len(c.points), bool)
-        valid[ends - 1] = False  # the last point of a curve starts no segment
+        valid[np.cumsum(c.counts) - 1] = False  # the last point of a curve starts no segment
         i0 = np.nonzero(valid)[0]
         i0 = i0[i0 + 1 < len(c.points)]
         p0, p1 = c.points[i0], c.points[i0 + 1]
         w0, w1 = c.widths[i0], c.widths[i0 + 1]
-        mid = (p0 + p1) / 2
-        t = p1 - p0
-        v = eye - mid
-        side = np.cross(t, v)
-        norm = np.linalg.norm(side, axis=1, keepdims=True)
-        ok = (norm[:, 0] > 1e-12) & (np.maximum(w0, w1) > 0)  # withered or not yet grown: nothing
-        side = side[ok] / norm[ok]
-        p0, p1, w0, w1, v = p0[ok], p1[ok], w0[ok], w1[ok], v[ok]
-        dist = np.linalg.norm(v, axis=1)
-        min_w = 1.2 * dist / px_per_unit_at_1
-        h0 = (np.maximum(w0, min_w) / 2)[:, None] * side
-        h1 = (np.maximum(w1, min_w) / 2)[:, None] * side
-        a, b, cc, d = p0 - h0, p0 + h0, p1 + h1, p1 - h1
-        quad = np.stack([a, b, cc, a, cc, d], axis=1).reshape(-1, 3)
-        col0, col1 = c.colors[i0][ok], c.colors[i0 + 1][ok]
-        cols = np.stack([col0, col0, col1, col0, col1, col1], axis=1).reshape(-1, 3)
-        out_p.append(quad)
-        out_c.append(cols)
-    if not out_p:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
-    return np.concatenate(out_p).astype(np.float32), np.concatenate(out_c).astype(np.float32)
-
-
-FLOATS = 15  # pos 3, normal 3, colour 3, uv 2, moss colour 3 + coverage 1
-
-
-def batches(data: SceneData, eye: np.ndarray, px_per_unit_at_1: float) -> dict:
-    """Interleaved vertex arrays (n, 15) float32 [pos, normal, colour, uv, moss rgba] keyed by
-    texture path (or None)."""
-    groups: dict = {}
-    for m in data.meshes:
-        if not len(m.triangles):
-            continue
-        corners = m.corners
-        n = len(corners)
-        textured = bool(m.texture and m.corner_uvs is not None)
-        uv = m.corner_uvs.reshape(-1, 2) if textured else np.zeros((n, 2), np.float32)
-        moss = np.zeros((n, 4), np.float32)
-        if m.corner_moss is not None:
-            moss[:, :3] = m.moss_color
-            moss[:, 3] = m.corner_moss.reshape(-1)
-        arr = np.concatenate([corners, _flat_normals(corners), m.corner_colors.reshape(-1, 3), uv, moss], axis=1)
-        groups.setdefault(m.texture if textured else None, []).append(arr.astype(np.float32))
-    rp, rc = ribbons(data, eye, px_per_unit_at_1)
-    if len(rp):
-        arr = np.concatenate([rp, _flat_normals(rp), rc, np.zeros((len(rp), 6), np.float32)], axis=1)
-        groups.setdefault(None, []).append(arr)
-    out = {}
-    for key, parts in groups.items():
-        arr = np.concatenate(parts).reshape(-1, 3, FLOATS)
-        finite = np.isfinite(arr).all(axis=(1, 2))
-        out[key] = np.ascontiguousarray(arr[finite].reshape(-1, FLOATS))
-    return out
+        ok = (np.linalg.norm(p1 - p0, axis=1) > 1e-9) & (np.maximum(w0, w1) > 0)
+        if ok.any():
+            out.append(np.concatenate([p0[ok], p1[ok], w0[ok, None], w1[ok, None], c.colors[i0][ok],
+                                       c.colors[i0 + 1][ok]], axis=1))
+    if not out:
+        return np.zeros((0, SEGMENT_FLOATS), np.float32)
+    arr = np.concatenate(out).astype(np.float32)
+    return np.ascontiguousarray(arr[np.isfinite(arr).all(axis=1)])
 
 
 # --------------------------------------------------------------------------------------------
@@ -224,6 +225,46 @@ void main() {
     gl_Position = mvp * vec4(in_pos, 1.0);
     v_pos = in_pos; v_normal = in_normal; v_color = in_color; v_uv = in_uv; v_moss = in_moss;
     v_light = light_mvp * vec4(in_pos, 1.0);
+}
+"""
+
+_VS_INSTANCED = """
+#version 330
+uniform mat4 mvp;
+uniform mat4 light_mvp;
+in vec3 in_pos; in vec3 in_normal; in vec3 in_color; in vec2 in_uv; in vec4 in_moss; in mat4 in_model;
+out vec3 v_pos; out vec3 v_normal; out vec3 v_color; out vec2 v_uv; out vec4 v_light; out vec4 v_moss;
+void main() {
+    vec4 world = in_model * vec4(in_pos, 1.0);
+    gl_Position = mvp * world;
+    v_pos = world.xyz; v_normal = mat3(in_model) * in_normal; v_color = in_color; v_uv = in_uv; v_moss = in_moss;
+    v_light = light_mvp * world;
+}
+"""
+
+# Ivy stems: one instance per segment, a quad turned to the camera, at least min_w * distance wide.
+_VS_CURVE = """
+#version 330
+uniform mat4 mvp;
+uniform mat4 light_mvp;
+uniform vec3 eye;
+uniform float min_w;
+in vec2 in_corner;
+in vec3 in_p0; in vec3 in_p1; in vec2 in_w; in vec3 in_c0; in vec3 in_c1;
+out vec3 v_pos; out vec3 v_normal; out vec3 v_color; out vec2 v_uv; out vec4 v_light; out vec4 v_moss;
+void main() {
+    float t = in_corner.x;
+    vec3 p = mix(in_p0, in_p1, t);
+    vec3 tang = in_p1 - in_p0;
+    vec3 v = eye - p;
+    vec3 side = cross(tang, v);
+    float ls = length(side);
+    side = ls > 0.0 ? side / ls : vec3(0.0);
+    float w = max(mix(in_w.x, in_w.y, t), min_w * length(v));
+    vec3 world = p + side * (0.5 * w * in_corner.y);
+    gl_Position = mvp * vec4(world, 1.0);
+    v_pos = world; v_normal = cross(side, tang); v_color = mix(in_c0, in_c1, t); v_uv = vec2(0.0);
+    v_moss = vec4(0.0); v_light = light_mvp * vec4(world, 1.0);
 }
 """
 
@@ -267,6 +308,12 @@ _SHADOW_VS = """
 uniform mat4 light_mvp;
 in vec3 in_pos;
 void main() { gl_Position = light_mvp * vec4(in_pos, 1.0); }
+"""
+_SHADOW_VS_INSTANCED = """
+#version 330
+uniform mat4 light_mvp;
+in vec3 in_pos; in mat4 in_model;
+void main() { gl_Position = light_mvp * (in_model * vec4(in_pos, 1.0)); }
 """
 _SHADOW_FS = """
 #version 330
@@ -321,7 +368,11 @@ class Renderer:
             self.samples = 0
         ctx = self.ctx
         self.prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
+        self.prog_inst = ctx.program(vertex_shader=_VS_INSTANCED, fragment_shader=_FS)
+        self.prog_curve = ctx.program(vertex_shader=_VS_CURVE, fragment_shader=_FS)
         self.shadow_prog = ctx.program(vertex_shader=_SHADOW_VS, fragment_shader=_SHADOW_FS)
+        self.shadow_prog_inst = ctx.program(vertex_shader=_SHADOW_VS_INSTANCED, fragment_shader=_SHADOW_FS)
+        self._quad = ctx.buffer(_QUAD.tobytes())
         size = (self.width, self.height)
         self.fbo_ms = ctx.framebuffer(
             color_attachments=[ctx.renderbuffer(size, 4, samples=self.samples)],
@@ -364,23 +415,37 @@ class Renderer:
         aspect = self.width / self.height
         eye = view.eye
         px_per_unit = self.height / (2 * math.tan(view.fovy / 2))
-        arrays = batches(data, eye, px_per_unit)
         bounds = bounds or data.bounds()
         up = up_vector(data.up_axis)
         light_dir = data.light.direction if data.light is not None else default_sun(data.up_axis)
         light_color = data.light.color if data.light is not None else np.ones(3, np.float32)
-        vaos = []
-        for key, arr in arrays.items():
+        fmt = ("3f 3f 3f 2f 4f", "in_pos", "in_normal", "in_color", "in_uv", "in_moss")
+        buffers, draws, shadow_draws = [], [], []  # draws: (program, vao, texture, instances)
+        for key, arr in batches(data).items():
             vbo = ctx.buffer(arr.tobytes())
-            vao = ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f 4f", "in_pos", "in_normal", "in_color", "in_uv", "in_moss")])
-            svao = ctx.vertex_array(self.shadow_prog, [(vbo, "3f 48x", "in_pos")])
-            vaos.append((key, vbo, vao, svao))
+            buffers.append(vbo)
+            draws.append((self.prog, ctx.vertex_array(self.prog, [(vbo, *fmt)]), key, None))
+            shadow_draws.append((ctx.vertex_array(self.shadow_prog, [(vbo, "3f 48x", "in_pos")]), None))
+        for key, arr, mats in instance_batches(data):
+            vbo, ibo = ctx.buffer(arr.tobytes()), ctx.buffer(mats.tobytes())
+            buffers += [vbo, ibo]
+            draws.append((self.prog_inst, ctx.vertex_array(self.prog_inst, [(vbo, *fmt), (ibo, "16f/i", "in_model")]),
+                          key, len(mats)))
+            shadow_draws.append((ctx.vertex_array(self.shadow_prog_inst, [(vbo, "3f 48x", "in_pos"),
+                                                                          (ibo, "16f/i", "in_model")]), len(mats)))
+        segs = segments(data)
+        if len(segs):
+            sbo = ctx.buffer(segs.tobytes())
+            buffers.append(sbo)
+            vao = ctx.vertex_array(self.prog_curve, [(self._quad, "2f", "in_corner"),
+                                                     (sbo, "3f 3f 2f 3f 3f/i", "in_p0", "in_p1", "in_w", "in_c0", "in_c1")])
+            draws.append((self.prog_curve, vao, None, len(segs)))
         stats.build_s = _time.perf_counter() - t0
 
         t0 = _time.perf_counter()
         mvp = view.projection(aspect) @ view.view
         light_mvp = np.eye(4)
-        use_shadow = bounds is not None and bool(vaos)
+        use_shadow = bounds is not None and bool(shadow_draws)
         if use_shadow:
             lo, hi = (np.asarray(b, float) for b in bounds)
             center, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
@@ -392,30 +457,33 @@ class Renderer:
             ctx.enable(self.moderngl.DEPTH_TEST)
             ctx.disable(self.moderngl.CULL_FACE)
             ctx.polygon_offset = (1.5, 4.0)
-            self.shadow_prog["light_mvp"].write(_gl(light_mvp))
-            for _, _, _, svao in vaos:
-                svao.render()
+            for prog in (self.shadow_prog, self.shadow_prog_inst):
+                prog["light_mvp"].write(_gl(light_mvp))
+            for vao, instances in shadow_draws:
+                vao.render(instances=instances) if instances else vao.render()
             ctx.polygon_offset = (0.0, 0.0)
         self.fbo_ms.use()
         self.fbo_ms.clear(*SKY, 1.0, depth=1.0)
         ctx.enable(self.moderngl.DEPTH_TEST)
-        prog = self.prog
-        prog["mvp"].write(_gl(mvp))
-        prog["light_mvp"].write(_gl(light_mvp))
-        prog["light_dir"].value = tuple(float(x) for x in light_dir)
-        prog["light_color"].value = tuple(float(x) for x in light_color)
-        prog["eye"].value = tuple(float(x) for x in eye)
-        prog["up"].value = tuple(float(x) for x in up)
-        prog["texel"].value = (1.0 / self.shadow_size, 1.0 / self.shadow_size)
-        prog["use_shadow"].value = use_shadow
-        prog["shadow_map"].value = 0
-        prog["tex"].value = 1
+        for prog in (self.prog, self.prog_inst, self.prog_curve):
+            uniforms = {"mvp": _gl(mvp), "light_mvp": _gl(light_mvp)}
+            for name, value in uniforms.items():
+                prog[name].write(value)
+            values = {"light_dir": tuple(float(x) for x in light_dir), "light_color": tuple(float(x) for x in light_color),
+                      "eye": tuple(float(x) for x in eye), "up": tuple(float(x) for x in up),
+                      "texel": (1.0 / self.shadow_size, 1.0 / self.shadow_size), "use_shadow": use_shadow,
+                      "shadow_map": 0, "tex": 1}
+            for name, value in values.items():
+                if name in prog:
+                    prog[name].value = value
+        self.prog_curve["min_w"].value = 1.2 / px_per_unit
         self.shadow_tex.use(location=0)
-        for key, _, vao, _ in vaos:
+        for prog, vao, key, instances in draws:
             tex = self._texture(key) if key else self._white
             tex.use(location=1)
-            prog["use_tex"].value = bool(key)
-            vao.render()
+            if "use_tex" in prog:
+                prog["use_tex"].value = bool(key)
+            vao.render(instances=instances) if instances else vao.render()
         ctx.finish()
         stats.draw_s = _time.perf_counter() - t0
 
@@ -424,10 +492,12 @@ class Renderer:
             ctx.copy_framebuffer(self.fbo, self.fbo_ms)
         raw = self.fbo.read(components=3, alignment=1)
         image = np.frombuffer(raw, np.uint8).reshape(self.height, self.width, 3)[::-1].copy()
-        for _, vbo, vao, svao in vaos:
+        for _, vao, _, _ in draws:
             vao.release()
-            svao.release()
-            vbo.release()
+        for vao, _ in shadow_draws:
+            vao.release()
+        for b in buffers:
+            b.release()
         stats.readback_s = _time.perf_counter() - t0
         return image, stats
 

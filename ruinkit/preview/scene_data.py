@@ -91,24 +91,65 @@ class Light:
 
 
 @dataclass
+class InstanceSet:
+    """One prototype mesh piece drawn at many places (a PointInstancer).
+
+    piece : the prototype's triangles in the prototype root's space
+    matrices : (k, 4, 4) float64 row-vector world matrices (instance xform @ instancer world);
+        instances with a zero scale (not grown yet) and masked ones are left out
+    """
+
+    path: str
+    piece: MeshPiece
+    matrices: np.ndarray
+
+    def expand(self) -> MeshPiece:
+        """All instances as one world-space MeshPiece (for exporters and tests)."""
+        piece, m = self.piece, self.matrices
+        k = len(m)
+        pts = np.einsum("vi,kij->kvj", piece.points, m[:, :3, :3]) + m[:, None, 3, :3]
+        offs = (np.arange(k) * len(piece.points))[:, None, None]
+        tris = (piece.triangles[None] + offs).reshape(-1, 3).astype(np.int32)
+
+        def rep(a):
+            return None if a is None else np.broadcast_to(a, (k,) + a.shape).reshape((-1,) + a.shape[1:])
+
+        colors, uvs, moss = rep(piece.corner_colors), rep(piece.corner_uvs), rep(piece.corner_moss)
+        return MeshPiece(self.path, pts.reshape(-1, 3), tris, colors, uvs, piece.texture, piece.material,
+                         piece.diffuse, piece.opacity, instanced=True, corner_moss=moss, moss_color=piece.moss_color)
+
+
+@dataclass
 class SceneData:
     time: float
     meshes: list[MeshPiece] = field(default_factory=list)
+    instances: list[InstanceSet] = field(default_factory=list)
     curves: list[CurveSet] = field(default_factory=list)
     light: Light | None = None
     up_axis: str = "Z"
 
     @property
     def triangle_count(self) -> int:
-        return int(sum(len(m.triangles) for m in self.meshes))
+        return int(sum(len(m.triangles) for m in self.meshes)
+                   + sum(len(i.piece.triangles) * len(i.matrices) for i in self.instances))
+
+    def all_meshes(self) -> list[MeshPiece]:
+        """Meshes with the instances expanded into world-space pieces."""
+        return self.meshes + [i.expand() for i in self.instances if len(i.matrices)]
 
     def is_empty(self) -> bool:
-        return not any(len(m.triangles) for m in self.meshes) and not any(len(c.points) for c in self.curves)
+        return (not any(len(m.triangles) for m in self.meshes) and not any(len(c.points) for c in self.curves)
+                and not any(len(i.matrices) for i in self.instances))
+
+    def _points(self) -> list[np.ndarray]:
+        parts = [m.points[np.unique(m.triangles)] for m in self.meshes if len(m.triangles)]
+        parts += [c.points for c in self.curves if len(c.points)]
+        parts += [i.matrices[:, 3, :3] for i in self.instances if len(i.matrices)]
+        return parts
 
     def sample_points(self, limit: int = 50000) -> np.ndarray:
         """(k, 3) up to ``limit`` of the drawn points (evenly strided), for framing."""
-        parts = [m.points[np.unique(m.triangles)] for m in self.meshes if len(m.triangles)]
-        parts += [c.points for c in self.curves if len(c.points)]
+        parts = self._points()
         if not parts:
             return np.zeros((0, 3))
         pts = np.concatenate(parts)
@@ -117,9 +158,8 @@ class SceneData:
         return pts[::step]
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(lo, hi) world-space bounds of everything drawn, or None when empty."""
-        parts = [m.points[np.unique(m.triangles)] for m in self.meshes if len(m.triangles)]
-        parts += [c.points for c in self.curves if len(c.points)]
+        """(lo, hi) world-space bounds of everything drawn (instances by their origins), or None."""
+        parts = self._points()
         if not parts:
             return None
         pts = np.concatenate(parts)
@@ -511,7 +551,7 @@ class SceneReader:
         self._protos[key] = pieces
         return pieces
 
-    def _instances(self, prim: Usd.Prim, world: np.ndarray, time) -> list[MeshPiece]:
+    def _instances(self, prim: Usd.Prim, world: np.ndarray, time) -> list[InstanceSet]:
         inst = UsdGeom.PointInstancer(prim)
         proto_paths = inst.GetPrototypesRel().GetForwardedTargets()
         indices = _np(inst.GetProtoIndicesAttr().Get(time), np.int64)
@@ -524,7 +564,8 @@ class SceneReader:
             raise RuinkitError(f"{prim.GetPath()}: PointInstancer arrays do not match its protoIndices")
         mask = inst.ComputeMaskAtTime(time)
         keep = np.asarray(mask, bool) if mask else np.ones(len(indices), bool)
-        pieces = []
+        keep &= np.abs(np.linalg.det(mats[:, :3, :3])) > 1e-15  # leaves not grown yet
+        sets = []
         for p, proto_path in enumerate(proto_paths):
             sel = keep & (indices == p)
             proto = self.stage.GetPrimAtPath(proto_path)
@@ -532,21 +573,8 @@ class SceneReader:
                 continue
             m = mats[sel] @ world  # (k, 4, 4) row-vector convention
             for piece in self._prototype_pieces(proto, time):
-                pts = np.einsum("vi,kij->kvj", piece.points, m[:, :3, :3]) + m[:, None, 3, :3]
-                n_pts = len(piece.points)
-                offs = (np.arange(len(m)) * n_pts)[:, None, None]
-                tris = (piece.triangles[None] + offs).reshape(-1, 3).astype(np.int32)
-                k = len(m)
-                colors = np.broadcast_to(piece.corner_colors, (k,) + piece.corner_colors.shape).reshape(-1, 3, 3)
-                uvs = None if piece.corner_uvs is None else \
-                    np.broadcast_to(piece.corner_uvs, (k,) + piece.corner_uvs.shape).reshape(-1, 3, 2)
-                moss = None if piece.corner_moss is None else \
-                    np.broadcast_to(piece.corner_moss, (k,) + piece.corner_moss.shape).reshape(-1, 3)
-                pieces.append(MeshPiece(f"{prim.GetPath()}[{proto_path.name}/{Path(piece.path).name}]",
-                                        pts.reshape(-1, 3), tris, colors, uvs, piece.texture, piece.material,
-                                        piece.diffuse, piece.opacity, instanced=True, corner_moss=moss,
-                                        moss_color=piece.moss_color))
-        return pieces
+                sets.append(InstanceSet(f"{prim.GetPath()}[{proto_path.name}/{Path(piece.path).name}]", piece, m))
+        return sets
 
     # lights ----------------------------------------------------------------------------------
     def _light(self, prim: Usd.Prim, world: np.ndarray) -> Light:
@@ -576,7 +604,7 @@ class SceneReader:
                     continue
             if prim.IsA(UsdGeom.PointInstancer):
                 world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
-                data.meshes.extend(self._instances(prim, world, tc))
+                data.instances.extend(self._instances(prim, world, tc))
                 it.PruneChildren()
             elif prim.IsA(UsdGeom.Mesh):
                 world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
