@@ -31,6 +31,9 @@ BUILDINGS = SHARED / "bench" / "buildings"
 
 # Blender IvyGen (../shared/README.md): nodes, leaves, seconds
 BLENDER = {"a_house_1floor": (97_719, 99_530, 2.2), "c_facade_8floor": (85_314, 102_261, 2.3)}
+# IvyGen's node count comes from its own branching rules; this many branches gives a plant
+# of about its size (~100k nodes) with Luft's other defaults, so the rates compare like for like
+MAX_BRANCHES = 1000
 ROOTS = {"a_house_1floor": (2.8, -0.02, 0.02), "c_facade_8floor": (3.0, -0.35, 0.02)}
 
 
@@ -89,14 +92,18 @@ def run(stage, years=50.0, seed=0, **settings):
 def _line(label, res, blender=None):
     s = res["seconds"]
     grow = s["grow"]
+    cpu = s["grow.cpu"]
     rate = res["nodes"] / grow
-    text = (f"{label:<18} {res['nodes']:>8,} nodes {res['leaves']:>8,} leaves  grow {grow:6.2f} s "
-            f"({rate:>9,.0f} nodes/s, {res['leaves'] / grow:>9,.0f} leaves/s)  "
-            f"read {s['read']:.2f} s, write {s['write']:.2f} s; in growth: rays {s['grow.rays']:.2f} s, "
-            f"BVH {s['grow.index']:.2f} s, numpy {grow - s['grow.rays'] - s['grow.index']:.2f} s")
+    text = (f"{label:<18} {res['nodes']:>9,} nodes {res['leaves']:>9,} leaves; growth {grow:6.2f} s wall, "
+            f"{cpu:6.2f} s CPU: {rate:>9,.0f} nodes/s wall ({res['nodes'] / cpu:,.0f}/s CPU), "
+            f"{res['leaves'] / grow:,.0f} leaves/s wall\n{'':<18} where the time goes: read {s['read']:.2f} s, "
+            f"growth {grow:.2f} s (Embree rays {s['grow.rays']:.2f} s, BVH builds {s['grow.index']:.2f} s, "
+            f"numpy {grow - s['grow.rays'] - s['grow.index']:.2f} s), leaves + USD authoring {s['write']:.2f} s; "
+            f"processor {s['total']:.2f} s wall, {s['cpu']:.2f} s CPU")
     if blender:
         bn, bl, bs = blender
-        text += f"\n{'':<18} Blender IvyGen {bn:,} nodes {bl:,} leaves in {bs} s ({bn / bs:,.0f} nodes/s): ours {rate / (bn / bs):.1f}x"
+        text += (f"\n{'':<18} Blender IvyGen: {bn:,} nodes, {bl:,} leaves in {bs} s ({bn / bs:,.0f} nodes/s): "
+                 f"ours {rate / (bn / bs):.1f}x by wall clock, {res['nodes'] / cpu / (bn / bs):.1f}x by CPU time")
     print(text, flush=True)
 
 
@@ -104,7 +111,8 @@ def length_over_time(res):
     """(years, metres of visible stem) from the authored layer."""
     stage = Usd.Stage.Open(res["layer"])
     tl = res["timeline"]
-    curves = [UsdGeom.BasisCurves(p) for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)]
+    # the layer alone: its ancestors are overs, so walk every prim
+    curves = [UsdGeom.BasisCurves(p) for p in stage.TraverseAll() if p.IsA(UsdGeom.BasisCurves)]
     ys = np.linspace(0, tl.years, 51)
     total = []
     for y in ys:
@@ -128,7 +136,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=1, help="runs per scene (the best is printed)")
     ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args(argv)
-    print("ivy benchmark (wall clock; on a shared machine the figures vary)")
+    import os
+
+    print(f"ivy benchmark; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+          "(on a shared machine wall-clock figures vary; CPU time is steadier)")
     curves = {}
     for name in ("a_house_1floor", "c_facade_8floor"):
         obj = BUILDINGS / f"{name}.obj"
@@ -138,7 +149,7 @@ def main(argv=None) -> int:
         best = None
         for _ in range(args.repeat):
             res = run(house_stage(obj, ROOTS[name]), autoRoots=False, maxLength=6.0, size=0.02,
-                      maxBranches=100000, startYear=0.0)
+                      maxBranches=MAX_BRANCHES, startYear=0.0)
             if best is None or res["seconds"]["grow"] < best["seconds"]["grow"]:
                 best = res
         _line(name, best, BLENDER[name])
@@ -151,8 +162,7 @@ def main(argv=None) -> int:
             if best is None or res["seconds"]["grow"] < best["seconds"]["grow"]:
                 best = res
         _line("sample town", best)
-        print(f"{'':<18} {best['plants']} plants; whole processor {best['seconds']['total']:.2f} s "
-              f"(goal: 200,000 nodes in under 4 s)")
+        print(f"{'':<18} {best['plants']} plants (goal: 200,000 nodes over the town in under 4 s)")
         curves["sample town"] = best
     if not args.no_plot and curves:
         import matplotlib

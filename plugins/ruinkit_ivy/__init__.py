@@ -128,6 +128,7 @@ def grow_stage(ctx) -> dict:
     import time as _time
 
     t0 = _time.perf_counter()
+    c0 = _time.process_time()
     stage = ctx.stage
     root = scene_io.default_prim(stage)
     if root is None:
@@ -260,7 +261,8 @@ def grow_stage(ctx) -> dict:
     return {"plants": stats["plants"], "nodes": int(g.count), "leaves": stats["leaves"], "curves": stats["curves"],
             "notes": notes, "growth": g, "light": light_from, "supports": list(geometry.supports),
             "seconds": {"read": t_read - t0, "grow": t_grow - t_read, "write": t_write - t_grow,
-                        "total": t_write - t0, **{f"grow.{k}": v for k, v in g.timings.items()}}}
+                        "total": t_write - t0, "cpu": _time.process_time() - c0,
+                        **{f"grow.{k}": v for k, v in g.timings.items()}}}
 
 
 def _horizontal_size(triangles: np.ndarray, up: np.ndarray) -> float:

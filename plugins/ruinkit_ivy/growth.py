@@ -185,8 +185,9 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
     to_light = np.asarray(to_light, float)
     fan = fan_directions()
     P = plants.count
-    timings = {"index": 0.0, "rays": 0.0, "total": 0.0}
+    timings = {"index": 0.0, "rays": 0.0, "total": 0.0, "cpu": 0.0}
     t_all = _time.perf_counter()
+    c_all = _time.process_time()
     dt = plants.size / plants.speed
     clearance = 0.05 * plants.size
     cling_dist = np.minimum(CLING_SIZES * plants.size, plants.max_adhesion)
@@ -299,6 +300,7 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
 
     order = np.lexsort((nodes.view("k"), nodes.view("branch")))
     timings["total"] = _time.perf_counter() - t_all
+    timings["cpu"] = _time.process_time() - c_all
     return GrowthResult(
         pos=nodes.view("pos")[order], birth=nodes.view("birth")[order], plant=nodes.view("plant")[order],
         branch=nodes.view("branch")[order], k=nodes.view("k")[order], cling=nodes.view("cling")[order],
