@@ -113,9 +113,14 @@ def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Sou
                    method: str, piece: int, convex: bool) -> Fragment:
     """Mesh arrays for a polyhedron: exterior corners (corner_tri >= 0) take the source's UVs
     and normals; interior corners get flat normals and box-projected UVs in metres."""
-    counts = np.array([len(f) for f in loops], dtype=np.int32)
-    idx = np.fromiter((i for f in loops for i in f), dtype=np.int32, count=int(counts.sum()))
-    nf = len(loops)
+    if isinstance(loops, tuple):
+        counts, idx = loops
+        counts = np.asarray(counts, dtype=np.int32)
+        idx = np.asarray(idx, dtype=np.int32)
+    else:
+        counts = np.array([len(f) for f in loops], dtype=np.int32)
+        idx = np.fromiter((i for f in loops for i in f), dtype=np.int32, count=int(counts.sum()))
+    nf = len(counts)
     corner_face = np.repeat(np.arange(nf), counts)
     P = V[idx]
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -362,57 +367,65 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
 
 def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
     """Shell fragments of the open pieces (see :mod:`shell`)."""
-    per_piece = []
-    total_area = 0.0
-    for k in open_idx:
-        p = pieces[k]
-        uv = None if tri_uv is None else tri_uv[p.tri_ids]
-        patches = shell.build_patches(wp, p.tris, uv, tol)
-        per_piece.append((k, p, patches))
-        total_area += sum(pa.area for _, _, pl in per_piece[-1:] for pa in pl)
+    rows = np.concatenate([np.nonzero(np.isin(np.arange(len(pieces)), [k]))[0] * 0 + k for k in open_idx]) \
+        if False else None
+    tris = np.concatenate([pieces[k].tris for k in open_idx])
+    tri_ids = np.concatenate([pieces[k].tri_ids for k in open_idx])
+    piece_of = np.concatenate([np.full(len(pieces[k].tris), k) for k in open_idx])
+    uv = None if tri_uv is None else tri_uv[tri_ids]
+    patches = shell.build_patches(wp, tris, uv, tol, piece_of)
+    total_area = sum(pa.area for pa in patches)
     n_total = _count(task.sites, task.density_area, total_area, task.fragment_size, 2, task.max_fragments)
     frags: list = []
     edge_recs: list = []  # (edge key, t0, t1, fragment, edge length)
-    for k, p, patches in per_piece:
-        # sites per patch by area (stochastic rounding, deterministic from the seed)
-        expect = np.array([pa.area for pa in patches]) / max(total_area, 1e-300) * n_total
-        n_p = np.floor(expect + rng.random(len(patches))).astype(int)
-        piece_sites = []
-        patch_sites = []
-        for pa, n in zip(patches, n_p):
-            X = np.zeros((0, 3))
-            if n > 0:
-                rows = pa.tris
-                if task.impact_radius > 0 and task.impact_point is not None:
-                    X = shell.sample_on_triangles(wp, p.tris[rows], 4 * n, rng)
-                    w = _impact_weights(X, task)
-                    X = X[np.sort(rng.choice(len(X), size=n, replace=False, p=w / w.sum()))]
-                else:
-                    X = shell.sample_on_triangles(wp, p.tris[rows], n, rng)
-                X = _thin(X, task.min_fragment_size)
-            patch_sites.append(X)
-            piece_sites.append(X)
-        all_sites = np.concatenate(piece_sites) if piece_sites else np.zeros((0, 3))
-        groups: dict = {}
-        tree = cKDTree(all_sites) if len(all_sites) else None
-        for pi, (pa, X) in enumerate(zip(patches, patch_sites)):
-            if len(X) == 0:
-                c = wp[p.tris[pa.tris]].mean(axis=(0, 1))
-                g = int(tree.query(c)[1]) if tree is not None else 0
-                groups.setdefault(g, []).append(pi)
+    expect = np.array([pa.area for pa in patches]) / max(total_area, 1e-300) * n_total
+    n_p = np.floor(expect + rng.random(len(patches))).astype(int)
+    patch_piece = np.array([piece_of[pa.tris[0]] for pa in patches])
+    ctx = _ShellCtx(wp, tris, tri_ids, task, src, tol, frags, edge_recs)
+    for k in open_idx:
+        mine = np.nonzero(patch_piece == k)[0]
+        patch_sites = {}
+        for pi in mine:
+            n = int(n_p[pi])
+            if n <= 0:
                 continue
-            _cut_patch(wp, p, pa, X, task, src, k, tol, frags, edge_recs)
+            pa = patches[pi]
+            if task.impact_radius > 0 and task.impact_point is not None:
+                X = shell.sample_on_triangles(wp, tris[pa.tris], 4 * n, rng)
+                w = _impact_weights(X, task)
+                X = X[np.sort(rng.choice(len(X), size=n, replace=False, p=w / w.sum()))]
+            else:
+                X = shell.sample_on_triangles(wp, tris[pa.tris], n, rng)
+            patch_sites[pi] = _thin(X, task.min_fragment_size)
+        all_sites = np.concatenate([patch_sites[pi] for pi in sorted(patch_sites)]) if patch_sites else None
+        groups: dict = {}
+        lonely = [pi for pi in mine if pi not in patch_sites]
+        if lonely:
+            if all_sites is None:
+                groups[0] = lonely
+            else:
+                cen = np.array([patches[pi].centroid for pi in lonely])
+                _, near = cKDTree(all_sites).query(cen)
+                for pi, g in zip(lonely, near.tolist()):
+                    groups.setdefault(g, []).append(pi)
+        for pi in mine:
+            if pi in patch_sites:
+                _cut_patch(ctx, patches[pi], patch_sites[pi], k)
         for g in sorted(groups):
-            parts = []
+            outlines = []
             for pi in groups[g]:
                 pa = patches[pi]
                 for li, loop in enumerate(pa.loops):
-                    P2 = _to2d(wp, pa, loop)
-                    labels = [("e", int(loop[i]), int(loop[(i + 1) % len(loop)])) for i in range(len(loop))]
-                    parts.append((pa, P2, labels, pa.loop_tris[li]))
-            _emit(wp, p, parts, task, src, k, tol, frags, edge_recs, convex=len(parts) == 1)
-    _edge_contacts(edge_recs, frags, task.thickness, tol)
+                    outlines.append((pa, None, None, pa.loop_tris[li], loop))
+            _emit(ctx, outlines, k, convex=len(outlines) == 1)
+    _edge_contacts(edge_recs, frags, task.thickness, tol, wp)
     return frags
+
+
+class _ShellCtx:
+    def __init__(self, wp, tris, tri_ids, task, src, tol, frags, edge_recs):
+        self.wp, self.tris, self.tri_ids, self.task = wp, tris, tri_ids, task
+        self.src, self.tol, self.frags, self.edge_recs = src, tol, frags, edge_recs
 
 
 def _to2d(wp, pa, loop):
@@ -420,7 +433,8 @@ def _to2d(wp, pa, loop):
     return np.stack([q @ pa.u, q @ pa.v], axis=1)
 
 
-def _cut_patch(wp, p, pa, X, task, src, k, tol, frags, edge_recs):
+def _cut_patch(ctx, pa, X, k):
+    wp, tol, frags, task = ctx.wp, ctx.tol, ctx.frags, ctx.task
     S2 = np.stack([(X - pa.origin) @ pa.u, (X - pa.origin) @ pa.v], axis=1)
     ns = len(S2)
     for li, loop in enumerate(pa.loops):
@@ -451,8 +465,9 @@ def _cut_patch(wp, p, pa, X, task, src, k, tol, frags, edge_recs):
             if shell.polygon_area2(poly[0]) <= tol * tol:
                 continue
             made[i] = len(frags)
-            _emit(wp, p, [(pa, poly[0], poly[1], pa.loop_tris[li])], task, src, k, tol, frags, edge_recs,
-                  convex=True, site=i)
+            whole = poly[0] is P2
+            _emit(ctx, [(pa, None if whole else poly[0], poly[1], pa.loop_tris[li], loop)], k,
+                  convex=True)
         # contacts across bisectors inside this convex polygon
         for i, fi in made.items():
             f = frags[fi]
@@ -463,60 +478,113 @@ def _cut_patch(wp, p, pa, X, task, src, k, tol, frags, edge_recs):
                 del f._bis
 
 
-def _emit(wp, p, parts, task, src, k, tol, frags, edge_recs, convex: bool, site: int = -1):
-    """Extrude 2D outlines into frusta and add them as one fragment."""
-    V_all, loops_all, ct_all = [], [], []
-    base = 0
-    fi = len(frags)
-    bis = []
-    for pa, P2, labels, rows in parts:
-        O = pa.origin + P2[:, :1] * pa.u + P2[:, 1:2] * pa.v
-        trisP = p.tris[rows]
-        # locate each outline vertex in its source triangle (exact position on the surface)
-        A, B, C = wp[trisP[:, 0]], wp[trisP[:, 1]], wp[trisP[:, 2]]
-        a2 = np.stack([(A - pa.origin) @ pa.u, (A - pa.origin) @ pa.v], axis=1)
-        b2 = np.stack([(B - pa.origin) @ pa.u, (B - pa.origin) @ pa.v], axis=1)
-        c2 = np.stack([(C - pa.origin) @ pa.u, (C - pa.origin) @ pa.v], axis=1)
-        bary = _bary2(P2, a2, b2, c2)  # (m, t, 3)
-        best = np.argmax(bary.min(axis=2), axis=1)
-        bb = bary[np.arange(len(P2)), best]
-        O = bb[:, :1] * A[best] + bb[:, 1:2] * B[best] + bb[:, 2:3] * C[best]
-        src_tri = p.tri_ids[np.asarray(rows)[best]]
-        n = pa.normal
-        area_w = _poly_centroid(O, n)
-        Bk = area_w + (O - area_w) * (1.0 - task.shrink) - n * task.thickness
+def _emit(ctx, outlines, k, convex: bool):
+    """Extrude outlines into frusta (vectorised over the outlines) and add them as one fragment.
+
+    outlines : [(patch, 2D outline or None for the whole loop, edge labels or None, rows, loop)]
+    """
+    wp, tris, task = ctx.wp, ctx.tris, ctx.task
+    fi = len(ctx.frags)
+    O_list, tri_list, nrm_list, sizes, bis = [], [], [], [], []
+    for pa, P2, labels, rows, loop in outlines:
+        rows = np.asarray(rows)
+        if P2 is None:
+            # an uncut convex polygon: its corners are the source's own vertices
+            O = wp[loop]
+            tr = tris[rows]
+            hit = (tr[None, :, :] == np.asarray(loop)[:, None, None]).any(axis=2)
+            src_rows = rows[np.argmax(hit, axis=1)]
+            labels = [("e", int(loop[i]), int(loop[(i + 1) % len(loop)])) for i in range(len(loop))]
+        else:
+            trisP = tris[rows]
+            A, B, C = wp[trisP[:, 0]], wp[trisP[:, 1]], wp[trisP[:, 2]]
+            a2 = np.stack([(A - pa.origin) @ pa.u, (A - pa.origin) @ pa.v], axis=1)
+            b2 = np.stack([(B - pa.origin) @ pa.u, (B - pa.origin) @ pa.v], axis=1)
+            c2 = np.stack([(C - pa.origin) @ pa.u, (C - pa.origin) @ pa.v], axis=1)
+            bary = _bary2(P2, a2, b2, c2)  # (m, t, 3)
+            best = np.argmax(bary.min(axis=2), axis=1)
+            bb = bary[np.arange(len(P2)), best]
+            O = bb[:, :1] * A[best] + bb[:, 1:2] * B[best] + bb[:, 2:3] * C[best]
+            src_rows = rows[best]
+        O_list.append(O)
+        tri_list.append(ctx.tri_ids[src_rows])
+        nrm_list.append(np.repeat(pa.normal[None], len(O), axis=0))
+        sizes.append(len(O))
         m = len(O)
-        V_all.append(np.vstack([O, Bk]))
-        outer = list(range(base, base + m))
-        back = list(range(base + 2 * m - 1, base + m - 1, -1))
-        loops_all.append(outer)
-        ct_all.append(src_tri)
-        loops_all.append(back)
-        ct_all.append(np.full(m, -1))
+        if P2 is None:
+            lp = [int(x) for x in loop]
+            for i in range(m):
+                a, b = lp[i], lp[i + 1 if i + 1 < m else 0]
+                if a < b:
+                    ctx.edge_recs.append(((k, a, b), 0.0, 1.0, fi, -1.0))
+                else:
+                    ctx.edge_recs.append(((k, b, a), 0.0, 1.0, fi, -1.0))
+            continue
         for i in range(m):
-            j = (i + 1) % m
-            loops_all.append([base + j, base + i, base + m + i, base + m + j])
-            ct_all.append(np.full(4, -1))
             lab = labels[i]
-            length = float(np.linalg.norm(O[j] - O[i]))
+            j = i + 1 if i + 1 < m else 0
             if lab[0] == "e":
                 a, b = lab[1], lab[2]
+                if a > b:
+                    a, b = b, a
                 pa_, pb_ = wp[a], wp[b]
                 e = pb_ - pa_
                 ee = float(e @ e)
                 if ee > 0:
                     t0 = float((O[i] - pa_) @ e / ee)
                     t1 = float((O[j] - pa_) @ e / ee)
-                    edge_recs.append(((k, min(a, b), max(a, b)), min(t0, t1), max(t0, t1), fi, np.sqrt(ee)))
+                    ctx.edge_recs.append(((k, a, b), min(t0, t1), max(t0, t1), fi, ee ** 0.5))
             else:
-                bis.append((lab[1], length))
-        base += 2 * m
-    V = np.vstack(V_all)
-    ct = np.concatenate(ct_all)
-    f = build_fragment(V, loops_all, ct, src, task.unit_m, "shell", k, convex)
+                bis.append((lab[1], float(np.linalg.norm(O[j] - O[i]))))
+    O = np.concatenate(O_list)
+    src_tri = np.concatenate(tri_list)
+    nrm = np.concatenate(nrm_list)
+    sizes = np.asarray(sizes)
+    V, counts, idx, ct = _frusta(O, src_tri, nrm, sizes, task.thickness, task.shrink)
+    f = build_fragment(V, (counts, idx), ct, ctx.src, task.unit_m, "shell", k, convex)
     if bis:
         f._bis = bis
-    frags.append(f)
+    ctx.frags.append(f)
+
+
+def _frusta(O, src_tri, nrm, sizes, thickness, shrink):
+    """Frusta over many convex outlines at once.
+
+    O : (m, 3) outline corners, loop after loop (counter-clockwise about their normal);
+    src_tri : (m,) source triangle of each corner; nrm : (m, 3) the loop's normal per corner;
+    sizes : (L,) corners per loop. Returns (V, face_counts, face_indices, corner_tri).
+    """
+    L = len(sizes)
+    m = len(O)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    loop_of = np.repeat(np.arange(L), sizes)
+    k = np.arange(m)
+    nxt = k + 1
+    nxt[starts + sizes - 1] = starts
+    # area-weighted centroid of each outline (fan about its first corner)
+    first = O[starts[loop_of]]
+    a, b = O - first, O[nxt] - first
+    cr = np.cross(a, b)
+    w = np.einsum("ij,ij->i", cr, nrm)
+    wsum = np.bincount(loop_of, w, minlength=L)
+    cx = np.stack([np.bincount(loop_of, w * (a + b)[:, c], minlength=L) for c in range(3)], axis=1)
+    cen = first[starts] + cx / (3.0 * np.where(np.abs(wsum) > 0, wsum, 1.0))[:, None]
+    flat = np.abs(wsum) <= 0
+    if flat.any():
+        cen[flat] = np.stack([np.bincount(loop_of, O[:, c], minlength=L) for c in range(3)], axis=1)[flat] / sizes[flat, None]
+    C = cen[loop_of]
+    Bk = C + (O - C) * (1.0 - shrink) - nrm * thickness
+    V = np.vstack([O, Bk])
+    # faces: outer loops, back loops (reversed), then one quad per outline edge
+    outer_idx = k
+    rev = starts[loop_of] + (starts[loop_of] + sizes[loop_of] - 1 - k)
+    back_idx = m + rev
+    quads = np.stack([nxt, k, m + k, m + nxt], axis=1).ravel()
+    counts = np.concatenate([sizes, sizes, np.full(m, 4)])
+    # interleave per loop is not needed: order outer loops, back loops, sides
+    idx = np.concatenate([outer_idx, back_idx, quads])
+    corner_tri = np.concatenate([src_tri, np.full(m, -1), np.full(4 * m, -1)])
+    return V, counts, idx, corner_tri
 
 
 def _bary2(P, a, b, c):
@@ -540,7 +608,7 @@ def _poly_centroid(O: np.ndarray, n: np.ndarray) -> np.ndarray:
     return c0 + ((a + b) * w[:, None]).sum(axis=0) / (3 * w.sum())
 
 
-def _edge_contacts(recs, frags, thickness, tol):
+def _edge_contacts(recs, frags, thickness, tol, wp):
     """Shell fragments sharing a stretch of a mesh edge touch along it (length x thickness)."""
     if not recs:
         return
@@ -556,7 +624,8 @@ def _edge_contacts(recs, frags, thickness, tol):
                 a, b = rs[x], rs[y]
                 if a[3] == b[3]:
                     continue
-                over = (min(a[2], b[2]) - max(a[1], b[1])) * a[4]
+                length = a[4] if a[4] >= 0 else float(np.linalg.norm(wp[key[2]] - wp[key[1]]))
+                over = (min(a[2], b[2]) - max(a[1], b[1])) * length
                 if over > tol:
                     k = (min(a[3], b[3]), max(a[3], b[3]))
                     pairs[k] = pairs.get(k, 0.0) + over * thickness

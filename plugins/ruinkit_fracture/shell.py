@@ -37,6 +37,7 @@ class Patch:
     u: np.ndarray
     v: np.ndarray
     area: float
+    centroid: np.ndarray = None
     loops: list = field(default_factory=list)
     loop_tris: list = field(default_factory=list)
 
@@ -48,10 +49,12 @@ def frame(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(normal, u)
 
 
-def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | None, tol: float) -> list:
-    """Group a piece's triangles into flat patches and split each into convex polygons.
+def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | None, tol: float,
+                  piece_of: np.ndarray | None = None) -> list:
+    """Group triangles into flat patches and split each into convex polygons.
 
-    points : (n, 3) welded; tris : (t, 3) into points; tri_uv : (t, 3, 2) corner UVs or None.
+    points : (n, 3) welded; tris : (t, 3) into points; tri_uv : (t, 3, 2) corner UVs or None;
+    piece_of : (t,) piece of each triangle (patches never cross pieces).
     """
     t = len(tris)
     A, B, C = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
@@ -71,6 +74,8 @@ def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | Non
     f1, f2 = fid[order[:-1]][same], fid[order[1:]][same]
     c1, c2 = corner[order[:-1]][same], corner[order[1:]][same]
     ok = np.einsum("ij,ij->i", nrm[f1], nrm[f2]) > np.cos(ANGLE_TOL)
+    if piece_of is not None:
+        ok &= piece_of[f1] == piece_of[f2]
     # the far vertex of each triangle lies on the other's plane
     ok &= np.abs(np.einsum("ij,ij->i", nrm[f1], points[tris[f2]].mean(axis=1)) - offs[f1]) < tol
     if tri_uv is not None:
@@ -87,15 +92,28 @@ def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | Non
     ncomp, labels = connected_components(graph, directed=False)
     order = np.argsort(labels, kind="stable")
     bounds = np.concatenate([[0], np.nonzero(np.diff(labels[order]))[0] + 1, [t]])
+    # per-patch normal (area-weighted), area and centroid, vectorised
+    wn = nrm * area2[:, None]
+    pn = np.zeros((ncomp, 3))
+    np.add.at(pn, labels, wn)
+    parea = np.bincount(labels, area2, minlength=ncomp) / 2
+    tc = (A + B + C) / 3.0
+    pc = np.zeros((ncomp, 3))
+    np.add.at(pc, labels, tc * area2[:, None])
+    pc /= np.maximum(parea * 2, 1e-300)[:, None]
+    ln = np.linalg.norm(pn, axis=1)
+    first_row = order[bounds[:-1]]
+    bad = ln <= 0
+    pn[~bad] /= ln[~bad, None]
+    pn[bad] = nrm[first_row[bad]]
+    ref = np.where(np.abs(pn[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    U = np.cross(ref, pn)
+    U /= np.linalg.norm(U, axis=1)[:, None]
+    Vv = np.cross(pn, U)
     patches = []
     for k in range(ncomp):
         rows = np.sort(order[bounds[k]:bounds[k + 1]])
-        w = area2[rows]
-        n = (nrm[rows] * w[:, None]).sum(axis=0)
-        ln = np.linalg.norm(n)
-        n = n / ln if ln > 0 else nrm[rows[0]]
-        u, v = frame(n)
-        p = Patch(rows, n, points[tris[rows[0], 0]].copy(), u, v, float(w.sum() / 2))
+        p = Patch(rows, pn[k], points[tris[rows[0], 0]].copy(), U[k], Vv[k], float(parea[k]), pc[k])
         _convex_split(points, tris, p)
         patches.append(p)
     return patches
@@ -107,7 +125,7 @@ def _convex_split(points: np.ndarray, tris: np.ndarray, patch: Patch) -> None:
     loops = {k: list(tris[r]) for k, r in enumerate(rows)}
     members = {k: [int(r)] for k, r in enumerate(rows)}
     if len(rows) == 1:
-        patch.loops = [loops[0]]
+        patch.loops = [[int(i) for i in loops[0]]]
         patch.loop_tris = [members[0]]
         return
     uv = {}
@@ -172,11 +190,16 @@ def _merge(L1: list, L2: list, a: int, b: int):
 
 
 def _is_convex(loop: list, uv: dict, scale: float) -> bool:
-    P = np.array([uv[i] for i in loop])
-    d1 = np.roll(P, -1, axis=0) - P
-    d0 = P - np.roll(P, 1, axis=0)
-    cross = d0[:, 0] * d1[:, 1] - d0[:, 1] * d1[:, 0]
-    return bool((cross >= -1e-12 * scale * scale).all())
+    P = [uv[i] for i in loop]
+    n = len(P)
+    lim = -1e-12 * scale * scale
+    for k in range(n):
+        x0, y0 = P[k - 1]
+        x1, y1 = P[k]
+        x2, y2 = P[k + 1 if k + 1 < n else 0]
+        if (x1 - x0) * (y2 - y1) - (y1 - y0) * (x2 - x1) < lim:
+            return False
+    return True
 
 
 def clip2(P: np.ndarray, labels: list, n: np.ndarray, d: float, label, eps: float):
