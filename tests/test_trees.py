@@ -1,0 +1,290 @@
+"""The trees processor on small real stages: tree growth about the base, new vegetation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ruinkit
+from pxr import Gf, Usd, UsdGeom, UsdShade, Vt
+from ruinkit.errors import RuinkitError
+from ruinkit_trees import TreesProcessor
+from ruinkit_trees.growth import plant_scale, tree_scale
+from test_moss_scenes import box_faces
+
+PROCS = {"trees": TreesProcessor}
+YEARS = 50.0
+
+
+def run_trees(scene: Path, out: Path, **settings):
+    return ruinkit.apply(scene, out, processors=PROCS, settings={"trees": settings} if settings else None)
+
+
+def _mesh(stage, path, pts, counts, idx):
+    m = UsdGeom.Mesh.Define(stage, path)
+    m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(pts, dtype=np.float32)))
+    m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.asarray(counts, dtype=np.int32)))
+    m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(idx, dtype=np.int32)))
+    return m
+
+
+def _box(stage, path, lo, hi):
+    return _mesh(stage, path, *box_faces(lo, hi))
+
+
+WALLS = [((-5, -5, 0), (5, -4.5, 3)), ((-5, 4.5, 0), (5, 5, 3)), ((-5, -4.5, 0), (-4.5, 4.5, 3)),
+         ((4.5, -4.5, 0), (5, 4.5, 3)), ((6, -3, 0), (10, 3, 3))]  # a courtyard house and a solid block
+
+
+def write_garden(path: Path, up: str = "Z", fractured: bool = False) -> Path:
+    """Ground 30 m x 30 m, a roofless courtyard house with 0.5 m walls, a solid 4 m x 6 m block,
+    and two trees (one with RuinGrowthAPI). With ``fractured``, the block is a fragment that
+    breaks at year 10 and lies 20 m away at the end."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, "Z")
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    _mesh(stage, "/World/Ground", [(-15, -15, 0), (15, -15, 0), (15, 15, 0), (-15, 15, 0)], [4], [0, 1, 2, 3])
+    UsdGeom.Xform.Define(stage, "/World/House")
+    for i, (lo, hi) in enumerate(WALLS[:4]):
+        _box(stage, f"/World/House/Wall_{i}", lo, hi)
+    if fractured:
+        UsdGeom.Xform.Define(stage, "/World/House/Block_fragments")
+        lo, hi = np.array(WALLS[4][0], float), np.array(WALLS[4][1], float)
+        c = (lo + hi) / 2
+        pts, counts, idx = box_faces(lo - c, hi - c)
+        m = _mesh(stage, "/World/House/Block_fragments/frag_0000", pts, counts, idx)
+        m.GetPrim().ApplyAPI("RuinFragmentAPI")
+        m.GetPrim().GetAttribute("ruin:fragment:breakYear").Set(10.0)
+        xf = UsdGeom.Xformable(m)
+        xf.AddTranslateOp(opSuffix="fracture").Set(Gf.Vec3d(*c))
+        op = xf.AddTranslateOp(opSuffix="collapse")
+        op.Set(Gf.Vec3d(0, 0, 0), 0.0)
+        op.Set(Gf.Vec3d(0, 0, 0), 48.0)  # year 10
+        op.Set(Gf.Vec3d(0, 9.0, -1.5), 60.0)  # tipped off onto the ground, 3 m tall -> 1.5 m below
+    else:
+        _box(stage, "/World/House/Block", *WALLS[4])
+    for name, x, api in (("Tree_A", -10.0, True), ("Oak_B", 12.0, False)):
+        t = UsdGeom.Xform.Define(stage, f"/World/{name}")
+        t.AddTranslateOp().Set(Gf.Vec3d(x, 10, 0))
+        _box(stage, f"/World/{name}/Trunk", (-0.2, -0.2, 0), (0.2, 0.2, 3))
+        _box(stage, f"/World/{name}/Crown", (-1, -1, 2.5), (1, 1, 5))
+        if api:
+            t.GetPrim().ApplyAPI("RuinGrowthAPI")
+            t.GetPrim().GetAttribute("ruin:growth:rate").Set(0.05)
+            t.GetPrim().GetAttribute("ruin:growth:maxScale").Set(1.8)
+    stage.GetRootLayer().Save()
+    if up == "Y":  # the same scene, Y up: rotate everything under /World
+        stage.SetMetadata("upAxis", "Y")
+        world = UsdGeom.Xformable(stage.GetPrimAtPath("/World"))
+        world.AddRotateXOp().Set(-90.0)
+        stage.GetRootLayer().Save()
+    return path
+
+
+@pytest.fixture(scope="module")
+def garden_run(tmp_path_factory):
+    base = tmp_path_factory.mktemp("trees")
+    scene = write_garden(base / "s" / "garden.usda")
+    out = base / "o" / "garden.ruin.usda"
+    run_trees(scene, out, density=2.0)
+    return scene, out
+
+
+def world_box(stage, path, time):
+    cache = UsdGeom.BBoxCache(time, [UsdGeom.Tokens.default_, UsdGeom.Tokens.render])
+    r = cache.ComputeWorldBound(stage.GetPrimAtPath(path)).ComputeAlignedRange()
+    return np.array(r.GetMin()), np.array(r.GetMax())
+
+
+# ---------------------------------------------------------------- curves
+
+def test_growth_curves():
+    y = np.linspace(0, 200, 201)
+    s = tree_scale(y, 0.05, 1.8)
+    assert s[0] == 1 and (np.diff(s) >= 0).all() and s[-1] <= 1.8 and s[-1] > 1.75
+    np.testing.assert_allclose((s[1] - s[0]), 0.05, rtol=0.05)
+    np.testing.assert_array_equal(tree_scale(y, 0.05, 1.0), 1.0)
+    p = plant_scale(y, np.array([10.0, 50.0]), np.array([2.0, 0.3]), np.array([5.0, 2.0]))
+    assert (p[y <= 10, 0] == 0).all() and p[-1, 0] == 2.0 and (np.diff(p, axis=0) >= 0).all()
+
+
+# ---------------------------------------------------------------- trees
+
+def test_trees_grow_about_their_base_up_to_a_maximum(garden_run):
+    _, out = garden_run
+    stage = Usd.Stage.Open(str(out))
+    end = stage.GetEndTimeCode()
+    for path, max_scale in (("/World/Tree_A", 1.8), ("/World/Oak_B", 2.5)):
+        lo0, hi0 = world_box(stage, path, 0.0)
+        lo1, hi1 = world_box(stage, path, end)
+        assert abs(lo1[2] - lo0[2]) < 1e-4  # the base stays on the ground
+        np.testing.assert_allclose((lo0[:2] + hi0[:2]) / 2, (lo1[:2] + hi1[:2]) / 2, atol=1e-4)
+        growth = (hi1[2] - lo1[2]) / (hi0[2] - lo0[2])
+        assert 1.2 < growth <= max_scale + 1e-6
+        attr = stage.GetPrimAtPath(path).GetAttribute("xformOp:scale:trees")
+        values = [attr.Get(t)[0] for t in attr.GetTimeSamples()]
+        assert values[0] == 1.0 and all(b >= a for a, b in zip(values, values[1:]))
+    order = UsdGeom.Xformable(stage.GetPrimAtPath("/World/Tree_A")).GetXformOpOrderAttr().Get()
+    assert list(order) == ["xformOp:translate", "xformOp:translate:treesPivot", "xformOp:scale:trees",
+                           "!invert!xformOp:translate:treesPivot"]
+    # the authored rate wins: Tree_A (rate 0.05) grows faster at first than the oak (species 0.02)
+    a = stage.GetPrimAtPath("/World/Tree_A").GetAttribute("xformOp:scale:trees").Get(24.0)[0]
+    b = stage.GetPrimAtPath("/World/Oak_B").GetAttribute("xformOp:scale:trees").Get(24.0)[0]
+    assert a > b
+
+
+def test_tree_growth_can_be_turned_off(tmp_path):
+    scene = write_garden(tmp_path / "s" / "g.usda")
+    out = tmp_path / "o" / "g.ruin.usda"
+    run_trees(scene, out, grow_trees=False)
+    stage = Usd.Stage.Open(str(out))
+    assert not stage.GetPrimAtPath("/World/Tree_A").GetAttribute("xformOp:scale:trees")
+    assert stage.GetPrimAtPath("/World/RuinVegetation/Ground")
+
+
+def test_per_prim_growth_disabled(tmp_path):
+    scene = write_garden(tmp_path / "s" / "g.usda")
+    stage = Usd.Stage.Open(str(scene))
+    stage.GetPrimAtPath("/World/Tree_A").GetAttribute("ruin:growth:enabled").Set(False)
+    stage.Save()
+    out = tmp_path / "o" / "g.ruin.usda"
+    run_trees(scene, out, vegetation=False)
+    ruin = Usd.Stage.Open(str(out))
+    assert not ruin.GetPrimAtPath("/World/Tree_A").GetAttribute("xformOp:scale:trees")
+    assert ruin.GetPrimAtPath("/World/Oak_B").GetAttribute("xformOp:scale:trees")
+    assert not ruin.GetPrimAtPath("/World/RuinVegetation")
+
+
+def test_y_up_trees_keep_their_base(tmp_path):
+    scene = write_garden(tmp_path / "s" / "g.usda", up="Y")
+    out = tmp_path / "o" / "g.ruin.usda"
+    run_trees(scene, out, density=0.5)
+    stage = Usd.Stage.Open(str(out))
+    assert UsdGeom.GetStageUpAxis(stage) == "Y"
+    lo0, hi0 = world_box(stage, "/World/Oak_B", 0.0)
+    lo1, hi1 = world_box(stage, "/World/Oak_B", stage.GetEndTimeCode())
+    assert abs(lo1[1] - lo0[1]) < 1e-4 and (hi1[1] - lo1[1]) > 1.2 * (hi0[1] - lo0[1])
+    pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/RuinVegetation/Ground"))
+    world = np.asarray(pi.GetPositionsAttr().Get()) @ np.array(
+        UsdGeom.Xformable(pi.GetPrim()).ComputeLocalToWorldTransform(0))[:3, :3]
+    np.testing.assert_allclose(world[:, 1], 0.0, atol=1e-4)  # on the ground, which is at y = 0
+
+
+# ---------------------------------------------------------------- vegetation
+
+def _instances(stage, path):
+    pi = UsdGeom.PointInstancer(stage.GetPrimAtPath(path))
+    pos = np.asarray(pi.GetPositionsAttr().Get())
+    times = pi.GetScalesAttr().GetTimeSamples()
+    scales = np.array([np.asarray(pi.GetScalesAttr().Get(t))[:, 0] for t in times])
+    return pi, pos, np.asarray(times), scales
+
+
+def test_vegetation_appears_and_grows_with_a_constant_count(garden_run, assert_valid_usd):
+    _, out = garden_run
+    stage = Usd.Stage.Open(str(out))
+    assert_valid_usd(stage)
+    pi, pos, times, scales = _instances(stage, "/World/RuinVegetation/Ground")
+    assert len(pos) > 200
+    assert scales.shape == (len(times), len(pos))
+    assert (scales[0] == 0).all()  # nothing at year 0
+    assert (np.diff(scales, axis=0) >= 0).all()
+    assert (scales[-1] > 0).mean() > 0.9
+    counts = [(s > 0).sum() for s in scales]
+    assert counts[0] == 0 and counts[-1] > counts[len(counts) // 2] > 0  # appearing over time
+    assert len(pi.GetProtoIndicesAttr().Get()) == len(pos) == len(pi.GetOrientationsAttr().Get())
+    assert set(np.asarray(pi.GetProtoIndicesAttr().Get())) == {0, 1, 2}
+    protos = pi.GetPrototypesRel().GetTargets()
+    assert [p.name for p in protos] == ["Grass", "Bush", "Sapling"]
+    for p in protos:
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath(p))
+        assert len(mesh.GetPointsAttr().Get()) > 3
+        assert UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()[0]
+
+
+def test_no_plant_inside_a_wall(garden_run):
+    _, out = garden_run
+    stage = Usd.Stage.Open(str(out))
+    _, pos, _, scales = _instances(stage, "/World/RuinVegetation/Ground")
+    for lo, hi in WALLS:
+        lo, hi = np.array(lo, float), np.array(hi, float)
+        inside = ((pos[:, :2] > lo[:2] - 0.2) & (pos[:, :2] < hi[:2] + 0.2)).all(axis=1)
+        assert not inside.any(), (lo, hi, pos[inside][:3])
+    courtyard = ((np.abs(pos[:, 0]) < 4.3) & (np.abs(pos[:, 1]) < 4.3)).sum()
+    assert courtyard > 30  # the open ground inside the house greens up
+
+
+def test_density_parameter(tmp_path):
+    scene = write_garden(tmp_path / "s" / "g.usda")
+    counts = []
+    for d in (0.5, 2.0):
+        out = tmp_path / f"o{d}" / "g.ruin.usda"
+        run_trees(scene, out, density=d, grow_trees=False)
+        counts.append(len(_instances(Usd.Stage.Open(str(out)), "/World/RuinVegetation/Ground")[1]))
+    assert 3.0 < counts[1] / counts[0] < 5.0
+
+
+def test_plants_take_rubble_and_the_ground_a_wall_stood_on_only_after_it_fell(tmp_path):
+    scene = write_garden(tmp_path / "s" / "g.usda", fractured=True)
+    out = tmp_path / "o" / "g.ruin.usda"
+    run_trees(scene, out, density=3.0)
+    stage = Usd.Stage.Open(str(out))
+    pi, pos, times, scales = _instances(stage, "/World/RuinVegetation/Ground")
+    birth = np.asarray(pi.GetPrim().GetAttribute("ruin:vegetation:birthYear").Get())
+    lo, hi = np.array(WALLS[4][0], float), np.array(WALLS[4][1], float)
+    footprint = ((pos[:, :2] > lo[:2]) & (pos[:, :2] < hi[:2])).all(axis=1)
+    assert footprint.sum() > 10  # the block's old footprint greens up...
+    assert (birth[footprint] > 10).all()  # ...only after the block fell in year 10
+    years = times / stage.GetEndTimeCode() * YEARS
+    assert (scales[years <= 10][:, footprint] == 0).all()
+    # rubble: plants on the fallen block's top, born after it settled
+    rp, rpos, rtimes, rscales = _instances(stage, "/World/RuinVegetation/Rubble")
+    rbirth = np.asarray(rp.GetPrim().GetAttribute("ruin:vegetation:birthYear").Get())
+    assert len(rpos) > 5 and (rbirth >= 10).all()
+    top = world_box(stage, "/World/House/Block_fragments/frag_0000", stage.GetEndTimeCode())[1][2]
+    np.testing.assert_allclose(rpos[:, 2], top, atol=1e-3)
+    # and no ground plant under the fallen block
+    lo1, hi1 = world_box(stage, "/World/House/Block_fragments/frag_0000", stage.GetEndTimeCode())
+    under = ((pos[:, :2] > lo1[:2]) & (pos[:, :2] < hi1[:2])).all(axis=1)
+    assert not under.any()
+
+
+def test_same_seed_same_bytes(tmp_path):
+    scene = write_garden(tmp_path / "s" / "g.usda", fractured=True)
+    a, b = tmp_path / "a" / "g.ruin.usda", tmp_path / "b" / "g.ruin.usda"
+    run_trees(scene, a)
+    run_trees(scene, b)
+    la, lb = a.parent / "g.ruin_layers" / "trees.usdc", b.parent / "g.ruin_layers" / "trees.usdc"
+    assert la.read_bytes() == lb.read_bytes()
+    c = tmp_path / "c" / "g.ruin.usda"
+    ruinkit.apply(scene, c, processors=PROCS, seed=7)
+    assert (c.parent / "g.ruin_layers" / "trees.usdc").read_bytes() != la.read_bytes()
+
+
+def test_no_ground_and_no_trees_writes_nothing_empty(tmp_path):
+    path = tmp_path / "s" / "bare.usda"
+    path.parent.mkdir(parents=True)
+    stage = Usd.Stage.CreateNew(str(path))
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    UsdGeom.Xform.Define(stage, "/World/House")
+    _box(stage, "/World/House/Wall", (0, 0, 0), (1, 1, 3))
+    stage.Save()
+    out = tmp_path / "o" / "bare.ruin.usda"
+    run_trees(path, out)
+    ruin = Usd.Stage.Open(str(out))
+    for prim in ruin.Traverse():
+        if prim.IsA(UsdGeom.PointInstancer):
+            assert len(UsdGeom.PointInstancer(prim).GetPositionsAttr().Get()) > 0
+
+
+def test_broken_tree_transform_is_a_clear_error(tmp_path):
+    scene = write_garden(tmp_path / "s" / "g.usda")
+    stage = Usd.Stage.Open(str(scene))
+    UsdGeom.Xformable(stage.GetPrimAtPath("/World/Oak_B")).AddScaleOp().Set(Gf.Vec3f(0, 0, 0))
+    stage.Save()
+    with pytest.raises(RuinkitError, match="/World/Oak_B"):
+        run_trees(scene, tmp_path / "o" / "g.ruin.usda")
