@@ -69,7 +69,7 @@ class IvyProcessor(Processor):
               min=1e-4, schema_attr=_A + "maxAdhesionDistance"),
         Param("maxLength", float, 6.0, "Longest stem from the root (m).", min=1e-3,
               schema_attr=_A + "maxLength"),
-        Param("leafSize", float, 1.5, "Leaf length relative to the ivy size.", min=0.0,
+        Param("leafSize", float, 3.5, "Leaf length relative to the ivy size (Luft: 1.5; see docs/ivy.md).", min=0.0,
               schema_attr=_A + "leafSize"),
         Param("leafDensity", float, 1.0, "Leaves per clinging node on average (half on floating nodes).",
               min=0.0, max=20.0, schema_attr=_A + "leafDensity"),
