@@ -139,3 +139,71 @@ def fragment_mesh(layer: Sdf.Layer, path: str, frag, *, source: str, frag_id: in
         attr(sub, "indices", _T.IntArray, Vt.IntArray.FromNumpy(np.ascontiguousarray(faces, np.int32)))
         if mat:
             rel(sub, "material:binding", [mat])
+
+
+class FragmentWriter:
+    """Writes many fragment prims fast: a template prim per (method, has cut faces) is built once
+    in a scratch layer with :func:`fragment_mesh`, copied with ``Sdf.CopySpec`` and then only the
+    per-fragment values are set. Fragments with per-face source materials take the plain path."""
+
+    _VALUES = ("points", "faceVertexCounts", "faceVertexIndices", "normals", "primvars:st", "extent",
+               "xformOp:translate:fracture", tokens.FRAGMENT_ID, tokens.FRAGMENT_VOLUME,
+               tokens.FRAGMENT_ANCHORED, tokens.FRAGMENT_CONTACT_AREAS)
+
+    def __init__(self, layer: Sdf.Layer, *, source: str, material: str | None, interior_mat: str,
+                 extra_uv_name: str | None):
+        self.layer = layer
+        self.common = dict(source=source, material=material, interior_mat=interior_mat,
+                           extra_uv_name=extra_uv_name)
+        self.scratch = Sdf.Layer.CreateAnonymous("fracture-templates.usda")
+        self.templates: dict = {}
+
+    def _template(self, frag, has_interior: bool) -> Sdf.Path:
+        key = (frag.method, has_interior)
+        path = self.templates.get(key)
+        if path is None:
+            path = Sdf.Path(f"/T_{frag.method}_{int(has_interior)}")
+            fragment_mesh(self.scratch, str(path), frag, frag_id=0, volume=0.0, anchored=False,
+                          subsets=[], neighbors=[], areas=[], **self.common)
+            if not has_interior and self.scratch.GetPrimAtPath(path.AppendChild("interior")):
+                raise AssertionError("template without cut faces has an interior subset")
+            self.templates[key] = path
+        return path
+
+    def write(self, path: str, frag, *, frag_id: int, volume: float, anchored: bool, subsets: list,
+              neighbors: list, areas: list) -> None:
+        if subsets:
+            fragment_mesh(self.layer, path, frag, frag_id=frag_id, volume=volume, anchored=anchored,
+                          subsets=subsets, neighbors=neighbors, areas=areas, **self.common)
+            return
+        interior = np.nonzero(frag.interior)[0]
+        tmpl = self._template(frag, len(interior) > 0)
+        Sdf.CreatePrimInLayer(self.layer, path)  # parents exist as specs
+        Sdf.CopySpec(self.scratch, tmpl, self.layer, path)
+        P = Sdf.Path(path)
+        c = frag.centroid
+        pts = frag.points - c
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        st = Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(frag.st, np.float32))
+        values = (
+            Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pts, np.float32)),
+            Vt.IntArray.FromNumpy(np.ascontiguousarray(frag.face_counts, np.int32)),
+            Vt.IntArray.FromNumpy(np.ascontiguousarray(frag.face_indices, np.int32)),
+            Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(frag.normals, np.float32)),
+            st,
+            Vt.Vec3fArray.FromNumpy(np.array([lo, hi], np.float32)),
+            Gf.Vec3d(*[float(x) for x in c]),
+            int(frag_id), float(volume), bool(anchored),
+            Vt.FloatArray.FromNumpy(np.asarray(areas, np.float32)),
+        )
+        get = self.layer.GetAttributeAtPath
+        for name, value in zip(self._VALUES, values):
+            get(P.AppendProperty(name)).default = value
+        uv = self.common["extra_uv_name"]
+        if uv and uv != "st":
+            get(P.AppendProperty(f"primvars:{uv}")).default = st
+        self.layer.GetRelationshipAtPath(P.AppendProperty(tokens.FRAGMENT_NEIGHBORS)).targetPathList.explicitItems = \
+            [Sdf.Path(t) for t in neighbors]
+        if len(interior):
+            get(P.AppendChild("interior").AppendProperty("indices")).default = \
+                Vt.IntArray.FromNumpy(np.ascontiguousarray(interior, np.int32))

@@ -269,6 +269,8 @@ class FractureProcessor(Processor):
         author.fragments_xform(layer, xf_path, info["local"])
         det = info["scale"] ** 3
         face_mat = info["face_mat"]
+        writer = author.FragmentWriter(layer, source=path, material=info["material"], interior_mat=interior,
+                                       extra_uv_name=info["uv_name"])
         for i, f in enumerate(r.fragments):
             subsets = []
             if face_mat is not None and r.tri_face is not None:
@@ -279,12 +281,10 @@ class FractureProcessor(Processor):
                     faces = np.nonzero((m_of == mi) & ~f.interior)[0]
                     if len(faces):
                         subsets.append((f"material_{mi}", mats[mi], faces))
-            author.fragment_mesh(
-                layer, f"{xf_path}/{_frag_name(i)}", f, source=path, frag_id=i,
-                volume=abs(f.volume) * det, anchored=plan["anchored"][i], material=info["material"],
-                subsets=subsets, interior_mat=interior, extra_uv_name=info["uv_name"],
-                neighbors=[p for p, _ in plan["neighbor_paths"][i]],
-                areas=[a for _, a in plan["neighbor_paths"][i]])
+            nbrs = plan["neighbor_paths"][i]
+            writer.write(f"{xf_path}/{_frag_name(i)}", f, frag_id=i, volume=abs(f.volume) * det,
+                         anchored=plan["anchored"][i], subsets=subsets,
+                         neighbors=[p for p, _ in nbrs], areas=[a for _, a in nbrs])
 
 
 def _frag_name(i: int) -> str:
