@@ -555,3 +555,15 @@ def test_leaf_orientation_quaternions_match_scipy():
     r = Rotation.random(500, random_state=3)
     q = matrix_to_quat(r.as_matrix())
     assert np.allclose(np.abs(np.einsum("ij,ij->i", q, r.as_quat())), 1.0)
+
+
+def test_point_instancer_prototypes_are_not_obstacles():
+    from ruinkit_ivy.scene_io import collect_geometry
+
+    stage = wall_scene()
+    inst = UsdGeom.PointInstancer.Define(stage, "/World/Grass")
+    _box(stage, "/World/Grass/Prototypes/Blade", (0, -1, 0), (6, -0.5, 3))
+    inst.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Grass/Prototypes/Blade")])
+    geo = collect_geometry(stage)
+    assert "/World/Grass/Prototypes/Blade" not in geo.supports
+    assert "/World/House/Wall" in geo.supports

@@ -70,7 +70,8 @@ def collect_geometry(stage: Usd.Stage, skip_prefixes=()) -> Geometry:
     next(it)
     for prim in it:
         path = str(prim.GetPath())
-        if any(path == s or path.startswith(s + "/") for s in skip_prefixes) or _skip(prim):
+        if any(path == s or path.startswith(s + "/") for s in skip_prefixes) or _skip(prim) \
+                or prim.IsA(UsdGeom.PointInstancer):  # its prototypes are not where it draws them
             it.PruneChildren()
             continue
         if not prim.IsA(UsdGeom.Mesh):
