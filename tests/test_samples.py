@@ -453,3 +453,83 @@ def test_kenney_generator_is_deterministic_and_current(tmp_path):
     for f in files:
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
         assert (tmp_path / "a" / f).read_bytes() == (KENNEY_DIR / f).read_bytes(), f"samples/kenney/{f} is stale"
+
+
+def _png_bytes(tmp_path: Path) -> bytes:
+    import OpenImageIO as oiio
+
+    f = tmp_path / "swatch.png"
+    out = oiio.ImageOutput.create(str(f))
+    out.open(str(f), oiio.ImageSpec(4, 4, 3, oiio.UINT8))
+    out.write_image(np.full((4, 4, 3), 200, np.uint8))
+    out.close()
+    data = f.read_bytes()
+    f.unlink()
+    return data
+
+
+@pytest.mark.parametrize("layout", ["gltf-external-files", "glb-embedded-image"])
+def test_converter_copies_textures_and_writes_relative_paths(tmp_path, layout):
+    from ruinkit.mesh_import import write_usd_from_gltf
+
+    doc, blob = _tiny_gltf()
+    png = _png_bytes(tmp_path)
+    doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0}
+    doc["textures"] = [{"source": 0}]
+    src_dir = tmp_path / "src"
+    (src_dir / "maps").mkdir(parents=True)
+    if layout == "gltf-external-files":
+        (src_dir / "tiny.bin").write_bytes(blob)
+        (src_dir / "maps" / "paint.png").write_bytes(png)
+        doc["buffers"] = [{"byteLength": len(blob), "uri": "tiny.bin"}]
+        doc["images"] = [{"uri": "maps/paint.png"}]
+        src = src_dir / "tiny.gltf"
+        src.write_text(json.dumps(doc))
+        tex_name = "paint.png"
+    else:
+        offset = len(blob) + (-len(blob) % 4)
+        blob = blob + b"\0" * (offset - len(blob)) + png
+        doc["bufferViews"].append({"buffer": 0, "byteOffset": offset, "byteLength": len(png)})
+        doc["buffers"] = [{"byteLength": len(blob)}]
+        doc["images"] = [{"bufferView": 3, "mimeType": "image/png", "name": "paint"}]
+        src = src_dir / "tiny.glb"
+        _write_glb(src, doc, blob)
+        tex_name = "paint.png"
+    dst = tmp_path / "out" / "assets" / "tiny.usda"
+    write_usd_from_gltf(src, dst, texture_dir=tmp_path / "out" / "textures")
+    assert (tmp_path / "out" / "textures" / tex_name).read_bytes() == png
+    text = dst.read_text()
+    assert f"@../textures/{tex_name}@" in text and str(tmp_path) not in text
+    stage = Usd.Stage.Open(str(dst))
+    q0 = stage.GetPrimAtPath("/tiny/Parent/Child_1/Quad_0")
+    files = _texture_files(UsdShade.MaterialBindingAPI(q0).ComputeBoundMaterial()[0])
+    assert [f.name for f in files] == [tex_name] and files[0].is_file()
+
+
+def test_converter_refuses_missing_resources(tmp_path):
+    from ruinkit.mesh_import import write_usd_from_gltf
+
+    doc, blob = _tiny_gltf()
+    doc["buffers"] = [{"byteLength": len(blob), "uri": "gone.bin"}]
+    (tmp_path / "tiny.gltf").write_text(json.dumps(doc))
+    with pytest.raises(RuinkitError, match="missing resource 'gone.bin'"):
+        write_usd_from_gltf(tmp_path / "tiny.gltf", tmp_path / "tiny.usda")
+    assert not (tmp_path / "tiny.usda").exists()
+
+
+@pytest.mark.parametrize("mode, indices", [(5, [0, 1, 3, 2]), (6, [0, 1, 2, 3])])
+def test_converter_reads_strips_and_fans_with_front_faces_kept(tmp_path, mode, indices):
+    from ruinkit.mesh_import import read_gltf
+
+    doc, blob = _tiny_gltf()
+    blob = blob[:80] + np.array(indices, np.uint16).tobytes() + blob[88:]
+    doc["accessors"][2]["count"] = 4
+    doc["bufferViews"][2]["byteLength"] = 8
+    doc["meshes"][0]["primitives"] = [dict(doc["meshes"][0]["primitives"][0], mode=mode)]
+    src = tmp_path / "strip.glb"
+    _write_glb(src, doc, blob)
+    prim = read_gltf(src).nodes[1].primitives[0]
+    assert len(prim.triangles) == 2
+    p = prim.points[prim.triangles]
+    normals = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    assert (normals[:, 2] > 0).all()  # counter-clockwise seen from +Z, like the source quad
