@@ -544,7 +544,7 @@ def test_town_end_to_end(tmp_path):
         heights.append(top)
         lengths.append(total)
     assert lengths == sorted(lengths) and lengths[-1] > lengths[1] > 0
-    assert heights[-1] > 2.0
+    assert heights == sorted(heights) and heights[-1] > max(2.0, heights[1])  # it climbs over the years
 
 
 def test_leaf_orientation_quaternions_match_scipy():

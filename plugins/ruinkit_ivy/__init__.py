@@ -234,9 +234,9 @@ def grow_stage(ctx) -> dict:
         notes.append(f"growth stopped at maxNodes = {ctx.params['maxNodes']} nodes")
     t_grow = _time.perf_counter()
 
-    lv = leafmod.place_leaves(g, spec.seed, arr_from(values, "leafDensity"),
-                              arr_from(values, "leafSize") * arr_from(values, "size") * u,
-                              arr_from(values, "lightBias"), up, to_light)
+    lv = leafmod.place_leaves(g, spec.seed, _arr_from(values, "leafDensity"),
+                              _arr_from(values, "leafSize") * _arr_from(values, "size") * u,
+                              _arr_from(values, "lightBias"), up, to_light)
     sample_years = list(np.arange(0.0, years, ctx.params["sampleYears"])) + [years]
     timecodes = [float(ctx.timeline.timecode(y)) for y in sample_years]
     outs = []
@@ -273,7 +273,7 @@ def _horizontal_size(triangles: np.ndarray, up: np.ndarray) -> float:
     return float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))
 
 
-def arr_from(values, key):
+def _arr_from(values, key):
     return np.array([v[key] for v in values], float) if values else np.zeros(0)
 
 
