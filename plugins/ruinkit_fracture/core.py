@@ -86,6 +86,19 @@ class _Source:
         self.tri_uv = tri_uv
         self.tri_n = tri_n
 
+    def same_map(self, ids: np.ndarray) -> bool:
+        """Whether the source triangles ``ids`` share the affine UV and normal map of the first."""
+        if self.tri_uv is None and self.tri_n is None:
+            return True
+        first = np.full(len(ids) * 3, ids[0])
+        X = self.points[self.tri_v[ids].ravel()]
+        uv, n = self.corner_values(X, first)
+        if uv is not None and np.abs(uv - self.tri_uv[ids].reshape(-1, 2)).max() > 1e-6:
+            return False
+        if n is not None and np.abs(n - self.tri_n[ids].reshape(-1, 3)).max() > 1e-4:
+            return False
+        return True
+
     def corner_values(self, X: np.ndarray, tri: np.ndarray):
         """UVs and normals at points X (m, 3) lying on source triangles ``tri`` (m,)."""
         A = self.points[self.tri_v[tri, 0]]
@@ -335,7 +348,7 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
         if not w:
             continue
         if p.convex:
-            raw.extend(volume.fracture_convex(wp, p, k, vor, tol))
+            raw.extend(volume.fracture_convex(wp, p, k, vor, tol, src.same_map))
         else:
             try:
                 raw.extend(volume.fracture_manifold(wp, p, k, vor, tol))

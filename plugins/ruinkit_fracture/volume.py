@@ -82,14 +82,69 @@ def _neighbors(sites: np.ndarray) -> list:
     return nb
 
 
-def fracture_convex(points: np.ndarray, piece: Piece, piece_index: int, vor: Voronoi, eps: float) -> list:
+def merge_coplanar(tris: np.ndarray, tri_ids: np.ndarray, V: np.ndarray, eps: float, same_map=None):
+    """Faces of a convex closed piece: its coplanar triangles joined into one polygon per plane.
+
+    tris : (t, 3) into V. ``same_map(ids)`` says whether the source triangles ``ids`` share one
+    affine UV/normal map (so one triangle's map serves the whole polygon); when it says no,
+    that plane keeps its triangles. Returns (loops, labels).
+    """
+    A, B, C = V[tris[:, 0]], V[tris[:, 1]], V[tris[:, 2]]
+    n = np.cross(B - A, C - A)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    d = np.einsum("ij,ij->i", n, A)
+    keys = np.round(np.hstack([n * 1e6, (d / max(eps, 1e-300))[:, None] / 1e3])).astype(np.int64).tolist()
+    groups: dict = {}
+    for r, k in enumerate(keys):
+        groups.setdefault(tuple(k), []).append(r)
+    loops, labels = [], []
+    tl = tris.tolist()
+    ids = tri_ids.tolist()
+    for rows in groups.values():
+        if len(rows) == 1 or (same_map is not None and not same_map(tri_ids[rows])):
+            loops.extend(tl[r] for r in rows)
+            labels.extend(ids[r] for r in rows)
+            continue
+        count: dict = {}
+        for r in rows:
+            a, b, c = tl[r]
+            for e in ((a, b), (b, c), (c, a)):
+                k = (e[0], e[1]) if e[0] < e[1] else (e[1], e[0])
+                count[k] = count.get(k, 0) + 1
+        boundary = {}
+        for r in rows:
+            a, b, c = tl[r]
+            for e in ((a, b), (b, c), (c, a)):
+                k = (e[0], e[1]) if e[0] < e[1] else (e[1], e[0])
+                if count[k] == 1:
+                    boundary[e[0]] = e[1]
+        loop = []
+        cur = None
+        if boundary:
+            start = min(boundary)
+            cur = start
+            while len(loop) <= len(boundary):
+                loop.append(cur)
+                cur = boundary.get(cur)
+                if cur is None or cur == start:
+                    break
+        if not boundary or len(loop) != len(boundary) or cur != start:
+            loops.extend(tl[r] for r in rows)  # not one simple loop: keep the triangles
+            labels.extend(ids[r] for r in rows)
+            continue
+        loops.append(loop)
+        labels.append(ids[rows[0]])
+    return loops, labels
+
+
+def fracture_convex(points: np.ndarray, piece: Piece, piece_index: int, vor: Voronoi, eps: float,
+                    same_map=None) -> list:
     """Cells of ``vor`` intersected with one convex closed piece, exactly."""
     used = np.unique(piece.tris)
     remap = np.full(len(points), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     V0 = points[used]
-    faces0 = remap[piece.tris].tolist()
-    labels0 = piece.tri_ids.tolist()
+    faces0, labels0 = merge_coplanar(remap[piece.tris], piece.tri_ids, V0, eps, same_map)
     _, near = vor.tree.query(V0)
     seeds = sorted(set(near.tolist()))
     if len(seeds) == 1:
