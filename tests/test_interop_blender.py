@@ -218,3 +218,26 @@ def test_blender_plays_sample_town_ruin(tmp_path):
     counts = compare(ruin, [0, 10, 25, 50], tmp_path)
     print("compared:", counts)
     assert counts.get("fragment matrices", 0) > 0
+
+
+def test_blender_engine_stills(tmp_path, monkeypatch):
+    """``ruinkit render --engine workbench``: Blender draws the tiles, ruinkit labels them."""
+    python = _blender_python()
+    from ruinkit.preview import font
+    from ruinkit.preview.frames import GAP, label_scale, render
+    from ruinkit.preview.images import read_image, read_metadata
+
+    monkeypatch.setenv("RUINKIT_BLENDER_PYTHON", str(python))
+    ruin = tmp_path / "tiny.usda"
+    sample_scenes.tiny_ruin(ruin)
+    out = tmp_path / "sheet.png"
+    render(ruin, out, frames="0,50", size="160x90", engine="workbench")
+    img, meta = read_image(out), read_metadata(out)
+    assert meta["engine"] == "workbench" and meta["years"] == [0, 50]
+    for t in meta["tiles"]:
+        scale = label_scale(t["height"])
+        mask = font.label_mask(t["label"], scale)
+        gx, gy = t["x"] + GAP + 2 * scale, t["y"] + GAP + 2 * scale
+        assert np.array_equal(img[gy:gy + mask.shape[0], gx:gx + mask.shape[1]].min(axis=2) > 128, mask)
+    tile = img[meta["tiles"][1]["y"]:, meta["tiles"][1]["x"]:][:90, :160]
+    assert tile.std() > 10  # a picture, not a blank

@@ -22,7 +22,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="video frame rate (default: play the timeline's seconds)")
     p.add_argument("--camera", metavar="PRIM", help="a UsdGeom.Camera prim path (default: automatic 3/4 view)")
     p.add_argument("--size", metavar="WxH", help="picture or tile size (default 1280x720, 640x360 per tile)")
-    p.add_argument("--samples", type=int, default=4, help="multisampling (0 = off; default 4)")
+    p.add_argument("--samples", type=int, default=4, help="multisampling (0 = off; default 4; Cycles: samples)")
+    p.add_argument("--engine", default="gl", choices=("gl", "workbench", "eevee", "cycles"),
+                   help="gl (default: OpenGL on the CPU) or a Blender engine for nicer stills "
+                        "(needs the Blender venv of `make interop`)")
     p.set_defaults(func=run)
     return p
 
@@ -31,7 +34,7 @@ def run(args, term) -> int:
     from ruinkit.preview.frames import render
 
     result = render(args.ruin, args.output, time=args.time, frames=args.frames, video=args.video,
-                    camera=args.camera, size=args.size, samples=args.samples, fps=args.fps,
+                    camera=args.camera, size=args.size, samples=args.samples, fps=args.fps, engine=args.engine,
                     progress=term.progress)
     s = result.stats
     term.info(f"{result.frames} frame(s), {s.triangles} triangles: USD read {s.read_s:.2f} s, "

@@ -134,7 +134,14 @@ class FrameRenderer:
             raise RuinkitError("nothing to render: the stage has no visible meshes, curves or point instancers")
         self._bounds = (np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0))
         self._points = np.concatenate([d.sample_points() for d in datas])
-        self.renderer = Renderer(size[0], size[1], samples)
+        self.samples = samples
+        self._renderer = None
+
+    @property
+    def renderer(self) -> Renderer:
+        if self._renderer is None:
+            self._renderer = Renderer(self.size[0], self.size[1], self.samples)
+        return self._renderer
 
     def read(self, timecode: float) -> SceneData:
         if timecode not in self._cache:
@@ -162,8 +169,29 @@ class FrameRenderer:
             font.draw_label(image, year_label(year), GAP, GAP, label_scale(image.shape[0]))
         return Frame(year, tc, image, stats)
 
+    def sun(self, timecode: float):
+        from ruinkit.preview.render import default_sun
+
+        data = self.read(timecode)
+        return data.light.direction if data.light is not None else default_sun(self.reader.up_axis)
+
+    def blender_frames(self, ruin, years, engine: str, label: bool = True) -> list[Frame]:
+        """Frames rendered by Blender with this renderer's camera (see blender_engine)."""
+        from ruinkit.preview.blender_engine import render_blender
+
+        tcs = [float(self.timeline.timecode(y)) for y in years]
+        images = render_blender(Path(ruin), tcs, [self.view(tc) for tc in tcs], self.size, engine,
+                                self.samples, self.sun(tcs[0]))
+        frames = []
+        for y, tc, image in zip(years, tcs, images):
+            if label:
+                font.draw_label(image, year_label(y), GAP, GAP, label_scale(image.shape[0]))
+            frames.append(Frame(y, tc, image, FrameStats()))
+        return frames
+
     def close(self) -> None:
-        self.renderer.close()
+        if self._renderer is not None:
+            self._renderer.close()
 
 
 def contact_sheet(frames: Sequence[Frame], columns: int | None = None) -> tuple[np.ndarray, list[dict]]:
@@ -205,7 +233,7 @@ def _check_output(path: Path, suffixes) -> Path:
 
 def render(ruin: str | Path, output: str | Path | None = None, *, time: float | None = None,
            frames=None, video: str | Path | None = None, camera: str | None = None,
-           size=None, samples: int = 4, fps: float | None = None,
+           size=None, samples: int = 4, fps: float | None = None, engine: str = "gl",
            progress: ProgressCallback | None = None) -> RenderResult:
     """Render ``ruin`` to a picture (``time``), a contact sheet (``frames``) and/or a video."""
     if output is None and video is None:
@@ -214,6 +242,14 @@ def render(ruin: str | Path, output: str | Path | None = None, *, time: float | 
         raise RuinkitError("--time and --frames exclude each other (one picture or a contact sheet)")
     out = _check_output(Path(output), IMAGE_SUFFIXES) if output is not None else None
     vid = _check_output(Path(video), VIDEO_SUFFIXES) if video is not None else None
+    if engine != "gl":
+        from ruinkit.preview.blender_engine import ENGINES, blender_python
+
+        if engine not in ENGINES:
+            raise RuinkitError(f"unknown engine {engine!r}; use gl or one of {', '.join(ENGINES)}")
+        if video is not None:
+            raise RuinkitError("--video is drawn with the default engine only; leave out --engine")
+        blender_python()
     if samples < 0 or samples > 64:
         raise RuinkitError(f"--samples must be 0 to 64, not {samples}")
     stage = open_ruin(ruin)
@@ -236,9 +272,13 @@ def render(ruin: str | Path, output: str | Path | None = None, *, time: float | 
     fr = FrameRenderer(stage, tile, samples, camera, frame_years=all_years, timeline=timeline)
     try:
         if out is not None:
-            task = reporter.task("rendering", total=len(sheet_years))
+            task = reporter.task("rendering" if engine == "gl" else f"rendering with Blender {engine}",
+                                 total=len(sheet_years))
             done = []
-            for y in sheet_years:
+            if engine != "gl":
+                done = fr.blender_frames(ruin, sheet_years, engine)
+                task.advance(len(done))
+            for y in sheet_years if engine == "gl" else []:
                 f = fr.frame(y)
                 result.stats.add(f.stats)
                 done.append(f)
@@ -253,7 +293,7 @@ def render(ruin: str | Path, output: str | Path | None = None, *, time: float | 
                                                 "label": year_label(done[0].year),
                                                 "labelScale": label_scale(tile[1])}]
             meta = {"years": [f.year for f in done], "timeCodes": [f.timecode for f in done], "tiles": tiles,
-                    "camera": camera or "auto", "timeline": timeline.to_metadata()}
+                    "camera": camera or "auto", "engine": engine, "timeline": timeline.to_metadata()}
             write_image(out, image, meta)
             result.write_s += _time.perf_counter() - t0
             result.outputs.append(out)
