@@ -73,17 +73,19 @@ def ambient_occlusion(occluders: Occluders, points: np.ndarray, normals: np.ndar
         m = max(1, budget // k)
         cast = np.sort(rng.choice(idx, size=m, replace=False))
     base = hemisphere_directions(k)
-    nrm = normals[cast]
-    t1, t2 = tangent_frames(nrm)
     # a random spin of the spiral per vertex, so neighbours do not share the same ray pattern
     spin = rng.uniform(0, 2 * np.pi, size=len(cast))
-    c, s = np.cos(spin)[:, None], np.sin(spin)[:, None]
-    a1, a2 = c * t1 + s * t2, -s * t1 + c * t2
-    dirs = (base[None, :, 0:1] * a1[:, None, :] + base[None, :, 1:2] * a2[:, None, :]
-            + base[None, :, 2:3] * nrm[:, None, :]).reshape(-1, 3)
-    origins = np.repeat(points[cast] + nrm * offset, k, axis=0)
-    hit = occluders.hits(origins, dirs, radius).reshape(len(cast), k)
-    occ[cast] = hit.mean(axis=1)
+    step = max(1, (1 << 21) // k)  # vertices per batch: about two million rays at a time
+    for a in range(0, len(cast), step):
+        sel = cast[a:a + step]
+        nrm = normals[sel]
+        t1, t2 = tangent_frames(nrm)
+        c, s = np.cos(spin[a:a + step])[:, None], np.sin(spin[a:a + step])[:, None]
+        a1, a2 = c * t1 + s * t2, -s * t1 + c * t2
+        dirs = (base[None, :, 0:1] * a1[:, None, :] + base[None, :, 1:2] * a2[:, None, :]
+                + base[None, :, 2:3] * nrm[:, None, :]).reshape(-1, 3)
+        origins = np.repeat(points[sel] + nrm * offset, k, axis=0)
+        occ[sel] = occluders.hits(origins, dirs, radius).reshape(len(sel), k).mean(axis=1)
     if len(cast) < len(idx):
         from scipy.spatial import cKDTree
 
