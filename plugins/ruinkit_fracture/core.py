@@ -152,7 +152,7 @@ def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Sou
     interior_face = np.ones(nf, bool)
     interior_face[corner_face[ext]] = False
     st = np.zeros((len(idx), 2))
-    if ext.any():
+    if ext.any() and (src.tri_uv is not None or src.tri_n is not None):
         uv, n = src.corner_values(P[ext], corner_tri[ext])
         if uv is not None:
             st[ext] = uv

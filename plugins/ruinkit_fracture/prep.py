@@ -112,14 +112,69 @@ def split_pieces(points: np.ndarray, tris: np.ndarray, tri_ids: np.ndarray, weld
     links = np.concatenate(links) if links else np.zeros((0, 2), np.int64)
     graph = coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(t, t))
     ncomp, labels = connected_components(graph, directed=False)
+    # number pieces by their first triangle, so the order is the authored one
+    first = np.full(ncomp, t, dtype=np.int64)
+    np.minimum.at(first, labels, np.arange(t))
+    rank = np.empty(ncomp, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(ncomp)
+    labels = rank[labels]
+    closed, volume, convex, wt = _classify_all(wp, wt, labels, ncomp, weld_tol)
     order = np.argsort(labels, kind="stable")
     bounds = np.concatenate([[0], np.nonzero(np.diff(labels[order]))[0] + 1, [t]])
     pieces = []
     for k in range(ncomp):
         sel = order[bounds[k]:bounds[k + 1]]
-        pieces.append(_classify(wp, wt[sel], tri_ids[sel], weld_tol))
-    pieces.sort(key=lambda p: int(p.tri_ids.min()))
+        pieces.append(Piece(wt[sel], tri_ids[sel], bool(closed[k]), bool(convex[k]), float(volume[k])))
     return wp, pieces
+
+
+def _classify_all(points, tris, labels, n, tol):
+    """Per piece: closed (manifold, consistently wound), volume (after orienting closed pieces
+    outward; the triangles are flipped in place where needed) and convex."""
+    t = len(tris)
+    m = np.int64(len(points) + 1)
+    a = tris.ravel().astype(np.int64)
+    b = tris[:, [1, 2, 0]].ravel().astype(np.int64)
+    lab3 = np.repeat(labels, 3)
+    # every undirected edge of a closed piece appears exactly twice, once in each direction
+    directed = (lab3 * m + a) * m + b
+    undirected = (lab3 * m + np.minimum(a, b)) * m + np.maximum(a, b)
+    bad = np.zeros(n, bool)
+    u, first_idx, counts = np.unique(directed, return_index=True, return_counts=True)
+    bad[lab3[first_idx[counts != 1]]] = True
+    u, first_idx, counts = np.unique(undirected, return_index=True, return_counts=True)
+    bad[lab3[first_idx[counts != 2]]] = True
+    closed = ~bad
+    A, B, C = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    cr = np.cross(B, C)
+    vol = np.bincount(labels, np.einsum("ij,ij->i", A, cr), minlength=n) / 6.0
+    flip = closed & (vol < 0)
+    tris = tris.copy()
+    rows = flip[labels]
+    tris[rows] = tris[rows][:, ::-1]
+    vol = np.abs(vol)
+    closed &= vol > tol ** 3
+    vol[~closed] = 0.0
+    # convex: every vertex of a piece lies behind every face plane of it
+    A, B, C = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    nrm = np.cross(B - A, C - A)
+    ln = np.linalg.norm(nrm, axis=1)
+    nrm = nrm / np.maximum(ln, 1e-300)[:, None]
+    off = np.einsum("ij,ij->i", nrm, A)
+    convex = closed.copy()
+    pv = np.unique(np.stack([lab3, a], axis=1), axis=0)  # (piece, vertex) pairs
+    vstart = np.searchsorted(pv[:, 0], np.arange(n))
+    vcount = np.bincount(pv[:, 0], minlength=n)
+    tri_rows = np.nonzero(closed[labels])[0]
+    reps = vcount[labels[tri_rows]]
+    tr = np.repeat(tri_rows, reps)
+    local = np.arange(len(tr)) - np.repeat(np.cumsum(reps) - reps, reps)
+    vv = pv[vstart[labels[tr]] + local, 1]
+    dist = np.einsum("ij,ij->i", points[vv], nrm[tr]) - off[tr]
+    outside = np.zeros(n, bool)
+    np.logical_or.at(outside, labels[tr], dist > tol * 10)
+    convex &= ~outside
+    return closed, vol, convex, tris
 
 
 def _classify(points: np.ndarray, tris: np.ndarray, tri_ids: np.ndarray, tol: float) -> Piece:
