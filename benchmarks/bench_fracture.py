@@ -71,11 +71,11 @@ def run_one(scene: Path, out: Path, settings: dict, repeat: int):
 
     best = None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         apply(scene, out, only=["fracture"], settings={"fracture": settings},
               processors={"fracture": FractureProcessor})
-        total = time.perf_counter() - t0
-        t = dict(last_timings, total=total)
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
+        t = dict(last_timings, total=total, cpu=cpu)
         if best is None or t["fracture"] < best["fracture"]:
             best = t
     return best
@@ -124,7 +124,7 @@ def main(argv=None) -> int:
                         t = run_one(scene, tmp / "out.usda", settings, args.repeat)
                     rows.append((name, label, nv, nt, t))
     hdr = (f"{'building':26s} {'method':11s} {'verts':>6s} {'tris':>6s} {'frags':>6s} {'fracture s':>10s} "
-           f"{'adjacency':>9s} {'author':>7s} {'total s':>8s} {'thesis x':>9s} {'Blender x':>9s} {'target':>7s}")
+           f"{'adjacency':>9s} {'author':>7s} {'total s':>8s} {'cpu s':>6s} {'thesis x':>9s} {'Blender x':>9s} {'target':>9s}")
     print(hdr)
     print("-" * len(hdr))
     for name, label, nv, nt, t in rows:
@@ -139,8 +139,12 @@ def main(argv=None) -> int:
         target = TARGETS.get((base, label))
         ok = "" if target is None else (f"<{target:g} " + ("ok" if t["total"] < target else "MISS"))
         print(f"{name:26s} {label:11s} {nv:6d} {nt:6d} {t['fragments']:6d} {geo:10.3f} {t['adjacency']:9.3f} "
-              f"{t['author']:7.3f} {t['total']:8.3f} {ref_t / t['total']:8.1f}x {ref_b / t['total']:8.1f}x {ok:>7s}")
-    print("\nthesis x / Blender x: reference seconds divided by our total seconds (higher is faster).")
+              f"{t['author']:7.3f} {t['total']:8.3f} {t['cpu']:6.2f} {ref_t / t['total']:8.1f}x "
+              f"{ref_b / t['total']:8.1f}x {ok:>9s}")
+    print("\nfracture s: the geometry (pieces, cells, fragment arrays, in-piece contacts); adjacency: contacts")
+    print("across pieces and anchoring; author: Sdf writes; total: the whole ruinkit.apply call, layer file")
+    print("written; cpu s: process CPU time of that call (less sensitive to other jobs than wall time).")
+    print("thesis x / Blender x: reference seconds divided by our total seconds (higher is faster).")
     print("Blender reference: shell rows use Cell Fracture on the thesis laptop; volume rows the 2-core runs of")
     print("../shared/README.md with the same sites (exact boolean). Machine shared with other jobs: timings are noisy.")
     return 0
