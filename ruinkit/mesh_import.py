@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit.errors import RuinkitError
 
@@ -396,9 +397,6 @@ def write_usd_from_gltf(src, dst, *, texture_dir=None, root_name=None, kind="com
     scale : factor applied to the points (and node translations), e.g. to bring tile-sized
         game assets to metres; the stage keeps ``metersPerUnit = 1``.
     """
-    import ruinkit  # noqa: F401  (schema registration before any stage)
-    from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
-
     src, dst = Path(src), Path(dst)
     gl = read_gltf(src)
     if not np.isfinite(scale) or scale <= 0:
@@ -427,10 +425,10 @@ def write_usd_from_gltf(src, dst, *, texture_dir=None, root_name=None, kind="com
             Usd.ModelAPI(rp).SetKind(kind)
         stage.SetDefaultPrim(rp)
         stage.GetRootLayer().customLayerData = {"ruinkit": {"source": src.name, "converter": "ruinkit.mesh_import"}}
-        mat_paths = _write_materials(stage, root, gl, tex_paths, Sdf, UsdShade, Gf)
+        mat_paths = _write_materials(stage, root, gl, tex_paths)
         taken = {"Looks"}
         for r in gl.roots:
-            _write_node(stage, root, gl, r, taken, mat_paths, scale, Sdf, UsdGeom, UsdShade, Gf, Vt)
+            _write_node(stage, root, gl, r, taken, mat_paths, scale)
         stage.GetRootLayer().Save()
         del stage
         os.replace(tmp, dst)
@@ -443,7 +441,7 @@ def write_usd_from_gltf(src, dst, *, texture_dir=None, root_name=None, kind="com
     return layer or Sdf.Layer.FindOrOpen(str(dst))
 
 
-def _write_materials(stage, root, gl, tex_paths, Sdf, UsdShade, Gf):
+def _write_materials(stage, root, gl, tex_paths):
     out = {}
     if not gl.materials:
         return out
@@ -487,7 +485,9 @@ def _write_materials(stage, root, gl, tex_paths, Sdf, UsdShade, Gf):
     return out
 
 
-def _write_node(stage, parent, gl, index, taken, mat_paths, scale, Sdf, UsdGeom, UsdShade, Gf, Vt):
+def _write_node(stage, parent, gl, index, taken, mat_paths, scale, depth=0):
+    if depth > 256 or not 0 <= index < len(gl.nodes):
+        raise RuinkitError(f"{gl.path}: node hierarchy is cyclic or refers to a missing node ({index})")
     node = gl.nodes[index]
     m = node.matrix.copy()
     m[:3, 3] *= scale
@@ -495,7 +495,7 @@ def _write_node(stage, parent, gl, index, taken, mat_paths, scale, Sdf, UsdGeom,
     name = _unique(_identifier(node.name), taken)
     path = f"{parent}/{name}"
     if leaf:
-        prim = _write_mesh(stage, path, node.primitives[0], gl, mat_paths, scale, Sdf, UsdGeom, UsdShade, Vt)
+        prim = _write_mesh(stage, path, node.primitives[0], gl, mat_paths, scale)
     else:
         prim = UsdGeom.Xform.Define(stage, path)
     if not np.allclose(m, np.eye(4)):
@@ -503,13 +503,12 @@ def _write_node(stage, parent, gl, index, taken, mat_paths, scale, Sdf, UsdGeom,
     if not leaf:
         child_names: set = set()
         for p in node.primitives:
-            _write_mesh(stage, f"{path}/{_unique(_identifier(p.name), child_names)}", p, gl, mat_paths,
-                        scale, Sdf, UsdGeom, UsdShade, Vt)
+            _write_mesh(stage, f"{path}/{_unique(_identifier(p.name), child_names)}", p, gl, mat_paths, scale)
         for c in node.children:
-            _write_node(stage, path, gl, c, child_names, mat_paths, scale, Sdf, UsdGeom, UsdShade, Gf, Vt)
+            _write_node(stage, path, gl, c, child_names, mat_paths, scale, depth + 1)
 
 
-def _write_mesh(stage, path, p: GltfPrimitive, gl, mat_paths, scale, Sdf, UsdGeom, UsdShade, Vt):
+def _write_mesh(stage, path, p: GltfPrimitive, gl, mat_paths, scale):
     mesh = UsdGeom.Mesh.Define(stage, path)
     pts = (p.points.astype(np.float64) * scale).astype(np.float32)
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))

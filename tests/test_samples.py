@@ -429,6 +429,9 @@ def test_converter_keeps_hierarchy_transforms_and_primitives(tmp_path):
     (b'{"asset": {"version": "2.0"}, "nodes": []}', "no triangle meshes"),
     (b'{"asset": {"version": "2.0"}, "meshes": [{"primitives": [{"attributes": {"POSITION": 7}}]}],'
      b' "nodes": [{"mesh": 0}]}', "accessor 7 does not exist"),
+    (json.dumps(dict(_tiny_gltf()[0], nodes=[{"name": "A", "children": [1]}, {"name": "B", "mesh": 0, "children": [0]}],
+                     buffers=[{"byteLength": 92, "uri": "data:application/octet-stream;base64,"
+                               + base64.b64encode(_tiny_gltf()[1]).decode()}])).encode(), "cyclic"),
 ])
 def test_converter_refuses_bad_input_with_one_clear_error(tmp_path, content, message):
     from ruinkit.mesh_import import write_usd_from_gltf
