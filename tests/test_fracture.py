@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import ruinkit  # noqa: F401  (registers the schema)
+import ruinkit.arrays
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import apply
@@ -461,3 +462,39 @@ def _task(points, faces, method="auto", sites=0, fragment_size=0.6, thickness=0.
         left_handed=False, method=method, sites=sites, site_points=None, fragment_size=fragment_size,
         density_volume=0.0, density_area=0.0, thickness=thickness, shrink=0.02, min_fragment_size=0.0,
         impact_point=None, impact_radius=0.0, max_fragments=400, unit_m=1.0, seed=7)
+
+
+@pytest.mark.slow
+def test_kenney_building_fractures_with_both_methods_covering_the_surface(tmp_path):
+    """A real game asset (11-30 pieces, a few closed): auto picks per piece, and the exterior
+    faces of the fragments cover each source part's surface exactly."""
+    scene = Path(__file__).resolve().parents[1] / "samples" / "kenney" / "kenney.usda"
+    if not scene.exists():
+        pytest.skip("Kenney sample not built")
+    out = tmp_path / "k.usda"
+    apply(scene, out, only=["fracture"], include=["/Kenney/Buildings/Building_A"], processors=PROCS)
+    stage = Usd.Stage.Open(str(out))
+    base = Usd.Stage.Open(str(scene))
+    methods = set()
+    parts = 0
+    for prim in base.Traverse():
+        if not prim.IsA(UsdGeom.Mesh) or not str(prim.GetPath()).startswith("/Kenney/Buildings/Building_A/"):
+            continue
+        xf = stage.GetPrimAtPath(str(prim.GetPath()) + "_fragments")
+        if not xf:
+            continue
+        parts += 1
+        assert not stage.GetPrimAtPath(prim.GetPath()).IsActive()
+        src = ruinkit.arrays.read_mesh(prim, space="local")
+        A = src.points[src.triangles]
+        area = 0.5 * np.linalg.norm(np.cross(A[:, 1] - A[:, 0], A[:, 2] - A[:, 0]), axis=1).sum()
+        outer = 0.0
+        for f in xf.GetChildren():
+            methods.add(f.GetAttribute("ruin:fragment:method").Get())
+            P, counts, idx = mesh_arrays(f)
+            assert len(f.GetAttribute("primvars:st").Get()) == len(idx)
+            inner = set(interior_faces(f).tolist())
+            outer += sum(polygon_area(P[lp]) for k, lp in enumerate(loops(counts, idx)) if k not in inner)
+        assert outer == pytest.approx(area, rel=1e-4), prim.GetPath()
+    assert parts >= 1
+    assert methods == {"shell", "volume"}
