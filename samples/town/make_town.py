@@ -597,7 +597,16 @@ def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict) -> dict:
         roof = extrude(prof, (x0 - ov, 0, top), (0, 1, 0), (0, 0, 1), (1, 0, 0), W + 2 * ov)
         w.mesh(f"{root}/Roof/Roof_Gable", roof, "RoofTiles")
         parts["roof"] += 1
-        chim = box((x0 + W * 0.7, D * 0.1, top), (x0 + W * 0.7 + 0.6, D * 0.1 + 0.6, top + ridge + 0.6))
+        # a chimney standing on the back slope: its bottom face lies in the roof plane (touching)
+        half = D / 2 + ov
+
+        def slope(y):
+            return top + ridge * (1 - y / half)
+
+        cx0, cx1, cy0, cy1, ct = x0 + W * 0.7, x0 + W * 0.7 + 0.6, D * 0.1, D * 0.1 + 0.6, top + ridge + 0.6
+        bot = [(cx0, cy0, slope(cy0)), (cx1, cy0, slope(cy0)), (cx1, cy1, slope(cy1)), (cx0, cy1, slope(cy1))]
+        tp = [(x, y, ct) for x, y, _ in bot]
+        chim = convex_solid([bot, tp] + [[bot[i], bot[(i + 1) % 4], tp[(i + 1) % 4], tp[i]] for i in range(4)])
         w.mesh(f"{root}/Roof/Chimney", chim, "Brick")
         parts["wall"] += 1
     # a sign over the front (open sheet), and a balcony with an open railing on tall buildings
