@@ -291,7 +291,7 @@ def test_cut_faces_of_falling_fragments_start_at_their_break_year(tmp_path):
     assert (f[years >= 30, cut] > 0).all()
     assert (f[years > 0, 4:] > 0).all()  # its outer faces grow from year 0
     assert (np.diff(f, axis=0) >= 0).all()
-    # both fragments share their source's height range: the lower one gathers more
+    # both fragments share their building's height range: the lower one gathers more
     _, g = samples(stage, "/World/House/Wall_fragments/frag_0000", "primvars:ruin:moss")
     assert g[2, 8:].mean() > f[2, 8:].mean()
     # the interior subset is rebound to a moss variant of its own material
@@ -421,3 +421,26 @@ def test_rasterise_interpolates_inside_and_wraps():
     row = cov[31, :30]
     assert (np.diff(row) >= -1e-9).all() and row[-1] > 0.8
     assert count[31, 0] >= 2  # both triangles landed on the same texels
+
+
+def test_height_is_normalised_over_the_whole_building(tmp_path):
+    """Walls built one floor per mesh still get one gradient over the building."""
+    path = tmp_path / "s" / "floors.usda"
+    path.parent.mkdir(parents=True)
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, "Z")
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    UsdGeom.Xform.Define(stage, "/World/Tower")
+    for floor in range(3):
+        pts, counts, idx, _ = grid_wall(4, 3, size=(4.0, 3.0), origin=(0.0, 3.0 * floor))
+        m = UsdGeom.Mesh.Define(stage, f"/World/Tower/Wall_F{floor}")
+        m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts.astype(np.float32)))
+        m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts.astype(np.int32)))
+        m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
+    stage.Save()
+    out = tmp_path / "o" / "floors.ruin.usda"
+    run_moss(path, out, occlusion=False, ground_weight=0.0)
+    ruin = Usd.Stage.Open(str(out))
+    means = [samples(ruin, f"/World/Tower/Wall_F{k}", "primvars:ruin:moss")[1][3].mean() for k in range(3)]
+    assert means[0] > means[1] > means[2]

@@ -213,9 +213,10 @@ def _plan(ctx) -> list[_Target]:
         if not np.isfinite(geom.points_local).all():
             raise RuinkitError(f"{path}: its points are not finite")
         pts, nrm, _ = world_pose(prim, geom, t0)
-        src = prim.GetRelationship(tokens.FRAGMENT_SOURCE)
-        src_targets = src.GetTargets() if src else []
-        group = str(src_targets[0]) if src_targets else path
+        # height is normalised over the object: the whole building (parts are often one
+        # floor each, and fragments must keep their wall's gradient), else the mesh itself
+        building = ctx.scene.building_of(path)
+        group = building.path if building is not None else path
         color = np.asarray(ctx.param_for(prim, "color"), dtype=np.float64)
         t = _Target(path, geom, group, pts, nrm, float(ctx.param_for(prim, "strength")),
                     float(ctx.param_for(prim, "onset")), color)
