@@ -38,6 +38,13 @@ class CollapseProcessor(Processor):
               "area); RuinDestructibleAPI's strength multiplies it.", min=0.0, max=1e30),
         Param("compressionRatio", float, 20.0, "How much stronger a bond is in compression than in tension.",
               min=1.0, max=1e6),
+        Param("structure", str, "hanging", "What must hold for a fragment to stay up besides a path to an anchor: "
+              "hanging (no piece hangs from a single fragment), stress (load path vs bond strength), both, or "
+              "reach (nothing else).", choices=("hanging", "stress", "both", "reach")),
+        Param("intactMargin", float, 1.5, "A bond holds at least this many times the load it carries in the "
+              "intact building (what stood for years can stand).", min=0.0),
+        Param("mergeYears", float, 1.0, "Events of a building less than this many years apart fall together "
+              "(one simulation).", min=0.0),
         Param("onset", float, -1.0, "Year the building starts to fail; -1 draws it from the seed.",
               min=-1.0, schema_attr="ruin:destructible:onset"),
         Param("onsetFrom", float, 0.05, "Earliest drawn onset, as a fraction of the timeline's years.", min=0.0, max=1.0),
@@ -46,7 +53,7 @@ class CollapseProcessor(Processor):
               "years after the onset.", min=0.0),
         Param("smallSpeed", float, 1.5, "Speed (m/s) at which small parts are blown out.", min=0.0, max=100.0),
         Param("events", int, 3, "Partial failure events per large part.", min=0, max=1000),
-        Param("destruction", float, 0.35, "Fraction of a large part's fragments its events take out "
+        Param("destruction", float, 0.3, "Fraction of a large part's fragments its events take out "
               "(ruin:destructible:destruction >= 0 overrides it).", min=0.0, max=1.0),
         Param("lastYear", float, 0.9, "Automatic events happen before this fraction of the years.", min=0.0, max=1.0),
         Param("blastSpeed", float, 3.0, "Peak throw speed (m/s) of an automatic failure event.", min=0.0, max=100.0),
@@ -56,7 +63,7 @@ class CollapseProcessor(Processor):
               "velocity by more than this (m/s) within a frame.", min=0.0),
         Param("friction", float, 0.8, "Coulomb friction of fragments and ground.", min=0.0, max=10.0),
         Param("maxSpeed", float, 40.0, "No fragment moves faster (m/s).", min=0.1, max=1000.0),
-        Param("maxFallSeconds", float, 6.0, "Longest simulated fall of one event (s).", min=0.05, max=120.0),
+        Param("maxFallSeconds", float, 4.0, "Longest simulated fall of one event (s).", min=0.05, max=120.0),
         Param("anchorTolerance", float, 0.05, "Fragments whose bottom lies within this (m) of the footprint "
               "or the ground are anchored (without RuinAnchorAPI zones).", min=0.0),
         Param("reach", float, 3.0, "Static fragments farther than this (m) from a fall are left out of its "
@@ -129,7 +136,7 @@ class CollapseProcessor(Processor):
                     pt = pp.GetAttribute("ruin:destructible:impactPoint").Get()
                     expl.append({"point": list(map(float, pt)), "radius": r / mpu, "strength": p["blastSpeed"],
                                  "year": None})
-            shapes = [solid_shape(s, 1e-3 / mpu) for s in d["shapes"]]
+            shapes = [solid_shape(s, 0.01 / mpu) for s in d["shapes"]]
             tasks.append(BuildingTask(b.path, ctx.seed_for(b.path), shapes, d["centres"], d["volume"], d["part"],
                                       d["parts"], edges, d["areas"], edge_scale, anchored, up, ground_h, tl.years,
                                       float(onset), destruction, expl, dict(p), sim))

@@ -97,40 +97,27 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
     result = BuildingResult(task.path, onset, np.full(n, -1.0), alive, edge_alive)
     centre = pose_pos.mean(0) if n else np.zeros(3)
     size = float(np.ptp(pose_pos, axis=0).max()) if n else 0.0
-    for ev in events:
+    foot = np.array([np.linalg.norm(q - np.outer(q @ up, up), axis=1).max() for q in task.shapes]) if n else np.zeros(0)
+    capacity = graph.intact_capacity(task.anchored, task.edges, task.centres, mass, up, task.areas, tensile,
+                                     compressive, p["intactMargin"]) if len(task.edges) else None
+    for group in _groups(events, p["mergeYears"]):
         if not alive.any():
             break
-        if ev.kind == "blast":
-            gone = 1.0 - alive[members[ev.part]].mean()
-            if not schedule.resolve_blast(rng, ev, task.centres, members[ev.part], alive, gone,
-                                          task.destruction[ev.part], p["events"], p["blastSpeed"]):
+        removed, bodies, year, kinds = [], [], group[0].year, []
+        for ev in group:
+            got = _event_bodies(rng, ev, task, alive, members, centre, size, up, p)
+            if got is None:
                 continue
-        if ev.fragments is not None:
-            removed = ev.fragments[alive[ev.fragments]]
-        else:
-            dist = np.linalg.norm(task.centres - ev.point, axis=1)
-            removed = np.nonzero(alive & (dist <= ev.radius))[0]
-        bodies = []
-        side = _blast_side(rng, ev, task.centres, alive, centre, up, size)
-        for i in removed:
-            if ev.fragments is not None:  # blown out of the facade: outwards, a little up
-                d = task.centres[i] - centre
-                d -= (d @ up) * up
-                d = d / max(np.linalg.norm(d), 1e-12) + 0.3 * up
-                speed = ev.strength
-            else:
-                d = task.centres[i] - ev.point
-                dist_i = np.linalg.norm(d)
-                d = d / dist_i if dist_i > 1e-12 else up.copy()
-                d = d + 1.5 * side + 0.3 * up
-                speed = ev.strength * (1.0 - min(dist_i / max(ev.radius, 1e-12), 1.0) * 0.7)
-            d = d / np.linalg.norm(d)
-            v = d * speed * rng.uniform(0.8, 1.2)
-            w = rng.normal(0.0, 1.0, 3) * min(speed, 5.0) * 0.5
-            bodies.append(Body(np.array([i]), v, w))
-        alive[removed] = False
+            r_ev, b_ev = got
+            kinds.append(ev.kind)
+            alive[r_ev] = False
+            removed.extend(r_ev.tolist())
+            bodies.extend(b_ev)
+        if not kinds:
+            continue
         edge_alive, standing = graph.settle(alive, task.anchored, task.edges, edge_alive, task.centres, mass, up,
-                                            task.areas, tensile, compressive)
+                                            task.areas, tensile, compressive, capacity=capacity, foot=foot,
+                                            rule=p["structure"])
         loose = alive & ~standing
         alive = standing
         if loose.any():
@@ -138,25 +125,73 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
             _, labels = connected_components(graph.adjacency(n, task.edges, ok), directed=False)
             for lab in np.unique(labels[loose]):
                 bodies.append(Body(np.nonzero(loose & (labels == lab))[0]))
+        kind = "+".join(sorted(set(kinds)))
         if not bodies:
-            result.events.append((ev.year, ev.kind, 0, 0, 0.0, True))
+            result.events.append((year, kind, 0, 0, 0.0, True))
             continue
         statics = np.nonzero(alive | rubble)[0]
         f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
         for i in np.concatenate([b.frags for b in bodies]):
             i = int(i)
-            result.motions[i] = Motion(ev.year, f.pos[i], f.quat[i])
-            result.break_year[i] = ev.year
+            result.motions[i] = Motion(year, f.pos[i], f.quat[i])
+            result.break_year[i] = year
             pose_pos[i] = f.pos[i][-1]
             pose_rot[i] = _quat_matrix(f.quat[i][-1])
             rubble[i] = True
         result.sim_seconds += f.seconds
-        result.events.append((ev.year, ev.kind, len(removed), int(loose.sum()), f.seconds, f.at_rest))
+        result.events.append((year, kind, len(removed), int(loose.sum()), f.seconds, f.at_rest))
     result.standing = alive
     result.edge_alive = edge_alive
     result.final_pos = pose_pos
     result.final_rot = pose_rot
     return result
+
+
+def _groups(events, window):
+    """Events within ``window`` years of a group's first one happen together (one fall)."""
+    group = []
+    for ev in events:
+        if group and ev.year - group[0].year > window:
+            yield group
+            group = []
+        group.append(ev)
+    if group:
+        yield group
+
+
+def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
+    """Fragments an event takes out and the bodies it throws; None when it does nothing."""
+    if ev.kind == "blast":
+        gone = 1.0 - alive[members[ev.part]].mean()
+        if not schedule.resolve_blast(rng, ev, task.centres, members[ev.part], alive, gone,
+                                      task.destruction[ev.part], p["events"], p["blastSpeed"]):
+            return None
+    if ev.fragments is not None:
+        removed = ev.fragments[alive[ev.fragments]]
+    else:
+        dist = np.linalg.norm(task.centres - ev.point, axis=1)
+        removed = np.nonzero(alive & (dist <= ev.radius))[0]
+    if not len(removed):
+        return None
+    bodies = []
+    side = _blast_side(rng, ev, task.centres, alive, centre, up, size)
+    for i in removed:
+        if ev.fragments is not None:  # blown out of the facade: outwards, a little up
+            d = task.centres[i] - centre
+            d -= (d @ up) * up
+            d = d / max(np.linalg.norm(d), 1e-12) + 0.3 * up
+            speed = ev.strength
+        else:
+            d = task.centres[i] - ev.point
+            dist_i = np.linalg.norm(d)
+            d = d / dist_i if dist_i > 1e-12 else up.copy()
+            d = d + 1.5 * side + 0.3 * up
+            speed = ev.strength * (1.0 - min(dist_i / max(ev.radius, 1e-12), 1.0) * 0.7)
+        d = d / np.linalg.norm(d)
+        v = d * speed * rng.uniform(0.8, 1.2)
+        w = rng.normal(0.0, 1.0, 3) * min(speed, 5.0) * 0.5
+        bodies.append(Body(np.array([i]), v, w))
+    return removed, bodies
 
 
 def _quat_matrix(q):

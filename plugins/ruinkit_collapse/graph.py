@@ -91,9 +91,25 @@ def bond_loads(alive, anchored, edges, edge_alive, centres, mass, up, areas, ten
     return flow, capacity
 
 
-def settle(alive, anchored, edges, edge_alive, centres, mass, up, areas, tensile, compressive, max_rounds=64):
+def intact_capacity(anchored, edges, centres, mass, up, areas, tensile, compressive, margin=1.5):
+    """Bond capacities (e,) in newtons, raised to ``margin`` x the load each bond carries in
+    the intact building: the building stood for years, so what it carries whole it can carry;
+    damage that reroutes load onto a bond is what breaks it. Pass the result to :func:`settle`
+    as ``capacity``."""
+    alive = np.ones(len(anchored), bool)
+    load, cap = bond_loads(alive, anchored, edges, np.ones(len(edges), bool), centres, mass, up, areas,
+                           tensile, compressive)
+    return np.maximum(cap, margin * load)
+
+
+def settle(alive, anchored, edges, edge_alive, centres, mass, up, areas, tensile, compressive, max_rounds=64,
+           capacity=None, foot=None, rule="both"):
     """Break overloaded bonds until what stands can carry itself.
 
+    ``rule``: "hanging" (:func:`hanging_bonds` only), "stress" (load path only), "both", or
+    "reach" (plain reachability). ``foot`` (n,): horizontal radius of each fragment.
+    ``capacity`` (e,) newtons replaces the capacity computed from the strengths (see
+    :func:`intact_capacity`).
     Returns (edge_alive (e,) bool, standing (n,) bool): the surviving bonds and the fragments
     still connected to an anchor. Each round breaks the bonds whose load exceeds capacity
     (the worst first when several share a node, so one crack does not cascade spuriously);
@@ -104,7 +120,17 @@ def settle(alive, anchored, edges, edge_alive, centres, mass, up, areas, tensile
     for _ in range(max_rounds):
         if not len(edges):
             break
+        if rule in ("hanging", "both"):
+            cut = hanging_bonds(standing, anchored, edges, edge_alive, centres, mass, up, foot)
+            if cut.any():
+                edge_alive &= ~cut
+                standing = supported(standing, anchored, edges, edge_alive)
+                continue
+        if rule not in ("stress", "both"):
+            break
         load, cap = bond_loads(standing, anchored, edges, edge_alive, centres, mass, up, areas, tensile, compressive)
+        if capacity is not None:
+            cap = capacity
         ratio = load / np.maximum(cap, 1e-30)
         over = edge_alive & (ratio > 1.0)
         if not over.any():
@@ -114,3 +140,72 @@ def settle(alive, anchored, edges, edge_alive, centres, mass, up, areas, tensile
         edge_alive &= ~(over & (ratio >= limit))
         standing = supported(standing, anchored, edges, edge_alive)
     return edge_alive, standing
+
+
+def hanging_bonds(alive, anchored, edges, edge_alive, centres, mass, up, foot, min_fragments=2):
+    """(e,) bool: bonds to cut because what they hold hangs from a single fragment.
+
+    With a virtual ground node joined to every anchor, a depth-first search finds each
+    fragment ``a`` whose removal cuts a piece off from the ground (an articulation point):
+    the piece then hangs from ``a`` alone. A piece of ``min_fragments`` or more whose centre
+    of mass does not rest on top of ``a`` (above it and within ``foot[a]``, its horizontal
+    radius) is a cantilever or a pendant: its bonds to ``a`` are cut. A column of fragments
+    each standing on the next is fine; a wall hanging from one corner fragment is not.
+
+    foot : (n,) float horizontal radius of each fragment (scene units).
+    """
+    n = len(alive)
+    ok = edge_alive & alive[edges[:, 0]] & alive[edges[:, 1]]
+    src = np.nonzero(alive & anchored)[0]
+    e = np.concatenate([edges[ok], np.stack([np.full(len(src), n), src], 1)]).astype(np.int64)
+    g = adjacency(n + 1, e)
+    indptr, indices = g.indptr, g.indices
+    tin = np.full(n + 1, -1, np.int64)
+    low = np.zeros(n + 1, np.int64)
+    tout = np.zeros(n + 1, np.int64)
+    parent = np.full(n + 1, -1, np.int64)
+    msum = np.where(alive, mass, 0.0).astype(float)
+    msum = np.append(msum, 0.0)
+    mpos = np.vstack([centres * msum[:n, None], np.zeros((1, 3))])
+    count = np.append(alive.astype(np.int64), 0)
+    cut_pairs = []  # (articulation node, child) pairs
+    timer = 0
+    tin[n] = low[n] = timer
+    stack = [(n, indptr[n])]
+    while stack:
+        v, k = stack[-1]
+        if k < indptr[v + 1]:
+            stack[-1] = (v, k + 1)
+            w = indices[k]
+            if tin[w] < 0:
+                timer += 1
+                tin[w] = low[w] = timer
+                parent[w] = v
+                stack.append((w, indptr[w]))
+            elif w != parent[v]:
+                low[v] = min(low[v], tin[w])
+            continue
+        stack.pop()
+        tout[v] = timer
+        pv = parent[v]
+        if pv >= 0:
+            low[pv] = min(low[pv], low[v])
+            msum[pv] += msum[v]
+            mpos[pv] += mpos[v]
+            count[pv] += count[v]
+            if pv != n and low[v] >= tin[pv]:
+                cut_pairs.append((pv, v))
+    cut = np.zeros(len(edges), bool)
+    for a, c in cut_pairs:
+        if count[c] < min_fragments or msum[c] <= 0:
+            continue
+        com = mpos[c] / msum[c]
+        rel = com - centres[a]
+        above = rel @ up
+        lateral = np.linalg.norm(rel - above * up)
+        if above > 0 and lateral <= foot[a]:
+            continue  # the piece stands on a: compression, fine
+        inside = (tin[edges[:, 0]] >= tin[c]) & (tin[edges[:, 0]] <= tout[c])
+        inside_b = (tin[edges[:, 1]] >= tin[c]) & (tin[edges[:, 1]] <= tout[c])
+        cut |= ok & (((edges[:, 0] == a) & inside_b) | ((edges[:, 1] == a) & inside))
+    return cut

@@ -134,15 +134,20 @@ def _hull_volume(verts: np.ndarray) -> float:
 
 
 def solid_shape(verts: np.ndarray, min_thickness: float) -> np.ndarray:
-    """Vertices whose convex hull has volume: flat fragments get ``min_thickness`` along their
-    normal (MuJoCo cannot take a hull of coplanar points)."""
+    """Vertices whose convex hull has volume: flat fragments, needles and specks are padded to
+    ``min_thickness`` along each thin principal axis (MuJoCo cannot take a hull of coplanar
+    points, and a hull of no volume has no mass)."""
     v = np.asarray(verts, float)
     centred = v - v.mean(0)
     _, s, vt = np.linalg.svd(centred, full_matrices=False)
-    if len(s) == 3 and s[2] > 1e-9 * max(s[0], 1e-30):
-        return v
-    normal = vt[-1]
-    return np.concatenate([v + normal * min_thickness / 2, v - normal * min_thickness / 2])
+    axes = vt if len(vt) == 3 else np.eye(3)
+    for axis in axes:  # needles and specks need padding along more than one axis
+        thick = float(np.ptp(centred @ axis))
+        if thick < min_thickness:
+            pad = (min_thickness - thick) / 2
+            v = np.concatenate([v + axis * pad, v - axis * pad])
+            centred = v - v.mean(0)
+    return v
 
 
 def anchor_zones(stage: Usd.Stage, bcache: UsdGeom.BBoxCache, up: np.ndarray):

@@ -108,7 +108,9 @@ def resolve_blast(rng: np.random.Generator, event: Event, centres: np.ndarray, m
         return False
     centre = centres[alive[rng.integers(len(alive))]]
     take = max(1, int(np.ceil(destruction / max(events, 1) * len(members))))
-    dist = np.sort(np.linalg.norm(centres[alive] - centre, axis=1))
+    # the sphere takes about ``take`` standing fragments of any part (parts interleave: walls,
+    # floors, trims), so the blast removes what was meant, not a multiple of it
+    dist = np.sort(np.linalg.norm(centres[standing] - centre, axis=1))
     event.point = centre
     event.radius = float(dist[min(take, len(dist)) - 1]) * 1.0001 + 1e-9
     event.strength = strength * float(rng.uniform(0.6, 1.2))

@@ -39,12 +39,13 @@ class SimSettings:
     friction: float = 0.8
     break_speed: float = 3.0  # m/s
     max_speed: float = 40.0  # m/s
-    rest_speed: float = 0.05  # m/s
+    rest_speed: float = 0.1  # m/s
     rest_time: float = 0.3  # s
     max_seconds: float = 6.0
-    step: float = 0.005  # s, upper bound; the real step divides a frame evenly
+    step: float = 1 / 120  # s, upper bound; the real step divides a frame evenly
     iterations: int = 20
     reach: float = 3.0  # m: static fragments farther than this from the fall are left out
+    sleep: float = 0.02  # m/s: MuJoCo's sleep tolerance (0: off)
     skin: float = 0.003  # m: collision hulls are this much smaller than the fragments
 
 
@@ -102,6 +103,9 @@ class _World:
         spec.option.solver = mujoco.mjtSolver.mjSOL_CG
         spec.option.iterations = s.iterations
         spec.option.gravity = [0.0, 0.0, -G / s.meters_per_unit]
+        if s.sleep > 0:  # MuJoCo 4 puts bodies at rest to sleep: no solver work for them
+            spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
+            spec.option.sleep_tolerance = s.sleep / s.meters_per_unit
         spec.compiler.degree = False
         # stiffer contacts than MuJoCo's default (timeconst 0.02 s): resting piles sink less
         spec.default.geom.solref = [max(0.01, 2.5 * step), 1.0]
@@ -252,6 +256,8 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
                 split = k
             prev_v[k] = v.copy()
         quiet = quiet + 1 if fastest < s.rest_speed else 0
+        if s.sleep > 0 and world.data.nbody_awake <= 1:
+            quiet = rest_frames
         if quiet >= rest_frames:
             break
         if split is not None:
