@@ -133,14 +133,21 @@ class FractureProcessor(Processor):
             while p and not p.IsInstance():
                 p = p.GetParent()
             instance_root = str(p.GetPath()) if p else None
+        if UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
+            messages.append(f"{path}: left alone: it is invisible")
+            return None
+        if prim.GetStage().GetPrimAtPath(fragments_path(path)):
+            messages.append(f"{path}: left whole: {fragments_path(path)} already exists")
+            return None
         if any(c.IsA(UsdGeom.Mesh) for c in Usd.PrimRange(prim) if c != prim):
             messages.append(f"{path}: left whole: a Mesh with Mesh descendants cannot be switched off alone")
             return None
         mesh = UsdGeom.Mesh(prim)
         try:
-            pts = np.asarray(mesh.GetPointsAttr().Get() or [], dtype=np.float64).reshape(-1, 3)
-            counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], dtype=np.int64)
-            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
+            first = Usd.TimeCode.EarliestTime()  # the default value, else the first time sample
+            pts = np.asarray(mesh.GetPointsAttr().Get(first) or [], dtype=np.float64).reshape(-1, 3)
+            counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(first) or [], dtype=np.int64)
+            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(first) or [], dtype=np.int64)
         except Exception as exc:  # unreadable attribute values
             messages.append(f"{path}: left whole: its mesh cannot be read ({exc})")
             return None
