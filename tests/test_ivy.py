@@ -396,11 +396,12 @@ def test_bends_towards_a_distant_light():
         light = UsdLux.DistantLight.Define(stage, "/World/Sun")
         # the light shines along its -Z; rotating about Y tilts where it comes from along X
         light.AddRotateYOp().Set(angle)
-        res, _ = run_ivy(stage, years=8.0, rootsPerBuilding=1, lightBias=1.5)
+        _user_root(stage, "Middle", (3.0, -0.02, 0.02))
+        res, _ = run_ivy(stage, years=8.0, autoRoots=False, lightBias=1.5)
         g = res["growth"]
         means.append(np.mean(g.pos[:, 0] - g.pos[0, 0]))
         assert res["light"] == "/World/Sun"
-    assert means[0] < -0.1 and means[1] > 0.1
+    assert means[0] < -0.4 and means[1] > 0.4
 
 
 def test_automatic_roots_sit_at_the_foot_of_outer_walls():

@@ -15,7 +15,7 @@ from ruinkit import Param, Processor
 from ruinkit.arrays import matrix_to_numpy
 from ruinkit.errors import ParameterError, RuinkitError
 from ruinkit_ivy import author, growth, leaves as leafmod, roots as rootmod, scene_io
-from ruinkit_ivy.geometry import EmbreeIndex
+from ruinkit_ivy.geometry import StandingIndex
 
 __all__ = ["IvyProcessor"]
 
@@ -147,7 +147,7 @@ def grow_stage(ctx) -> dict:
     if np.dot(to_light, up) < 0:
         notes.append(f"the light {light_from} shines from below the horizon; ivy bends towards it anyway")
     t_read = _time.perf_counter()
-    index0 = EmbreeIndex(geometry, geometry.standing_mask(0.0))
+    index0 = StandingIndex(geometry).at(0.0)
 
     # roots: (name, prim for parameters, position)
     plants_in: list[tuple[str, Usd.Prim | None, np.ndarray]] = []
@@ -283,7 +283,7 @@ def _fan_dirs():
     return fan_directions()
 
 
-def _inside(index: EmbreeIndex, points: np.ndarray) -> np.ndarray:
+def _inside(index: StandingIndex, points: np.ndarray) -> np.ndarray:
     """(n,) bool: the point is enclosed: rays in (nearly) all 14 fan directions hit a face
     from behind (the back of a closed solid whose faces look outwards)."""
     if index.empty or not len(points):
@@ -292,10 +292,8 @@ def _inside(index: EmbreeIndex, points: np.ndarray) -> np.ndarray:
     n = len(points)
     origins = np.repeat(points, len(fan), axis=0)
     dirs = np.tile(fan, (n, 1))
-    res = index.scene.run(origins.astype(np.float32), dirs.astype(np.float32), output=1)
-    hit = res["primID"] >= 0
-    ng = res["Ng"].astype(np.float64)
-    back = (hit & (np.einsum("ij,ij->i", ng, dirs) > 0)).reshape(n, len(fan))
+    t, ng, _ = index.cast(origins, dirs, np.full(len(origins), np.inf), facing=False)
+    back = (np.isfinite(t) & (np.einsum("ij,ij->i", ng, dirs) > 0)).reshape(n, len(fan))
     # most, not all: a face of a neighbour coplanar with the solid's own may answer first
     return back.sum(axis=1) >= 0.75 * len(fan)
 

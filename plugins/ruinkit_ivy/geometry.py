@@ -73,12 +73,12 @@ class EmbreeIndex:
         if not self.empty:
             TriangleMesh(self.scene, np.ascontiguousarray(geometry.triangles[idx], dtype=np.float32))
 
-    def cast(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray):
+    def cast(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray, facing: bool = True):
         """First hit of each ray within ``tmax``.
 
         origins, dirs : (n, 3); dirs unit length. tmax : (n,)
-        Returns (t (n,) with inf for a miss, normals (n, 3) unit, facing the ray origin,
-        triangle (n,) global triangle index or -1).
+        Returns (t (n,) with inf for a miss, normals (n, 3) unit, facing the ray origin
+        (``facing``) or as wound, triangle (n,) global triangle index or -1).
         """
         n = len(origins)
         if self.empty or n == 0:
@@ -92,44 +92,92 @@ class EmbreeIndex:
         ng = res["Ng"].astype(np.float64)
         length = np.linalg.norm(ng, axis=1)
         ng = ng / np.where(length > 0, length, 1.0)[:, None]
-        flip = np.einsum("ij,ij->i", ng, dirs) > 0
-        ng[flip] *= -1.0
+        if facing:
+            flip = np.einsum("ij,ij->i", ng, dirs) > 0
+            ng[flip] *= -1.0
         ng[~hit] = 0.0
         tri = np.where(hit, self.tri_index[np.where(hit, prim, 0)], -1)
         return t, ng, tri
 
     def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
-        """Nearest surface seen from each point by a fan of rays, within ``reach``.
+        return _nearest(self, points, dirs, reach)
 
-        points : (n, 3); dirs : (k, 3) shared by all points or (n, k, 3) per point (unit
-        rows; zero rows are skipped); reach : (n,).
-        Returns (distance (n,) inf when nothing is in reach, normal (n, 3) facing the
-        point, triangle (n,) or -1). The distance is that of a real surface point, so the
-        true nearest surface is never farther.
-        """
-        n = len(points)
-        if dirs.ndim == 2:
-            dirs = np.broadcast_to(dirs[None], (n,) + dirs.shape)
-        k = dirs.shape[1]
-        flat = dirs.reshape(-1, 3)
-        valid = np.einsum("ij,ij->i", flat, flat) > 0.25
-        origins = np.repeat(points, k, axis=0)[valid]
-        t_v, ng_v, tri_v = self.cast(origins, flat[valid], np.repeat(reach, k)[valid])
-        t = np.full(n * k, np.inf)
-        t[valid] = t_v
-        t = t.reshape(n, k)
-        best = np.argmin(t, axis=1)
-        rows = np.arange(n)
-        pick = rows * k + best
-        # position of each picked ray among the valid ones
-        slot = np.cumsum(valid) - 1
-        dist = t[rows, best]
-        found = np.isfinite(dist)
-        normal = np.zeros((n, 3))
-        tri = np.full(n, -1, np.int64)
-        normal[found] = ng_v[slot[pick[found]]]
-        tri[found] = tri_v[slot[pick[found]]]
-        return dist, normal, tri
+
+class StandingIndex:
+    """The triangles standing at a year, as two Embree BVHs: one over what never falls
+    (built once) and one over the fragments that break (rebuilt when that set changes).
+    A ray takes the nearer hit of the two."""
+
+    def __init__(self, geometry: Geometry):
+        self.geometry = geometry
+        falls = np.isfinite(geometry.break_year)[geometry.tri_support]
+        self.static = EmbreeIndex(geometry, ~falls)
+        self._falls = falls
+        self._key = None
+        self.dynamic = None
+        self.builds = 1
+
+    def at(self, year: float) -> "StandingIndex":
+        """Point the dynamic part at ``year`` (rebuilt only when the standing set changed)."""
+        key = self.geometry.standing_key(year)
+        if key != self._key:
+            self._key = key
+            mask = self._falls & self.geometry.standing_mask(year)
+            self.dynamic = EmbreeIndex(self.geometry, mask) if mask.any() else None
+            self.builds += 1
+        return self
+
+    @property
+    def empty(self) -> bool:
+        return self.static.empty and (self.dynamic is None or self.dynamic.empty)
+
+    def cast(self, origins, dirs, tmax, facing: bool = True):
+        t, ng, tri = self.static.cast(origins, dirs, tmax, facing)
+        if self.dynamic is None or self.dynamic.empty or not len(origins):
+            return t, ng, tri
+        t2, ng2, tri2 = self.dynamic.cast(origins, dirs, np.minimum(tmax, t), facing)
+        nearer = t2 < t
+        t = np.where(nearer, t2, t)
+        ng = np.where(nearer[:, None], ng2, ng)
+        tri = np.where(nearer, tri2, tri)
+        return t, ng, tri
+
+    def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
+        return _nearest(self, points, dirs, reach)
+
+
+def _nearest(index, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
+    """Nearest surface seen from each point by a fan of rays, within ``reach``.
+
+    points : (n, 3); dirs : (k, 3) shared by all points or (n, k, 3) per point (unit rows;
+    zero rows are skipped); reach : (n,).
+    Returns (distance (n,) inf when nothing is in reach, normal (n, 3) facing the point,
+    triangle (n,) or -1). The distance is that of a real surface point, so the true
+    nearest surface is never farther.
+    """
+    n = len(points)
+    if dirs.ndim == 2:
+        dirs = np.broadcast_to(dirs[None], (n,) + dirs.shape)
+    k = dirs.shape[1]
+    flat = dirs.reshape(-1, 3)
+    valid = np.einsum("ij,ij->i", flat, flat) > 0.25
+    origins = np.repeat(points, k, axis=0)[valid]
+    t_v, ng_v, tri_v = index.cast(origins, flat[valid], np.repeat(reach, k)[valid])
+    t = np.full(n * k, np.inf)
+    t[valid] = t_v
+    t = t.reshape(n, k)
+    best = np.argmin(t, axis=1)
+    rows = np.arange(n)
+    pick = rows * k + best
+    # position of each picked ray among the valid ones
+    slot = np.cumsum(valid) - 1
+    dist = t[rows, best]
+    found = np.isfinite(dist)
+    normal = np.zeros((n, 3))
+    tri = np.full(n, -1, np.int64)
+    normal[found] = ng_v[slot[pick[found]]]
+    tri[found] = tri_v[slot[pick[found]]]
+    return dist, normal, tri
 
 
 def fan_directions() -> np.ndarray:

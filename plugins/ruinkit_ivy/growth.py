@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ruinkit_ivy.geometry import EmbreeIndex, Geometry, fan_directions, fan_groups
+from ruinkit_ivy.geometry import Geometry, StandingIndex, fan_directions, fan_groups
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -204,16 +204,15 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
 
     # tips (one per live branch), kept sorted by global branch id
     tip = {}
-    cache: dict[bytes, EmbreeIndex] = {}
+    t0 = _time.perf_counter()
+    standing = StandingIndex(geometry)
+    timings["index"] += _time.perf_counter() - t0
 
-    def index_at(year: float) -> EmbreeIndex:
-        key = geometry.standing_key(year)
-        if key not in cache:
-            t0 = _time.perf_counter()
-            cache.clear()
-            cache[key] = EmbreeIndex(geometry, geometry.standing_mask(year))
-            timings["index"] += _time.perf_counter() - t0
-        return cache[key]
+    def index_at(year: float) -> StandingIndex:
+        t0 = _time.perf_counter()
+        out = standing.at(year)
+        timings["index"] += _time.perf_counter() - t0
+        return out
 
     groups = fan_groups()
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ruinkit_ivy.geometry import EmbreeIndex
 
 
 def wall_foot_candidates(triangles: np.ndarray, up: np.ndarray, height: float, spacing: float):
@@ -57,7 +56,7 @@ def wall_foot_candidates(triangles: np.ndarray, up: np.ndarray, height: float, s
     return points, n[owner]
 
 
-def place_roots(triangles: np.ndarray, index: EmbreeIndex, up: np.ndarray, count: int, *,
+def place_roots(triangles: np.ndarray, index, up: np.ndarray, count: int, *,
                 height: float, offset: float, spacing: float, reach: float, rng) -> np.ndarray:
     """Up to ``count`` root positions at the foot of the outer walls of one building.
 

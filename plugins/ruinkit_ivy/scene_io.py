@@ -7,7 +7,7 @@ import numpy as np
 from pxr import Usd, UsdGeom, UsdLux
 
 from ruinkit import tokens
-from ruinkit.arrays import matrix_to_numpy, triangulate
+from ruinkit.arrays import matrix_to_numpy
 from ruinkit_ivy.geometry import Geometry
 
 FRACTURE_TRANSLATE = "xformOp:translate:fracture"
@@ -28,36 +28,29 @@ def _first_value(attr):
     return attr.Get(Usd.TimeCode.EarliestTime())
 
 
-def _fan(counts: np.ndarray, indices: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Triangles of every face: a vectorised fan for triangles and quads, ear clipping
-    (ruinkit.arrays) for larger polygons. Returns (t, 3) int."""
+def _fan(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Triangles of every face as a fan from its first corner, vectorised. Returns (t, 3).
+
+    Exact for convex faces (triangles, quads, the Voronoi cells of fracture); a concave
+    face gets a triangle or two outside it, which ivy then treats as wall.
+    """
     counts = counts.astype(np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else np.zeros(0, np.int64)
-    out = []
-    for c in (3, 4):
-        s = starts[counts == c]
-        if len(s):
-            out.append(np.stack([indices[s], indices[s + 1], indices[s + 2]], axis=1))
-        if c == 4 and len(s):
-            out.append(np.stack([indices[s], indices[s + 2], indices[s + 3]], axis=1))
-    big = counts > 4
-    if big.any():
-        sel = np.nonzero(big)[0]
-        sub_counts = counts[sel]
-        sub_idx = np.concatenate([indices[starts[f]: starts[f] + counts[f]] for f in sel])
-        tris, _ = triangulate(points, sub_counts, sub_idx)
-        out.append(tris)
-    return np.concatenate(out).astype(np.int64) if out else np.zeros((0, 3), np.int64)
+    n_tri = np.maximum(counts - 2, 0)
+    face = np.repeat(np.arange(len(counts)), n_tri)
+    first = np.concatenate([[0], np.cumsum(n_tri)[:-1]]) if len(n_tri) else np.zeros(0, np.int64)
+    k = np.arange(len(face)) - first[face] + 1
+    s0 = starts[face]
+    return np.stack([indices[s0], indices[s0 + k], indices[s0 + k + 1]], axis=1)
 
 
 def _skip(prim: Usd.Prim) -> bool:
-    img = UsdGeom.Imageable(prim)
-    if not img:
-        return False
-    purpose = img.GetPurposeAttr().Get()
-    if purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+    """Guides, proxies and prims made invisible (the attributes read only where authored)."""
+    purpose = prim.GetAttribute("purpose")
+    if purpose.HasAuthoredValue() and purpose.Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
         return True
-    return img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible
+    vis = prim.GetAttribute("visibility")
+    return vis.HasAuthoredValue() and vis.Get() == UsdGeom.Tokens.invisible
 
 
 def collect_geometry(stage: Usd.Stage, skip_prefixes=()) -> Geometry:
@@ -97,7 +90,7 @@ def collect_geometry(stage: Usd.Stage, skip_prefixes=()) -> Geometry:
             world = points @ m[:3, :3] + m[3, :3]
             year = _first_value(prim.GetAttribute(tokens.FRAGMENT_BREAK_YEAR))
             break_year = None if year is None else float(year)
-        tris = _fan(counts, indices, world)
+        tris = _fan(counts, indices)
         blocks.append((path, world[tris], break_year))
     return Geometry.from_blocks(blocks)
 
