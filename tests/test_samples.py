@@ -207,6 +207,35 @@ def test_solids_are_watertight_and_each_building_has_open_details(town, town_mes
         assert _trimesh(prim).is_watertight == _solid_check(prim)[0]
 
 
+@pytest.mark.slow
+def test_no_two_solids_of_a_building_or_prop_overlap(town, town_meshes):
+    """Parts touch (shared coplanar faces) but never interpenetrate; trees' trunks enter their crowns."""
+    import manifold3d
+
+    cache = UsdGeom.XformCache()
+    solids = []
+    for prim in town_meshes:
+        path = str(prim.GetPath())
+        if not path.startswith(("/Town/Buildings/", "/Town/Props/")) or UsdGeom.Mesh(prim).GetDoubleSidedAttr().Get():
+            continue
+        m = UsdGeom.Mesh(prim)
+        pts = np.array(m.GetPointsAttr().Get(), dtype=np.float64)
+        xf = np.array(cache.GetLocalToWorldTransform(prim)).reshape(4, 4)
+        w = pts @ xf[:3, :3] + xf[3, :3]
+        tri, _ = triangulate(w, np.array(m.GetFaceVertexCountsAttr().Get()), np.array(m.GetFaceVertexIndicesAttr().Get()))
+        solid = manifold3d.Manifold(manifold3d.Mesh(w.astype(np.float32), tri.astype(np.uint32)))
+        assert solid.status() == manifold3d.Error.NoError, path
+        solids.append((path, w.min(axis=0), w.max(axis=0), solid))
+    pairs = 0
+    for i, (pa, lo_a, hi_a, sa) in enumerate(solids):
+        for pb, lo_b, hi_b, sb in solids[i + 1:]:
+            if (np.minimum(hi_a, hi_b) - np.maximum(lo_a, lo_b) <= 1e-4).any():
+                continue
+            pairs += 1
+            assert (sa ^ sb).volume() < 1e-6, f"{pa} and {pb} overlap"
+    assert pairs > 500  # frames sit in wall openings, panes in frames: many bounding boxes overlap
+
+
 def test_walls_have_openings(town):
     prim = town.GetPrimAtPath("/Town/Buildings/Building_03/Walls/Wall_F0_Front")
     mesh = _trimesh(prim)

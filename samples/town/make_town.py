@@ -611,8 +611,10 @@ def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict) -> dict:
         parts["wall"] += 1
     # a sign over the front (open sheet), and a balcony with an open railing on tall buildings
     sw = min(3.0, W * 0.5)
-    sg = bilinear((-sw / 2, y0 - 0.05, 3.2 if n > 1 else 2.75), (sw / 2, y0 - 0.05, 3.2 if n > 1 else 2.75),
-                  (-sw / 2, y0 - 0.05, 2.95 if n == 1 else 3.8), (sw / 2, y0 - 0.05, 2.95 if n == 1 else 3.8),
+    # centred above the door; on three-floor buildings the first-floor balcony takes the right
+    # half (x >= 0), so the sign moves left of it and never crosses the railing
+    sx0, sx1 = (-sw - 0.05, -0.05) if n == 3 else (-sw / 2, sw / 2)
+    sg = bilinear((sx0, y0 - 0.05, 3.2), (sx1, y0 - 0.05, 3.2), (sx0, y0 - 0.05, 3.8), (sx1, y0 - 0.05, 3.8),
                   1, 2)
     if n > 1:
         w.mesh(f"{root}/Details/Sign", sheet(sg, (0, -1, 0)), "Metal")
@@ -703,7 +705,7 @@ def bench_meshes():
     legs = MeshData()
     for x in (-0.8, 0.75):
         legs.merge(box((x, -0.2, 0.0), (x + 0.05, 0.2, 0.42)))
-        legs.merge(box((x, 0.17, 0.42), (x + 0.05, 0.22, 0.55)))
+        legs.merge(box((x, 0.17, 0.48), (x + 0.05, 0.22, 0.55)))  # back support, on the seat
     return {"Seat": (seat, "Wood"), "Back": (back, "Wood"), "Legs": (legs, "Metal")}
 
 
@@ -724,7 +726,7 @@ def car_meshes():
     cabin = extrude(cabin_prof, (0, -Wd / 2 + 0.1, 0), (1, 0, 0), (0, 0, 1), (0, 1, 0), Wd - 0.2)
     wheels = MeshData()
     for x in (-1.35, 1.3):
-        for y in (-Wd / 2 - 0.02, Wd / 2 - 0.2):
+        for y in (-Wd / 2 - 0.22, Wd / 2):  # outside the body, touching its sides
             wheels.merge(cylinder((x, y, 0.32), 0.32, 0.22, sides=12, axis="y"))
     return {"Body": (body, "CarPaint"), "Cabin": (cabin, "Glass"), "Wheels": (wheels, "Metal")}
 
