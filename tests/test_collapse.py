@@ -1,0 +1,395 @@
+"""Collapse processor: support graph rules, schedule, physical sanity of the bake, UsdPhysics
+layer, determinism and bad input. Scenes are small hand-fractured walls (collapse_scenes.py)
+run through ruinkit.apply with the real collapse processor."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ruinkit
+from pxr import Sdf, Usd, UsdGeom, UsdPhysics
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import collapse_scenes as cs  # noqa: E402
+
+from ruinkit.errors import ParameterError, RuinkitError  # noqa: E402
+from ruinkit.timeline import Timeline  # noqa: E402
+from ruinkit_collapse import graph  # noqa: E402
+from ruinkit_collapse.schedule import check_explosions  # noqa: E402
+
+TL = Timeline(years=20.0, seconds=10.0, fps=24.0)
+GROUND_TOL = 0.02  # m: collision hulls are 3 mm smaller than the fragments, contacts are soft
+
+
+def _grid_edges(nx, nz):
+    idx = lambda i, k: k * nx + i  # noqa: E731
+    e = [(idx(i, k), idx(i + 1, k)) for k in range(nz) for i in range(nx - 1)]
+    e += [(idx(i, k), idx(i, k + 1)) for k in range(nz - 1) for i in range(nx)]
+    return np.array(e)
+
+
+def _grid(nx, nz, size=0.5):
+    return np.array([[(i + 0.5) * size, 0.0, (k + 0.5) * size] for k in range(nz) for i in range(nx)])
+
+
+# --- support graph -----------------------------------------------------------------------
+
+def test_wall_hanging_from_one_corner_fragment_is_cut_but_a_column_stands():
+    nx, nz = 6, 4
+    c, e = _grid(nx, nz), _grid_edges(nx, nz)
+    up = np.array([0.0, 0.0, 1.0])
+    mass, foot = np.ones(len(c)), np.full(len(c), 0.25)
+    alive = np.ones(len(c), bool)
+    alive[1:nx] = False  # bottom row gone except the corner: the wall hangs from fragment 0
+    anchored = np.zeros(len(c), bool)
+    anchored[:nx] = True
+    cut = graph.hanging_bonds(alive, anchored, e, np.ones(len(e), bool), c, mass, up, foot)
+    assert cut.any()
+    _, standing = graph.settle(alive, anchored, e, np.ones(len(e), bool), c, mass, up, np.ones(len(e)),
+                               np.ones(len(e)), np.ones(len(e)), foot=foot, rule="hanging")
+    assert standing.sum() == 1 and standing[0]
+    # a one-fragment-wide column standing on its anchor is in compression: it stays
+    col = _grid(1, 5)
+    ce = _grid_edges(1, 5)
+    anc = np.array([True, False, False, False, False])
+    _, standing = graph.settle(np.ones(5, bool), anc, ce, np.ones(len(ce), bool), col, np.ones(5), up,
+                               np.ones(len(ce)), np.ones(len(ce)), np.ones(len(ce)), foot=np.full(5, 0.25),
+                               rule="hanging")
+    assert standing.all()
+    # plain reachability would keep the hanging wall
+    _, standing = graph.settle(alive, anchored, e, np.ones(len(e), bool), c, mass, up, np.ones(len(e)),
+                               np.ones(len(e)), np.ones(len(e)), foot=foot, rule="reach")
+    assert standing.sum() == alive.sum()
+
+
+def test_stress_rule_breaks_overloaded_bonds_and_keeps_a_strong_wall():
+    nx, nz = 4, 6
+    c, e = _grid(nx, nz), _grid_edges(nx, nz)
+    up = np.array([0.0, 0.0, 1.0])
+    anchored = np.zeros(len(c), bool)
+    anchored[:nx] = True
+    mass = np.full(len(c), 100.0)
+    areas = np.full(len(e), 0.1)
+    alive = np.ones(len(c), bool)
+    strong = np.full(len(e), 1e9)
+    _, standing = graph.settle(alive, anchored, e, np.ones(len(e), bool), c, mass, up, areas, strong, strong,
+                               rule="stress")
+    assert standing.all()
+    alive[1:nx] = False
+    weak = np.full(len(e), 100.0)  # 10 N per bond: cannot carry a 100 kg fragment sideways
+    _, standing = graph.settle(alive, anchored, e, np.ones(len(e), bool), c, mass, up, areas, weak, weak * 20,
+                               rule="stress")
+    assert standing.sum() < alive.sum()
+
+
+def test_isolated_fragments_are_unsupported_unless_anchored():
+    alive = np.ones(3, bool)
+    anchored = np.array([True, False, False])
+    edges = np.array([[0, 1]])
+    s = graph.supported(alive, anchored, edges, np.ones(1, bool))
+    assert s.tolist() == [True, True, False]
+
+
+def test_explosion_list_is_validated():
+    assert check_explosions([{"point": [0, 0, 1], "radius": 1, "strength": 2, "year": 3}]) is None
+    assert "radius" in check_explosions([{"point": [0, 0, 1], "radius": -1, "year": 3}])
+    assert "point" in check_explosions([{"point": [0, 1], "radius": 1, "year": 3}])
+    assert "unknown" in check_explosions([{"point": [0, 0, 1], "radius": 1, "year": 3, "power": 1}])
+    from ruinkit_collapse import CollapseProcessor
+
+    with pytest.raises(ParameterError, match="explosion 0"):
+        ruinkit.params.resolve({"collapse": CollapseProcessor}, {"collapse": {"explosions": [{"point": "x"}]}})
+    with pytest.raises(ParameterError, match="density"):
+        ruinkit.params.resolve({"collapse": CollapseProcessor}, {"collapse": {"density": 0}})
+
+
+# --- whole runs on small scenes ---------------------------------------------------------
+
+BLAST = {"events": 0, "onset": 4.0, "explosions": [{"point": [1.5, 0.0, 0.25], "radius": 0.6, "strength": 3.0,
+                                                    "year": 5.0}]}
+
+
+def _run(tmp_path, parts, settings, up="Z", seed=0, **kw):
+    base, frac = cs.write_scene(tmp_path / "scene", parts, up=up, **kw)
+    out = tmp_path / "out" / "r.usda"
+    cs.apply_prebuilt(base, frac, out, settings, seed=seed, timeline=TL)
+    return out, Usd.Stage.Open(str(out))
+
+
+@pytest.fixture(scope="module")
+def blasted(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("blasted")
+    out, stage = _run(tmp, [cs.wall(nx=6, nz=5)], BLAST)
+    paths = cs.fragment_paths(stage)
+    times = np.arange(0, TL.end + 1)
+    return out, stage, paths, times, cs.world_points(stage, paths, times)
+
+
+def test_blast_breaks_fragments_and_unsupported_parts_fall(blasted):
+    out, stage, paths, times, pts = blasted
+    by = cs.break_years(stage, paths)
+    fell = [p for p in paths if by[p] >= 0]
+    assert 3 <= len(fell) < len(paths)
+    assert all(by[p] == pytest.approx(5.0) for p in fell)
+    # fragments that moved have the contract's op order; the others carry no collapse ops
+    for p in paths:
+        prim = stage.GetPrimAtPath(p)
+        ops = list(UsdGeom.Xformable(prim).GetXformOpOrderAttr().Get())
+        if by[p] >= 0:
+            assert ops == ["xformOp:translate:fracture", "xformOp:translate:collapse", "xformOp:orient:collapse"]
+            assert prim.GetAttribute("xformOp:translate:collapse").GetNumTimeSamples() >= 2
+        else:
+            assert ops == ["xformOp:translate:fracture"]
+            assert not prim.GetAttribute("xformOp:translate:collapse")
+    # nothing moves before the event's time code
+    t0 = int(np.floor(TL.timecode(5.0)))
+    for p in paths:
+        assert np.allclose(pts[p][: t0 + 1], pts[p][0], atol=1e-6)
+
+
+def test_no_fragment_below_ground_and_speed_bounded(blasted):
+    _, stage, paths, times, pts = blasted
+    lowest = min(v[:, :, 2].min() for v in pts.values())
+    assert lowest > -GROUND_TOL
+    centres = np.array([v.mean(axis=1) for v in pts.values()])  # (n, frames, 3)
+    speed = np.linalg.norm(np.diff(centres, axis=1), axis=2) * TL.fps
+    # thrown at <= 3 m/s x 1.2, fallen from <= 2.5 m: sqrt(3.6^2 + 2 g 2.5) ~ 8 m/s
+    assert speed.max() < 9.0
+
+
+def test_fallen_fragments_come_to_rest_without_interpenetration(blasted):
+    _, stage, paths, times, pts = blasted
+    by = cs.break_years(stage, paths)
+    final = {p: v[-1] for p, v in pts.items()}
+    for p in paths:
+        if by[p] >= 0:
+            assert np.abs(pts[p][-1] - pts[p][-2]).max() < 1e-6  # at rest at the end
+    depth = _max_penetration(final)
+    assert depth < 0.02
+
+
+def test_energy_never_grows(tmp_path):
+    # the bottom row's middle goes without a throw (strength 0): what it held drops from rest
+    settings = {"events": 0, "onset": 2.0, "structure": "hanging",
+                "explosions": [{"point": [1.5, 0.0, 0.25], "radius": 0.8, "strength": 0.0, "year": 2.0}]}
+    out, stage = _run(tmp_path, [cs.wall(nx=6, nz=4)], settings)
+    paths = cs.fragment_paths(stage)
+    by = cs.break_years(stage, paths)
+    moving = [p for p in paths if by[p] >= 0]
+    assert moving
+    times = np.arange(0, TL.end + 1)
+    pts = cs.world_points(stage, moving, times)
+    c = np.array([pts[p].mean(axis=1) for p in moving])  # equal volumes: equal masses
+    v = np.diff(c, axis=1) * TL.fps
+    ke = 0.5 * (v ** 2).sum(axis=(0, 2))
+    pe = 9.81 * c[:, 1:, 2].sum(axis=0)
+    e = ke + pe
+    assert (e[1:] <= e[0] + 0.05 * max(abs(e[0]), 1.0)).all()
+    assert e[-1] < e[0]  # the fall released energy
+
+
+def test_final_state_is_standing_or_resting_and_nothing_hangs(blasted):
+    _, stage, paths, times, pts = blasted
+    by = cs.break_years(stage, paths)
+    index = {p: i for i, p in enumerate(paths)}
+    standing = np.array([by[p] < 0 for p in paths])
+    edges = set()
+    for p in paths:
+        for t in stage.GetPrimAtPath(p).GetRelationship("ruin:fragment:neighbors").GetTargets():
+            edges.add(tuple(sorted((index[p], index[str(t)]))))
+    edges = np.array(sorted(edges))
+    c = np.array([pts[p][0].mean(axis=0) for p in paths])
+    anchored = c[:, 2] < 0.3
+    ok = graph.supported(standing, anchored, edges, np.ones(len(edges), bool))
+    assert (ok == standing).all()
+    cut = graph.hanging_bonds(standing, anchored, edges, np.ones(len(edges), bool), c, np.ones(len(c)),
+                              np.array([0, 0, 1.0]), np.full(len(c), 0.25))
+    assert not cut.any()
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path):
+    settings = {"events": 2, "onset": 3.0, "destruction": 0.3}
+    layers = []
+    for name, seed in (("a", 1), ("b", 1), ("c", 2)):
+        base, frac = cs.write_scene(tmp_path / name / "scene", [cs.wall(nx=5, nz=4)])
+        out = tmp_path / name / "out" / "r.usda"
+        cs.apply_prebuilt(base, frac, out, settings, seed=seed, timeline=TL)
+        d = out.parent / "r_layers"
+        layers.append(((d / "collapse.usdc").read_bytes(), (d / "collapse.physics.usdc").read_bytes()))
+    assert layers[0] == layers[1]
+    assert layers[0][0] != layers[2][0]
+
+
+def test_small_parts_go_first_and_onset_is_respected(tmp_path):
+    wall = cs.wall(nx=6, nz=4)
+    window = cs.PartSpec("Window", np.array([[1.5, 0.25, 1.0]]), np.array([[0.2, 0.05, 0.2]]), role="window",
+                         category="small")
+    settings = {"events": 2, "onset": 6.0, "smallYears": 2.0, "destruction": 0.3}
+    out, stage = _run(tmp_path, [wall, window], settings)
+    by = cs.break_years(stage, cs.fragment_paths(stage))
+    win = [y for p, y in by.items() if "/Window_fragments/" in p]
+    walls = [y for p, y in by.items() if "/Wall_fragments/" in p and y >= 0]
+    assert win and 6.0 <= win[0] <= 8.0
+    assert walls and min(walls) >= win[0] - 1.0  # merged with a wall event at most within mergeYears
+    assert all(y >= 6.0 for y in by.values() if y >= 0)
+
+
+def test_parent_space_bake_with_rotated_scaled_part_on_a_y_up_stage(tmp_path):
+    # the part's frame is rotated 90 degrees about up and scaled 2x: the bake is in that frame
+    m = np.eye(4)
+    m[:3, :3] = np.array([[0, 0, -1], [0, 1, 0], [1, 0, 0]]) * 2.0
+    part = cs.wall(nx=4, nz=4, size=0.25, thickness=0.1, up="Y", matrix=m)
+    settings = {"events": 0, "onset": 2.0,
+                "explosions": [{"point": [0.0, 0.25, 0.0], "radius": 0.5, "strength": 2.0, "year": 2.0}]}
+    out, stage = _run(tmp_path, [part], settings, up="Y")
+    paths = cs.fragment_paths(stage)
+    by = cs.break_years(stage, paths)
+    assert any(y >= 0 for y in by.values())
+    pts = cs.world_points(stage, paths, np.arange(0, TL.end + 1))
+    assert min(v[:, :, 1].min() for v in pts.values()) > -GROUND_TOL
+    fallen = [p for p in paths if by[p] >= 0]
+    # rigid motion: the fragment's shape (pairwise distances) is kept in every frame
+    for p in fallen:
+        d0 = np.linalg.norm(pts[p][0][:, None] - pts[p][0][None], axis=2)
+        d1 = np.linalg.norm(pts[p][-1][:, None] - pts[p][-1][None], axis=2)
+        assert np.allclose(d0, d1, atol=1e-4)
+    # something lies on the ground at the end (within the collision skin)
+    assert min(pts[p][-1][:, 1].min() for p in fallen) < 0.02
+
+
+def test_physics_layer_validates(blasted, assert_valid_usd):
+    out, stage, paths, _, _ = blasted
+    assert_valid_usd(stage)
+    phys = Sdf.Layer.FindOrOpen(str(out.parent / "r_layers" / "collapse.physics.usdc"))
+    main = Sdf.Layer.FindOrOpen(str(out.parent / "r_layers" / "collapse.usdc"))
+    scenes = [p for p in stage.Traverse() if p.IsA(UsdPhysics.Scene)]
+    assert len(scenes) == 1
+    joints = [p for p in stage.Traverse() if p.IsA(UsdPhysics.FixedJoint)]
+    assert joints
+    world_joints = 0
+    for j in joints:
+        fj = UsdPhysics.FixedJoint(j)
+        b0, b1 = fj.GetBody0Rel().GetTargets(), fj.GetBody1Rel().GetTargets()
+        assert len(b1) == 1 and stage.GetPrimAtPath(b1[0]).HasAPI(UsdPhysics.RigidBodyAPI)
+        if b0:
+            assert stage.GetPrimAtPath(b0[0]).HasAPI(UsdPhysics.RigidBodyAPI)
+        else:
+            world_joints += 1
+        assert 0 < fj.GetBreakForceAttr().Get() < np.inf
+    assert world_joints == 6  # the bottom row is anchored
+    for p in paths:
+        prim = stage.GetPrimAtPath(p)
+        assert prim.HasAPI(UsdPhysics.RigidBodyAPI) and prim.HasAPI(UsdPhysics.CollisionAPI)
+        assert prim.HasAPI(UsdPhysics.MassAPI) and UsdPhysics.MassAPI(prim).GetDensityAttr().Get() > 0
+        assert UsdPhysics.MeshCollisionAPI(prim).GetApproximationAttr().Get() == "convexHull"
+        parent = prim.GetParent()
+        while parent and not parent.IsPseudoRoot():
+            assert not parent.HasAPI(UsdPhysics.RigidBodyAPI)
+            parent = parent.GetParent()
+        # each attribute has one owner: breakYear lives in the bake layer only
+        spec = phys.GetPrimAtPath(p)
+        assert spec is not None and "ruin:fragment:breakYear" not in spec.attributes
+    assert any("ruin:fragment:breakYear" in main.GetPrimAtPath(p).attributes for p in paths
+               if main.GetPrimAtPath(p))
+
+
+# --- bad input ----------------------------------------------------------------------------
+
+def test_anchor_zone_that_misses_the_building_is_a_clear_error(tmp_path):
+    anchors = [("Far", "box", ((50, 50, 0), (51, 51, 1)))]
+    base, frac = cs.write_scene(tmp_path / "s", [cs.wall(nx=3, nz=2)], anchors=anchors)
+    layer = Sdf.Layer.FindOrOpen(str(base))
+    rel = Sdf.RelationshipSpec(layer.GetPrimAtPath("/World/Far"), "ruin:anchor:targets", custom=False)
+    rel.targetPathList.explicitItems = [Sdf.Path("/World/House")]
+    layer.Save()
+    with pytest.raises(RuinkitError, match="/World/House: no fragment lies in the RuinAnchorAPI"):
+        cs.apply_prebuilt(base, frac, tmp_path / "o" / "r.usda", {"events": 1}, timeline=TL)
+
+
+def test_anchor_plane_changes_what_is_anchored(tmp_path):
+    # a plane at 0.9 m: the fragments reaching below it (two lower rows) are anchored
+    anchors = [("Plane", "plane", (0.0, 0.0, 0.9))]
+    settings = {"events": 0, "onset": 2.0,
+                "explosions": [{"point": [0.25, 0.0, 0.75], "radius": 0.3, "strength": 0.0, "year": 2.0}]}
+    out, stage = _run(tmp_path, [cs.wall(nx=3, nz=3)], settings, anchors=anchors)
+    phys = UsdPhysics.FixedJoint
+    world = [p for p in stage.Traverse() if p.IsA(phys) and not phys(p).GetBody0Rel().GetTargets()]
+    assert len(world) == 6
+
+
+def test_isolated_fragments_fall_at_the_first_event_and_anchored_ones_stay(tmp_path):
+    settings = {"events": 1, "onset": 3.0, "destruction": 0.01}
+    out, stage = _run(tmp_path, [cs.wall(nx=3, nz=2)], settings, neighbours=[])
+    by = cs.break_years(stage, cs.fragment_paths(stage))
+    top = [y for p, y in by.items() if int(p[-4:]) >= 3]
+    bottom = [y for p, y in by.items() if int(p[-4:]) < 3]
+    assert all(y >= 3.0 for y in top)  # nothing holds them: they fall when the building fails
+    assert sum(y >= 0 for y in bottom) <= 1  # anchored: only a blast takes one
+
+
+def test_explosion_outside_the_scene_is_ignored_and_reported(tmp_path):
+    settings = {"events": 0, "onset": 2.0,
+                "explosions": [{"point": [100, 100, 100], "radius": 1, "strength": 5, "year": 3}]}
+    out, stage = _run(tmp_path, [cs.wall(nx=3, nz=2)], settings)
+    layer = Sdf.Layer.FindOrOpen(str(out.parent / "r_layers" / "collapse.usdc"))
+    assert list(layer.customLayerData["ruinkitCollapse"]["ignoredExplosions"]) == [0]
+    assert all(y < 0 for y in cs.break_years(stage, cs.fragment_paths(stage)).values())
+
+
+def test_explosion_after_the_last_year_is_an_error(tmp_path):
+    settings = {"explosions": [{"point": [0, 0, 0], "radius": 1, "year": 99}]}
+    with pytest.raises(RuinkitError, match="after the timeline"):
+        _run(tmp_path, [cs.wall(nx=2, nz=2)], settings)
+
+
+def test_huge_strength_keeps_bonds_and_finite_joint_limits(tmp_path):
+    settings = dict(BLAST, strength=1e30, structure="stress")
+    out, stage = _run(tmp_path, [cs.wall(nx=4, nz=3)], settings)
+    joints = [UsdPhysics.FixedJoint(p) for p in stage.Traverse() if p.IsA(UsdPhysics.FixedJoint)]
+    assert all(np.isfinite(j.GetBreakForceAttr().Get()) for j in joints)
+    by = cs.break_years(stage, cs.fragment_paths(stage))
+    assert any(y >= 0 for y in by.values())  # the blast still takes fragments out
+
+
+# --- helpers ------------------------------------------------------------------------------
+
+def _max_penetration(final: dict) -> float:
+    """Deepest overlap between any two convex fragments (separating axis test on hull face
+    normals and edge cross products; exact for boxes)."""
+    from scipy.spatial import ConvexHull
+
+    hulls = {p: (v, ConvexHull(v).equations[:, :3]) for p, v in final.items()}
+    keys = sorted(hulls)
+    worst = 0.0
+    for a in range(len(keys)):
+        va, na = hulls[keys[a]]
+        for b in range(a + 1, len(keys)):
+            vb, nb = hulls[keys[b]]
+            if (va.max(0) < vb.min(0)).any() or (vb.max(0) < va.min(0)).any():
+                continue
+            ea, eb = _unique_dirs(na), _unique_dirs(nb)
+            axes = [*ea, *eb] + [np.cross(x, y) for x in ea for y in eb]
+            depth = np.inf
+            for ax in axes:
+                n = np.linalg.norm(ax)
+                if n < 1e-9:
+                    continue
+                ax = ax / n
+                pa, pb = va @ ax, vb @ ax
+                depth = min(depth, min(pa.max(), pb.max()) - max(pa.min(), pb.min()))
+                if depth <= 0:
+                    break
+            worst = max(worst, depth)
+    return worst
+
+
+def _unique_dirs(normals):
+    out = []
+    for n in normals:
+        if not any(abs(abs(n @ m) - 1) < 1e-6 for m in out):
+            out.append(n)
+    return out
