@@ -424,7 +424,9 @@ def write_usd_from_gltf(src, dst, *, texture_dir=None, root_name=None, kind="com
         if kind:
             Usd.ModelAPI(rp).SetKind(kind)
         stage.SetDefaultPrim(rp)
-        stage.GetRootLayer().customLayerData = {"ruinkit": {"source": src.name, "converter": "ruinkit.mesh_import"}}
+        # not under "ruinkit": that key marks processor layers (ruinkit.layers)
+        stage.GetRootLayer().customLayerData = {
+            "importedFrom": {"file": src.name, "converter": "ruinkit.mesh_import", "scale": float(scale)}}
         mat_paths = _write_materials(stage, root, gl, tex_paths)
         taken = {"Looks"}
         for r in gl.roots:
