@@ -39,6 +39,20 @@ def validate_stage(stage: Usd.Stage) -> list[Finding]:
                         else s.GetLayer().identifier if s.GetLayer() else "")
         validator = e.GetValidator()
         name = str(validator.GetMetadata().name) if validator else str(e.GetName())
-        found.append(Finding(_SEVERITY.get(e.GetType(), "info"), name, " ".join(e.GetMessage().split()), where))
+        message = " ".join(e.GetMessage().split())
+        severity = _SEVERITY.get(e.GetType(), "info")
+        if severity == "error" and _unknown_mtlx_node(name, message):
+            severity = "info"  # a MaterialX node this install cannot know, not a broken stage
+        found.append(Finding(severity, name, message, where))
     found.sort(key=lambda f: ({"error": 0, "warning": 1, "info": 2}[f.severity], f.validator, f.where))
     return found
+
+
+def _unknown_mtlx_node(validator: str, message: str) -> bool:
+    """A MaterialX ``ND_*`` shader id reported unknown because this USD build has no MaterialX
+    shader registry plugin (usd-core has none); hosts with MaterialX know these nodes."""
+    if validator != "usdShadeValidators:ShaderSdrCompliance" or "shaderId 'ND_" not in message:
+        return False
+    from pxr import Sdr
+
+    return not Sdr.Registry().GetShaderNodeByIdentifier("ND_mix_color3")
