@@ -111,19 +111,10 @@ def test_up_facing_ledge_gathers_more_than_under_it(wall_run):
         assert f[k][4:8].mean() > f[k][0:4].mean()
 
 
-def assert_valid_except_mtlx_ids(stage):
-    """UsdValidation errors, except that usd-core has no MaterialX plugin to know ND_ ids."""
-    from ruinkit.validation import validate_stage
-
-    errors = [str(f) for f in validate_stage(stage) if f.severity == "error"]
-    errors = [e for e in errors if not ("shaderId 'ND_" in e and "not found in sdrRegistry" in e)]
-    assert not errors, "\n".join(errors)
-
-
-def test_material_parameter_and_primvars_round_trip(wall_run):
+def test_material_parameter_and_primvars_round_trip(wall_run, assert_valid_usd):
     _, out = wall_run
     stage = Usd.Stage.Open(str(out))
-    assert_valid_except_mtlx_ids(stage)
+    assert_valid_usd(stage)  # MaterialX ids unknown to usd-core count as info, not errors
     mesh = stage.GetPrimAtPath(WALL)
     pv = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("ruin:moss")
     assert pv.GetInterpolation() == UsdGeom.Tokens.vertex
