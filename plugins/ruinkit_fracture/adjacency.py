@@ -43,22 +43,29 @@ def face_table(frags_world: list, select=None) -> dict:
     newell = np.stack([(A[:, 1] - B[:, 1]) * (A[:, 2] + B[:, 2]),
                        (A[:, 2] - B[:, 2]) * (A[:, 0] + B[:, 0]),
                        (A[:, 0] - B[:, 0]) * (A[:, 1] + B[:, 1])], axis=1)
-    normal = np.zeros((nf, 3))
-    np.add.at(normal, corner_face, newell)
+    def rowsum(x):
+        return np.stack([np.bincount(corner_face, x[:, c], minlength=nf) for c in range(3)], axis=1)
+
+    normal = rowsum(newell)
     ln = np.linalg.norm(normal, axis=1)
-    cen = np.zeros((nf, 3))
-    np.add.at(cen, corner_face, A)
-    cen /= counts[:, None]
-    lo = np.full((nf, 3), np.inf)
-    hi = np.full((nf, 3), -np.inf)
-    np.minimum.at(lo, corner_face, A)
-    np.maximum.at(hi, corner_face, A)
+    cen = rowsum(A) / counts[:, None]
+    lo = np.minimum.reduceat(A, starts, axis=0)
+    hi = np.maximum.reduceat(A, starts, axis=0)
     sel = mask & (ln > 0)
     faces = np.nonzero(sel)[0]
     normal = normal[faces] / ln[faces, None]
     offset = np.einsum("ij,ij->i", normal, cen[faces])
-    return {"normal": normal, "offset": offset, "owner": owner[faces], "lo": lo[faces], "hi": hi[faces],
-            "P": P, "idx": idx, "starts": starts[faces], "counts": counts[faces]}
+    # axis-aligned rectangles (most faces of box-built buildings): overlap areas in closed form
+    lo, hi = lo[faces], hi[faces]
+    axis = np.argmax(np.abs(normal), axis=1)
+    aligned = np.abs(normal[np.arange(len(faces)), axis]) > 1 - 1e-12
+    ext = hi - lo
+    ext[np.arange(len(faces)), axis] = 1.0
+    box_area = ext.prod(axis=1)
+    area = 0.5 * ln[faces]
+    rect = aligned & (np.abs(box_area - area) <= 1e-9 * np.maximum(box_area, 1e-300))
+    return {"normal": normal, "offset": offset, "owner": owner[faces], "lo": lo, "hi": hi,
+            "P": P, "idx": idx, "starts": starts[faces], "counts": counts[faces], "rect": rect, "axis": axis}
 
 
 def _loop(table: dict, f: int) -> np.ndarray:
@@ -91,12 +98,18 @@ def plane_contacts(table: dict, gap: float, angle: float = 2e-3) -> dict:
     keep = (ov > 1e-9 * span[:, None]).sum(axis=1) >= 2
     i, j = i[keep], j[keep]
     order = np.lexsort((j, i))
+    i, j = i[order], j[order]
+    rect, axis = table["rect"], table["axis"]
+    fast = rect[i] & rect[j] & (axis[i] == axis[j])
+    ov = np.clip(np.minimum(hi[i], hi[j]) - np.maximum(lo[i], lo[j]), 0.0, None)
+    ov[np.arange(len(i)), axis[i]] = 1.0
+    areas = np.where(fast, ov.prod(axis=1), 0.0)
+    for k in np.nonzero(~fast)[0].tolist():
+        areas[k] = overlap_area(_loop(table, i[k]), _loop(table, j[k]), n[i[k]])
     out: dict = {}
-    for a_, b_ in zip(i[order].tolist(), j[order].tolist()):
-        a = overlap_area(_loop(table, a_), _loop(table, b_), n[a_])
+    for a_, b_, a in zip(owner[i].tolist(), owner[j].tolist(), areas.tolist()):
         if a > 0:
-            oa, ob = int(owner[a_]), int(owner[b_])
-            key = (min(oa, ob), max(oa, ob))
+            key = (a_, b_) if a_ < b_ else (b_, a_)
             out[key] = out.get(key, 0.0) + a
     return out
 

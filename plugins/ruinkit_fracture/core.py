@@ -144,8 +144,8 @@ def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Sou
     newell = np.stack([(P[:, 1] - Q[:, 1]) * (P[:, 2] + Q[:, 2]),
                        (P[:, 2] - Q[:, 2]) * (P[:, 0] + Q[:, 0]),
                        (P[:, 0] - Q[:, 0]) * (P[:, 1] + Q[:, 1])], axis=1)
-    fn = np.zeros((nf, 3))
-    np.add.at(fn, corner_face, newell)
+    fn = _sum_rows(newell, corner_face, nf)
+    fn_raw = fn.copy()
     fn /= np.maximum(np.linalg.norm(fn, axis=1), 1e-300)[:, None]
     normals = fn[corner_face].copy()
     ext = corner_tri >= 0
@@ -171,7 +171,7 @@ def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Sou
     face_tri = np.full(nf, -1, dtype=np.int64)
     face_tri[corner_face[ext]] = corner_tri[ext]
     vol, cen = _mass(P, starts, counts, corner_face)
-    face_area = 0.5 * np.linalg.norm(_sum_rows(newell, corner_face, nf), axis=1)
+    face_area = 0.5 * np.linalg.norm(fn_raw, axis=1)
     f = Fragment(V, counts, idx, interior_face, st.astype(np.float32), normals.astype(np.float32),
                  vol, cen, method, piece, convex, face_tri)
     f.face_area = face_area
@@ -179,9 +179,8 @@ def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Sou
 
 
 def _sum_rows(x, owner, n):
-    out = np.zeros((n, x.shape[1]))
-    np.add.at(out, owner, x)
-    return out
+    """Row sums of x grouped by owner (bincount per column: much faster than ufunc.at)."""
+    return np.stack([np.bincount(owner, x[:, c], minlength=n) for c in range(x.shape[1])], axis=1)
 
 
 def _mass(P, starts, counts, corner_face):

@@ -241,7 +241,7 @@ class FractureProcessor(Processor):
                     P = f.points @ M[:3, :3] + M[3, :3]
                     # exterior faces meet other pieces and parts; cut faces of non-convex pieces
                     # (several fragments per cell) are matched here too
-                    mask = ~f.interior if f.convex else np.ones(len(f.face_counts), bool)
+                    mask = ~f.interior if (f.convex or f.method == "shell") else np.ones(len(f.face_counts), bool)
                     worlds.append((P, f.face_counts, f.face_indices, mask))
                     entries.append((k, i))
                     for j, a in f.contacts:

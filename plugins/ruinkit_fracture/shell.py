@@ -122,18 +122,16 @@ def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | Non
 def _convex_split(points: np.ndarray, tris: np.ndarray, patch: Patch) -> None:
     """Greedy merge of the patch's triangles into convex polygons, across the longest edges first."""
     rows = patch.tris
-    loops = {k: list(tris[r]) for k, r in enumerate(rows)}
-    members = {k: [int(r)] for k, r in enumerate(rows)}
+    tl = tris[rows].tolist()
+    loops = {k: tl[k] for k in range(len(rows))}
+    members = {k: [int(r)] for k, r in enumerate(rows.tolist())}
     if len(rows) == 1:
         patch.loops = [[int(i) for i in loops[0]]]
         patch.loop_tris = [members[0]]
         return
-    uv = {}
-    for r in rows:
-        for i in tris[r]:
-            if i not in uv:
-                q = points[i] - patch.origin
-                uv[i] = (float(q @ patch.u), float(q @ patch.v))
+    verts = np.unique(tris[rows])
+    Q = (points[verts] - patch.origin) @ np.stack([patch.u, patch.v], axis=1)
+    uv = dict(zip(verts.tolist(), map(tuple, Q.tolist())))
     owner = list(range(len(rows)))
 
     def find(x):
@@ -143,11 +141,10 @@ def _convex_split(points: np.ndarray, tris: np.ndarray, patch: Patch) -> None:
         return x
 
     edges = {}
-    for k, r in enumerate(rows):
-        tri = tris[r]
+    for k, tri in enumerate(tl):
         for j in range(3):
-            a, b = int(tri[j]), int(tri[(j + 1) % 3])
-            edges.setdefault((min(a, b), max(a, b)), []).append(k)
+            a, b = tri[j], tri[(j + 1) % 3]
+            edges.setdefault((a, b) if a < b else (b, a), []).append(k)
     shared = [(e, ks) for e, ks in edges.items() if len(ks) == 2]
     shared.sort(key=lambda item: -((uv[item[0][0]][0] - uv[item[0][1]][0]) ** 2
                                    + (uv[item[0][0]][1] - uv[item[0][1]][1]) ** 2))
