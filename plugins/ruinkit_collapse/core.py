@@ -133,6 +133,7 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
         f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
         for i in np.concatenate([b.frags for b in bodies]):
             i = int(i)
+            f.pos[i] = _above_ground(task.shapes[i], f.pos[i], f.quat[i], up, task.ground_h)
             result.motions[i] = Motion(year, f.pos[i], f.quat[i])
             result.break_year[i] = year
             pose_pos[i] = f.pos[i][-1]
@@ -231,3 +232,16 @@ def _blast_side(rng, ev, centres, alive, centre, up, size):
     if abs(s) < 1e-6 * max(size, 1e-12):
         s = rng.choice([-1.0, 1.0])
     return normal * np.sign(s)
+
+
+def _above_ground(shape, pos, quat, up, ground_h):
+    """Lift the frames where soft contact let the fragment sink into the ground (a few cm on
+    hard impacts): the bake never shows a fragment below the ground plane."""
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_quat(quat[:, [1, 2, 3, 0]]).as_matrix()  # (k, 3, 3)
+    low = np.min(np.einsum("kij,vj->kvi", rot, shape) @ up, axis=1) + pos @ up
+    deficit = np.maximum(ground_h - low, 0.0)
+    if not deficit.any():
+        return pos
+    return pos + deficit[:, None] * up[None]

@@ -107,6 +107,9 @@ class _World:
             spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
             spec.option.sleep_tolerance = s.sleep / s.meters_per_unit
         spec.compiler.degree = False
+        # MuJoCo's arena (contacts, constraints) is sized up front; its default is too small
+        # for thousands of bodies in contact
+        spec.memory = int(32e6 + 40e3 * len(bodies) + 2e3 * len(static_idx))
         # stiffer contacts than MuJoCo's default (timeconst 0.02 s): resting piles sink less
         spec.default.geom.solref = [max(0.01, 2.5 * step), 1.0]
         spec.default.geom.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
