@@ -255,8 +255,9 @@ def Gf_close(a, b, tol: float = 1e-6) -> bool:
 
 
 def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_year: float) -> np.ndarray:
-    """Start year per vertex: vertices mostly on cut faces start when the cut is exposed
-    (the fragment's break year, else its first neighbour's), others at 0."""
+    """Start year per vertex: vertices only on cut faces start when the cut is exposed (the
+    fragment's break year, else its first neighbour's); a vertex shared with an outer face
+    lies on the old surface and starts with it (coverage is per vertex)."""
     n = len(geom.points_local)
     exposed = break_year if break_year >= 0 else np.inf
     if not np.isfinite(exposed):
@@ -276,8 +277,8 @@ def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_
     corner_cut = np.repeat(is_cut, geom.face_counts)
     total = np.bincount(geom.face_indices, minlength=n)
     cut = np.bincount(geom.face_indices, weights=corner_cut.astype(float), minlength=n)
-    mostly = (total > 0) & (cut >= 0.5 * total)
-    return np.where(mostly, exposed, 0.0)
+    only_cut = (total > 0) & (cut >= total)
+    return np.where(only_cut, exposed, 0.0)
 
 
 def _all_triangles(stage: Usd.Stage, time: Usd.TimeCode) -> np.ndarray:
