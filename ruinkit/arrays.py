@@ -46,8 +46,8 @@ def world_matrix(prim: Usd.Prim, time=Usd.TimeCode.Default()) -> np.ndarray:
 def triangulate(points: np.ndarray, face_counts: np.ndarray, face_indices: np.ndarray):
     """Triangulate polygons; concave n-gons by ear clipping in their best-fit plane.
 
-    Returns (triangles (t, 3) int32, tri_face (t,) int32). Faces with fewer than three
-    vertices are dropped; triangles and convex quads take the vectorised path.
+    Returns (triangles (t, 3) int32, tri_face (t,) int32), ordered by face. Faces with fewer
+    than three vertices are dropped; triangles and convex quads take a vectorised path.
     """
     counts = np.asarray(face_counts, dtype=np.int64)
     indices = np.asarray(face_indices, dtype=np.int64)
@@ -58,7 +58,19 @@ def triangulate(points: np.ndarray, face_counts: np.ndarray, face_indices: np.nd
         s = starts[tri_mask]
         tris.append(np.stack([indices[s], indices[s + 1], indices[s + 2]], axis=1))
         owner.append(np.nonzero(tri_mask)[0])
-    for face in np.nonzero(counts > 3)[0]:
+    quad = counts == 4
+    if quad.any():
+        q_faces = np.nonzero(quad)[0]
+        q = indices[starts[q_faces][:, None] + np.arange(4)]
+        convex = _convex_quads(points, q)
+        if convex.any():
+            qc = q[convex]
+            tris.append(np.concatenate([qc[:, [0, 1, 2]], qc[:, [0, 2, 3]]]))
+            owner.append(np.concatenate([q_faces[convex], q_faces[convex]]))
+        ngons = np.concatenate([q_faces[~convex], np.nonzero(counts > 4)[0]])
+    else:
+        ngons = np.nonzero(counts > 4)[0]
+    for face in np.sort(ngons):
         loop = indices[starts[face]: starts[face] + counts[face]]
         local = _ear_clip(points[loop])
         if len(local):
@@ -70,6 +82,17 @@ def triangulate(points: np.ndarray, face_counts: np.ndarray, face_indices: np.nd
     own = np.concatenate(owner).astype(np.int32)
     order = np.argsort(own, kind="stable")
     return tri[order], own[order]
+
+
+def _convex_quads(points: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(k,) bool: quads whose four corners all turn the same way about their normal (and
+    are finite and not degenerate), which a diagonal splits into two proper triangles."""
+    p = points[q]  # (k, 4, 3)
+    normal = np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 1])
+    edges = np.roll(p, -1, axis=1) - p
+    turns = np.einsum("kij,kj->ki", np.cross(edges, np.roll(edges, -1, axis=1)), normal)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(turns).all(axis=1) & (turns > 0).all(axis=1)
 
 
 def _ear_clip(loop_points: np.ndarray) -> np.ndarray:

@@ -8,15 +8,18 @@ Heuristics, in order:
 
 1. Prims under a role of ``ignore``, and guides, cameras and lights, are skipped.
 2. A **building** is the outermost prim that has ``RuinDestructibleAPI`` or role ``building``;
-   else a model (``kind`` component or assembly, or any Xform) whose name contains a
-   building word (building, house, tower, block, apartment, garage, shop, church, hall,
-   facade, ruin, barn, office, hotel, school, factory, warehouse) and which holds meshes.
+   else a model or Xform (not of kind ``group``) whose name has a building word (building,
+   house, tower, block, apartment, garage, shop, church, hall, facade, ruin, barn, office,
+   hotel, school, factory, warehouse), singular, or a compound ending in one ("Townhouse"),
+   and which holds meshes. Names are split into words ("WallSouth_F0" -> wall, south, f), so
+   "Street" is no tree and "Buildings" (a group of them) no building.
 3. A building's **parts** are its Mesh prims; each part's role comes from its own or its
    ancestors' names (wall, floor/slab, roof, door, window, glass/pane, column/pillar,
    stair), else ``part``. Doors, windows and glass are ``small``; the rest ``large``, except
    parts under 1.5 m across, which count as small.
-4. **Trees**: names containing tree, pine, oak, birch, palm, bush or shrub, or RuinGrowthAPI.
-5. **Ground**: names containing ground, terrain, landscape, street, road or pavement; failing
+4. **Trees**: an Xformable (not a ``group``) named with the word tree, pine, oak,
+   birch, palm, bush or shrub, or with RuinGrowthAPI.
+5. **Ground**: names with the word ground, terrain, landscape, street, road or pavement; failing
    that, the large, flat, lowest mesh (horizontal extent over 10x its height, lowest top).
 6. Everything else with meshes is a **prop** (its outermost model, or the mesh itself).
 """
@@ -102,13 +105,26 @@ class SceneInfo:
         return lines
 
 
-def _words(name: str) -> str:
-    return re.sub(r"[^a-z]+", " ", name.lower())
+def name_tokens(name: str) -> list[str]:
+    """Lower-case words of a prim name: ``"WallSouth_F0"`` -> ``["wall", "south", "f"]``."""
+    spaced = re.sub(r"([a-z])([A-Z])", r"\1 \2", name)
+    return re.findall(r"[a-z]+", spaced.lower())
+
+
+def _word_match(name: str, words, plural: bool = True, compound: bool = False) -> bool:
+    """Whether a whole word of ``name`` is one of ``words`` (or its plural, or, with
+    ``compound``, a compound ending in it: "townhouse"). "Street" does not match "tree"."""
+    for token in name_tokens(name):
+        for w in words:
+            if token == w or (plural and token in (w + "s", w + "es")):
+                return True
+            if compound and token.endswith(w) and len(token) >= len(w) + 3:
+                return True
+    return False
 
 
 def _has_word(name: str, words) -> bool:
-    text = _words(name)
-    return any(w in text for w in words)
+    return _word_match(name, words)
 
 
 def authored_role(prim: Usd.Prim) -> str | None:
@@ -180,7 +196,9 @@ def _is_building(prim: Usd.Prim) -> bool:
         return True
     if not prim.IsA(UsdGeom.Xform) and not Usd.ModelAPI(prim).IsModel():
         return False
-    return _has_word(prim.GetName(), BUILDING_WORDS)
+    if Usd.ModelAPI(prim).GetKind() == "group":
+        return False  # a group of buildings ("Buildings") is not one
+    return _word_match(prim.GetName(), BUILDING_WORDS, plural=False, compound=True)
 
 
 def _skip(prim: Usd.Prim) -> bool:
@@ -242,8 +260,9 @@ def discover(stage: Usd.Stage, include=(), exclude=()) -> SceneInfo:
                 b.parts.append(Part(str(m.GetPath()), r, _category(m, r, cache)))
             info.buildings.append(b)
             continue
-        if role == "tree" or prim.HasAPI(tokens.GROWTH_API) or (role is None and _has_word(prim.GetName(), TREE_WORDS)
-                                                                  and (prim.IsA(UsdGeom.Xformable))):
+        if role == "tree" or prim.HasAPI(tokens.GROWTH_API) or (role is None and _word_match(prim.GetName(), TREE_WORDS)
+                                                                  and prim.IsA(UsdGeom.Xformable)
+                                                                  and Usd.ModelAPI(prim).GetKind() != "group"):
             if _meshes_under(prim) or prim.IsA(UsdGeom.Gprim):
                 (info.vegetation if role == "vegetation" else info.trees).append(path)
                 it.PruneChildren()

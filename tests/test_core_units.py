@@ -159,3 +159,28 @@ def _sampled(layer):
 
     layer.Traverse(Sdf.Path.absoluteRootPath, visit)
     return found
+
+
+def test_discovery_matches_whole_words_not_substrings(ruin_stage):
+    s = ruin_stage
+    grp = UsdGeom.Xform.Define(s, "/World/Buildings").GetPrim()
+    Usd.ModelAPI(grp).SetKind("group")
+    UsdGeom.Xform.Define(s, "/World/Buildings/Townhouse_2")
+    _mesh(s, "/World/Buildings/Townhouse_2/WallSouth", (0, 0, 0), (4, 0.2, 3))
+    _mesh(s, "/World/Streetlamp", (9, 9, 0), (9.2, 9.2, 4))      # "street" is no tree
+    _mesh(s, "/World/Spine_Sculpture", (7, 7, 0), (8, 8, 2))     # "spine" is no pine
+    info = discover(s)
+    assert [b.path for b in info.buildings] == ["/World/Buildings/Townhouse_2"]
+    assert info.buildings[0].parts[0].role == "wall"
+    assert info.trees == []
+
+
+def test_convex_quads_are_split_on_a_diagonal_and_concave_ones_clipped():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0],          # convex
+                    [0, 0, 1], [2, 0, 1], [0.5, 0.5, 1], [0, 2, 1]], float)  # dart, reflex at 6
+    tris, owner = triangulate(pts, np.array([4, 4]), np.arange(8))
+    assert owner.tolist() == [0, 0, 1, 1]
+    a = pts[tris[:, 1]] - pts[tris[:, 0]]
+    b = pts[tris[:, 2]] - pts[tris[:, 0]]
+    areas = 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
+    assert np.isclose(areas[:2].sum(), 1.0) and np.isclose(areas[2:].sum(), 1.0)
