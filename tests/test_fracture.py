@@ -498,3 +498,15 @@ def test_kenney_building_fractures_with_both_methods_covering_the_surface(tmp_pa
         assert outer == pytest.approx(area, rel=1e-4), prim.GetPath()
     assert parts >= 1
     assert methods == {"shell", "volume"}
+
+
+def test_parallel_jobs_give_the_same_layer(tmp_path):
+    stage = new_stage(tmp_path)
+    add_mesh(stage, "/World/House/wall", box_points((0, 0, 0), (4, 0.3, 3)), BOX_FACES)
+    add_mesh(stage, "/World/House/roof", [[0, 0, 3], [4, 0, 3], [4, 4, 3], [0, 4, 3]], [[0, 1, 2, 3]])
+    stage.Save()
+    for jobs, name in ((1, "one"), (2, "two")):
+        apply(tmp_path / "scene.usda", tmp_path / f"{name}.usda", only=["fracture"], processors=PROCS,
+              layer_format="usda", jobs=jobs)
+    assert (tmp_path / "one_layers" / "fracture.usda").read_bytes() == \
+        (tmp_path / "two_layers" / "fracture.usda").read_bytes()
