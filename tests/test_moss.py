@@ -376,13 +376,14 @@ def test_broken_topology_is_a_clear_error(tmp_path):
         run_moss(path, tmp_path / "o" / "bad.ruin.usda")
 
 
+@pytest.mark.slow
 def test_a_million_faces(tmp_path):
     """A 1,000,000-triangle wall: a result within a ray budget, no crash."""
     pts, counts, idx, _ = grid_wall(1000, 500, size=(40.0, 20.0))
     quads = idx.reshape(-1, 4)
     tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], axis=1).reshape(-1, 3)
     assert len(tris) == 1_000_000
-    path = tmp_path / "s" / "big.usda"
+    path = tmp_path / "s" / "big.usdc"
     path.parent.mkdir(parents=True)
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, "Z")

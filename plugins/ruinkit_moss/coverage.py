@@ -116,7 +116,8 @@ def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         p = points[triangles]
         fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
         for k in range(3):
-            np.add.at(n, triangles[:, k], fn)
+            for c in range(3):
+                n[:, c] += np.bincount(triangles[:, k], weights=fn[:, c], minlength=len(points))
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 
