@@ -240,7 +240,7 @@ def _plan(ctx) -> list[_Target]:
             if t.break_year >= 0:
                 m0 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t0)
                 m1 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t_end)
-                if not Gf_close(m0, m1):
+                if not _same_matrix(m0, m1):
                     t.end_points, t.end_normals, _ = world_pose(prim, geom, t_end)
         targets.append(t)
     task.close()
@@ -250,7 +250,7 @@ def _plan(ctx) -> list[_Target]:
     return targets
 
 
-def Gf_close(a, b, tol: float = 1e-6) -> bool:
+def _same_matrix(a, b, tol: float = 1e-6) -> bool:
     return bool(np.allclose(np.array(a), np.array(b), atol=tol))
 
 

@@ -443,7 +443,7 @@ def _write_vegetation(ctx, groups: list[dict], codes) -> None:
         for tc, row in zip(codes, g["scales"]):
             layer.SetTimeSample(sc.path, tc, Vt.Vec3fArray.FromNumpy(
                 np.ascontiguousarray(np.repeat(row[:, None], 3, axis=1), dtype=np.float32)))
-        big = float(g["scales"].max()) * 1.0
+        big = float(g["scales"].max())
         lo, hi = local.min(axis=0) - big, local.max(axis=0) + big
         Sdf.AttributeSpec(spec, "extent", V.Float3Array).default = Vt.Vec3fArray.FromNumpy(
             np.array([lo, hi], dtype=np.float32))
@@ -455,7 +455,7 @@ def _prototype(layer, path: str, builder, up_i: int, mpu: float, mat_path: str) 
     pts, counts, idx, cols = builder()
     if up_i == 1:  # built Z up: turn to Y up (x, y, z) -> (x, z, -y)
         pts = np.stack([pts[:, 0], pts[:, 2], -pts[:, 1]], axis=1)
-    pts = pts  # unit height: the instancer's scales carry metres / metersPerUnit
+    # one unit tall: the instancer's scales carry the size in metres / metersPerUnit
     V = Sdf.ValueTypeNames
     spec = Sdf.CreatePrimInLayer(layer, path)
     spec.specifier = Sdf.SpecifierDef
