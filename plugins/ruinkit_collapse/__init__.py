@@ -66,7 +66,7 @@ class CollapseProcessor(Processor):
         Param("maxFallSeconds", float, 4.0, "Longest simulated fall of one event (s).", min=0.05, max=120.0),
         Param("anchorTolerance", float, 0.05, "Fragments whose bottom lies within this (m) of the footprint "
               "or the ground are anchored (without RuinAnchorAPI zones).", min=0.0),
-        Param("reach", float, 3.0, "Static fragments farther than this (m) from a fall are left out of its "
+        Param("reach", float, 2.0, "Static fragments farther than this (m) from a fall are left out of its "
               "simulation.", min=0.0),
         Param("joints", bool, True, "Write FixedJoints between adjacent fragments in the physics layer."),
     )

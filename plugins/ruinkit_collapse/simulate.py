@@ -157,27 +157,47 @@ class _World:
             self.data.qvel[adr + 3:adr + 6] = frame @ b.w  # body starts unrotated: local == world axes
         mujoco.mj_forward(self.model, self.data)
 
-    def state(self, k):
-        """(origin pos, rotation matrix, linear v at origin, angular w), world frame (not z-up)."""
+    def states(self):
+        """All free bodies at once: origins (b, 3), rotations (b, 3, 3), linear velocities at
+        the origins (b, 3) and angular velocities (b, 3), world frame (not z-up)."""
         d, R = self.data, self.R
-        bid = k + 1
-        adr = self.model.jnt_dofadr[k]
-        rot = d.xmat[bid].reshape(3, 3)
-        v = d.qvel[adr:adr + 3]
-        w = rot @ d.qvel[adr + 3:adr + 6]
-        return R.T @ d.xpos[bid], R.T @ rot @ R, R.T @ v, R.T @ w
+        nb = len(self.bodies)
+        rz = d.xmat[1:nb + 1].reshape(nb, 3, 3)
+        qv = d.qvel.reshape(nb, 6)
+        pos = d.xpos[1:nb + 1] @ R
+        rot = np.einsum("ji,bjk,kl->bil", R, rz, R)
+        v = qv[:, :3] @ R
+        w = np.einsum("bij,bj->bi", rz, qv[:, 3:]) @ R
+        return pos, rot, v, w
 
     def clamp(self, max_lin, max_ang):
-        for k in range(len(self.bodies)):
-            adr = self.model.jnt_dofadr[k]
-            v = self.data.qvel[adr:adr + 3]
-            sp = np.linalg.norm(v)
-            if sp > max_lin:
-                self.data.qvel[adr:adr + 3] = v * (max_lin / sp)
-            w = self.data.qvel[adr + 3:adr + 6]
-            sp = np.linalg.norm(w)
-            if sp > max_ang:
-                self.data.qvel[adr + 3:adr + 6] = w * (max_ang / sp)
+        qv = self.data.qvel.reshape(len(self.bodies), 6)
+        for sl, top in ((slice(0, 3), max_lin), (slice(3, 6), max_ang)):
+            sp = np.linalg.norm(qv[:, sl], axis=1)
+            fast = sp > top
+            if fast.any():
+                qv[fast, sl] *= (top / sp[fast])[:, None]
+
+
+class _Layout:
+    """Where each moving fragment sits in its body: body index, offset from the body origin
+    and rotation at the body's start (world), and per body its size and reach."""
+
+    def __init__(self, world, shapes, pose_pos, pose_rot, slot):
+        R = world.R
+        self.frags = np.concatenate([b.frags for b in world.bodies])
+        self.slots = np.array([slot[int(i)] for i in self.frags], np.int64)
+        self.bidx = np.concatenate([np.full(len(b.frags), k) for k, b in enumerate(world.bodies)])
+        origins = np.asarray(world.origins) @ R  # z-up frame -> world
+        self.rel = pose_pos[self.frags] - origins[self.bidx]
+        self.start = pose_rot[self.frags].copy()
+        self.size = np.array([len(b.frags) for b in world.bodies])
+        ext = np.zeros(len(world.bodies))
+        np.maximum.at(ext, self.bidx, np.linalg.norm(self.rel, axis=1))
+        for k, b in enumerate(world.bodies):
+            if len(b.frags) == 1:
+                ext[k] = np.linalg.norm(np.ptp(shapes[b.frags[0]], axis=0)) / 2
+        self.extent = ext
 
 
 def shrink(verts: np.ndarray, skin: float) -> np.ndarray:
@@ -190,18 +210,18 @@ def shrink(verts: np.ndarray, skin: float) -> np.ndarray:
 
 
 def nearby(shapes, pose_pos, pose_rot, candidates, moving, reach):
-    """Static candidates whose bounds come within ``reach`` of the moving fragments' bounds
-    (and anything below them: falls go down)."""
+    """Static candidates whose bounding spheres come within ``reach`` of the moving
+    fragments' bounds."""
     if not len(candidates) or not len(moving):
         return np.zeros(0, np.int64)
-    lo = np.min([(shapes[i] @ pose_rot[i].T).min(0) + pose_pos[i] for i in moving], axis=0) - reach
-    hi = np.max([(shapes[i] @ pose_rot[i].T).max(0) + pose_pos[i] for i in moving], axis=0) + reach
-    keep = []
-    for i in candidates:
-        p = shapes[i] @ pose_rot[i].T + pose_pos[i]
-        if (p.max(0) >= lo).all() and (p.min(0) <= hi).all():
-            keep.append(i)
-    return np.asarray(keep, np.int64)
+    radius = np.array([np.sqrt((shapes[i] ** 2).sum(axis=1).max()) for i in moving])
+    lo = (pose_pos[moving] - radius[:, None]).min(0) - reach
+    hi = (pose_pos[moving] + radius[:, None]).max(0) + reach
+    cand = np.asarray(candidates, np.int64)
+    rc = np.array([np.sqrt((shapes[i] ** 2).sum(axis=1).max()) for i in cand])
+    c = pose_pos[cand]
+    gap = np.linalg.norm(c - np.clip(c, lo, hi), axis=1)
+    return cand[gap <= rc]
 
 
 def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, up, s: SimSettings) -> Fall:
@@ -213,7 +233,6 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
     ground_h : height of the ground plane along ``up`` (a unit (3,) vector)
     """
     frame = _frame_zup(np.asarray(up, float))
-    shapes = [shrink(q, s.skin / s.meters_per_unit) for q in shapes]
     sub = max(1, int(np.ceil((1.0 / s.fps) / s.step)))
     step = (1.0 / s.fps) / sub
     mpu = s.meters_per_unit
@@ -222,18 +241,22 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
     pose_pos = pose_pos.copy()
     pose_rot = pose_rot.copy()
     moving = np.concatenate([b.frags for b in bodies]) if bodies else np.zeros(0, np.int64)
-    out = Fall({int(i): [pose_pos[i].copy()] for i in moving}, {int(i): [np.eye(3)] for i in moving})
+    out = Fall({}, {})
     if not bodies:
         return out
     statics = nearby(shapes, pose_pos, pose_rot, static_idx, moving, s.reach / mpu + max(
         [np.linalg.norm(b.v) for b in bodies]) / mpu)
     out.statics = len(statics)
+    skin = s.skin / mpu
+    shapes = {int(i): shrink(shapes[i], skin) for i in np.concatenate([moving, statics])}
     bodies = [Body(np.asarray(b.frags, np.int64), np.asarray(b.v, float) / mpu, np.asarray(b.w, float)) for b in bodies]
-    base_rot = {int(i): pose_rot[i].copy() for i in moving}
+    order = np.concatenate([b.frags for b in bodies])  # fragment order of the frame arrays
+    slot = {int(i): k for k, i in enumerate(order)}
+    base_rot = pose_rot[order].copy()
+    pos_frames, rot_frames = [pose_pos[order].copy()], [np.repeat(np.eye(3)[None], len(order), axis=0)]
     world = _World(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step)
-    rel = [[(frame.T @ (world.R @ pose_pos[i] - world.origins[k])) for i in b.frags] for k, b in enumerate(bodies)]
-    start_rot = [[pose_rot[i].copy() for i in b.frags] for b in bodies]
-    prev_v = [b.v.copy() for b in bodies]
+    lay = _Layout(world, shapes, pose_pos, pose_rot, slot)
+    prev_v = None
     quiet = 0
     frame_no = 0
     while frame_no < max_frames:
@@ -241,24 +264,25 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
         world.clamp(s.max_speed / mpu, 60.0)
         frame_no += 1
         out.steps += sub
-        fastest = 0.0
+        P, Rw, v, w = world.states()
+        x = np.einsum("fij,fj->fi", Rw[lay.bidx], lay.rel) + P[lay.bidx]
+        rot = Rw[lay.bidx] @ lay.start
+        xs = np.empty_like(pos_frames[0])
+        rs = np.empty_like(rot_frames[0])
+        xs[lay.slots] = x
+        rs[lay.slots] = rot @ np.transpose(base_rot[lay.slots], (0, 2, 1))
+        pos_frames.append(xs)
+        rot_frames.append(rs)
+        pose_pos[lay.frags] = x
+        pose_rot[lay.frags] = rot
+        speed = (np.linalg.norm(v, axis=1) + np.linalg.norm(w, axis=1) * lay.extent) * mpu
         split = None
-        for k, b in enumerate(world.bodies):
-            p, r, v, w = world.state(k)
-            for j, i in enumerate(b.frags):
-                x = r @ rel[k][j] + p
-                rot = r @ start_rot[k][j]
-                out.pos[int(i)].append(x)
-                out.quat[int(i)].append(rot @ base_rot[int(i)].T)
-                pose_pos[i] = x
-                pose_rot[i] = rot
-            extent = max(np.linalg.norm(rr) for rr in rel[k]) if len(b.frags) > 1 else np.linalg.norm(
-                np.ptp(shapes[b.frags[0]], axis=0)) / 2
-            fastest = max(fastest, np.linalg.norm(v) * mpu + np.linalg.norm(w) * extent * mpu)
-            if split is None and len(b.frags) > 1 and frame_no > 1 and np.linalg.norm(v - prev_v[k]) * mpu > s.break_speed:
-                split = k
-            prev_v[k] = v.copy()
-        quiet = quiet + 1 if fastest < s.rest_speed else 0
+        if prev_v is not None:
+            jump = np.linalg.norm(v - prev_v, axis=1) * mpu
+            hard = np.nonzero((lay.size > 1) & (jump > s.break_speed))[0]
+            split = int(hard[0]) if len(hard) else None
+        prev_v = v.copy()
+        quiet = quiet + 1 if speed.max() < s.rest_speed else 0
         if s.sleep > 0 and world.data.nbody_awake <= 1:
             quiet = rest_frames
         if quiet >= rest_frames:
@@ -267,20 +291,20 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
             out.splits += 1
             new_bodies = []
             for k, b in enumerate(world.bodies):
-                p, r, v, w = world.state(k)
                 if k != split:
-                    new_bodies.append(Body(b.frags, v, w))
+                    new_bodies.append(Body(b.frags, v[k], w[k]))
                     continue
                 for i in b.frags:
-                    new_bodies.append(Body(np.array([i]), v + np.cross(w, pose_pos[i] - p), w))
+                    new_bodies.append(Body(np.array([i]), v[k] + np.cross(w[k], pose_pos[i] - P[k]), w[k]))
             # velocities above are per scene unit: _World takes them as given
             world = _World(shapes, pose_pos, pose_rot, new_bodies, statics, ground_h, frame, s, step)
-            rel = [[(frame.T @ (world.R @ pose_pos[i] - world.origins[k])) for i in b.frags]
-                   for k, b in enumerate(new_bodies)]
-            start_rot = [[pose_rot[i].copy() for i in b.frags] for b in new_bodies]
-            prev_v = [b.v.copy() for b in new_bodies]
+            lay = _Layout(world, shapes, pose_pos, pose_rot, slot)
+            prev_v = None
     out.at_rest = quiet >= rest_frames
     out.seconds = frame_no / s.fps
-    out.pos = {i: np.asarray(v) for i, v in out.pos.items()}
-    out.quat = {i: _matrix_to_quat(np.asarray(v)) for i, v in out.quat.items()}
+    pos_all = np.stack(pos_frames, axis=1)  # (m, frames, 3)
+    rot_all = np.stack(rot_frames, axis=1)  # (m, frames, 3, 3)
+    quat_all = _matrix_to_quat(rot_all.reshape(-1, 3, 3)).reshape(len(order), -1, 4)
+    out.pos = {int(i): pos_all[k] for k, i in enumerate(order)}
+    out.quat = {int(i): quat_all[k] for k, i in enumerate(order)}
     return out
