@@ -113,46 +113,56 @@ def run_ivy(stage, years=20.0, seed=0, **settings):
 
 def world_triangles(stage, year=None):
     """(t, 3, 3) triangles of the composed stage's meshes, fragments at rest, those standing
-    at ``year`` (None: all), the way a user would compute them (brute force, no Embree)."""
+    at ``year`` (None: all), computed independently of the plugin (no Embree)."""
     out = []
-    cache = UsdGeom.XformCache()
+    cache = UsdGeom.XformCache(Usd.TimeCode(0))  # year 0: every fragment at rest
     for prim in stage.Traverse():
         if not prim.IsA(UsdGeom.Mesh) or "/Ivy/" in str(prim.GetPath()):
             continue
         by = prim.GetAttribute("ruin:fragment:breakYear")
         if year is not None and by and by.HasAuthoredValue() and 0 <= by.Get() <= year:
             continue
+        mesh = UsdGeom.Mesh(prim)
         m = np.array(cache.GetLocalToWorldTransform(prim)).reshape(4, 4)
-        pts = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(), float) @ m[:3, :3] + m[3, :3]
-        counts = UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get()
-        idx = np.array(UsdGeom.Mesh(prim).GetFaceVertexIndicesAttr().Get())
-        start = 0
-        for c in counts:
-            f = idx[start: start + c]
-            for k in range(1, c - 1):
-                out.append(pts[[f[0], f[k], f[k + 1]]])
-            start += c
-    return np.array(out)
+        pts = np.array(mesh.GetPointsAttr().Get(), float) @ m[:3, :3] + m[3, :3]
+        counts = np.array(mesh.GetFaceVertexCountsAttr().Get())
+        idx = np.array(mesh.GetFaceVertexIndicesAttr().Get())
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        for k in range(1, counts.max() - 1):
+            f = counts > k + 1
+            out.append(pts[np.stack([idx[starts[f]], idx[starts[f] + k], idx[starts[f] + k + 1]], axis=1)])
+    return np.concatenate(out)
 
 
 def segments_crossing(a, b, tris):
-    """(s,) bool: segment a->b crosses a triangle (brute force Moller-Trumbore, both
-    endpoints strictly on opposite sides)."""
-    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-    d = b - a
+    """(s,) bool: segment a->b crosses a triangle (brute force Moller-Trumbore over every
+    segment-triangle pair, strictly inside the segment)."""
     hit = np.zeros(len(a), bool)
-    for i in range(len(tris)):
-        p = np.cross(d, e2[i])
-        det = p @ e1[i]
-        ok = np.abs(det) > 1e-12
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        t_vec = a - v0[i]
-        u = np.einsum("ij,ij->i", t_vec, p) * inv
-        q = np.cross(t_vec, e1[i])
-        v = np.einsum("ij,ij->i", q, d) * inv
-        t = (q @ e2[i]) * inv
-        hit |= ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6) & (t < 1 - 1e-6)
+    if not len(a):
+        return hit
+    seg_lo, seg_hi = np.minimum(a, b), np.maximum(a, b)
+    for lo in range(0, len(tris), 32):
+        tri = tris[lo: lo + 32]
+        near = np.nonzero(((seg_hi >= tri.min(axis=(0, 1))) & (seg_lo <= tri.max(axis=(0, 1)))).all(axis=1))[0]
+        if not len(near):
+            continue
+        hit[near] |= _crossing_pairs(a[near], b[near], tri)
     return hit
+
+
+def _crossing_pairs(a, b, tri):
+    d = (b - a)[:, None, :]
+    v0, e1, e2 = tri[None, :, 0], (tri[:, 1] - tri[:, 0])[None], (tri[:, 2] - tri[:, 0])[None]
+    p = np.cross(d, e2)
+    det = np.einsum("ijk,ijk->ij", p, np.broadcast_to(e1, p.shape))
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    t_vec = a[:, None, :] - v0
+    u = np.einsum("ijk,ijk->ij", t_vec, p) * inv
+    q = np.cross(t_vec, np.broadcast_to(e1, t_vec.shape))
+    v = np.einsum("ijk,ijk->ij", q, np.broadcast_to(d, q.shape)) * inv
+    t = np.einsum("ijk,ijk->ij", q, np.broadcast_to(e2, q.shape)) * inv
+    return (ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6) & (t < 1 - 1e-6)).any(axis=1)
 
 
 def point_triangle_distance(points, tris):
@@ -586,3 +596,59 @@ def test_standing_index_matches_a_bvh_of_what_stands():
         assert np.allclose(t, t_ref)  # (the triangle may differ where two touch: ties)
         assert (tri == tri_ref).mean() > 0.98
         assert np.all(geo.break_year[geo.tri_support[tri[tri >= 0]]] > year)
+
+
+@pytest.mark.slow
+def test_with_real_fracture_and_collapse(tmp_path):
+    """The installed fracture and collapse processors, then ivy: at every time sample no
+    stem segment crosses what stands then (fragments at rest), and ivy on falling
+    fragments withers."""
+    import sys
+
+    from ruinkit import registry
+
+    sys.path.insert(0, str(REPO / "tests"))
+    from conftest import write_small_town
+
+    procs = registry.available()
+    if not {"fracture", "collapse"} <= set(procs):
+        pytest.skip("fracture or collapse not installed")
+    scene = write_small_town(tmp_path / "scene.usda", buildings=1)
+    out = tmp_path / "out.usda"
+    ruinkit.apply(scene, out, processors={k: procs[k] for k in ("fracture", "collapse", "ivy")},
+                  timeline=Timeline(years=30.0, seconds=6.0), settings={"ivy": {"maxBranches": 12}})
+    stage = Usd.Stage.Open(str(out))
+    tl = Timeline.from_stage(stage)
+    curves = [UsdGeom.BasisCurves(p) for p in stage.Traverse() if p.IsA(UsdGeom.BasisCurves)]
+    assert curves
+    breaks = [p.GetAttribute("ruin:fragment:breakYear").Get() for p in stage.Traverse()
+              if p.GetAttribute("ruin:fragment:breakYear").HasAuthoredValue()]
+    assert breaks
+    # at the authored samples (between them USD interpolates the growing tips linearly)
+    fallen_before = None
+    for t in curves[0].GetPointsAttr().GetTimeSamples():
+        year = tl.year(t)
+        fallen = sum(1 for b in breaks if 0 <= b <= year)
+        if fallen != fallen_before:
+            tris = world_triangles(stage, year=year)
+            fallen_before = fallen
+        seg_a, seg_b = [], []
+        for c in curves:
+            pts = np.array(c.GetPointsAttr().Get(t), float)
+            counts = np.array(c.GetCurveVertexCountsAttr().Get())
+            keep = np.ones(len(pts) - 1, bool)
+            keep[np.cumsum(counts)[:-1] - 1] = False  # no segment between two curves
+            a, b = pts[:-1][keep], pts[1:][keep]
+            moving = np.linalg.norm(b - a, axis=1) > 1e-9
+            seg_a.append(a[moving])
+            seg_b.append(b[moving])
+        assert not segments_crossing(np.concatenate(seg_a), np.concatenate(seg_b), tris).any(), f"year {year}"
+
+
+def test_the_brute_force_checks_themselves():
+    tris = world_triangles(wall_scene(ground=False))
+    a = np.array([[3.0, -0.5, 1.0], [3.0, -0.5, 1.0], [-1.0, -0.5, 1.0]])
+    b = np.array([[3.0, 0.1, 1.0], [3.0, -0.1, 1.0], [-1.0, 1.0, 1.0]])
+    assert segments_crossing(a, b, tris).tolist() == [True, False, False]
+    d = point_triangle_distance(np.array([[3.0, -0.5, 1.0], [7.0, 0.15, 1.0]]), tris)
+    assert np.allclose(d, [0.5, 1.0])
