@@ -288,3 +288,14 @@ def test_broken_tree_transform_is_a_clear_error(tmp_path):
     stage.Save()
     with pytest.raises(RuinkitError, match="/World/Oak_B"):
         run_trees(scene, tmp_path / "o" / "g.ruin.usda")
+
+
+def test_dry_run_describes_without_writing(tmp_path):
+    from ruinkit_moss import MossProcessor
+
+    scene = write_garden(tmp_path / "s" / "g.usda")
+    result = ruinkit.apply(scene, None, dry_run=True,
+                           processors={"trees": TreesProcessor, "moss": MossProcessor})
+    assert "trees: 2 tree(s) grow" in result.plan
+    assert any(line.startswith("moss: 5 mesh(es)") for line in result.plan)
+    assert not (tmp_path / "s" / "g_layers").exists()
