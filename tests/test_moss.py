@@ -436,3 +436,19 @@ def test_height_is_normalised_over_the_whole_building(tmp_path):
     ruin = Usd.Stage.Open(str(out))
     means = [samples(ruin, f"/World/Tower/Wall_F{k}", "primvars:ruin:moss")[1][3].mean() for k in range(3)]
     assert means[0] > means[1] > means[2]
+
+
+def test_baked_texture_unchanged_where_no_mesh_maps(tmp_path):
+    """The wall maps onto the left half of its texture only: the right half keeps the source."""
+    import OpenImageIO as oiio
+
+    scene = write_wall_scene(tmp_path / "s" / "w.usda", st_scale=(0.5, 1.0))
+    out = tmp_path / "o" / "w.ruin.usda"
+    run_moss(scene, out)
+    src = oiio.ImageBuf(str(scene.parent / "tex" / "brick.png")).get_pixels(oiio.FLOAT)
+    baked = oiio.ImageBuf(str(out.parent / "w.ruin_layers" / "moss_textures" / "Moss_Brick_e2.png")).get_pixels(oiio.FLOAT)
+    w = src.shape[1]
+    diff = np.abs(baked - src).max(axis=2)
+    assert (diff[:, : w // 2 - 2] > 1.5 / 255).mean() > 0.9
+    # (the coverage grows two texels past the UV islands, across the wrap too: textures repeat)
+    np.testing.assert_allclose(baked[:, w // 2 + 4: w - 4], src[:, w // 2 + 4: w - 4], atol=1 / 255)

@@ -49,7 +49,7 @@ def write_texture(path: Path, size: int = 64) -> Path:
 
 def write_wall_scene(path: Path, *, up: str = "Z", textured: bool = True, with_uvs: bool = True,
                      with_normals: bool = True, texture_file: str = "tex/brick.png",
-                     make_texture: bool = True, ledge: bool = True) -> Path:
+                     make_texture: bool = True, ledge: bool = True, st_scale=(1.0, 1.0)) -> Path:
     """A house: a gridded front wall (16 x 12 quads, 4 m x 3 m) with a ledge at 1.5 m, and a
     ground plane. Z up; with ``up="Y"`` the scene is rotated so Y is up."""
     import ruinkit  # noqa: F401
@@ -80,6 +80,7 @@ def write_wall_scene(path: Path, *, up: str = "Z", textured: bool = True, with_u
             m.CreateNormalsAttr([tuple(map(float, q)) for q in n])
             m.SetNormalsInterpolation("vertex")
         if st is not None and with_uvs:
+            st = np.asarray(st) * np.asarray(st_scale)
             pv = UsdGeom.PrimvarsAPI(m).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
                                                       UsdGeom.Tokens.vertex)
             pv.Set([tuple(map(float, q)) for q in st])
