@@ -102,17 +102,29 @@ def _years_until(years, timecodes, settled: float):
     return out
 
 
-def _dedupe(samples):
-    """Drop samples equal to both neighbours. samples: list of (time, key bytes, value)."""
-    keep = []
-    for i, s in enumerate(samples):
-        if 0 < i < len(samples) - 1 and samples[i - 1][1] == s[1] == samples[i + 1][1]:
-            continue
-        keep.append(s)
-    # a trailing run of equal values needs only its first sample
-    while len(keep) >= 2 and keep[-1][1] == keep[-2][1]:
-        keep.pop()
-    return keep
+class _Samples:
+    """Writes an attribute's time samples as they come, dropping repeats: a run of equal
+    values keeps its first and last sample (its last only when a change follows), so USD's
+    held and interpolated values are unchanged. Keeps one sample in memory."""
+
+    def __init__(self, layer, path, convert):
+        self.layer, self.path, self.convert = layer, path, convert
+        self.prev = None  # (timecode, bytes, array, written)
+        self.count = 0
+
+    def add(self, tc, value: np.ndarray) -> None:
+        key = value.tobytes()
+        if self.prev is None or key != self.prev[1]:
+            if self.prev is not None and not self.prev[3]:
+                self._write(self.prev[0], self.prev[2])
+            self._write(tc, value)
+            self.prev = (tc, key, value, True)
+        else:
+            self.prev = (tc, key, value, False)
+
+    def _write(self, tc, value) -> None:
+        self.layer.SetTimeSample(self.path, tc, self.convert(value))
+        self.count += 1
 
 
 def curve_layout(g: GrowthResult, plant: int):
@@ -204,20 +216,20 @@ def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, s
     _rel(spec, "material:binding", [f"{mats}/IvyStem"])
     pts_attr = _attr(spec, "points", Sdf.ValueTypeNames.Point3fArray)
     w_attr = _attr(spec, "widths", Sdf.ValueTypeNames.FloatArray, interpolation="vertex")
-    p_samples, w_samples = [], []
+    p_samples = _Samples(layer, pts_attr.path, vec3f_array)
+    w_samples = _Samples(layer, w_attr.path, float_array)
     settled = _settled(g.birth[nodes], g.doom[nodes], MATURE_YEARS, plant.wither_years)
     use = _years_until(years, timecodes, settled)
-    all_pts, all_w = stems_at(g, nodes, counts, [y for y, _ in use], plant.stem_width, plant.wither_years)
-    all_pts = all_pts.astype(np.float32)
-    all_w = all_w.astype(np.float32)
-    for i, (year, tc) in enumerate(use):
-        p_samples.append((tc, all_pts[i].tobytes(), all_pts[i]))
-        w_samples.append((tc, all_w[i].tobytes(), all_w[i]))
-    for tc, _, value in _dedupe(p_samples):
-        layer.SetTimeSample(pts_attr.path, tc, vec3f_array(value))
-        stats["samples"] += 1
-    for tc, _, value in _dedupe(w_samples):
-        layer.SetTimeSample(w_attr.path, tc, float_array(value))
+    chunk = max(1, int(2_000_000 // max(len(nodes), 1)))  # bound the (samples, points, 3) arrays
+    for lo in range(0, len(use), chunk):
+        part = use[lo: lo + chunk]
+        all_pts, all_w = stems_at(g, nodes, counts, [y for y, _ in part], plant.stem_width, plant.wither_years)
+        all_pts = all_pts.astype(np.float32)
+        all_w = all_w.astype(np.float32)
+        for i, (year, tc) in enumerate(part):
+            p_samples.add(tc, all_pts[i])
+            w_samples.add(tc, all_w[i])
+    stats["samples"] += p_samples.count
     stats["curves"] += len(counts)
     stats["points"] += len(nodes)
 
@@ -256,12 +268,10 @@ def _write_leaves(layer, path, g, leaves, sel, plant, years, timecodes, mats, st
     sc_attr = _attr(spec, "scales", Sdf.ValueTypeNames.Float3Array)
     doom = g.doom[leaves.node[sel]]
     sub = Leaves(leaves.node[sel], pos, leaves.quat[sel], size, leaves.birth[sel], leaves.proto[sel])
-    samples = []
+    samples = _Samples(layer, sc_attr.path, vec3f_array)
     settled = _settled(sub.birth, doom, LEAF_GROW_YEARS, plant.wither_years)
     for year, tc in _years_until(years, timecodes, settled):
         s = np.ascontiguousarray(np.repeat((size * leaf_scale(sub, doom, year, plant.wither_years))[:, None], 3, axis=1),
                                  np.float32)
-        samples.append((tc, s.tobytes(), s))
-    for tc, _, value in _dedupe(samples):
-        layer.SetTimeSample(sc_attr.path, tc, vec3f_array(value))
+        samples.add(tc, s)
     stats["leaves"] += len(sel)
