@@ -1,0 +1,65 @@
+"""Moss and trees after the real fracture and collapse processors, on the tiny test town."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import ruinkit
+from pxr import Usd, UsdGeom, UsdShade
+from conftest import write_small_town
+
+
+@pytest.fixture(scope="module")
+def ruin(tmp_path_factory):
+    base = tmp_path_factory.mktemp("moss_e2e")
+    scene = write_small_town(base / "s" / "town.usda")
+    out = base / "o" / "town.ruin.usda"
+    result = ruinkit.apply(scene, out, only=["fracture", "collapse", "moss", "trees"])
+    assert [s.processor for s in result.steps][-2:] == ["moss", "trees"]
+    return Usd.Stage.Open(str(out))
+
+
+def _fragments(stage):
+    return [p for p in stage.Traverse() if p.HasAPI("RuinFragmentAPI")]
+
+
+def _break_year(prim):
+    v = prim.GetAttribute("ruin:fragment:breakYear").Get()
+    return float(v) if v is not None and v >= 0 else np.inf
+
+
+@pytest.mark.slow
+def test_fragments_gather_moss_monotonically(ruin):
+    frags = _fragments(ruin)
+    assert frags
+    for prim in frags:
+        attr = prim.GetAttribute("primvars:ruin:moss")
+        assert attr, prim.GetPath()
+        f = np.array([np.asarray(attr.Get(t)) for t in attr.GetTimeSamples()])
+        assert f.shape[1] == len(UsdGeom.Mesh(prim).GetPointsAttr().Get())
+        assert f.min() >= 0 and f.max() <= 1 and (np.diff(f, axis=0) >= 0).all()
+        mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
+        assert str(mat.GetPath()).startswith("/World/RuinMaterials/Moss_")
+
+
+@pytest.mark.slow
+def test_no_plant_inside_what_stands_at_its_birth(ruin):
+    cache0 = UsdGeom.BBoxCache(0.0, [UsdGeom.Tokens.default_])
+    boxes = []
+    for prim in _fragments(ruin):
+        r = cache0.ComputeWorldBound(prim).ComputeAlignedRange()
+        boxes.append((np.array(r.GetMin()) + 0.02, np.array(r.GetMax()) - 0.02, _break_year(prim)))
+    falls = [b for *_, b in boxes if np.isfinite(b)]
+    assert falls, "collapse broke nothing: the rubble path is not exercised"
+    ground = UsdGeom.PointInstancer(ruin.GetPrimAtPath("/World/RuinVegetation/Ground"))
+    pos = np.asarray(ground.GetPositionsAttr().Get())
+    birth = np.asarray(ground.GetPrim().GetAttribute("ruin:vegetation:birthYear").Get())
+    assert len(pos) > 50
+    for lo, hi, by in boxes:
+        inside = (pos > lo).all(axis=1) & (pos < hi).all(axis=1) & (birth < by)
+        assert not inside.any()
+    rubble = ruin.GetPrimAtPath("/World/RuinVegetation/Rubble")
+    if rubble:  # plants on fallen fragments, born after the first fall
+        rbirth = np.asarray(rubble.GetAttribute("ruin:vegetation:birthYear").Get())
+        assert (rbirth >= min(falls)).all()
