@@ -112,6 +112,23 @@ class Frame:
     stats: FrameStats
 
 
+def framing_points(samples: Sequence[np.ndarray]) -> np.ndarray:
+    """Points the automatic camera must show: all of the first sample (the intact scene at
+    year 0), and of the later ones only their bulk (between the 1st and 99th percentile,
+    widened by 10 %), so a few fragments thrown far away do not shrink the town to a dot."""
+    first = next((p for p in samples if len(p)), np.zeros((0, 3)))
+    keep = [first]
+    for p in samples[1:]:
+        if len(p) < 10:
+            keep.append(p)
+            continue
+        lo, hi = np.percentile(p, 1, axis=0), np.percentile(p, 99, axis=0)
+        pad = 0.1 * (hi - lo)
+        inside = np.all((p >= lo - pad) & (p <= hi + pad), axis=1)
+        keep.append(p[inside])
+    return np.concatenate(keep)
+
+
 class FrameRenderer:
     """Renders one ruin at any year with a fixed camera (a scene camera or automatic framing)."""
 
@@ -126,14 +143,13 @@ class FrameRenderer:
         self._bounds = None
         self.read_s = 0.0
         years = list(frame_years) or [0.0]
-        ends = sorted({years[0], years[-1], min(years), max(years)})
+        ends = sorted({0.0, max(years)})
         datas = [self.read(self.timeline.timecode(y)) for y in ends]
-        boxes = [d.bounds() for d in datas]
-        boxes = [b for b in boxes if b is not None]
-        if not boxes:
+        pts = [d.sample_points() for d in datas]
+        if not any(len(p) for p in pts):
             raise RuinkitError("nothing to render: the stage has no visible meshes, curves or point instancers")
-        self._bounds = (np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0))
-        self._points = np.concatenate([d.sample_points() for d in datas])
+        self._points = framing_points(pts)
+        self._bounds = (self._points.min(axis=0), self._points.max(axis=0))
         self.samples = samples
         self._renderer = None
 

@@ -163,13 +163,37 @@ def piece_vertices(m) -> tuple[str | None, np.ndarray]:
 
 def batches(data: SceneData) -> dict:
     """The non-instanced meshes as interleaved vertex arrays (n, 15) float32 [pos, normal,
-    colour, uv, moss rgba], keyed by texture path (or None)."""
+    colour, uv, moss rgba], keyed by texture path (or None). Pieces are gathered per texture
+    and converted in one go (thousands of fragments, few numpy calls each)."""
     groups: dict = {}
     for m in data.meshes:
         if len(m.triangles):
-            key, arr = piece_vertices(m)
-            groups.setdefault(key, []).append(arr)
-    return {k: np.concatenate(v) for k, v in groups.items()}
+            textured = bool(m.texture and m.corner_uvs is not None)
+            groups.setdefault(m.texture if textured else None, []).append(m)
+    out = {}
+    for key, pieces in groups.items():
+        corners = np.concatenate([m.points[m.triangles].reshape(-1, 3) for m in pieces]).astype(np.float32)
+        n = len(corners)
+        arr = np.zeros((n, FLOATS), np.float32)
+        arr[:, 0:3] = corners
+        arr[:, 3:6] = _flat_normals(corners)
+        arr[:, 6:9] = np.concatenate([m.corner_colors.reshape(-1, 3) for m in pieces])
+        if key is not None:
+            arr[:, 9:11] = np.concatenate([m.corner_uvs.reshape(-1, 2) for m in pieces])
+        if any(m.corner_moss is not None for m in pieces):
+            moss = np.zeros((n, 4), np.float32)
+            start = 0
+            for m in pieces:
+                k = len(m.triangles) * 3
+                if m.corner_moss is not None:
+                    moss[start:start + k, :3] = m.moss_color
+                    moss[start:start + k, 3] = m.corner_moss.reshape(-1)
+                start += k
+            arr[:, 11:15] = moss
+        arr = arr.reshape(-1, 3, FLOATS)
+        finite = np.isfinite(arr).all(axis=(1, 2))
+        out[key] = np.ascontiguousarray(arr if finite.all() else arr[finite]).reshape(-1, FLOATS)
+    return out
 
 
 def instance_batches(data: SceneData) -> list[tuple[str | None, np.ndarray, np.ndarray]]:

@@ -338,6 +338,12 @@ class _StaticMesh:
     color_static: tuple | None  # (display, moss) per corner once known not to vary, else None
     uv_static: dict  # st name -> per-corner uv (or None)
     varying: bool  # points/topology time-varying
+    tris: np.ndarray | None = None  # (t, 3) int32 point indices
+    display_pv: object = None  # UsdGeom.Primvar or None
+    display_varies: bool = False
+    moss_pv: object = None
+    moss_varies: bool = False
+    prim_moss: object = None  # authored ruin:moss:color or None
 
 
 class SceneReader:
@@ -350,6 +356,8 @@ class SceneReader:
         self._materials: dict = {}
         self._bindings: dict[str, list] = {}
         self._protos: dict[tuple, list[MeshPiece]] = {}
+        self._plan: list | None = None
+        self._varying_vis: dict = {}
 
     # materials -------------------------------------------------------------------------------
     def _material(self, mat: UsdShade.Material | None, time) -> _Material:
@@ -401,36 +409,38 @@ class SceneReader:
         corner, tri_face = fan_triangulate(counts)
         groups = self._groups(prim, len(counts), tri_face)
         static = _StaticMesh(None if varying else points, indices, corner, tri_face, len(counts),
-                             groups, None, {}, varying)
+                             groups, None, {}, varying, tris=indices[corner].astype(np.int32))
+        api = UsdGeom.PrimvarsAPI(prim)
+        display = api.GetPrimvar("displayColor")
+        if display and display.HasAuthoredValue():
+            static.display_pv, static.display_varies = display, _time_varying(display.GetAttr())
+        for pv in api.GetPrimvars():
+            if "moss" in pv.GetPrimvarName().lower() and pv.GetTypeName().scalarType in (
+                    Sdf.ValueTypeNames.Float, Sdf.ValueTypeNames.Double):
+                static.moss_pv, static.moss_varies = pv, _time_varying(pv.GetAttr())
+                break
+        moss_attr = prim.GetAttribute(MOSS_COLOR_ATTR)
+        static.prim_moss = moss_attr.Get() if moss_attr and moss_attr.HasAuthoredValue() else None
         if not varying:
             self._static[path] = static
         static._points_now = points  # type: ignore[attr-defined]
         return static
 
-    def _mesh_colors(self, prim: Usd.Prim, st: _StaticMesh, n_points: int, time) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+    def _mesh_colors(self, prim: Usd.Prim, st: _StaticMesh, n_points: int, time, need_display: bool = True,
+                     need_moss: bool = True) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
         """(display colour per corner or None, moss coverage per corner or None, varies)."""
-        api = UsdGeom.PrimvarsAPI(prim)
-        display = api.GetPrimvar("displayColor")
-        colors = None
-        varies = False
-        if display and display.HasAuthoredValue():
-            values = _flattened(display, time)
+        colors = moss = None
+        if st.display_pv is not None and need_display:
+            values = _flattened(st.display_pv, time)
             if values is not None and len(values):
-                colors = _corner_values(np.asarray(values, np.float32).reshape(-1, 3), display.GetInterpolation(),
+                colors = _corner_values(np.asarray(values, np.float32).reshape(-1, 3), st.display_pv.GetInterpolation(),
                                         st.face_indices, st.corner, st.tri_face, n_points, st.n_faces)
-            varies = _time_varying(display.GetAttr())
-        moss = None
-        for pv in api.GetPrimvars():
-            name = pv.GetPrimvarName()
-            if "moss" not in name.lower() or pv.GetTypeName().scalarType not in (Sdf.ValueTypeNames.Float, Sdf.ValueTypeNames.Double):
-                continue
-            values = _flattened(pv, time)
+        if st.moss_pv is not None and need_moss:
+            values = _flattened(st.moss_pv, time)
             if values is not None and len(values):
-                moss = _corner_values(np.asarray(values, np.float32).reshape(-1, 1), pv.GetInterpolation(),
+                moss = _corner_values(np.asarray(values, np.float32).reshape(-1, 1), st.moss_pv.GetInterpolation(),
                                       st.face_indices, st.corner, st.tri_face, n_points, st.n_faces)
-                varies = varies or _time_varying(pv.GetAttr())
-            break
-        return colors, moss, varies
+        return colors, moss, st.display_varies or st.moss_varies
 
     def _uvs(self, prim: Usd.Prim, st: _StaticMesh, name: str, n_points: int, time) -> np.ndarray | None:
         if name in st.uv_static:
@@ -458,20 +468,24 @@ class SceneReader:
         if not len(st.corner):
             return []
         n_points = len(points_local)
+        mats = [self._material(m, time) for _, m in st.groups]
         if st.color_static is not None:
             (display, moss), varies = st.color_static, False
         else:
-            display, moss, varies = self._mesh_colors(prim, st, n_points, time)
-        tris = st.face_indices[st.corner].astype(np.int32)
+            # read only what the colours below use: baked textures show their moss already,
+            # a time-sampled displayColor on untextured faces too
+            untextured = [m for m in mats if not m.texture]
+            need_display = bool(untextured)
+            need_moss = not (all(m.texture and m.texture_baked for m in mats)
+                             or (st.display_varies and st.display_pv is not None and len(untextured) == len(mats)))
+            display, moss, varies = self._mesh_colors(prim, st, n_points, time, need_display, need_moss)
+        tris = st.tris
         points = points_local @ world[:3, :3] + world[3, :3]
         pieces = []
         path = str(prim.GetPath())
-        display_varies = varies and display is not None and _time_varying(
-            UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor").GetAttr())
-        prim_moss = prim.GetAttribute(MOSS_COLOR_ATTR)
-        prim_moss = prim_moss.Get() if prim_moss and prim_moss.HasAuthoredValue() else None
-        for mask, usd_mat in st.groups:
-            mat = self._material(usd_mat, time)
+        display_varies = display is not None and st.display_varies
+        prim_moss = st.prim_moss
+        for (mask, _), mat in zip(st.groups, mats):
             t = tris if mask is None else tris[mask]
             uv = None
             if mat.texture:
@@ -493,7 +507,7 @@ class SceneReader:
                 corner_moss = np.clip(moss if mask is None else moss[mask], 0.0, 1.0)[..., 0].astype(np.float32)
             moss_color = np.asarray(mat.moss_color if mat.moss_color is not None else
                                     (prim_moss if prim_moss is not None else DEFAULT_MOSS_COLOR), np.float32)
-            name = path if len(st.groups) == 1 else f"{path}:{Path(mat.path or 'default').name}"
+            name = path if len(st.groups) == 1 else f"{path}:{(mat.path or 'default').rsplit('/', 1)[-1]}"
             pieces.append(MeshPiece(name, points, t, np.asarray(base, np.float32), uv, texture, mat.path,
                                     mat.diffuse, mat.opacity, corner_moss=corner_moss, moss_color=moss_color))
         if not varies and not st.varying and st.color_static is None:
@@ -586,36 +600,70 @@ class SceneReader:
                      np.asarray(color if color is not None else (1, 1, 1), np.float32), str(prim.GetPath()))
 
     # the walk --------------------------------------------------------------------------------
-    def read(self, time: float) -> SceneData:
-        """Everything visible at ``time`` (a USD time code)."""
-        tc = Usd.TimeCode(time)
-        cache = UsdGeom.XformCache(tc)
-        data = SceneData(float(time), up_axis=self.up_axis)
+    def _make_plan(self, tc) -> None:
+        """One traversal: what to draw, and which ancestors' visibility varies over time.
+
+        Prims that are invisible at all times, guides and proxies are left out for good;
+        a prim whose visibility is time-sampled is checked again at every time code."""
+        plan = []
+        varying_vis: dict[str, Usd.Attribute] = {}
+        stack: list[tuple[int, tuple]] = []  # (depth, varying-visibility ancestor paths)
         it = iter(Usd.PrimRange(self.stage.GetPseudoRoot(), Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
         for prim in it:
             if prim.IsPseudoRoot():
                 continue
+            depth = prim.GetPath().pathElementCount
+            while stack and stack[-1][0] >= depth:
+                stack.pop()
+            deps = stack[-1][1] if stack else ()
             imageable = UsdGeom.Imageable(prim)
             if imageable:
-                vis = imageable.GetVisibilityAttr().Get(tc)
                 purpose = imageable.GetPurposeAttr().Get()
-                if vis == UsdGeom.Tokens.invisible or purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+                vis_attr = imageable.GetVisibilityAttr()
+                if purpose in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
                     it.PruneChildren()
                     continue
+                if _time_varying(vis_attr):
+                    varying_vis[str(prim.GetPath())] = vis_attr
+                    deps = deps + (str(prim.GetPath()),)
+                elif vis_attr.Get(tc) == UsdGeom.Tokens.invisible:
+                    it.PruneChildren()
+                    continue
+            stack.append((depth, deps))
             if prim.IsA(UsdGeom.PointInstancer):
-                world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
-                data.instances.extend(self._instances(prim, world, tc))
+                plan.append(("instancer", prim, deps))
                 it.PruneChildren()
             elif prim.IsA(UsdGeom.Mesh):
-                world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
-                data.meshes.extend(self._mesh_pieces(prim, world, tc))
+                plan.append(("mesh", prim, deps))
             elif prim.IsA(UsdGeom.BasisCurves):
-                world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
+                plan.append(("curves", prim, deps))
+            elif prim.IsA(UsdLux.DistantLight):
+                plan.append(("light", prim, deps))
+        self._plan, self._varying_vis = plan, varying_vis
+
+    def read(self, time: float) -> SceneData:
+        """Everything visible at ``time`` (a USD time code)."""
+        tc = Usd.TimeCode(time)
+        if self._plan is None:
+            self._make_plan(tc)
+        hidden = {p for p, attr in self._varying_vis.items() if attr.Get(tc) == UsdGeom.Tokens.invisible}
+        cache = UsdGeom.XformCache(tc)
+        data = SceneData(float(time), up_axis=self.up_axis)
+        for kind, prim, deps in self._plan:
+            if deps and hidden.intersection(deps):
+                continue
+            if kind == "light" and data.light is not None:
+                continue
+            world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
+            if kind == "mesh":
+                data.meshes.extend(self._mesh_pieces(prim, world, tc))
+            elif kind == "instancer":
+                data.instances.extend(self._instances(prim, world, tc))
+            elif kind == "curves":
                 c = self._curves(prim, world, tc)
                 if c is not None:
                     data.curves.append(c)
-            elif prim.IsA(UsdLux.DistantLight) and data.light is None:
-                world = np.array(cache.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
+            else:
                 data.light = self._light(prim, world)
         return data
 
