@@ -96,8 +96,10 @@ def _frame_zup(up: np.ndarray) -> np.ndarray:
 class _World:
     """One compiled MuJoCo model of statics + free bodies (rebuilt when an island splits)."""
 
-    def __init__(self, shapes, pose_pos, pose_rot, bodies, static_idx, ground_h, frame, s: SimSettings, step):
+    def __init__(self, shapes, pose_pos, pose_rot, bodies, static_idx, ground_h, frame, s: SimSettings, step,
+                 exclude=frozenset(), exclude_dyn=frozenset()):
         self.bodies = bodies
+        self.static_idx = np.asarray(static_idx, np.int64)
         spec = mujoco.MjSpec()
         spec.option.timestep = step
         spec.option.solver = mujoco.mjtSolver.mjSOL_CG
@@ -128,7 +130,10 @@ class _World:
             m.uservert = np.ascontiguousarray(verts, float).ravel().tolist()
             m.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX
 
+        apart = {i for i, _ in exclude}
         for i in static_idx:
+            if i in apart:
+                continue
             add_mesh(f"s{i}", (shapes[i] @ (frame @ pose_rot[i]).T))
             g = w.add_geom()
             g.type = mujoco.mjtGeom.mjGEOM_MESH
@@ -140,6 +145,7 @@ class _World:
             origin = frame @ pose_pos[b.frags].mean(0)
             self.origins.append(origin)
             body = w.add_body()
+            body.name = f"b{k}"
             body.pos = origin.tolist()
             body.add_freejoint()
             for i in b.frags:
@@ -149,6 +155,24 @@ class _World:
                 g.meshname = f"d{i}"
                 g.density = dens
                 g.friction = [s.friction, 0.005, 0.0001]
+        # statics that a moving body starts inside (a pane inside its frame's hull) get a
+        # fixed body of their own, excluded from colliding with that body: MuJoCo would
+        # otherwise resolve the overlap by shooting the body out
+        for i in sorted(apart):
+            add_mesh(f"s{i}", (shapes[i] @ (frame @ pose_rot[i]).T))
+            sb = w.add_body()
+            sb.name = f"sb{i}"
+            sb.pos = (frame @ pose_pos[i]).tolist()
+            g = sb.add_geom()
+            g.type = mujoco.mjtGeom.mjGEOM_MESH
+            g.meshname = f"s{i}"
+            g.friction = [s.friction, 0.005, 0.0001]
+        for i, k in sorted(exclude):
+            ex = spec.add_exclude()
+            ex.bodyname1, ex.bodyname2 = f"sb{i}", f"b{k}"
+        for k1, k2 in sorted(exclude_dyn):
+            ex = spec.add_exclude()
+            ex.bodyname1, ex.bodyname2 = f"b{k1}", f"b{k2}"
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         for k, b in enumerate(bodies):
@@ -156,6 +180,29 @@ class _World:
             self.data.qvel[adr:adr + 3] = frame @ b.v
             self.data.qvel[adr + 3:adr + 6] = frame @ b.w  # body starts unrotated: local == world axes
         mujoco.mj_forward(self.model, self.data)
+
+    def overlaps(self, depth):
+        """Pairs that start interpenetrating by more than ``depth``: ({(static frag, body)},
+        {(body, body)})."""
+        m, d = self.model, self.data
+        nb = len(self.bodies)
+        statics, dyn = set(), set()
+        if d.ncon == 0:
+            return statics, dyn
+        c = d.contact
+        geoms = np.stack([c.geom1[:d.ncon], c.geom2[:d.ncon]], 1) if hasattr(c, "geom1") else c.geom[:d.ncon]
+        deep = c.dist[:d.ncon] < -depth
+        world_geoms = np.nonzero(m.geom_bodyid == 0)[0]
+        static_of = {int(g): int(i) for g, i in zip(world_geoms[1:], [i for i in self.static_idx])}
+        for (g1, g2) in geoms[deep]:
+            b1, b2 = int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])
+            if 1 <= b1 <= nb and 1 <= b2 <= nb:
+                dyn.add((min(b1, b2) - 1, max(b1, b2) - 1))
+            elif 1 <= b1 <= nb and int(g2) in static_of:
+                statics.add((static_of[int(g2)], b1 - 1))
+            elif 1 <= b2 <= nb and int(g1) in static_of:
+                statics.add((static_of[int(g1)], b2 - 1))
+        return statics, dyn
 
     def states(self):
         """All free bodies at once: origins (b, 3), rotations (b, 3, 3), linear velocities at
@@ -177,6 +224,15 @@ class _World:
             fast = sp > top
             if fast.any():
                 qv[fast, sl] *= (top / sp[fast])[:, None]
+
+
+def _make_world(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step):
+    world = _World(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step)
+    ex, ex_dyn = world.overlaps(0.5 * s.skin / s.meters_per_unit)
+    if ex or ex_dyn:
+        world = _World(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step,
+                       frozenset(ex), frozenset(ex_dyn))
+    return world
 
 
 class _Layout:
@@ -254,7 +310,7 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
     slot = {int(i): k for k, i in enumerate(order)}
     base_rot = pose_rot[order].copy()
     pos_frames, rot_frames = [pose_pos[order].copy()], [np.repeat(np.eye(3)[None], len(order), axis=0)]
-    world = _World(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step)
+    world = _make_world(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step)
     lay = _Layout(world, shapes, pose_pos, pose_rot, slot)
     prev_v = None
     quiet = 0
@@ -297,7 +353,7 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
                 for i in b.frags:
                     new_bodies.append(Body(np.array([i]), v[k] + np.cross(w[k], pose_pos[i] - P[k]), w[k]))
             # velocities above are per scene unit: _World takes them as given
-            world = _World(shapes, pose_pos, pose_rot, new_bodies, statics, ground_h, frame, s, step)
+            world = _make_world(shapes, pose_pos, pose_rot, new_bodies, statics, ground_h, frame, s, step)
             lay = _Layout(world, shapes, pose_pos, pose_rot, slot)
             prev_v = None
     out.at_rest = quiet >= rest_frames
