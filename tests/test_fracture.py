@@ -510,3 +510,27 @@ def test_parallel_jobs_give_the_same_layer(tmp_path):
               layer_format="usda", jobs=jobs)
     assert (tmp_path / "one_layers" / "fracture.usda").read_bytes() == \
         (tmp_path / "two_layers" / "fracture.usda").read_bytes()
+
+
+def test_small_cells_merge_into_a_neighbour_keeping_volume_and_closure():
+    P = box_points((0, 0, 0), (3, 0.3, 2))
+    rng = np.random.default_rng(5)
+    t = _task(P, BOX_FACES, method="volume")
+    # sites outside and inside the thin wall: many cells only graze it
+    t.site_points = rng.random((120, 3)) * [3.0, 2.0, 2.0] - [0.0, 0.85, 0.0]
+    t.min_fragment_size = 0.0
+    plain = fracture_part(t)
+    t.min_fragment_size = 0.12
+    merged = fracture_part(t)
+    assert any(np.cbrt(f.volume) < 0.12 for f in plain.fragments)
+    assert len(merged.fragments) < len(plain.fragments)
+    assert all(np.cbrt(f.volume) >= 0.12 for f in merged.fragments)
+    assert sum(f.volume for f in merged.fragments) == pytest.approx(1.8, rel=1e-9)
+    n_nonconvex = 0
+    for i, f in enumerate(merged.fragments):
+        assert_closed(f.points, f.face_counts, f.face_indices, tol=1e-9)
+        assert signed_volume(f.points, f.face_counts, f.face_indices) > 0
+        n_nonconvex += not f.convex
+        for j, a in f.contacts:
+            assert a > 0 and any(k == i for k, _ in merged.fragments[j].contacts)
+    assert n_nonconvex > 0

@@ -353,6 +353,7 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
                 raw.extend(volume.fracture_manifold(wp, p, k, vor, tol))
             except ImportError:
                 raise
+    raw = _merge_small(raw, task.min_fragment_size, tol)
     out = []
     index = {}
     for c in raw:
@@ -362,19 +363,119 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
         f = build_fragment(c.V, c.faces, ct, src, task.unit_m, "volume", c.piece, c.convex)
         if f.volume <= tol ** 3:
             continue  # a sliver of no measurable volume where a cell grazes the piece
-        if c.convex:
-            index[(c.piece, c.cell)] = len(out)
+        members = getattr(c, "members", None)
+        f.exact_cuts = c.convex or members is not None
+        if f.exact_cuts:
+            for cell in (members or [c.cell]):
+                index[(c.piece, cell)] = len(out)
         out.append((c, f))
     frags = []
-    for c, f in out:
-        if c.convex:
+    for pos, (c, f) in enumerate(out):
+        if f.exact_cuts:
+            areas: dict = {}
             for k, lab in enumerate(c.labels):
                 if lab < 0:
                     other = index.get((c.piece, -int(lab) - 1))
-                    if other is not None:
-                        f.contacts.append((other, float(f.face_area[k])))
+                    if other is not None and other != pos:
+                        areas[other] = areas.get(other, 0.0) + float(f.face_area[k])
+            f.contacts.extend(sorted(areas.items()))
         frags.append(f)
     return frags
+
+
+def _merge_small(raw: list, min_size: float, tol: float) -> list:
+    """Join cells of a convex piece smaller than ``min_size`` (cube root of the volume) to the
+    neighbour cell of the same piece they share the largest cut face with.
+
+    Both sides of a cut are the same polygon, so the union is the two polyhedra without that
+    face pair, welded: closed, but no longer convex. A merge that would not give a closed
+    mesh (a vertex on one side only) is not made.
+    """
+    if min_size <= 0:
+        return raw
+    by_key = {(c.piece, c.cell): k for k, c in enumerate(raw) if c.convex}
+    vols = {}
+    for k, c in enumerate(raw):
+        if c.convex:
+            vols[k] = PT.mass_properties(c.V, c.faces)[0]
+    owner = list(range(len(raw)))
+
+    def find(x):
+        while owner[x] != x:
+            owner[x] = owner[owner[x]]
+            x = owner[x]
+        return x
+
+    group_vol = dict(vols)
+    small = sorted((v, k) for k, v in vols.items() if np.cbrt(max(v, 0.0)) < min_size)
+    for _, k in small:
+        r = find(k)
+        if np.cbrt(max(group_vol[r], 0.0)) >= min_size:
+            continue
+        c = raw[k]
+        areas = PT.face_areas(c.V, c.faces)
+        best, best_area = None, 0.0
+        for f, lab in enumerate(c.labels):
+            if lab < 0:
+                j = by_key.get((c.piece, -lab - 1))
+                if j is not None and find(j) != r and areas[f] > best_area:
+                    best, best_area = j, areas[f]
+        if best is None:
+            continue
+        rb = find(best)
+        owner[r] = rb
+        group_vol[rb] = group_vol[rb] + group_vol[r]
+    groups: dict = {}
+    for k in range(len(raw)):
+        groups.setdefault(find(k), []).append(k)
+    out = []
+    for rep in sorted(groups, key=lambda g: min(groups[g])):
+        members = groups[rep]
+        if len(members) == 1:
+            out.append(raw[members[0]])
+            continue
+        merged = _union_cells([raw[k] for k in members], tol)
+        if merged is None:
+            out.extend(raw[k] for k in members)
+        else:
+            out.append(merged)
+    return out
+
+
+def _union_cells(cells: list, tol: float):
+    from .volume import RawCell
+    from .prep import weld
+
+    ids = {c.cell for c in cells}
+    V_all, faces, labels = [], [], []
+    base = 0
+    for c in cells:
+        V_all.append(c.V)
+        for f, lab in zip(c.faces, c.labels):
+            if lab < 0 and (-lab - 1) in ids:
+                continue  # the face between two members
+            faces.append([i + base for i in f])
+            labels.append(lab)
+        base += len(c.V)
+    V = np.vstack(V_all)
+    index, U = weld(V, tol * 10)
+    faces = [[int(index[i]) for i in f] for f in faces]
+    faces = [[f[k] for k in range(len(f)) if f[k] != f[k - 1]] for f in faces]
+    keep = [len(f) >= 3 for f in faces]
+    faces = [f for f, ok in zip(faces, keep) if ok]
+    labels = [lab for lab, ok in zip(labels, keep) if ok]
+    edges: dict = {}
+    for f in faces:
+        for k in range(len(f)):
+            e = (f[k], f[(k + 1) % len(f)])
+            edges[e] = edges.get(e, 0) + 1
+    if any(n != 1 or edges.get((b, a)) != 1 for (a, b), n in edges.items()):
+        return None
+    big = max(cells, key=lambda c: PT.mass_properties(c.V, c.faces)[0])
+    V, faces = PT.compact(U, faces)
+    out = RawCell(V, faces, labels, big.piece, big.cell, False)
+    out.members = sorted(ids)
+    return out
 
 
 def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:

@@ -51,7 +51,7 @@ class FractureProcessor(Processor):
               schema_attr=_D + "thickness"),
         Param("shrink", float, 0.02, "Shell: fraction by which a fragment's back face is shrunk.", min=0, max=0.9,
               schema_attr=_D + "shrink"),
-        Param("min_fragment_size", float, 0.05, "Sites closer than this (metres) are dropped.", min=0,
+        Param("min_fragment_size", float, 0.05, "Volume cells smaller than this (metres, cube root of volume) merge into a neighbour; closer sites are dropped.", min=0,
               schema_attr=_D + "minFragmentSize"),
         Param("impact_point", Vec3, Vec3((0.0, 0.0, 0.0)), "World point around which sites cluster.",
               schema_attr=_D + "impactPoint"),
@@ -241,7 +241,8 @@ class FractureProcessor(Processor):
                     P = f.points @ M[:3, :3] + M[3, :3]
                     # exterior faces meet other pieces and parts; cut faces of non-convex pieces
                     # (several fragments per cell) are matched here too
-                    mask = ~f.interior if (f.convex or f.method == "shell") else np.ones(len(f.face_counts), bool)
+                    exact = f.convex or f.method == "shell" or getattr(f, "exact_cuts", False)
+                    mask = ~f.interior if exact else np.ones(len(f.face_counts), bool)
                     worlds.append((P, f.face_counts, f.face_indices, mask))
                     entries.append((k, i))
                     for j, a in f.contacts:
