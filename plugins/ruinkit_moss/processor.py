@@ -160,6 +160,35 @@ def _target_prims(ctx) -> list[Usd.Prim]:
     return sorted(out, key=lambda p: str(p.GetPath()))
 
 
+class _PrimParams:
+    """``ctx.param_for`` with the answers of ancestors remembered: thousands of fragments
+    under one building ask the same ancestors."""
+
+    def __init__(self, ctx):
+        self.ctx = ctx
+        self.cache: dict[tuple[str, str], object] = {}
+
+    def __call__(self, prim: Usd.Prim, name: str):
+        attr_name = self.ctx.processor.param(name).schema_attr
+        chain, p = [], prim
+        while p and p.IsValid() and not p.IsPseudoRoot():
+            key = (str(p.GetPath()), name)
+            if key in self.cache:
+                value = self.cache[key]
+                break
+            attr = p.GetAttribute(attr_name)
+            if attr and attr.HasAuthoredValue():
+                value = self.cache[key] = self.ctx.param_for(p, name)
+                break
+            chain.append(key)
+            p = p.GetParent()
+        else:
+            value = self.ctx.params[name]
+        for key in chain:
+            self.cache[key] = value
+        return value
+
+
 def _bound_material(prim: Usd.Prim) -> UsdShade.Material | None:
     mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
     return mat if mat and mat.GetPrim().IsValid() else None
@@ -198,10 +227,11 @@ def _plan(ctx) -> list[_Target]:
     model = _model(params)
     prims = _target_prims(ctx)
     task = ctx.progress.task("reading meshes", total=len(prims))
+    param_for = _PrimParams(ctx)
     targets: list[_Target] = []
     for prim in prims:
         task.advance()
-        if not ctx.param_for(prim, "enabled"):
+        if not param_for(prim, "enabled"):
             continue
         path = str(prim.GetPath())
         try:
@@ -217,9 +247,9 @@ def _plan(ctx) -> list[_Target]:
         # floor each, and fragments must keep their wall's gradient), else the mesh itself
         building = ctx.scene.building_of(path)
         group = building.path if building is not None else path
-        color = np.asarray(ctx.param_for(prim, "color"), dtype=np.float64)
-        t = _Target(path, geom, group, pts, nrm, float(ctx.param_for(prim, "strength")),
-                    float(ctx.param_for(prim, "onset")), color)
+        color = np.asarray(param_for(prim, "color"), dtype=np.float64)
+        t = _Target(path, geom, group, pts, nrm, float(param_for(prim, "strength")),
+                    float(param_for(prim, "onset")), color)
         mat = _bound_material(prim)
         t.material = str(mat.GetPath()) if mat else None
         for subset in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim)):
@@ -281,17 +311,26 @@ def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_
     return np.where(only_cut, exposed, 0.0)
 
 
-def _all_triangles(stage: Usd.Stage, time: Usd.TimeCode) -> np.ndarray:
-    """World-space triangles (t, 3, 3) of every visible, active mesh at ``time``."""
+def _all_triangles(stage: Usd.Stage, time: Usd.TimeCode, known: dict[str, np.ndarray]) -> np.ndarray:
+    """World-space triangles (t, 3, 3) of every visible, active mesh at ``time``.
+
+    known : prim path -> (t, 3, 3) triangles already computed (the moss targets)
+    """
+    from ruinkit.arrays import transform_points, world_matrix
+
     chunks = []
     for prim in _visible_meshes(stage.GetPseudoRoot()):
+        path = str(prim.GetPath())
+        if path in known:
+            chunks.append(known[path])
+            continue
         try:
             geom = read_geometry(prim, time)
         except ValueError:
             continue
         if not len(geom.triangles):
             continue
-        pts, _, _ = world_pose(prim, geom, time)
+        pts = transform_points(geom.points_local, world_matrix(prim, time))
         if np.isfinite(pts).all():
             chunks.append(pts[geom.triangles])
     return np.concatenate(chunks) if chunks else np.zeros((0, 3, 3))
@@ -367,13 +406,18 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
     occ0 = [None] * len(targets)
     if use_occ:
         task = ctx.progress.task("occlusion rays", total=1)
-        occ0 = occlusion_for(Occluders(_all_triangles(ctx.stage, t0)), [t.points0 for t in targets],
+        known = {t.path: t.points0[t.geom.triangles] for t in targets}
+        occ0 = occlusion_for(Occluders(_all_triangles(ctx.stage, t0, known)), [t.points0 for t in targets],
                              [t.normals0 for t in targets], "occlusion:start")
         task.close()
     fallen = [i for i, t in enumerate(targets) if t.end_points is not None]
     occ1 = {}
     if fallen and use_occ:
-        res = occlusion_for(Occluders(_all_triangles(ctx.stage, t_end)), [targets[i].end_points for i in fallen],
+        # targets that did not fall are where they were (only collapse moves building meshes)
+        known = {t.path: (t.points0 if t.end_points is None else t.end_points)[t.geom.triangles]
+                 for t in targets}
+        res = occlusion_for(Occluders(_all_triangles(ctx.stage, t_end, known)),
+                            [targets[i].end_points for i in fallen],
                             [targets[i].end_normals for i in fallen], "occlusion:end")
         occ1 = dict(zip(fallen, res))
     for i, t in enumerate(targets):
