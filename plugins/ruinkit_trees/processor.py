@@ -65,11 +65,15 @@ class TreesProcessor(Processor):
         codes = [round(float(tl.timecode(y)), 6) for y in years]
         trees = _plan_trees(ctx, years) if ctx.params["grow_trees"] else []
         veg = _plan_vegetation(ctx, years) if ctx.params["vegetation"] else []
+        root = _root_path(ctx.stage) if veg else None
+        # instancer positions are in the root prim's space (read now: no Usd calls in the block)
+        to_root = np.linalg.inv(world_matrix(ctx.stage.GetPrimAtPath(root), Usd.TimeCode(0.0))) if veg else None
         with Sdf.ChangeBlock():
             for plan in trees:
                 _write_tree(ctx.layer, plan, codes)
             if veg:
-                _write_vegetation(ctx, veg, codes)
+                _write_vegetation(ctx.layer, root, to_root, ctx.scene.up_index, ctx.scene.meters_per_unit or 1.0,
+                                  veg, codes)
 
 
 # ----------------------------------------------------------------------------- trees
@@ -407,14 +411,9 @@ def _yaw_quats(yaw: np.ndarray, up_i: int) -> Vt.QuathArray:
     return Vt.QuathArray([Gf.Quath(float(w), Gf.Vec3h(float(x), float(y), float(z))) for w, x, y, z in q])
 
 
-def _write_vegetation(ctx, groups: list[dict], codes) -> None:
-    """Sdf only (called inside the change block)."""
-    layer = ctx.layer
-    stage = ctx.stage
-    up_i = ctx.scene.up_index
-    mpu = ctx.scene.meters_per_unit or 1.0
-    root = _root_path(stage)
-    inv = np.linalg.inv(world_matrix(stage.GetPrimAtPath(root), Usd.TimeCode(0.0)))
+def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, groups: list[dict],
+                      codes) -> None:
+    """Sdf only (called inside the change block). inv : (4, 4) world -> root prim space."""
     V = Sdf.ValueTypeNames
     holder = Sdf.CreatePrimInLayer(layer, f"{root}/RuinVegetation")
     holder.specifier = Sdf.SpecifierDef
