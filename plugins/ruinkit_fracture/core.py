@@ -353,14 +353,17 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
                 raw.extend(volume.fracture_manifold(wp, p, k, vor, tol))
             except ImportError:
                 raise
-    raw = _merge_small(raw, task.min_fragment_size, tol)
-    out = []
-    index = {}
-    for c in raw:
+    def build(c):
         labels = np.asarray(c.labels, dtype=np.int64)
         ct = np.repeat(labels, [len(f) for f in c.faces])
         ct = np.where(ct >= 0, ct, -1)
-        f = build_fragment(c.V, c.faces, ct, src, task.unit_m, "volume", c.piece, c.convex)
+        return build_fragment(c.V, c.faces, ct, src, task.unit_m, "volume", c.piece, c.convex)
+
+    built = [build(c) for c in raw]
+    raw, built = _merge_small(raw, built, task.min_fragment_size, tol, build)
+    out = []
+    index = {}
+    for c, f in zip(raw, built):
         if f.volume <= tol ** 3:
             continue  # a sliver of no measurable volume where a cell grazes the piece
         members = getattr(c, "members", None)
@@ -383,7 +386,7 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
     return frags
 
 
-def _merge_small(raw: list, min_size: float, tol: float) -> list:
+def _merge_small(raw: list, built: list, min_size: float, tol: float, build) -> tuple[list, list]:
     """Join cells of a convex piece smaller than ``min_size`` (cube root of the volume) to the
     neighbour cell of the same piece they share the largest cut face with.
 
@@ -392,12 +395,11 @@ def _merge_small(raw: list, min_size: float, tol: float) -> list:
     mesh (a vertex on one side only) is not made.
     """
     if min_size <= 0:
-        return raw
+        return raw, built
     by_key = {(c.piece, c.cell): k for k, c in enumerate(raw) if c.convex}
-    vols = {}
-    for k, c in enumerate(raw):
-        if c.convex:
-            vols[k] = PT.mass_properties(c.V, c.faces)[0]
+    vols = {k: built[k].volume for k, c in enumerate(raw) if c.convex}
+    if not any(np.cbrt(max(v, 0.0)) < min_size for v in vols.values()):
+        return raw, built
     owner = list(range(len(raw)))
 
     def find(x):
@@ -413,7 +415,7 @@ def _merge_small(raw: list, min_size: float, tol: float) -> list:
         if np.cbrt(max(group_vol[r], 0.0)) >= min_size:
             continue
         c = raw[k]
-        areas = PT.face_areas(c.V, c.faces)
+        areas = built[k].face_area
         best, best_area = None, 0.0
         for f, lab in enumerate(c.labels):
             if lab < 0:
@@ -428,21 +430,20 @@ def _merge_small(raw: list, min_size: float, tol: float) -> list:
     groups: dict = {}
     for k in range(len(raw)):
         groups.setdefault(find(k), []).append(k)
-    out = []
+    out, out_built = [], []
     for rep in sorted(groups, key=lambda g: min(groups[g])):
         members = groups[rep]
-        if len(members) == 1:
-            out.append(raw[members[0]])
-            continue
-        merged = _union_cells([raw[k] for k in members], tol)
+        merged = None if len(members) == 1 else _union_cells([raw[k] for k in members], [vols[k] for k in members], tol)
         if merged is None:
             out.extend(raw[k] for k in members)
+            out_built.extend(built[k] for k in members)
         else:
             out.append(merged)
-    return out
+            out_built.append(build(merged))
+    return out, out_built
 
 
-def _union_cells(cells: list, tol: float):
+def _union_cells(cells: list, volumes: list, tol: float):
     from .volume import RawCell
     from .prep import weld
 
@@ -471,7 +472,7 @@ def _union_cells(cells: list, tol: float):
             edges[e] = edges.get(e, 0) + 1
     if any(n != 1 or edges.get((b, a)) != 1 for (a, b), n in edges.items()):
         return None
-    big = max(cells, key=lambda c: PT.mass_properties(c.V, c.faces)[0])
+    big = cells[int(np.argmax(volumes))]
     V, faces = PT.compact(U, faces)
     out = RawCell(V, faces, labels, big.piece, big.cell, False)
     out.members = sorted(ids)
