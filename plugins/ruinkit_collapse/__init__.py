@@ -55,7 +55,8 @@ class CollapseProcessor(Processor):
         Param("events", int, 3, "Partial failure events per large part.", min=0, max=1000),
         Param("destruction", float, 0.3, "Fraction of a large part's fragments its events take out "
               "(ruin:destructible:destruction >= 0 overrides it).", min=0.0, max=1.0),
-        Param("lastYear", float, 0.9, "Automatic events happen before this fraction of the years.", min=0.0, max=1.0),
+        Param("lastYear", float, 0.9, "Automatic events happen before this fraction of the years (and early "
+              "enough for a fall of maxFallSeconds to end within the timeline).", min=0.0, max=1.0),
         Param("blastSpeed", float, 3.0, "Peak throw speed (m/s) of an automatic failure event.", min=0.0, max=100.0),
         Param("explosions", list, [], "Explicit explosions: a list of {point: [x, y, z], radius, strength, year} "
               "(world point and radius in scene units, strength = peak throw speed in m/s).", check=check_explosions),
@@ -139,7 +140,7 @@ class CollapseProcessor(Processor):
             shapes = [solid_shape(s, 0.01 / mpu) for s in d["shapes"]]
             tasks.append(BuildingTask(b.path, ctx.seed_for(b.path), shapes, d["centres"], d["volume"], d["part"],
                                       d["parts"], edges, d["areas"], edge_scale, anchored, up, ground_h, tl.years,
-                                      float(onset), destruction, expl, dict(p), sim))
+                                      float(onset), destruction, expl, dict(p), sim, tl.years_per_second))
             infos.append((info, d))
         task = ctx.progress.task("simulating buildings", total=len(tasks))
         results = []

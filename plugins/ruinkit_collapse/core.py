@@ -45,6 +45,7 @@ class BuildingTask:
     explosions: list
     params: dict
     sim: SimSettings
+    years_per_second: float = 5.0  # the timeline's
 
 
 @dataclass
@@ -84,9 +85,12 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
     members = [np.nonzero(task.part == k)[0] for k in range(len(task.parts))]
     small = [k for k, (_, cat) in enumerate(task.parts) if cat == "small" and len(members[k])]
     large = [k for k, (_, cat) in enumerate(task.parts) if cat != "small" and len(members[k])]
+    # automatic events end early enough for a fall of maxFallSeconds (at real speed) to end
+    # within the timeline: the last frame then shows rubble at rest
+    last = max(0.0, min(p["lastYear"] * task.years, task.years - p["maxFallSeconds"] * task.years_per_second))
     onset = schedule.draw_onset(rng, task.onset, task.years, p["onsetFrom"], p["onsetTo"])
     events = schedule.plan(rng, onset, task.years, small, large, members, small_years=p["smallYears"],
-                           small_speed=p["smallSpeed"], events=p["events"], last_year=p["lastYear"],
+                           small_speed=p["smallSpeed"], events=p["events"], last_year=last / task.years,
                            explosions=[dict(e, year=onset if e["year"] is None else e["year"])
                                        for e in task.explosions])
     alive = np.ones(n, bool)

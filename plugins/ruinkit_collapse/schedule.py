@@ -7,7 +7,8 @@ Rules (documented in docs/collapse.md):
 - Every **small** part (doors, windows, glass: discovery's category) is blown out whole at a
   year drawn in ``[onset, onset + smallYears]``, thrown outwards at ``smallSpeed``.
 - Every **large** part suffers ``events`` partial failures at years drawn between
-  ``onset + smallYears / 2`` and ``lastYear x years``. Each failure is a blast (point,
+  ``onset + smallYears / 2`` and ``lastYear x years`` (capped so that a fall of
+  ``maxFallSeconds`` still ends within the timeline). Each failure is a blast (point,
   radius, strength): the point is a still-standing fragment of that part, the radius takes
   about ``destruction / events`` of the part's fragments; a part stops failing once
   ``destruction`` of it is gone (blasts and what fell with them).
