@@ -297,7 +297,8 @@ def apply(
             extra: dict[str, Sdf.Layer] = {}
             ctx = _ProcessorContext(proc, stage, layer, dict(resolved[name]), seed, timeline, info,
                                     reporter.child(f"{name}: "), mapper, extra_layers=extra, make_layer=make_layer,
-                                    output_dir=staging)
+                                    output_dir=staging,
+                                    layer_dir=None if dry_run else layers_dir(out_path))
             if dry_run:
                 result.plan.extend(f"{name}: {line}" for line in proc.describe(ctx))
                 continue

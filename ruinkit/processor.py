@@ -220,6 +220,9 @@ class Context:
     #: It is a staging folder: its files move beside the layer (``OUT_layers/``) only when the
     #: whole run succeeds, so a failed run leaves the previous outputs whole. None in a dry run.
     output_dir: "Path | None" = None
+    #: The folder the layer itself will be written to (``OUT_layers/``): make paths to files
+    #: outside ``output_dir`` (the base scene's textures) relative to this one. None in a dry run.
+    layer_dir: "Path | None" = None
 
     def seed_for(self, key: str) -> int:
         """A 63-bit seed from the global seed, this processor's name and ``key`` (a prim path):

@@ -481,15 +481,6 @@ class _MossMaterial:
     base_rel: str | None = None  # base texture relative to the layer
 
 
-def _final_dir(out_dir) -> Path | None:
-    """Where the layer will really live. ``ctx.output_dir`` is a staging folder that mirrors
-    it (``OUT_layers/.staging-*``); files outside it (the base textures) need the real one."""
-    if out_dir is None:
-        return None
-    out_dir = Path(out_dir)
-    return out_dir.parent if out_dir.name.startswith(".staging-") else out_dir
-
-
 def _rel_to(path: str, folder: Path | None) -> str:
     if folder is None:
         return path
@@ -597,7 +588,7 @@ def _author(ctx, targets: list[_Target]) -> None:
             _bake(ctx, targets, mats, look_image, tile, tex_dir, model)
     for mm in mats.values():
         if mm.look.texture:
-            mm.base_rel = (_rel_to(mm.look.texture, _final_dir(out_dir)) if out_dir is not None
+            mm.base_rel = (_rel_to(mm.look.texture, ctx.layer_dir) if out_dir is not None
                            else mm.look.texture_asset)
 
     amounts = {}
