@@ -94,9 +94,15 @@ def _world(prim, tc) -> np.ndarray:
     return np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode(tc))).T
 
 
-def _sorted_rows(mats: np.ndarray) -> np.ndarray:
-    flat = np.round(np.asarray(mats, float).reshape(len(mats), -1), 4)
-    return np.asarray(mats, float).reshape(len(mats), -1)[np.lexsort(flat.T[::-1])]
+def _same_set(got: np.ndarray, want: np.ndarray) -> bool:
+    """Rows equal to TOL in the same order, or (Blender may order instances otherwise) each
+    row of ``got`` matches a distinct row of ``want``."""
+    if np.allclose(got, want, atol=TOL):
+        return True
+    from scipy.spatial import cKDTree
+
+    dist, idx = cKDTree(want).query(got)
+    return len(set(idx.tolist())) == len(got) and bool(np.all(np.abs(got - want[idx]) <= TOL))
 
 
 def _check_sizes(stage) -> None:
@@ -150,9 +156,9 @@ def compare(ruin: Path, years, tmp_path: Path) -> dict:
             prims = [p for p in prims if "Prototypes" not in str(p.GetPath())]
             if len(names) != len(prims):
                 continue
-            got = _sorted_rows(np.array([frame["matrices"][n] for n in names]))
-            want = _sorted_rows(np.array([_world(p, tc) for p in prims]))
-            assert np.allclose(got, want, atol=TOL), (chain, tc)
+            got = np.array([frame["matrices"][n] for n in names]).reshape(-1, 16)
+            want = np.array([_world(p, tc) for p in prims]).reshape(-1, 16)
+            assert _same_set(got, want), (chain, tc)
             counts["fragment matrices"] += sum(str(p.GetPath()) in frags for p in prims)
         # ivy stems: points (object space) and radii = widths / 2
         for name, data in frame["curves"].items():
@@ -183,9 +189,10 @@ def compare(ruin: Path, years, tmp_path: Path) -> dict:
                 for q in meshes:  # Blender instances the prototype's mesh objects
                     rel = np.array(cache.ComputeRelativeTransform(q, proto)[0]) if q != proto else np.eye(4)
                     want.append((rel @ m @ world).T)
-            got = np.array(mats)
+            got = np.array(mats).reshape(-1, 16)
+            want = np.array(want).reshape(-1, 16)
             assert len(got) == len(want), (name, tc, len(got), len(want))
-            assert np.allclose(_sorted_rows(got), _sorted_rows(np.array(want)), atol=TOL), (name, tc)
+            assert _same_set(got, want), (name, tc)
             counts["leaf instances"] += len(got)
         # moss primvars
         for name, data in frame["moss"].items():

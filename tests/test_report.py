@@ -37,6 +37,8 @@ def test_series_match_the_stage(tiny):
     # fragments 1 and 3 break in years 10 and 30
     assert s.fragments_total == 4 and s.fallen_from == "breakYear"
     assert s.standing == [4, 3, 3, 2, 2, 2] and s.fallen == [0, 1, 1, 2, 2, 2]
+    # they start to move at the break year and have moved by the next sample
+    assert s.moved == [0, 0, 1, 1, 2, 2]
     # ivy length at year 50 (time code 48), straight from the curve's points
     pts = np.array(UsdGeom.BasisCurves(stage.GetPrimAtPath("/World/Ivy/Stems")).GetPointsAttr().Get(48.0))
     assert s.ivy_plants == 1

@@ -4,7 +4,8 @@ Series, sampled at ``steps`` years evenly over the timeline:
 
 - fragments standing / fallen: from ``ruin:fragment:breakYear`` (standing at year Y when the
   break year is absent, negative or later than Y); where no fragment has a break year, a
-  fragment counts as fallen once its centroid moved more than 5 cm from year 0;
+  fragment counts as fallen once its centroid moved more than 5 cm from year 0; the number
+  that moved that far is shown beside it in any case (a fragment may break loose and stay);
 - ivy: number of plants (BasisCurves prims), total stem length (metres of polyline between
   grown points) and leaves shown (PointInstancer instances with a non-zero scale);
 - moss: mean coverage (``primvars:ruin:moss`` and other float primvars named moss) over all
@@ -41,6 +42,7 @@ class Series:
     standing: list[int] = field(default_factory=list)
     fallen: list[int] = field(default_factory=list)
     fallen_from: str = "breakYear"
+    moved: list[int] = field(default_factory=list)  # fragments more than 5 cm from their year-0 place
     ivy_plants: int = 0
     ivy_length: list[float] = field(default_factory=list)
     leaves: list[int] = field(default_factory=list)
@@ -109,12 +111,14 @@ def collect(stage, timeline, steps: int = 11, progress: ProgressCallback | None 
     scale0 = np.array([_scale(cache0.GetLocalToWorldTransform(p)) for p in trees])
     for y in years:
         tc = Usd.TimeCode(float(timeline.timecode(y)))
+        cache = UsdGeom.XformCache(tc)
+        pos = np.array([np.array(cache.GetLocalToWorldTransform(p))[3, :3] for p in frags]).reshape(-1, 3)
+        moved = int((np.linalg.norm(pos - pos0, axis=1) > FALLEN_DISTANCE).sum()) if len(frags) else 0
+        s.moved.append(moved)
         if use_breaks:
             standing = int(((breaks < 0) | (breaks > y)).sum())
         else:
-            cache = UsdGeom.XformCache(tc)
-            pos = np.array([np.array(cache.GetLocalToWorldTransform(p))[3, :3] for p in frags]).reshape(-1, 3)
-            standing = int((np.linalg.norm(pos - pos0, axis=1) <= FALLEN_DISTANCE).sum()) if len(frags) else 0
+            standing = s.fragments_total - moved
         s.standing.append(standing)
         s.fallen.append(s.fragments_total - standing)
         s.ivy_length.append(float(sum(_curve_length(c, tc) for c in curves)))
@@ -201,7 +205,8 @@ def plots(s: Series) -> dict[str, bytes]:
     out = {}
     y = s.years
     fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.stackplot(y, s.standing, s.fallen, labels=["standing", "fallen"], colors=["#9a8f80", "#c0563f"])
+    ax.stackplot(y, s.standing, s.fallen, labels=["standing", "broken loose"], colors=["#9a8f80", "#c0563f"])
+    ax.plot(y, s.moved, color="#222222", linestyle="--", label="moved > 5 cm")
     ax.set_xlabel("year")
     ax.set_ylabel("fragments")
     ax.set_title(f"Fragments standing and fallen ({s.fragments_total} in all)")
@@ -261,10 +266,10 @@ def _img(png: bytes, alt: str) -> str:
 
 def page(ruin: Path, s: Series, figures: dict[str, bytes], sheet: bytes | None, sheet_note: str) -> str:
     rows = "".join(
-        f"<tr><td>{y:g}</td><td>{st}</td><td>{fa}</td><td>{il:.1f}</td><td>{lv}</td>"
+        f"<tr><td>{y:g}</td><td>{st}</td><td>{fa}</td><td>{mv}</td><td>{il:.1f}</td><td>{lv}</td>"
         f"<td>{mm * 100:.1f} %</td><td>{ts:.2f}</td></tr>"
-        for y, st, fa, il, lv, mm, ts in zip(s.years, s.standing, s.fallen, s.ivy_length, s.leaves,
-                                             s.moss_mean, s.tree_scale))
+        for y, st, fa, mv, il, lv, mm, ts in zip(s.years, s.standing, s.fallen, s.moved, s.ivy_length, s.leaves,
+                                                 s.moss_mean, s.tree_scale))
     cost = ""
     if s.steps:
         cost_rows = "".join(
@@ -285,7 +290,7 @@ img{{max-width:100%;margin:4px}} table{{border-collapse:collapse}} td,th{{paddin
 <h1>{html.escape(ruin.name)} over {s.years[-1]:g} years</h1>
 <h2>Contact sheet</h2>{sheet_html}
 <h2>Over the years</h2>{figs}
-<table><tr><th>year</th><th>standing</th><th>fallen</th><th>ivy (m)</th><th>leaves</th><th>moss</th><th>tree scale</th></tr>{rows}</table>
+<table><tr><th>year</th><th>standing</th><th>fallen</th><th>moved</th><th>ivy (m)</th><th>leaves</th><th>moss</th><th>tree scale</th></tr>{rows}</table>
 <p>Fallen counted from {html.escape(s.fallen_from)}.</p>
 {cost}
 <script type="application/json" id="ruinkit-report">{html.escape(json.dumps(s.as_dict()))}</script>
