@@ -2,9 +2,11 @@
 
 Fragments cut from one convex piece know their neighbours by construction (shared cut
 faces, see :mod:`core`). Touching solids and parts (a wall standing on a floor, the bench
-buildings' coplanar boxes) are found here: faces whose planes coincide with opposite
-normals, within a gap tolerance, are paired through a KD-tree on (normal, offset), and the
-contact area is the area of the overlap of the two convex faces in that plane.
+buildings' coplanar boxes) are found here: faces are classed by their normal up to sign,
+boxes of faces of one class and opposite sides are paired through a uniform grid hash, pairs
+whose planes coincide within the gap tolerance are kept, and the contact area is the area of
+the overlap of the two convex faces in that plane (in closed form for axis-aligned
+rectangles, by polygon clipping otherwise).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def face_table(frags_world: list, select=None) -> dict:
+def face_table(frags_world: list) -> dict:
     """Faces of many fragments as flat arrays.
 
     frags_world : list of (points (n, 3) world, face_counts, face_indices, mask (f,) bool)

@@ -481,8 +481,6 @@ def _union_cells(cells: list, volumes: list, tol: float):
 
 def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
     """Shell fragments of the open pieces (see :mod:`shell`)."""
-    rows = np.concatenate([np.nonzero(np.isin(np.arange(len(pieces)), [k]))[0] * 0 + k for k in open_idx]) \
-        if False else None
     tris = np.concatenate([pieces[k].tris for k in open_idx])
     tri_ids = np.concatenate([pieces[k].tri_ids for k in open_idx])
     piece_of = np.concatenate([np.full(len(pieces[k].tris), k) for k in open_idx])
@@ -710,16 +708,6 @@ def _bary2(P, a, b, c):
     l1 = (w[..., 0] * v1[None, :, 1] - w[..., 1] * v1[None, :, 0]) / den
     l2 = (v0[None, :, 0] * w[..., 1] - v0[None, :, 1] * w[..., 0]) / den
     return np.stack([1 - l1 - l2, l1, l2], axis=2)
-
-
-def _poly_centroid(O: np.ndarray, n: np.ndarray) -> np.ndarray:
-    c0 = O.mean(axis=0)
-    a = O - c0
-    b = np.roll(O, -1, axis=0) - c0
-    w = np.cross(a, b) @ n
-    if abs(w.sum()) <= 0:
-        return c0
-    return c0 + ((a + b) * w[:, None]).sum(axis=0) / (3 * w.sum())
 
 
 def _edge_contacts(recs, frags, thickness, tol, wp):

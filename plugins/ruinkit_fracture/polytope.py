@@ -151,4 +151,4 @@ def box(lo: np.ndarray, hi: np.ndarray, label: int = -10**9):
     return V, faces, [label] * 6
 
 
-__all__ = ["clip", "compact", "fan", "mass_properties", "mass_properties_tris", "face_areas", "box", "math"]
+__all__ = ["clip", "compact", "fan", "mass_properties", "mass_properties_tris", "face_areas", "box"]

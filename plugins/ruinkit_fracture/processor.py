@@ -250,7 +250,7 @@ class FractureProcessor(Processor):
                         pair_area[key] = max(pair_area.get(key, 0.0), a * area_scale)
             if not entries:
                 continue
-            table = adjacency.face_table(worlds, None)
+            table = adjacency.face_table(worlds)
             for key, a in adjacency.plane_contacts(table, max(gap, 1e-12)).items():
                 pair_area[key] = pair_area.get(key, 0.0) + a
             neighbors = [[] for _ in entries]
