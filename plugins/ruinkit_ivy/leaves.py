@@ -76,27 +76,23 @@ def place_leaves(g: GrowthResult, seeds: np.ndarray, density: np.ndarray, leaf_l
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     """(n, 3, 3) rotation matrices (columns: the rotated axes) to (n, 4) unit quaternions
-    x, y, z, w (Shepperd's method: divide by the largest of the four candidates)."""
+    x, y, z, w (Shepperd's method: of the four formulas, each row takes the one whose
+    divisor is largest; all four are computed for every row, which is cheaper than masks)."""
     t = np.trace(m, axis1=1, axis2=2)
-    cand = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], t], axis=1)
-    which = np.argmax(cand, axis=1)
-    q = np.empty((len(m), 4))
-    for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        sel = which == i
-        if sel.any():
-            r = np.sqrt(np.maximum(1.0 + 2.0 * m[sel, i, i] - t[sel], 1e-300))
-            q[sel, i] = 0.5 * r
-            q[sel, j] = (m[sel, j, i] + m[sel, i, j]) / (2.0 * r)
-            q[sel, k] = (m[sel, k, i] + m[sel, i, k]) / (2.0 * r)
-            q[sel, 3] = (m[sel, k, j] - m[sel, j, k]) / (2.0 * r)
-    sel = which == 3
-    if sel.any():
-        r = np.sqrt(1.0 + t[sel])
-        q[sel, 3] = 0.5 * r
-        q[sel, 0] = (m[sel, 2, 1] - m[sel, 1, 2]) / (2.0 * r)
-        q[sel, 1] = (m[sel, 0, 2] - m[sel, 2, 0]) / (2.0 * r)
-        q[sel, 2] = (m[sel, 1, 0] - m[sel, 0, 1]) / (2.0 * r)
+    d = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], t], axis=1)
+    which = np.argmax(d, axis=1)
+    r = np.sqrt(np.maximum(np.stack([1 + 2 * d[:, 0] - t, 1 + 2 * d[:, 1] - t, 1 + 2 * d[:, 2] - t, 1 + t], axis=1),
+                           1e-12))
+    a21, a12 = m[:, 2, 1], m[:, 1, 2]
+    a02, a20 = m[:, 0, 2], m[:, 2, 0]
+    a10, a01 = m[:, 1, 0], m[:, 0, 1]
+    cand = np.empty((4, len(m), 4))
+    r0, r1, r2, r3 = (r[:, i] for i in range(4))
+    cand[0] = np.stack([0.5 * r0, (a10 + a01) / (2 * r0), (a20 + a02) / (2 * r0), (a21 - a12) / (2 * r0)], axis=1)
+    cand[1] = np.stack([(a10 + a01) / (2 * r1), 0.5 * r1, (a21 + a12) / (2 * r1), (a02 - a20) / (2 * r1)], axis=1)
+    cand[2] = np.stack([(a20 + a02) / (2 * r2), (a21 + a12) / (2 * r2), 0.5 * r2, (a10 - a01) / (2 * r2)], axis=1)
+    cand[3] = np.stack([(a21 - a12) / (2 * r3), (a02 - a20) / (2 * r3), (a10 - a01) / (2 * r3), 0.5 * r3], axis=1)
+    q = cand[which, np.arange(len(m))]
     return q / np.linalg.norm(q, axis=1)[:, None]
 
 
