@@ -393,3 +393,36 @@ def _unique_dirs(normals):
         if not any(abs(abs(n @ m) - 1) < 1e-6 for m in out):
             out.append(n)
     return out
+
+
+def test_island_falls_rigidly_and_breaks_on_a_hard_impact():
+    from ruinkit_collapse.simulate import Body, SimSettings, fall
+
+    box = np.array([[x, y, z] for x in (-.25, .25) for y in (-.1, .1) for z in (-.25, .25)], float)
+    pos = np.array([[0.0, 0, 3.0], [0.5, 0, 3.0], [1.0, 0, 3.0]])
+    rot = np.repeat(np.eye(3)[None], 3, axis=0)
+    up = np.array([0, 0, 1.0])
+    island = [Body(np.arange(3))]
+    tough = fall([box] * 3, pos, rot, island, np.zeros(0, np.int64), 0.0, up, SimSettings(break_speed=1e9))
+    assert tough.splits == 0
+    for k in range(len(tough.pos[0])):  # one rigid body: the fragments keep their distances
+        assert np.linalg.norm(tough.pos[0][k] - tough.pos[2][k]) == pytest.approx(1.0, abs=1e-6)
+    brittle = fall([box] * 3, pos, rot, island, np.zeros(0, np.int64), 0.0, up, SimSettings(break_speed=2.0))
+    assert brittle.splits >= 1  # landing from 3 m (7 m/s) is a hard impact
+    for f in (tough, brittle):
+        assert f.at_rest
+        assert all(p[-1][2] > 0.05 for p in f.pos.values())
+
+
+def test_part_strength_multiplies_the_joint_break_force(tmp_path):
+    a = cs.wall("WallA", nx=2, nz=1, origin=(0, 0, 0))
+    b = cs.wall("WallB", nx=2, nz=1, origin=(0, 1.0, 0), authored={"strength": 4.0})
+    out, stage = _run(tmp_path, [a, b], {"events": 0})
+    forces = {}
+    for p in stage.Traverse():
+        if p.IsA(UsdPhysics.FixedJoint):
+            j = UsdPhysics.FixedJoint(p)
+            if j.GetBody0Rel().GetTargets():
+                part = str(j.GetBody0Rel().GetTargets()[0]).split("/")[3]
+                forces[part] = j.GetBreakForceAttr().Get()
+    assert forces["WallB_fragments"] == pytest.approx(4.0 * forces["WallA_fragments"], rel=1e-5)
