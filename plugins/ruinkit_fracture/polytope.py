@@ -32,20 +32,21 @@ def clip(V: np.ndarray, faces: list, labels: list, normal: np.ndarray, offset: f
     dl = dist.tolist()
     out_l = outside.tolist()
     in_l = inside.tolist()
+    out_set = set(np.flatnonzero(outside).tolist())
+    in_set = set(np.flatnonzero(inside).tolist())
     extra: list = []
     cache: dict = {}
     nv = len(V)
+    Vl = None
     new_faces, new_labels = [], []
     on_plane: set = set()
     for f, lab in zip(faces, labels):
-        if not any(out_l[i] for i in f):
+        if out_set.isdisjoint(f):
             new_faces.append(f)
             new_labels.append(lab)
-            for i in f:
-                if not in_l[i]:
-                    on_plane.add(i)
+            on_plane.update(i for i in f if i not in in_set)
             continue
-        if not any(in_l[i] for i in f):
+        if in_set.isdisjoint(f):
             continue
         res = []
         m = len(f)
@@ -62,7 +63,11 @@ def clip(V: np.ndarray, faces: list, labels: list, normal: np.ndarray, offset: f
                 if idx is None:
                     da, db = dl[a], dl[b]
                     t = da / (da - db)
-                    extra.append(V[a] + t * (V[b] - V[a]))
+                    if Vl is None:
+                        Vl = V.tolist()
+                    pa, pb = Vl[a], Vl[b]
+                    extra.append((pa[0] + t * (pb[0] - pa[0]), pa[1] + t * (pb[1] - pa[1]),
+                                  pa[2] + t * (pb[2] - pa[2])))
                     idx = nv + len(extra) - 1
                     cache[key] = idx
                     on_plane.add(idx)
@@ -82,7 +87,7 @@ def clip(V: np.ndarray, faces: list, labels: list, normal: np.ndarray, offset: f
         ang = np.arctan2((P - c) @ w, (P - c) @ u)
         loop = [cap[i] for i in np.argsort(ang, kind="stable")]
         # a face already lying in the plane (all of its vertices on it) is the cap itself
-        exists = any(all(i in on_plane for i in f) for f in new_faces)
+        exists = any(on_plane.issuperset(f) for f in new_faces)
         if not exists:
             new_faces.append(loop)
             new_labels.append(label)
