@@ -46,16 +46,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for k, y in enumerate(years + years[:1]):
             fr._cache.clear() if k == len(years) else None  # last: a cached-geometry re-read
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             f = fr.frame(y)
-            t_frame = time.perf_counter() - t0
+            t_frame, c_frame = time.perf_counter() - t0, time.process_time() - c0
             t0 = time.perf_counter()
             write_image(Path(tmp) / f"f{k}.png", f.image)
             t_write = time.perf_counter() - t0
             s = f.stats
             print(f"year {y:5g}: {s.triangles:7d} triangles  read {s.read_s:.3f} s  arrays {s.build_s:.3f} s  "
                   f"draw {s.draw_s:.3f} s  readback {s.readback_s:.3f} s  png {t_write:.3f} s  "
-                  f"frame total {t_frame + t_write:.3f} s")
+                  f"frame total {t_frame + t_write:.3f} s (CPU time of this process {c_frame:.2f} s; "
+                  f"llvmpipe threads included)")
     fr.close()
 
 
