@@ -178,6 +178,97 @@ def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Sou
     return f
 
 
+def build_fragments(items: list, src: _Source, unit_m: float) -> list:
+    """:func:`build_fragment` for many polyhedra at once (one vectorised pass).
+
+    items : [(V, loops, corner_tri, method, piece, convex)]
+    """
+    if not items:
+        return []
+    counts_l, idx_l, vcount = [], [], []
+    for V, loops, _, _, _, _ in items:
+        counts_l.append(np.fromiter((len(f) for f in loops), dtype=np.int64, count=len(loops)))
+        idx_l.append(np.fromiter((i for f in loops for i in f), dtype=np.int64, count=int(counts_l[-1].sum())))
+        vcount.append(len(V))
+    nfr = len(items)
+    vcount = np.asarray(vcount)
+    voff = np.concatenate([[0], np.cumsum(vcount)[:-1]])
+    fcount = np.array([len(c) for c in counts_l])
+    ccount = np.array([len(i) for i in idx_l])
+    V = np.concatenate([it[0] for it in items])
+    counts = np.concatenate(counts_l)
+    frag_of_corner = np.repeat(np.arange(nfr), ccount)
+    idx = np.concatenate(idx_l) + voff[frag_of_corner]
+    corner_tri = np.concatenate([np.asarray(it[2], dtype=np.int64) for it in items])
+    nf = len(counts)
+    corner_face = np.repeat(np.arange(nf), counts)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    # positions relative to each fragment's vertex mean, for precise sums
+    frag_of_vertex = np.repeat(np.arange(nfr), vcount)
+    ref = _sum_rows(V, frag_of_vertex, nfr) / np.maximum(vcount, 1)[:, None]
+    P = V[idx] - ref[frag_of_corner]
+    nxt = np.arange(len(idx)) + 1
+    nxt[starts + counts - 1] = starts
+    Q = P[nxt]
+    newell = np.stack([(P[:, 1] - Q[:, 1]) * (P[:, 2] + Q[:, 2]),
+                       (P[:, 2] - Q[:, 2]) * (P[:, 0] + Q[:, 0]),
+                       (P[:, 0] - Q[:, 0]) * (P[:, 1] + Q[:, 1])], axis=1)
+    fn_raw = _sum_rows(newell, corner_face, nf)
+    face_area = 0.5 * np.linalg.norm(fn_raw, axis=1)
+    fn = fn_raw / np.maximum(2 * face_area, 1e-300)[:, None]
+    normals = fn[corner_face].copy()
+    ext = corner_tri >= 0
+    interior_face = np.ones(nf, bool)
+    interior_face[corner_face[ext]] = False
+    st = np.zeros((len(idx), 2))
+    Pw = V[idx]
+    if ext.any() and (src.tri_uv is not None or src.tri_n is not None):
+        uv, n = src.corner_values(Pw[ext], corner_tri[ext])
+        if uv is not None:
+            st[ext] = uv
+        if n is not None:
+            ln = np.linalg.norm(n, axis=1)
+            good = ln > 1e-12
+            sub = normals[ext]
+            sub[good] = n[good] / ln[good, None]
+            normals[ext] = sub
+    inn = ~ext
+    if inn.any():
+        axis = np.argmax(np.abs(fn[corner_face[inn]]), axis=1)
+        keep = np.array([[1, 2], [0, 2], [0, 1]])[axis]
+        st[inn] = np.take_along_axis(Pw[inn], keep, axis=1) * unit_m
+    face_tri = np.full(nf, -1, dtype=np.int64)
+    face_tri[corner_face[ext]] = corner_tri[ext]
+    # volumes and centroids: fan triangles of every face, summed per fragment
+    k = np.arange(len(idx))
+    first = starts[corner_face]
+    last = first + counts[corner_face] - 1
+    sel = (k > first) & (k < last)
+    a, b, c = P[first[sel]], P[k[sel]], P[k[sel] + 1]
+    cr = np.empty_like(b)
+    cr[:, 0] = b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1]
+    cr[:, 1] = b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2]
+    cr[:, 2] = b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]
+    vol6 = (a * cr).sum(axis=1)
+    owner = frag_of_corner[sel]
+    tot = np.bincount(owner, vol6, minlength=nfr)
+    mom = _sum_rows(vol6[:, None] * (a + b + c), owner, nfr)
+    safe = np.where(np.abs(tot) > 1e-300, tot, 1.0)
+    cen = ref + np.where((np.abs(tot) > 1e-300)[:, None], mom / (4.0 * safe[:, None]), 0.0)
+    vols = tot / 6.0
+    st32, n32 = st.astype(np.float32), normals.astype(np.float32)
+    out = []
+    f0 = c0 = 0
+    for i, (Vi, _, _, method, piece, convex) in enumerate(items):
+        f1, c1 = f0 + fcount[i], c0 + ccount[i]
+        f = Fragment(Vi, counts_l[i].astype(np.int32), idx_l[i].astype(np.int32), interior_face[f0:f1],
+                     st32[c0:c1], n32[c0:c1], float(vols[i]), cen[i], method, piece, convex, face_tri[f0:f1])
+        f.face_area = face_area[f0:f1]
+        out.append(f)
+        f0, c0 = f1, c1
+    return out
+
+
 def _sum_rows(x, owner, n):
     """Row sums of x grouped by owner (bincount per column: much faster than ufunc.at)."""
     return np.stack([np.bincount(owner, x[:, c], minlength=n) for c in range(x.shape[1])], axis=1)
@@ -353,13 +444,15 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
                 raw.extend(volume.fracture_manifold(wp, p, k, vor, tol))
             except ImportError:
                 raise
-    def build(c):
+    def item(c):
         labels = np.asarray(c.labels, dtype=np.int64)
         ct = np.repeat(labels, [len(f) for f in c.faces])
-        ct = np.where(ct >= 0, ct, -1)
-        return build_fragment(c.V, c.faces, ct, src, task.unit_m, "volume", c.piece, c.convex)
+        return (c.V, c.faces, np.where(ct >= 0, ct, -1), "volume", c.piece, c.convex)
 
-    built = [build(c) for c in raw]
+    def build(c):
+        return build_fragments([item(c)], src, task.unit_m)[0]
+
+    built = build_fragments([item(c) for c in raw], src, task.unit_m)
     raw, built = _merge_small(raw, built, task.min_fragment_size, tol, build)
     out = []
     index = {}
