@@ -122,73 +122,24 @@ class _Source:
         return uv, n
 
 
-def build_fragment(V: np.ndarray, loops: list, corner_tri: np.ndarray, src: _Source, unit_m: float,
-                   method: str, piece: int, convex: bool) -> Fragment:
-    """Mesh arrays for a polyhedron: exterior corners (corner_tri >= 0) take the source's UVs
-    and normals; interior corners get flat normals and box-projected UVs in metres."""
-    if isinstance(loops, tuple):
-        counts, idx = loops
-        counts = np.asarray(counts, dtype=np.int32)
-        idx = np.asarray(idx, dtype=np.int32)
-    else:
-        counts = np.array([len(f) for f in loops], dtype=np.int32)
-        idx = np.fromiter((i for f in loops for i in f), dtype=np.int32, count=int(counts.sum()))
-    nf = len(counts)
-    corner_face = np.repeat(np.arange(nf), counts)
-    P = V[idx]
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    nxt = np.arange(len(idx)) + 1
-    ends = starts + counts
-    nxt[ends - 1] = starts
-    Q = P[nxt]
-    newell = np.stack([(P[:, 1] - Q[:, 1]) * (P[:, 2] + Q[:, 2]),
-                       (P[:, 2] - Q[:, 2]) * (P[:, 0] + Q[:, 0]),
-                       (P[:, 0] - Q[:, 0]) * (P[:, 1] + Q[:, 1])], axis=1)
-    fn = _sum_rows(newell, corner_face, nf)
-    fn_raw = fn.copy()
-    fn /= np.maximum(np.linalg.norm(fn, axis=1), 1e-300)[:, None]
-    normals = fn[corner_face].copy()
-    ext = corner_tri >= 0
-    interior_face = np.ones(nf, bool)
-    interior_face[corner_face[ext]] = False
-    st = np.zeros((len(idx), 2))
-    if ext.any() and (src.tri_uv is not None or src.tri_n is not None):
-        uv, n = src.corner_values(P[ext], corner_tri[ext])
-        if uv is not None:
-            st[ext] = uv
-        if n is not None:
-            ln = np.linalg.norm(n, axis=1)
-            good = ln > 1e-12
-            sub = normals[ext]
-            sub[good] = n[good] / ln[good, None]
-            normals[ext] = sub
-    inn = ~ext
-    if inn.any():
-        axis = np.argmax(np.abs(fn[corner_face[inn]]), axis=1)
-        keep = np.array([[1, 2], [0, 2], [0, 1]])[axis]
-        Pi = P[inn]
-        st[inn] = np.take_along_axis(Pi, keep, axis=1) * unit_m
-    face_tri = np.full(nf, -1, dtype=np.int64)
-    face_tri[corner_face[ext]] = corner_tri[ext]
-    vol, cen = _mass(P, starts, counts, corner_face)
-    face_area = 0.5 * np.linalg.norm(fn_raw, axis=1)
-    f = Fragment(V, counts, idx, interior_face, st.astype(np.float32), normals.astype(np.float32),
-                 vol, cen, method, piece, convex, face_tri)
-    f.face_area = face_area
-    return f
-
-
 def build_fragments(items: list, src: _Source, unit_m: float) -> list:
-    """:func:`build_fragment` for many polyhedra at once (one vectorised pass).
+    """Mesh arrays of many polyhedra in one vectorised pass: exterior corners (corner_tri >= 0)
+    take the source's UVs and normals, interior corners get flat normals and box-projected UVs
+    in metres; volumes, centroids and face areas come with them.
 
-    items : [(V, loops, corner_tri, method, piece, convex)]
+    items : [(V (n, 3), loops (list of vertex loops, or (face_counts, face_indices)),
+    corner_tri (c,) source triangle per face corner or -1, method, piece, convex)]
     """
     if not items:
         return []
     counts_l, idx_l, vcount = [], [], []
     for V, loops, _, _, _, _ in items:
-        counts_l.append(np.fromiter((len(f) for f in loops), dtype=np.int64, count=len(loops)))
-        idx_l.append(np.fromiter((i for f in loops for i in f), dtype=np.int64, count=int(counts_l[-1].sum())))
+        if isinstance(loops, tuple):  # (face_counts, face_indices) already
+            counts_l.append(np.asarray(loops[0], dtype=np.int64))
+            idx_l.append(np.asarray(loops[1], dtype=np.int64))
+        else:
+            counts_l.append(np.fromiter((len(f) for f in loops), dtype=np.int64, count=len(loops)))
+            idx_l.append(np.fromiter((i for f in loops for i in f), dtype=np.int64, count=int(counts_l[-1].sum())))
         vcount.append(len(V))
     nfr = len(items)
     vcount = np.asarray(vcount)
@@ -272,27 +223,6 @@ def build_fragments(items: list, src: _Source, unit_m: float) -> list:
 def _sum_rows(x, owner, n):
     """Row sums of x grouped by owner (bincount per column: much faster than ufunc.at)."""
     return np.stack([np.bincount(owner, x[:, c], minlength=n) for c in range(x.shape[1])], axis=1)
-
-
-def _mass(P, starts, counts, corner_face):
-    """Volume and centroid from a fan triangulation of every face (vectorised)."""
-    k = np.arange(len(P))
-    first = starts[corner_face]
-    last = first + counts[corner_face] - 1
-    sel = (k > first) & (k < last)
-    ref = P.mean(axis=0)
-    a = P[first[sel]] - ref
-    b = P[k[sel]] - ref
-    c = P[k[sel] + 1] - ref
-    cr = np.empty_like(b)
-    cr[:, 0] = b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1]
-    cr[:, 1] = b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2]
-    cr[:, 2] = b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]
-    vol6 = (a * cr).sum(axis=1)
-    total = vol6.sum()
-    if abs(total) < 1e-300:
-        return 0.0, ref
-    return float(total / 6.0), ref + (vol6[:, None] * (a + b + c)).sum(axis=0) / (4.0 * total)
 
 
 def _thin(sites: np.ndarray, min_dist: float) -> np.ndarray:
@@ -624,7 +554,19 @@ def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
                     outlines.append((pa, None, None, pa.loop_tris[li], loop))
             _emit(ctx, outlines, k, convex=len(outlines) == 1)
     _edge_contacts(edge_recs, frags, task.thickness, tol, wp)
-    return frags
+    built = build_fragments([p.item for p in frags], src, task.unit_m)
+    for f, p in zip(built, frags):
+        f.contacts = p.contacts
+    return built
+
+
+class _Pending:
+    """A shell fragment waiting for the batched array build."""
+
+    def __init__(self, item, bis):
+        self.item = item
+        self.contacts: list = []
+        self._bis = bis
 
 
 class _ShellCtx:
@@ -676,11 +618,10 @@ def _cut_patch(ctx, pa, X, k):
         # contacts across bisectors inside this convex polygon
         for i, fi in made.items():
             f = frags[fi]
-            for j, length in getattr(f, "_bis", []):
+            for j, length in f._bis:
                 if j in made:
                     f.contacts.append((made[j], length * task.thickness))
-            if hasattr(f, "_bis"):
-                del f._bis
+            f._bis = []
 
 
 def _emit(ctx, outlines, k, convex: bool):
@@ -746,10 +687,7 @@ def _emit(ctx, outlines, k, convex: bool):
     nrm = np.concatenate(nrm_list)
     sizes = np.asarray(sizes)
     V, counts, idx, ct = _frusta(O, src_tri, nrm, sizes, task.thickness, task.shrink)
-    f = build_fragment(V, (counts, idx), ct, ctx.src, task.unit_m, "shell", k, convex)
-    if bis:
-        f._bis = bis
-    ctx.frags.append(f)
+    ctx.frags.append(_Pending((V, (counts, idx), ct, "shell", k, convex), bis))
 
 
 def _frusta(O, src_tri, nrm, sizes, thickness, shrink):
