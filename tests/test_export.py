@@ -209,3 +209,63 @@ def test_export_empty_stage(tmp_path, capsys):
     assert main(["export", str(empty), "-o", str(tmp_path / "e.glb")]) == 1
     assert "nothing to export" in capsys.readouterr().err
     assert not (tmp_path / "e.glb").exists()
+
+
+@pytest.fixture
+def sampled_texture_ruin(tmp_path):
+    """The tiny ruin under a root whose sublayer (in another folder) time-samples a texture
+    file with paths relative to itself, as the moss processor's baked textures are."""
+    from pxr import Sdf
+
+    from ruinkit.preview.sample_scenes import write_checker_png
+
+    src = tmp_path / "src"
+    sample_scenes.tiny_ruin(src / "tiny.usda")
+    layers = src / "ruin_layers"
+    write_checker_png(layers / "baked" / "early.png", colors=((1, 0, 0), (0, 0, 0)))
+    write_checker_png(layers / "baked" / "late.png", colors=((0, 1, 0), (0, 0, 0)))
+    over = Sdf.Layer.CreateNew(str(layers / "moss.usda"))
+    path = Sdf.Path("/World/Looks/Checker/Texture.inputs:file")
+    spec = Sdf.CreatePrimInLayer(over, path.GetPrimPath())
+    attr = Sdf.AttributeSpec(spec, "inputs:file", Sdf.ValueTypeNames.Asset)
+    over.SetTimeSample(attr.path, 0.0, Sdf.AssetPath("./baked/early.png"))
+    over.SetTimeSample(attr.path, 24.0, Sdf.AssetPath("./baked/late.png"))
+    over.Save()
+    root = Sdf.Layer.CreateNew(str(src / "ruin.usda"))
+    base = Sdf.Layer.FindOrOpen(str(src / "tiny.usda"))
+    root.subLayerPaths = ["./ruin_layers/moss.usda", "./tiny.usda"]
+    root.customLayerData = base.customLayerData
+    root.timeCodesPerSecond = base.timeCodesPerSecond
+    root.startTimeCode, root.endTimeCode = 0, 48
+    root.Save()
+    return src / "ruin.usda"
+
+
+@pytest.mark.parametrize("name", ["static.usda", "static.usdz"])
+def test_time_sampled_textures_resolve_after_export(sampled_texture_ruin, tmp_path, name):
+    from pxr import Usd
+
+    from ruinkit.preview.export import export
+
+    out = tmp_path / "elsewhere" / name
+    export(sampled_texture_ruin, out, year=40)
+    stage = Usd.Stage.Open(str(out))
+    tex = stage.GetAttributeAtPath("/World/Looks/Checker/Texture.inputs:file").Get()
+    assert tex.resolvedPath and "late.png" in tex.resolvedPath
+    if name.endswith(".usdz"):
+        import zipfile
+
+        assert any(n.endswith("late.png") for n in zipfile.ZipFile(out).namelist())
+
+
+def test_time_sampled_textures_resolve_in_animated_export(sampled_texture_ruin, tmp_path):
+    from pxr import Usd
+
+    from ruinkit.preview.export import export
+
+    out = tmp_path / "elsewhere" / "anim.usdc"
+    export(sampled_texture_ruin, out, animated=True)
+    stage = Usd.Stage.Open(str(out))
+    attr = stage.GetAttributeAtPath("/World/Looks/Checker/Texture.inputs:file")
+    assert attr.GetTimeSamples() == [0.0, 24.0]
+    assert "early.png" in attr.Get(0).resolvedPath and "late.png" in attr.Get(30).resolvedPath

@@ -93,6 +93,7 @@ def flatten_at(stage, timecode: float | None):
 
     flat = stage.Flatten()
     if timecode is None:
+        _anchor_sampled_assets(stage, flat)
         return flat
     tc = Usd.TimeCode(timecode)
     sampled: list[Sdf.Path] = []
@@ -107,7 +108,7 @@ def flatten_at(stage, timecode: float | None):
     values = []
     for path in sampled:
         attr = stage.GetAttributeAtPath(path)
-        values.append(attr.Get(tc) if attr else None)
+        values.append(_anchored(attr.Get(tc)) if attr else None)
     with Sdf.ChangeBlock():
         for path, value in zip(sampled, values):
             spec = flat.GetAttributeAtPath(path)
@@ -117,6 +118,40 @@ def flatten_at(stage, timecode: float | None):
         flat.ClearStartTimeCode()
         flat.ClearEndTimeCode()
     return flat
+
+
+def _anchored(value):
+    """An asset value as its resolved, absolute path (a time-sampled asset path read from the
+    composed stage is relative to the layer that wrote it, not to the flattened file)."""
+    from pxr import Sdf
+
+    if isinstance(value, Sdf.AssetPath) and value.resolvedPath:
+        return Sdf.AssetPath(value.resolvedPath)
+    return value
+
+
+def _anchor_sampled_assets(stage, flat) -> None:
+    """Flatten leaves time-sampled asset paths as authored: anchor them (``--animated``)."""
+    from pxr import Sdf, Usd
+
+    edits = []
+
+    def visit(path):
+        if path.IsPropertyPath():
+            spec = flat.GetAttributeAtPath(path)
+            if isinstance(spec, Sdf.AttributeSpec) and spec.typeName == Sdf.ValueTypeNames.Asset \
+                    and flat.GetNumTimeSamplesForPath(path):
+                edits.append(path)
+
+    flat.Traverse(Sdf.Path.absoluteRootPath, visit)
+    resolved = []
+    for path in edits:
+        attr = stage.GetAttributeAtPath(path)
+        resolved.append([(t, _anchored(attr.Get(Usd.TimeCode(t)))) for t in flat.ListTimeSamplesForPath(path)])
+    with Sdf.ChangeBlock():
+        for path, samples in zip(edits, resolved):
+            for t, value in samples:
+                flat.SetTimeSample(path, t, value)
 
 
 def _relink_assets(layer, out_dir: Path) -> list[str]:
@@ -144,6 +179,23 @@ def _relink_assets(layer, out_dir: Path) -> list[str]:
     layer.Traverse(Sdf.Path.absoluteRootPath, visit)
     for spec, value in edits:
         spec.default = value
+    sample_edits = []
+
+    def visit_samples(path):
+        if path.IsPropertyPath() and layer.GetNumTimeSamplesForPath(path):
+            spec = layer.GetAttributeAtPath(path)
+            if isinstance(spec, Sdf.AttributeSpec) and spec.typeName == Sdf.ValueTypeNames.Asset:
+                for t in layer.ListTimeSamplesForPath(path):
+                    v = layer.QueryTimeSample(path, t)
+                    if isinstance(v, Sdf.AssetPath) and os.path.isabs(v.path) and Path(v.path).exists():
+                        used.append(v.path)
+                        rel = os.path.relpath(v.path, out_dir)
+                        if not rel.startswith(".."):
+                            sample_edits.append((path, t, Sdf.AssetPath("./" + Path(rel).as_posix())))
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit_samples)
+    for path, t, value in sample_edits:
+        layer.SetTimeSample(path, t, value)
     return sorted(set(used))
 
 
