@@ -47,7 +47,8 @@ $(BLENDER_VENV)/.installed-stamp:
 	touch $@
 
 interop: $(STAMP) $(BLENDER_VENV)/.installed-stamp
-	$(BIN)/python -m pytest -q -m interop tests/test_interop_blender.py
+	RUINKIT_INTEROP_RUIN=$$( [ -f out/town.ruin.usda ] && echo out/town.ruin.usda ) \
+	  $(BIN)/python -m pytest -q -m interop tests/test_interop_blender.py
 
 clean:
 	rm -rf $(VENV) out
