@@ -5,7 +5,8 @@ primvars match what usd-core reads, to 1e-5.
 
 Set up with ``make interop`` (creates ``.venv-blender`` and runs this file). Skipped cleanly when
 that venv is absent. ``RUINKIT_BLENDER_PYTHON`` may point at another Python with bpy 5.0.
-The sample town test uses ``RUINKIT_INTEROP_RUIN`` or ``out/town.ruin.usda`` (``make demo``).
+The sample town test runs only with ``RUINKIT_INTEROP_RUIN`` set (``make interop`` sets it to
+``out/town.ruin.usda`` when ``make demo`` has made it): it takes minutes.
 """
 
 from __future__ import annotations
@@ -219,9 +220,12 @@ def test_blender_plays_tiny_ruin(tmp_path):
 @pytest.mark.slow
 def test_blender_plays_sample_town_ruin(tmp_path):
     _blender_python()
-    ruin = Path(os.environ.get("RUINKIT_INTEROP_RUIN", REPO / "out" / "town.ruin.usda"))
+    env = os.environ.get("RUINKIT_INTEROP_RUIN")
+    if not env:  # minutes on a shared 2-core machine: only when asked (make interop sets it)
+        pytest.skip("set RUINKIT_INTEROP_RUIN=out/town.ruin.usda (make interop does, after make demo)")
+    ruin = Path(env)
     if not ruin.exists():
-        pytest.skip(f"no sample town ruin at {ruin} (run `make demo` first)")
+        pytest.skip(f"no ruin at {ruin} (run `make demo` first)")
     counts = compare(ruin, [0, 10, 25, 50], tmp_path)
     print("compared:", counts)
     assert counts.get("fragment matrices", 0) > 0
