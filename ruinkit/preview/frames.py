@@ -14,7 +14,7 @@ import math
 import time as _time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -174,13 +174,11 @@ class FrameRenderer:
 
     def frame(self, year: float, label: bool = True) -> Frame:
         tc = float(self.timeline.timecode(year))
-        t0 = _time.perf_counter()
         before = self.read_s
         data = self.read(tc)
         read_s = self.read_s - before
         image, stats = self.renderer.render(data, self.view(tc), bounds=self._bounds)
         stats.read_s = read_s
-        del t0
         if label:
             font.draw_label(image, year_label(year), GAP, GAP, label_scale(image.shape[0]))
         return Frame(year, tc, image, stats)
