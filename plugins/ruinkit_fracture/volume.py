@@ -203,11 +203,14 @@ def fracture_manifold(points: np.ndarray, piece: Piece, piece_index: int, vor: V
         return []
     solid = solid.as_original()
     base_id = solid.original_id()
-    lo, hi = V0.min(axis=0), V0.max(axis=0)
-    pad = (hi - lo).max() * 0.01 + eps
-    cands = _cells_near_box(vor, lo - pad, hi + pad, eps)
+    # breadth-first over the Voronoi neighbours, from the cells of the piece's vertices: the
+    # cells that meet a connected solid are connected through the cut faces they share in it
+    _, near = vor.tree.query(V0)
+    queue = sorted(set(near.tolist()), reverse=True)
+    seen = set(queue)
     out = []
-    for i in cands:
+    while queue:
+        i = queue.pop()
         J, N, d = vor.planes(i)
         if len(J):
             dist = V0 @ N.T - d
@@ -233,6 +236,12 @@ def fracture_manifold(points: np.ndarray, piece: Piece, piece_index: int, vor: V
             faces = T.tolist()
             labels = _manifold_labels(mg, T, V, base_id, piece, J, N, d, len(faces))
             out.append(RawCell(V, faces, labels, piece_index, i, False))
+            for lab in set(labels):
+                if lab < 0 and (-lab - 1) not in seen:
+                    seen.add(-lab - 1)
+                    queue.append(-lab - 1)
+        queue.sort(reverse=True)
+    out.sort(key=lambda c: c.cell)
     return out
 
 
@@ -254,25 +263,3 @@ def _manifold_labels(mg, T, V, base_id, piece, J, N, d, nt) -> list:
         k = np.argmin(np.abs(c @ N.T - d), axis=1)
         labels[cut] = -(J[k] + 1)
     return labels.tolist()
-
-
-def _cells_near_box(vor: Voronoi, lo: np.ndarray, hi: np.ndarray, eps: float) -> list:
-    """Sites whose cell meets the box [lo, hi] (exact: each cell is clipped to the box)."""
-    out = []
-    B = PT.box(lo, hi)
-    corners = B[0]
-    for i in range(vor.n):
-        J, N, d = vor.planes(i)
-        if len(J):
-            dist = corners @ N.T - d
-            if (dist.min(axis=0) > -eps).any():
-                continue
-            poly = B
-            for k in np.nonzero(dist.max(axis=0) > eps)[0]:
-                poly = PT.clip(poly[0], poly[1], poly[2], N[k], d[k], -1, eps)
-                if poly is None:
-                    break
-            if poly is None:
-                continue
-        out.append(i)
-    return out
