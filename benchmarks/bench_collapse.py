@@ -32,8 +32,12 @@ def _profile_rows(prof: cProfile.Profile) -> dict[str, float]:
             "write_physics": "writing the physics layer (Sdf)", "fall": "falls (all of simulate.py)",
             "collapse_building": "buildings (graph + falls)"}
     for (file, line, name), (cc, nc, tt, ct, callers) in st.stats.items():
-        if name in want and ("ruinkit_collapse" in file or "mujoco" in file or file == "~"):
-            rows[want[name]] = rows.get(want[name], 0.0) + ct
+        if file == "~":  # built-ins: "<built-in method mujoco._functions.mj_step>"
+            key = "mj_step" if "mj_step" in name else "compile" if "_specs.compile" in name else None
+        else:
+            key = name if "ruinkit_collapse" in file else None
+        if key in want:
+            rows[want[key]] = rows.get(want[key], 0.0) + ct
     return rows
 
 

@@ -39,13 +39,13 @@ class SimSettings:
     friction: float = 0.8
     break_speed: float = 3.0  # m/s
     max_speed: float = 40.0  # m/s
-    rest_speed: float = 0.1  # m/s
+    rest_speed: float = 0.15  # m/s
     rest_time: float = 0.3  # s
     max_seconds: float = 6.0
     step: float = 1 / 120  # s, upper bound; the real step divides a frame evenly
     iterations: int = 20
     reach: float = 3.0  # m: static fragments farther than this from the fall are left out
-    sleep: float = 0.02  # m/s: MuJoCo's sleep tolerance (0: off)
+    sleep: float = 0.05  # m/s: MuJoCo's sleep tolerance (0: off)
     skin: float = 0.003  # m: collision hulls are this much smaller than the fragments
 
 
