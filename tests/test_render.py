@@ -256,3 +256,21 @@ def test_cli_render_writes_png(gl_ok, tiny, tmp_path, capsys):
     assert read_metadata(out)["years"] == [25.0]
     assert "wrote" in capsys.readouterr().out
     assert math.isclose(read_metadata(out)["timeCodes"][0], 24.0)
+
+
+def test_thinning_keeps_covered_area_of_subpixel_instances():
+    from ruinkit.preview.render import thin_instances
+
+    n = 30000  # (sets from 256 instances are thinned)
+    mats = np.tile(np.eye(4), (n, 1, 1))
+    mats[:, 3, :3] = np.random.default_rng(0).uniform(-1, 1, (n, 3)) + [0, 0, 100]
+    eye = np.zeros(3)
+    # 1 cm leaves 100 m away at 1000 px per unit of distance: 0.2 px each
+    kept = thin_instances(mats, 0.01, eye, 1000.0)
+    scales = np.cbrt(np.abs(np.linalg.det(kept[:, :3, :3])))
+    assert len(kept) == n // 16 + (n % 16 > 0)
+    assert np.sum(scales ** 2) == pytest.approx(n, rel=1e-3)  # same area
+    assert np.allclose(kept[:, 3, :3], mats[::16, 3, :3])  # at instance places
+    # big enough on screen, or few: drawn in full
+    assert len(thin_instances(mats, 1.0, eye, 1000.0)) == n
+    assert len(thin_instances(mats[:100], 0.01, eye, 1000.0)) == 100

@@ -196,15 +196,51 @@ def batches(data: SceneData) -> dict:
     return out
 
 
-def instance_batches(data: SceneData) -> list[tuple[str | None, np.ndarray, np.ndarray]]:
+LOD_MIN_INSTANCES = 256  # sets smaller than this are always drawn in full
+LOD_MAX_THINNING = 16
+
+
+def thin_instances(mats: np.ndarray, radius: float, eye: np.ndarray, px_per_unit: float) -> np.ndarray:
+    """Stochastic level of detail for huge sets of sub-pixel instances (ivy leaves seen from afar).
+
+    When the median instance spans under a pixel, keep every k-th instance (k ~ 1 / size²,
+    at most 16) and grow each kept one by sqrt(k) about its origin, so the covered area (the
+    green of a leafy wall) stays the same while k times fewer triangles are drawn.
+    mats : (n, 4, 4) row-vector world matrices. Returns the matrices to draw.
+    """
+    n = len(mats)
+    if n < LOD_MIN_INSTANCES or radius <= 0:
+        return mats
+    scale = np.cbrt(np.abs(np.linalg.det(mats[:, :3, :3])))
+    dist = np.linalg.norm(mats[:, 3, :3] - eye, axis=1)
+    px = 2 * radius * scale * px_per_unit / np.maximum(dist, 1e-9)
+    size = float(np.median(px))
+    if size >= 1.0 or size <= 0:
+        return mats
+    k = int(min(LOD_MAX_THINNING, max(1, np.floor(1.0 / (size * size)))))
+    if k <= 1:
+        return mats
+    kept = mats[::k].copy()
+    kept[:, :3, :3] *= np.sqrt(k)
+    return kept
+
+
+def instance_batches(data: SceneData, eye: np.ndarray | None = None, px_per_unit: float | None = None,
+                     lod: bool = True) -> list[tuple[str | None, np.ndarray, np.ndarray]]:
     """(texture, prototype vertices (n, 15), instance matrices (k, 16) float32) per InstanceSet;
-    a matrix row-major as USD writes it is the column-major GL matrix of the same transform."""
+    a matrix row-major as USD writes it is the column-major GL matrix of the same transform.
+    With ``lod``, huge sets of sub-pixel instances are thinned (:func:`thin_instances`)."""
     out = []
     for inst in data.instances:
         if not len(inst.matrices) or not len(inst.piece.triangles):
             continue
         key, arr = piece_vertices(inst.piece)
-        mats = inst.matrices.reshape(-1, 16).astype(np.float32)
+        mats = inst.matrices
+        if lod and eye is not None and px_per_unit:
+            used = inst.piece.points[np.unique(inst.piece.triangles)]
+            radius = float(np.linalg.norm(used, axis=1).max()) if len(used) else 0.0
+            mats = thin_instances(mats, radius, eye, px_per_unit)
+        mats = mats.reshape(-1, 16).astype(np.float32)
         mats = mats[np.isfinite(mats).all(axis=1)]
         if len(arr) and len(mats):
             out.append((key, arr, np.ascontiguousarray(mats)))
@@ -381,11 +417,12 @@ class FrameStats:
 class Renderer:
     """Draws :class:`SceneData` into (h, w, 3) uint8 images; one GL context, reused."""
 
-    def __init__(self, width: int, height: int, samples: int = 4, shadow_size: int = 2048):
+    def __init__(self, width: int, height: int, samples: int = 4, shadow_size: int = 2048, lod: bool = True):
         import moderngl
 
         self.moderngl = moderngl
         self.width, self.height = int(width), int(height)
+        self.lod = lod
         self.ctx = create_context()
         self.samples = max(0, min(int(samples), self.ctx.max_samples))
         if self.samples == 1:
@@ -450,7 +487,7 @@ class Renderer:
             buffers.append(vbo)
             draws.append((self.prog, ctx.vertex_array(self.prog, [(vbo, *fmt)]), key, None))
             shadow_draws.append((ctx.vertex_array(self.shadow_prog, [(vbo, "3f 48x", "in_pos")]), None))
-        for key, arr, mats in instance_batches(data):
+        for key, arr, mats in instance_batches(data, eye, px_per_unit, self.lod):
             vbo, ibo = ctx.buffer(arr.tobytes()), ctx.buffer(mats.tobytes())
             buffers += [vbo, ibo]
             draws.append((self.prog_inst, ctx.vertex_array(self.prog_inst, [(vbo, *fmt), (ibo, "16f/i", "in_model")]),
