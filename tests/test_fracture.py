@@ -534,3 +534,19 @@ def test_small_cells_merge_into_a_neighbour_keeping_volume_and_closure():
         for j, a in f.contacts:
             assert a > 0 and any(k == i for k, _ in merged.fragments[j].contacts)
     assert n_nonconvex > 0
+
+
+def test_volumes_and_contact_areas_are_in_the_fragments_own_units(tmp_path):
+    # a scaled part: attributes follow its local space (like points and extent)
+    stage = new_stage(tmp_path)
+    wall = add_mesh(stage, "/World/House/wall", box_points((0, 0, 0), (2, 0.5, 1)), BOX_FACES)
+    UsdGeom.Xformable(wall).AddScaleOp().Set((2.0, 2.0, 2.0))
+    out, _ = run(tmp_path, stage, {"method": "volume", "sites": 8, "fragment_size": 0.5})
+    frags = fragments(out, "/World/House/wall")
+    local = sum(f.GetAttribute("ruin:fragment:volume").Get() for f in frags)
+    assert local == pytest.approx(1.0, rel=1e-5)
+    det = abs(np.linalg.det(np.asarray(UsdGeom.Xformable(frags[0]).ComputeLocalToWorldTransform(0))[:3, :3]))
+    assert local * det == pytest.approx(8.0, rel=1e-5)
+    for f in frags:
+        P, counts, idx = mesh_arrays(f)
+        assert f.GetAttribute("ruin:fragment:volume").Get() == pytest.approx(signed_volume(P, counts, idx), rel=1e-4)

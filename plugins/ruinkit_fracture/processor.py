@@ -262,8 +262,11 @@ class FractureProcessor(Processor):
             lows = np.array([w[0][:, up].min() for w in worlds])
             base_level = lows.min()
             for g, (k, i) in enumerate(entries):
+                # contact areas are written in the fragment's own (part-local) units, like its
+                # points and volume: world area / (world scale of the part)^2
+                local = 1.0 / infos[k]["scale"] ** 2
                 plans[k]["neighbor_paths"][i] = [
-                    (f"{fragments_path(infos[entries[j][0]]['path'])}/{_frag_name(entries[j][1])}", a)
+                    (f"{fragments_path(infos[entries[j][0]]['path'])}/{_frag_name(entries[j][1])}", a * local)
                     for j, a in sorted(neighbors[g])]
                 plans[k]["anchored"][i] = bool(lows[g] <= base_level + tol_anchor)
         return plans
@@ -275,7 +278,6 @@ class FractureProcessor(Processor):
         xf_path = fragments_path(path)
         author.deactivate(layer, path)
         author.fragments_xform(layer, xf_path, info["local"])
-        det = info["scale"] ** 3
         face_mat = info["face_mat"]
         writer = author.FragmentWriter(layer, source=path, material=info["material"], interior_mat=interior,
                                        extra_uv_name=info["uv_name"])
@@ -290,7 +292,7 @@ class FractureProcessor(Processor):
                     if len(faces):
                         subsets.append((f"material_{mi}", mats[mi], faces))
             nbrs = plan["neighbor_paths"][i]
-            writer.write(f"{xf_path}/{_frag_name(i)}", f, frag_id=i, volume=abs(f.volume) * det,
+            writer.write(f"{xf_path}/{_frag_name(i)}", f, frag_id=i, volume=abs(f.volume),
                          anchored=plan["anchored"][i], subsets=subsets,
                          neighbors=[p for p, _ in nbrs], areas=[a for _, a in nbrs])
 
