@@ -280,6 +280,12 @@ def test_physics_layer_validates(blasted, assert_valid_usd):
         else:
             world_joints += 1
         assert 0 < fj.GetBreakForceAttr().Get() < np.inf
+        if b0:  # both bodies agree on where the joint is (rest pose)
+            w = [np.array(UsdGeom.Xformable(stage.GetPrimAtPath(b[0])).ComputeLocalToWorldTransform(
+                Usd.TimeCode.Default())).reshape(4, 4) for b in (b0, b1)]
+            p0 = np.array(fj.GetLocalPos0Attr().Get()) @ w[0][:3, :3] + w[0][3, :3]
+            p1 = np.array(fj.GetLocalPos1Attr().Get()) @ w[1][:3, :3] + w[1][3, :3]
+            assert np.allclose(p0, p1, atol=1e-5)
     assert world_joints == 6  # the bottom row is anchored
     for p in paths:
         prim = stage.GetPrimAtPath(p)

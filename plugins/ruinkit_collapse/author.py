@@ -117,6 +117,8 @@ def write_physics(layer: Sdf.Layer, scene_path: str, up_axis: str, gravity: floa
                 a = Sdf.AttributeSpec(spec, name, Sdf.ValueTypeNames.Point3f)
                 a.default = Gf.Vec3f(*map(float, val))
             for name, val in (("physics:localRot0", r0), ("physics:localRot1", r1)):
+                if abs(float(val[0])) >= 1.0 - 1e-9:
+                    continue  # identity: the schema's fallback, no need to write it
                 a = Sdf.AttributeSpec(spec, name, Sdf.ValueTypeNames.Quatf)
                 a.default = Gf.Quatf(*map(float, val))
             for name, val in (("physics:breakForce", force), ("physics:breakTorque", torque)):
