@@ -432,3 +432,12 @@ def test_part_strength_multiplies_the_joint_break_force(tmp_path):
                 part = str(j.GetBody0Rel().GetTargets()[0]).split("/")[3]
                 forces[part] = j.GetBreakForceAttr().Get()
     assert forces["WallB_fragments"] == pytest.approx(4.0 * forces["WallA_fragments"], rel=1e-5)
+
+
+def test_schema_impact_point_is_a_blast_at_the_onset(tmp_path):
+    w = cs.wall(nx=6, nz=4, authored={"impactPoint": (2.25, 0.0, 1.25), "impactRadius": 0.3})
+    out, stage = _run(tmp_path, [w], {"events": 0, "onset": 7.0})
+    by = cs.break_years(stage, cs.fragment_paths(stage))
+    hit = [p for p, y in by.items() if y >= 0]
+    assert hit and all(by[p] == pytest.approx(7.0) for p in hit)
+    assert "/World/House/Wall_fragments/frag_0016" in hit  # the fragment centred on the point
