@@ -105,8 +105,8 @@ def main(argv=None) -> int:
                 cases = [("shell", {"method": "shell"})]
                 for n in (100, 250):
                     sites = json.loads((SHARED / "bench" / "sites" / f"{base}_gap6mm_bbox_{n}_seed1.json").read_text())
-                    cases.append((f"volume {n}", {"method": "volume", "site_points": sites["points"],
-                                                  "min_fragment_size": 0.0, "max_fragments": 100000}))
+                    cases.append((f"volume {n}", {"method": "volume", "sitePoints": sites["points"],
+                                                  "minFragmentSize": 0.0, "maxFragments": 100000}))
                 for label, settings in cases:
                     key = f"{name}:{label}"
                     if args.profile and args.profile != key:

@@ -93,7 +93,7 @@ def main() -> None:
         n = synthetic_street(tmp / "street.usda", args.vertices)
         for label, settings in (("occlusion off", {"occlusion": False, "bake": False}),
                                 ("occlusion on (16 rays/vertex, 8M ray budget)", {"bake": False}),
-                                ("occlusion on, 32M ray budget", {"bake": False, "ray_budget": 32_000_000})):
+                                ("occlusion on, 32M ray budget", {"bake": False, "rayBudget": 32_000_000})):
             secs, rss, marks = timed_apply(tmp / "street.usda", tmp / "o" / "street.ruin.usda", settings)
             print(f"  synthetic street, {n:,} vertices, {label}: {secs:.2f} s = "
                   f"{secs / (n / 1e6):.2f} s per million vertices, peak RSS {rss:.0f} MB")

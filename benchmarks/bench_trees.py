@@ -29,7 +29,7 @@ def main() -> None:
         print("  samples/town/town.usda is missing: nothing to measure")
         return
     with tempfile.TemporaryDirectory() as tmp:
-        runs = ({}, {"density": 1.0}, {"density": 3.0, "max_instances": 50000}, {"vegetation": False})
+        runs = ({}, {"density": 1.0}, {"density": 3.0, "maxInstances": 50000}, {"vegetation": False})
         for k, settings in enumerate(runs):
             out = Path(tmp) / f"o{k}" / "town.ruin.usda"
             cpu = time.process_time()

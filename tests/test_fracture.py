@@ -362,7 +362,7 @@ def test_hostile_parts_get_fragments_or_a_message(tmp_path):
     msgs = list(layer.customLayerData["ruinkitFractureMessages"])
     assert any("/World/House/nan_wall" in m and "NaN" in m for m in msgs)
     assert out.GetPrimAtPath("/World/House/nan_wall").IsActive()  # left whole, not a hole
-    assert any("max_fragments" in m for m in msgs)
+    assert any("maxFragments" in m for m in msgs)
     assert any("/World/House/fin_wall" in m for m in msgs)
     for part, area in (("/World/House/messy_floor", 3.0), ("/World/House/one_tri_roof", 0.5),
                        ("/World/House/fin_wall", 3.0)):
@@ -383,7 +383,7 @@ def test_bad_parameters_are_refused():
     with pytest.raises(ParameterError):
         resolve(PROCS, {"fracture": {"method": "explode"}})
     with pytest.raises(ParameterError):
-        resolve(PROCS, {"fracture": {"site_points": [[1, 2]]}})
+        resolve(PROCS, {"fracture": {"sitePoints": [[1, 2]]}})
 
 
 def test_schema_attributes_win_per_prim(tmp_path):
@@ -405,7 +405,7 @@ def test_units_and_up_axis(tmp_path, up, mpu):
     stage = new_stage(tmp_path, up=up, mpu=mpu)
     size = 3.0 / mpu  # a 3 m box in scene units
     add_mesh(stage, "/World/House/wall", box_points((0, 0, 0), (size, size / 10, size)), BOX_FACES)
-    out, _ = run(tmp_path, stage, {"fragment_size": 1.0})
+    out, _ = run(tmp_path, stage, {"fragmentSize": 1.0})
     frags = fragments(out, "/World/House/wall")
     # about (3 * 0.3 * 3) m^3 / 1 m^3 sites, independent of the units
     assert 1 <= len(frags) <= 10
@@ -541,7 +541,7 @@ def test_volumes_and_contact_areas_are_in_the_fragments_own_units(tmp_path):
     stage = new_stage(tmp_path)
     wall = add_mesh(stage, "/World/House/wall", box_points((0, 0, 0), (2, 0.5, 1)), BOX_FACES)
     UsdGeom.Xformable(wall).AddScaleOp().Set((2.0, 2.0, 2.0))
-    out, _ = run(tmp_path, stage, {"method": "volume", "sites": 8, "fragment_size": 0.5})
+    out, _ = run(tmp_path, stage, {"method": "volume", "sites": 8, "fragmentSize": 0.5})
     frags = fragments(out, "/World/House/wall")
     local = sum(f.GetAttribute("ruin:fragment:volume").Get() for f in frags)
     assert local == pytest.approx(1.0, rel=1e-5)

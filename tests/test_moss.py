@@ -395,7 +395,7 @@ def test_a_million_faces(tmp_path):
     m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(tris.astype(np.int32).ravel()))
     stage.Save()
     out = tmp_path / "o" / "big.ruin.usda"
-    run_moss(path, out, ray_budget=100_000, sample_years=50.0, bake=False)
+    run_moss(path, out, rayBudget=100_000, sampleYears=50.0, bake=False)
     ruin = Usd.Stage.Open(str(out))
     _, f = samples(ruin, "/World/House/Wall", "primvars:ruin:moss")
     assert f.shape == (2, len(pts)) and f.min() >= 0 and f.max() <= 1 and f[-1].max() > 0
@@ -432,7 +432,7 @@ def test_height_is_normalised_over_the_whole_building(tmp_path):
         m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
     stage.Save()
     out = tmp_path / "o" / "floors.ruin.usda"
-    run_moss(path, out, occlusion=False, ground_weight=0.0)
+    run_moss(path, out, occlusion=False, groundWeight=0.0)
     ruin = Usd.Stage.Open(str(out))
     means = [samples(ruin, f"/World/Tower/Wall_F{k}", "primvars:ruin:moss")[1][3].mean() for k in range(3)]
     assert means[0] > means[1] > means[2]

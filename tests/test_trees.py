@@ -140,7 +140,7 @@ def test_trees_grow_about_their_base_up_to_a_maximum(garden_run):
 def test_tree_growth_can_be_turned_off(tmp_path):
     scene = write_garden(tmp_path / "s" / "g.usda")
     out = tmp_path / "o" / "g.ruin.usda"
-    run_trees(scene, out, grow_trees=False)
+    run_trees(scene, out, growTrees=False)
     stage = Usd.Stage.Open(str(out))
     assert not stage.GetPrimAtPath("/World/Tree_A").GetAttribute("xformOp:scale:trees")
     assert stage.GetPrimAtPath("/World/RuinVegetation/Ground")
@@ -223,7 +223,7 @@ def test_density_parameter(tmp_path):
     counts = []
     for d in (0.5, 2.0):
         out = tmp_path / f"o{d}" / "g.ruin.usda"
-        run_trees(scene, out, density=d, grow_trees=False)
+        run_trees(scene, out, density=d, growTrees=False)
         counts.append(len(_instances(Usd.Stage.Open(str(out)), "/World/RuinVegetation/Ground")[1]))
     assert 3.0 < counts[1] / counts[0] < 5.0
 

@@ -39,30 +39,30 @@ class FractureProcessor(Processor):
     params = (
         Param("method", str, "auto", "auto (volume for closed pieces, shell otherwise), shell, volume or none.",
               choices=("auto", "shell", "volume", "none"), schema_attr=_D + "method"),
-        Param("sites", int, 0, "Voronoi sites per part; 0 derives the count from fragment_size or density.",
+        Param("sites", int, 0, "Voronoi sites per part; 0 derives the count from fragmentSize or density.",
               min=0, schema_attr=_D + "sites"),
-        Param("site_points", list, [], "Explicit sites [[x, y, z], ...] in the part's local space (volume).",
+        Param("sitePoints", list, [], "Explicit sites [[x, y, z], ...] in the part's local space (volume).",
               schema_attr=_D + "sitePoints", check=_check_points),
-        Param("fragment_size", float, 0.6, "Typical fragment size in metres.", min=1e-9,
+        Param("fragmentSize", float, 0.6, "Typical fragment size in metres.", min=1e-9,
               schema_attr=_D + "fragmentSize"),
-        Param("density", float, 0.0, "Sites per m^2 (shell) or m^3 (volume); 0 uses fragment_size.", min=0,
+        Param("density", float, 0.0, "Sites per m^2 (shell) or m^3 (volume); 0 uses fragmentSize.", min=0,
               schema_attr=_D + "density"),
         Param("thickness", float, 0.1, "Shell fragments' thickness in metres.", min=1e-12,
               schema_attr=_D + "thickness"),
         Param("shrink", float, 0.02, "Shell: fraction by which a fragment's back face is shrunk.", min=0, max=0.9,
               schema_attr=_D + "shrink"),
-        Param("min_fragment_size", float, 0.05, "Volume cells smaller than this (metres, cube root of volume) merge into a neighbour; closer sites are dropped.", min=0,
+        Param("minFragmentSize", float, 0.05, "Volume cells smaller than this (metres, cube root of volume) merge into a neighbour; closer sites are dropped.", min=0,
               schema_attr=_D + "minFragmentSize"),
-        Param("impact_point", Vec3, Vec3((0.0, 0.0, 0.0)), "World point around which sites cluster.",
+        Param("impactPoint", Vec3, Vec3((0.0, 0.0, 0.0)), "World point around which sites cluster.",
               schema_attr=_D + "impactPoint"),
-        Param("impact_radius", float, 0.0, "Radius (metres) of the impact cluster; 0 disables.", min=0,
+        Param("impactRadius", float, 0.0, "Radius (metres) of the impact cluster; 0 disables.", min=0,
               schema_attr=_D + "impactRadius"),
-        Param("max_fragments", int, 400, "Budget: most sites per part (and so about the most fragments).", min=1,
+        Param("maxFragments", int, 400, "Budget: most sites per part (and so about the most fragments).", min=1,
               max=100000),
-        Param("interior_color", Vec3, Vec3((0.56, 0.54, 0.51)), "Colour of the cut faces' material."),
-        Param("interior_texture", str, "", "Optional texture file for the cut faces (UVs in metres)."),
-        Param("contact_gap", float, 0.01, "Faces this close (metres) and facing count as touching.", min=0),
-        Param("anchor_tolerance", float, 0.05, "Fragments this close (metres) to a building's base are anchored.",
+        Param("interiorColor", Vec3, Vec3((0.56, 0.54, 0.51)), "Colour of the cut faces' material."),
+        Param("interiorTexture", str, "", "Optional texture file for the cut faces (UVs in metres)."),
+        Param("contactGap", float, 0.01, "Faces this close (metres) and facing count as touching.", min=0),
+        Param("anchorTolerance", float, 0.05, "Fragments this close (metres) to a building's base are anchored.",
               min=0),
     )
 
@@ -101,8 +101,8 @@ class FractureProcessor(Processor):
         root_path = str(root.GetPath()) if root else ""
         layer = ctx.layer
         with Sdf.ChangeBlock():
-            interior = author.interior_material(layer, root_path, ctx.params["interior_color"],
-                                                ctx.params["interior_texture"])
+            interior = author.interior_material(layer, root_path, ctx.params["interiorColor"],
+                                                ctx.params["interiorTexture"])
             for inst in sorted({i["instance_root"] for i in infos if i["instance_root"]}):
                 author.deinstance(layer, inst)
             for info, r, plan in zip(infos, results, plans):
@@ -169,27 +169,27 @@ class FractureProcessor(Processor):
         corner_n = _corner_normals(mesh, counts, idx)
         left = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
         p = lambda name: ctx.param_for(prim, name)  # noqa: E731
-        sites_pts = p("site_points")
+        sites_pts = p("sitePoints")
         site_points = np.asarray(sites_pts, dtype=np.float64).reshape(-1, 3) if sites_pts else None
-        radius = float(p("impact_radius"))
+        radius = float(p("impactRadius"))
         impact = None
         if radius > 0:
-            ip = np.append(np.asarray(p("impact_point"), dtype=np.float64), 1.0)
+            ip = np.append(np.asarray(p("impactPoint"), dtype=np.float64), 1.0)
             impact = (ip @ np.linalg.inv(world))[:3]
         requested_sites = int(p("sites"))
-        budget = int(ctx.params["max_fragments"])
+        budget = int(ctx.params["maxFragments"])
         if requested_sites > budget:
-            messages.append(f"{path}: sites = {requested_sites} is over the budget max_fragments = {budget}; "
+            messages.append(f"{path}: sites = {requested_sites} is over the budget fracture.maxFragments = {budget}; "
                             f"using {budget}")
         task = PartTask(
             path=path, points=pts, face_counts=counts, face_indices=idx, corner_uv=corner_uv,
             corner_normals=corner_n, left_handed=left, method=method,
             sites=min(requested_sites, budget), site_points=site_points,
-            fragment_size=float(p("fragment_size")) / unit_m,
+            fragment_size=float(p("fragmentSize")) / unit_m,
             density_volume=float(p("density")) * unit_m ** 3,
             density_area=float(p("density")) * unit_m ** 2,
             thickness=float(p("thickness")) / unit_m, shrink=float(p("shrink")),
-            min_fragment_size=float(p("min_fragment_size")) / unit_m,
+            min_fragment_size=float(p("minFragmentSize")) / unit_m,
             impact_point=impact, impact_radius=radius / unit_m, max_fragments=budget,
             unit_m=unit_m, seed=ctx.seed_for(path),
         )
@@ -225,8 +225,8 @@ class FractureProcessor(Processor):
         by_building: dict = {}
         for k, info in enumerate(infos):
             by_building.setdefault(info["building"], []).append(k)
-        gap = ctx.params["contact_gap"] / mpu
-        tol_anchor = ctx.params["anchor_tolerance"] / mpu
+        gap = ctx.params["contactGap"] / mpu
+        tol_anchor = ctx.params["anchorTolerance"] / mpu
         for bpath in sorted(by_building):
             ks = by_building[bpath]
             entries = []  # (part k, fragment i)

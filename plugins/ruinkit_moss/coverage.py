@@ -24,7 +24,7 @@ class CoverageModel:
     height_weight : beta in ``(1 - beta) + beta * (1 - hn)``; 1 is the reference formula.
     up_weight, down_weight : gain on up-facing and loss on down-facing surfaces (|n . up|).
     occlusion_weight : gain in crevices, times the ambient occlusion in [0, 1].
-    ground_weight, ground_distance : gain near the ground, fading over ``ground_distance``
+    ground_weight, ground_distance : gain near the ground, fading over ``groundDistance``
         metres (e-folding length).
     vegetation_weight, vegetation_distance : the same near trees and other vegetation.
     """

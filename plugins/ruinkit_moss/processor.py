@@ -78,33 +78,33 @@ class MossProcessor(Processor):
         Param("onset", float, 0.0, "Year moss starts to grow.", min=0, schema_attr="ruin:moss:onset"),
         Param("color", Vec3, Vec3((0.22, 0.32, 0.12)), "Moss colour (linear RGB).",
               schema_attr="ruin:moss:color"),
-        Param("full_years", float, 40.0, "Years to full coverage at the bottom of an open vertical "
+        Param("fullYears", float, 40.0, "Years to full coverage at the bottom of an open vertical "
               "wall at strength 1; favourable spots get there sooner.", min=0.01),
-        Param("height_weight", float, 0.7, "beta: weight of the reference height term (1 = pure "
+        Param("heightWeight", float, 0.7, "beta: weight of the reference height term (1 = pure "
               "(1 - h)).", min=0, max=1),
-        Param("up_weight", float, 0.8, "Extra growth on up-facing surfaces.", min=0),
-        Param("down_weight", float, 0.7, "Less growth on down-facing surfaces.", min=0, max=1),
+        Param("upWeight", float, 0.8, "Extra growth on up-facing surfaces.", min=0),
+        Param("downWeight", float, 0.7, "Less growth on down-facing surfaces.", min=0, max=1),
         Param("occlusion", bool, True, "Ambient occlusion cue (Embree rays): crevices gather more."),
-        Param("occlusion_weight", float, 0.8, "Extra growth in fully occluded crevices.", min=0),
-        Param("occlusion_rays", int, 16, "Rays per vertex for the occlusion cue.", min=1, max=256),
-        Param("occlusion_radius", float, 1.0, "Metres within which a hit counts as occlusion.", min=1e-4),
-        Param("ray_budget", int, 8_000_000, "Most occlusion rays per pose; above it fewer rays per "
+        Param("occlusionWeight", float, 0.8, "Extra growth in fully occluded crevices.", min=0),
+        Param("occlusionRays", int, 16, "Rays per vertex for the occlusion cue.", min=1, max=256),
+        Param("occlusionRadius", float, 1.0, "Metres within which a hit counts as occlusion.", min=1e-4),
+        Param("rayBudget", int, 8_000_000, "Most occlusion rays per pose; above it fewer rays per "
               "vertex, then a subset of vertices.", min=1),
-        Param("ground_weight", float, 0.6, "Extra growth near the ground.", min=0),
-        Param("ground_distance", float, 1.5, "Metres over which the ground cue fades.", min=0),
-        Param("vegetation_weight", float, 0.4, "Extra growth near trees and other vegetation.", min=0),
-        Param("vegetation_distance", float, 3.0, "Metres over which the vegetation cue fades.", min=0),
-        Param("sample_years", float, 5.0, "Years between time samples (USD interpolates between).",
+        Param("groundWeight", float, 0.6, "Extra growth near the ground.", min=0),
+        Param("groundDistance", float, 1.5, "Metres over which the ground cue fades.", min=0),
+        Param("vegetationWeight", float, 0.4, "Extra growth near trees and other vegetation.", min=0),
+        Param("vegetationDistance", float, 3.0, "Metres over which the vegetation cue fades.", min=0),
+        Param("sampleYears", float, 5.0, "Years between time samples (USD interpolates between).",
               min=0.01),
         Param("props", bool, False, "Also grow moss on props."),
         Param("ground", bool, False, "Also grow moss on the ground meshes."),
         Param("texture", str, "", "A tileable moss texture; empty generates one."),
-        Param("tile_size", int, 256, "Size in pixels of the generated moss tile.", min=8, max=4096),
-        Param("tile_repeats", float, 8.0, "Moss tile repeats per UV unit.", min=0.01),
+        Param("tileSize", int, 256, "Size in pixels of the generated moss tile.", min=8, max=4096),
+        Param("tileRepeats", float, 8.0, "Moss tile repeats per UV unit.", min=0.01),
         Param("bake", bool, True, "Bake moss-blended copies of the base textures."),
-        Param("bake_epochs", int, 3, "How many baked textures per material over the timeline.", min=1,
+        Param("bakeEpochs", int, 3, "How many baked textures per material over the timeline.", min=1,
               max=32),
-        Param("bake_resolution", int, 1024, "Largest side of a baked texture in pixels.", min=8, max=8192),
+        Param("bakeResolution", int, 1024, "Largest side of a baked texture in pixels.", min=8, max=8192),
     )
 
     def describe(self, ctx) -> list[str]:
@@ -119,12 +119,12 @@ class MossProcessor(Processor):
 # ----------------------------------------------------------------------------- reading
 
 def _model(params) -> CoverageModel:
-    return CoverageModel(full_years=params["full_years"], height_weight=params["height_weight"],
-                         up_weight=params["up_weight"], down_weight=params["down_weight"],
-                         occlusion_weight=params["occlusion_weight"] if params["occlusion"] else 0.0,
-                         ground_weight=params["ground_weight"], ground_distance=params["ground_distance"],
-                         vegetation_weight=params["vegetation_weight"],
-                         vegetation_distance=params["vegetation_distance"])
+    return CoverageModel(full_years=params["fullYears"], height_weight=params["heightWeight"],
+                         up_weight=params["upWeight"], down_weight=params["downWeight"],
+                         occlusion_weight=params["occlusionWeight"] if params["occlusion"] else 0.0,
+                         ground_weight=params["groundWeight"], ground_distance=params["groundDistance"],
+                         vegetation_weight=params["vegetationWeight"],
+                         vegetation_distance=params["vegetationDistance"])
 
 
 def _visible_meshes(root: Usd.Prim) -> list[Usd.Prim]:
@@ -381,10 +381,10 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
     scene_min = min(float(t.points0[:, up_i].min()) for t in targets)
     ground = _ground_level(ctx, up_i, t0, scene_min)
     boxes = _vegetation_boxes(ctx, t0)
-    use_occ = params["occlusion"] and params["occlusion_weight"] > 0
+    use_occ = params["occlusion"] and params["occlusionWeight"] > 0
     if use_occ and not have_embree():
         raise RuinkitError("moss occlusion needs embreex: pip install embreex, or --set moss.occlusion=false")
-    radius = params["occlusion_radius"] / mpu
+    radius = params["occlusionRadius"] / mpu
     offset = 1e-3 / mpu
 
     def occlusion_for(occluders, pts_list, nrm_list, key) -> list[np.ndarray]:
@@ -392,8 +392,8 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
             return [None] * len(pts_list)
         sizes = [len(p) for p in pts_list]
         pts, nrm = np.concatenate(pts_list), np.concatenate(nrm_list)
-        occ, _ = ambient_occlusion(occluders, pts, nrm, rays=params["occlusion_rays"], radius=radius,
-                                   offset=offset, budget=params["ray_budget"], rng=ctx.rng(key))
+        occ, _ = ambient_occlusion(occluders, pts, nrm, rays=params["occlusionRays"], radius=radius,
+                                   offset=offset, budget=params["rayBudget"], rng=ctx.rng(key))
         return np.split(occ, np.cumsum(sizes)[:-1])
 
     def weights(t, pts, nrm, occ):
@@ -492,7 +492,7 @@ def _author(ctx, targets: list[_Target]) -> None:
     if not targets:
         return
     model = _model(params)
-    years = _sample_years(tl, params["sample_years"])
+    years = _sample_years(tl, params["sampleYears"])
     codes = [_code(tl, y) for y in years]
     root = _default_root(stage)
     t0 = Usd.TimeCode(0.0)
@@ -580,7 +580,7 @@ def _author(ctx, targets: list[_Target]) -> None:
         tex_dir = Path(out_dir) / TEXTURE_DIR
         if tile is None:
             colors = sorted({tuple(np.round(t.color, 6)) for t in targets})
-            tile = T.moss_tile(params["tile_size"], colors[0], ctx.rng("moss_tile"))
+            tile = T.moss_tile(params["tileSize"], colors[0], ctx.rng("moss_tile"))
         tile_path = tex_dir / "moss_tile.png"
         T.write_image(tile_path, tile)
         tile_rel = f"./{TEXTURE_DIR}/moss_tile.png"
@@ -642,7 +642,7 @@ def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path, model) -> None:
     most COVERAGE_GRID texels a side (coverage is smooth), then resized to the texture.
     """
     params, tl = ctx.params, ctx.timeline
-    n = params["bake_epochs"]
+    n = params["bakeEpochs"]
     bake_years = [(k + 0.5) * tl.years / n for k in range(n)]
     shown_from = [k * tl.years / n for k in range(n)]
     task = ctx.progress.task("baking textures", total=len(mats))
@@ -652,7 +652,7 @@ def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path, model) -> None:
         if img is None:
             continue
         h, w = img.shape[:2]
-        scale = min(1.0, params["bake_resolution"] / max(h, w))
+        scale = min(1.0, params["bakeResolution"] / max(h, w))
         if scale < 1.0:
             hh, ww = max(1, int(h * scale)), max(1, int(w * scale))
             ys = np.minimum((np.arange(hh) + 0.5) / hh * h, h - 1).astype(int)
@@ -684,7 +684,7 @@ def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path, model) -> None:
         gh, gw = min(h, side), min(w, side)
         total, count = T.rasterise(uv_all, val_all, gw, gh)
         cov = T.coverage_map(total, count)
-        moss = T.tile_to(tile, h, w, params["tile_repeats"])
+        moss = T.tile_to(tile, h, w, params["tileRepeats"])
         name = Sdf.Path(mm.path).name
         for k in range(n):
             out = T.blend(img, moss, T.upsample(cov[..., k], h, w))
@@ -824,7 +824,7 @@ def _write_material(layer, mm: _MossMaterial, amount: np.ndarray, codes, tl, til
     if tile_rel:
         muv = _shader(layer, f"{p}/MtlxMossUV", "ND_multiply_vector2FA")
         _input(muv, "in1", V.Float2, connect=f"{p}/MtlxTexcoord.outputs:out")
-        _input(muv, "in2", V.Float, value=float(params["tile_repeats"]))
+        _input(muv, "in2", V.Float, value=float(params["tileRepeats"]))
         _output(muv, "out", V.Float2)
         moss = _shader(layer, f"{p}/MtlxMoss", "ND_image_color3")
         _input(moss, "file", V.Asset, value=Sdf.AssetPath(tile_rel))

@@ -37,7 +37,7 @@ def species_of(name: str, authored: str | None) -> str:
 
 def tree_scale(years: np.ndarray, rate: float, max_scale: float) -> np.ndarray:
     """Scale of a grown tree at each year: starts at 1 with slope ``rate`` and saturates at
-    ``max_scale`` (``1 + (m - 1)(1 - exp(-rate t / (m - 1)))``); never decreases.
+    ``maxScale`` (``1 + (m - 1)(1 - exp(-rate t / (m - 1)))``); never decreases.
 
     years : (k,) float >= 0. Returns (k,) float.
     """

@@ -32,38 +32,38 @@ class TreesProcessor(Processor):
     version = "1"
     after = ("fracture", "collapse", "ivy")
     params = (
-        Param("grow_trees", bool, True, "Grow the scene's trees (off keeps them as they are)."),
+        Param("growTrees", bool, True, "Grow the scene's trees (off keeps them as they are)."),
         Param("enabled", bool, True, "Whether a tree grows (per prim: ruin:growth:enabled).",
               schema_attr="ruin:growth:enabled"),
         Param("rate", float, 0.03, "Relative scale a tree gains per year at first, when neither the "
               "prim nor its species says.", min=0, max=10),
-        Param("max_scale", float, 2.0, "Largest scale a tree reaches, when neither the prim nor its "
+        Param("maxScale", float, 2.0, "Largest scale a tree reaches, when neither the prim nor its "
               "species says.", min=1, max=100),
         Param("vegetation", bool, True, "Grow new vegetation on open ground and rubble."),
         Param("density", float, 0.3, "New plants per square metre of open ground at full takeover "
               "(per ground prim: ruin:growth:vegetationDensity).", min=0, max=100,
               schema_attr="ruin:growth:vegetationDensity"),
-        Param("rubble_density", float, 2.0, "New plants per square metre of rubble top.", min=0, max=100),
+        Param("rubbleDensity", float, 2.0, "New plants per square metre of rubble top.", min=0, max=100),
         Param("onset", float, 2.0, "Year the first new plants appear.", min=0),
-        Param("takeover_years", float, 30.0, "Years over which new plants keep appearing.", min=0.01),
+        Param("takeoverYears", float, 30.0, "Years over which new plants keep appearing.", min=0.01),
         Param("clearance", float, 0.25, "No new plant closer than this (metres) to a standing wall.",
               min=0),
-        Param("max_instances", int, 20000, "Most new plants per instancer (ground, rubble).", min=1),
-        Param("sample_years", float, 2.0, "Years between time samples.", min=0.01),
+        Param("maxInstances", int, 20000, "Most new plants per instancer (ground, rubble).", min=1),
+        Param("sampleYears", float, 2.0, "Years between time samples.", min=0.01),
     )
 
     def describe(self, ctx) -> list[str]:
-        return [f"{len(ctx.scene.trees)} tree(s) grow" if ctx.params["grow_trees"] else "tree growth off",
+        return [f"{len(ctx.scene.trees)} tree(s) grow" if ctx.params["growTrees"] else "tree growth off",
                 f"vegetation on {len(ctx.scene.ground)} ground prim(s) and rubble"
                 if ctx.params["vegetation"] else "no new vegetation"]
 
     def run(self, ctx) -> None:
         tl = ctx.timeline
-        years = np.arange(0.0, tl.years + 1e-9, ctx.params["sample_years"])
+        years = np.arange(0.0, tl.years + 1e-9, ctx.params["sampleYears"])
         if years[-1] < tl.years - 1e-9:
             years = np.append(years, tl.years)
         codes = [round(float(tl.timecode(y)), 6) for y in years]
-        trees = _plan_trees(ctx, years) if ctx.params["grow_trees"] else []
+        trees = _plan_trees(ctx, years) if ctx.params["growTrees"] else []
         veg = _plan_vegetation(ctx, years) if ctx.params["vegetation"] else []
         root = _root_path(ctx.stage) if veg else None
         # instancer positions are in the root prim's space (read now: no Usd calls in the block)
@@ -115,7 +115,7 @@ def _plan_trees(ctx, years: np.ndarray) -> list[_TreePlan]:
         if species in G.SPECIES and species != "generic":
             d_rate, d_max = G.SPECIES[species]
         else:
-            d_rate, d_max = ctx.params["rate"], ctx.params["max_scale"]
+            d_rate, d_max = ctx.params["rate"], ctx.params["maxScale"]
         rate = float(d_rate if rate is None else rate)
         max_scale = float(d_max if max_scale is None else max_scale)
         if not (np.isfinite(rate) and np.isfinite(max_scale)) or rate < 0 or max_scale <= 0:
@@ -298,10 +298,10 @@ def _plan_vegetation(ctx, years: np.ndarray) -> list[dict]:
                 tris = tris[G.triangle_normals(tris) @ up >= GROUND_FACING]
                 area_m2 = G.triangle_areas(tris).sum() * mpu * mpu
                 density = float(ctx.param_for(mesh, "density"))
-                n = int(min(params["max_instances"], round(density * area_m2)))
+                n = int(min(params["maxInstances"], round(density * area_m2)))
                 rng = ctx.rng("ground:" + str(mesh.GetPath()))
                 pts, _ = G.sample_on_triangles(tris, n, rng)
-                birth = params["onset"] + params["takeover_years"] * rng.random(len(pts))
+                birth = params["onset"] + params["takeoverYears"] * rng.random(len(pts))
                 cand.append((pts, birth, rng))
         if cand:
             groups.append(("Ground", cand, 0))
@@ -311,10 +311,10 @@ def _plan_vegetation(ctx, years: np.ndarray) -> list[dict]:
             top = tris[G.triangle_normals(tris) @ up >= RUBBLE_FACING]
             area_m2 = G.triangle_areas(top).sum() * mpu * mpu
             rng = ctx.rng("rubble:" + path)
-            n = int(rng.poisson(params["rubble_density"] * area_m2))
+            n = int(rng.poisson(params["rubbleDensity"] * area_m2))
             pts, _ = G.sample_on_triangles(top, n, rng)
             start = max(settle, params["onset"])
-            birth = start + 0.5 * params["takeover_years"] * rng.random(len(pts))
+            birth = start + 0.5 * params["takeoverYears"] * rng.random(len(pts))
             cand.append((pts, birth, rng))
         groups.append(("Rubble", cand, 1))
     out = []
@@ -323,8 +323,8 @@ def _plan_vegetation(ctx, years: np.ndarray) -> list[dict]:
         birth = np.concatenate([c[1] for c in cand]) if cand else np.zeros(0)
         rngs = [c[2] for c in cand]
         sizes = [len(c[0]) for c in cand]
-        if len(pts) > params["max_instances"]:
-            keep = np.sort(ctx.rng(name + ":cap").choice(len(pts), params["max_instances"], replace=False))
+        if len(pts) > params["maxInstances"]:
+            keep = np.sort(ctx.rng(name + ":cap").choice(len(pts), params["maxInstances"], replace=False))
         else:
             keep = np.arange(len(pts))
         # species, size, growth time and yaw, drawn from each source's own generator
