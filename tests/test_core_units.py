@@ -184,3 +184,14 @@ def test_convex_quads_are_split_on_a_diagonal_and_concave_ones_clipped():
     b = pts[tris[:, 2]] - pts[tris[:, 0]]
     areas = 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
     assert np.isclose(areas[:2].sum(), 1.0) and np.isclose(areas[2:].sum(), 1.0)
+
+
+def test_installed_processors_spell_parameters_in_camel_case():
+    found, broken = registry.discover()
+    assert not broken, broken
+    import re
+
+    for name, cls in found.items():
+        for p in cls.params:
+            assert re.fullmatch(r"[a-z][a-zA-Z0-9]*", p.name), f"{name}.{p.name}"
+            assert p.doc, f"{name}.{p.name} has no doc"

@@ -255,7 +255,7 @@ class FractureProcessor(Processor):
                 pair_area[key] = pair_area.get(key, 0.0) + a
             neighbors = [[] for _ in entries]
             for (i, j), a in sorted(pair_area.items()):
-                if a <= 0:
+                if a <= 0 or i == j:  # a non-convex fragment's faces may face each other
                     continue
                 neighbors[i].append((j, a))
                 neighbors[j].append((i, a))
