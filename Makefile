@@ -26,7 +26,7 @@ system-deps:
 	fi
 
 demo: $(STAMP)
-	$(BIN)/ruinkit apply samples/town/town.usda -o out/town.ruin.usda
+	$(BIN)/ruinkit apply samples/town/town.usda -o out/town.ruin.usda --jobs 2
 	$(BIN)/ruinkit inspect out/town.ruin.usda
 	$(BIN)/ruinkit render out/town.ruin.usda --frames 0,10,25,50 -o out/town.contact.png
 

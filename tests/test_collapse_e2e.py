@@ -30,7 +30,7 @@ def house(tmp_path_factory):
     base, _ = cs.write_scene(tmp / "scene", [front, door])
     out = tmp / "out" / "r.usda"
     res = ruinkit.apply(base, out, only=["fracture", "collapse"], seed=3, timeline=TL,
-                        settings={"fracture": {"fragment_size": 0.45},
+                        settings={"fracture": {"fragmentSize": 0.45},
                                   "collapse": {"onset": 2.0, "events": 3, "destruction": 0.4}})
     return out, Usd.Stage.Open(str(out)), res
 

@@ -1,0 +1,117 @@
+"""The whole pipeline with the real processors on the bundled sample town (issue 2's proof)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pytest
+from pxr import Sdf, Usd
+
+import ruinkit
+from ruinkit import registry
+from ruinkit.cli import main
+from ruinkit.pipeline import layers_dir
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+TOWN = REPO / "samples" / "town" / "town.usda"
+BUILTIN = ("fracture", "collapse", "ivy", "moss", "trees")
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def town_ruin(tmp_path_factory):
+    found, broken = registry.discover()
+    assert not broken, broken
+    before = _digests(TOWN.parent)
+    out = tmp_path_factory.mktemp("town") / "town.ruin.usda"
+    code = main(["-q", "apply", str(TOWN), "-o", str(out), "--seed", "0"])
+    assert code == 0
+    return out, before
+
+
+def test_builtin_processors_are_installed():
+    found, _ = registry.discover()
+    assert set(BUILTIN) <= set(found)
+
+
+def test_root_lists_one_layer_per_processor_then_the_base(town_ruin):
+    out, _ = town_ruin
+    root = Sdf.Layer.FindOrOpen(str(out))
+    subs = list(root.subLayerPaths)
+    assert subs[-1].endswith("samples/town/town.usda") and not Path(subs[-1]).is_absolute()
+    mains = [Path(s).stem for s in subs[:-1] if "." not in Path(s).stem]
+    assert mains == ["trees", "moss", "ivy", "collapse", "fracture"]
+    stage = Usd.Stage.Open(str(out))
+    assert stage.GetPrimAtPath("/Town")
+
+
+def test_base_files_are_byte_identical(town_ruin):
+    _, before = town_ruin
+    assert _digests(TOWN.parent) == before
+
+
+def test_inspect_and_validate(town_ruin, capsys):
+    out, _ = town_ruin
+    assert main(["inspect", str(out)]) == 0
+    text = capsys.readouterr().out
+    for name in BUILTIN:
+        assert f"{name} " in text
+    assert main(["validate", str(out)]) == 0
+    assert " 0 error(s)" in capsys.readouterr().out
+
+
+def test_sample_buildings_carry_the_schema(town_ruin):
+    stage = Usd.Stage.Open(str(TOWN))
+    buildings = [p for p in stage.GetPrimAtPath("/Town/Buildings").GetChildren()]
+    assert len(buildings) == 9
+    assert all(p.HasAPI("RuinDestructibleAPI") for p in buildings)
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path):
+    one = "/Town/Buildings/Building_09"
+    outs = []
+    for name, seed in (("a", 1), ("b", 1), ("c", 2)):
+        out = tmp_path / name / "r.usda"
+        ruinkit.apply(TOWN, out, seed=seed, include=[one])
+        outs.append({f.name: f.read_bytes() for f in sorted(layers_dir(out).glob("*.usdc"))})
+    assert outs[0] == outs[1]
+    assert outs[0]["fracture.usdc"] != outs[2]["fracture.usdc"]
+
+
+def test_fragment_adjacency_is_consistent(town_ruin):
+    out, _ = town_ruin
+    stage = Usd.Stage.Open(str(out))
+    count = 0
+    links = {}
+    for prim in stage.Traverse():
+        if not prim.HasAPI("RuinFragmentAPI"):
+            continue
+        count += 1
+        targets = prim.GetRelationship("ruin:fragment:neighbors").GetTargets()
+        areas = prim.GetAttribute("ruin:fragment:contactAreas").Get() or []
+        assert len(targets) == len(areas), prim.GetPath()
+        assert prim.GetPath() not in targets, prim.GetPath()
+        links[prim.GetPath()] = set(targets)
+    assert count > 1000
+    for a, targets in links.items():
+        for b in targets:
+            assert a in links[b], f"{a} -> {b} is one-sided"
+
+
+def test_kenney_street_ruins_end_to_end(tmp_path):
+    """Real third-party assets (Y up, few closed pieces) through every processor."""
+    scene = REPO / "samples" / "kenney" / "kenney.usda"
+    out = tmp_path / "k.ruin.usda"
+    assert main(["-q", "apply", str(scene), "-o", str(out), "--jobs", "2"]) == 0
+    assert main(["-q", "validate", str(out)]) == 0
+    stage = Usd.Stage.Open(str(out))
+    frags = [p for p in stage.Traverse() if p.HasAPI("RuinFragmentAPI")]
+    assert len(frags) > 500
+    assert {p.GetAttribute("ruin:fragment:method").Get() for p in frags} == {"shell", "volume"}
