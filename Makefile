@@ -25,17 +25,6 @@ system-deps:
 	  else echo "warning: missing system packages:$$missing (previews need them)"; fi; \
 	fi
 
-demo: $(STAMP)
-	$(BIN)/ruinkit apply samples/town/town.usda -o out/town.ruin.usda --jobs 2
-	$(BIN)/ruinkit inspect out/town.ruin.usda
-	$(BIN)/ruinkit render out/town.ruin.usda --frames 0,10,25,50 -o out/town.contact.png
-
-test: $(STAMP)
-	$(BIN)/python -m pytest -q
-
-bench: $(STAMP)
-	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done
-
 # Interoperability: Blender 5.0 as a Python module (bpy, GPL-3: a test tool in its own venv,
 # never a ruinkit dependency) plays the tiny test ruin and, when present, out/town.ruin.usda.
 BLENDER_VENV := .venv-blender
@@ -45,6 +34,18 @@ $(BLENDER_VENV)/.installed-stamp:
 	$(PYTHON311) -m venv $(BLENDER_VENV)
 	$(BLENDER_VENV)/bin/python -m pip install -q bpy==5.0.1 "numpy<2"
 	touch $@
+
+demo: $(STAMP)
+	$(BIN)/ruinkit apply samples/town/town.usda -o out/town.ruin.usda --jobs 2
+	$(BIN)/ruinkit inspect out/town.ruin.usda
+	$(BIN)/ruinkit render out/town.ruin.usda --frames 0,10,25,50 -o out/town.contact.png
+
+# The suite includes the Blender interoperability test, so its venv is part of the set-up.
+test: $(STAMP) $(BLENDER_VENV)/.installed-stamp
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done
 
 interop: $(STAMP) $(BLENDER_VENV)/.installed-stamp
 	RUINKIT_INTEROP_RUIN=$$( [ -f out/town.ruin.usda ] && echo out/town.ruin.usda ) \
