@@ -110,29 +110,58 @@ def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | Non
     U = np.cross(ref, pn)
     U /= np.linalg.norm(U, axis=1)[:, None]
     Vv = np.cross(pn, U)
+    # every triangle corner in its patch's 2D frame, for all patches at once (the origin is the
+    # first corner of the patch's lowest row; ``order`` is stable, so that row comes first)
+    origin = points[tris[first_row, 0]]
+    d = points[tris] - origin[labels][:, None, :]
+    Ul, Vl = U[labels][:, None, :], Vv[labels][:, None, :]
+    corner2 = np.stack([(d * Ul).sum(axis=2), (d * Vl).sum(axis=2)], axis=2).tolist()  # (t, 3, 2)
+    tl_all = tris.tolist()
     patches = []
     for k in range(ncomp):
-        rows = np.sort(order[bounds[k]:bounds[k + 1]])
-        p = Patch(rows, pn[k], points[tris[rows[0], 0]].copy(), U[k], Vv[k], float(parea[k]), pc[k])
-        _convex_split(points, tris, p)
+        rows = order[bounds[k]:bounds[k + 1]]
+        p = Patch(rows, pn[k], origin[k].copy(), U[k], Vv[k], float(parea[k]), pc[k])
+        _convex_split(tl_all, corner2, p)
         patches.append(p)
     return patches
 
 
-def _convex_split(points: np.ndarray, tris: np.ndarray, patch: Patch) -> None:
-    """Greedy merge of the patch's triangles into convex polygons, across the longest edges first."""
-    rows = patch.tris
-    tl = tris[rows].tolist()
-    loops = {k: tl[k] for k in range(len(rows))}
-    members = {k: [int(r)] for k, r in enumerate(rows.tolist())}
-    if len(rows) == 1:
-        patch.loops = [[int(i) for i in loops[0]]]
-        patch.loop_tris = [members[0]]
+def _convex_split(tl_all: list, corner2: list, patch: Patch) -> None:
+    """Greedy merge of the patch's triangles into convex polygons, across the longest edges first.
+
+    tl_all : all triangles as lists of vertex ids; corner2 : their corners in the patch frames.
+    """
+    rows_l = patch.tris.tolist()
+    tl = [tl_all[r] for r in rows_l]
+    if len(rows_l) == 1:
+        patch.loops = [list(tl[0])]
+        patch.loop_tris = [[rows_l[0]]]
         return
-    verts = np.unique(tris[rows])
-    Q = (points[verts] - patch.origin) @ np.stack([patch.u, patch.v], axis=1)
-    uv = dict(zip(verts.tolist(), map(tuple, Q.tolist())))
-    owner = list(range(len(rows)))
+    uv = {}
+    for r, tri in zip(rows_l, tl):
+        c2 = corner2[r]
+        uv[tri[0]], uv[tri[1]], uv[tri[2]] = tuple(c2[0]), tuple(c2[1]), tuple(c2[2])
+    scale = max(max(abs(x) for x, _ in uv.values()), max(abs(y) for _, y in uv.values()), 1e-300)
+    if len(rows_l) == 2 and len(set(tl[0])) == 3 and len(set(tl[1])) == 3:
+        # the common case (a quad split in two): one shared edge at most
+        common = set(tl[0]) & set(tl[1])
+        if len(common) < 2:
+            patch.loops = [list(tl[0]), list(tl[1])]
+            patch.loop_tris = [[rows_l[0]], [rows_l[1]]]
+            return
+        if len(common) == 2:
+            a, b = sorted(common)
+            merged = _merge(list(tl[0]), list(tl[1]), a, b)
+            if merged is not None and _is_convex(merged, uv, scale):
+                patch.loops = [merged]
+                patch.loop_tris = [sorted(rows_l)]
+            else:
+                patch.loops = [list(tl[0]), list(tl[1])]
+                patch.loop_tris = [[rows_l[0]], [rows_l[1]]]
+            return
+    loops = {k: list(tl[k]) for k in range(len(rows_l))}
+    members = {k: [r] for k, r in enumerate(rows_l)}
+    owner = list(range(len(rows_l)))
 
     def find(x):
         while owner[x] != x:
@@ -148,7 +177,6 @@ def _convex_split(points: np.ndarray, tris: np.ndarray, patch: Patch) -> None:
     shared = [(e, ks) for e, ks in edges.items() if len(ks) == 2]
     shared.sort(key=lambda item: -((uv[item[0][0]][0] - uv[item[0][1]][0]) ** 2
                                    + (uv[item[0][0]][1] - uv[item[0][1]][1]) ** 2))
-    scale = max(max(abs(x) for x, _ in uv.values()), max(abs(y) for _, y in uv.values()), 1e-300)
     for (a, b), (k1, k2) in shared:
         p1, p2 = find(k1), find(k2)
         if p1 == p2:
