@@ -554,7 +554,8 @@ def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
                     outlines.append((pa, None, None, pa.loop_tris[li], loop))
             _emit(ctx, outlines, k, convex=len(outlines) == 1)
     _edge_contacts(edge_recs, frags, task.thickness, tol, wp)
-    built = build_fragments([p.item for p in frags], src, task.unit_m)
+    items = _frusta_batch([p.item for p in frags], task.thickness, task.shrink)
+    built = build_fragments(items, src, task.unit_m)
     for f, p in zip(built, frags):
         f.contacts = p.contacts
     return built
@@ -686,8 +687,82 @@ def _emit(ctx, outlines, k, convex: bool):
     src_tri = np.concatenate(tri_list)
     nrm = np.concatenate(nrm_list)
     sizes = np.asarray(sizes)
-    V, counts, idx, ct = _frusta(O, src_tri, nrm, sizes, task.thickness, task.shrink)
-    ctx.frags.append(_Pending((V, (counts, idx), ct, "shell", k, convex), bis))
+    # the frusta themselves are built for all fragments at once (:func:`_frusta_batch`)
+    ctx.frags.append(_Pending((O, src_tri, nrm, sizes, k, convex), bis))
+
+
+def _frusta_batch(raws: list, thickness: float, shrink: float) -> list:
+    """Frusta of many shell fragments in one vectorised pass.
+
+    raws : [(O, src_tri, nrm, sizes, piece, convex)] as :func:`_emit` collects them. The back
+    corners of every outline are computed at once (outlines are independent, so the values are
+    those of a per-fragment pass) and the face topology, which depends on the outline sizes
+    only, is shared between fragments of the same sizes. Returns :func:`build_fragments` items.
+    """
+    if not raws:
+        return []
+    O = np.concatenate([r[0] for r in raws])
+    nrm = np.concatenate([r[2] for r in raws])
+    sizes = np.concatenate([np.asarray(r[3], np.int64) for r in raws])
+    Bk = _back_corners(O, nrm, sizes, thickness, shrink)
+    topo: dict = {}
+    out = []
+    c = 0
+    for Of, src_tri, _, sz, piece, convex in raws:
+        m = len(Of)
+        key = tuple(sz.tolist()) if isinstance(sz, np.ndarray) else tuple(sz)
+        t = topo.get(key)
+        if t is None:
+            t = topo[key] = _frustum_topology(np.asarray(sz, np.int64))
+        ct = np.full(6 * m, -1, np.int64)
+        ct[:m] = src_tri
+        out.append((np.vstack([Of, Bk[c:c + m]]), t, ct, "shell", piece, convex))
+        c += m
+    return out
+
+
+def _back_corners(O, nrm, sizes, thickness, shrink):
+    """Back-face corners of convex outlines: each corner moved inward by ``thickness`` and
+    shrunk by ``shrink`` about its outline's area centroid (see :func:`_frusta`)."""
+    L = len(sizes)
+    m = len(O)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    loop_of = np.repeat(np.arange(L), sizes)
+    nxt = np.arange(m) + 1
+    nxt[starts + sizes - 1] = starts
+    # area-weighted centroid of each outline (fan about its first corner)
+    first = O[starts[loop_of]]
+    a, b = O - first, O[nxt] - first
+    cr = np.empty_like(a)  # np.cross, without its per-call overhead (same arithmetic)
+    cr[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    cr[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    cr[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    w = np.einsum("ij,ij->i", cr, nrm)
+    wsum = np.bincount(loop_of, w, minlength=L)
+    cx = np.stack([np.bincount(loop_of, w * (a + b)[:, c], minlength=L) for c in range(3)], axis=1)
+    cen = first[starts] + cx / (3.0 * np.where(np.abs(wsum) > 0, wsum, 1.0))[:, None]
+    flat = np.abs(wsum) <= 0
+    if flat.any():
+        cen[flat] = np.stack([np.bincount(loop_of, O[:, c], minlength=L) for c in range(3)], axis=1)[flat] / sizes[flat, None]
+    C = cen[loop_of]
+    return C + (O - C) * (1.0 - shrink) - nrm * thickness
+
+
+def _frustum_topology(sizes):
+    """(face_counts, face_indices) of the frusta over outlines of ``sizes`` corners: outer loops,
+    back loops (reversed), then one quad per outline edge; vertices are [outer corners, back corners]."""
+    L = len(sizes)
+    m = int(sizes.sum())
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    loop_of = np.repeat(np.arange(L), sizes)
+    k = np.arange(m)
+    nxt = k + 1
+    nxt[starts + sizes - 1] = starts
+    rev = starts[loop_of] + (starts[loop_of] + sizes[loop_of] - 1 - k)
+    quads = np.stack([nxt, k, m + k, m + nxt], axis=1).ravel()
+    counts = np.concatenate([sizes, sizes, np.full(m, 4)])
+    idx = np.concatenate([k, m + rev, quads])
+    return counts, idx
 
 
 def _frusta(O, src_tri, nrm, sizes, thickness, shrink):
@@ -697,35 +772,10 @@ def _frusta(O, src_tri, nrm, sizes, thickness, shrink):
     src_tri : (m,) source triangle of each corner; nrm : (m, 3) the loop's normal per corner;
     sizes : (L,) corners per loop. Returns (V, face_counts, face_indices, corner_tri).
     """
-    L = len(sizes)
+    sizes = np.asarray(sizes, np.int64)
     m = len(O)
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    loop_of = np.repeat(np.arange(L), sizes)
-    k = np.arange(m)
-    nxt = k + 1
-    nxt[starts + sizes - 1] = starts
-    # area-weighted centroid of each outline (fan about its first corner)
-    first = O[starts[loop_of]]
-    a, b = O - first, O[nxt] - first
-    cr = np.cross(a, b)
-    w = np.einsum("ij,ij->i", cr, nrm)
-    wsum = np.bincount(loop_of, w, minlength=L)
-    cx = np.stack([np.bincount(loop_of, w * (a + b)[:, c], minlength=L) for c in range(3)], axis=1)
-    cen = first[starts] + cx / (3.0 * np.where(np.abs(wsum) > 0, wsum, 1.0))[:, None]
-    flat = np.abs(wsum) <= 0
-    if flat.any():
-        cen[flat] = np.stack([np.bincount(loop_of, O[:, c], minlength=L) for c in range(3)], axis=1)[flat] / sizes[flat, None]
-    C = cen[loop_of]
-    Bk = C + (O - C) * (1.0 - shrink) - nrm * thickness
-    V = np.vstack([O, Bk])
-    # faces: outer loops, back loops (reversed), then one quad per outline edge
-    outer_idx = k
-    rev = starts[loop_of] + (starts[loop_of] + sizes[loop_of] - 1 - k)
-    back_idx = m + rev
-    quads = np.stack([nxt, k, m + k, m + nxt], axis=1).ravel()
-    counts = np.concatenate([sizes, sizes, np.full(m, 4)])
-    # interleave per loop is not needed: order outer loops, back loops, sides
-    idx = np.concatenate([outer_idx, back_idx, quads])
+    V = np.vstack([O, _back_corners(O, nrm, sizes, thickness, shrink)])
+    counts, idx = _frustum_topology(sizes)
     corner_tri = np.concatenate([src_tri, np.full(m, -1), np.full(4 * m, -1)])
     return V, counts, idx, corner_tri
 
