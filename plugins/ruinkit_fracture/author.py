@@ -170,6 +170,33 @@ class FragmentWriter:
             self.templates[key] = path
         return path
 
+    def prepare(self, frags: list) -> None:
+        """Convert the arrays of all ``frags`` (one part) for :meth:`write` in a few large numpy
+        passes instead of a handful of small conversions per fragment (same values)."""
+        self._pre = {}
+        if not frags or any(len(f.points) == 0 or len(f.face_counts) == 0 for f in frags):
+            return
+        def cut(arrays, dtype):
+            sizes = np.array([len(a) for a in arrays])
+            flat = np.ascontiguousarray(np.concatenate(arrays), dtype)
+            ends = np.cumsum(sizes).tolist()
+            return flat, [0] + ends[:-1], ends, sizes
+        P, ps, pe, pn = cut([f.points for f in frags], np.float64)
+        C = np.array([f.centroid for f in frags], np.float64)
+        rel = P - np.repeat(C, pn, axis=0)
+        lo = np.minimum.reduceat(rel, ps, axis=0)
+        hi = np.maximum.reduceat(rel, ps, axis=0)
+        ext = np.ascontiguousarray(np.stack([lo, hi], axis=1), np.float32)
+        rel32 = rel.astype(np.float32)
+        fc, fs, fe, _ = cut([f.face_counts for f in frags], np.int32)
+        fi, is_, ie, _ = cut([f.face_indices for f in frags], np.int32)
+        nr, ns, ne, _ = cut([f.normals for f in frags], np.float32)
+        st, ss, se, _ = cut([f.st for f in frags], np.float32)
+        V3, V2, VI = Vt.Vec3fArray.FromNumpy, Vt.Vec2fArray.FromNumpy, Vt.IntArray.FromNumpy
+        for k, f in enumerate(frags):
+            self._pre[id(f)] = (V3(rel32[ps[k]:pe[k]]), V3(ext[k]), VI(fc[fs[k]:fe[k]]), VI(fi[is_[k]:ie[k]]),
+                                V3(nr[ns[k]:ne[k]]), V2(st[ss[k]:se[k]]))
+
     def write(self, path: str, frag, *, frag_id: int, volume: float, anchored: bool, subsets: list,
               neighbors: list, areas: list) -> None:
         if subsets:
@@ -178,21 +205,23 @@ class FragmentWriter:
             return
         interior = np.nonzero(frag.interior)[0]
         tmpl = self._template(frag, len(interior) > 0)
-        Sdf.CreatePrimInLayer(self.layer, path)  # parents exist as specs
-        Sdf.CopySpec(self.scratch, tmpl, self.layer, path)
         P = Sdf.Path(path)
+        Sdf.CopySpec(self.scratch, tmpl, self.layer, P)  # the parent exists as a spec
         c = frag.centroid
-        pts = frag.points - c
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        st = Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(frag.st, np.float32))
+        pre = getattr(self, "_pre", {}).get(id(frag))
+        if pre is None:
+            pts = frag.points - c
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+            pre = (Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pts, np.float32)),
+                   Vt.Vec3fArray.FromNumpy(np.array([lo, hi], np.float32)),
+                   Vt.IntArray.FromNumpy(np.ascontiguousarray(frag.face_counts, np.int32)),
+                   Vt.IntArray.FromNumpy(np.ascontiguousarray(frag.face_indices, np.int32)),
+                   Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(frag.normals, np.float32)),
+                   Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(frag.st, np.float32)))
+        pts, ext, counts, idx, nrm, st = pre
         values = (
-            Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pts, np.float32)),
-            Vt.IntArray.FromNumpy(np.ascontiguousarray(frag.face_counts, np.int32)),
-            Vt.IntArray.FromNumpy(np.ascontiguousarray(frag.face_indices, np.int32)),
-            Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(frag.normals, np.float32)),
-            st,
-            Vt.Vec3fArray.FromNumpy(np.array([lo, hi], np.float32)),
-            Gf.Vec3d(*[float(x) for x in c]),
+            pts, counts, idx, nrm, st, ext,
+            Gf.Vec3d(float(c[0]), float(c[1]), float(c[2])),
             int(frag_id), float(volume), bool(anchored),
             Vt.FloatArray.FromNumpy(np.asarray(areas, np.float32)),
         )

@@ -281,6 +281,7 @@ class FractureProcessor(Processor):
         face_mat = info["face_mat"]
         writer = author.FragmentWriter(layer, source=path, material=info["material"], interior_mat=interior,
                                        extra_uv_name=info["uv_name"])
+        writer.prepare(r.fragments)
         for i, f in enumerate(r.fragments):
             subsets = []
             if face_mat is not None and r.tri_face is not None:
