@@ -32,8 +32,8 @@ def clip(V: np.ndarray, faces: list, labels: list, normal: np.ndarray, offset: f
     dl = dist.tolist()
     out_l = outside.tolist()
     in_l = inside.tolist()
-    out_set = set(np.flatnonzero(outside).tolist())
-    in_set = set(np.flatnonzero(inside).tolist())
+    out_set = {i for i, o in enumerate(out_l) if o}
+    in_set = {i for i, o in enumerate(in_l) if o}
     extra: list = []
     cache: dict = {}
     nv = len(V)

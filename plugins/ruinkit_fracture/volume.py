@@ -90,7 +90,11 @@ def merge_coplanar(tris: np.ndarray, tri_ids: np.ndarray, V: np.ndarray, eps: fl
     that plane keeps its triangles. Returns (loops, labels).
     """
     A, B, C = V[tris[:, 0]], V[tris[:, 1]], V[tris[:, 2]]
-    n = np.cross(B - A, C - A)
+    e1, e2 = B - A, C - A
+    n = np.empty_like(e1)  # np.cross without its per-call overhead (same arithmetic)
+    n[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+    n[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+    n[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
     n /= np.linalg.norm(n, axis=1)[:, None]
     d = np.einsum("ij,ij->i", n, A)
     keys = np.round(np.hstack([n * 1e6, (d / max(eps, 1e-300))[:, None] / 1e3])).astype(np.int64).tolist()
