@@ -115,3 +115,27 @@ def test_kenney_street_ruins_end_to_end(tmp_path):
     frags = [p for p in stage.Traverse() if p.HasAPI("RuinFragmentAPI")]
     assert len(frags) > 500
     assert {p.GetAttribute("ruin:fragment:method").Get() for p in frags} == {"shell", "volume"}
+
+
+def test_fallen_fragments_end_at_rest_above_the_ground(town_ruin):
+    """Every fragment that moved is still at the last time code and lies on or above the ground."""
+    import numpy as np
+    from pxr import UsdGeom
+
+    out, _ = town_ruin
+    stage = Usd.Stage.Open(str(out))
+    end = stage.GetEndTimeCode()
+    last, before = UsdGeom.XformCache(end), UsdGeom.XformCache(end - 1)
+    moved = 0
+    for prim in stage.Traverse():
+        attr = prim.GetAttribute("xformOp:translate:collapse")
+        if not attr or not attr.GetNumTimeSamples():
+            continue
+        moved += 1
+        m1 = np.array(last.GetLocalToWorldTransform(prim))
+        m0 = np.array(before.GetLocalToWorldTransform(prim))
+        assert np.abs(m1 - m0).max() < 1e-4, f"{prim.GetPath()} still moves at the end"
+        pts = np.array(UsdGeom.Mesh(prim).GetPointsAttr().Get(), float)
+        z = (pts @ m1[:3, :3] + m1[3, :3])[:, 2]
+        assert z.min() > -0.05, f"{prim.GetPath()} ends {-z.min():.3f} m below the ground"
+    assert moved > 500
