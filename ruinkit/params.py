@@ -93,18 +93,28 @@ def _usd_to_python(value: Any) -> Any:
     return value
 
 
+def nearest_authored(prim, name: str, skip=()):
+    """(value, prim) of the nearest authored attribute ``name`` on ``prim`` or its ancestors,
+    else (None, None). Values in ``skip`` (e.g. "auto") count as not authored."""
+    p = prim
+    while p and p.IsValid() and not p.IsPseudoRoot():
+        attr = p.GetAttribute(name)
+        if attr and attr.HasAuthoredValue():
+            value = attr.Get()
+            if value not in skip:
+                return value, p
+        p = p.GetParent()
+    return None, None
+
+
 def resolve_for_prim(processor: Processor, prim, name: str, params: Mapping[str, Any]) -> Any:
     """``params[name]``, unless the prim or an ancestor authors the parameter's schema attribute."""
     param = processor.param(name)
     if param.schema_attr:
-        p = prim
-        while p and p.IsValid() and not p.IsPseudoRoot():
-            attr = p.GetAttribute(param.schema_attr)
-            if attr and attr.HasAuthoredValue():
-                where = f"{p.GetPath()}.{param.schema_attr}"
-                value = _usd_to_python(attr.Get())
-                if param.type is list and not isinstance(value, list):
-                    value = [value]
-                return param.coerce(value, where)
-            p = p.GetParent()
+        value, owner = nearest_authored(prim, param.schema_attr)
+        if owner is not None:
+            value = _usd_to_python(value)
+            if param.type is list and not isinstance(value, list):
+                value = [value]
+            return param.coerce(value, f"{owner.GetPath()}.{param.schema_attr}")
     return params[name]

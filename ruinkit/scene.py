@@ -34,6 +34,7 @@ import numpy as np
 from pxr import Usd, UsdGeom
 
 from ruinkit import tokens
+from ruinkit.params import nearest_authored
 
 BUILDING_WORDS = ("building", "house", "tower", "block", "apartment", "garage", "shop", "church",
                   "hall", "facade", "ruin", "barn", "office", "hotel", "school", "factory", "warehouse")
@@ -129,15 +130,8 @@ def _has_word(name: str, words) -> bool:
 
 def authored_role(prim: Usd.Prim) -> str | None:
     """The nearest authored ``ruin:role`` on the prim or its ancestors (``auto`` is not a role)."""
-    p = prim
-    while p and not p.IsPseudoRoot():
-        attr = p.GetAttribute(tokens.ROLE)
-        if attr and attr.HasAuthoredValue():
-            value = str(attr.Get())
-            if value != "auto":
-                return value
-        p = p.GetParent()
-    return None
+    value, _ = nearest_authored(prim, tokens.ROLE, skip=("auto",))
+    return None if value is None else str(value)
 
 
 def part_role(prim: Usd.Prim, building_path: str) -> str:
@@ -166,13 +160,9 @@ def _material_name(prim: Usd.Prim) -> str | None:
 
 
 def _category(prim: Usd.Prim, role: str, cache: UsdGeom.BBoxCache) -> str:
-    attr = prim.GetAttribute("ruin:destructible:category")
-    p = prim
-    while p and not p.IsPseudoRoot():
-        attr = p.GetAttribute("ruin:destructible:category")
-        if attr and attr.HasAuthoredValue() and attr.Get() != "auto":
-            return str(attr.Get())
-        p = p.GetParent()
+    value, _ = nearest_authored(prim, "ruin:destructible:category", skip=("auto",))
+    if value is not None:
+        return str(value)
     if role in tokens.SMALL_ROLES:
         return "small"
     if role in ("wall", "floor", "roof"):

@@ -16,6 +16,7 @@ from pxr import Usd, UsdGeom
 from ruinkit import tokens
 from ruinkit.arrays import matrix_to_numpy
 from ruinkit.errors import RuinkitError
+from ruinkit.params import nearest_authored
 
 
 @dataclass
@@ -36,13 +37,7 @@ class FragmentInfo:
 
 def authored(prim: Usd.Prim, name: str):
     """The nearest authored value of ``name`` on the prim or its ancestors, else None."""
-    p = prim
-    while p and p.IsValid() and not p.IsPseudoRoot():
-        a = p.GetAttribute(name)
-        if a and a.HasAuthoredValue():
-            return a.Get()
-        p = p.GetParent()
-    return None
+    return nearest_authored(prim, name)[0]
 
 
 def up_vector(up_axis: str) -> np.ndarray:

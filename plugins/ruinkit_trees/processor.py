@@ -12,6 +12,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from ruinkit import Param, Processor, tokens
 from ruinkit.arrays import transform_points, world_matrix
 from ruinkit.errors import RuinkitError
+from ruinkit.params import nearest_authored
 from ruinkit_trees import growth as G
 from ruinkit_trees.prototypes import BUILDERS
 
@@ -87,13 +88,7 @@ class _TreePlan:
 
 
 def _authored(prim: Usd.Prim, name: str):
-    p = prim
-    while p and p.IsValid() and not p.IsPseudoRoot():
-        attr = p.GetAttribute(name)
-        if attr and attr.HasAuthoredValue():
-            return attr.Get()
-        p = p.GetParent()
-    return None
+    return nearest_authored(prim, name)[0]
 
 
 def _plan_trees(ctx, years: np.ndarray) -> list[_TreePlan]:
