@@ -106,8 +106,9 @@ def plane_contacts(table: dict, gap: float, angle: float = 2e-3) -> dict:
     ov = np.clip(np.minimum(hi[i], hi[j]) - np.maximum(lo[i], lo[j]), 0.0, None)
     ov[np.arange(len(i)), axis[i]] = 1.0
     areas = np.where(fast, ov.prod(axis=1), 0.0)
-    for k in np.nonzero(~fast)[0].tolist():
-        areas[k] = overlap_area(_loop(table, i[k]), _loop(table, j[k]), n[i[k]])
+    slow = np.nonzero(~fast)[0]
+    if len(slow):
+        areas[slow] = _overlap_many(table, i[slow], j[slow])
     out: dict = {}
     for a_, b_, a in zip(owner[i].tolist(), owner[j].tolist(), areas.tolist()):
         if a > 0:
@@ -193,6 +194,56 @@ def overlap_area(A: np.ndarray, B: np.ndarray, normal: np.ndarray) -> float:
            (p[0] - o[0]) * vx + (p[1] - o[1]) * vy + (p[2] - o[2]) * vz) for p in A.tolist()]
     B2 = [((p[0] - o[0]) * ux + (p[1] - o[1]) * uy + (p[2] - o[2]) * uz,
            (p[0] - o[0]) * vx + (p[1] - o[1]) * vy + (p[2] - o[2]) * vz) for p in B.tolist()]
+    return _clip_area(A2, B2)
+
+
+def _frame(normal) -> tuple:
+    """The (u, v) in-plane axes :func:`overlap_area` projects on, as plain floats."""
+    nx, ny, nz = normal
+    if abs(nx) < 0.9:
+        ux, uy, uz = 0.0, nz, -ny
+    else:
+        ux, uy, uz = -nz, 0.0, nx
+    lu = (ux * ux + uy * uy + uz * uz) ** 0.5
+    ux, uy, uz = ux / lu, uy / lu, uz / lu
+    return (ux, uy, uz), (ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux)
+
+
+def _overlap_many(table: dict, fi: np.ndarray, fj: np.ndarray) -> np.ndarray:
+    """:func:`overlap_area` of many face pairs (fi[k], fj[k]): the projections onto each pair's
+    plane are done in one numpy pass (the same arithmetic, in the same order), the clipping per pair."""
+    K = len(fi)
+    frames = [_frame(nrm) for nrm in table["normal"][fi].tolist()]
+    Uf = np.array([f[0] for f in frames]).reshape(K, 3)
+    Vf = np.array([f[1] for f in frames]).reshape(K, 3)
+    P, idx, starts, counts = table["P"], table["idx"], table["starts"], table["counts"]
+    O = P[idx[starts[fi]]]
+
+    def project(faces):
+        c = counts[faces]
+        pair = np.repeat(np.arange(K), c)
+        off = np.cumsum(c) - c
+        pos = np.repeat(starts[faces], c) + (np.arange(int(c.sum())) - np.repeat(off, c))
+        d = P[idx[pos]] - O[pair]
+        u, v = Uf[pair], Vf[pair]
+        x = d[:, 0] * u[:, 0] + d[:, 1] * u[:, 1] + d[:, 2] * u[:, 2]
+        y = d[:, 0] * v[:, 0] + d[:, 1] * v[:, 1] + d[:, 2] * v[:, 2]
+        return x.tolist(), y.tolist(), off.tolist(), c.tolist()
+
+    xa, ya, oa, ca = project(fi)
+    xb, yb, ob, cb = project(fj)
+    out = np.empty(K)
+    for k in range(K):
+        s, e = oa[k], oa[k] + ca[k]
+        A2 = list(zip(xa[s:e], ya[s:e]))
+        s, e = ob[k], ob[k] + cb[k]
+        B2 = list(zip(xb[s:e], yb[s:e]))
+        out[k] = _clip_area(A2, B2)
+    return out
+
+
+def _clip_area(A2: list, B2: list) -> float:
+    """Area of the overlap of two convex 2D polygons (either winding)."""
     if _area(A2) < 0:
         A2 = A2[::-1]
     if _area(B2) < 0:
