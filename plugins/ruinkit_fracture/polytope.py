@@ -80,7 +80,7 @@ def clip(V: np.ndarray, faces: list, labels: list, normal: np.ndarray, offset: f
     if len(on_plane) >= 3:
         cap = sorted(on_plane)
         P = V[cap]
-        c = P.mean(axis=0)
+        c = P.sum(axis=0) / len(P)  # P.mean(axis=0), without its per-call overhead
         u = _perpendicular(normal)
         w = np.array([normal[1] * u[2] - normal[2] * u[1], normal[2] * u[0] - normal[0] * u[2],
                       normal[0] * u[1] - normal[1] * u[0]])

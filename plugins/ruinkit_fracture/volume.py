@@ -144,7 +144,8 @@ def merge_coplanar(tris: np.ndarray, tri_ids: np.ndarray, V: np.ndarray, eps: fl
 def fracture_convex(points: np.ndarray, piece: Piece, piece_index: int, vor: Voronoi, eps: float,
                     same_map=None) -> list:
     """Cells of ``vor`` intersected with one convex closed piece, exactly."""
-    used = np.unique(piece.tris)
+    # np.unique, without its fixed cost per call (pieces are small: boxes of 12 triangles)
+    used = np.array(sorted(set(piece.tris.ravel().tolist())), dtype=np.int64)
     remap = np.full(len(points), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     V0 = points[used]
