@@ -143,7 +143,9 @@ class FrameRenderer:
         self._bounds = None
         self.read_s = 0.0
         years = list(frame_years) or [0.0]
-        ends = sorted({0.0, max(years)})
+        # several moments share one framing that holds the intact and the last state; a single
+        # image is framed on itself (one stage read instead of two)
+        ends = sorted({0.0, max(years)}) if len(years) > 1 else years
         datas = [self.read(self.timeline.timecode(y)) for y in ends]
         pts = [d.sample_points() for d in datas]
         if not any(len(p) for p in pts):
