@@ -151,8 +151,10 @@ class FragmentWriter:
                tokens.FRAGMENT_ANCHORED, tokens.FRAGMENT_CONTACT_AREAS)
 
     def __init__(self, layer: Sdf.Layer, *, source: str, material: str | None, interior_mat: str,
-                 extra_uv_name: str | None):
+                 extra_uv_name: str | None, path_cache: dict | None = None):
         self.layer = layer
+        # neighbour targets repeat across fragments (and parts): parse each path string once
+        self.paths = {} if path_cache is None else path_cache
         self.common = dict(source=source, material=material, interior_mat=interior_mat,
                            extra_uv_name=extra_uv_name)
         self.scratch = Sdf.Layer.CreateAnonymous("fracture-templates.usda")
@@ -169,6 +171,12 @@ class FragmentWriter:
                 raise AssertionError("template without cut faces has an interior subset")
             self.templates[key] = path
         return path
+
+    def _path(self, text: str) -> Sdf.Path:
+        p = self.paths.get(text)
+        if p is None:
+            p = self.paths[text] = Sdf.Path(text)
+        return p
 
     def prepare(self, frags: list) -> None:
         """Convert the arrays of all ``frags`` (one part) for :meth:`write` in a few large numpy
@@ -206,7 +214,10 @@ class FragmentWriter:
         interior = np.nonzero(frag.interior)[0]
         tmpl = self._template(frag, len(interior) > 0)
         P = Sdf.Path(path)
-        Sdf.CopySpec(self.scratch, tmpl, self.layer, P)  # the parent exists as a spec
+        # the spec made first, then filled: CopySpec into a missing spec gives usdc files whose
+        # bytes differ from run to run
+        Sdf.CreatePrimInLayer(self.layer, P)
+        Sdf.CopySpec(self.scratch, tmpl, self.layer, P)
         c = frag.centroid
         pre = getattr(self, "_pre", {}).get(id(frag))
         if pre is None:
@@ -232,7 +243,7 @@ class FragmentWriter:
         if uv and uv != "st":
             get(P.AppendProperty(f"primvars:{uv}")).default = st
         self.layer.GetRelationshipAtPath(P.AppendProperty(tokens.FRAGMENT_NEIGHBORS)).targetPathList.explicitItems = \
-            [Sdf.Path(t) for t in neighbors]
+            [self._path(t) for t in neighbors]
         if len(interior):
             get(P.AppendChild("interior").AppendProperty("indices")).default = \
                 Vt.IntArray.FromNumpy(np.ascontiguousarray(interior, np.int32))

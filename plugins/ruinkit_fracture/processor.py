@@ -100,6 +100,7 @@ class FractureProcessor(Processor):
         root = stage.GetDefaultPrim()
         root_path = str(root.GetPath()) if root else ""
         layer = ctx.layer
+        self._paths: dict = {}  # Sdf.Path of each neighbour target, shared by the parts' writers
         with Sdf.ChangeBlock():
             interior = author.interior_material(layer, root_path, ctx.params["interiorColor"],
                                                 ctx.params["interiorTexture"])
@@ -280,7 +281,7 @@ class FractureProcessor(Processor):
         author.fragments_xform(layer, xf_path, info["local"])
         face_mat = info["face_mat"]
         writer = author.FragmentWriter(layer, source=path, material=info["material"], interior_mat=interior,
-                                       extra_uv_name=info["uv_name"])
+                                       extra_uv_name=info["uv_name"], path_cache=self._paths)
         writer.prepare(r.fragments)
         for i, f in enumerate(r.fragments):
             subsets = []
