@@ -139,3 +139,19 @@ def test_fallen_fragments_end_at_rest_above_the_ground(town_ruin):
         z = (pts @ m1[:3, :3] + m1[3, :3])[:, 2]
         assert z.min() > -0.05, f"{prim.GetPath()} ends {-z.min():.3f} m below the ground"
     assert moved > 500
+
+
+def test_layers_are_byte_identical_across_processes(tmp_path):
+    """Two separate processes write the same bytes (USD's multithreaded crate writer once
+    ordered its tables by thread timing; the same content came out in different bytes)."""
+    import subprocess
+    import sys
+
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name / "r.usda"
+        cmd = [sys.executable, "-m", "ruinkit.cli", "-q", "apply", str(TOWN), "-o", str(out),
+               "--only", "fracture", "--seed", "4"]
+        subprocess.run(cmd, check=True, timeout=900)
+        outs.append((layers_dir(out) / "fracture.usdc").read_bytes())
+    assert outs[0] == outs[1]
