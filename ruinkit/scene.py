@@ -212,6 +212,24 @@ def _meshes_under(prim: Usd.Prim) -> list[Usd.Prim]:
     return out
 
 
+def visible_meshes(root: Usd.Prim) -> list[Usd.Prim]:
+    """Mesh prims under ``root`` (itself included) that stand in the scene: not guides or
+    proxies, and not the prototypes of a PointInstancer (they are only placed by it)."""
+    out = []
+    it = iter(Usd.PrimRange(root))
+    for p in it:
+        img = UsdGeom.Imageable(p)
+        if img and img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+            it.PruneChildren()
+            continue
+        if p.IsA(UsdGeom.PointInstancer):
+            it.PruneChildren()
+            continue
+        if p.IsA(UsdGeom.Mesh):
+            out.append(p)
+    return out
+
+
 def _matches(path: str, patterns) -> bool:
     return any(fnmatch.fnmatchcase(path, pat) or fnmatch.fnmatchcase(path, pat.rstrip("/") + "/*")
                for pat in patterns)

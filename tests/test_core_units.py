@@ -195,3 +195,15 @@ def test_installed_processors_spell_parameters_in_camel_case():
         for p in cls.params:
             assert re.fullmatch(r"[a-z][a-zA-Z0-9]*", p.name), f"{name}.{p.name}"
             assert p.doc, f"{name}.{p.name} has no doc"
+
+
+def test_visible_meshes_skip_guides_and_instancer_prototypes(ruin_stage):
+    from ruinkit.scene import visible_meshes
+
+    s = ruin_stage
+    _mesh(s, "/World/Wall", (0, 0, 0), (1, 1, 1))
+    guide = _mesh(s, "/World/Guide", (0, 0, 0), (1, 1, 1))
+    UsdGeom.Imageable(guide).CreatePurposeAttr(UsdGeom.Tokens.guide)
+    UsdGeom.PointInstancer.Define(s, "/World/Leaves")
+    _mesh(s, "/World/Leaves/Prototypes/Leaf", (0, 0, 0), (0.1, 0.1, 0.01))
+    assert [str(p.GetPath()) for p in visible_meshes(s.GetPseudoRoot())] == ["/World/Wall"]

@@ -18,6 +18,7 @@ from ruinkit import Param, Processor
 from ruinkit import tokens
 from ruinkit.errors import RuinkitError
 from ruinkit.processor import Vec3
+from ruinkit.scene import visible_meshes
 from ruinkit_moss import textures as T
 from ruinkit_moss.coverage import CoverageModel, coverage_over_time, exposure_weight, height_fraction
 from ruinkit_moss.occlusion import Occluders, ambient_occlusion, have_embree
@@ -127,19 +128,6 @@ def _model(params) -> CoverageModel:
                          vegetation_distance=params["vegetationDistance"])
 
 
-def _visible_meshes(root: Usd.Prim) -> list[Usd.Prim]:
-    out = []
-    it = iter(Usd.PrimRange(root))
-    for p in it:
-        img = UsdGeom.Imageable(p)
-        if img and img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.Mesh):
-            out.append(p)
-    return out
-
-
 def _target_prims(ctx) -> list[Usd.Prim]:
     stage = ctx.stage
     roots = [b.path for b in ctx.scene.buildings]
@@ -152,7 +140,7 @@ def _target_prims(ctx) -> list[Usd.Prim]:
         prim = stage.GetPrimAtPath(path)
         if not prim or not prim.IsActive():
             continue
-        for m in _visible_meshes(prim):
+        for m in visible_meshes(prim):
             key = str(m.GetPath())
             if key not in seen:
                 seen.add(key)
@@ -319,7 +307,7 @@ def _all_triangles(stage: Usd.Stage, time: Usd.TimeCode, known: dict[str, np.nda
     from ruinkit.arrays import transform_points, world_matrix
 
     chunks = []
-    for prim in _visible_meshes(stage.GetPseudoRoot()):
+    for prim in visible_meshes(stage.GetPseudoRoot()):
         path = str(prim.GetPath())
         if path in known:
             chunks.append(known[path])

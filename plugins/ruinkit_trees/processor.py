@@ -12,6 +12,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from ruinkit import Param, Processor, tokens
 from ruinkit.arrays import transform_points, world_matrix
 from ruinkit.errors import RuinkitError
+from ruinkit.scene import visible_meshes
 from ruinkit.params import nearest_authored
 from ruinkit_trees import growth as G
 from ruinkit_trees.prototypes import BUILDERS
@@ -147,22 +148,6 @@ def _write_tree(layer, plan: _TreePlan, codes) -> None:
 
 # ----------------------------------------------------------------------------- vegetation
 
-def _visible_meshes(root: Usd.Prim) -> list[Usd.Prim]:
-    out = []
-    it = iter(Usd.PrimRange(root))
-    for p in it:
-        img = UsdGeom.Imageable(p)
-        if img and img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.PointInstancer):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.Mesh):
-            out.append(p)
-    return out
-
-
 def _fan(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     counts = np.asarray(counts, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else np.zeros(0, np.int64)
@@ -265,7 +250,7 @@ def _plan_vegetation(ctx, years: np.ndarray) -> list[dict]:
         root = stage.GetPrimAtPath(b.path)
         if not root or not root.IsActive():
             continue
-        for prim in _visible_meshes(root):
+        for prim in visible_meshes(root):
             by = _break_year(prim)
             tris0 = _world_triangles(prim, t0)
             if not len(tris0):
@@ -286,7 +271,7 @@ def _plan_vegetation(ctx, years: np.ndarray) -> list[dict]:
             prim = stage.GetPrimAtPath(path)
             if not prim:
                 continue
-            for mesh in _visible_meshes(prim) if not prim.IsA(UsdGeom.Mesh) else [prim]:
+            for mesh in visible_meshes(prim) if not prim.IsA(UsdGeom.Mesh) else [prim]:
                 tris = _world_triangles(mesh, t0)
                 if not len(tris):
                     continue
