@@ -180,14 +180,7 @@ def box_pairs(lo: np.ndarray, hi: np.ndarray, cls: np.ndarray, side: np.ndarray
 
 def overlap_area(A: np.ndarray, B: np.ndarray, normal: np.ndarray) -> float:
     """Area of the overlap of two convex planar loops (B faces the other way) projected on A's plane."""
-    nx, ny, nz = float(normal[0]), float(normal[1]), float(normal[2])
-    if abs(nx) < 0.9:
-        ux, uy, uz = 0.0, nz, -ny
-    else:
-        ux, uy, uz = -nz, 0.0, nx
-    lu = (ux * ux + uy * uy + uz * uz) ** 0.5
-    ux, uy, uz = ux / lu, uy / lu, uz / lu
-    vx, vy, vz = ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux
+    (ux, uy, uz), (vx, vy, vz) = _frame((float(normal[0]), float(normal[1]), float(normal[2])))
     # n x (1,0,0)-style u gives (u, v, n) left-handed; orientation is fixed up by the sign below
     o = A[0]
     A2 = [((p[0] - o[0]) * ux + (p[1] - o[1]) * uy + (p[2] - o[2]) * uz,
