@@ -91,40 +91,70 @@ def check_writable(path: Path) -> None:
         raise RuinkitError(f"cannot write {path}: it is a folder")
 
 
+def write_failure(path: Path, detail: str = "") -> RuinkitError:
+    """The one-line reason a write failed: USD says only "failed to save"; the disk says why."""
+    import resource
+    import shutil
+
+    folder = Path(path).parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        free = None
+    if free is not None and free < 1 << 20:
+        return RuinkitError(f"no space left on device writing {path}; free some space or write elsewhere")
+    soft, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+    if soft != resource.RLIM_INFINITY:
+        return RuinkitError(f"file too large writing {path}: the file-size limit (ulimit -f) is {soft} bytes; "
+                            "raise it or write elsewhere")
+    if len(Path(path).name.encode()) > 255 or len(str(path).encode()) > 4000:
+        return RuinkitError(f"the file name {path} is too long for this file system; shorten the output path")
+    return RuinkitError(f"USD could not write {path}" + (f" ({detail})" if detail else ""))
+
+
+def export(layer: Sdf.Layer, path: Path) -> None:
+    """Export ``layer`` to ``path`` (inside a folder no reader uses yet), with a clear error."""
+    from pxr import Tf
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        ok = layer.Export(str(path))
+    except Tf.ErrorException as exc:
+        path.unlink(missing_ok=True)
+        raise write_failure(path, " ".join(str(exc).split())[-200:]) from None
+    if not ok:
+        path.unlink(missing_ok=True)
+        raise write_failure(path)
+    os.chmod(path, _FILE_MODE)
+
+
 def export_to_temp(layer: Sdf.Layer, final: Path) -> Path:
     """Export ``layer`` next to ``final`` under a temporary name; return that name.
 
-    The caller renames it into place (:func:`commit`), so readers never see half a file.
+    The caller renames it into place, so readers never see half a file.
     """
     final.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=final.suffix, dir=final.parent)
     os.close(fd)
     tmp_path = Path(tmp)
-    os.chmod(tmp_path, _FILE_MODE)
     try:
-        if not layer.Export(str(tmp_path)):
-            raise RuinkitError(f"USD could not write {final}")
-    except Exception:
+        export(layer, tmp_path)
+    except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
     return tmp_path
 
 
-def commit(pending: list[tuple[Path, Path]]) -> None:
-    """Rename every (temporary, final) pair into place; the root layer goes last."""
-    for tmp, final in pending:
-        os.replace(tmp, final)
-
-
-def discard(pending: list[tuple[Path, Path]]) -> None:
-    for tmp, _ in pending:
-        Path(tmp).unlink(missing_ok=True)
-
-
 def write_text_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.chmod(tmp, _FILE_MODE)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.chmod(tmp, _FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -36,18 +36,38 @@ def load_config(path: str | Path) -> tuple[dict[str, Any], dict[str, dict[str, A
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise RuinkitError(f"config file not found: {path}") from None
+    except IsADirectoryError:
+        raise RuinkitError(f"config {path} is a folder; give a .toml file") from None
+    except PermissionError:
+        raise RuinkitError(f"cannot read config {path}: permission denied") from None
+    except OSError as exc:
+        raise RuinkitError(f"cannot read config {path}: {exc.strerror or exc}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise RuinkitError(f"config file {path} is not valid TOML: {exc}") from None
+    except RecursionError:
+        raise RuinkitError(f"config file {path} is nested too deeply") from None
     run, procs = {}, {}
     for key, value in data.items():
         if isinstance(value, dict):
             procs[key] = value
         elif key in RUN_KEYS:
-            run[key] = value
+            run[key] = _run_setting(path, key, value)
         else:
             raise ParameterError(f"config {path}: unknown setting {key!r}; top-level keys are "
                                  + ", ".join(sorted(RUN_KEYS)) + ", or a [processor] table")
     return run, procs
+
+
+def _run_setting(path: Path, key: str, value: Any) -> Any:
+    kind = RUN_KEYS[key]
+    ok = (not isinstance(value, bool)) and (
+        (kind is int and isinstance(value, int))
+        or (kind is float and isinstance(value, (int, float)))
+        or (kind is list and isinstance(value, list) and all(isinstance(v, str) for v in value)))
+    if not ok:
+        what = {int: "an integer", float: "a number", list: "a list of strings"}[kind]
+        raise ParameterError(f"config {path}: {key} = {value!r} must be {what}")
+    return value
 
 
 def merge(*layers: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:

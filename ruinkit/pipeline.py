@@ -12,17 +12,22 @@ The composition, strongest first::
       ../scene.usda        (the base, opened read-only, never written)
 
 Each processor runs with its own layer as the edit target, on a stage that composes the base
-with the layers of the processors before it. Everything is computed in memory; files are
-written under temporary names and renamed into place at the end, root last, so a failed run
-leaves the previous outputs as they were.
+with the layers of the processors before it. Everything is computed in memory and written into
+a new, hidden layers folder beside the output; the switch from the old ruin to the new one is
+one rename of the root (see :func:`_commit`), so a run killed at any moment leaves the old ruin
+or the new one whole, never a mix. Nothing the base scene uses is ever written.
 """
 
 from __future__ import annotations
 
+import errno
 import json
+import math
 import os
+import secrets
 import shutil
-import tempfile
+import signal
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -45,6 +50,11 @@ from ruinkit.tokens import LAYER_DATA_KEY
 OUT_SUFFIXES = (".usda", ".usd", ".usdc")
 LAYER_FORMATS = ("usdc", "usda")
 
+#: Limits on the input (docs/limits.md); beyond them ``apply`` refuses with a message.
+MAX_BUILDING_SIZE_M = 5_000.0   # largest extent of one building
+MAX_MESH_FACES = 1_000_000      # faces of one mesh (a scan-like wall: decimate it)
+MAX_SEED = 2**63 - 1
+
 
 @dataclass
 class StepRecord:
@@ -62,6 +72,7 @@ class RunResult:
     scene: SceneInfo | None = None
     plan: list[str] = field(default_factory=list)  # dry-run lines
     seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)  # what ruinkit changed of the request, and why
 
     @property
     def layer_files(self) -> list[Path]:
@@ -83,13 +94,23 @@ def _layer_file(out: Path, processor: str, extra: str | None, fmt: str) -> Path:
     return layers_dir(out) / f"{name}.{fmt}"
 
 
-def open_base(scene: str | Path) -> Sdf.Layer:
-    """Open the base scene's root layer, with one clear error when that is impossible."""
+def open_base(scene: str | Path, *, contain: bool = False) -> Sdf.Layer:
+    """Open the base scene's root layer, with one clear error when that is impossible.
+
+    ``contain=True`` first opens the composed scene in a child process with time and memory
+    limits (:mod:`ruinkit.contain`): for files from others, whose parsing may crash.
+    """
     path = Path(scene)
     if not path.exists():
         raise RuinkitError(f"scene not found: {path}")
     if path.is_dir():
         raise RuinkitError(f"scene is a folder, not a USD file: {path}")
+    if not os.access(path, os.R_OK):
+        raise RuinkitError(f"cannot read {path}: permission denied")
+    if contain:
+        from ruinkit.contain import probe
+
+        probe(path)
     try:
         layer = Sdf.Layer.FindOrOpen(str(path.resolve()))
     except Tf.ErrorException as exc:
@@ -100,19 +121,122 @@ def open_base(scene: str | Path) -> Sdf.Layer:
 
 
 def tf_message(exc: Exception) -> str:
-    """The human part of a Tf.ErrorException ("Error in 'pxr::...' at line N in file F : 'msg'")."""
-    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
-    text = lines[-1] if lines else "unknown error"
-    if " : '" in text:
-        text = text.split(" : '", 1)[1].rstrip("'")
-    return text
+    """The human part of a Tf.ErrorException ("Error in 'pxr::...' at line N in file F : 'msg'"),
+    preferring the error that names a location (``file.usda:4:1: ...``)."""
+    import re
+
+    messages = []
+    for part in re.split(r"\n\s*Error in ", "\n" + str(exc)):
+        part = part.strip()
+        if not part:
+            continue
+        if " : '" in part:
+            part = part.split(" : '", 1)[1]
+        messages.append(part.strip().rstrip("'").strip())
+    located = [m for m in messages if re.match(r"^\S+:\d+:\d+: ", m)]
+    text = (located or messages or ["unknown error"])[0]
+    text = re.sub(r"parse error matching .*?(?= at '|$)", "syntax error", text)  # PEGTL rule names
+    return re.sub(r"pxrInternal_v\w+?__pxrReserved__::", "", text)
 
 
 def _check_stage(stage: Usd.Stage, path) -> None:
+    """Refuse scenes no processor can work on, before any work."""
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    if not (math.isfinite(mpu) and mpu > 0):
+        raise RuinkitError(f"{path}: metersPerUnit is {mpu!r}; it must be a positive number (1 = metres, 0.01 = cm)")
+    if UsdGeom.GetStageUpAxis(stage) not in ("Y", "Z"):
+        raise RuinkitError(f"{path}: upAxis must be Y or Z")
     for prim in stage.Traverse(Usd.TraverseInstanceProxies()):
         if prim.IsA(UsdGeom.Mesh):
             return
     raise RuinkitError(f"{path} has no meshes: nothing to ruin")
+
+
+def _check_geometry(stage: Usd.Stage, info: SceneInfo) -> None:
+    """Every mesh the processors read has finite points and transforms and a bounded size.
+
+    A NaN in an unused point or a transform, a 2^40 face count or a building a million km
+    wide cannot give a ruin; say which prim it is instead of failing deep in a processor.
+    """
+    import numpy as np
+
+    from ruinkit.scene import visible_meshes
+
+    xf = UsdGeom.XformCache(Usd.TimeCode.Default())
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    hint = "fix the mesh, or leave it out with --exclude"
+    building_of = {p.path: b.path for b in info.buildings for p in b.parts}
+    for prim in visible_meshes(stage.GetPseudoRoot()):
+        path = str(prim.GetPath())
+        mesh = UsdGeom.Mesh(prim)
+        world = np.array(xf.GetLocalToWorldTransform(prim), dtype=np.float64)
+        if not np.all(np.isfinite(world)):
+            raise RuinkitError(f"{path}: its transform is not finite (NaN or inf); {hint}")
+        counts = mesh.GetFaceVertexCountsAttr().Get()
+        if counts is not None and len(counts) > MAX_MESH_FACES:
+            raise RuinkitError(f"{path} has {len(counts):,} faces; ruinkit takes at most {MAX_MESH_FACES:,} per mesh "
+                               "(docs/limits.md): decimate it, or --exclude it")
+        points = mesh.GetPointsAttr().Get()
+        if points is None or len(points) == 0:
+            continue
+        pts = np.asarray(points, dtype=np.float64)
+        if not np.all(np.isfinite(pts)):
+            bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
+            raise RuinkitError(f"{path}: point {bad} is not finite (NaN or inf); {hint}")
+        if path in building_of:
+            world_pts = pts @ world[:3, :3] + world[3, :3]
+            size = float(np.max(world_pts.max(axis=0) - world_pts.min(axis=0))) * mpu
+            if not np.isfinite(size) or size > MAX_BUILDING_SIZE_M:
+                raise RuinkitError(f"{path} (in building {building_of[path]}) is {size:.3g} m across; ruinkit takes "
+                                   f"buildings up to {MAX_BUILDING_SIZE_M:g} m (docs/limits.md): check metersPerUnit "
+                                   "and the model's scale, or --exclude it")
+    for b in info.buildings:
+        prim = stage.GetPrimAtPath(b.path)
+        p = prim.GetParent()
+        while p and not p.IsPseudoRoot():
+            if p.IsA(UsdGeom.PointInstancer):
+                raise RuinkitError(f"{b.path} is a prototype of the PointInstancer {p.GetPath()}: every instance would "
+                                   "fall the same way; make the instances prims of their own, or --exclude it")
+            p = p.GetParent()
+
+
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, float)) or (
+            isinstance(seed, float) and not (math.isfinite(seed) and seed.is_integer())):
+        raise RuinkitError(f"the seed must be an integer, not {seed!r}")
+    seed = int(seed)
+    if abs(seed) > MAX_SEED:
+        raise RuinkitError(f"the seed must be an integer of at most 63 bits (|seed| <= {MAX_SEED}), not {seed}")
+    return seed
+
+
+def _base_files(scene: Path) -> set[Path]:
+    """Every file the base scene uses (layers, references, payloads, textures), resolved."""
+    from pxr import UsdUtils
+
+    try:
+        layers, assets, _ = UsdUtils.ComputeAllDependencies(str(scene))
+    except Tf.ErrorException as exc:
+        raise RuinkitError(f"{scene}: cannot list the files it uses ({tf_message(exc)})") from None
+    files = {Path(scene).resolve()}
+    for lyr in layers:
+        if lyr.realPath:
+            files.add(Path(lyr.realPath).resolve())
+    for a in assets:
+        files.add(Path(a).resolve())
+    return files
+
+
+def _check_output(out: Path, base_files: set[Path]) -> None:
+    """Nothing the base uses may be written: not the root, the run record, or the layers folder."""
+    written = {out.resolve(), run_record_path(out).resolve()}
+    folder = layers_dir(out).resolve()
+    for f in sorted(base_files):
+        if f in written:
+            raise RuinkitError(f"the output would overwrite {f}, which the base scene uses; choose another output path")
+        if f == folder or folder in f.parents:
+            raise RuinkitError(f"the output's layers folder {folder} holds {f}, which the base scene uses; "
+                               "choose another output path")
 
 
 def _peak_rss_reset() -> None:
@@ -203,27 +327,36 @@ def apply(
     layer_format: str = "usdc",
     progress: ProgressCallback | None = None,
     processors: Mapping[str, type[Processor]] | None = None,
+    contain: bool = False,
 ) -> RunResult:
     """Ruin ``scene`` into ``out`` (a root .usda) plus one layer per processor.
 
-    ``only`` re-runs just the named processors and keeps the other layers of an earlier run;
+    ``only`` re-runs just the named processors and keeps the other layers of an earlier run
+    (processors that build on a re-run one are re-run too: their old layers would be stale);
     ``skip`` leaves processors out. ``settings`` maps processor -> {param: value}.
-    ``processors`` replaces the installed set (tests, embedding). See the module docstring.
+    ``processors`` replaces the installed set (tests, embedding). ``contain=True`` opens the
+    scene in a child process first (files from others; the CLI does). See the module docstring.
     """
     t_start = time.perf_counter()
     timeline = timeline or Timeline()
     available = dict(processors) if processors is not None else registry.available()
     if layer_format not in LAYER_FORMATS:
         raise RuinkitError(f"layer format must be one of {', '.join(LAYER_FORMATS)}, not {layer_format!r}")
-    if not isinstance(jobs, int) or jobs < 1:
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise RuinkitError(f"--jobs must be a positive integer, not {jobs!r}")
+    notes: list[str] = []
+    cpus = _cpu_count()
+    if jobs > cpus:
+        notes.append(f"--jobs {jobs} capped to {cpus}, the CPUs this process may use")
+        jobs = cpus
     only, skip = list(only), list(skip)
     selected = _select(available, only, skip)
     resolved = P.resolve(available, settings or {})
-    seed = int(seed)
+    seed = _check_seed(seed)
 
-    base_layer = open_base(scene)
+    base_layer = open_base(scene, contain=contain)
     out_path = None
+    current = None  # the layers folder the existing ruin at out_path uses
     if not dry_run:
         if out is None:
             raise RuinkitError("an output path is needed (-o OUT.usda)")
@@ -232,19 +365,28 @@ def apply(
             raise RuinkitError(f"output must end in {', '.join(OUT_SUFFIXES)}: {out_path.name}")
         if out_path.resolve() == Path(base_layer.realPath).resolve():
             raise RuinkitError("the output would overwrite the base scene; choose another path")
+        _check_output(out_path, _base_files(Path(base_layer.realPath)))
         L.check_writable(out_path)
         L.check_writable(layers_dir(out_path) / "probe")
+        current = _current_layers(out_path)
 
     # Which layers come from this run and which are kept from an earlier one.
     kept: dict[str, list[Path]] = {}
-    if only and out_path is not None:
+    if only and current is not None:
         for name in available:
             if name in selected:
                 continue
-            main = layers_dir(out_path) / f"{name}.{layer_format}"
-            files = ([main] if main.exists() else []) + sorted(layers_dir(out_path).glob(f"{name}.*.{layer_format}"))
+            main = current / f"{name}.{layer_format}"
+            files = ([main] if main.exists() else []) + sorted(current.glob(f"{name}.*.{layer_format}"))
             if files:
                 kept[name] = files
+        stale = _dependents(available, selected, kept)
+        if stale:
+            notes.append(f"re-running {', '.join(stale)} too: built on {', '.join(selected)}, "
+                         "their earlier layers would be stale")
+            for name in stale:
+                del kept[name]
+            selected += stale
     running = registry.order(available, selected + list(kept))
     for name in selected:
         for dep in available[name].requires:
@@ -255,6 +397,7 @@ def apply(
     stage_base = Usd.Stage.Open(base_layer)
     _check_stage(stage_base, scene)
     info = discover(stage_base, include=include, exclude=exclude)
+    _check_geometry(stage_base, info)
 
     root = Sdf.Layer.CreateAnonymous("ruin-root.usda")
     root.subLayerPaths = [base_layer.identifier]
@@ -265,14 +408,14 @@ def apply(
     for lyr in locked:
         lyr.SetPermissionToEdit(False)
     mapper = _Mapper(jobs)
-    result = RunResult(out=out_path, scene=info)
-    staging = created_dir = None
+    result = RunResult(out=out_path, scene=info, notes=notes)
+    staging = None
     if not dry_run:
-        created_dir = None if layers_dir(out_path).exists() else layers_dir(out_path)
-        layers_dir(out_path).mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=layers_dir(out_path)))
+        staging = _hidden_dir(out_path, "new")
+        staging.mkdir(parents=True)
     written: list[tuple[Sdf.Layer, Path]] = []
     reporter = Progress(progress)
+    commit_state = {"root_uses_staging": False}
     try:
         for name in running:
             cls = available[name]
@@ -281,7 +424,8 @@ def apply(
                 for f in reversed(files):  # main layer strongest
                     lyr = Sdf.Layer.OpenAsAnonymous(str(f))
                     root.subLayerPaths = [lyr.identifier] + list(root.subLayerPaths)
-                result.steps.append(StepRecord(name, [L.relative_path(f, out_path.parent) for f in files], kept=True))
+                result.steps.append(StepRecord(name, [L.relative_path(layers_dir(out_path) / f.name, out_path.parent)
+                                                      for f in files], kept=True))
                 continue
             proc = cls()
             record = {"processor": name, "processorVersion": str(cls.version),
@@ -306,12 +450,17 @@ def apply(
             t0 = time.perf_counter()
             try:
                 proc.run(ctx)
-            except RuinkitError:
+            except (RuinkitError, KeyboardInterrupt, MemoryError):
                 raise
+            except OSError as exc:
+                if exc.errno in _USER_ERRNOS:
+                    raise  # disk full, file-size limit, name too long: the CLI says which
+                raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
             except Exception as exc:
                 raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
             step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb())
             for extra_name, lyr, in [(None, layer)] + sorted(extra.items()):
+                _check_finite(lyr, name)
                 path = _layer_file(out_path, name, extra_name, layer_format)
                 written.append((lyr, path))
                 step.files.append(L.relative_path(path, out_path.parent))
@@ -319,17 +468,152 @@ def apply(
         if dry_run:
             return result
         result.seconds = time.perf_counter() - t_start
-        _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging)
-        created_dir = None
+        _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging,
+                       current if kept else None, [n for n in running if n not in kept], commit_state)
     finally:
         mapper.close()
-        if staging is not None:
+        if staging is not None and not commit_state["root_uses_staging"]:
             shutil.rmtree(staging, ignore_errors=True)
-        if created_dir is not None and created_dir.exists() and not any(created_dir.iterdir()):
-            created_dir.rmdir()
         for lyr in locked:
             lyr.SetPermissionToEdit(True)
     return result
+
+
+_USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.ENAMETOOLONG, errno.EACCES, errno.EROFS}
+
+
+def _cpu_count() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _dependents(available, selected, kept) -> list[str]:
+    """Kept processors that build, directly or not, on a processor being re-run."""
+    changed, stale = set(selected), []
+    grew = True
+    while grew:
+        grew = False
+        for name in sorted(kept):
+            if name in changed:
+                continue
+            cls = available[name]
+            if any(d in changed for d in (*cls.requires, *cls.after)):
+                changed.add(name)
+                stale.append(name)
+                grew = True
+    return stale
+
+
+def _check_finite(layer: Sdf.Layer, processor: str) -> None:
+    """No NaN or inf reaches a file: a processor that computed one has a bug or met a case
+    it does not handle, and a viewer would show garbage or nothing."""
+    import numpy as np
+
+    bad: list[str] = []
+
+    def finite(value) -> bool:
+        if isinstance(value, float):
+            return math.isfinite(value)
+        if isinstance(value, (str, bool, int)) or value is None:
+            return True
+        try:
+            arr = np.asarray(value)
+        except Exception:
+            return True
+        if arr.dtype.kind in "fc":
+            return bool(np.all(np.isfinite(arr)))
+        return True
+
+    def visit(path: Sdf.Path) -> None:
+        if bad or not path.IsPropertyPath():
+            return
+        spec = layer.GetAttributeAtPath(path)
+        if spec is None:
+            return
+        if spec.HasDefaultValue() and not finite(spec.default):
+            bad.append(str(path))
+            return
+        for t in layer.ListTimeSamplesForPath(path):
+            if not finite(layer.QueryTimeSample(path, t)):
+                bad.append(f"{path} at time {t:g}")
+                return
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    if bad:
+        raise RuinkitError(f"processor {processor!r} computed a non-finite value (NaN or inf) for {bad[0]}; "
+                           "nothing was written. Please report it with the scene")
+
+
+def _hidden_dir(out: Path, kind: str) -> Path:
+    """A hidden folder beside ``out`` for one stage of the commit: ``.town.ruin_layers.new-PID-XXXX``."""
+    return out.parent / f".{out.stem}_layers.{kind}-{os.getpid()}-{secrets.token_hex(4)}"
+
+
+def _current_layers(out: Path) -> Path | None:
+    """The layers folder the ruin at ``out`` uses now (its first sublayer's folder), or None.
+
+    Raises when ``out`` or its layers folder exists but is not a ruin: a run would replace it.
+    """
+    folder = layers_dir(out)
+    if not out.exists():
+        if folder.is_dir() and any(folder.iterdir()):
+            raise RuinkitError(f"{folder} exists but no ruin at {out.name} uses it; remove it or choose "
+                               "another output path")
+        return None
+    if out.is_dir():
+        raise RuinkitError(f"cannot write {out}: it is a folder")
+    try:
+        old = Sdf.Layer.OpenAsAnonymous(str(out), True)
+    except Tf.ErrorException:
+        old = None
+    if old is None or LAYER_DATA_KEY not in old.customLayerData:
+        raise RuinkitError(f"{out} exists and is not a ruin written by ruinkit; it would be replaced: "
+                           "remove it or choose another output path")
+    subs = list(old.subLayerPaths)
+    if subs:
+        first = (out.parent / subs[0]).parent
+        ours = first.name == folder.name or first.name.startswith(f".{out.stem}_layers.new-")
+        if ours and first.is_dir() and first.resolve().parent == out.parent.resolve():
+            return first
+    return folder if folder.is_dir() else None
+
+
+class _HeldSignals:
+    """Ctrl-C and SIGTERM wait until the commit has finished (in the main thread)."""
+
+    SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+    def __enter__(self):
+        self.active = threading.current_thread() is threading.main_thread()
+        if self.active:
+            signal.pthread_sigmask(signal.SIG_BLOCK, self.SIGNALS)
+        return self
+
+    def __exit__(self, *exc):
+        if self.active:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, self.SIGNALS)
+        return False
+
+
+class _FolderLock:
+    """An exclusive lock on the output folder for the commit: two writers of one output
+    take turns, and the last one's ruin is the one left, whole."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+
+    def __enter__(self):
+        import fcntl
+
+        self.fd = os.open(self.folder, os.O_RDONLY)
+        fcntl.flock(self.fd, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc):
+        os.close(self.fd)  # releases the lock
+        return False
 
 
 def _copy_stage_metadata(stage: Usd.Stage, root: Sdf.Layer) -> None:
@@ -344,11 +628,28 @@ def _copy_stage_metadata(stage: Usd.Stage, root: Sdf.Layer) -> None:
 
 
 def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result: RunResult,
-                   timeline: Timeline, seed: int, staging: Path) -> None:
-    pending: list[tuple[Path, Path]] = []
-    try:
-        for lyr, path in written:
-            pending.append((L.export_to_temp(lyr, path), path))
+                   timeline: Timeline, seed: int, staging: Path, kept_from: Path | None,
+                   rerun: list[str], state: dict) -> None:
+    """Write the ruin and switch to it atomically.
+
+    All layers (and, with --only, the kept files) go into ``staging``, a hidden folder beside
+    the output. Then, under a lock on the output folder and with Ctrl-C held:
+
+    1. the root is replaced (one rename) by one that uses ``staging``: the new ruin, whole;
+    2. ``staging`` is linked into a fresh folder that replaces ``OUT_layers`` (the old one is
+       renamed away first; the root does not use it at that moment);
+    3. the root is replaced by the final one, which uses ``OUT_layers``.
+
+    Each moment the root uses a complete folder, so a kill anywhere leaves the old ruin or
+    the new one. Leftover hidden folders of dead runs are removed at the end.
+    """
+    final_dir = layers_dir(out)
+    for lyr, path in written:
+        L.export(lyr, staging / path.relative_to(final_dir))
+    if kept_from is not None:
+        _link_kept(kept_from, staging, rerun)
+
+    def root_layer(folder_name: str) -> Sdf.Layer:
         disk_root = Sdf.Layer.CreateAnonymous(".usda")
         for key in (UsdGeom.Tokens.upAxis, UsdGeom.Tokens.metersPerUnit, "kilogramsPerUnit"):
             if root.pseudoRoot.HasInfo(key):
@@ -358,6 +659,7 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
         L.set_timing(disk_root, timeline)
         # strongest first: the step order reversed, each step's main layer above its extras
         subs = [f for step in reversed(result.steps) for f in step.files]
+        subs = [folder_name + f[len(final_dir.name):] if f.startswith(final_dir.name + "/") else f for f in subs]
         subs.append(L.relative_path(base.realPath, out.parent))
         disk_root.subLayerPaths = subs
         disk_root.customLayerData = {LAYER_DATA_KEY: L.plain_value({
@@ -367,14 +669,32 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
             "processors": [s.processor for s in result.steps],
         })}
         disk_root.comment = "A ruin made by ruinkit: processor layers over the untouched base scene."
-        pending.append((L.export_to_temp(disk_root, out), out))
-    except BaseException:
-        L.discard(pending)
+        return disk_root
+
+    interim = L.export_to_temp(root_layer(staging.name), out)
+    final = None
+    try:
+        final = L.export_to_temp(root_layer(final_dir.name), out)
+        with _FolderLock(out.parent), _HeldSignals():
+            os.replace(interim, out)  # 1: the new ruin, from the hidden folder
+            state["root_uses_staging"] = True
+            swap = _hidden_dir(out, "swap")
+            _link_tree(staging, swap)
+            if final_dir.exists():
+                os.rename(final_dir, _hidden_dir(out, "old"))
+            os.rename(swap, final_dir)
+            os.replace(final, out)  # 3: the same ruin, from OUT_layers
+            state["root_uses_staging"] = False
+            _remove_leftovers(out)
+    except OSError as exc:
+        if state["root_uses_staging"]:
+            raise RuinkitError(f"the new ruin is complete at {out} but still uses the folder {staging.name} "
+                               f"({exc.strerror or exc}); run again to tidy it") from None
         raise
-    side_files = [(f, layers_dir(out) / f.relative_to(staging)) for f in sorted(staging.rglob("*")) if f.is_file()]
-    for _, final in side_files:
-        final.parent.mkdir(parents=True, exist_ok=True)
-    L.commit(side_files + pending)  # side files first, so no layer points at a missing file
+    finally:
+        Path(interim).unlink(missing_ok=True)
+        if final is not None:
+            Path(final).unlink(missing_ok=True)
     record = {
         "ruinkitVersion": ruinkit.__version__,
         "scene": str(Path(base.realPath)),
@@ -385,5 +705,68 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
         "steps": [{"processor": s.processor, "files": s.files, "kept": s.kept,
                    "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1)}
                   for s in result.steps],
+        "notes": result.notes,
     }
     L.write_text_atomic(run_record_path(out), json.dumps(record, indent=2) + "\n")
+
+
+def _link_kept(current: Path, staging: Path, rerun: list[str]) -> None:
+    """--only: the files of the earlier run that this one keeps (layers of processors not
+    re-run, side files not written again), hard-linked into the new folder."""
+    try:
+        for f in sorted(current.rglob("*")):
+            if not f.is_file():
+                continue
+            rel = f.relative_to(current)
+            first = rel.parts[0]
+            if len(rel.parts) == 1 and first.split(".")[0] in rerun and first.endswith(LAYER_FORMATS):
+                continue  # a layer of a processor this run re-made (or dropped)
+            target = staging / rel
+            if not target.exists():
+                target.parent.mkdir(parents=True, exist_ok=True)
+                _link_or_copy(f, target)
+    except FileNotFoundError as exc:
+        raise RuinkitError(f"the earlier ruin changed while this run worked ({exc.filename} is gone; another "
+                           "ruinkit writing the same output?); run again") from None
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        shutil.copy2(src, dst)
+
+
+def _link_tree(src: Path, dst: Path) -> None:
+    dst.mkdir()
+    for f in sorted(src.rglob("*")):
+        target = dst / f.relative_to(src)
+        if f.is_dir():
+            target.mkdir(exist_ok=True)
+        else:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            _link_or_copy(f, target)
+
+
+def _remove_leftovers(out: Path) -> None:
+    """Hidden commit folders of this run and of runs that died (their pid is gone)."""
+    for d in out.parent.glob(f".{out.stem}_layers.*-*-*"):
+        try:
+            pid = int(d.name.rsplit("-", 2)[1])
+        except (ValueError, IndexError):
+            continue
+        if pid != os.getpid() and _alive(pid):
+            continue  # another run, still working
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -105,7 +105,7 @@ class Param:
         label = f"{where}: {value!r} is not valid; it accepts {self.accepts()}"
         try:
             value = _convert(self.type, value)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError, RecursionError):
             raise ParameterError(label) from None
         if self.choices and value not in self.choices:
             raise ParameterError(label)
@@ -115,10 +115,25 @@ class Param:
             ):
                 raise ParameterError(label)
         if self.check is not None:
-            problem = self.check(value)
+            try:
+                problem = self.check(value)
+            except (TypeError, ValueError, KeyError, IndexError, OverflowError, RecursionError):
+                raise ParameterError(label) from None
             if problem:
                 raise ParameterError(f"{where}: {problem}")
         return value
+
+
+#: Deepest nesting a list parameter may have (a deep JSON list is a mistake, not data).
+MAX_LIST_NESTING = 16
+
+
+def _nesting(value: Any, depth: int = 1) -> int:
+    if depth > MAX_LIST_NESTING:
+        return depth
+    inner = [_nesting(v, depth + 1) for v in value if isinstance(v, (list, tuple, dict))] if isinstance(
+        value, (list, tuple)) else [_nesting(v, depth + 1) for v in value.values() if isinstance(v, (list, tuple, dict))]
+    return max(inner, default=depth)
 
 
 def _convert(kind: type, value: Any) -> Any:
@@ -157,7 +172,7 @@ def _convert(kind: type, value: Any) -> Any:
             import json
 
             value = json.loads(value)
-        if not isinstance(value, (list, tuple)):
+        if not isinstance(value, (list, tuple)) or _nesting(value) > MAX_LIST_NESTING:
             raise TypeError(value)
         return list(value)
     raise TypeError(f"unsupported parameter type {kind}")

@@ -31,8 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Turn an intact USD scene into a ruin that ages over time, as time-sampled USD layers.",
     )
     parser.add_argument("--version", action="version", version=f"ruinkit {__version__}")
-    parser.add_argument("-q", "--quiet", action="count", default=0, help="print less (errors only with -q)")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="print more")
+    _add_verbosity(parser, "")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         try:
@@ -41,16 +40,54 @@ def build_parser() -> argparse.ArgumentParser:
             if exc.name == f"ruinkit.cli.{name}":
                 continue  # command not part of this installation
             raise
-        module.add_parser(sub)
+        _add_verbosity(module.add_parser(sub), "sub_")
     return parser
+
+
+def _add_verbosity(parser: argparse.ArgumentParser, prefix: str) -> None:
+    """-q/-v before or after the command (``ruinkit -q apply`` = ``ruinkit apply -q``); the
+    subcommand's counts go to their own names, since argparse would overwrite the main ones."""
+    default = 0 if not prefix else argparse.SUPPRESS
+    parser.add_argument("-q", "--quiet", action="count", default=default, dest=prefix + "quiet",
+                        help="print less (errors only with -q)")
+    parser.add_argument("-v", "--verbose", action="count", default=default, dest=prefix + "verbose",
+                        help="print more")
+
+
+def _os_error_message(exc: OSError) -> str | None:
+    """One line for the OS errors a user can act on (disk full, file-size limit, long names)."""
+    import errno
+
+    where = f" writing {exc.filename}" if getattr(exc, "filename", None) else ""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"no space left on device{where}; free some space or write elsewhere"
+    if exc.errno == errno.EFBIG:
+        return f"file too large{where} (file-size limit, ulimit -f); raise the limit or write elsewhere"
+    if exc.errno == errno.ENAMETOOLONG:
+        return f"a file name is too long for this file system{where}; shorten the names or the output path"
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"permission denied{where}; write somewhere you may"
+    return None
+
+
+def _on_sigterm(signum, frame):
+    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
     from ruinkit.errors import RuinkitError
 
+    import signal
+
     parser = build_parser()
     args = parser.parse_args(argv)
-    term = Terminal(verbosity=args.verbose - args.quiet)
+    verbose = args.verbose + getattr(args, "sub_verbose", 0)
+    quiet = args.quiet + getattr(args, "sub_quiet", 0)
+    term = Terminal(verbosity=verbose - quiet)
+    if hasattr(signal, "SIGXFSZ"):  # past `ulimit -f` a write should fail (EFBIG), not kill us
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    if argv is None:  # the real command: SIGTERM cleans up like Ctrl-C
+        signal.signal(signal.SIGTERM, _on_sigterm)
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USER_ERROR
@@ -64,6 +101,22 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         term.error("interrupted; earlier outputs were left as they were")
         return EXIT_INTERRUPTED
+    except OSError as exc:
+        message = _os_error_message(exc)
+        if message is None or os.environ.get("RUINKIT_DEBUG"):
+            if os.environ.get("RUINKIT_DEBUG"):
+                raise
+            message = f"internal error: {type(exc).__name__}: {exc} (set RUINKIT_DEBUG=1 for the traceback)"
+            term.error(message)
+            return EXIT_INTERNAL_ERROR
+        term.error(message)
+        return EXIT_USER_ERROR
+    except MemoryError:
+        term.error("out of memory; use a smaller scene, --include fewer buildings, or a bigger machine")
+        return EXIT_USER_ERROR
+    except RecursionError:
+        term.error("the input is nested too deeply to process; flatten it")
+        return EXIT_USER_ERROR
     except Exception as exc:  # a bug: say so in one line, traceback on request
         if os.environ.get("RUINKIT_DEBUG"):
             raise
