@@ -118,10 +118,18 @@ def _child(path: str, memory_mb: int, validate: bool) -> dict:
         if stage is None:
             return {"error": f"{path} is not a readable USD file"}
         prims = meshes = depth = 0
-        for prim in stage.Traverse(Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)):
-            prims += 1
-            depth = max(depth, prim.GetPath().pathElementCount)
-            meshes += prim.GetTypeName() == "Mesh"
+        try:
+            for prim in stage.Traverse(Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)):
+                prims += 1
+                depth = max(depth, prim.GetPath().pathElementCount)
+                if prim.GetTypeName() == "Mesh":  # read what every processor reads
+                    meshes += 1
+                    for name in ("points", "faceVertexCounts", "faceVertexIndices"):
+                        attr = prim.GetAttribute(name)
+                        if attr:
+                            attr.Get()
+        except Tf.ErrorException as exc:
+            return {"error": f"{path}: USD cannot read it ({tf_message(exc)}); the file is malformed"}
         answer = {"prims": prims, "meshes": meshes, "depth": depth}
         if validate and depth <= MAX_PRIM_DEPTH:
             from dataclasses import asdict

@@ -76,8 +76,9 @@ def summarise_layer(layer: Sdf.Layer, shown_path: str) -> LayerSummary:
     return s
 
 
-def inspect_ruin(path: str | Path) -> RuinSummary:
-    root = open_base(path)
+def inspect_ruin(path: str | Path, contain: bool = False) -> RuinSummary:
+    """``contain=True`` opens ``path`` in a child process first (see ruinkit.contain)."""
+    root = open_base(path, contain=contain)
     try:
         stage = Usd.Stage.Open(root)
     except Exception as exc:  # composition errors surface as Tf.ErrorException

@@ -155,49 +155,56 @@ def _check_stage(stage: Usd.Stage, path) -> None:
 def _check_geometry(stage: Usd.Stage, info: SceneInfo) -> None:
     """Every mesh the processors read has finite points and transforms and a bounded size.
 
-    A NaN in an unused point or a transform, a 2^40 face count or a building a million km
+    A NaN in an unused point or a transform, a 2^40 points count or a building a million km
     wide cannot give a ruin; say which prim it is instead of failing deep in a processor.
     """
-    import numpy as np
-
     from ruinkit.scene import visible_meshes
 
     xf = UsdGeom.XformCache(Usd.TimeCode.Default())
     mpu = UsdGeom.GetStageMetersPerUnit(stage)
-    hint = "fix the mesh, or leave it out with --exclude"
     building_of = {p.path: b.path for b in info.buildings for p in b.parts}
     for prim in visible_meshes(stage.GetPseudoRoot()):
-        path = str(prim.GetPath())
-        mesh = UsdGeom.Mesh(prim)
-        world = np.array(xf.GetLocalToWorldTransform(prim), dtype=np.float64)
-        if not np.all(np.isfinite(world)):
-            raise RuinkitError(f"{path}: its transform is not finite (NaN or inf); {hint}")
-        counts = mesh.GetFaceVertexCountsAttr().Get()
-        if counts is not None and len(counts) > MAX_MESH_FACES:
-            raise RuinkitError(f"{path} has {len(counts):,} faces; ruinkit takes at most {MAX_MESH_FACES:,} per mesh "
-                               "(docs/limits.md): decimate it, or --exclude it")
-        points = mesh.GetPointsAttr().Get()
-        if points is None or len(points) == 0:
-            continue
-        pts = np.asarray(points, dtype=np.float64)
-        if not np.all(np.isfinite(pts)):
-            bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
-            raise RuinkitError(f"{path}: point {bad} is not finite (NaN or inf); {hint}")
-        if path in building_of:
-            world_pts = pts @ world[:3, :3] + world[3, :3]
-            size = float(np.max(world_pts.max(axis=0) - world_pts.min(axis=0))) * mpu
-            if not np.isfinite(size) or size > MAX_BUILDING_SIZE_M:
-                raise RuinkitError(f"{path} (in building {building_of[path]}) is {size:.3g} m across; ruinkit takes "
-                                   f"buildings up to {MAX_BUILDING_SIZE_M:g} m (docs/limits.md): check metersPerUnit "
-                                   "and the model's scale, or --exclude it")
+        try:
+            _check_mesh(prim, xf, mpu, building_of.get(str(prim.GetPath())))
+        except Tf.ErrorException as exc:
+            raise RuinkitError(f"{prim.GetPath()}: USD cannot read it ({tf_message(exc)}); the file is malformed") \
+                from None
     for b in info.buildings:
-        prim = stage.GetPrimAtPath(b.path)
-        p = prim.GetParent()
+        p = stage.GetPrimAtPath(b.path).GetParent()
         while p and not p.IsPseudoRoot():
             if p.IsA(UsdGeom.PointInstancer):
                 raise RuinkitError(f"{b.path} is a prototype of the PointInstancer {p.GetPath()}: every instance would "
                                    "fall the same way; make the instances prims of their own, or --exclude it")
             p = p.GetParent()
+
+
+def _check_mesh(prim: Usd.Prim, xf: UsdGeom.XformCache, mpu: float, building: str | None) -> None:
+    import numpy as np
+
+    path = str(prim.GetPath())
+    hint = "fix the mesh, or leave it out with --exclude"
+    mesh = UsdGeom.Mesh(prim)
+    world = np.array(xf.GetLocalToWorldTransform(prim), dtype=np.float64)
+    if not np.all(np.isfinite(world)):
+        raise RuinkitError(f"{path}: its transform is not finite (NaN or inf); {hint}")
+    counts = mesh.GetFaceVertexCountsAttr().Get()
+    if counts is not None and len(counts) > MAX_MESH_FACES:
+        raise RuinkitError(f"{path} has {len(counts):,} faces; ruinkit takes at most {MAX_MESH_FACES:,} per mesh "
+                           "(docs/limits.md): decimate it, or --exclude it")
+    points = mesh.GetPointsAttr().Get()
+    if points is None or len(points) == 0:
+        return
+    pts = np.asarray(points, dtype=np.float64)
+    if not np.all(np.isfinite(pts)):
+        bad = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
+        raise RuinkitError(f"{path}: point {bad} is not finite (NaN or inf); {hint}")
+    if building is not None:
+        world_pts = pts @ world[:3, :3] + world[3, :3]
+        size = float(np.max(world_pts.max(axis=0) - world_pts.min(axis=0))) * mpu
+        if not np.isfinite(size) or size > MAX_BUILDING_SIZE_M:
+            raise RuinkitError(f"{path} (in building {building}) is {size:.3g} m across; ruinkit takes "
+                               f"buildings up to {MAX_BUILDING_SIZE_M:g} m (docs/limits.md): check metersPerUnit "
+                               "and the model's scale, or --exclude it")
 
 
 def _check_seed(seed) -> int:

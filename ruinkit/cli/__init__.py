@@ -118,6 +118,11 @@ def main(argv: list[str] | None = None) -> int:
         term.error("the input is nested too deeply to process; flatten it")
         return EXIT_USER_ERROR
     except Exception as exc:  # a bug: say so in one line, traceback on request
+        if type(exc).__name__ == "ErrorException" and not os.environ.get("RUINKIT_DEBUG"):  # pxr.Tf
+            from ruinkit.pipeline import tf_message
+
+            term.error(f"USD reported: {tf_message(exc)}; the input may be malformed")
+            return EXIT_USER_ERROR
         if os.environ.get("RUINKIT_DEBUG"):
             raise
         term.error(f"internal error: {type(exc).__name__}: {exc} (set RUINKIT_DEBUG=1 for the traceback)")

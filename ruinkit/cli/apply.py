@@ -54,6 +54,8 @@ def run(args, term) -> int:
 
     run_cfg, proc_cfg = ({}, {})
     if args.config:
+        if len(args.config) > 4096 or "\0" in args.config:
+            raise RuinkitError("the --config path is not a valid file name")
         run_cfg, proc_cfg = P.load_config(args.config)
     settings = P.merge(proc_cfg, P.parse_set(args.sets))
 
@@ -75,16 +77,19 @@ def run(args, term) -> int:
         only=_csv(args.only) or list(run_cfg.get("only", [])),
         skip=_csv(args.skip) or list(run_cfg.get("skip", [])),
         settings=settings,
-        seed=int(pick("seed", 0)),
+        seed=pick("seed", 0),
         timeline=timeline,
         include=args.include or run_cfg.get("include", ()),
         exclude=args.exclude or run_cfg.get("exclude", ()),
-        jobs=int(pick("jobs", 1)),
+        jobs=pick("jobs", 1),
         dry_run=args.dry_run,
         layer_format=args.layer_format,
         progress=term.progress,
         processors=processors,
+        contain=True,  # scenes come from others: their parsing must not take ruinkit down
     )
+    for note in result.notes:
+        term.warn(note)
     if args.dry_run:
         term.print("scene:")
         for line in result.scene.summary_lines():

@@ -19,7 +19,7 @@ def run(args, term) -> int:
 
     from ruinkit.inspection import inspect_ruin
 
-    summary = inspect_ruin(args.file)
+    summary = inspect_ruin(args.file, contain=True)
     if args.json:
         term.print(json.dumps(asdict(summary), indent=2, default=str))
     else:

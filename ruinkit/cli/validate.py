@@ -14,18 +14,19 @@ def add_parser(sub):
 
 
 def run(args, term) -> int:
-    from pxr import Usd
+    from pathlib import Path
 
+    from ruinkit.contain import probe
     from ruinkit.errors import RuinkitError
-    from ruinkit.pipeline import open_base
-    from ruinkit.validation import validate_stage
+    from ruinkit.validation import Finding
 
-    layer = open_base(args.file)
-    try:
-        stage = Usd.Stage.Open(layer)
-    except Exception as exc:
-        raise RuinkitError(f"cannot open {args.file}: {exc}") from None
-    findings = validate_stage(stage)
+    path = Path(args.file)
+    if not path.exists():
+        raise RuinkitError(f"file not found: {path}")
+    if path.is_dir():
+        raise RuinkitError(f"{path} is a folder, not a USD file")
+    # opened and validated in a child process: a crafted file may crash USD's parser
+    findings = [Finding(**f) for f in probe(path, validate=True).findings or []]
     for f in findings:
         term.print(str(f))
     errors = sum(f.severity == "error" for f in findings)
