@@ -622,8 +622,12 @@ def test_signals_at_random_moments_leave_old_or_new_ruin(sig, fault_scene, tmp_p
     _start_over(out, scene, cfg, seed=1)
     rng = np.random.default_rng(16 + len(sig))
     seen = set()
-    for delay in sorted(rng.uniform(0.5, 5.0, 2)):
+    for delay in sorted(rng.uniform(0.0, 4.0, 2)):
         p = _cli(["apply", scene, "-o", out, "--config", cfg, "--seed", 2, "-q"])
+        if sig != "SIGKILL":  # Ctrl-C while Python itself starts up is Python's (a traceback, no files)
+            deadline = time.monotonic() + 120
+            while not list(tmp_path.glob(".r_layers.new-*")) and p.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.02)
         time.sleep(delay)
         p.send_signal(getattr(signal, sig))
         _, err = p.communicate(timeout=300)
@@ -693,7 +697,7 @@ def test_disk_full_says_so(fault_scene, tmp_path):
     scene, cfg, states = fault_scene
     mnt = tmp_path / "small"
     mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mnt)]).returncode != 0:
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32k", "tmpfs", str(mnt)]).returncode != 0:
         pytest.skip("cannot mount a tmpfs here")
     try:
         p = _cli(["apply", scene, "-o", mnt / "r.usda", "--config", cfg])
@@ -710,7 +714,7 @@ def test_file_size_limit_says_so(fault_scene, tmp_path):
     scene, cfg, _ = fault_scene
 
     def limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4_000, 4_000))
 
     p = _cli(["apply", scene, "-o", tmp_path / "r.usda", "--config", cfg], preexec_fn=limit)
     _, err = p.communicate(timeout=300)
@@ -736,3 +740,33 @@ def test_reruns_are_byte_identical_moved_and_with_another_environment(fault_scen
     assert _state(moved / "out" / "r.usda") == states[(1, False)]
     stage = Usd.Stage.Open(str(moved / "out" / "r.usda"))
     assert stage.GetPrimAtPath("/World/House/Wall").IsValid()  # the base is found from the moved ruin
+
+
+# ------------------------------------------------------------------ --only and dependents
+def test_only_reruns_what_builds_on_the_rerun_processor(small_town, tmp_path, capsys, fake_plugins):
+    out = tmp_path / "r.usda"
+    code, _, err = run_cli(["apply", small_town, "-o", out, "--seconds", 1, "--seed", 1], capsys)
+    assert code == 0, err
+    code, _, err = run_cli(["apply", small_town, "-o", out, "--seconds", 1, "--seed", 2, "--only", "lift"], capsys)
+    assert code == 0, err
+    assert "re-running paint too" in err  # said, and done: paint read lift's old layer
+    assert_ruin(out, seed=2)
+    code, _, err = run_cli(["apply", small_town, "-o", out, "--seconds", 1, "--seed", 3, "--only", "paint"], capsys)
+    assert code == 0 and "re-running" not in err, err  # nothing builds on paint: lift is kept
+    folder = tmp_path / "r_layers"
+    seeds = {f.stem: dict(Sdf.Layer.OpenAsAnonymous(str(f)).customLayerData["ruinkit"])["seed"]
+             for f in folder.glob("*.usdc")}
+    assert seeds == {"lift": 2, "paint": 3, "paint.physics": 3}
+    assert (folder / "paint_textures" / "swatch.txt").is_file()
+
+
+def test_only_fracture_reruns_its_dependents(tmp_path):
+    scene = mesh_scene(tmp_path / "s.usda", *box())
+    out = tmp_path / "o" / "r.usda"
+    tl = Timeline(5, 1, 4)
+    ruinkit.apply(scene, out, seed=1, timeline=tl, settings=CHEAP)
+    result = ruinkit.apply(scene, out, seed=2, timeline=tl, settings=CHEAP, only=["fracture"])
+    rerun = [s.processor for s in result.steps if not s.kept]
+    assert rerun[0] == "fracture" and {"collapse", "ivy", "moss", "trees"} <= set(rerun)
+    assert any("re-running" in n for n in result.notes)
+    assert_ruin(out, seed=2)  # no layer holds overs on the fragments of the old fracture
