@@ -52,7 +52,9 @@ LAYER_FORMATS = ("usdc", "usda")
 
 #: Limits on the input (docs/limits.md); beyond them ``apply`` refuses with a message.
 MAX_BUILDING_SIZE_M = 5_000.0   # largest extent of one building
-MAX_MESH_FACES = 1_000_000      # faces of one mesh (a scan-like wall: decimate it)
+MAX_MESH_FACES = 2_000_000      # faces of any one mesh
+MAX_PART_FACES = 50_000         # faces of one building part when fracture runs (its memory grows
+                                # faster than linearly: 20k faces 0.5 GB, 50k 1.2 GB, 200k > 7.7 GB)
 MAX_SEED = 2**63 - 1
 
 
@@ -152,7 +154,7 @@ def _check_stage(stage: Usd.Stage, path) -> None:
     raise RuinkitError(f"{path} has no meshes: nothing to ruin")
 
 
-def _check_geometry(stage: Usd.Stage, info: SceneInfo) -> None:
+def _check_geometry(stage: Usd.Stage, info: SceneInfo, fracturing: bool = True) -> None:
     """Every mesh the processors read has finite points and transforms and a bounded size.
 
     A NaN in an unused point or a transform, a 2^40 points count or a building a million km
@@ -165,7 +167,7 @@ def _check_geometry(stage: Usd.Stage, info: SceneInfo) -> None:
     building_of = {p.path: b.path for b in info.buildings for p in b.parts}
     for prim in visible_meshes(stage.GetPseudoRoot()):
         try:
-            _check_mesh(prim, xf, mpu, building_of.get(str(prim.GetPath())))
+            _check_mesh(prim, xf, mpu, building_of.get(str(prim.GetPath())), fracturing)
         except Tf.ErrorException as exc:
             raise RuinkitError(f"{prim.GetPath()}: USD cannot read it ({tf_message(exc)}); the file is malformed") \
                 from None
@@ -178,7 +180,8 @@ def _check_geometry(stage: Usd.Stage, info: SceneInfo) -> None:
             p = p.GetParent()
 
 
-def _check_mesh(prim: Usd.Prim, xf: UsdGeom.XformCache, mpu: float, building: str | None) -> None:
+def _check_mesh(prim: Usd.Prim, xf: UsdGeom.XformCache, mpu: float, building: str | None,
+                fracturing: bool) -> None:
     import numpy as np
 
     path = str(prim.GetPath())
@@ -191,6 +194,10 @@ def _check_mesh(prim: Usd.Prim, xf: UsdGeom.XformCache, mpu: float, building: st
     if counts is not None and len(counts) > MAX_MESH_FACES:
         raise RuinkitError(f"{path} has {len(counts):,} faces; ruinkit takes at most {MAX_MESH_FACES:,} per mesh "
                            "(docs/limits.md): decimate it, or --exclude it")
+    if counts is not None and building is not None and fracturing and len(counts) > MAX_PART_FACES:
+        raise RuinkitError(f"{path} (in building {building}) has {len(counts):,} faces; fracture takes at most "
+                           f"{MAX_PART_FACES:,} per part (docs/limits.md): decimate it, --exclude the building, "
+                           "or --skip fracture")
     points = mesh.GetPointsAttr().Get()
     if points is None or len(points) == 0:
         return
@@ -404,7 +411,7 @@ def apply(
     stage_base = Usd.Stage.Open(base_layer)
     _check_stage(stage_base, scene)
     info = discover(stage_base, include=include, exclude=exclude)
-    _check_geometry(stage_base, info)
+    _check_geometry(stage_base, info, fracturing="fracture" in selected)
 
     root = Sdf.Layer.CreateAnonymous("ruin-root.usda")
     root.subLayerPaths = [base_layer.identifier]

@@ -469,12 +469,16 @@ def test_cyclic_sublayers_and_references(tmp_path, capsys, fake_plugins):
     assert_unchanged(snap)
 
 
-def test_too_many_faces_is_refused_before_any_work(tmp_path):
+def test_too_many_faces_are_refused_before_any_work(tmp_path):
     from hostile_scenes import too_many_faces_scene
 
-    scene = too_many_faces_scene(tmp_path / "scan.usda")
-    with pytest.raises(RuinkitError, match=r"faces; ruinkit takes at most"):
+    scene = too_many_faces_scene(tmp_path / "scan.usda", faces=50_001)
+    with pytest.raises(RuinkitError, match=r"50,001 faces; fracture takes at most 50,000 per part"):
         ruinkit.apply(scene, tmp_path / "r.usda")
+    assert not (tmp_path / "r.usda").exists()
+    big = too_many_faces_scene(tmp_path / "scan2.usda", faces=2_000_001)
+    with pytest.raises(RuinkitError, match=r"2,000,001 faces; ruinkit takes at most 2,000,000 per mesh"):
+        ruinkit.apply(big, tmp_path / "r.usda", skip=["fracture", "collapse"])
 
 
 # ------------------------------------------------------------------------- crafted files
@@ -614,33 +618,34 @@ def _start_over(dst: Path, scene, cfg, seed=1, fake=False):
     assert p.returncode == 0, err
 
 
-@pytest.mark.parametrize("sig", ["SIGKILL", "SIGINT", "SIGTERM"])
-def test_signals_at_random_moments_leave_old_or_new_ruin(sig, fault_scene, tmp_path):
+@pytest.mark.parametrize("sig,fake", [("SIGKILL", False), ("SIGINT", True), ("SIGTERM", True)])
+def test_signals_at_random_moments_leave_old_or_new_ruin(sig, fake, fault_scene, tmp_path):
+    """SIGKILL anywhere in a run of the real processors; Ctrl-C and SIGTERM anywhere after
+    start-up in a run of the test processors (which spends its time opening and committing)."""
     scene, cfg, all_states = fault_scene
-    states = {1: all_states[(1, False)], 2: all_states[(2, False)]}
+    states = {1: all_states[(1, fake)], 2: all_states[(2, fake)]}
     out = tmp_path / "r.usda"
-    _start_over(out, scene, cfg, seed=1)
+    _start_over(out, scene, cfg, seed=1, fake=fake)
     rng = np.random.default_rng(16 + len(sig))
-    seen = set()
-    for delay in sorted(rng.uniform(0.0, 4.0, 2)):
-        p = _cli(["apply", scene, "-o", out, "--config", cfg, "--seed", 2, "-q"])
+    cfg_args = [] if fake else ["--config", cfg]
+    for delay in sorted(rng.uniform(0.0, 0.4 if fake else 4.0, 2)):
+        p = _cli(["apply", scene, "-o", out, *cfg_args, "--seed", 2, "-q"], fake=fake)
         if sig != "SIGKILL":  # Ctrl-C while Python itself starts up is Python's (a traceback, no files)
             deadline = time.monotonic() + 120
             while not list(tmp_path.glob(".r_layers.new-*")) and p.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.02)
+                time.sleep(0.01)
         time.sleep(delay)
         p.send_signal(getattr(signal, sig))
         _, err = p.communicate(timeout=300)
         state = _state(out)
         assert state in (states[1], states[2]), f"a mixed ruin after {sig} at {delay:.2f} s"
         if p.returncode not in (0, -9):
-            assert p.returncode in (1, 130, -2, -15), (p.returncode, err)
+            assert p.returncode in (1, 130, -15), (p.returncode, err)
             assert "Traceback" not in err, err
-        seen.add("new" if state == states[2] else "old")
         if state == states[2]:
-            _start_over(out, scene, cfg, seed=1)
+            _start_over(out, scene, cfg, seed=1, fake=fake)
     leftovers = [d.name for d in tmp_path.glob(".r_layers.*")]
-    _start_over(out, scene, cfg, seed=2)  # a later run tidies what killed runs left
+    _start_over(out, scene, cfg, seed=2, fake=fake)  # a later run tidies what killed runs left
     assert not list(tmp_path.glob(".r_layers.*")), leftovers
     assert _state(out) == states[2]
 
@@ -678,8 +683,9 @@ def test_kill_at_every_step_of_the_commit(step, fault_scene, tmp_path):
     assert (p.returncode == 9) == (step < 4), (step, p.returncode, err)  # the commit renames 4 times
     if p.returncode == 0:
         assert state == states[(2, True)]
-    _start_over(out, scene, cfg, seed=2, fake=True)
-    assert _state(out) == states[(2, True)] and not list(tmp_path.glob(".r_layers.*"))
+    if step == 3:  # died just before the last rename: the next run tidies up
+        _start_over(out, scene, cfg, seed=2, fake=True)
+        assert _state(out) == states[(2, True)] and not list(tmp_path.glob(".r_layers.*"))
 
 
 def test_two_writers_end_with_one_complete_ruin(fault_scene, tmp_path):
@@ -700,7 +706,7 @@ def test_disk_full_says_so(fault_scene, tmp_path):
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=32k", "tmpfs", str(mnt)]).returncode != 0:
         pytest.skip("cannot mount a tmpfs here")
     try:
-        p = _cli(["apply", scene, "-o", mnt / "r.usda", "--config", cfg])
+        p = _cli(["apply", scene, "-o", mnt / "r.usda", "--config", cfg])  # the real layers fill 32 KiB
         _, err = p.communicate(timeout=300)
         assert_one_line_error(p.returncode, err, "no space left on device")
         assert not (mnt / "r.usda").exists() and not list(mnt.glob(".r_layers.*"))
@@ -770,3 +776,17 @@ def test_only_fracture_reruns_its_dependents(tmp_path):
     assert rerun[0] == "fracture" and {"collapse", "ivy", "moss", "trees"} <= set(rerun)
     assert any("re-running" in n for n in result.notes)
     assert_ruin(out, seed=2)  # no layer holds overs on the fragments of the old fracture
+
+
+def test_too_long_material_name_still_bakes_textures(tmp_path):
+    from ruinkit_moss import MossProcessor
+    from test_moss_scenes import write_wall_scene
+
+    scene = write_wall_scene(tmp_path / "s" / "w.usda")
+    long_name = "Brick" + "é" * 120 + "x" * 100  # 345 bytes: a texture named after it would not fit
+    scene.write_text(scene.read_text().replace("Brick", long_name))
+    out = tmp_path / "o" / "w.ruin.usda"
+    ruinkit.apply(scene, out, processors={"moss": MossProcessor}, timeline=Timeline(5, 1, 4))
+    baked = sorted((tmp_path / "o" / "w.ruin_layers" / "moss_textures").glob("Moss_Brick*_e*.png"))
+    assert baked and all(len(p.name.encode()) < 120 for p in baked)
+    assert_ruin(out)

@@ -26,7 +26,7 @@ from ruinkit.timeline import Timeline
 
 from hostile_scenes import CHEAP, box, mesh_scene
 
-KINDS = ("soup", "polygons", "box", "sliver", "plane", "duplicate", "broken")
+KINDS = ("soup", "bigsoup", "polygons", "box", "sliver", "plane", "duplicate", "broken")
 
 
 @st.composite
@@ -45,7 +45,7 @@ def meshes(draw):
             counts = [4] * int(keep.sum()) or [4]
             idx = [i for q, k in zip(np.reshape(idx, (-1, 4)), keep) if k for i in q] or idx[:4]
         return kind, pts, counts, list(idx)
-    n = int(draw(st.integers(3, 60)))
+    n = int(draw(st.integers(100, 400) if kind == "bigsoup" else st.integers(3, 60)))
     pts = rng.normal(size=(n, 3)) * scale
     if kind == "plane":
         pts[:, 1] = 0.0
@@ -54,8 +54,8 @@ def meshes(draw):
     if kind == "duplicate":
         pts[rng.integers(0, n, n // 2)] = pts[0]
     pts[:, 2] += abs(pts[:, 2].min()) if rng.random() < 0.7 else 0.0
-    faces = int(draw(st.integers(1, 80)))
-    if kind in ("soup", "sliver", "plane", "duplicate"):
+    faces = int(draw(st.integers(100, 600) if kind == "bigsoup" else st.integers(1, 80)))
+    if kind in ("soup", "bigsoup", "sliver", "plane", "duplicate"):
         counts = [3] * faces
     else:
         counts = list(rng.integers(3, 9, faces))

@@ -457,6 +457,13 @@ def _look_key(look: BaseLook) -> tuple:
 
 def _safe_name(text: str) -> str:
     name = "".join(c if c.isalnum() or c == "_" else "_" for c in text)
+    if len(name.encode()) > 96:  # it names baked texture files too: stay far below the OS's 255 bytes
+        import hashlib
+
+        short = name[:87]
+        while len(short.encode()) > 87:
+            short = short[:-1]
+        name = short + "_" + hashlib.blake2b(text.encode(), digest_size=4).hexdigest()
     return name if name and not name[0].isdigit() else "M_" + name
 
 

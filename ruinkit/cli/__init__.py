@@ -75,6 +75,17 @@ def _on_sigterm(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    try:
+        return _main(argv)
+    finally:
+        if argv is None:  # the real command: the work is done, a late Ctrl-C or SIGTERM changes nothing
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _main(argv: list[str] | None) -> int:
     from ruinkit.errors import RuinkitError
 
     import signal
