@@ -1,6 +1,11 @@
 """Collapse benchmark: the sample town's bake, and 5,000 fragments falling for 10 simulated s.
 
     .venv/bin/python benchmarks/bench_collapse.py [--jobs N] [--skip-town] [--fragments 5000]
+    .venv/bin/python benchmarks/bench_collapse.py --metrics RUIN.usda [RUIN2.usda ...]
+
+``--metrics`` prints how existing ruins read (ruinkit_collapse.metrics: roof and top floor
+gone, wall outlines, fragments flagged broken that never moved, fragments in the air at each
+year, inside other buildings, under the ground) against the targets of docs/collapse.md.
 
 Prints the bake time of the sample town's collapse (its fracture is run first and not
 counted), fragments x frames per second, and where the time goes (a profile of a
@@ -82,6 +87,35 @@ def bench_town(jobs: int) -> None:
             print(f"  {name:34s} {secs:7.1f} s")
 
 
+def print_metrics(path) -> dict:
+    """Print the must-show metrics of one ruin (see ruinkit_collapse.metrics) and return them."""
+    from pxr import Usd
+
+    from ruinkit_collapse import metrics
+
+    t0 = time.perf_counter()
+    stage = Usd.Stage.Open(str(path))
+    m = metrics.measure(stage)
+    s = metrics.summary(m)
+    print(f"{path} at year {m['year']:g} (fall window {m['window']:g} years; measured in "
+          f"{time.perf_counter() - t0:.1f} s):")
+    print(f"  {'building':40s} onset  roof>0.3m topfloor outlineStd  broke stuck inOther under far farthest")
+    for b, v in m["buildings"].items():
+        def f(x, fmt="{:5.0%}"):
+            return " " * (len(fmt.format(0.5)) - 1) + "-" if x is None else fmt.format(x)
+        print(f"  {b:40s} {v['onset']:5.1f}  {f(v['roofMoved'])}    {f(v['topFloorMoved'])}   "
+              f"{f(v['outlineStd'], '{:5.2f} m')}  {v['broke']:5d} {v['stuck']:5d} {v['inOther']:7d} "
+              f"{v['underGround']:5d} {v['far']:3d} {v['farthest']:6.1f} m")
+    years = ", ".join(f"{y}: {a:.1%}" for y, a in m["airborne"].items() if y % 5 == 0)
+    print(f"  in the air (share of all fragments) by year: {years}; worst year {m['airborneMax']:.1%}")
+    print(f"  must-shows, {s['early']} buildings with onset < 25: roof >= 50 % moved {s['roofHalfGone']} "
+          f"(target 2 of 3), top floor >= 30 % {s['topFloor30']}, a facade outline std >= 0.5 m "
+          f"{s['outline05']}; breakYear but within 5 cm {s['stuckShare']:.1%} (target <= 10 %); "
+          f"in the air at worst {s['airborneMax']:.1%} (<= 2 %); inside another building {s['inOther']}, "
+          f"> 2 cm under ground {s['underGround']}, > 10 m away {s['far']} (all 0)")
+    return m
+
+
 def _count_samples(layer) -> int:
     count = 0
 
@@ -136,8 +170,14 @@ def main(argv=None) -> int:
     ap.add_argument("--fragments", type=int, default=5000)
     ap.add_argument("--skip-town", action="store_true")
     ap.add_argument("--skip-fall", action="store_true")
+    ap.add_argument("--metrics", nargs="+", metavar="RUIN", help="print the metrics of these ruins and stop")
     args = ap.parse_args(argv)
     import ruinkit  # noqa: F401
+
+    if args.metrics:
+        for path in args.metrics:
+            print_metrics(path)
+        return 0
 
     if not args.skip_fall:
         bench_fall(args.fragments)

@@ -109,7 +109,7 @@ def test_explosion_list_is_validated():
 
 # --- whole runs on small scenes ---------------------------------------------------------
 
-BLAST = {"events": 0, "onset": 4.0, "explosions": [{"point": [1.5, 0.0, 0.25], "radius": 0.6, "strength": 3.0,
+BLAST = {"decay": 0, "fallYears": -1, "onset": 4.0, "explosions": [{"point": [1.5, 0.0, 0.25], "radius": 0.6, "strength": 3.0,
                                                     "year": 5.0}]}
 
 
@@ -173,9 +173,9 @@ def test_fallen_fragments_come_to_rest_without_interpenetration(blasted):
 
 
 def test_energy_never_grows(tmp_path):
-    # the bottom row's middle goes without a throw (strength 0): what it held drops from rest
-    settings = {"events": 0, "onset": 2.0, "structure": "hanging",
-                "explosions": [{"point": [1.5, 0.0, 0.25], "radius": 0.8, "strength": 0.0, "year": 2.0}]}
+    # the bottom row's middle is pushed out slowly (strength 1 m/s): what it held drops
+    settings = {"decay": 0, "fallYears": -1, "onset": 2.0, "structure": "hanging",
+                "explosions": [{"point": [1.5, 0.0, 0.25], "radius": 0.8, "strength": 1.0, "year": 2.0}]}
     out, stage = _run(tmp_path, [cs.wall(nx=6, nz=4)], settings)
     paths = cs.fragment_paths(stage)
     by = cs.break_years(stage, paths)
@@ -212,7 +212,7 @@ def test_final_state_is_standing_or_resting_and_nothing_hangs(blasted):
 
 
 def test_same_seed_same_bytes_other_seed_differs(tmp_path):
-    settings = {"events": 2, "onset": 3.0, "destruction": 0.3}
+    settings = {"onset": 3.0, "destruction": 0.3}
     layers = []
     for name, seed in (("a", 1), ("b", 1), ("c", 2)):
         base, frac = cs.write_scene(tmp_path / name / "scene", [cs.wall(nx=5, nz=4)])
@@ -228,7 +228,7 @@ def test_small_parts_go_first_and_onset_is_respected(tmp_path):
     wall = cs.wall(nx=6, nz=4)
     window = cs.PartSpec("Window", np.array([[1.5, 0.25, 1.0]]), np.array([[0.2, 0.05, 0.2]]), role="window",
                          category="small")
-    settings = {"events": 2, "onset": 6.0, "smallYears": 2.0, "destruction": 0.3}
+    settings = {"onset": 6.0, "smallYears": 2.0, "decay": 3.0}
     out, stage = _run(tmp_path, [wall, window], settings)
     by = cs.break_years(stage, cs.fragment_paths(stage))
     win = [y for p, y in by.items() if "/Window_fragments/" in p]
@@ -243,7 +243,7 @@ def test_parent_space_bake_with_rotated_scaled_part_on_a_y_up_stage(tmp_path):
     m = np.eye(4)
     m[:3, :3] = np.array([[0, 0, -1], [0, 1, 0], [1, 0, 0]]) * 2.0
     part = cs.wall(nx=4, nz=4, size=0.25, thickness=0.1, up="Y", matrix=m)
-    settings = {"events": 0, "onset": 2.0,
+    settings = {"decay": 0, "onset": 2.0,
                 "explosions": [{"point": [0.0, 0.25, 0.0], "radius": 0.5, "strength": 2.0, "year": 2.0}]}
     out, stage = _run(tmp_path, [part], settings, up="Y")
     paths = cs.fragment_paths(stage)
@@ -313,13 +313,13 @@ def test_anchor_zone_that_misses_the_building_is_a_clear_error(tmp_path):
     rel.targetPathList.explicitItems = [Sdf.Path("/World/House")]
     layer.Save()
     with pytest.raises(RuinkitError, match="/World/House: no fragment lies in the RuinAnchorAPI"):
-        cs.apply_prebuilt(base, frac, tmp_path / "o" / "r.usda", {"events": 1}, timeline=TL)
+        cs.apply_prebuilt(base, frac, tmp_path / "o" / "r.usda", {}, timeline=TL)
 
 
 def test_anchor_plane_changes_what_is_anchored(tmp_path):
     # a plane at 0.9 m: the fragments reaching below it (two lower rows) are anchored
     anchors = [("Plane", "plane", (0.0, 0.0, 0.9))]
-    settings = {"events": 0, "onset": 2.0,
+    settings = {"decay": 0, "onset": 2.0,
                 "explosions": [{"point": [0.25, 0.0, 0.75], "radius": 0.3, "strength": 0.0, "year": 2.0}]}
     out, stage = _run(tmp_path, [cs.wall(nx=3, nz=3)], settings, anchors=anchors)
     phys = UsdPhysics.FixedJoint
@@ -328,17 +328,23 @@ def test_anchor_plane_changes_what_is_anchored(tmp_path):
 
 
 def test_isolated_fragments_fall_at_the_first_event_and_anchored_ones_stay(tmp_path):
-    settings = {"events": 1, "onset": 3.0, "destruction": 0.01}
+    settings = {"onset": 3.0, "destruction": 0.01}
     out, stage = _run(tmp_path, [cs.wall(nx=3, nz=2)], settings, neighbours=[])
     by = cs.break_years(stage, cs.fragment_paths(stage))
     top = [y for p, y in by.items() if int(p[-4:]) >= 3]
     bottom = [y for p, y in by.items() if int(p[-4:]) < 3]
-    assert all(y >= 3.0 for y in top)  # nothing holds them: they fall when the building fails
-    assert sum(y >= 0 for y in bottom) <= 1  # anchored: only a blast takes one
+    # no bond holds them: they are let go at the first event; those that rest on the bottom
+    # row do not move and are not flagged (nothing flagged broken that does not move)
+    assert all(y >= 3.0 for y in top if y >= 0)
+    assert not any(y >= 0 for y in bottom)  # anchored: decay never takes a fragment on the ground
+    pts = cs.world_points(stage, list(by), [0.0, TL.end])
+    for p, y in by.items():
+        if y >= 0:
+            assert np.linalg.norm(pts[p][-1] - pts[p][0], axis=1).max() > 0.05
 
 
 def test_explosion_outside_the_scene_is_ignored_and_reported(tmp_path):
-    settings = {"events": 0, "onset": 2.0,
+    settings = {"decay": 0, "onset": 2.0,
                 "explosions": [{"point": [100, 100, 100], "radius": 1, "strength": 5, "year": 3}]}
     out, stage = _run(tmp_path, [cs.wall(nx=3, nz=2)], settings)
     layer = Sdf.Layer.FindOrOpen(str(out.parent / "r_layers" / "collapse.usdc"))
@@ -423,7 +429,7 @@ def test_island_falls_rigidly_and_breaks_on_a_hard_impact():
 def test_part_strength_multiplies_the_joint_break_force(tmp_path):
     a = cs.wall("WallA", nx=2, nz=1, origin=(0, 0, 0))
     b = cs.wall("WallB", nx=2, nz=1, origin=(0, 1.0, 0), authored={"strength": 4.0})
-    out, stage = _run(tmp_path, [a, b], {"events": 0})
+    out, stage = _run(tmp_path, [a, b], {"decay": 0})
     forces = {}
     for p in stage.Traverse():
         if p.IsA(UsdPhysics.FixedJoint):
@@ -436,7 +442,7 @@ def test_part_strength_multiplies_the_joint_break_force(tmp_path):
 
 def test_schema_impact_point_is_a_blast_at_the_onset(tmp_path):
     w = cs.wall(nx=6, nz=4, authored={"impactPoint": (2.25, 0.0, 1.25), "impactRadius": 0.3})
-    out, stage = _run(tmp_path, [w], {"events": 0, "onset": 7.0})
+    out, stage = _run(tmp_path, [w], {"decay": 0, "onset": 7.0})
     by = cs.break_years(stage, cs.fragment_paths(stage))
     hit = [p for p, y in by.items() if y >= 0]
     assert hit and all(by[p] == pytest.approx(7.0) for p in hit)

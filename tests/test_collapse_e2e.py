@@ -31,7 +31,7 @@ def house(tmp_path_factory):
     out = tmp / "out" / "r.usda"
     res = ruinkit.apply(base, out, only=["fracture", "collapse"], seed=3, timeline=TL,
                         settings={"fracture": {"fragmentSize": 0.45},
-                                  "collapse": {"onset": 2.0, "events": 3, "destruction": 0.4}})
+                                  "collapse": {"onset": 2.0}})
     return out, Usd.Stage.Open(str(out)), res
 
 

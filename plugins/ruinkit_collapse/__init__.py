@@ -9,11 +9,11 @@ Reads the fracture layer (fragments, adjacency), runs each building's degradatio
 from __future__ import annotations
 
 import numpy as np
-from pxr import Usd, UsdGeom, Vt
+from pxr import Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import Param, Processor, tokens
 from ruinkit.errors import RuinkitError
-from ruinkit_collapse import author
+from ruinkit_collapse import author, decay
 from ruinkit_collapse.core import BuildingTask, collapse_building
 from ruinkit_collapse.read import anchor_zones, anchored_mask, authored, read_building, solid_shape, up_vector
 from ruinkit_collapse.schedule import check_explosions
@@ -52,11 +52,16 @@ class CollapseProcessor(Processor):
         Param("smallYears", float, 3.0, "Small parts (doors, windows, glass) are blown out within this many "
               "years after the onset.", min=0.0),
         Param("smallSpeed", float, 1.5, "Speed (m/s) at which small parts are blown out.", min=0.0, max=100.0),
-        Param("events", int, 3, "Partial failure events per large part.", min=0, max=1000),
-        Param("destruction", float, 0.3, "Fraction of a large part's fragments its events take out "
+        Param("decay", float, 1.0, "Speed of structural ageing: multiplies every decay rate (docs/collapse.md "
+              "\"Decay\"); 0 turns ageing off (only small parts and explosions); ruin:decay:rate multiplies it "
+              "per part.", min=0.0, max=100.0),
+        Param("durabilityFrom", float, 0.7, "Least drawn building durability (multiplies every life and "
+              "crumbling time of a building).", min=0.01, max=100.0),
+        Param("durabilityTo", float, 2.2, "Largest drawn building durability.", min=0.01, max=100.0),
+        Param("destruction", float, 1.0, "Largest fraction of a large part that decay takes out "
               "(ruin:destructible:destruction >= 0 overrides it).", min=0.0, max=1.0),
-        Param("lastYear", float, 0.9, "Automatic events happen before this fraction of the years (and early "
-              "enough for a fall of maxFallSeconds to end within the timeline).", min=0.0, max=1.0),
+        Param("fallYears", float, 0.2, "Years of the timeline one simulated second of a fall plays over "
+              "(falls are real physics, shown quickly); <= 0 plays falls at real speed.", max=1000.0),
         Param("blastSpeed", float, 3.0, "Peak throw speed (m/s) of an automatic failure event.", min=0.0, max=100.0),
         Param("explosions", list, [], "Explicit explosions: a list of {point: [x, y, z], radius, strength, year} "
               "(world point and radius in scene units, strength = peak throw speed in m/s).", check=check_explosions),
@@ -112,6 +117,7 @@ class CollapseProcessor(Processor):
             anchored = anchored_mask(b.path, lo, hi, up, zones, ground_h, p["anchorTolerance"] / mpu, flags)
             bprim = stage.GetPrimAtPath(b.path)
             part_prims = [stage.GetPrimAtPath(path) for path, _ in d["parts"]]
+            part_roles = {pt.path: pt.role for pt in b.parts}
             scale = np.array([_num(authored(pp, "ruin:destructible:strength"), 1.0) if pp else 1.0
                               for pp in part_prims])
             if (scale < 0).any() or not np.isfinite(scale).all():
@@ -137,10 +143,20 @@ class CollapseProcessor(Processor):
                     pt = pp.GetAttribute("ruin:destructible:impactPoint").Get()
                     expl.append({"point": list(map(float, pt)), "radius": r / mpu, "strength": p["blastSpeed"],
                                  "year": None})
+            roles = [part_roles.get(path, "part") for path, _ in d["parts"]]
+            surface = [_surface_material(pp) for pp in part_prims]
+            wall_mats = [m for m, r in zip(surface, roles) if r == "wall" and m]
+            walls = max(sorted(set(wall_mats)), key=wall_mats.count) if wall_mats else "masonry"
+            materials = [decay.structural_class(r, m or walls, walls) for r, m in zip(roles, surface)]
+            rates = np.array([_num(authored(pp, "ruin:decay:rate"), 1.0) if pp else 1.0 for pp in part_prims])
+            if (rates < 0).any() or not np.isfinite(rates).all():
+                raise RuinkitError(f"{b.path}: ruin:decay:rate must be a finite number >= 0")
+            rates = rates * p["decay"]
             shapes = [solid_shape(s, 0.01 / mpu) for s in d["shapes"]]
             tasks.append(BuildingTask(b.path, ctx.seed_for(b.path), shapes, d["centres"], d["volume"], d["part"],
                                       d["parts"], edges, d["areas"], edge_scale, anchored, up, ground_h, tl.years,
-                                      float(onset), destruction, expl, dict(p), sim, tl.years_per_second))
+                                      float(onset), destruction, expl, dict(p), sim, tl.years_per_second,
+                                      roles, materials, rates))
             infos.append((info, d))
         task = ctx.progress.task("simulating buildings", total=len(tasks))
         results = []
@@ -153,6 +169,9 @@ class CollapseProcessor(Processor):
     def _author(self, ctx, tasks, infos, results, hit):
         tl = ctx.timeline
         mpu = ctx.scene.meters_per_unit
+        # time codes per simulated frame: fallYears per simulated second (real speed: one)
+        fy = ctx.params["fallYears"]
+        step = 1.0 if fy <= 0 else fy / tl.fps * tl.end / tl.years
         records = []
         for t, (info, d), r in zip(tasks, infos, results):
             for i, path in enumerate(info.paths):
@@ -165,7 +184,11 @@ class CollapseProcessor(Processor):
                     k = author.trim(disp, quat, 1e-6 / mpu)
                     disp, quat = disp[:k], quat[:k]
                     if k > 1 or np.abs(disp).max() > 0:
-                        times = tl.timecode(m.year) + np.arange(k, dtype=float)
+                        frames = np.arange(k)
+                        stride = max(1, int(np.floor(1.0 / (SAMPLES_PER_FRAME * step))))
+                        frames = np.unique(np.append(frames[::stride], k - 1))
+                        disp, quat = disp[frames], quat[frames]
+                        times = tl.timecode(m.year) + frames * step
                         if times[-1] > tl.end:
                             keep = times < tl.end
                             times = np.append(times[keep], tl.end)
@@ -179,6 +202,7 @@ class CollapseProcessor(Processor):
         data = dict(ctx.layer.customLayerData)
         data["ruinkitCollapse"] = {
             "buildings": {r.path: {"onset": float(r.onset), "events": len(r.events),
+                                   "durability": float(round(r.durability, 6)), "putBack": int(r.stuck),
                                    "fell": int((r.break_year >= 0).sum()), "standing": int(r.standing.sum()),
                                    "simulatedSeconds": float(round(r.sim_seconds, 4))} for r in results},
             "ignoredExplosions": Vt.IntArray([int(k) for k in np.nonzero(~hit)[0]]),
@@ -216,6 +240,23 @@ class CollapseProcessor(Processor):
         phys = ctx.sublayer("physics")
         author.write_physics(phys, f"{base}/RuinPhysics/PhysicsScene", ctx.scene.up_axis, 9.81 / mpu, bodies,
                              joints, list(ctx.scene.ground))
+
+
+SAMPLES_PER_FRAME = 4  # a fall compressed into a few time codes keeps about this many samples per one
+
+
+def _surface_material(prim):
+    """Material class of a part: ruin:decay:material, else its bound material's name, else None."""
+    if not prim:
+        return None
+    value = authored(prim, "ruin:decay:material")
+    if value:
+        if str(value) not in decay.MATERIALS:
+            raise RuinkitError(f"{prim.GetPath()}: ruin:decay:material must be one of "
+                               f"{', '.join(decay.MATERIALS)}, not {value!r}")
+        return str(value)
+    mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
+    return decay.material_class(mat.GetPrim().GetName() if mat else None) or decay.material_class(prim.GetName())
 
 
 def _num(value, default):

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from ruinkit_collapse import graph, schedule
+from ruinkit_collapse import decay, graph, schedule
 from ruinkit_collapse.simulate import Body, SimSettings, fall
 
 
@@ -46,6 +46,9 @@ class BuildingTask:
     params: dict
     sim: SimSettings
     years_per_second: float = 5.0  # the timeline's
+    roles: list = field(default_factory=list)  # per part: wall, floor, roof, ... (discovery)
+    materials: list = field(default_factory=list)  # per part: structural material class (decay.py)
+    rates: np.ndarray | None = None  # per part: decay speed multiplier (ruin:decay:rate x decay)
 
 
 @dataclass
@@ -70,6 +73,8 @@ class BuildingResult:
     final_rot: np.ndarray | None = None
     events: list = field(default_factory=list)  # (year, kind, removed, fell, sim seconds, at rest)
     sim_seconds: float = 0.0
+    durability: float = 1.0
+    stuck: int = 0  # fragments that broke loose but did not move (put back, not flagged)
 
 
 def collapse_building(task: BuildingTask) -> BuildingResult:
@@ -84,31 +89,55 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
     compressive = tensile * p["compressionRatio"]
     members = [np.nonzero(task.part == k)[0] for k in range(len(task.parts))]
     small = [k for k, (_, cat) in enumerate(task.parts) if cat == "small" and len(members[k])]
-    large = [k for k, (_, cat) in enumerate(task.parts) if cat != "small" and len(members[k])]
-    # automatic events end early enough for a fall of maxFallSeconds (at real speed) to end
-    # within the timeline: the last frame then shows rubble at rest
-    last = max(0.0, min(p["lastYear"] * task.years, task.years - p["maxFallSeconds"] * task.years_per_second))
+    # falls play over fallYears per simulated second: automatic events end early enough for
+    # the longest fall to end within the timeline (the last frame shows rubble at rest)
+    fall_years = p["fallYears"] if p["fallYears"] > 0 else task.years_per_second
+    last = max(0.0, task.years - p["maxFallSeconds"] * fall_years)
     onset = schedule.draw_onset(rng, task.onset, task.years, p["onsetFrom"], p["onsetTo"])
-    events = schedule.plan(rng, onset, task.years, small, large, members, small_years=p["smallYears"],
-                           small_speed=p["smallSpeed"], events=p["events"], last_year=last / task.years,
-                           explosions=[dict(e, year=onset if e["year"] is None else e["year"])
+    events = schedule.plan(rng, onset, task.years, small, members, small_years=p["smallYears"],
+                           small_speed=p["smallSpeed"], last_year=last / task.years, explosions=[dict(e, year=onset if e["year"] is None else e["year"])
                                        for e in task.explosions])
+    a, b = sorted((p["durabilityFrom"], p["durabilityTo"]))
+    durability = float(np.exp(rng.uniform(np.log(max(a, 1e-6)), np.log(max(b, 1e-6)))))
+    rates = np.asarray(task.rates if task.rates is not None else np.ones(len(task.parts)), float).copy()
+    rates[[k for k, (_, cat) in enumerate(task.parts) if cat == "small"]] = 0.0
+    tops = np.array([float((q @ up).max()) for q in task.shapes]) + task.centres @ up if n else np.zeros(0)
+    roles = task.roles or ["part"] * len(task.parts)
+    mats = task.materials or ["masonry"] * len(task.parts)
+    fail, whole = decay.failure_years(rng, onset, min(task.years, last), task.centres, tops, task.part, roles,
+                                      mats, rates, durability, up, task.anchored, mpu)
+    fail = _cap(rng, fail, members, task.destruction)
+    events += decay_events(fail, whole, p["mergeYears"])
+    for i, e in enumerate(events):
+        e.order = i
+    events.sort(key=lambda e: (e.year, e.order))
     alive = np.ones(n, bool)
     edge_alive = np.ones(len(task.edges), bool)
     rubble = np.zeros(n, bool)
     pose_pos = np.asarray(task.centres, float).copy()
     pose_rot = np.repeat(np.eye(3)[None], n, axis=0)
-    result = BuildingResult(task.path, onset, np.full(n, -1.0), alive, edge_alive)
+    result = BuildingResult(task.path, onset, np.full(n, -1.0), alive, edge_alive, durability=durability)
+    rest_pos = pose_pos.copy()
+    tries = np.zeros(n, np.int64)
     centre = pose_pos.mean(0) if n else np.zeros(3)
     size = float(np.ptp(pose_pos, axis=0).max()) if n else 0.0
     foot = np.array([np.linalg.norm(q - np.outer(q @ up, up), axis=1).max() for q in task.shapes]) if n else np.zeros(0)
     capacity = graph.intact_capacity(task.anchored, task.edges, task.centres, mass, up, task.areas, tensile,
                                      compressive, p["intactMargin"]) if len(task.edges) else None
+    # crumbling takes a fragment once nothing stands on it (what is on top goes first); one
+    # whose year has come waits in ``pending`` until then
+    pending = np.zeros(n, bool)
+    touch = graph.adjacency(n, task.edges) if len(task.edges) else None
+    low = np.array([float((q @ up).min()) for q in task.shapes]) if n else np.zeros(0)
     for group in _groups(events, p["mergeYears"]):
         if not alive.any():
             break
         removed, bodies, year, kinds = [], [], group[0].year, []
+        if (pending & alive).any():
+            group = [schedule.Event(year, "crumble", fragments=np.nonzero(pending & alive)[0])] + group
         for ev in group:
+            if ev.kind == "crumble":
+                ev = _exposed(ev, alive, pending, touch, task.centres @ up, low)
             got = _event_bodies(rng, ev, task, alive, members, centre, size, up, p)
             if got is None:
                 continue
@@ -135,21 +164,105 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
             continue
         statics = np.nonzero(alive | rubble)[0]
         f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
+        back = []
         for i in np.concatenate([b.frags for b in bodies]):
             i = int(i)
             f.pos[i] = _above_ground(task.shapes[i], f.pos[i], f.quat[i], up, task.ground_h)
+            end_rot = _quat_matrix(f.quat[i][-1])
+            shift = task.shapes[i] @ (end_rot - np.eye(3)).T + (f.pos[i][-1] - rest_pos[i])
+            if np.linalg.norm(shift, axis=1).max() * mpu < STUCK_M:
+                back.append(i)  # broke loose and did not move: it still stands where it stood
+                continue
             result.motions[i] = Motion(year, f.pos[i], f.quat[i])
             result.break_year[i] = year
             pose_pos[i] = f.pos[i][-1]
-            pose_rot[i] = _quat_matrix(f.quat[i][-1])
+            pose_rot[i] = end_rot
             rubble[i] = True
+        if back:
+            # back into the graph with its bonds (it is part of the wall it is wedged in); one
+            # that keeps coming loose without moving rests on something the graph does not
+            # know: it stays where it is as a static collider, unflagged
+            back = np.array(back, np.int64)
+            tries[back] += 1
+            pinned = back[tries[back] >= MAX_TRIES]
+            back = back[tries[back] < MAX_TRIES]
+            pending[back] |= np.isfinite(fail[back]) & ~whole[back]  # crumbling tries again
+            rubble[pinned] = True
+            alive[back] = True
+            if len(task.edges):
+                near = np.isin(task.edges[:, 0], back) | np.isin(task.edges[:, 1], back)
+                edge_alive |= near & alive[task.edges[:, 0]] & alive[task.edges[:, 1]]
+            result.stuck += len(back) + len(pinned)
         result.sim_seconds += f.seconds
-        result.events.append((year, kind, len(removed), int(loose.sum()), f.seconds, f.at_rest))
+        result.events.append((year, kind, len(removed), int(loose.sum()) - len(back), f.seconds, f.at_rest))
     result.standing = alive
     result.edge_alive = edge_alive
     result.final_pos = pose_pos
     result.final_rot = pose_rot
     return result
+
+
+STUCK_M = 0.05  # m: a fragment that moved less than this did not fall
+MAX_TRIES = 3  # a fragment put back this often stays where it is, out of the graph (unflagged)
+
+
+def _exposed(ev, alive, pending, touch, height, low):
+    """The crumble event restricted to fragments with nothing standing on them (no touching
+    neighbour that stays whose centre is above their own by more than a third of their
+    height); the others wait in ``pending``."""
+    going = ev.fragments[alive[ev.fragments]]
+    if touch is None or not len(going):
+        pending[ev.fragments] = False
+        return ev
+    keep = np.zeros(len(alive), bool)
+    keep[going] = True
+    while True:
+        blocked = []
+        for i in np.nonzero(keep)[0]:
+            nb = touch.indices[touch.indptr[i]:touch.indptr[i + 1]]
+            nb = nb[alive[nb] & ~keep[nb]]
+            if len(nb) and (height[nb] - height[i] > (height[i] - low[i]) * 0.66).any():
+                blocked.append(i)
+        if not blocked:
+            break
+        keep[blocked] = False
+    pending[going] = ~keep[going]
+    return schedule.Event(ev.year, ev.kind, fragments=np.nonzero(keep)[0], order=ev.order)
+
+
+def _cap(rng, fail, members, destruction):
+    """Decay takes at most ``destruction`` of each part (its first failures; ties at random)."""
+    fail = fail.copy()
+    for k, idx in enumerate(members):
+        cap = destruction[k] if k < len(destruction) else 1.0
+        if cap >= 1.0 or not len(idx):
+            continue
+        keep = int(np.floor(cap * len(idx) + 1e-9))
+        order = idx[np.lexsort((rng.random(len(idx)), fail[idx]))]
+        fail[order[keep:]] = np.inf
+    return fail
+
+
+def decay_events(fail, whole, window):
+    """Decay failures as events: fragments failing within ``window`` years go together;
+    whole-part failures (roofs, floors) and crumbling are separate events of one group."""
+    out = []
+    finite = np.nonzero(np.isfinite(fail))[0]
+    if not len(finite):
+        return out
+    order = finite[np.argsort(fail[finite], kind="stable")]
+    start = 0
+    while start < len(order):
+        y0 = fail[order[start]]
+        stop = start
+        while stop < len(order) and fail[order[stop]] - y0 <= max(window, 1e-9):
+            stop += 1
+        idx = order[start:stop]
+        for kind, sel in (("release", whole[idx]), ("crumble", ~whole[idx])):
+            if sel.any():
+                out.append(schedule.Event(float(y0), kind, fragments=np.sort(idx[sel])))
+        start = stop
+    return out
 
 
 def _groups(events, window):
@@ -166,11 +279,6 @@ def _groups(events, window):
 
 def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
     """Fragments an event takes out and the bodies it throws; None when it does nothing."""
-    if ev.kind == "blast":
-        gone = 1.0 - alive[members[ev.part]].mean()
-        if not schedule.resolve_blast(rng, ev, task.centres, members[ev.part], alive, gone,
-                                      task.destruction[ev.part], p["events"], p["blastSpeed"]):
-            return None
     if ev.fragments is not None:
         removed = ev.fragments[alive[ev.fragments]]
     else:
@@ -179,8 +287,18 @@ def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
     if not len(removed):
         return None
     bodies = []
+    if ev.kind == "release":
+        return removed, _release_bodies(rng, removed, task, up)
     side = _blast_side(rng, ev, task.centres, alive, centre, up, size)
     for i in removed:
+        if ev.kind == "crumble":  # toppling off the wall top: a slow push out or in, a tilt
+            d = task.centres[i] - centre
+            d -= (d @ up) * up
+            d = d / max(np.linalg.norm(d), 1e-12) * (1.0 if rng.random() < 0.65 else -1.0)
+            v = d * rng.uniform(0.6, 1.4) + up * rng.uniform(0.2, 0.5)
+            w = np.cross(up, d) * rng.uniform(2.0, 4.0) + rng.normal(0.0, 0.3, 3)  # top tips over first
+            bodies.append(Body(np.array([i]), v, w))
+            continue
         if ev.fragments is not None:  # blown out of the facade: outwards, a little up
             d = task.centres[i] - centre
             d -= (d @ up) * up
@@ -197,6 +315,25 @@ def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
         w = rng.normal(0.0, 1.0, 3) * min(speed, 5.0) * 0.5
         bodies.append(Body(np.array([i]), v, w))
     return removed, bodies
+
+
+def _release_bodies(rng, removed, task, up):
+    """A roof or floor that gives way falls in chunks: its bonds to other parts go, and about
+    two thirds of its inner bonds (the rotten ones): the pieces are the pieces that hold."""
+    inside = np.zeros(len(task.centres), bool)
+    inside[removed] = True
+    e = task.edges
+    keep = inside[e[:, 0]] & inside[e[:, 1]] & (task.part[e[:, 0]] == task.part[e[:, 1]])
+    keep &= rng.random(len(e)) < 0.3
+    n = len(task.centres)
+    _, labels = connected_components(graph.adjacency(n, e, keep), directed=False)
+    bodies = []
+    for lab in np.unique(labels[removed]):
+        frags = removed[labels[removed] == lab]
+        v = -up * rng.uniform(0.2, 0.6)
+        w = rng.normal(0.0, 0.4, 3)
+        bodies.append(Body(frags, v, w))
+    return bodies
 
 
 def _quat_matrix(q):

@@ -1,0 +1,146 @@
+"""Structural ageing: the year each fragment of an abandoned building gives way.
+
+A ruin of 50 years reads like photographs of abandoned towns when the structure fails in the
+order real buildings do: once water gets in (the building's onset), timber roofs rot and fall
+in first, then the timber floors, top storey first, each onto the one below; walls, open to
+the weather, crumble from the top down, faster in the middle of a span than at the corners
+(which brace each other), leaving jagged, stepped outlines; concrete outlasts brick and
+plaster, which outlast timber. What a failing part carried comes down with it: that is the
+support graph's job (graph.py), not this module's.
+
+Every rate is per **part class** (roof, floor, wall, other large parts) and **material
+class** (timber, masonry, concrete, metal, glass) in :data:`LIFE` and :data:`CRUMBLE`
+(documented in docs/collapse.md), scaled per building by a durability drawn from the seed
+(the variety of a real town: some houses are shells after 20 years, some blocks still stand)
+and per prim by ``ruin:decay:rate`` (a multiplier of the decay speed; 0 never decays) and
+``ruin:decay:material`` (the material class, when the bound material's name does not say).
+
+Material class of a part: ``ruin:decay:material`` when authored, else words of its bound
+material's name (wood/timber/plank -> timber; brick/stone/plaster/stucco/tile -> masonry;
+concrete/cement -> concrete; metal/steel/iron -> metal; glass -> glass), else masonry.
+Roofs and floors of a building whose walls are not concrete are carried by timber (joists,
+rafters: tiles and screeds sit on wood), whatever their surface material says.
+
+No USD here: :func:`failure_years` takes plain arrays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MATERIALS = ("timber", "masonry", "concrete", "metal", "glass")
+
+MATERIAL_WORDS = (
+    ("glass", ("glass", "pane", "window")),
+    ("timber", ("wood", "timber", "plank", "log", "shingle", "thatch")),
+    ("concrete", ("concrete", "cement")),
+    ("metal", ("metal", "steel", "iron", "zinc", "tin")),
+    ("masonry", ("brick", "stone", "plaster", "stucco", "tile", "masonry", "rock")),
+)
+
+#: (median, spread) years after the building's onset at which a roof or floor gives way,
+#: per material class; the top floor goes first, each storey below ``storeyYears`` later.
+LIFE = {
+    "roof": {"timber": (7.0, 4.0), "masonry": (9.0, 4.0), "concrete": (26.0, 8.0), "metal": (14.0, 5.0),
+             "glass": (2.0, 1.0)},
+    "floor": {"timber": (11.0, 4.0), "masonry": (13.0, 4.0), "concrete": (30.0, 8.0), "metal": (18.0, 5.0),
+              "glass": (3.0, 1.0)},
+}
+STOREY_YEARS = 3.0
+
+#: metres of wall height lost per decade once the wall tops are open (after the roof fails).
+CRUMBLE = {"timber": 3.0, "masonry": 1.6, "concrete": 0.6, "metal": 1.0, "glass": 4.0}
+#: years the corners of a building outlast the middle of its spans (within CORNER_M metres)
+CORNER_YEARS = 8.0
+CORNER_M = 3.0
+#: years of unevenness along a wall top: the stepped, jagged outline
+JAG_YEARS = 7.0
+
+
+def material_class(name: str | None) -> str | None:
+    """Material class from words of a material's (or prim's) name, None when none matches."""
+    if not name:
+        return None
+    low = name.lower()
+    for cls, words in MATERIAL_WORDS:
+        if any(w in low for w in words):
+            return cls
+    return None
+
+
+def structural_class(role: str, material: str, building_walls: str) -> str:
+    """The material that carries a part: roofs and floors of non-concrete buildings are timber."""
+    if role in ("roof", "floor") and building_walls != "concrete" and material not in ("glass", "metal"):
+        return "timber"
+    return material
+
+
+def failure_years(rng: np.random.Generator, onset: float, years: float, centres: np.ndarray, tops: np.ndarray,
+                  part: np.ndarray, roles: list, materials: list, rates: np.ndarray, durability: float,
+                  up: np.ndarray, anchored: np.ndarray, metres: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Year each fragment gives way (inf: never within the timeline) and whether it goes with
+    its whole part (roofs, floors: ``True``) or on its own (wall crumbling).
+
+    centres : (n, 3) fragment centroids; tops : (n,) highest point of each along ``up``
+    part : (n,) part index; roles, materials : per part (strings); rates : (p,) decay speed
+    multipliers (0: never); durability : the building's life multiplier; metres : metres per unit.
+    Anchored fragments (on the ground) never crumble on their own.
+    """
+    n = len(centres)
+    year = np.full(n, np.inf)
+    whole = np.zeros(n, bool)
+    if n == 0:
+        return year, whole
+    up = np.asarray(up, float)
+    h = centres @ up
+    # storeys of roofs and floors: rank parts by height, top first
+    slabs = [k for k, r in enumerate(roles) if r in ("roof", "floor")]
+    part_h = {k: float(h[part == k].mean()) for k in slabs if (part == k).any()}
+    roof_year = []
+    for role in ("roof", "floor"):
+        ks = sorted((k for k in part_h if roles[k] == role), key=lambda k: -part_h[k])
+        levels = sorted({round(part_h[k] * metres / 1.5) for k in ks}, reverse=True)
+        for k in ks:
+            if rates[k] <= 0:
+                continue
+            median, spread = LIFE[role].get(materials[k], LIFE[role]["masonry"])
+            storey = levels.index(round(part_h[k] * metres / 1.5))
+            life = (median + STOREY_YEARS * storey) * durability + rng.normal(0.0, spread * 0.5)
+            y = onset + max(0.5, life) / rates[k]  # a part's rate speeds all of its ageing
+            sel = (part == k) & ~anchored
+            year[sel] = y
+            whole[sel] = True
+            if role == "roof":
+                roof_year.append(y)
+    # walls and other large parts crumble from the top once the roof is gone
+    # years after the onset at which the wall tops are open to the weather
+    t_open = (min(roof_year) - onset) if roof_year else LIFE["roof"]["masonry"][0] * durability
+    crumble = np.array([r not in ("roof", "floor") for r in roles])[part] & ~anchored
+    if crumble.any():
+        top = float(tops[crumble].max())
+        # corners: the extremes of the building's footprint along its principal axes
+        flat = centres - np.outer(h, up)
+        c = flat[crumble] - flat[crumble].mean(0)
+        _, _, vt = np.linalg.svd(c, full_matrices=False)
+        axes = vt[:2] if len(vt) >= 2 else np.eye(3)[:2]
+        coords = (flat - flat[crumble].mean(0)) @ axes.T  # (n, 2)
+        lo, hi = coords[crumble].min(0), coords[crumble].max(0)
+        to_corner = np.minimum(np.abs(coords - lo), np.abs(coords - hi)) * metres  # (n, 2)
+        corner = np.clip(1.0 - np.sqrt((to_corner ** 2).sum(1)) / CORNER_M, 0.0, 1.0)
+        # a smooth uneven profile along each wall (sum of a few random waves of 1-6 m) plus
+        # per-fragment noise: stepped, jagged wall tops
+        along = coords @ np.array([1.0, 0.7]) * metres
+        wave = np.zeros(n)
+        for _ in range(3):
+            length = rng.uniform(1.0, 6.0)
+            wave += np.sin(2 * np.pi * along / length + rng.uniform(0, 2 * np.pi))
+        jag = (wave / 3.0 * 0.5 + 0.5) * JAG_YEARS * 0.7 + rng.uniform(0.0, JAG_YEARS * 0.3, n)
+        rate = np.array([CRUMBLE.get(m, CRUMBLE["masonry"]) for m in materials])[part]
+        depth = (top - tops) * metres  # metres below the wall top
+        t = t_open + (depth / rate * 10.0 + jag + CORNER_YEARS * corner) * durability
+        with np.errstate(divide="ignore"):
+            y = onset + t / rates[part]
+        y[rates[part] <= 0] = np.inf
+        year[crumble] = y[crumble]
+    year[year > years] = np.inf
+    return year, whole

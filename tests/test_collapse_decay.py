@@ -1,0 +1,134 @@
+"""Collapse decay model and the ruin metrics: the order real buildings fail in, and a small
+hand-fractured house run through the real collapse that must read as a ruin at year 50
+(measured with ruinkit_collapse.metrics, the same code benchmarks/bench_collapse.py prints)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pxr import Usd
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import collapse_scenes as cs  # noqa: E402
+
+from ruinkit.timeline import Timeline  # noqa: E402
+from ruinkit_collapse import decay, metrics  # noqa: E402
+
+TL50 = Timeline(years=50.0, seconds=10.0, fps=24.0)
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def _house_parts(length=3.0, storey=1.5, storeys=2):
+    """Four walls of 0.5 m boxes, a floor slab between the storeys and a flat roof on top."""
+    h = storey * storeys
+    nz = int(round(h / 0.5))
+    front = cs.wall("WallFront", nx=6, nz=nz, origin=(0.0, 0.1, 0.0))
+    back = cs.wall("WallBack", nx=6, nz=nz, origin=(0.0, length - 0.1, 0.0))
+    inner = length - 0.4
+    ny = 5
+    sy = inner / ny
+    side = []
+    for name, x in (("WallLeft", 0.1), ("WallRight", length - 0.1)):
+        c = np.array([[x, 0.2 + (j + 0.5) * sy, (k + 0.5) * 0.5] for k in range(nz) for j in range(ny)])
+        side.append(cs.PartSpec(name, c, np.tile([0.1, sy / 2, 0.25], (len(c), 1))))
+    nf = 4
+    sf = inner / nf
+    fc = np.array([[0.2 + (i + 0.5) * sf, 0.2 + (j + 0.5) * sf, storey] for j in range(nf) for i in range(nf)])
+    floor = cs.PartSpec("Floor", fc, np.tile([sf / 2, sf / 2, 0.1], (len(fc), 1)), role="floor")
+    nr = 5
+    sr = length / nr
+    rc = np.array([[(i + 0.5) * sr, (j + 0.5) * sr, h + 0.1] for j in range(nr) for i in range(nr)])
+    roof = cs.PartSpec("Roof", rc, np.tile([sr / 2, sr / 2, 0.1], (len(rc), 1)), role="roof")
+    return [front, back] + side + [floor, roof]
+
+
+def test_failure_order_roof_then_floors_then_walls_from_the_top():
+    rng = np.random.default_rng(0)
+    # one column of wall fragments (0..4 m), a floor at 2 m, a roof at 4 m
+    centres = np.array([[0, 0, z + 0.25] for z in np.arange(0, 4, 0.5)] + [[1, 0, 2.0], [1, 0, 4.1]], float)
+    tops = centres[:, 2] + 0.25
+    part = np.array([0] * 8 + [1, 2])
+    anchored = np.zeros(10, bool)
+    anchored[0] = True
+    years, whole = decay.failure_years(rng, 5.0, 200.0, centres, tops, part, ["wall", "floor", "roof"],
+                                       ["masonry", "timber", "timber"], np.ones(3), 1.0, UP, anchored)
+    assert whole[8] and whole[9] and not whole[:8].any()
+    assert years[9] < years[8]  # the roof gives way before the floor
+    assert years[9] <= years[1:8].min()  # walls crumble once the roof is gone
+    assert np.isinf(years[0])  # a fragment on the ground never crumbles on its own
+    # from the top down, on average (the outline is jagged, not level)
+    assert np.corrcoef(tops[1:8], years[1:8])[0, 1] < -0.8
+
+
+def test_concrete_lasts_longer_than_masonry_and_rate_zero_never_decays():
+    centres = np.array([[x, 0, z + 0.25] for z in np.arange(0, 6, 0.5) for x in np.arange(0, 4, 0.5)], float)
+    tops = centres[:, 2] + 0.25
+    part = np.zeros(len(centres), int)
+    anchored = centres[:, 2] < 0.3
+    got = {}
+    for mat in ("masonry", "concrete", "timber"):
+        y, _ = decay.failure_years(np.random.default_rng(1), 0.0, 1e4, centres, tops, part, ["wall"], [mat],
+                                   np.ones(1), 1.0, UP, anchored)
+        got[mat] = np.median(y[~anchored])
+    assert got["timber"] < got["masonry"] < got["concrete"]
+    y, _ = decay.failure_years(np.random.default_rng(1), 0.0, 1e4, centres, tops, part, ["wall"], ["masonry"],
+                               np.zeros(1), 1.0, UP, anchored)
+    assert np.isinf(y).all()
+
+
+def test_material_classes_from_names():
+    assert decay.material_class("BrickDark") == "masonry"
+    assert decay.material_class("PlasterOchre") == "masonry"
+    assert decay.material_class("Concrete") == "concrete"
+    assert decay.material_class("WoodPainted") == "timber"
+    assert decay.material_class("Glass") == "glass"
+    assert decay.material_class("Foo") is None
+    assert decay.structural_class("roof", "masonry", "masonry") == "timber"  # tiles on rafters
+    assert decay.structural_class("floor", "concrete", "concrete") == "concrete"
+    assert decay.structural_class("wall", "concrete", "masonry") == "concrete"
+
+
+@pytest.fixture(scope="module")
+def house(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("house")
+    base, frac = cs.write_scene(tmp / "scene", _house_parts())
+    out = tmp / "out" / "r.usda"
+    cs.apply_prebuilt(base, frac, out, {"onset": 2.0, "durabilityFrom": 0.8, "durabilityTo": 0.8}, seed=3,
+                      timeline=TL50)
+    stage = Usd.Stage.Open(str(out))
+    return out, stage, metrics.measure(stage)
+
+
+def test_small_house_is_a_roofless_shell_at_year_50(house):
+    _, _, m = house
+    b = m["buildings"]["/World/House"]
+    assert b["roofMoved"] >= 0.5
+    assert b["topFloorMoved"] >= 0.3
+    assert b["outlineStd"] >= 0.3  # a 3 m house: walls crumbled unevenly
+    assert b["stuckShare"] <= 0.10  # flagged broken but never moved
+    assert b["underGround"] == 0 and b["far"] == 0
+
+
+def test_falls_fit_the_timeline_nothing_hangs_in_the_air(house):
+    _, _, m = house
+    assert m["window"] == pytest.approx(0.2 * 4.0)  # fallYears x maxFallSeconds
+    assert m["airborneMax"] <= 0.02
+
+
+def test_decay_keeps_going_to_the_end(house):
+    _, stage, m = house
+    by = [float(p.GetAttribute("ruin:fragment:breakYear").Get()) for p in stage.Traverse()
+          if p.GetAttribute("ruin:fragment:breakYear").HasAuthoredValue()]
+    assert by and max(by) > 30.0  # not only up to a fixed share by year 30
+
+
+def test_metrics_before_anything_fell(house):
+    _, stage, _ = house
+    m = metrics.measure(stage, year=1.0)
+    b = m["buildings"]["/World/House"]
+    assert b["roofMoved"] == 0.0 and b["topFloorMoved"] == 0.0 and b["broke"] == 0
+    assert b["outlineStd"] < 0.05  # intact walls: a level top
