@@ -34,6 +34,7 @@ class PartSpec:
     category: str = "auto"
     matrix: np.ndarray = field(default_factory=lambda: np.eye(4))  # part local -> building, row vectors
     authored: dict = field(default_factory=dict)  # extra ruin:destructible:* values on the part
+    building: str = ""  # another building of the scene (made beside the main one), else the main one
 
 
 def wall(name="Wall", nx=6, nz=5, size=0.5, thickness=0.2, origin=(0.0, 0.0, 0.0), up="Z", **kw) -> PartSpec:
@@ -120,6 +121,14 @@ def write_scene(folder: Path, parts: list[PartSpec], up: str = "Z", building="Ho
     all_lo, all_hi, frag_paths = [], [], []
     for part in parts:
         ppath = f"{bpath}/{part.name}"
+        if part.building:
+            other = f"/World/{part.building}"
+            if base.GetPrimAtPath(other) is None:
+                ob = Sdf.CreatePrimInLayer(base, other)
+                ob.specifier = Sdf.SpecifierDef
+                ob.typeName = "Xform"
+                ob.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=[tokens.DESTRUCTIBLE_API]))
+            ppath = f"{other}/{part.name}"
         src = Sdf.CreatePrimInLayer(base, ppath)
         src.specifier = Sdf.SpecifierDef
         src.typeName = "Mesh"

@@ -173,9 +173,9 @@ def test_fallen_fragments_come_to_rest_without_interpenetration(blasted):
 
 
 def test_energy_never_grows(tmp_path):
-    # the bottom row's middle is pushed out slowly (strength 1 m/s): what it held drops
+    # the bottom row's middle is pushed out (strength 2.5 m/s): what it held drops
     settings = {"decay": 0, "fallYears": -1, "onset": 2.0, "structure": "hanging",
-                "explosions": [{"point": [1.5, 0.0, 0.25], "radius": 0.8, "strength": 1.0, "year": 2.0}]}
+                "explosions": [{"point": [1.5, 0.0, 0.25], "radius": 0.8, "strength": 2.5, "year": 2.0}]}
     out, stage = _run(tmp_path, [cs.wall(nx=6, nz=4)], settings)
     paths = cs.fragment_paths(stage)
     by = cs.break_years(stage, paths)
@@ -188,8 +188,10 @@ def test_energy_never_grows(tmp_path):
     ke = 0.5 * (v ** 2).sum(axis=(0, 2))
     pe = 9.81 * c[:, 1:, 2].sum(axis=0)
     e = ke + pe
-    assert (e[1:] <= e[0] + 0.05 * max(abs(e[0]), 1.0)).all()
-    assert e[-1] < e[0]  # the fall released energy
+    k0 = int(np.argmax(ke > 0))  # the first frame of the fall: the throw's energy is in it
+    assert ke[k0] > 0
+    assert (e[k0:] <= e[k0] + 0.05 * max(abs(e[k0]), 1.0)).all()
+    assert e[-1] < e[k0]  # the fall released energy
 
 
 def test_final_state_is_standing_or_resting_and_nothing_hangs(blasted):

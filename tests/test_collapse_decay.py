@@ -132,3 +132,29 @@ def test_metrics_before_anything_fell(house):
     b = m["buildings"]["/World/House"]
     assert b["roofMoved"] == 0.0 and b["topFloorMoved"] == 0.0 and b["broke"] == 0
     assert b["outlineStd"] < 0.05  # intact walls: a level top
+
+
+def _moved(parts, dx, building):
+    for p in parts:
+        p.centres = p.centres + np.array([dx, 0.0, 0.0])
+        p.building = building
+    return parts
+
+
+def test_neighbours_collapse_in_one_world_and_rubble_stays_out_of_them(tmp_path):
+    from pxr import Sdf
+
+    # two houses 0.4 m apart and a third 20 m away: the first two share a physics world
+    parts = _house_parts() + _moved(_house_parts(), 3.4, "Neighbour") + _moved(_house_parts(), 23.0, "Far")
+    base, frac = cs.write_scene(tmp_path / "scene", parts)
+    out = tmp_path / "out" / "r.usda"
+    cs.apply_prebuilt(base, frac, out, {"onset": 2.0}, seed=5, timeline=TL50)
+    info = dict(Sdf.Layer.FindOrOpen(str(out.parent / "r_layers" / "collapse.usdc"))
+                .customLayerData["ruinkitCollapse"])
+    worlds = {k: dict(v)["world"] for k, v in dict(info["buildings"]).items()}
+    assert worlds["/World/House"] == worlds["/World/Neighbour"] != worlds["/World/Far"]
+    m = metrics.measure(Usd.Stage.Open(str(out)))
+    for b in m["buildings"].values():
+        assert b["broke"] > 0
+        assert b["inOther"] == 0 and b["underGround"] == 0 and b["far"] == 0
+    assert m["airborneMax"] <= 0.02

@@ -14,7 +14,7 @@ from pxr import Usd, UsdGeom, UsdShade, Vt
 from ruinkit import Param, Processor, tokens
 from ruinkit.errors import RuinkitError
 from ruinkit_collapse import author, decay
-from ruinkit_collapse.core import BuildingTask, collapse_building
+from ruinkit_collapse.core import BuildingTask, collapse_block
 from ruinkit_collapse.read import anchor_zones, anchored_mask, authored, read_building, solid_shape, up_vector
 from ruinkit_collapse.schedule import check_explosions
 from ruinkit_collapse.simulate import SimSettings
@@ -74,6 +74,8 @@ class CollapseProcessor(Processor):
               "or the ground are anchored (without RuinAnchorAPI zones).", min=0.0),
         Param("reach", float, 2.0, "Static fragments farther than this (m) from a fall are left out of its "
               "simulation.", min=0.0),
+        Param("blockReach", float, 8.0, "Buildings closer than this (m, bounding box to bounding box) "
+              "collapse in one physics world: rubble lands on the neighbours' rubble and roofs.", min=0.0),
         Param("joints", bool, True, "Write FixedJoints between adjacent fragments in the physics layer."),
     )
 
@@ -158,15 +160,19 @@ class CollapseProcessor(Processor):
                                       float(onset), destruction, expl, dict(p), sim, tl.years_per_second,
                                       roles, materials, rates))
             infos.append((info, d))
-        task = ctx.progress.task("simulating buildings", total=len(tasks))
-        results = []
-        for r in ctx.map(collapse_building, tasks):
-            results.append(r)
+        blocks = _blocks(tasks, p["blockReach"] / mpu, up)
+        task = ctx.progress.task(f"simulating {len(tasks)} buildings in {len(blocks)} physics world(s)",
+                                 total=len(blocks))
+        by_index = {}
+        for idx, rs in zip(blocks, ctx.map(collapse_block, [[tasks[i] for i in b] for b in blocks])):
+            by_index.update(zip(idx, rs))
             task.advance()
         task.close()
-        self._author(ctx, tasks, infos, results, hit)
+        results = [by_index[i] for i in range(len(tasks))]
+        world_of = {i: w for w, b in enumerate(blocks) for i in b}
+        self._author(ctx, tasks, infos, results, hit, [world_of[i] for i in range(len(tasks))])
 
-    def _author(self, ctx, tasks, infos, results, hit):
+    def _author(self, ctx, tasks, infos, results, hit, worlds):
         tl = ctx.timeline
         mpu = ctx.scene.meters_per_unit
         # time codes per simulated frame: fallYears per simulated second (real speed: one)
@@ -203,8 +209,10 @@ class CollapseProcessor(Processor):
         data["ruinkitCollapse"] = {
             "buildings": {r.path: {"onset": float(r.onset), "events": len(r.events),
                                    "durability": float(round(r.durability, 6)), "putBack": int(r.stuck),
+                                   "world": int(w),
                                    "fell": int((r.break_year >= 0).sum()), "standing": int(r.standing.sum()),
-                                   "simulatedSeconds": float(round(r.sim_seconds, 4))} for r in results},
+                                   "simulatedSeconds": float(round(r.sim_seconds, 4))}
+                          for r, w in zip(results, worlds)},
             "ignoredExplosions": Vt.IntArray([int(k) for k in np.nonzero(~hit)[0]]),
         }
         ctx.layer.customLayerData = data
@@ -264,6 +272,33 @@ def _num(value, default):
         return float(value) if value is not None else default
     except (TypeError, ValueError):
         return default
+
+
+def _blocks(tasks, reach, up):
+    """Groups of task indices whose buildings' bounding boxes (horizontal) come within
+    ``reach`` of each other, transitively; each group is one physics world."""
+    boxes = []
+    for t in tasks:
+        pts = np.concatenate([q + c for q, c in zip(t.shapes, t.centres)])
+        boxes.append((pts.min(0), pts.max(0)))
+    parent = list(range(len(tasks)))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    flat = np.abs(up) < 0.5
+    for i in range(len(tasks)):
+        for j in range(i + 1, len(tasks)):
+            gap = np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1])[flat].max()
+            if gap <= reach:
+                parent[root(j)] = root(i)
+    groups = {}
+    for i in range(len(tasks)):
+        groups.setdefault(root(i), []).append(i)
+    return sorted(groups.values())
 
 
 def _ground_tops(stage, ground_paths, bcache, up):

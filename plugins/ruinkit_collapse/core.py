@@ -77,16 +77,11 @@ class BuildingResult:
     stuck: int = 0  # fragments that broke loose but did not move (put back, not flagged)
 
 
-def collapse_building(task: BuildingTask) -> BuildingResult:
-    """Run the building's schedule: see schedule.py for the events, graph.py for what stands."""
+def _schedule(task: BuildingTask, rng: np.random.Generator):
+    """One building's onset, durability and events (indices into its own arrays)."""
     p = task.params
-    rng = np.random.default_rng(task.seed)
     n = len(task.centres)
-    mpu = task.sim.meters_per_unit
     up = np.asarray(task.up, float)
-    mass = np.asarray(task.volume, float) * mpu ** 3 * task.sim.density
-    tensile = p["strength"] * task.edge_scale
-    compressive = tensile * p["compressionRatio"]
     members = [np.nonzero(task.part == k)[0] for k in range(len(task.parts))]
     small = [k for k, (_, cat) in enumerate(task.parts) if cat == "small" and len(members[k])]
     # falls play over fallYears per simulated second: automatic events end early enough for
@@ -95,7 +90,8 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
     last = max(0.0, task.years - p["maxFallSeconds"] * fall_years)
     onset = schedule.draw_onset(rng, task.onset, task.years, p["onsetFrom"], p["onsetTo"])
     events = schedule.plan(rng, onset, task.years, small, members, small_years=p["smallYears"],
-                           small_speed=p["smallSpeed"], last_year=last / task.years, explosions=[dict(e, year=onset if e["year"] is None else e["year"])
+                           small_speed=p["smallSpeed"], last_year=last / task.years,
+                           explosions=[dict(e, year=onset if e["year"] is None else e["year"])
                                        for e in task.explosions])
     a, b = sorted((p["durabilityFrom"], p["durabilityTo"]))
     durability = float(np.exp(rng.uniform(np.log(max(a, 1e-6)), np.log(max(b, 1e-6)))))
@@ -105,21 +101,87 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
     roles = task.roles or ["part"] * len(task.parts)
     mats = task.materials or ["masonry"] * len(task.parts)
     fail, whole = decay.failure_years(rng, onset, min(task.years, last), task.centres, tops, task.part, roles,
-                                      mats, rates, durability, up, task.anchored, mpu)
+                                      mats, rates, durability, up, task.anchored, task.sim.meters_per_unit)
     fail = _cap(rng, fail, members, task.destruction)
     events += decay_events(fail, whole, p["mergeYears"])
+    return onset, durability, events, fail, whole
+
+
+def merge(tasks: list[BuildingTask]) -> BuildingTask:
+    """The buildings of one block as one task (fragment, part and edge indices offset)."""
+    if len(tasks) == 1:
+        return tasks[0]
+    t0 = tasks[0]
+    fo = np.cumsum([0] + [len(t.centres) for t in tasks])
+    po = np.cumsum([0] + [len(t.parts) for t in tasks])
+    cat = np.concatenate
+    return BuildingTask(
+        "+".join(t.path for t in tasks), t0.seed, [q for t in tasks for q in t.shapes],
+        cat([t.centres for t in tasks]), cat([t.volume for t in tasks]),
+        cat([t.part + po[k] for k, t in enumerate(tasks)]), [x for t in tasks for x in t.parts],
+        cat([t.edges.reshape(-1, 2) + fo[k] for k, t in enumerate(tasks)]).astype(np.int64),
+        cat([t.areas for t in tasks]), cat([t.edge_scale for t in tasks]), cat([t.anchored for t in tasks]),
+        t0.up, float(min(t.ground_h for t in tasks)), t0.years, -1.0, [d for t in tasks for d in t.destruction],
+        [], t0.params, t0.sim, t0.years_per_second, [r for t in tasks for r in (t.roles or ["part"] * len(t.parts))],
+        [m for t in tasks for m in (t.materials or ["masonry"] * len(t.parts))],
+        cat([np.ones(len(t.parts)) if t.rates is None else t.rates for t in tasks]))
+
+
+def collapse_building(task: BuildingTask) -> BuildingResult:
+    """One building in a world of its own."""
+    return collapse_block([task])[0]
+
+
+def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
+    """Buildings whose rubble can reach each other in one physics world: each runs its own
+    schedule (seeded by its path), their falls share the world (rubble lands on rubble and
+    on the neighbours), ordered by year. See schedule.py and decay.py for the events,
+    graph.py for what stands."""
+    offsets = np.cumsum([0] + [len(t.centres) for t in tasks])
+    part_off = np.cumsum([0] + [len(t.parts) for t in tasks])
+    onsets, durabilities, events, fails, wholes = [], [], [], [], []
+    for k, t in enumerate(tasks):
+        onset, dur, evs, fail, whole = _schedule(t, np.random.default_rng(t.seed))
+        for ev in evs:
+            if ev.fragments is not None:
+                ev.fragments = ev.fragments + offsets[k]
+            if ev.part >= 0:
+                ev.part += part_off[k]
+            ev.extra["building"] = k
+        onsets.append(onset)
+        durabilities.append(dur)
+        events += evs
+        fails.append(fail)
+        wholes.append(whole)
     for i, e in enumerate(events):
         e.order = i
     events.sort(key=lambda e: (e.year, e.order))
+    task = merge(tasks)
+    p = task.params
+    n = len(task.centres)
+    rng = np.random.default_rng(task.seed)
+    mpu = task.sim.meters_per_unit
+    up = np.asarray(task.up, float)
+    mass = np.asarray(task.volume, float) * mpu ** 3 * task.sim.density
+    tensile = p["strength"] * task.edge_scale
+    compressive = tensile * p["compressionRatio"]
+    members = [np.nonzero(task.part == k)[0] for k in range(len(task.parts))]
+    fail, whole = np.concatenate(fails), np.concatenate(wholes)
+    owner = np.repeat(np.arange(len(tasks)), np.diff(offsets))
+    ground = np.array([t.ground_h for t in tasks])[owner]
     alive = np.ones(n, bool)
     edge_alive = np.ones(len(task.edges), bool)
     rubble = np.zeros(n, bool)
     pose_pos = np.asarray(task.centres, float).copy()
     pose_rot = np.repeat(np.eye(3)[None], n, axis=0)
-    result = BuildingResult(task.path, onset, np.full(n, -1.0), alive, edge_alive, durability=durability)
+    result = BuildingResult(task.path, 0.0, np.full(n, -1.0), alive, edge_alive)
+    seconds = np.zeros(len(tasks))
+    stuck = np.zeros(len(tasks), np.int64)
+    log = [[] for _ in tasks]
     rest_pos = pose_pos.copy()
     tries = np.zeros(n, np.int64)
-    centre = pose_pos.mean(0) if n else np.zeros(3)
+    # throws point away from each fragment's own building
+    home = np.array([t.centres.mean(0) if len(t.centres) else np.zeros(3) for t in tasks])[owner]
     size = float(np.ptp(pose_pos, axis=0).max()) if n else 0.0
     foot = np.array([np.linalg.norm(q - np.outer(q @ up, up), axis=1).max() for q in task.shapes]) if n else np.zeros(0)
     capacity = graph.intact_capacity(task.anchored, task.edges, task.centres, mass, up, task.areas, tensile,
@@ -138,7 +200,7 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
         for ev in group:
             if ev.kind == "crumble":
                 ev = _exposed(ev, alive, pending, touch, task.centres @ up, low)
-            got = _event_bodies(rng, ev, task, alive, members, centre, size, up, p)
+            got = _event_bodies(rng, ev, task, alive, members, home, size, up, p)
             if got is None:
                 continue
             r_ev, b_ev = got
@@ -160,14 +222,13 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
                 bodies.append(Body(np.nonzero(loose & (labels == lab))[0]))
         kind = "+".join(sorted(set(kinds)))
         if not bodies:
-            result.events.append((year, kind, 0, 0, 0.0, True))
             continue
         statics = np.nonzero(alive | rubble)[0]
         f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
         back = []
         for i in np.concatenate([b.frags for b in bodies]):
             i = int(i)
-            f.pos[i] = _above_ground(task.shapes[i], f.pos[i], f.quat[i], up, task.ground_h)
+            f.pos[i] = _above_ground(task.shapes[i], f.pos[i], f.quat[i], up, ground[i])
             end_rot = _quat_matrix(f.quat[i][-1])
             shift = task.shapes[i] @ (end_rot - np.eye(3)).T + (f.pos[i][-1] - rest_pos[i])
             if np.linalg.norm(shift, axis=1).max() * mpu < STUCK_M:
@@ -192,14 +253,22 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
             if len(task.edges):
                 near = np.isin(task.edges[:, 0], back) | np.isin(task.edges[:, 1], back)
                 edge_alive |= near & alive[task.edges[:, 0]] & alive[task.edges[:, 1]]
-            result.stuck += len(back) + len(pinned)
-        result.sim_seconds += f.seconds
-        result.events.append((year, kind, len(removed), int(loose.sum()) - len(back), f.seconds, f.at_rest))
-    result.standing = alive
-    result.edge_alive = edge_alive
-    result.final_pos = pose_pos
-    result.final_rot = pose_rot
-    return result
+            np.add.at(stuck, owner[np.concatenate([back, pinned])], 1)
+        involved = np.unique(owner[np.concatenate([b.frags for b in bodies])])
+        seconds[involved] += f.seconds
+        for k in involved:
+            log[k].append((year, kind, len(removed), int(loose.sum()) - len(back), f.seconds, f.at_rest))
+    out = []
+    eo = np.cumsum([0] + [len(t.edges) for t in tasks])
+    for k, t in enumerate(tasks):
+        lo, hi = offsets[k], offsets[k + 1]
+        r = BuildingResult(t.path, onsets[k], result.break_year[lo:hi].copy(), alive[lo:hi].copy(),
+                           edge_alive[eo[k]:eo[k + 1]].copy(), final_pos=pose_pos[lo:hi].copy(),
+                           final_rot=pose_rot[lo:hi].copy(), events=log[k], sim_seconds=float(seconds[k]),
+                           durability=durabilities[k], stuck=int(stuck[k]))
+        r.motions = {i - lo: m for i, m in result.motions.items() if lo <= i < hi}
+        out.append(r)
+    return out
 
 
 STUCK_M = 0.05  # m: a fragment that moved less than this did not fall
@@ -277,7 +346,7 @@ def _groups(events, window):
         yield group
 
 
-def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
+def _event_bodies(rng, ev, task, alive, members, home, size, up, p):
     """Fragments an event takes out and the bodies it throws; None when it does nothing."""
     if ev.fragments is not None:
         removed = ev.fragments[alive[ev.fragments]]
@@ -289,10 +358,11 @@ def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
     bodies = []
     if ev.kind == "release":
         return removed, _release_bodies(rng, removed, task, up)
+    centre = home[removed].mean(0)
     side = _blast_side(rng, ev, task.centres, alive, centre, up, size)
     for i in removed:
         if ev.kind == "crumble":  # toppling off the wall top: a slow push out or in, a tilt
-            d = task.centres[i] - centre
+            d = task.centres[i] - home[i]
             d -= (d @ up) * up
             d = d / max(np.linalg.norm(d), 1e-12) * (1.0 if rng.random() < 0.65 else -1.0)
             v = d * rng.uniform(0.6, 1.4) + up * rng.uniform(0.2, 0.5)
@@ -300,7 +370,7 @@ def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
             bodies.append(Body(np.array([i]), v, w))
             continue
         if ev.fragments is not None:  # blown out of the facade: outwards, a little up
-            d = task.centres[i] - centre
+            d = task.centres[i] - home[i]
             d -= (d @ up) * up
             d = d / max(np.linalg.norm(d), 1e-12) + 0.3 * up
             speed = ev.strength
