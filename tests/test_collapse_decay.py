@@ -120,10 +120,18 @@ def test_falls_fit_the_timeline_nothing_hangs_in_the_air(house):
 
 
 def test_decay_keeps_going_to_the_end(house):
-    _, stage, m = house
+    # not only up to a fixed share by year 30: by year 50 this small house (durability 0.8)
+    # is razed to its bottom course, the fragments on the ground (anchored), and the walls
+    # were still crumbling after year 25
+    out, stage, m = house
+    from pxr import Sdf
+
     by = [float(p.GetAttribute("ruin:fragment:breakYear").Get()) for p in stage.Traverse()
           if p.GetAttribute("ruin:fragment:breakYear").HasAuthoredValue()]
-    assert by and max(by) > 30.0  # not only up to a fixed share by year 30
+    assert by and max(by) > 25.0
+    info = dict(Sdf.Layer.FindOrOpen(str(out.parent / "r_layers" / "collapse.usdc")).customLayerData["ruinkitCollapse"])
+    bottom = 6 + 6 + 5 + 5  # the walls' lowest row
+    assert dict(info["buildings"]["/World/House"])["standing"] == bottom
 
 
 def test_metrics_before_anything_fell(house):

@@ -209,7 +209,7 @@ class CollapseProcessor(Processor):
         data["ruinkitCollapse"] = {
             "buildings": {r.path: {"onset": float(r.onset), "events": len(r.events),
                                    "durability": float(round(r.durability, 6)), "putBack": int(r.stuck),
-                                   "world": int(w),
+                                   "world": int(w), "mujocoWarnings": int(r.warnings),
                                    "fell": int((r.break_year >= 0).sum()), "standing": int(r.standing.sum()),
                                    "simulatedSeconds": float(round(r.sim_seconds, 4))}
                           for r, w in zip(results, worlds)},

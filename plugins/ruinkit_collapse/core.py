@@ -75,6 +75,7 @@ class BuildingResult:
     sim_seconds: float = 0.0
     durability: float = 1.0
     stuck: int = 0  # fragments that broke loose but did not move (put back, not flagged)
+    warnings: int = 0  # MuJoCo warnings in the falls this building took part in
 
 
 def _schedule(task: BuildingTask, rng: np.random.Generator):
@@ -176,10 +177,12 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
     pose_rot = np.repeat(np.eye(3)[None], n, axis=0)
     result = BuildingResult(task.path, 0.0, np.full(n, -1.0), alive, edge_alive)
     seconds = np.zeros(len(tasks))
+    warned = np.zeros(len(tasks), np.int64)
     stuck = np.zeros(len(tasks), np.int64)
     log = [[] for _ in tasks]
     rest_pos = pose_pos.copy()
-    tries = np.zeros(n, np.int64)
+    resting = np.zeros(n, bool)  # broke loose, did not move: static where it stood, unflagged
+    radius = np.array([float(np.sqrt((q ** 2).sum(1).max())) for q in task.shapes]) if n else np.zeros(0)
     # throws point away from each fragment's own building
     home = np.array([t.centres.mean(0) if len(t.centres) else np.zeros(3) for t in tasks])[owner]
     size = float(np.ptp(pose_pos, axis=0).max()) if n else 0.0
@@ -223,41 +226,44 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
         kind = "+".join(sorted(set(kinds)))
         if not bodies:
             continue
-        statics = np.nonzero(alive | rubble)[0]
-        f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
-        back = []
-        for i in np.concatenate([b.frags for b in bodies]):
-            i = int(i)
-            f.pos[i] = _above_ground(task.shapes[i], f.pos[i], f.quat[i], up, ground[i])
-            end_rot = _quat_matrix(f.quat[i][-1])
-            shift = task.shapes[i] @ (end_rot - np.eye(3)).T + (f.pos[i][-1] - rest_pos[i])
-            if np.linalg.norm(shift, axis=1).max() * mpu < STUCK_M:
-                back.append(i)  # broke loose and did not move: it still stands where it stood
-                continue
-            result.motions[i] = Motion(year, f.pos[i], f.quat[i])
-            result.break_year[i] = year
-            pose_pos[i] = f.pos[i][-1]
-            pose_rot[i] = end_rot
-            rubble[i] = True
-        if back:
-            # back into the graph with its bonds (it is part of the wall it is wedged in); one
-            # that keeps coming loose without moving rests on something the graph does not
-            # know: it stays where it is as a static collider, unflagged
-            back = np.array(back, np.int64)
-            tries[back] += 1
-            pinned = back[tries[back] >= MAX_TRIES]
-            back = back[tries[back] < MAX_TRIES]
-            pending[back] |= np.isfinite(fail[back]) & ~whole[back]  # crumbling tries again
-            rubble[pinned] = True
-            alive[back] = True
-            if len(task.edges):
-                near = np.isin(task.edges[:, 0], back) | np.isin(task.edges[:, 1], back)
-                edge_alive |= near & alive[task.edges[:, 0]] & alive[task.edges[:, 1]]
-            np.add.at(stuck, owner[np.concatenate([back, pinned])], 1)
-        involved = np.unique(owner[np.concatenate([b.frags for b in bodies])])
-        seconds[involved] += f.seconds
-        for k in involved:
-            log[k].append((year, kind, len(removed), int(loose.sum()) - len(back), f.seconds, f.at_rest))
+        for _ in range(RETRY_ROUNDS + 1):  # a fall, then the resting pieces it undermined
+            statics = np.nonzero(alive | rubble)[0]
+            f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
+            back, fell = [], []
+            for i in np.concatenate([b.frags for b in bodies]):
+                i = int(i)
+                f.pos[i] = _above_ground(task.shapes[i], f.pos[i], f.quat[i], up, ground[i])
+                end_rot = _quat_matrix(f.quat[i][-1])
+                shift = task.shapes[i] @ (end_rot - np.eye(3)).T + (f.pos[i][-1] - rest_pos[i])
+                if np.linalg.norm(shift, axis=1).max() * mpu < STUCK_M:
+                    back.append(i)  # broke loose and did not move: it rests where it stood
+                    continue
+                result.motions[i] = Motion(year, f.pos[i], f.quat[i])
+                result.break_year[i] = year
+                pose_pos[i] = f.pos[i][-1]
+                pose_rot[i] = end_rot
+                rubble[i] = True
+                resting[i] = False
+                fell.append(i)
+            if back:
+                # out of the support graph, a static collider where it stands, unflagged;
+                # it is let go again when something it may rest on falls
+                back = np.array(back, np.int64)
+                np.add.at(stuck, owner[back[~resting[back]]], 1)
+                resting[back] = True
+                rubble[back] = True
+            involved = np.unique(owner[np.concatenate([b.frags for b in bodies])])
+            seconds[involved] += f.seconds
+            warned[involved] += f.warnings
+            for k in involved:
+                log[k].append((year, kind, len(removed), len(fell), f.seconds, f.at_rest))
+            again = _undermined(resting, np.array(fell, np.int64), touch, pose_pos, radius)
+            if not again.any():
+                break
+            resting[again] = False
+            rubble[again] = False
+            bodies = [Body(np.array([i]), -up * 0.2) for i in np.nonzero(again)[0]]
+            kind = "undermined"
     out = []
     eo = np.cumsum([0] + [len(t.edges) for t in tasks])
     for k, t in enumerate(tasks):
@@ -265,14 +271,37 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
         r = BuildingResult(t.path, onsets[k], result.break_year[lo:hi].copy(), alive[lo:hi].copy(),
                            edge_alive[eo[k]:eo[k + 1]].copy(), final_pos=pose_pos[lo:hi].copy(),
                            final_rot=pose_rot[lo:hi].copy(), events=log[k], sim_seconds=float(seconds[k]),
-                           durability=durabilities[k], stuck=int(stuck[k]))
+                           durability=durabilities[k], stuck=int(stuck[k]), warnings=int(warned[k]))
         r.motions = {i - lo: m for i, m in result.motions.items() if lo <= i < hi}
         out.append(r)
     return out
 
 
 STUCK_M = 0.05  # m: a fragment that moved less than this did not fall
-MAX_TRIES = 3  # a fragment put back this often stays where it is, out of the graph (unflagged)
+RETRY_ROUNDS = 3  # falls of undermined resting pieces after an event's fall, at the same year
+
+
+def _undermined(resting, fell, touch, pos, radius):
+    """(n,) bool: resting fragments that touched (fracture adjacency) or were within reach of
+    (bounding spheres overlapping, at their places before the fall) a fragment that just fell."""
+    out = np.zeros(len(resting), bool)
+    if not len(fell) or not resting.any():
+        return out
+    if touch is not None:
+        sub = touch[fell]
+        out[sub.indices] = True
+    from scipy.spatial import cKDTree
+
+    rest = np.nonzero(resting)[0]
+    tree = cKDTree(pos[rest])
+    src = pos[fell]  # where they lie now; their old places are covered by the adjacency
+    hits = tree.query_ball_point(src, radius[fell] + radius.max())
+    for k, h in enumerate(hits):
+        h = np.asarray(h, np.int64)
+        if len(h):
+            near = rest[h][np.linalg.norm(pos[rest[h]] - src[k], axis=1) <= radius[fell[k]] + radius[rest[h]]]
+            out[near] = True
+    return out & resting
 
 
 def _exposed(ev, alive, pending, touch, height, low):
@@ -389,7 +418,9 @@ def _event_bodies(rng, ev, task, alive, members, home, size, up, p):
 
 def _release_bodies(rng, removed, task, up):
     """A roof or floor that gives way falls in chunks: its bonds to other parts go, and about
-    two thirds of its inner bonds (the rotten ones): the pieces are the pieces that hold."""
+    two thirds of its inner bonds (the rotten ones): the pieces are the pieces that hold.
+    The pieces do not collide with each other (ghost bodies): loose pieces of a pitched roof
+    would otherwise lean on each other like an arch and stay up."""
     inside = np.zeros(len(task.centres), bool)
     inside[removed] = True
     e = task.edges
@@ -402,7 +433,9 @@ def _release_bodies(rng, removed, task, up):
         frags = removed[labels[removed] == lab]
         v = -up * rng.uniform(0.2, 0.6)
         w = rng.normal(0.0, 0.4, 3)
-        bodies.append(Body(frags, v, w))
+        # the pieces cave in: they do not hold each other up (no arch of loose pieces), they
+        # land on what is below (statics, rubble, other bodies)
+        bodies.append(Body(frags, v, w, ghost=True))
     return bodies
 
 

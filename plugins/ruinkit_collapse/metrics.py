@@ -266,7 +266,7 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
         rec["farthest"] = float(outside.max())
         out["buildings"][bpath] = rec
     # airborne share per whole year
-    rest = {}
+    counts = {y: 0 for y in range(0, int(np.floor(tl.years)) + 1)}
     for bpath, d in data.items():
         for i in np.nonzero(d["by"] >= 0)[0]:
             a = d["tr"][i]
@@ -275,17 +275,16 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
             times = a.GetTimeSamples()
             if not times:
                 continue
-            rest[(bpath, i)] = (d["by"][i], a, np.asarray(a.Get(times[-1]), float), d["parent"][i])
-    for y in range(0, int(np.floor(tl.years)) + 1):
-        t = tl.timecode(float(y))
-        air = 0
-        for (bpath, i), (b, a, last, pm) in rest.items():
-            if b > y or y < b + window:
-                continue
-            off = (np.asarray(a.Get(t), float) - last) @ pm
-            if np.linalg.norm(off) * mpu > 0.02:
-                air += 1
-        out["airborne"][y] = float(air / max(total, 1))
+            last = np.asarray(a.Get(times[-1]), float)
+            # after its last sample a fragment holds its rest pose: only years before it count
+            for y in counts:
+                t = tl.timecode(float(y))
+                if y < d["by"][i] + window or t >= times[-1]:
+                    continue
+                off = (np.asarray(a.Get(t), float) - last) @ d["parent"][i]
+                if np.linalg.norm(off) * mpu > 0.02:
+                    counts[y] += 1
+    out["airborne"] = {y: float(c / max(total, 1)) for y, c in counts.items()}
     out["airborneMax"] = max(out["airborne"].values()) if out["airborne"] else 0.0
     return out
 

@@ -57,6 +57,7 @@ class Body:
     frags: np.ndarray
     v: np.ndarray = field(default_factory=lambda: np.zeros(3))
     w: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    ghost: bool = False  # collides with the ground, statics and other bodies, not with other ghosts
 
 
 @dataclass
@@ -74,6 +75,7 @@ class Fall:
     at_rest: bool = True
     steps: int = 0
     statics: int = 0
+    warnings: int = 0  # MuJoCo warnings (unstable simulation, full contact/constraint buffers)
 
 
 def _matrix_to_quat(m):
@@ -92,8 +94,7 @@ def _frame_zup(up: np.ndarray) -> np.ndarray:
 class _World:
     """One compiled MuJoCo model of statics + free bodies (rebuilt when an island splits)."""
 
-    def __init__(self, shapes, pose_pos, pose_rot, bodies, static_idx, ground_h, frame, s: SimSettings, step,
-                 exclude=frozenset(), exclude_dyn=frozenset()):
+    def __init__(self, shapes, pose_pos, pose_rot, bodies, static_idx, ground_h, frame, s: SimSettings, step):
         self.bodies = bodies
         self.static_idx = np.asarray(static_idx, np.int64)
         spec = mujoco.MjSpec()
@@ -129,10 +130,9 @@ class _World:
             m.inertia = (mujoco.mjtMeshInertia.mjMESH_INERTIA_LEGACY if name.startswith("s")
                          else mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX)
 
-        apart = {i for i, _ in exclude}
+        # collision classes (contype, conaffinity): ground and statics (1, 1), moving geoms
+        # (3, 3); :meth:`ignore_overlaps` changes them at run time, no recompile
         for i in static_idx:
-            if i in apart:
-                continue
             add_mesh(f"s{i}", (shapes[i] @ (frame @ pose_rot[i]).T))
             g = w.add_geom()
             g.type = mujoco.mjtGeom.mjGEOM_MESH
@@ -154,24 +154,7 @@ class _World:
                 g.meshname = f"d{i}"
                 g.density = dens
                 g.friction = [s.friction, 0.005, 0.0001]
-        # statics that a moving body starts inside (a pane inside its frame's hull) get a
-        # fixed body of their own, excluded from colliding with that body: MuJoCo would
-        # otherwise resolve the overlap by shooting the body out
-        for i in sorted(apart):
-            add_mesh(f"s{i}", (shapes[i] @ (frame @ pose_rot[i]).T))
-            sb = w.add_body()
-            sb.name = f"sb{i}"
-            sb.pos = (frame @ pose_pos[i]).tolist()
-            g = sb.add_geom()
-            g.type = mujoco.mjtGeom.mjGEOM_MESH
-            g.meshname = f"s{i}"
-            g.friction = [s.friction, 0.005, 0.0001]
-        for i, k in sorted(exclude):
-            ex = spec.add_exclude()
-            ex.bodyname1, ex.bodyname2 = f"sb{i}", f"b{k}"
-        for k1, k2 in sorted(exclude_dyn):
-            ex = spec.add_exclude()
-            ex.bodyname1, ex.bodyname2 = f"b{k1}", f"b{k2}"
+                g.contype, g.conaffinity = (2, 1) if b.ghost else (3, 3)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         for k, b in enumerate(bodies):
@@ -203,6 +186,25 @@ class _World:
                 statics.add((static_of[int(g1)], b2 - 1))
         return statics, dyn
 
+    def ignore_overlaps(self, statics, dyn):
+        """Stop the pairs that start interpenetrating from colliding (MuJoCo would resolve the
+        overlap by shooting the body out): a static that a body starts inside (a pane in its
+        frame's hull) collides with nothing; bodies that start inside each other collide with
+        the ground, the statics and the other bodies, not with each other (class (2, 1))."""
+        m = self.model
+        world_geoms = np.nonzero(m.geom_bodyid == 0)[0][1:]  # after the ground plane, in static order
+        geom_of = dict(zip(self.static_idx.tolist(), world_geoms.tolist()))
+        for i, _ in statics:
+            g = geom_of[i]
+            m.geom_contype[g] = 0
+            m.geom_conaffinity[g] = 0
+        for pair in dyn:
+            for k in pair:
+                sel = m.geom_bodyid == k + 1
+                m.geom_contype[sel] = 2
+                m.geom_conaffinity[sel] = 1
+        mujoco.mj_forward(m, self.data)
+
     def states(self):
         """All free bodies at once: origins (b, 3), rotations (b, 3, 3), linear velocities at
         the origins (b, 3) and angular velocities (b, 3), world frame (not z-up)."""
@@ -225,12 +227,20 @@ class _World:
                 qv[fast, sl] *= (top / sp[fast])[:, None]
 
 
+_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+             mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL, mujoco.mjtWarning.mjWARN_INERTIA)
+
+
+def warning_count(data) -> int:
+    """MuJoCo warnings raised on ``data`` so far (instability: MuJoCo then resets the state)."""
+    return int(sum(data.warning[w].number for w in _WARNINGS))
+
+
 def _make_world(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step):
     world = _World(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step)
     ex, ex_dyn = world.overlaps(0.5 * s.skin / s.meters_per_unit)
     if ex or ex_dyn:
-        world = _World(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step,
-                       frozenset(ex), frozenset(ex_dyn))
+        world.ignore_overlaps(sorted(ex), sorted(ex_dyn))
     return world
 
 
@@ -265,18 +275,26 @@ def shrink(verts: np.ndarray, skin: float) -> np.ndarray:
 
 
 def nearby(shapes, pose_pos, pose_rot, candidates, moving, reach):
-    """Static candidates whose bounding spheres come within ``reach`` of the moving
-    fragments' bounds."""
+    """Static candidates whose bounding spheres come within ``reach`` of a moving fragment's
+    bounding sphere. Per fragment, not the bounds of them all: a wall top crumbling on four
+    sides of a building needs the fragments near each piece, not the whole building."""
+    from scipy.spatial import cKDTree
+
     if not len(candidates) or not len(moving):
         return np.zeros(0, np.int64)
     radius = np.array([np.sqrt((shapes[i] ** 2).sum(axis=1).max()) for i in moving])
-    lo = (pose_pos[moving] - radius[:, None]).min(0) - reach
-    hi = (pose_pos[moving] + radius[:, None]).max(0) + reach
     cand = np.asarray(candidates, np.int64)
     rc = np.array([np.sqrt((shapes[i] ** 2).sum(axis=1).max()) for i in cand])
-    c = pose_pos[cand]
-    gap = np.linalg.norm(c - np.clip(c, lo, hi), axis=1)
-    return cand[gap <= rc]
+    tree = cKDTree(pose_pos[cand])
+    hits = tree.query_ball_point(pose_pos[moving], radius + reach + rc.max())
+    idx = np.unique(np.concatenate([np.asarray(h, np.int64) for h in hits])) if len(hits) else np.zeros(0, np.int64)
+    if not len(idx):
+        return np.zeros(0, np.int64)
+    # exact test per pair is not needed: the ball already bounds the largest static; trim
+    # the ones that only the largest radius let in
+    d, _ = cKDTree(pose_pos[moving]).query(pose_pos[cand[idx]])
+    keep = d <= radius.max() + reach + rc[idx]
+    return cand[idx[keep]]
 
 
 def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, up, s: SimSettings) -> Fall:
@@ -304,7 +322,8 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
     out.statics = len(statics)
     skin = s.skin / mpu
     shapes = {int(i): shrink(shapes[i], skin) for i in np.concatenate([moving, statics])}
-    bodies = [Body(np.asarray(b.frags, np.int64), np.asarray(b.v, float) / mpu, np.asarray(b.w, float)) for b in bodies]
+    bodies = [Body(np.asarray(b.frags, np.int64), np.asarray(b.v, float) / mpu, np.asarray(b.w, float), b.ghost)
+              for b in bodies]
     order = np.concatenate([b.frags for b in bodies])  # fragment order of the frame arrays
     slot = {int(i): k for k, i in enumerate(order)}
     base_rot = pose_rot[order].copy()
@@ -335,7 +354,7 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
         if prev_v is not None:
             jump = np.linalg.norm(v - prev_v, axis=1) * mpu
             hard = np.nonzero((lay.size > 1) & (jump > s.break_speed))[0]
-            split = int(hard[0]) if len(hard) else None
+            split = set(hard.tolist()) if len(hard) else None  # all islands hit this frame: one rebuild
         prev_v = v.copy()
         quiet = quiet + 1 if speed.max() < s.rest_speed else 0
         if s.sleep > 0 and world.data.nbody_awake <= 1:
@@ -343,18 +362,21 @@ def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, u
         if quiet >= rest_frames:
             break
         if split is not None:
-            out.splits += 1
+            out.splits += len(split)
             new_bodies = []
             for k, b in enumerate(world.bodies):
-                if k != split:
-                    new_bodies.append(Body(b.frags, v[k], w[k]))
+                if k not in split:
+                    new_bodies.append(Body(b.frags, v[k], w[k], b.ghost))
                     continue
                 for i in b.frags:
-                    new_bodies.append(Body(np.array([i]), v[k] + np.cross(w[k], pose_pos[i] - P[k]), w[k]))
+                    new_bodies.append(Body(np.array([i]), v[k] + np.cross(w[k], pose_pos[i] - P[k]), w[k],
+                                           b.ghost))
             # velocities above are per scene unit: _World takes them as given
+            out.warnings += warning_count(world.data)
             world = _make_world(shapes, pose_pos, pose_rot, new_bodies, statics, ground_h, frame, s, step)
             lay = _Layout(world, shapes, pose_pos, pose_rot, slot)
             prev_v = None
+    out.warnings += warning_count(world.data)
     out.at_rest = quiet >= rest_frames
     out.seconds = frame_no / s.fps
     pos_all = np.stack(pos_frames, axis=1)  # (m, frames, 3)
