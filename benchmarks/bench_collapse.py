@@ -74,8 +74,10 @@ def bench_town(jobs: int) -> None:
               f"in all, {samples} translate samples written")
         print(f"  fragments x frames baked per second: {samples / step.seconds:,.0f}")
         for path, v in sorted(buildings.items()):
-            print(f"  {path}: onset {v['onset']:.1f}, {v['events']} event groups, {v['fell']} fell, "
-                  f"{v['simulatedSeconds']:.0f} simulated s")
+            print(f"  {path}: onset {v['onset']:.1f}, world {v.get('world', '-')}, {v['events']} falls, "
+                  f"{v['fell']} fell, {v.get('putBack', 0)} rested in place, {v['simulatedSeconds']:.0f} "
+                  f"simulated s, {v.get('mujocoWarnings', 0)} MuJoCo warnings")
+        print_metrics(out)
         prof = cProfile.Profile()
         prof.enable()
         t0 = time.perf_counter()

@@ -183,25 +183,32 @@ class CollapseProcessor(Processor):
             for i, path in enumerate(info.paths):
                 if r.break_year[i] < 0:
                     continue
-                m = r.motions.get(i)
                 times = disp = quat = None
-                if m is not None:
-                    disp, quat = author.to_parent_space(info.parent_inv[i], m.pos, m.quat)
-                    k = author.trim(disp, quat, 1e-6 / mpu)
-                    disp, quat = disp[:k], quat[:k]
-                    if k > 1 or np.abs(disp).max() > 0:
-                        frames = np.arange(k)
-                        stride = max(1, int(np.floor(1.0 / (SAMPLES_PER_FRAME * step))))
-                        frames = np.unique(np.append(frames[::stride], k - 1))
-                        disp, quat = disp[frames], quat[frames]
-                        times = tl.timecode(m.year) + frames * step
-                        if times[-1] > tl.end:
-                            keep = times < tl.end
-                            times = np.append(times[keep], tl.end)
-                            disp = np.vstack([disp[keep], disp[-1:]])
-                            quat = np.vstack([quat[keep], quat[-1:]])
-                    else:
-                        disp = quat = None
+                parts = []  # (times, disp, quat) per fall (rubble can fall again)
+                for m in r.motions.get(i, []):
+                    dsp, qt = author.to_parent_space(info.parent_inv[i], m.pos, m.quat, t.centres[i])
+                    k = author.trim(dsp, qt, 1e-6 / mpu)
+                    frames = np.arange(k)
+                    stride = max(1, int(np.floor(1.0 / (SAMPLES_PER_FRAME * step))))
+                    frames = np.unique(np.append(frames[::stride], k - 1))
+                    tc = tl.timecode(m.year) + frames * step
+                    if parts and tc[0] <= parts[-1][0][-1]:
+                        tc = tc + (parts[-1][0][-1] - tc[0]) + 1e-3  # strictly after the last fall
+                    parts.append((tc, dsp[frames], qt[frames]))
+                if parts:
+                    times = np.concatenate([x[0] for x in parts])
+                    disp = np.vstack([x[1] for x in parts])
+                    quat = np.vstack([x[2] for x in parts])
+                    for k in range(1, len(quat)):
+                        if quat[k] @ quat[k - 1] < 0:
+                            quat[k] = -quat[k]
+                    if times[-1] > tl.end:
+                        keep = times < tl.end
+                        times = np.append(times[keep], tl.end)
+                        disp = np.vstack([disp[keep], disp[-1:]])
+                        quat = np.vstack([quat[keep], quat[-1:]])
+                    if len(times) == 1 and not np.abs(disp).max() > 0:
+                        times = disp = quat = None
                 records.append((path, float(r.break_year[i]), times, disp, quat))
         records.sort(key=lambda x: x[0])
         author.write_bake(ctx.layer, records)

@@ -17,13 +17,14 @@ TRANSLATE = "xformOp:translate:collapse"
 ORIENT = "xformOp:orient:collapse"
 
 
-def to_parent_space(parent_inv: np.ndarray, pos: np.ndarray, quat: np.ndarray):
+def to_parent_space(parent_inv: np.ndarray, pos: np.ndarray, quat: np.ndarray, origin: np.ndarray | None = None):
     """World centroid track -> (displacement (k, 3), rotation (k, 4) wxyz) in parent space.
 
     parent_inv : (3, 3) world -> parent linear map (column vectors); exact for parents with
     rotation and uniform scale (a non-uniform scale cannot carry a rigid rotation).
+    ``origin``: the centroid's rest place (default: the track's first position).
     """
-    disp = (pos - pos[0]) @ parent_inv.T
+    disp = (pos - (pos[0] if origin is None else origin)) @ parent_inv.T
     a = np.linalg.inv(parent_inv)
     r = Rotation.from_quat(quat[:, [1, 2, 3, 0]]).as_matrix()
     local = parent_inv[None] @ r @ a[None]

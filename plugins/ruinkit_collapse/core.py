@@ -68,7 +68,7 @@ class BuildingResult:
     break_year: np.ndarray
     standing: np.ndarray
     edge_alive: np.ndarray
-    motions: dict = field(default_factory=dict)  # frag index -> Motion
+    motions: dict = field(default_factory=dict)  # frag index -> [Motion, ...] (rubble can fall again)
     final_pos: np.ndarray | None = None
     final_rot: np.ndarray | None = None
     events: list = field(default_factory=list)  # (year, kind, removed, fell, sim seconds, at rest)
@@ -186,6 +186,7 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
     # throws point away from each fragment's own building
     home = np.array([t.centres.mean(0) if len(t.centres) else np.zeros(3) for t in tasks])[owner]
     size = float(np.ptp(pose_pos, axis=0).max()) if n else 0.0
+    facing = _facing_neighbour(tasks, owner, home, up, 2.0 / mpu)
     foot = np.array([np.linalg.norm(q - np.outer(q @ up, up), axis=1).max() for q in task.shapes]) if n else np.zeros(0)
     capacity = graph.intact_capacity(task.anchored, task.edges, task.centres, mass, up, task.areas, tensile,
                                      compressive, p["intactMargin"]) if len(task.edges) else None
@@ -203,7 +204,7 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
         for ev in group:
             if ev.kind == "crumble":
                 ev = _exposed(ev, alive, pending, touch, task.centres @ up, low)
-            got = _event_bodies(rng, ev, task, alive, members, home, size, up, p)
+            got = _event_bodies(rng, ev, task, alive, members, home, size, up, p, facing)
             if got is None:
                 continue
             r_ev, b_ev = got
@@ -228,20 +229,27 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
             continue
         for _ in range(RETRY_ROUNDS + 1):  # a fall, then the resting pieces it undermined
             statics = np.nonzero(alive | rubble)[0]
+            before = pose_pos.copy()
             f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
             back, fell = [], []
             for i in np.concatenate([b.frags for b in bodies]):
                 i = int(i)
-                f.pos[i] = _above_ground(task.shapes[i], f.pos[i], f.quat[i], up, ground[i])
-                end_rot = _quat_matrix(f.quat[i][-1])
-                shift = task.shapes[i] @ (end_rot - np.eye(3)).T + (f.pos[i][-1] - rest_pos[i])
+                # the fall's rotations are relative to the start pose: absolute ones from here
+                rots = np.einsum("kij,jl->kil", _quat_matrix_all(f.quat[i]), pose_rot[i])
+                quat = _matrix_quat_all(rots)
+                pos = _above_ground(task.shapes[i], f.pos[i], quat, up, ground[i])
+                shift = task.shapes[i] @ (rots[-1] - pose_rot[i]).T + (pos[-1] - pose_pos[i])
                 if np.linalg.norm(shift, axis=1).max() * mpu < STUCK_M:
-                    back.append(i)  # broke loose and did not move: it rests where it stood
+                    if result.break_year[i] < 0:
+                        back.append(i)  # broke loose and did not move: it rests where it stood
+                    else:
+                        rubble[i] = True  # rubble that stays where it lies
                     continue
-                result.motions[i] = Motion(year, f.pos[i], f.quat[i])
-                result.break_year[i] = year
-                pose_pos[i] = f.pos[i][-1]
-                pose_rot[i] = end_rot
+                result.motions.setdefault(i, []).append(Motion(year, pos, quat))
+                if result.break_year[i] < 0:
+                    result.break_year[i] = year
+                pose_pos[i] = pos[-1]
+                pose_rot[i] = rots[-1]
                 rubble[i] = True
                 resting[i] = False
                 fell.append(i)
@@ -257,10 +265,11 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
             warned[involved] += f.warnings
             for k in involved:
                 log[k].append((year, kind, len(removed), len(fell), f.seconds, f.at_rest))
-            again = _undermined(resting, np.array(fell, np.int64), touch, pose_pos, radius)
+            # resting pieces and rubble that lay on what just fell come down after it
+            again = _undermined(resting | (rubble & (result.break_year >= 0)), np.array(fell, np.int64),
+                                touch, before, pose_pos, radius)
             if not again.any():
                 break
-            resting[again] = False
             rubble[again] = False
             bodies = [Body(np.array([i]), -up * 0.2) for i in np.nonzero(again)[0]]
             kind = "undermined"
@@ -281,27 +290,26 @@ STUCK_M = 0.05  # m: a fragment that moved less than this did not fall
 RETRY_ROUNDS = 3  # falls of undermined resting pieces after an event's fall, at the same year
 
 
-def _undermined(resting, fell, touch, pos, radius):
-    """(n,) bool: resting fragments that touched (fracture adjacency) or were within reach of
-    (bounding spheres overlapping, at their places before the fall) a fragment that just fell."""
-    out = np.zeros(len(resting), bool)
-    if not len(fell) or not resting.any():
-        return out
-    if touch is not None:
-        sub = touch[fell]
-        out[sub.indices] = True
+def _undermined(lying, fell, touch, before, now, radius):
+    """(n,) bool: of the ``lying`` fragments (resting in place, or rubble), those that touched
+    (fracture adjacency, for the ones still in place) or overlapped (bounding spheres) a
+    fragment that just fell, where that one was before its fall: what they may rest on is gone."""
     from scipy.spatial import cKDTree
 
-    rest = np.nonzero(resting)[0]
-    tree = cKDTree(pos[rest])
-    src = pos[fell]  # where they lie now; their old places are covered by the adjacency
-    hits = tree.query_ball_point(src, radius[fell] + radius.max())
+    out = np.zeros(len(lying), bool)
+    if not len(fell) or not lying.any():
+        return out
+    if touch is not None:
+        out[touch[fell].indices] = True
+    idx = np.nonzero(lying)[0]
+    tree = cKDTree(now[idx])
+    hits = tree.query_ball_point(before[fell], radius[fell] + radius.max())
     for k, h in enumerate(hits):
-        h = np.asarray(h, np.int64)
+        h = idx[np.asarray(h, np.int64)]
         if len(h):
-            near = rest[h][np.linalg.norm(pos[rest[h]] - src[k], axis=1) <= radius[fell[k]] + radius[rest[h]]]
-            out[near] = True
-    return out & resting
+            out[h[np.linalg.norm(now[h] - before[fell[k]], axis=1) <= radius[fell[k]] + radius[h]]] = True
+    out[fell] = False
+    return out & lying
 
 
 def _exposed(ev, alive, pending, touch, height, low):
@@ -375,7 +383,28 @@ def _groups(events, window):
         yield group
 
 
-def _event_bodies(rng, ev, task, alive, members, home, size, up, p):
+def _facing_neighbour(tasks, owner, home, up, dist):
+    """(n,) bool: fragments whose outward direction (away from their building's centre) meets
+    another building of the block within ``dist``: their wall is a party wall, it crumbles
+    inwards, not into the neighbour."""
+    n = len(owner)
+    out = np.zeros(n, bool)
+    if len(tasks) < 2:
+        return out
+    boxes = [(np.min([q.min(0) + c for q, c in zip(t.shapes, t.centres)], axis=0),
+              np.max([q.max(0) + c for q, c in zip(t.shapes, t.centres)], axis=0)) for t in tasks]
+    centres = np.concatenate([t.centres for t in tasks])
+    d = centres - home
+    d -= np.outer(d @ up, up)
+    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
+    for step in (0.5, 1.0):
+        probe = centres + d * dist * step
+        for k, (lo, hi) in enumerate(boxes):
+            out |= (owner != k) & ((probe >= lo) & (probe <= hi)).all(axis=1)
+    return out
+
+
+def _event_bodies(rng, ev, task, alive, members, home, size, up, p, facing=None):
     """Fragments an event takes out and the bodies it throws; None when it does nothing."""
     if ev.fragments is not None:
         removed = ev.fragments[alive[ev.fragments]]
@@ -386,14 +415,15 @@ def _event_bodies(rng, ev, task, alive, members, home, size, up, p):
         return None
     bodies = []
     if ev.kind == "release":
-        return removed, _release_bodies(rng, removed, task, up)
+        return removed, _release_bodies(rng, removed, task, up, home)
     centre = home[removed].mean(0)
     side = _blast_side(rng, ev, task.centres, alive, centre, up, size)
     for i in removed:
         if ev.kind == "crumble":  # toppling off the wall top: a slow push out or in, a tilt
             d = task.centres[i] - home[i]
             d -= (d @ up) * up
-            d = d / max(np.linalg.norm(d), 1e-12) * (1.0 if rng.random() < 0.65 else -1.0)
+            outward = rng.random() < 0.65 and not (facing is not None and facing[i])
+            d = d / max(np.linalg.norm(d), 1e-12) * (1.0 if outward else -1.0)
             v = d * rng.uniform(0.6, 1.4) + up * rng.uniform(0.2, 0.5)
             w = np.cross(up, d) * rng.uniform(2.0, 4.0) + rng.normal(0.0, 0.3, 3)  # top tips over first
             bodies.append(Body(np.array([i]), v, w))
@@ -416,27 +446,47 @@ def _event_bodies(rng, ev, task, alive, members, home, size, up, p):
     return removed, bodies
 
 
-def _release_bodies(rng, removed, task, up):
+def _release_bodies(rng, removed, task, up, home):
     """A roof or floor that gives way falls in chunks: its bonds to other parts go, and about
-    two thirds of its inner bonds (the rotten ones): the pieces are the pieces that hold.
+    four fifths of its inner bonds (the rotten ones): the pieces are the pieces that hold.
     The pieces do not collide with each other (ghost bodies): loose pieces of a pitched roof
     would otherwise lean on each other like an arch and stay up."""
     inside = np.zeros(len(task.centres), bool)
     inside[removed] = True
     e = task.edges
     keep = inside[e[:, 0]] & inside[e[:, 1]] & (task.part[e[:, 0]] == task.part[e[:, 1]])
-    keep &= rng.random(len(e)) < 0.3
+    keep &= rng.random(len(e)) < 0.2
     n = len(task.centres)
     _, labels = connected_components(graph.adjacency(n, e, keep), directed=False)
     bodies = []
     for lab in np.unique(labels[removed]):
         frags = removed[labels[removed] == lab]
-        v = -up * rng.uniform(0.2, 0.6)
+        inward = home[frags].mean(0) - task.centres[frags].mean(0)
+        inward -= (inward @ up) * up
+        inward /= max(np.linalg.norm(inward), 1e-12)
+        # down and a little inwards: rafters give way, the pieces slide off the wall heads
+        v = -up * rng.uniform(0.3, 0.8) + inward * rng.uniform(0.2, 0.6)
         w = rng.normal(0.0, 0.4, 3)
         # the pieces cave in: they do not hold each other up (no arch of loose pieces), they
         # land on what is below (statics, rubble, other bodies)
         bodies.append(Body(frags, v, w, ghost=True))
     return bodies
+
+
+def _quat_matrix_all(q):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+
+
+def _matrix_quat_all(m):
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(m).as_quat()[:, [3, 0, 1, 2]]
+    for k in range(1, len(q)):  # one hemisphere: interpolation takes the short way
+        if q[k] @ q[k - 1] < 0:
+            q[k] = -q[k]
+    return q
 
 
 def _quat_matrix(q):

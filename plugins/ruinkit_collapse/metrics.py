@@ -21,9 +21,10 @@ scene with the fracture and collapse layers) and returns plain dicts, which
 - ``far``: fragments that end more than ``far`` (10 m) outside their building's intact
   footprint (horizontal bounding box).
 
-Per sampled year (every whole year): ``airborne``, the share of all fragments that broke
-loose at least ``window`` years before and are not at their rest pose (more than 2 cm from
-where they finally lie): in the air, neither resting nor settled within the fall window.
+Per sampled year (every whole year): ``airborne``, the share of all fragments that are in the
+middle of a fall (a run of moving samples; rubble can fall again later) that began at least
+``window`` years before, more than 2 cm from where that fall ends: in the air, neither
+resting nor settled within the fall window.
 The window defaults to the collapse layer's ``fallYears x maxFallSeconds`` (the longest
 fall), 0 for ruins that played falls at real speed before ``fallYears`` existed.
 """
@@ -267,23 +268,29 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
         out["buildings"][bpath] = rec
     # airborne share per whole year
     counts = {y: 0 for y in range(0, int(np.floor(tl.years)) + 1)}
+    win_tc = tl.timecode(window) if window > 0 else 0.0
     for bpath, d in data.items():
         for i in np.nonzero(d["by"] >= 0)[0]:
             a = d["tr"][i]
             if not a or not a.HasAuthoredValue():
                 continue
-            times = a.GetTimeSamples()
-            if not times:
+            times = np.asarray(a.GetTimeSamples(), float)
+            if len(times) < 2:
                 continue
-            last = np.asarray(a.Get(times[-1]), float)
-            # after its last sample a fragment holds its rest pose: only years before it count
-            for y in counts:
-                t = tl.timecode(float(y))
-                if y < d["by"][i] + window or t >= times[-1]:
-                    continue
-                off = (np.asarray(a.Get(t), float) - last) @ d["parent"][i]
-                if np.linalg.norm(off) * mpu > 0.02:
-                    counts[y] += 1
+            vals = np.array([a.Get(t) for t in times], float) @ d["parent"][i] * mpu
+            # falls: runs of samples that move; between them the fragment lies still
+            still = np.linalg.norm(np.diff(vals, axis=0), axis=1) < 1e-6
+            start = 0
+            for k in range(len(still) + 1):
+                if k == len(still) or still[k]:
+                    if k > start:  # a fall from times[start] to times[k]
+                        t0, t1, end = times[start], times[k], vals[k]
+                        for y in counts:
+                            t = tl.timecode(float(y))
+                            if t0 + win_tc <= t < t1:  # still falling after the fall window
+                                if np.linalg.norm(np.asarray(a.Get(t), float) @ d["parent"][i] * mpu - end) > 0.02:
+                                    counts[y] += 1
+                    start = k + 1
     out["airborne"] = {y: float(c / max(total, 1)) for y, c in counts.items()}
     out["airborneMax"] = max(out["airborne"].values()) if out["airborne"] else 0.0
     return out
