@@ -9,12 +9,12 @@ Reads the fracture layer (fragments, adjacency), runs each building's degradatio
 from __future__ import annotations
 
 import numpy as np
-from pxr import Usd, UsdGeom, Vt
+from pxr import Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import Param, Processor, tokens
 from ruinkit.errors import RuinkitError
-from ruinkit_collapse import author
-from ruinkit_collapse.core import BuildingTask, collapse_building
+from ruinkit_collapse import author, decay
+from ruinkit_collapse.core import BuildingTask, collapse_block
 from ruinkit_collapse.read import anchor_zones, anchored_mask, authored, read_building, solid_shape, up_vector
 from ruinkit_collapse.schedule import check_explosions
 from ruinkit_collapse.simulate import SimSettings
@@ -52,11 +52,16 @@ class CollapseProcessor(Processor):
         Param("smallYears", float, 3.0, "Small parts (doors, windows, glass) are blown out within this many "
               "years after the onset.", min=0.0),
         Param("smallSpeed", float, 1.5, "Speed (m/s) at which small parts are blown out.", min=0.0, max=100.0),
-        Param("events", int, 3, "Partial failure events per large part.", min=0, max=1000),
-        Param("destruction", float, 0.3, "Fraction of a large part's fragments its events take out "
+        Param("decay", float, 1.0, "Speed of structural ageing: multiplies every decay rate (docs/collapse.md "
+              "\"Decay\"); 0 turns ageing off (only small parts and explosions); ruin:decay:rate multiplies it "
+              "per part.", min=0.0, max=100.0),
+        Param("durabilityFrom", float, 0.7, "Least drawn building durability (multiplies every life and "
+              "crumbling time of a building).", min=0.01, max=100.0),
+        Param("durabilityTo", float, 2.2, "Largest drawn building durability.", min=0.01, max=100.0),
+        Param("destruction", float, 1.0, "Largest fraction of a large part that decay takes out "
               "(ruin:destructible:destruction >= 0 overrides it).", min=0.0, max=1.0),
-        Param("lastYear", float, 0.9, "Automatic events happen before this fraction of the years (and early "
-              "enough for a fall of maxFallSeconds to end within the timeline).", min=0.0, max=1.0),
+        Param("fallYears", float, 0.2, "Years of the timeline one simulated second of a fall plays over "
+              "(falls are real physics, shown quickly); <= 0 plays falls at real speed.", max=1000.0),
         Param("blastSpeed", float, 3.0, "Peak throw speed (m/s) of an automatic failure event.", min=0.0, max=100.0),
         Param("explosions", list, [], "Explicit explosions: a list of {point: [x, y, z], radius, strength, year} "
               "(world point and radius in scene units, strength = peak throw speed in m/s).", check=check_explosions),
@@ -69,6 +74,8 @@ class CollapseProcessor(Processor):
               "or the ground are anchored (without RuinAnchorAPI zones).", min=0.0),
         Param("reach", float, 2.0, "Static fragments farther than this (m) from a fall are left out of its "
               "simulation.", min=0.0),
+        Param("blockReach", float, 8.0, "Buildings closer than this (m, bounding box to bounding box) "
+              "collapse in one physics world: rubble lands on the neighbours' rubble and roofs.", min=0.0),
         Param("joints", bool, True, "Write FixedJoints between adjacent fragments in the physics layer."),
     )
 
@@ -112,6 +119,7 @@ class CollapseProcessor(Processor):
             anchored = anchored_mask(b.path, lo, hi, up, zones, ground_h, p["anchorTolerance"] / mpu, flags)
             bprim = stage.GetPrimAtPath(b.path)
             part_prims = [stage.GetPrimAtPath(path) for path, _ in d["parts"]]
+            part_roles = {pt.path: pt.role for pt in b.parts}
             scale = np.array([_num(authored(pp, "ruin:destructible:strength"), 1.0) if pp else 1.0
                               for pp in part_prims])
             if (scale < 0).any() or not np.isfinite(scale).all():
@@ -137,50 +145,81 @@ class CollapseProcessor(Processor):
                     pt = pp.GetAttribute("ruin:destructible:impactPoint").Get()
                     expl.append({"point": list(map(float, pt)), "radius": r / mpu, "strength": p["blastSpeed"],
                                  "year": None})
+            roles = [part_roles.get(path, "part") for path, _ in d["parts"]]
+            surface = [_surface_material(pp) for pp in part_prims]
+            wall_mats = [m for m, r in zip(surface, roles) if r == "wall" and m]
+            walls = max(sorted(set(wall_mats)), key=wall_mats.count) if wall_mats else "masonry"
+            materials = [decay.structural_class(r, m or walls, walls) for r, m in zip(roles, surface)]
+            rates = np.array([_num(authored(pp, "ruin:decay:rate"), 1.0) if pp else 1.0 for pp in part_prims])
+            if (rates < 0).any() or not np.isfinite(rates).all():
+                raise RuinkitError(f"{b.path}: ruin:decay:rate must be a finite number >= 0")
+            rates = rates * p["decay"]
             shapes = [solid_shape(s, 0.01 / mpu) for s in d["shapes"]]
             tasks.append(BuildingTask(b.path, ctx.seed_for(b.path), shapes, d["centres"], d["volume"], d["part"],
                                       d["parts"], edges, d["areas"], edge_scale, anchored, up, ground_h, tl.years,
-                                      float(onset), destruction, expl, dict(p), sim, tl.years_per_second))
+                                      float(onset), destruction, expl, dict(p), sim, tl.years_per_second,
+                                      roles, materials, rates))
             infos.append((info, d))
-        task = ctx.progress.task("simulating buildings", total=len(tasks))
-        results = []
-        for r in ctx.map(collapse_building, tasks):
-            results.append(r)
+        blocks = _blocks(tasks, p["blockReach"] / mpu, up)
+        task = ctx.progress.task(f"simulating {len(tasks)} buildings in {len(blocks)} physics world(s)",
+                                 total=len(blocks))
+        by_index = {}
+        for idx, rs in zip(blocks, ctx.map(collapse_block, [[tasks[i] for i in b] for b in blocks])):
+            by_index.update(zip(idx, rs))
             task.advance()
         task.close()
-        self._author(ctx, tasks, infos, results, hit)
+        results = [by_index[i] for i in range(len(tasks))]
+        world_of = {i: w for w, b in enumerate(blocks) for i in b}
+        self._author(ctx, tasks, infos, results, hit, [world_of[i] for i in range(len(tasks))])
 
-    def _author(self, ctx, tasks, infos, results, hit):
+    def _author(self, ctx, tasks, infos, results, hit, worlds):
         tl = ctx.timeline
         mpu = ctx.scene.meters_per_unit
+        # time codes per simulated frame: fallYears per simulated second (real speed: one)
+        fy = ctx.params["fallYears"]
+        step = 1.0 if fy <= 0 else fy / tl.fps * tl.end / tl.years
         records = []
         for t, (info, d), r in zip(tasks, infos, results):
             for i, path in enumerate(info.paths):
                 if r.break_year[i] < 0:
                     continue
-                m = r.motions.get(i)
                 times = disp = quat = None
-                if m is not None:
-                    disp, quat = author.to_parent_space(info.parent_inv[i], m.pos, m.quat)
-                    k = author.trim(disp, quat, 1e-6 / mpu)
-                    disp, quat = disp[:k], quat[:k]
-                    if k > 1 or np.abs(disp).max() > 0:
-                        times = tl.timecode(m.year) + np.arange(k, dtype=float)
-                        if times[-1] > tl.end:
-                            keep = times < tl.end
-                            times = np.append(times[keep], tl.end)
-                            disp = np.vstack([disp[keep], disp[-1:]])
-                            quat = np.vstack([quat[keep], quat[-1:]])
-                    else:
-                        disp = quat = None
+                parts = []  # (times, disp, quat) per fall (rubble can fall again)
+                for m in r.motions.get(i, []):
+                    dsp, qt = author.to_parent_space(info.parent_inv[i], m.pos, m.quat, t.centres[i])
+                    k = author.trim(dsp, qt, 1e-6 / mpu)
+                    frames = np.arange(k)
+                    stride = max(1, int(np.floor(1.0 / (SAMPLES_PER_FRAME * step))))
+                    frames = np.unique(np.append(frames[::stride], k - 1))
+                    tc = tl.timecode(m.year) + frames * step
+                    if parts and tc[0] <= parts[-1][0][-1]:
+                        tc = tc + (parts[-1][0][-1] - tc[0]) + 1e-3  # strictly after the last fall
+                    parts.append((tc, dsp[frames], qt[frames]))
+                if parts:
+                    times = np.concatenate([x[0] for x in parts])
+                    disp = np.vstack([x[1] for x in parts])
+                    quat = np.vstack([x[2] for x in parts])
+                    for k in range(1, len(quat)):
+                        if quat[k] @ quat[k - 1] < 0:
+                            quat[k] = -quat[k]
+                    if times[-1] > tl.end:
+                        keep = times < tl.end
+                        times = np.append(times[keep], tl.end)
+                        disp = np.vstack([disp[keep], disp[-1:]])
+                        quat = np.vstack([quat[keep], quat[-1:]])
+                    if len(times) == 1 and not np.abs(disp).max() > 0:
+                        times = disp = quat = None
                 records.append((path, float(r.break_year[i]), times, disp, quat))
         records.sort(key=lambda x: x[0])
         author.write_bake(ctx.layer, records)
         data = dict(ctx.layer.customLayerData)
         data["ruinkitCollapse"] = {
             "buildings": {r.path: {"onset": float(r.onset), "events": len(r.events),
+                                   "durability": float(round(r.durability, 6)), "putBack": int(r.stuck),
+                                   "world": int(w), "mujocoWarnings": int(r.warnings),
                                    "fell": int((r.break_year >= 0).sum()), "standing": int(r.standing.sum()),
-                                   "simulatedSeconds": float(round(r.sim_seconds, 4))} for r in results},
+                                   "simulatedSeconds": float(round(r.sim_seconds, 4))}
+                          for r, w in zip(results, worlds)},
             "ignoredExplosions": Vt.IntArray([int(k) for k in np.nonzero(~hit)[0]]),
         }
         ctx.layer.customLayerData = data
@@ -218,11 +257,55 @@ class CollapseProcessor(Processor):
                              joints, list(ctx.scene.ground))
 
 
+SAMPLES_PER_FRAME = 4  # a fall compressed into a few time codes keeps about this many samples per one
+
+
+def _surface_material(prim):
+    """Material class of a part: ruin:decay:material, else its bound material's name, else None."""
+    if not prim:
+        return None
+    value = authored(prim, "ruin:decay:material")
+    if value:
+        if str(value) not in decay.MATERIALS:
+            raise RuinkitError(f"{prim.GetPath()}: ruin:decay:material must be one of "
+                               f"{', '.join(decay.MATERIALS)}, not {value!r}")
+        return str(value)
+    mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
+    return decay.material_class(mat.GetPrim().GetName() if mat else None) or decay.material_class(prim.GetName())
+
+
 def _num(value, default):
     try:
         return float(value) if value is not None else default
     except (TypeError, ValueError):
         return default
+
+
+def _blocks(tasks, reach, up):
+    """Groups of task indices whose buildings' bounding boxes (horizontal) come within
+    ``reach`` of each other, transitively; each group is one physics world."""
+    boxes = []
+    for t in tasks:
+        pts = np.concatenate([q + c for q, c in zip(t.shapes, t.centres)])
+        boxes.append((pts.min(0), pts.max(0)))
+    parent = list(range(len(tasks)))
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    flat = np.abs(up) < 0.5
+    for i in range(len(tasks)):
+        for j in range(i + 1, len(tasks)):
+            gap = np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1])[flat].max()
+            if gap <= reach:
+                parent[root(j)] = root(i)
+    groups = {}
+    for i in range(len(tasks)):
+        groups.setdefault(root(i), []).append(i)
+    return sorted(groups.values())
 
 
 def _ground_tops(stage, ground_paths, bcache, up):

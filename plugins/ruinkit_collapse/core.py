@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from ruinkit_collapse import graph, schedule
+from ruinkit_collapse import decay, graph, schedule
 from ruinkit_collapse.simulate import Body, SimSettings, fall
 
 
@@ -46,6 +46,9 @@ class BuildingTask:
     params: dict
     sim: SimSettings
     years_per_second: float = 5.0  # the timeline's
+    roles: list = field(default_factory=list)  # per part: wall, floor, roof, ... (discovery)
+    materials: list = field(default_factory=list)  # per part: structural material class (decay.py)
+    rates: np.ndarray | None = None  # per part: decay speed multiplier (ruin:decay:rate x decay)
 
 
 @dataclass
@@ -65,51 +68,143 @@ class BuildingResult:
     break_year: np.ndarray
     standing: np.ndarray
     edge_alive: np.ndarray
-    motions: dict = field(default_factory=dict)  # frag index -> Motion
+    motions: dict = field(default_factory=dict)  # frag index -> [Motion, ...] (rubble can fall again)
     final_pos: np.ndarray | None = None
     final_rot: np.ndarray | None = None
     events: list = field(default_factory=list)  # (year, kind, removed, fell, sim seconds, at rest)
     sim_seconds: float = 0.0
+    durability: float = 1.0
+    stuck: int = 0  # fragments that broke loose but did not move (put back, not flagged)
+    warnings: int = 0  # MuJoCo warnings in the falls this building took part in
+
+
+def _schedule(task: BuildingTask, rng: np.random.Generator):
+    """One building's onset, durability and events (indices into its own arrays)."""
+    p = task.params
+    n = len(task.centres)
+    up = np.asarray(task.up, float)
+    members = [np.nonzero(task.part == k)[0] for k in range(len(task.parts))]
+    small = [k for k, (_, cat) in enumerate(task.parts) if cat == "small" and len(members[k])]
+    # falls play over fallYears per simulated second: automatic events end early enough for
+    # the longest fall to end within the timeline (the last frame shows rubble at rest)
+    fall_years = p["fallYears"] if p["fallYears"] > 0 else task.years_per_second
+    last = max(0.0, task.years - p["maxFallSeconds"] * fall_years)
+    onset = schedule.draw_onset(rng, task.onset, task.years, p["onsetFrom"], p["onsetTo"])
+    events = schedule.plan(rng, onset, task.years, small, members, small_years=p["smallYears"],
+                           small_speed=p["smallSpeed"], last_year=last / task.years,
+                           explosions=[dict(e, year=onset if e["year"] is None else e["year"])
+                                       for e in task.explosions])
+    a, b = sorted((p["durabilityFrom"], p["durabilityTo"]))
+    durability = float(np.exp(rng.uniform(np.log(max(a, 1e-6)), np.log(max(b, 1e-6)))))
+    rates = np.asarray(task.rates if task.rates is not None else np.ones(len(task.parts)), float).copy()
+    rates[[k for k, (_, cat) in enumerate(task.parts) if cat == "small"]] = 0.0
+    tops = np.array([float((q @ up).max()) for q in task.shapes]) + task.centres @ up if n else np.zeros(0)
+    roles = task.roles or ["part"] * len(task.parts)
+    mats = task.materials or ["masonry"] * len(task.parts)
+    fail, whole = decay.failure_years(rng, onset, min(task.years, last), task.centres, tops, task.part, roles,
+                                      mats, rates, durability, up, task.anchored, task.sim.meters_per_unit)
+    fail = _cap(rng, fail, members, task.destruction)
+    events += decay_events(fail, whole, p["mergeYears"])
+    return onset, durability, events, fail, whole
+
+
+def merge(tasks: list[BuildingTask]) -> BuildingTask:
+    """The buildings of one block as one task (fragment, part and edge indices offset)."""
+    if len(tasks) == 1:
+        return tasks[0]
+    t0 = tasks[0]
+    fo = np.cumsum([0] + [len(t.centres) for t in tasks])
+    po = np.cumsum([0] + [len(t.parts) for t in tasks])
+    cat = np.concatenate
+    return BuildingTask(
+        "+".join(t.path for t in tasks), t0.seed, [q for t in tasks for q in t.shapes],
+        cat([t.centres for t in tasks]), cat([t.volume for t in tasks]),
+        cat([t.part + po[k] for k, t in enumerate(tasks)]), [x for t in tasks for x in t.parts],
+        cat([t.edges.reshape(-1, 2) + fo[k] for k, t in enumerate(tasks)]).astype(np.int64),
+        cat([t.areas for t in tasks]), cat([t.edge_scale for t in tasks]), cat([t.anchored for t in tasks]),
+        t0.up, float(min(t.ground_h for t in tasks)), t0.years, -1.0, [d for t in tasks for d in t.destruction],
+        [], t0.params, t0.sim, t0.years_per_second, [r for t in tasks for r in (t.roles or ["part"] * len(t.parts))],
+        [m for t in tasks for m in (t.materials or ["masonry"] * len(t.parts))],
+        cat([np.ones(len(t.parts)) if t.rates is None else t.rates for t in tasks]))
 
 
 def collapse_building(task: BuildingTask) -> BuildingResult:
-    """Run the building's schedule: see schedule.py for the events, graph.py for what stands."""
+    """One building in a world of its own."""
+    return collapse_block([task])[0]
+
+
+def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
+    """Buildings whose rubble can reach each other in one physics world: each runs its own
+    schedule (seeded by its path), their falls share the world (rubble lands on rubble and
+    on the neighbours), ordered by year. See schedule.py and decay.py for the events,
+    graph.py for what stands."""
+    offsets = np.cumsum([0] + [len(t.centres) for t in tasks])
+    part_off = np.cumsum([0] + [len(t.parts) for t in tasks])
+    onsets, durabilities, events, fails, wholes = [], [], [], [], []
+    for k, t in enumerate(tasks):
+        onset, dur, evs, fail, whole = _schedule(t, np.random.default_rng(t.seed))
+        for ev in evs:
+            if ev.fragments is not None:
+                ev.fragments = ev.fragments + offsets[k]
+            if ev.part >= 0:
+                ev.part += part_off[k]
+            ev.extra["building"] = k
+        onsets.append(onset)
+        durabilities.append(dur)
+        events += evs
+        fails.append(fail)
+        wholes.append(whole)
+    for i, e in enumerate(events):
+        e.order = i
+    events.sort(key=lambda e: (e.year, e.order))
+    task = merge(tasks)
     p = task.params
-    rng = np.random.default_rng(task.seed)
     n = len(task.centres)
+    rng = np.random.default_rng(task.seed)
     mpu = task.sim.meters_per_unit
     up = np.asarray(task.up, float)
     mass = np.asarray(task.volume, float) * mpu ** 3 * task.sim.density
     tensile = p["strength"] * task.edge_scale
     compressive = tensile * p["compressionRatio"]
     members = [np.nonzero(task.part == k)[0] for k in range(len(task.parts))]
-    small = [k for k, (_, cat) in enumerate(task.parts) if cat == "small" and len(members[k])]
-    large = [k for k, (_, cat) in enumerate(task.parts) if cat != "small" and len(members[k])]
-    # automatic events end early enough for a fall of maxFallSeconds (at real speed) to end
-    # within the timeline: the last frame then shows rubble at rest
-    last = max(0.0, min(p["lastYear"] * task.years, task.years - p["maxFallSeconds"] * task.years_per_second))
-    onset = schedule.draw_onset(rng, task.onset, task.years, p["onsetFrom"], p["onsetTo"])
-    events = schedule.plan(rng, onset, task.years, small, large, members, small_years=p["smallYears"],
-                           small_speed=p["smallSpeed"], events=p["events"], last_year=last / task.years,
-                           explosions=[dict(e, year=onset if e["year"] is None else e["year"])
-                                       for e in task.explosions])
+    fail, whole = np.concatenate(fails), np.concatenate(wholes)
+    owner = np.repeat(np.arange(len(tasks)), np.diff(offsets))
+    ground = np.array([t.ground_h for t in tasks])[owner]
     alive = np.ones(n, bool)
     edge_alive = np.ones(len(task.edges), bool)
     rubble = np.zeros(n, bool)
     pose_pos = np.asarray(task.centres, float).copy()
     pose_rot = np.repeat(np.eye(3)[None], n, axis=0)
-    result = BuildingResult(task.path, onset, np.full(n, -1.0), alive, edge_alive)
-    centre = pose_pos.mean(0) if n else np.zeros(3)
+    result = BuildingResult(task.path, 0.0, np.full(n, -1.0), alive, edge_alive)
+    seconds = np.zeros(len(tasks))
+    warned = np.zeros(len(tasks), np.int64)
+    stuck = np.zeros(len(tasks), np.int64)
+    log = [[] for _ in tasks]
+    rest_pos = pose_pos.copy()
+    resting = np.zeros(n, bool)  # broke loose, did not move: static where it stood, unflagged
+    radius = np.array([float(np.sqrt((q ** 2).sum(1).max())) for q in task.shapes]) if n else np.zeros(0)
+    # throws point away from each fragment's own building
+    home = np.array([t.centres.mean(0) if len(t.centres) else np.zeros(3) for t in tasks])[owner]
     size = float(np.ptp(pose_pos, axis=0).max()) if n else 0.0
+    facing = _facing_neighbour(tasks, owner, home, up, 2.0 / mpu)
     foot = np.array([np.linalg.norm(q - np.outer(q @ up, up), axis=1).max() for q in task.shapes]) if n else np.zeros(0)
     capacity = graph.intact_capacity(task.anchored, task.edges, task.centres, mass, up, task.areas, tensile,
                                      compressive, p["intactMargin"]) if len(task.edges) else None
+    # crumbling takes a fragment once nothing stands on it (what is on top goes first); one
+    # whose year has come waits in ``pending`` until then
+    pending = np.zeros(n, bool)
+    touch = graph.adjacency(n, task.edges) if len(task.edges) else None
+    low = np.array([float((q @ up).min()) for q in task.shapes]) if n else np.zeros(0)
     for group in _groups(events, p["mergeYears"]):
         if not alive.any():
             break
         removed, bodies, year, kinds = [], [], group[0].year, []
+        if (pending & alive).any():
+            group = [schedule.Event(year, "crumble", fragments=np.nonzero(pending & alive)[0])] + group
         for ev in group:
-            got = _event_bodies(rng, ev, task, alive, members, centre, size, up, p)
+            if ev.kind == "crumble":
+                ev = _exposed(ev, alive, pending, touch, task.centres @ up, low)
+            got = _event_bodies(rng, ev, task, alive, members, home, size, up, p, facing)
             if got is None:
                 continue
             r_ev, b_ev = got
@@ -131,25 +226,149 @@ def collapse_building(task: BuildingTask) -> BuildingResult:
                 bodies.append(Body(np.nonzero(loose & (labels == lab))[0]))
         kind = "+".join(sorted(set(kinds)))
         if not bodies:
-            result.events.append((year, kind, 0, 0, 0.0, True))
             continue
-        statics = np.nonzero(alive | rubble)[0]
-        f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
-        for i in np.concatenate([b.frags for b in bodies]):
-            i = int(i)
-            f.pos[i] = _above_ground(task.shapes[i], f.pos[i], f.quat[i], up, task.ground_h)
-            result.motions[i] = Motion(year, f.pos[i], f.quat[i])
-            result.break_year[i] = year
-            pose_pos[i] = f.pos[i][-1]
-            pose_rot[i] = _quat_matrix(f.quat[i][-1])
-            rubble[i] = True
-        result.sim_seconds += f.seconds
-        result.events.append((year, kind, len(removed), int(loose.sum()), f.seconds, f.at_rest))
-    result.standing = alive
-    result.edge_alive = edge_alive
-    result.final_pos = pose_pos
-    result.final_rot = pose_rot
-    return result
+        for _ in range(RETRY_ROUNDS + 1):  # a fall, then the resting pieces it undermined
+            statics = np.nonzero(alive | rubble)[0]
+            before = pose_pos.copy()
+            f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
+            back, fell = [], []
+            for i in np.concatenate([b.frags for b in bodies]):
+                i = int(i)
+                # the fall's rotations are relative to the start pose: absolute ones from here
+                rots = np.einsum("kij,jl->kil", _quat_matrix_all(f.quat[i]), pose_rot[i])
+                quat = _matrix_quat_all(rots)
+                pos = _above_ground(task.shapes[i], f.pos[i], quat, up, ground[i])
+                shift = task.shapes[i] @ (rots[-1] - pose_rot[i]).T + (pos[-1] - pose_pos[i])
+                if np.linalg.norm(shift, axis=1).max() * mpu < STUCK_M:
+                    if result.break_year[i] < 0:
+                        back.append(i)  # broke loose and did not move: it rests where it stood
+                    else:
+                        rubble[i] = True  # rubble that stays where it lies
+                    continue
+                result.motions.setdefault(i, []).append(Motion(year, pos, quat))
+                if result.break_year[i] < 0:
+                    result.break_year[i] = year
+                pose_pos[i] = pos[-1]
+                pose_rot[i] = rots[-1]
+                rubble[i] = True
+                resting[i] = False
+                fell.append(i)
+            if back:
+                # out of the support graph, a static collider where it stands, unflagged;
+                # it is let go again when something it may rest on falls
+                back = np.array(back, np.int64)
+                np.add.at(stuck, owner[back[~resting[back]]], 1)
+                resting[back] = True
+                rubble[back] = True
+            involved = np.unique(owner[np.concatenate([b.frags for b in bodies])])
+            seconds[involved] += f.seconds
+            warned[involved] += f.warnings
+            for k in involved:
+                log[k].append((year, kind, len(removed), len(fell), f.seconds, f.at_rest))
+            # resting pieces and rubble that lay on what just fell come down after it
+            again = _undermined(resting | (rubble & (result.break_year >= 0)), np.array(fell, np.int64),
+                                touch, before, pose_pos, radius)
+            if not again.any():
+                break
+            rubble[again] = False
+            bodies = [Body(np.array([i]), -up * 0.2) for i in np.nonzero(again)[0]]
+            kind = "undermined"
+    out = []
+    eo = np.cumsum([0] + [len(t.edges) for t in tasks])
+    for k, t in enumerate(tasks):
+        lo, hi = offsets[k], offsets[k + 1]
+        r = BuildingResult(t.path, onsets[k], result.break_year[lo:hi].copy(), alive[lo:hi].copy(),
+                           edge_alive[eo[k]:eo[k + 1]].copy(), final_pos=pose_pos[lo:hi].copy(),
+                           final_rot=pose_rot[lo:hi].copy(), events=log[k], sim_seconds=float(seconds[k]),
+                           durability=durabilities[k], stuck=int(stuck[k]), warnings=int(warned[k]))
+        r.motions = {i - lo: m for i, m in result.motions.items() if lo <= i < hi}
+        out.append(r)
+    return out
+
+
+STUCK_M = 0.05  # m: a fragment that moved less than this did not fall
+RETRY_ROUNDS = 3  # falls of undermined resting pieces after an event's fall, at the same year
+
+
+def _undermined(lying, fell, touch, before, now, radius):
+    """(n,) bool: of the ``lying`` fragments (resting in place, or rubble), those that touched
+    (fracture adjacency, for the ones still in place) or overlapped (bounding spheres) a
+    fragment that just fell, where that one was before its fall: what they may rest on is gone."""
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(lying), bool)
+    if not len(fell) or not lying.any():
+        return out
+    if touch is not None:
+        out[touch[fell].indices] = True
+    idx = np.nonzero(lying)[0]
+    tree = cKDTree(now[idx])
+    hits = tree.query_ball_point(before[fell], radius[fell] + radius.max())
+    for k, h in enumerate(hits):
+        h = idx[np.asarray(h, np.int64)]
+        if len(h):
+            out[h[np.linalg.norm(now[h] - before[fell[k]], axis=1) <= radius[fell[k]] + radius[h]]] = True
+    out[fell] = False
+    return out & lying
+
+
+def _exposed(ev, alive, pending, touch, height, low):
+    """The crumble event restricted to fragments with nothing standing on them (no touching
+    neighbour that stays whose centre is above their own by more than a third of their
+    height); the others wait in ``pending``."""
+    going = ev.fragments[alive[ev.fragments]]
+    if touch is None or not len(going):
+        pending[ev.fragments] = False
+        return ev
+    keep = np.zeros(len(alive), bool)
+    keep[going] = True
+    while True:
+        blocked = []
+        for i in np.nonzero(keep)[0]:
+            nb = touch.indices[touch.indptr[i]:touch.indptr[i + 1]]
+            nb = nb[alive[nb] & ~keep[nb]]
+            if len(nb) and (height[nb] - height[i] > (height[i] - low[i]) * 0.66).any():
+                blocked.append(i)
+        if not blocked:
+            break
+        keep[blocked] = False
+    pending[going] = ~keep[going]
+    return schedule.Event(ev.year, ev.kind, fragments=np.nonzero(keep)[0], order=ev.order)
+
+
+def _cap(rng, fail, members, destruction):
+    """Decay takes at most ``destruction`` of each part (its first failures; ties at random)."""
+    fail = fail.copy()
+    for k, idx in enumerate(members):
+        cap = destruction[k] if k < len(destruction) else 1.0
+        if cap >= 1.0 or not len(idx):
+            continue
+        keep = int(np.floor(cap * len(idx) + 1e-9))
+        order = idx[np.lexsort((rng.random(len(idx)), fail[idx]))]
+        fail[order[keep:]] = np.inf
+    return fail
+
+
+def decay_events(fail, whole, window):
+    """Decay failures as events: fragments failing within ``window`` years go together;
+    whole-part failures (roofs, floors) and crumbling are separate events of one group."""
+    out = []
+    finite = np.nonzero(np.isfinite(fail))[0]
+    if not len(finite):
+        return out
+    order = finite[np.argsort(fail[finite], kind="stable")]
+    start = 0
+    while start < len(order):
+        y0 = fail[order[start]]
+        stop = start
+        while stop < len(order) and fail[order[stop]] - y0 <= max(window, 1e-9):
+            stop += 1
+        idx = order[start:stop]
+        for kind, sel in (("release", whole[idx]), ("crumble", ~whole[idx])):
+            if sel.any():
+                out.append(schedule.Event(float(y0), kind, fragments=np.sort(idx[sel])))
+        start = stop
+    return out
 
 
 def _groups(events, window):
@@ -164,13 +383,29 @@ def _groups(events, window):
         yield group
 
 
-def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
+def _facing_neighbour(tasks, owner, home, up, dist):
+    """(n,) bool: fragments whose outward direction (away from their building's centre) meets
+    another building of the block within ``dist``: their wall is a party wall, it crumbles
+    inwards, not into the neighbour."""
+    n = len(owner)
+    out = np.zeros(n, bool)
+    if len(tasks) < 2:
+        return out
+    boxes = [(np.min([q.min(0) + c for q, c in zip(t.shapes, t.centres)], axis=0),
+              np.max([q.max(0) + c for q, c in zip(t.shapes, t.centres)], axis=0)) for t in tasks]
+    centres = np.concatenate([t.centres for t in tasks])
+    d = centres - home
+    d -= np.outer(d @ up, up)
+    d /= np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
+    for step in (0.5, 1.0):
+        probe = centres + d * dist * step
+        for k, (lo, hi) in enumerate(boxes):
+            out |= (owner != k) & ((probe >= lo) & (probe <= hi)).all(axis=1)
+    return out
+
+
+def _event_bodies(rng, ev, task, alive, members, home, size, up, p, facing=None):
     """Fragments an event takes out and the bodies it throws; None when it does nothing."""
-    if ev.kind == "blast":
-        gone = 1.0 - alive[members[ev.part]].mean()
-        if not schedule.resolve_blast(rng, ev, task.centres, members[ev.part], alive, gone,
-                                      task.destruction[ev.part], p["events"], p["blastSpeed"]):
-            return None
     if ev.fragments is not None:
         removed = ev.fragments[alive[ev.fragments]]
     else:
@@ -179,10 +414,22 @@ def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
     if not len(removed):
         return None
     bodies = []
+    if ev.kind == "release":
+        return removed, _release_bodies(rng, removed, task, up, home)
+    centre = home[removed].mean(0)
     side = _blast_side(rng, ev, task.centres, alive, centre, up, size)
     for i in removed:
+        if ev.kind == "crumble":  # toppling off the wall top: a slow push out or in, a tilt
+            d = task.centres[i] - home[i]
+            d -= (d @ up) * up
+            outward = rng.random() < 0.65 and not (facing is not None and facing[i])
+            d = d / max(np.linalg.norm(d), 1e-12) * (1.0 if outward else -1.0)
+            v = d * rng.uniform(0.6, 1.4) + up * rng.uniform(0.2, 0.5)
+            w = np.cross(up, d) * rng.uniform(2.0, 4.0) + rng.normal(0.0, 0.3, 3)  # top tips over first
+            bodies.append(Body(np.array([i]), v, w))
+            continue
         if ev.fragments is not None:  # blown out of the facade: outwards, a little up
-            d = task.centres[i] - centre
+            d = task.centres[i] - home[i]
             d -= (d @ up) * up
             d = d / max(np.linalg.norm(d), 1e-12) + 0.3 * up
             speed = ev.strength
@@ -197,6 +444,49 @@ def _event_bodies(rng, ev, task, alive, members, centre, size, up, p):
         w = rng.normal(0.0, 1.0, 3) * min(speed, 5.0) * 0.5
         bodies.append(Body(np.array([i]), v, w))
     return removed, bodies
+
+
+def _release_bodies(rng, removed, task, up, home):
+    """A roof or floor that gives way falls in chunks: its bonds to other parts go, and about
+    four fifths of its inner bonds (the rotten ones): the pieces are the pieces that hold.
+    The pieces do not collide with each other (ghost bodies): loose pieces of a pitched roof
+    would otherwise lean on each other like an arch and stay up."""
+    inside = np.zeros(len(task.centres), bool)
+    inside[removed] = True
+    e = task.edges
+    keep = inside[e[:, 0]] & inside[e[:, 1]] & (task.part[e[:, 0]] == task.part[e[:, 1]])
+    keep &= rng.random(len(e)) < 0.2
+    n = len(task.centres)
+    _, labels = connected_components(graph.adjacency(n, e, keep), directed=False)
+    bodies = []
+    for lab in np.unique(labels[removed]):
+        frags = removed[labels[removed] == lab]
+        inward = home[frags].mean(0) - task.centres[frags].mean(0)
+        inward -= (inward @ up) * up
+        inward /= max(np.linalg.norm(inward), 1e-12)
+        # down and a little inwards: rafters give way, the pieces slide off the wall heads
+        v = -up * rng.uniform(0.3, 0.8) + inward * rng.uniform(0.2, 0.6)
+        w = rng.normal(0.0, 0.4, 3)
+        # the pieces cave in: they do not hold each other up (no arch of loose pieces), they
+        # land on what is below (statics, rubble, other bodies)
+        bodies.append(Body(frags, v, w, ghost=True))
+    return bodies
+
+
+def _quat_matrix_all(q):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+
+
+def _matrix_quat_all(m):
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(m).as_quat()[:, [3, 0, 1, 2]]
+    for k in range(1, len(q)):  # one hemisphere: interpolation takes the short way
+        if q[k] @ q[k - 1] < 0:
+            q[k] = -q[k]
+    return q
 
 
 def _quat_matrix(q):
