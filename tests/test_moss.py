@@ -11,6 +11,7 @@ import pytest
 import ruinkit
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 from ruinkit.errors import RuinkitError
+from ruinkit.preview import moss_mask
 from ruinkit_moss import MossProcessor
 from ruinkit_moss.coverage import CoverageModel, coverage_over_time, exposure_weight, height_fraction
 from test_moss_scenes import box_faces, grid_wall, write_wall_scene
@@ -23,10 +24,18 @@ def run_moss(scene: Path, out: Path, **settings):
     return ruinkit.apply(scene, out, processors=PROCS, settings={"moss": settings} if settings else None)
 
 
-def samples(stage, path, name):
-    attr = stage.GetPrimAtPath(path).GetAttribute(name)
-    times = attr.GetTimeSamples()
-    return times, np.array([np.asarray(attr.Get(t)) for t in times])
+def samples(stage, path, step_years: float = 5.0):
+    """(time codes every ``step_years``, (k, corners) coverage as readers compute it)."""
+    end = stage.GetEndTimeCode()
+    times = list(np.linspace(0.0, end, int(round(50 / step_years)) + 1))
+    prim = stage.GetPrimAtPath(path)
+    return times, np.array([moss_mask.prim_coverage(prim, t) for t in times])
+
+
+def corner_points(stage, path):
+    """(corners, 3) the local point of each face corner of a mesh."""
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(path))
+    return np.asarray(mesh.GetPointsAttr().Get())[np.asarray(mesh.GetFaceVertexIndicesAttr().Get())]
 
 
 @pytest.fixture(scope="module")
@@ -75,12 +84,12 @@ def test_zero_height_object_does_not_divide_by_zero():
 
 # ---------------------------------------------------------------- through the pipeline
 
-def test_coverage_in_range_and_monotone_at_every_vertex(wall_run):
+def test_coverage_in_range_and_monotone_at_every_corner(wall_run):
     _, out = wall_run
     stage = Usd.Stage.Open(str(out))
     for path in (WALL, "/World/House/Ledge"):
-        times, f = samples(stage, path, "primvars:ruin:moss")
-        assert len(times) >= 3 and times[0] == 0.0 and times[-1] == stage.GetEndTimeCode()
+        times, f = samples(stage, path, 1.0)
+        assert f.shape[1] == len(UsdGeom.Mesh(stage.GetPrimAtPath(path)).GetFaceVertexIndicesAttr().Get())
         assert f.min() >= 0.0 and f.max() <= 1.0
         assert (np.diff(f, axis=0) >= 0).all(), path
         assert f[0].max() == 0.0 and f[-1].max() > 0.5
@@ -91,24 +100,29 @@ def test_plain_wall_bottom_gathers_more_than_top(tmp_path):
     out = tmp_path / "o" / "plain.ruin.usda"
     run_moss(scene, out)
     stage = Usd.Stage.Open(str(out))
-    _, f = samples(stage, WALL, "primvars:ruin:moss")
-    z = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(WALL)).GetPointsAttr().Get())[:, 2]
-    mid = f[len(f) // 2]
-    assert mid[z < 0.01].mean() > mid[z > 2.99].mean() + 0.2
-    # inside the wall (away from its borders), coverage falls with height at every sample
-    x = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(WALL)).GetPointsAttr().Get())[:, 0]
+    _, f = samples(stage, WALL)
+    z = corner_points(stage, WALL)[:, 2]
+    late = f[-1]
+    assert late[z < 0.5].mean() > 2 * late[z > 2.5].mean()
+    # without patches and drips, coverage falls with height, row after row
+    even = tmp_path / "o2" / "plain.ruin.usda"
+    run_moss(scene, even, patchiness=0.0, colonisationYears=0.0, dripWeight=0.0)
+    stage = Usd.Stage.Open(str(even))
+    late = samples(stage, WALL)[1][5]
+    x = corner_points(stage, WALL)[:, 0]
     inner = (x > 0.5) & (x < 3.5)
-    rows = [mid[inner & np.isclose(z, zz)].mean() for zz in np.unique(z)]
+    rows = [late[inner & np.isclose(z, zz)].mean() for zz in np.unique(z)]
     assert all(a >= b - 1e-6 for a, b in zip(rows, rows[1:]))
 
 
 def test_up_facing_ledge_gathers_more_than_under_it(wall_run):
     _, out = wall_run
     stage = Usd.Stage.Open(str(out))
-    _, f = samples(stage, "/World/House/Ledge", "primvars:ruin:moss")
-    # box_faces: 4 vertices per face; face 0 is the bottom (down), face 1 the top (up)
-    for k in range(1, len(f)):
-        assert f[k][4:8].mean() > f[k][0:4].mean()
+    _, f = samples(stage, "/World/House/Ledge")
+    # box_faces: 4 corners per face; face 0 is the bottom (down), face 1 the top (up)
+    for k in range(len(f)):
+        assert f[k][4:8].mean() >= f[k][0:4].mean()
+    assert f[-1][4:8].mean() > 2 * f[-1][0:4].mean() > 0
 
 
 def test_material_parameter_and_primvars_round_trip(wall_run, assert_valid_usd):
@@ -116,33 +130,39 @@ def test_material_parameter_and_primvars_round_trip(wall_run, assert_valid_usd):
     stage = Usd.Stage.Open(str(out))
     assert_valid_usd(stage)  # MaterialX ids unknown to usd-core count as info, not errors
     mesh = stage.GetPrimAtPath(WALL)
-    pv = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("ruin:moss")
-    assert pv.GetInterpolation() == UsdGeom.Tokens.vertex
-    n = len(UsdGeom.Mesh(mesh).GetPointsAttr().Get())
-    assert len(pv.Get(100.0)) == n
-    dc = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("displayColor")
-    assert dc.GetInterpolation() == UsdGeom.Tokens.vertex and len(dc.GetAttr().GetTimeSamples()) >= 3
-    c0, c1 = np.asarray(dc.Get(0.0)), np.asarray(dc.Get(stage.GetEndTimeCode()))
-    moss = np.array([0.22, 0.32, 0.12])
-    assert np.linalg.norm(c1 - moss, axis=1).mean() < np.linalg.norm(c0 - moss, axis=1).mean()
+    corners = len(UsdGeom.Mesh(mesh).GetFaceVertexIndicesAttr().Get())
+    # the mask: two static faceVarying primvars, nothing on the mesh varies over time
+    for name in ("ruin:moss:start", "ruin:moss:rate"):
+        pv = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(name)
+        assert pv.GetInterpolation() == UsdGeom.Tokens.faceVarying
+        assert len(pv.Get()) == corners and pv.GetAttr().GetNumTimeSamples() == 0
+    assert not [a.GetName() for a in mesh.GetAttributes() if a.ValueMightBeTimeVarying()]
+    assert not mesh.GetAttribute("primvars:displayColor").HasAuthoredValue()
     mat = UsdShade.MaterialBindingAPI(mesh).ComputeBoundMaterial()[0]
     assert str(mat.GetPath()) == "/World/RuinMaterials/Moss_Brick"
     assert mesh.HasAPI("RuinMossAPI")
+    # the year the mask is read at: time-sampled on the material, linear over the timeline
+    year = mat.GetInput("mossYear").GetAttr()
+    assert year.GetTimeSamples() == [0.0, stage.GetEndTimeCode()]
+    assert year.Get(stage.GetEndTimeCode() / 2) == pytest.approx(25.0)
     amount = mat.GetInput("mossAmount").GetAttr()
     times = amount.GetTimeSamples()
     values = [amount.Get(t) for t in times]
-    assert values[0] == 0 and values[-1] > 0.3 and all(b >= a for a, b in zip(values, values[1:]))
+    assert values[0] == 0 and values[-1] > 0.1 and all(b >= a for a, b in zip(values, values[1:]))
     # the two surface outputs and the MaterialX nodes
     assert mat.GetSurfaceOutput().HasConnectedSource()
     assert mat.GetSurfaceOutput("mtlx").HasConnectedSource()
     ids = {UsdShade.Shader(c).GetIdAttr().Get() for c in mat.GetPrim().GetChildren()}
-    assert {"UsdPreviewSurface", "UsdUVTexture", "ND_geompropvalue_float", "ND_mix_color3",
-            "ND_standard_surface_surfaceshader", "ND_image_color3"} <= ids
-    mask = UsdShade.Shader(stage.GetPrimAtPath("/World/RuinMaterials/Moss_Brick/MtlxMossMask"))
-    assert mask.GetInput("geomprop").Get() == "ruin:moss"
+    assert {"UsdPreviewSurface", "UsdUVTexture", "ND_geompropvalue_float", "ND_subtract_float",
+            "ND_multiply_float", "ND_clamp_float", "ND_mix_color3", "ND_standard_surface_surfaceshader",
+            "ND_image_color3"} <= ids
+    start = UsdShade.Shader(stage.GetPrimAtPath("/World/RuinMaterials/Moss_Brick/MtlxMossStart"))
+    assert start.GetInput("geomprop").Get() == "ruin:moss:start"
+    age = UsdShade.Shader(stage.GetPrimAtPath("/World/RuinMaterials/Moss_Brick/MtlxMossAge"))
+    assert age.GetInput("in1").GetConnectedSources()[0][0].sourceName == "mossYear"
     # the base scene is untouched: its wall has no moss of its own
     base = Usd.Stage.Open(str(wall_run[0]))
-    assert not base.GetPrimAtPath(WALL).GetAttribute("primvars:ruin:moss")
+    assert not base.GetPrimAtPath(WALL).GetAttribute("primvars:ruin:moss:start")
 
 
 def test_baked_textures_exist_and_differ_from_source(wall_run):
@@ -165,8 +185,8 @@ def test_baked_textures_exist_and_differ_from_source(wall_run):
         img = buf.get_pixels(oiio.FLOAT)
         assert img.shape == src.shape
         diff = np.abs(img - src).max(axis=2)
-        # the wall's UVs cover the whole texture and its coverage is positive from year 0+
-        assert (diff > 1.5 / 255).mean() > 0.9
+        if t == times[-1]:  # the wall's UVs cover the whole texture: moss shows in most of it
+            assert (diff > 1.5 / 255).mean() > 0.5
         if prev is not None:  # later epochs carry more moss: closer to green
             assert img[..., 1].mean() - img[..., 0].mean() >= prev[..., 1].mean() - prev[..., 0].mean()
         prev = img
@@ -203,9 +223,9 @@ def test_y_up_stage(tmp_path):
     out = tmp_path / "o" / "w.ruin.usda"
     run_moss(scene, out)
     stage = Usd.Stage.Open(str(out))
-    _, f = samples(stage, WALL, "primvars:ruin:moss")
-    y = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath(WALL)).GetPointsAttr().Get())[:, 1]
-    assert f[5][y < 0.01].mean() > f[5][y > 2.99].mean() + 0.2
+    _, f = samples(stage, WALL)
+    y = corner_points(stage, WALL)[:, 1]
+    assert f[-1][y < 0.5].mean() > 2 * f[-1][y > 2.5].mean()
 
 
 def test_per_prim_override_through_ruin_moss_api(tmp_path):
@@ -221,10 +241,10 @@ def test_per_prim_override_through_ruin_moss_api(tmp_path):
     out = tmp_path / "o" / "w.ruin.usda"
     run_moss(scene, out)
     ruin = Usd.Stage.Open(str(out))
-    assert not ruin.GetPrimAtPath("/World/House/Ledge").GetAttribute("primvars:ruin:moss")
-    attr = ruin.GetPrimAtPath(WALL).GetAttribute("primvars:ruin:moss")
-    assert np.asarray(attr.Get(ruin.GetTimeCodesPerSecond() * 4)).max() == 0  # year 20
-    assert np.asarray(attr.Get(ruin.GetEndTimeCode())).max() > 0
+    assert not ruin.GetPrimAtPath("/World/House/Ledge").GetAttribute("primvars:ruin:moss:start")
+    wall = ruin.GetPrimAtPath(WALL)
+    assert moss_mask.prim_coverage(wall, ruin.GetTimeCodesPerSecond() * 4).max() == 0  # year 20
+    assert moss_mask.prim_coverage(wall, ruin.GetEndTimeCode()).max() > 0
 
 
 # ---------------------------------------------------------------- fragments from fracture/collapse
@@ -275,16 +295,16 @@ def test_cut_faces_of_falling_fragments_start_at_their_break_year(tmp_path):
     out = tmp_path / "o" / "frac.ruin.usda"
     run_moss(scene, out, bake=False)
     stage = Usd.Stage.Open(str(out))
-    times, f = samples(stage, "/World/House/Wall_fragments/frag_0001", "primvars:ruin:moss")
+    times, f = samples(stage, "/World/House/Wall_fragments/frag_0001", 1.0)
     years = np.asarray(times) / 240.0 * 50.0
     cut = slice(0, 4)  # face 0 (bottom of the upper fragment) is its cut face
     assert (f[years <= 20, cut] == 0).all()
     assert (f[years >= 30, cut] > 0).all()
-    assert (f[years > 0, 4:] > 0).all()  # its outer faces grow from year 0
+    assert (f[years >= 25, 4:] > 0).all()  # its outer faces grow from their own start
     assert (np.diff(f, axis=0) >= 0).all()
     # both fragments share their building's height range: the lower one gathers more
-    _, g = samples(stage, "/World/House/Wall_fragments/frag_0000", "primvars:ruin:moss")
-    assert g[2, 8:].mean() > f[2, 8:].mean()
+    _, g = samples(stage, "/World/House/Wall_fragments/frag_0000", 1.0)
+    assert g[30, 8:].mean() > f[30, 8:].mean()
     # the interior subset is rebound to a moss variant of its own material
     sub = stage.GetPrimAtPath("/World/House/Wall_fragments/frag_0001/interior")
     bound = UsdShade.MaterialBindingAPI(sub).GetDirectBinding().GetMaterialPath()
@@ -298,7 +318,7 @@ def test_meshes_without_normals_or_uvs(tmp_path):
     out = tmp_path / "o" / "w.ruin.usda"
     run_moss(scene, out)
     stage = Usd.Stage.Open(str(out))
-    _, f = samples(stage, WALL, "primvars:ruin:moss")
+    _, f = samples(stage, WALL)
     assert f.max() > 0 and f.max() <= 1
     assert not list((out.parent / "w.ruin_layers" / "moss_textures").glob("Moss_Brick_e*.png"))
 
@@ -313,7 +333,7 @@ def test_missing_or_unreadable_base_texture(tmp_path, kind):
     with pytest.warns(UserWarning, match="missing or unreadable"):
         run_moss(scene, out)
     stage = Usd.Stage.Open(str(out))
-    _, f = samples(stage, WALL, "primvars:ruin:moss")
+    _, f = samples(stage, WALL)
     assert f[-1].max() > 0
     assert not list((out.parent / "w.ruin_layers" / "moss_textures").glob("Moss_Brick_e*.png"))
     mat = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath(WALL)).ComputeBoundMaterial()[0]
@@ -357,7 +377,7 @@ def test_zero_height_object_in_a_scene(tmp_path):
         warnings.simplefilter("error", RuntimeWarning)
         run_moss(path, out)
     ruin = Usd.Stage.Open(str(out))
-    _, f = samples(ruin, "/World/House/Floor", "primvars:ruin:moss")
+    _, f = samples(ruin, "/World/House/Floor")
     assert np.isfinite(f).all() and f[-1].min() > 0 and f.max() <= 1
 
 
@@ -397,8 +417,8 @@ def test_a_million_faces(tmp_path):
     out = tmp_path / "o" / "big.ruin.usda"
     run_moss(path, out, rayBudget=100_000, sampleYears=50.0, bake=False)
     ruin = Usd.Stage.Open(str(out))
-    _, f = samples(ruin, "/World/House/Wall", "primvars:ruin:moss")
-    assert f.shape == (2, len(pts)) and f.min() >= 0 and f.max() <= 1 and f[-1].max() > 0
+    _, f = samples(ruin, "/World/House/Wall", 50.0)
+    assert f.shape == (2, 3 * len(tris)) and f.min() >= 0 and f.max() <= 1 and f[-1].max() > 0
 
 
 def test_rasterise_interpolates_inside_and_wraps():
@@ -432,9 +452,9 @@ def test_height_is_normalised_over_the_whole_building(tmp_path):
         m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(idx.astype(np.int32)))
     stage.Save()
     out = tmp_path / "o" / "floors.ruin.usda"
-    run_moss(path, out, occlusion=False, groundWeight=0.0)
+    run_moss(path, out, occlusion=False, groundWeight=0.0, patchiness=0.0, colonisationYears=0.0, dripWeight=0.0)
     ruin = Usd.Stage.Open(str(out))
-    means = [samples(ruin, f"/World/Tower/Wall_F{k}", "primvars:ruin:moss")[1][3].mean() for k in range(3)]
+    means = [samples(ruin, f"/World/Tower/Wall_F{k}")[1][-1].mean() for k in range(3)]
     assert means[0] > means[1] > means[2]
 
 

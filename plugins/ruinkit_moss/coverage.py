@@ -27,6 +27,11 @@ class CoverageModel:
     ground_weight, ground_distance : gain near the ground, fading over ``groundDistance``
         metres (e-folding length).
     vegetation_weight, vegetation_distance : the same near trees and other vegetation.
+    sun_weight : ``w *= max(1 - sun_weight * sun, 0.1)`` with ``sun`` in [-1, 1] how squarely a
+        face looks towards the sun's azimuth: sunlit fronts dry out, the side away gathers.
+    drip_weight : gain in the drip streak below a ledge, sill or roof edge (``drip`` in [0, 1]).
+    patchiness : in [0, 1): ``w *= (1 - p) + 2 p * patch`` with ``patch`` in [0, 1] a noise
+        field about a metre across, so moss grows in patches, not as a tint.
     """
 
     full_years: float = 40.0
@@ -38,6 +43,9 @@ class CoverageModel:
     ground_distance: float = 1.5
     vegetation_weight: float = 0.4
     vegetation_distance: float = 3.0
+    sun_weight: float = 0.0
+    drip_weight: float = 0.0
+    patchiness: float = 0.0
 
 
 def height_fraction(heights: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -54,14 +62,18 @@ def height_fraction(heights: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 def exposure_weight(height01: np.ndarray, normals: np.ndarray, up: np.ndarray,
                     occlusion: np.ndarray | None, ground_dist_m: np.ndarray | None,
-                    vegetation_dist_m: np.ndarray | None, model: CoverageModel) -> np.ndarray:
-    """Per-vertex growth-rate multiplier (>= 0), 1 on the reference surface.
+                    vegetation_dist_m: np.ndarray | None, model: CoverageModel, *,
+                    sun: np.ndarray | None = None, drip: np.ndarray | None = None,
+                    patch: np.ndarray | None = None) -> np.ndarray:
+    """Growth-rate multiplier (>= 0) per point (vertex or face corner), 1 on the reference
+    surface.
 
     height01 : (n,) float in [0, 1], normalised height over the object
     normals : (n, 3) float, unit (zero rows allowed: treated as vertical)
     up : (3,) float, unit up axis
     occlusion : (n,) float in [0, 1] or None (no occlusion cue)
     ground_dist_m, vegetation_dist_m : (n,) float metres or None
+    sun, drip, patch : (n,) float or None (see CoverageModel)
     """
     b = model.height_weight
     w = (1.0 - b) + b * (1.0 - np.asarray(height01, dtype=np.float64))
@@ -75,7 +87,119 @@ def exposure_weight(height01: np.ndarray, normals: np.ndarray, up: np.ndarray,
     if vegetation_dist_m is not None and model.vegetation_distance > 0:
         w = w * (1.0 + model.vegetation_weight
                  * np.exp(-np.maximum(vegetation_dist_m, 0.0) / model.vegetation_distance))
+    if sun is not None and model.sun_weight > 0:
+        w = w * np.maximum(1.0 - model.sun_weight * np.clip(sun, -1.0, 1.0), 0.1)
+    if drip is not None and model.drip_weight > 0:
+        w = w * (1.0 + model.drip_weight * np.clip(drip, 0.0, 1.0))
+    if patch is not None and model.patchiness > 0:
+        p = min(model.patchiness, 0.999)
+        w = w * ((1.0 - p) + 2.0 * p * np.clip(patch, 0.0, 1.0))
     return np.where(np.isfinite(w), w, 0.0)
+
+
+def sun_facing(normals: np.ndarray, up: np.ndarray, sun_travel: np.ndarray) -> np.ndarray:
+    """How squarely each face looks towards the sun's azimuth, in [-1, 1] (0 for flat faces).
+
+    normals : (n, 3) unit; sun_travel : (3,) the direction the sunlight travels.
+    """
+    up = np.asarray(up, np.float64)
+    towards = -np.asarray(sun_travel, np.float64)
+    towards = towards - up * (towards @ up)
+    length = np.linalg.norm(towards)
+    if length < 1e-9:  # the sun straight overhead: no side is sunnier
+        return np.zeros(len(normals))
+    n = np.asarray(normals, np.float64)
+    horizontal = n - (n @ up)[:, None] * up[None, :]
+    return horizontal @ (towards / length)
+
+
+def _hash01(ix, iy, iz, seed: int) -> np.ndarray:
+    """A deterministic value in [0, 1) per integer lattice point (splitmix64-style hash)."""
+    with np.errstate(over="ignore"):
+        h = (ix.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+             ^ iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)
+             ^ iz.astype(np.uint64) * np.uint64(0x165667B19E3779F9)
+             ^ np.uint64(seed & 0xFFFFFFFFFFFFFFFF))
+        h ^= h >> np.uint64(31)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(27)
+        h *= np.uint64(0x94D049BB133111EB)
+        h ^= h >> np.uint64(31)
+    return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+
+def value_noise(points: np.ndarray, cell: float, seed: int, octaves: int = 3) -> np.ndarray:
+    """Smooth 3D value noise in [0, 1] with features about ``cell`` across (deterministic).
+
+    points : (n, 3) float, in the same unit as ``cell``. Octaves at half the size add detail.
+    """
+    p = np.asarray(points, np.float64)
+    total = np.zeros(len(p))
+    norm = 0.0
+    for o in range(octaves):
+        q = p / (cell / (2 ** o)) + 17.0 * o
+        i0 = np.floor(q)
+        f = q - i0
+        f = f * f * (3.0 - 2.0 * f)
+        i0 = i0.astype(np.int64)
+        acc = np.zeros(len(p))
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    wgt = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+                           * (f[:, 2] if dz else 1 - f[:, 2]))
+                    acc += wgt * _hash01(i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz, seed + 1013 * o)
+        amp = 0.5 ** o
+        total += amp * acc
+        norm += amp
+    return total / norm
+
+
+def contrast(noise: np.ndarray, width: float = 0.15) -> np.ndarray:
+    """Noise pushed towards 0 and 1 around its middle: patches with edges, not a haze."""
+    return np.clip((np.asarray(noise) - 0.5) / (2.0 * width) + 0.5, 0.0, 1.0)
+
+
+class Ledges:
+    """What catches rain and lets it run down the wall below: points on up-facing surfaces
+    (the top of a sill, a cornice, a ledge, a roof edge), ready for drip-streak queries.
+
+    points : (m, 3); up : (3,) unit; length : how far a streak runs down; reach : how far
+    sideways from a ledge point it reaches (same unit as the points).
+    """
+
+    def __init__(self, points: np.ndarray, up: np.ndarray, length: float, reach: float):
+        from scipy.spatial import cKDTree
+
+        self.points = np.asarray(points, np.float64).reshape(-1, 3)
+        self.up = np.asarray(up, np.float64)
+        self.length, self.reach = float(length), float(reach)
+        # the up axis squeezed: a ball of radius ``reach`` about the point ``length / 2``
+        # above a wall point is an upright ellipsoid spanning ``length`` above it
+        self._squeeze = self.reach / max(0.5 * self.length, 1e-12)
+        ok = len(self.points) and self.length > 0 and self.reach > 0
+        self._tree = cKDTree(self._scaled(self.points)) if ok else None
+
+    def _scaled(self, p: np.ndarray) -> np.ndarray:
+        return p + (self._squeeze - 1.0) * (p @ self.up)[:, None] * self.up[None, :]
+
+    def streaks(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Drip-streak strength in [0, 1] per point: 1 just below a ledge point, fading to 0
+        ``length`` below it; 0 on faces that are not steep (``|n . up| >= 0.5``)."""
+        points = np.asarray(points, np.float64)
+        out = np.zeros(len(points))
+        steep = np.abs(np.asarray(normals) @ self.up) < 0.5
+        if self._tree is None or not steep.any():
+            return out
+        idx = np.flatnonzero(steep)
+        k = min(4, len(self.points))
+        dist, near = self._tree.query(self._scaled(points[idx] + self.up * (0.5 * self.length)), k=k,
+                                      distance_upper_bound=self.reach)
+        dist, near = dist.reshape(len(idx), k), near.reshape(len(idx), k)
+        above = self.points[np.minimum(near, len(self.points) - 1)] @ self.up - (points[idx] @ self.up)[:, None]
+        above = np.where(np.isfinite(dist) & (above > 0.02 * self.length), above, np.inf)
+        out[idx] = np.clip(1.0 - above.min(axis=1) / self.length, 0.0, 1.0)
+        return out
 
 
 def coverage_over_time(years: np.ndarray, start: np.ndarray, phase_years: np.ndarray,

@@ -20,14 +20,17 @@ from ruinkit.errors import RuinkitError
 from ruinkit.processor import Vec3
 from ruinkit.scene import visible_meshes
 from ruinkit_moss import textures as T
-from ruinkit_moss.coverage import CoverageModel, coverage_over_time, exposure_weight, height_fraction
+from ruinkit.preview import moss_mask
+from ruinkit_moss.coverage import (CoverageModel, Ledges, contrast, coverage_over_time, exposure_weight,
+                                   height_fraction, sun_facing, value_noise)
 from ruinkit_moss.occlusion import Occluders, ambient_occlusion, have_embree
 from ruinkit_moss.scene_read import (BaseLook, MeshGeometry, corner_values, read_geometry, read_look,
-                                     read_primvar, to_vertex, world_pose)
+                                     read_primvar, world_pose)
 
-MOSS_PRIMVAR = "primvars:ruin:moss"
-DISPLAY_COLOR = "primvars:displayColor"
+MOSS_START = moss_mask.START
+MOSS_RATE = moss_mask.RATE
 MOSS_AMOUNT = "inputs:mossAmount"
+MOSS_YEAR = f"inputs:{moss_mask.YEAR_INPUT}"
 TEXTURE_DIR = "moss_textures"
 COVERAGE_GRID = 256  # largest side of the grid coverage is rasterised into before baking
 BAKE_PIXELS = 1_000_000  # most texels rasterised per baked look
@@ -46,23 +49,21 @@ class _Target:
     strength: float
     onset: float
     color: np.ndarray
-    base_colors: np.ndarray | None = None
     break_year: float = -1.0
-    cut_start: np.ndarray | None = None  # (n,) start year of vertices on cut faces (inf: never)
+    cut_start: np.ndarray | None = None  # (corners,) start year of the corners of cut faces (inf: never)
     end_points: np.ndarray | None = None
     end_normals: np.ndarray | None = None
     material: str | None = None
     subsets: list[tuple[str, str]] = field(default_factory=list)  # (subset path, material path)
-    block_color_indices: bool = False
+    bare_faces: np.ndarray | None = None  # (faces,) bool: faces moss never grows on (glass)
     st: tuple | None = None  # (values, interpolation)
-    # filled by the model
-    phase_years: np.ndarray | None = None
-    weights: np.ndarray | None = None
-    start: np.ndarray | None = None
+    # filled by the model: the static per-corner mask
+    start: np.ndarray | None = None  # (corners,) year moss arrives
+    rate: np.ndarray | None = None  # (corners,) coverage per year after that
 
-    def coverage(self, years, model: CoverageModel) -> np.ndarray:
-        return coverage_over_time(years, self.start, self.phase_years, self.weights, self.strength,
-                                  model.full_years)
+    def coverage(self, years) -> np.ndarray:
+        """(k, corners) float32 coverage at each of ``years``, as every reader computes it."""
+        return np.stack([moss_mask.coverage(self.start, self.rate, y) for y in np.atleast_1d(years)])
 
 
 class MossProcessor(Processor):
@@ -79,11 +80,11 @@ class MossProcessor(Processor):
         Param("onset", float, 0.0, "Year moss starts to grow.", min=0, schema_attr="ruin:moss:onset"),
         Param("color", Vec3, Vec3((0.22, 0.32, 0.12)), "Moss colour (linear RGB).",
               schema_attr="ruin:moss:color"),
-        Param("fullYears", float, 40.0, "Years to full coverage at the bottom of an open vertical "
-              "wall at strength 1; favourable spots get there sooner.", min=0.01),
+        Param("fullYears", float, 100.0, "Years to full coverage on the reference surface (an open "
+              "vertical wall at strength 1, rate 1); favourable spots get there sooner.", min=0.01),
         Param("heightWeight", float, 0.7, "beta: weight of the reference height term (1 = pure "
               "(1 - h)).", min=0, max=1),
-        Param("upWeight", float, 0.8, "Extra growth on up-facing surfaces.", min=0),
+        Param("upWeight", float, 2.0, "Extra growth on up-facing surfaces.", min=0),
         Param("downWeight", float, 0.7, "Less growth on down-facing surfaces.", min=0, max=1),
         Param("occlusion", bool, True, "Ambient occlusion cue (Embree rays): crevices gather more."),
         Param("occlusionWeight", float, 0.8, "Extra growth in fully occluded crevices.", min=0),
@@ -91,10 +92,23 @@ class MossProcessor(Processor):
         Param("occlusionRadius", float, 1.0, "Metres within which a hit counts as occlusion.", min=1e-4),
         Param("rayBudget", int, 8_000_000, "Most occlusion rays per pose; above it fewer rays per "
               "vertex, then a subset of vertices.", min=1),
-        Param("groundWeight", float, 0.6, "Extra growth near the ground.", min=0),
-        Param("groundDistance", float, 1.5, "Metres over which the ground cue fades.", min=0),
+        Param("groundWeight", float, 4.0, "Extra growth near the ground (the splash zone).", min=0),
+        Param("groundDistance", float, 0.5, "Metres over which the ground cue fades.", min=0),
         Param("vegetationWeight", float, 0.4, "Extra growth near trees and other vegetation.", min=0),
         Param("vegetationDistance", float, 3.0, "Metres over which the vegetation cue fades.", min=0),
+        Param("sunWeight", float, 0.6, "How much faces towards the sun dry out and faces away from it "
+              "gather (0: no sun cue).", min=0, max=0.9),
+        Param("sun", Vec3, Vec3((0.0, 0.0, 0.0)), "Direction sunlight travels; (0,0,0) takes the scene's "
+              "first DistantLight, else the preview's default sun."),
+        Param("dripWeight", float, 1.2, "Extra growth in drip streaks below ledges, sills and roof "
+              "edges.", min=0),
+        Param("dripLength", float, 1.6, "Metres a drip streak runs down below a ledge.", min=0),
+        Param("dripReach", float, 0.35, "Metres sideways from a ledge point a streak reaches.", min=0),
+        Param("patchiness", float, 0.85, "0: an even cover; towards 1: moss in patches with bare "
+              "surface between.", min=0, max=0.99),
+        Param("patchSize", float, 1.0, "Metres across a moss patch.", min=0.01),
+        Param("colonisationYears", float, 20.0, "Years over which patches arrive (a slow noise field "
+              "delays where moss starts; 0: everywhere at the onset).", min=0),
         Param("sampleYears", float, 5.0, "Years between time samples (USD interpolates between).",
               min=0.01),
         Param("props", bool, False, "Also grow moss on props."),
@@ -125,7 +139,9 @@ def _model(params) -> CoverageModel:
                          occlusion_weight=params["occlusionWeight"] if params["occlusion"] else 0.0,
                          ground_weight=params["groundWeight"], ground_distance=params["groundDistance"],
                          vegetation_weight=params["vegetationWeight"],
-                         vegetation_distance=params["vegetationDistance"])
+                         vegetation_distance=params["vegetationDistance"],
+                         sun_weight=params["sunWeight"], drip_weight=params["dripWeight"],
+                         patchiness=params["patchiness"])
 
 
 def _target_prims(ctx) -> list[Usd.Prim]:
@@ -216,6 +232,7 @@ def _plan(ctx) -> list[_Target]:
     prims = _target_prims(ctx)
     task = ctx.progress.task("reading meshes", total=len(prims))
     param_for = _PrimParams(ctx)
+    glass_cache: dict[str, bool] = {}
     targets: list[_Target] = []
     for prim in prims:
         task.advance()
@@ -240,16 +257,28 @@ def _plan(ctx) -> list[_Target]:
                     float(param_for(prim, "onset")), color)
         mat = _bound_material(prim)
         t.material = str(mat.GetPath()) if mat else None
+        bare = []
         for subset in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim)):
             smat = _bound_material(subset.GetPrim())
             if smat is not None and subset.GetFamilyNameAttr().Get() == UsdShade.Tokens.materialBind:
                 t.subsets.append((str(subset.GetPath()), str(smat.GetPath())))
+                if is_glass(smat, glass_cache):
+                    bare.append(np.asarray(subset.GetIndicesAttr().Get() or [], np.int64))
         t.subsets.sort()
-        dc, interp = read_primvar(prim, "displayColor", t0)
-        if dc is not None:
-            t.base_colors = to_vertex(dc.reshape(-1, 3), interp, geom)
-        pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
-        t.block_color_indices = bool(pv and pv.GetIndicesAttr() and pv.GetIndicesAttr().HasAuthoredValue())
+        if mat is not None and is_glass(mat, glass_cache):
+            if not t.subsets:
+                continue  # a pane of glass: no moss, nothing written
+            covered = np.zeros(len(geom.face_counts), bool)
+            for sp, mp in t.subsets:
+                if not is_glass(UsdShade.Material(stage.GetPrimAtPath(mp)), glass_cache):
+                    idx = np.asarray(UsdGeom.Subset(stage.GetPrimAtPath(sp)).GetIndicesAttr().Get() or [], np.int64)
+                    covered[idx[(idx >= 0) & (idx < len(covered))]] = True
+            t.bare_faces = ~covered
+        if bare:
+            faces = np.concatenate(bare)
+            mask = np.zeros(len(geom.face_counts), bool) if t.bare_faces is None else t.bare_faces
+            mask[faces[(faces >= 0) & (faces < len(mask))]] = True
+            t.bare_faces = mask
         t.break_year = _break_year(prim)
         if prim.HasAPI(tokens.FRAGMENT_API):
             cut = _cut_faces(prim, t.material)
@@ -273,10 +302,9 @@ def _same_matrix(a, b, tol: float = 1e-6) -> bool:
 
 
 def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_year: float) -> np.ndarray:
-    """Start year per vertex: vertices only on cut faces start when the cut is exposed (the
-    fragment's break year, else its first neighbour's); a vertex shared with an outer face
-    lies on the old surface and starts with it (coverage is per vertex)."""
-    n = len(geom.points_local)
+    """Start year per face corner: the corners of cut faces start when the cut is exposed
+    (the fragment's break year, else its first neighbour's; inf when it never is), the others
+    at 0."""
     exposed = break_year if break_year >= 0 else np.inf
     if not np.isfinite(exposed):
         rel = prim.GetRelationship(tokens.FRAGMENT_NEIGHBORS)
@@ -292,11 +320,7 @@ def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_
     valid = cut_faces[(cut_faces >= 0) & (cut_faces < len(geom.face_counts))]
     is_cut = np.zeros(len(geom.face_counts), dtype=bool)
     is_cut[valid] = True
-    corner_cut = np.repeat(is_cut, geom.face_counts)
-    total = np.bincount(geom.face_indices, minlength=n)
-    cut = np.bincount(geom.face_indices, weights=corner_cut.astype(float), minlength=n)
-    only_cut = (total > 0) & (cut >= total)
-    return np.where(only_cut, exposed, 0.0)
+    return np.where(np.repeat(is_cut, geom.face_counts), exposed, 0.0)
 
 
 def _all_triangles(stage: Usd.Stage, time: Usd.TimeCode, known: dict[str, np.ndarray]) -> np.ndarray:
@@ -359,7 +383,13 @@ def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray | None:
 
 
 def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, t0, t_end) -> None:
-    """Fill each target's growth phases, weights and start years."""
+    """Fill each target's static mask: per face corner, the year moss arrives and its rate.
+
+    The cues that depend on where a point is (height, occlusion, ground, vegetation) are
+    computed per vertex; those that depend on which way a face looks (facing, sun, drip
+    streaks) per corner, with the face's own normal, so a sill's top and the wall below it
+    get their own values though they share vertices.
+    """
     params = ctx.params
     groups: dict[str, list[float]] = {}
     for t in targets:
@@ -369,11 +399,14 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
     scene_min = min(float(t.points0[:, up_i].min()) for t in targets)
     ground = _ground_level(ctx, up_i, t0, scene_min)
     boxes = _vegetation_boxes(ctx, t0)
+    sun = _sun_travel(ctx, up_i)
     use_occ = params["occlusion"] and params["occlusionWeight"] > 0
     if use_occ and not have_embree():
         raise RuinkitError("moss occlusion needs embreex: pip install embreex, or --set moss.occlusion=false")
     radius = params["occlusionRadius"] / mpu
     offset = 1e-3 / mpu
+    seed = int(ctx.rng("moss:patches").integers(1 << 62))
+    patch_cell = params["patchSize"] / mpu
 
     def occlusion_for(occluders, pts_list, nrm_list, key) -> list[np.ndarray]:
         if not use_occ:
@@ -384,12 +417,38 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
                                    offset=offset, budget=params["rayBudget"], rng=ctx.rng(key))
         return np.split(occ, np.cumsum(sizes)[:-1])
 
-    def weights(t, pts, nrm, occ):
+    corner_normals0 = [_corner_normals(t.geom, t.points0, t.normals0) for t in targets]
+    # drip streaks run down from what catches rain: points on up-facing faces (sill tops,
+    # cornices, ledges, roof edges), each face's corners and centre
+    ledges = []
+    if model.drip_weight > 0:
+        for t, cn in zip(targets, corner_normals0):
+            flat = cn @ up > 0.7
+            ledges.append(t.points0[t.geom.face_indices[flat]])
+            tri_up = flat[t.geom.corners[:, 0]]
+            if tri_up.any():
+                ledges.append(t.points0[t.geom.triangles[tri_up]].mean(axis=1))
+    ledges = Ledges(np.concatenate(ledges) if ledges else np.zeros((0, 3)), up, params["dripLength"] / mpu,
+                    params["dripReach"] / mpu)
+
+    # the noise fields stay with the surface (sampled where it was built), per vertex, for
+    # all targets in one pass: patches (where moss thrives) and arrival (where it starts first)
+    sizes = np.cumsum([len(t.points0) for t in targets])[:-1]
+    all_points = np.concatenate([t.points0 for t in targets])
+    patches = (np.split(contrast(value_noise(all_points, patch_cell, seed, octaves=2)), sizes)
+               if model.patchiness > 0 else [None] * len(targets))
+    arrival = np.split(value_noise(all_points, 2.0 * patch_cell, seed ^ 0x5EED, octaves=1), sizes)
+
+    def weights(t, pts, nrm, cnrm, occ, standing: bool, patch):
+        cv = t.geom.face_indices
         lo, hi = groups[t.group]
-        h01 = height_fraction(t.points0[:, up_i], lo, hi)  # height over the object as built
-        gd = (pts[:, up_i] - ground) * mpu
+        h01 = height_fraction(t.points0[:, up_i], lo, hi)[cv]  # height over the object as built
+        gd = ((pts[:, up_i] - ground) * mpu)[cv]
         vd = _box_distance(pts, boxes)
-        return exposure_weight(h01, nrm, up, occ, gd, None if vd is None else vd * mpu, model)
+        drip = ledges.streaks(pts[cv], cnrm) if standing else None
+        return exposure_weight(h01, cnrm, up, None if occ is None else occ[cv], gd,
+                               None if vd is None else (vd * mpu)[cv], model,
+                               sun=sun_facing(cnrm, up, sun), drip=drip, patch=None if patch is None else patch[cv])
 
     occ0 = [None] * len(targets)
     if use_occ:
@@ -408,19 +467,113 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
                             [targets[i].end_points for i in fallen],
                             [targets[i].end_normals for i in fallen], "occlusion:end")
         occ1 = dict(zip(fallen, res))
+    colonise = params["colonisationYears"]
+    rate_scale_ = 1.0 / max(model.full_years, 1e-9)
+    end_year = float(ctx.timeline.years)
+    task = ctx.progress.task("moss masks", total=len(targets))
     for i, t in enumerate(targets):
-        w0 = weights(t, t.points0, t.normals0, occ0[i])
-        start = np.full(len(t.points0), t.onset)
+        task.advance()
+        w0 = weights(t, t.points0, t.normals0, corner_normals0[i], occ0[i], True, patches[i])
+        # patches arrive at their own time: a slow noise field delays colonisation
+        delay = colonise * arrival[i][t.geom.face_indices]
+        start = t.onset + delay
         if t.cut_start is not None:
-            start = np.maximum(start, t.cut_start)
+            start = np.maximum(start, t.cut_start + np.where(np.isfinite(t.cut_start), delay, 0.0))
+        rate = t.strength * rate_scale_ * w0
         if t.end_points is not None:
-            w1 = weights(t, t.end_points, t.end_normals, occ1.get(i))
-            t.phase_years = np.array([0.0, t.break_year + SETTLE_YEARS])
-            t.weights = np.stack([w0, w1])
-        else:
-            t.phase_years = np.array([0.0])
-            t.weights = w0[None, :]
-        t.start = start
+            # a fallen fragment: the integral over its two poses, as one ramp that is exact
+            # where moss starts and where it is full (or at the end of the timeline)
+            w1 = weights(t, t.end_points, t.end_normals, _corner_normals(t.geom, t.end_points, t.end_normals),
+                         occ1.get(i), False, patches[i])
+            rate = _two_phase_rate(start, np.array([0.0, t.break_year + SETTLE_YEARS]), np.stack([w0, w1]),
+                                   t.strength, model.full_years, end_year)
+        if t.bare_faces is not None:
+            rate = np.where(np.repeat(t.bare_faces, t.geom.face_counts), 0.0, rate)
+        never = ~np.isfinite(start)
+        t.start = np.where(never, 0.0, start).astype(np.float32)
+        t.rate = np.where(never, 0.0, rate).astype(np.float32)
+    task.close()
+
+
+def _two_phase_rate(start, phase_years, weights, strength, full_years, end_year) -> np.ndarray:
+    """The rate of one ramp from ``start`` that meets the two-phase integral where it reaches
+    full coverage, or at ``end_year`` where it does not (monotone, exact at both ends)."""
+    years = np.arange(0.0, np.ceil(end_year) + 1.0)
+    cov = coverage_over_time(years, np.where(np.isfinite(start), start, np.inf), phase_years, weights,
+                             strength, full_years).astype(np.float64)  # (k, n)
+    full = cov >= 1.0
+    reached = full.any(axis=0)
+    first = np.argmax(full, axis=0)
+    # the year it reaches 1, interpolated between the yearly samples
+    cols = np.arange(cov.shape[1])
+    prev = np.maximum(first - 1, 0)
+    c0, c1 = cov[prev, cols], cov[first, cols]
+    t_full = np.where(first > 0, years[prev] + (1.0 - c0) / np.maximum(c1 - c0, 1e-12), years[first])
+    f_end = cov[-1]
+    span_full = np.maximum(t_full - start, 1e-6)
+    span_end = np.maximum(years[-1] - start, 1e-6)
+    return np.where(reached, 1.0 / span_full, f_end / span_end)
+
+
+def _corner_normals(geom: MeshGeometry, points: np.ndarray, vertex_normals: np.ndarray) -> np.ndarray:
+    """(corners, 3) unit normal of each corner's face (area-weighted over its triangles; the
+    vertex normal where the face is degenerate), oriented as the vertex normals are."""
+    n_faces = len(geom.face_counts)
+    face_n = np.zeros((n_faces, 3))
+    if len(geom.triangles):
+        p = points[geom.triangles]
+        tri_n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        for c in range(3):
+            face_n[:, c] = np.bincount(geom.tri_face, weights=tri_n[:, c], minlength=n_faces)
+    length = np.linalg.norm(face_n, axis=1, keepdims=True)
+    face_n = np.divide(face_n, length, out=np.zeros_like(face_n), where=length > 0)
+    vn = vertex_normals[geom.face_indices]
+    corner_n = face_n[np.repeat(np.arange(n_faces), geom.face_counts)]
+    # the vertex normals carry the orientation fixes (leftHanded, mirroring): follow them
+    if (corner_n * vn).sum() < 0:
+        corner_n = -corner_n
+    bad = np.linalg.norm(corner_n, axis=1) < 0.5
+    corner_n[bad] = vn[bad]
+    return corner_n
+
+
+def _sun_travel(ctx, up_i: int) -> np.ndarray:
+    """The direction sunlight travels: ``moss.sun`` when set, else the scene's first
+    DistantLight, else the preview's default sun."""
+    given = np.asarray(ctx.params["sun"], np.float64)
+    if np.linalg.norm(given) > 1e-9:
+        return given / np.linalg.norm(given)
+    from pxr import UsdLux
+
+    for prim in ctx.stage.Traverse():
+        if prim.IsA(UsdLux.DistantLight):
+            m = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode(0.0)))
+            d = -m[2, :3]
+            if np.linalg.norm(d) > 1e-9:
+                return d / np.linalg.norm(d)
+    from ruinkit.preview.render import default_sun
+
+    return default_sun("Y" if up_i == 1 else "Z")
+
+
+def is_glass(material: UsdShade.Material | None, cache: dict | None = None) -> bool:
+    """Glass takes no moss: a material named glass, or whose surface is mostly transparent.
+    ``cache`` (path -> answer) saves asking again for the thousands of fragments of a wall."""
+    if material is None or not material.GetPrim().IsValid():
+        return False
+    if cache is not None:
+        key = str(material.GetPath())
+        if key not in cache:
+            cache[key] = is_glass(material)
+        return cache[key]
+    if "glass" in material.GetPrim().GetName().lower():
+        return True
+    shader = material.ComputeSurfaceSource()[0]
+    if shader and shader.GetPrim().IsValid():
+        op = shader.GetInput("opacity")
+        if op and not op.HasConnectedSource() and op.Get() is not None and float(op.Get()) < 0.5:
+            return True
+    return False
 
 
 # ----------------------------------------------------------------------------- writing
@@ -479,7 +632,6 @@ def _author(ctx, targets: list[_Target]) -> None:
     params, tl, stage, layer = ctx.params, ctx.timeline, ctx.stage, ctx.layer
     if not targets:
         return
-    model = _model(params)
     years = _sample_years(tl, params["sampleYears"])
     codes = [_code(tl, y) for y in years]
     root = _default_root(stage)
@@ -493,7 +645,10 @@ def _author(ctx, targets: list[_Target]) -> None:
     used_names: set[str] = set()
     paths = sorted({t.material for t in targets} | {m for t in targets for _, m in t.subsets},
                    key=lambda v: (v is not None, v or ""))
+    glass = {mp for mp in paths if mp and is_glass(UsdShade.Material(stage.GetPrimAtPath(mp)))}
     for mp in paths:
+        if mp in glass:  # glass keeps its own material
+            continue
         look = read_look(UsdShade.Material(stage.GetPrimAtPath(mp)) if mp else None)
         looks[mp] = look
         key = _look_key(look)
@@ -507,11 +662,13 @@ def _author(ctx, targets: list[_Target]) -> None:
             used_names.add(unique)
             mats[key] = _MossMaterial(f"{root}/RuinMaterials/{unique}", look)
     for i, t in enumerate(targets):
-        mats[mat_key[t.material]].members.append((i, None))
+        if t.material not in glass:
+            mats[mat_key[t.material]].members.append((i, None))
         for sp, mp in t.subsets:
-            mats[mat_key[mp]].members.append((i, sp))
+            if mp not in glass:
+                mats[mat_key[mp]].members.append((i, sp))
 
-    # per-vertex base colours: displayColor, else the texture at the vertex's UV, else the colour
+    # base textures as the materials show them (for baking)
     images: dict[str, np.ndarray | None] = {}
     for mm in mats.values():
         lk = mm.look
@@ -535,25 +692,11 @@ def _author(ctx, targets: list[_Target]) -> None:
             shown[key] = img
         return shown[key]
 
-    for i, t in enumerate(targets):
+    for t in targets:
         lk = looks[t.material]
         st, interp = read_primvar(stage.GetPrimAtPath(t.path), lk.st_name, t0)
         if st is not None and st.size % 2 == 0:
             t.st = (st.reshape(-1, 2), interp)
-        if t.base_colors is None:
-            img = look_image(lk)
-            uv = to_vertex(t.st[0], t.st[1], t.geom) if (img is not None and t.st) else None
-            if uv is not None:
-                t.base_colors = T.sample_nearest(img, uv)
-            else:
-                t.base_colors = np.repeat(np.asarray(lk.color, dtype=np.float64)[None, :3], len(t.points0), axis=0)
-
-    cov = []
-    task = ctx.progress.task("coverage", total=len(targets))
-    for t in targets:
-        cov.append(t.coverage(years, model))
-        task.advance()
-    task.close()
 
     # textures
     out_dir = ctx.output_dir
@@ -573,57 +716,69 @@ def _author(ctx, targets: list[_Target]) -> None:
         T.write_image(tile_path, tile)
         tile_rel = f"./{TEXTURE_DIR}/moss_tile.png"
         if params["bake"]:
-            _bake(ctx, targets, mats, look_image, tile, tex_dir, model)
+            _bake(ctx, targets, mats, look_image, tile, tex_dir)
     for mm in mats.values():
         if mm.look.texture:
             mm.base_rel = (_rel_to(mm.look.texture, ctx.layer_dir) if out_dir is not None
                            else mm.look.texture_asset)
 
+    # the material-wide amount: mean coverage of the corners bound to each moss material
     amounts = {}
     for key, mm in mats.items():
         num = np.zeros(len(years))
         den = 0
-        for i, _ in mm.members:
-            num += cov[i].sum(axis=1)
-            den += cov[i].shape[1]
+        for i, subset in mm.members:
+            sel = _corner_mask(stage, targets[i], subset)
+            t = targets[i]
+            for k, y in enumerate(years):
+                num[k] += float(moss_mask.coverage(t.start[sel], t.rate[sel], y).sum())
+            den += int(np.count_nonzero(sel)) if not isinstance(sel, slice) else len(t.start)
         amounts[key] = num / max(den, 1)
 
-    vt_cov = [[Vt.FloatArray.FromNumpy(np.ascontiguousarray(c[k])) for k in range(len(years))] for c in cov]
-    vt_col = []
-    for t, c in zip(targets, cov):
-        base = t.base_colors.astype(np.float64)
-        rows = []
-        for k in range(len(years)):
-            mix = base + (t.color[None, :] - base) * c[k][:, None]
-            rows.append(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(mix, dtype=np.float32)))
-        vt_col.append(rows)
-
+    year_codes = (_code(tl, 0.0), _code(tl, tl.years))
     with Sdf.ChangeBlock():
         scope = Sdf.CreatePrimInLayer(layer, f"{root}/RuinMaterials")
         scope.specifier = Sdf.SpecifierDef
         scope.typeName = "Scope"
         for key in sorted(mats, key=lambda k: mats[k].path):
-            _write_material(layer, mats[key], amounts[key], codes, tl, tile_rel, params)
-        for i, t in enumerate(targets):
+            _write_material(layer, mats[key], amounts[key], codes, year_codes, tl, tile_rel, params)
+        for t in targets:
             spec = Sdf.CreatePrimInLayer(layer, t.path)
             _prepend_api(spec, [tokens.MOSS_API, "MaterialBindingAPI"])
-            a = _attr(spec, MOSS_PRIMVAR, Sdf.ValueTypeNames.FloatArray)
-            a.SetInfo("interpolation", UsdGeom.Tokens.vertex)
-            b = _attr(spec, DISPLAY_COLOR, Sdf.ValueTypeNames.Color3fArray)
-            b.SetInfo("interpolation", UsdGeom.Tokens.vertex)
-            if t.block_color_indices:
-                _attr(spec, DISPLAY_COLOR + ":indices", Sdf.ValueTypeNames.IntArray).default = Sdf.ValueBlock()
-            for k, tc in enumerate(codes):
-                layer.SetTimeSample(a.path, tc, vt_cov[i][k])
-                layer.SetTimeSample(b.path, tc, vt_col[i][k])
-            _bind(spec, mats[mat_key[t.material]].path)
+            for name, values in ((MOSS_START, t.start), (MOSS_RATE, t.rate)):
+                a = _attr(spec, name, Sdf.ValueTypeNames.FloatArray)
+                a.SetInfo("interpolation", UsdGeom.Tokens.faceVarying)
+                a.default = Vt.FloatArray.FromNumpy(np.ascontiguousarray(values, dtype=np.float32))
+            if t.material not in glass:
+                _bind(spec, mats[mat_key[t.material]].path)
             for sp, mp in t.subsets:
+                if mp in glass:
+                    continue
                 sub = Sdf.CreatePrimInLayer(layer, sp)
                 _prepend_api(sub, ["MaterialBindingAPI"])
                 _bind(sub, mats[mat_key[mp]].path)
 
 
-def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path, model) -> None:
+def _corner_mask(stage, t: _Target, subset: str | None):
+    """Corners of a target's faces in ``subset`` (None: the faces in no bound subset); a
+    slice of all corners when the target has no subsets."""
+    if not t.subsets:
+        return slice(None)
+    return np.repeat(_faces_of(stage, t, subset), t.geom.face_counts)
+
+
+def _faces_of(stage, t: _Target, subset: str | None) -> np.ndarray:
+    """Face mask of a target's faces in ``subset`` (None: the faces in no bound subset)."""
+    faces = np.zeros(len(t.geom.face_counts), dtype=bool)
+    for sp, _ in t.subsets:
+        if subset is not None and sp != subset:
+            continue
+        idx = np.asarray(UsdGeom.Subset(stage.GetPrimAtPath(sp)).GetIndicesAttr().Get() or [], dtype=np.int64)
+        faces[idx[(idx >= 0) & (idx < len(faces))]] = True
+    return ~faces if subset is None else faces
+
+
+def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path) -> None:
     """Moss-blended copies of each textured look's texture at a few epochs.
 
     Coverage is rasterised over the UV triangles of every mesh of the look into a grid of at
@@ -656,11 +811,11 @@ def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path, model) -> None:
             uv = corner_values(t.st[0], t.st[1], t.geom)
             if uv is None:
                 continue
-            sel = _triangles_of(ctx.stage, t, subset) if t.subsets else slice(None)
+            sel = _faces_of(ctx.stage, t, subset)[t.geom.tri_face] if t.subsets else slice(None)
             if i not in cache:
-                cache[i] = t.coverage(bake_years, model).T  # (vertices, n)
+                cache[i] = t.coverage(bake_years).T  # (corners, n)
             uvs.append(uv[sel])
-            vals.append(cache[i][t.geom.triangles[sel]])
+            vals.append(cache[i][t.geom.corners[sel]])
         if not uvs:  # no mesh of this look has UVs: nothing to place in the texture
             continue
         uv_all, val_all = np.concatenate(uvs), np.concatenate(vals)
@@ -679,21 +834,6 @@ def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path, model) -> None:
             T.write_image(tex_dir / f"{name}_e{k}.png", out)
             mm.baked.append((shown_from[k], f"./{TEXTURE_DIR}/{name}_e{k}.png"))
     task.close()
-
-
-def _triangles_of(stage, t: _Target, subset: str | None) -> np.ndarray:
-    """Triangle mask of a target's faces in ``subset`` (None: the faces in no bound subset)."""
-    faces = np.zeros(len(t.geom.face_counts), dtype=bool)
-    for sp, _ in t.subsets:
-        idx = UsdGeom.Subset(stage.GetPrimAtPath(sp)).GetIndicesAttr().Get() or []
-        idx = np.asarray(idx, dtype=np.int64)
-        idx = idx[(idx >= 0) & (idx < len(faces))]
-        if subset is None:
-            faces[idx] = True
-        elif sp == subset:
-            faces[idx] = True
-    mask = faces[t.geom.tri_face]
-    return ~mask if subset is None else mask
 
 
 def _attr(spec: Sdf.PrimSpec, name: str, type_name, variability=Sdf.VariabilityVarying) -> Sdf.AttributeSpec:
@@ -740,10 +880,14 @@ def _output(spec, name: str, type_name) -> Sdf.AttributeSpec:
     return _attr(spec, f"outputs:{name}", type_name)
 
 
-def _write_material(layer, mm: _MossMaterial, amount: np.ndarray, codes, tl, tile_rel, params) -> None:
-    """A Material whose MaterialX network mixes the base look with moss by the per-vertex
-    coverage (``ruin:moss``, defaulting to ``inputs:mossAmount``), and whose
-    UsdPreviewSurface reads the baked texture, or displayColor when there is none."""
+def _write_material(layer, mm: _MossMaterial, amount: np.ndarray, codes, year_codes, tl, tile_rel,
+                    params) -> None:
+    """A Material whose MaterialX network mixes the base look with moss by the per-corner
+    coverage ``clamp((mossYear - ruin:moss:start) * ruin:moss:rate, 0, 1)``, and whose
+    UsdPreviewSurface reads the baked texture, or displayColor when there is none.
+
+    ``inputs:mossYear`` is the one input that must be time-sampled for the coverage: two
+    samples, the first and last year, interpolated linearly."""
     V = Sdf.ValueTypeNames
     p = mm.path
     look = mm.look
@@ -754,6 +898,10 @@ def _write_material(layer, mm: _MossMaterial, amount: np.ndarray, codes, tl, til
     amt.default = 0.0
     for tc, a in zip(codes, amount):
         layer.SetTimeSample(amt.path, tc, float(a))
+    yr = _input(mat, moss_mask.YEAR_INPUT, V.Float)
+    yr.default = 0.0
+    layer.SetTimeSample(yr.path, year_codes[0], 0.0)
+    layer.SetTimeSample(yr.path, year_codes[1], float(tl.years))
     color = tuple(float(c) for c in params["color"])
     _input(mat, "mossColor", V.Color3f, value=color)
     _input(mat, "baseColor", V.Color3f, value=tuple(float(c) for c in look.color[:3]))
@@ -793,9 +941,24 @@ def _write_material(layer, mm: _MossMaterial, amount: np.ndarray, codes, tl, til
     _output(mat, "surface", V.Token).connectionPathList.explicitItems = [Sdf.Path(f"{p}/PreviewSurface.outputs:surface")]
 
     # MaterialX network (UsdShade shaders with ND_ ids, read by hosts with a MaterialX backend)
-    mask = _shader(layer, f"{p}/MtlxMossMask", "ND_geompropvalue_float")
-    _input(mask, "geomprop", V.String, value="ruin:moss")
-    _input(mask, "default", V.Float, connect=f"{p}.inputs:mossAmount")
+    start = _shader(layer, f"{p}/MtlxMossStart", "ND_geompropvalue_float")
+    _input(start, "geomprop", V.String, value=MOSS_START.removeprefix("primvars:"))
+    _output(start, "out", V.Float)
+    rate = _shader(layer, f"{p}/MtlxMossRate", "ND_geompropvalue_float")
+    _input(rate, "geomprop", V.String, value=MOSS_RATE.removeprefix("primvars:"))
+    _output(rate, "out", V.Float)
+    age = _shader(layer, f"{p}/MtlxMossAge", "ND_subtract_float")
+    _input(age, "in1", V.Float, connect=f"{p}.{MOSS_YEAR}")
+    _input(age, "in2", V.Float, connect=f"{p}/MtlxMossStart.outputs:out")
+    _output(age, "out", V.Float)
+    grown = _shader(layer, f"{p}/MtlxMossGrown", "ND_multiply_float")
+    _input(grown, "in1", V.Float, connect=f"{p}/MtlxMossAge.outputs:out")
+    _input(grown, "in2", V.Float, connect=f"{p}/MtlxMossRate.outputs:out")
+    _output(grown, "out", V.Float)
+    mask = _shader(layer, f"{p}/MtlxMossMask", "ND_clamp_float")
+    _input(mask, "in", V.Float, connect=f"{p}/MtlxMossGrown.outputs:out")
+    _input(mask, "low", V.Float, value=0.0)
+    _input(mask, "high", V.Float, value=1.0)
     _output(mask, "out", V.Float)
     uv = _shader(layer, f"{p}/MtlxTexcoord", "ND_geompropvalue_vector2")
     _input(uv, "geomprop", V.String, value=look.st_name)

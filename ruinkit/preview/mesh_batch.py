@@ -22,6 +22,7 @@ import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 
 from ruinkit.errors import RuinkitError
+from ruinkit.preview import moss_mask
 
 # primvar interpolation -> which local index a corner reads (-1: the primvar is not used)
 _CONSTANT, _UNIFORM, _VERTEX, _FACE_VARYING = 0, 1, 2, 3
@@ -130,6 +131,8 @@ class MeshBatch:
         self._names = names
         self.display: list[_Primvar | None] = [None] * n
         self.moss: list[_Primvar | None] = [None] * n
+        self.mask: list[tuple | None] = [None] * n  # (start, rate) _Primvar of a static moss mask
+        self._mask_corners = None  # (T, 3, 2) start and rate per corner, (n,) prim has them
         self.prim_moss: list = [None] * n
         self._uv_primvars: dict[str, list] = {}
         for i, (prim, props) in enumerate(zip(self.prims, names)):
@@ -176,9 +179,17 @@ class MeshBatch:
         return owner[tri_face]
 
     def _read_primvars(self, i: int, prim: Usd.Prim, props) -> None:
-        """displayColor, the first float primvar with "moss" in its name (coverage, read at every
-        time code: time-sampled where moss grows) and ``ruin:moss:color`` of prim ``i``."""
+        """displayColor, the static moss mask (``ruin:moss:start`` and ``:rate``) or else the
+        first float primvar with "moss" in its name (coverage, read at every time code), and
+        ``ruin:moss:color`` of prim ``i``."""
+        if all(name in props for name in moss_mask.MASK_NAMES):
+            self.mask[i] = tuple(_Primvar.of(prim.GetAttribute(name), props, varies=False)
+                                 for name in moss_mask.MASK_NAMES)
         for name in props:
+            if self.mask[i] is not None:
+                break
+            if moss_mask.is_mask(name):
+                continue
             if name.startswith("primvars:") and not name.endswith(":indices") and "moss" in name[9:].lower():
                 attr = prim.GetAttribute(name)
                 if attr.GetTypeName().scalarType in _MOSS_TYPES:
@@ -293,6 +304,15 @@ class MeshBatch:
              for need, d in zip(need_moss.tolist(), self.moss)], 1)
         moss = np.clip(moss[..., 0], 0.0, 1.0)
         lengths = self.piece_end - self.piece_start
+        if any(m is not None for m in self.mask):
+            # static masks: coverage at each piece's material year (no year: no moss)
+            mask, has_mask = self._static_masks(time)
+            year = np.array([np.nan if m.moss_year is None else m.moss_year for m in piece_mats], np.float64)
+            tri_year = np.repeat(year, lengths)
+            on = has_mask[self.tri_prim] & np.isfinite(tri_year)
+            if on.any():
+                moss[on] = moss_mask.coverage(mask[on, :, 0], mask[on, :, 1], tri_year[on, None])
+            has_moss = has_moss | has_mask
         colors = np.repeat(base, lengths, axis=0)[:, None, :].repeat(3, axis=1)
         tri_display = np.repeat(from_display, lengths)
         colors[tri_display] = display[tri_display]
@@ -318,6 +338,19 @@ class MeshBatch:
                                     corner_moss=moss[a:b] if blend[j] and has_moss_[i] else None,
                                     moss_color=moss_color))
         return out
+
+    def _static_masks(self, time) -> tuple[np.ndarray, np.ndarray]:
+        """((T, 3, 2) moss start and rate per corner, (n,) prim has a mask), read once."""
+        if self._mask_corners is None:
+            parts, has = [], None
+            for k in range(2):
+                corners, present = self._corners(
+                    [(v, pair[k].interp) if pair is not None and (v := pair[k].read(time, 1)) is not None else None
+                     for pair in self.mask], 1)
+                parts.append(corners[..., 0])
+                has = present if has is None else has & present
+            self._mask_corners = (np.stack(parts, axis=-1), has)
+        return self._mask_corners
 
     def _world_points(self, worlds: np.ndarray) -> np.ndarray:
         """(P, 3) float64 every prim's points through its own (row-vector) matrix."""

@@ -8,8 +8,9 @@ Series, sampled at ``steps`` years evenly over the timeline:
   that moved that far is shown beside it in any case (a fragment may break loose and stay);
 - ivy: number of plants (BasisCurves prims), total stem length (metres of polyline between
   grown points) and leaves shown (PointInstancer instances with a non-zero scale);
-- moss: mean coverage (``primvars:ruin:moss`` and other float primvars named moss) over all
-  mesh points that carry it, and the share of those points above half coverage;
+- moss: mean coverage (the static mask at the material's year, see ``moss_mask``, or a
+  float coverage primvar named moss) over all mesh corners or points that carry it, and the
+  share of those above half coverage;
 - trees: the trees discovery finds, and their mean scale relative to year 0;
 - cost: seconds and peak memory per processor from the run record ``<stem>.run.json``.
 
@@ -66,9 +67,10 @@ def _fragment_prims(stage):
 
 def collect(stage, timeline, steps: int = 11, progress: ProgressCallback | None = None) -> Series:
     """Sample the series above at ``steps`` years."""
-    from pxr import Sdf, Usd, UsdGeom
+    from pxr import Usd, UsdGeom
 
     from ruinkit import tokens
+    from ruinkit.preview import moss_mask
     from ruinkit.scene import discover
 
     if steps < 2:
@@ -91,12 +93,8 @@ def collect(stage, timeline, steps: int = 11, progress: ProgressCallback | None 
             curves.append(UsdGeom.BasisCurves(prim))
         elif prim.IsA(UsdGeom.PointInstancer):
             instancers.append(UsdGeom.PointInstancer(prim))
-        elif prim.IsA(UsdGeom.Mesh):
-            for pv in UsdGeom.PrimvarsAPI(prim).GetPrimvars():
-                if "moss" in pv.GetPrimvarName().lower() and pv.GetTypeName() in (
-                        Sdf.ValueTypeNames.FloatArray, Sdf.ValueTypeNames.DoubleArray):
-                    moss_attrs.append(pv)
-                    break
+        elif prim.IsA(UsdGeom.Mesh) and moss_mask.has_moss(prim):
+            moss_attrs.append(prim)
     s.ivy_plants = len(curves)
     leaf_instancers = [i for i in instancers if any(w in str(i.GetPath()).lower() for w in ("ivy", "leaf", "leaves"))]
     try:
@@ -123,7 +121,7 @@ def collect(stage, timeline, steps: int = 11, progress: ProgressCallback | None 
         s.fallen.append(s.fragments_total - standing)
         s.ivy_length.append(float(sum(_curve_length(c, tc) for c in curves)))
         s.leaves.append(int(sum(_shown_instances(i, tc) for i in leaf_instancers)))
-        values = [_values(pv, tc) for pv in moss_attrs]
+        values = [v for prim in moss_attrs if (v := moss_mask.prim_coverage(prim, tc)) is not None]
         values = np.concatenate(values) if values else np.zeros(0)
         s.moss_points = max(s.moss_points, len(values))
         s.moss_mean.append(float(values.mean()) if len(values) else 0.0)
@@ -137,11 +135,6 @@ def collect(stage, timeline, steps: int = 11, progress: ProgressCallback | None 
         task.advance()
     task.close()
     return s
-
-
-def _values(primvar, tc) -> np.ndarray:
-    v = primvar.ComputeFlattened(tc)
-    return np.zeros(0) if v is None else np.asarray(v, float).ravel()
 
 
 def _scale(m) -> float:

@@ -24,6 +24,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
 from ruinkit.errors import RuinkitError
+from ruinkit.preview import moss_mask
 
 DEFAULT_COLOR = np.array([0.62, 0.60, 0.56], np.float32)
 DEFAULT_CURVE_COLOR = np.array([0.20, 0.27, 0.10], np.float32)
@@ -249,6 +250,7 @@ class _Material:
     texture_baked: bool = False  # the texture file is time-sampled (moss baked in)
     moss_color: tuple | None = None  # the material's inputs:mossColor (moss materials)
     varying: bool = False
+    moss_year: float | None = None  # the material's inputs:mossYear at the time read (moss materials)
 
 
 def _input_value(shader: UsdShade.Shader, name: str, time=Usd.TimeCode.Default()):
@@ -273,9 +275,21 @@ def _read_material(material: UsdShade.Material | None, time=Usd.TimeCode.Default
     path = str(material.GetPath())
     moss_in = material.GetInput("mossColor")
     moss_color = tuple(float(c) for c in moss_in.Get()) if moss_in and moss_in.Get() is not None else None
+    year_in = material.GetInput(moss_mask.YEAR_INPUT)
+    moss_year = moss_mask.material_year(material, time)
+    year_varies = bool(year_in) and year_in.GetAttr().ValueMightBeTimeVarying()
+    base_path = material.GetPrim().GetCustomDataByKey("ruinkitBaseMaterial") if moss_year is not None else None
+    base_prim = material.GetPrim().GetStage().GetPrimAtPath(base_path) if isinstance(base_path, str) and \
+        base_path.startswith("/") else None
+    if base_prim and base_prim.IsA(UsdShade.Material) and base_prim.GetPath() != material.GetPrim().GetPath():
+        # a moss material with a static mask: show the base look and mix the mask's moss over
+        # it per corner (its baked textures are for viewers that cannot read the mask)
+        base = _read_material(UsdShade.Material(base_prim), time)
+        return _Material(path, base.diffuse, base.texture, base.st_name, base.opacity, base.uses_display,
+                         base.tex_scale, False, moss_color, True, moss_year)
     shader, _, _ = material.ComputeSurfaceSource()
     if not shader or shader.GetShaderId() != "UsdPreviewSurface":
-        return _Material(path, moss_color=moss_color)
+        return _Material(path, moss_color=moss_color, varying=year_varies, moss_year=moss_year)
     diffuse = tuple(DEFAULT_COLOR)
     texture = None
     st_name = "st"
@@ -314,7 +328,7 @@ def _read_material(material: UsdShade.Material | None, time=Usd.TimeCode.Default
                 diffuse = tuple(float(x) for x in value)
             varying = inp.GetAttr().ValueMightBeTimeVarying()
     return _Material(path, diffuse, texture, st_name, float(opacity) if opacity is not None else 1.0,
-                     uses_display, scale, baked, moss_color, varying)
+                     uses_display, scale, baked, moss_color, varying or year_varies, moss_year)
 
 
 def _st_name(tex: UsdShade.Shader) -> str | None:
@@ -351,6 +365,7 @@ class _StaticMesh:
     moss_pv: object = None
     moss_varies: bool = False
     prim_moss: object = None  # authored ruin:moss:color or None
+    mask_pvs: tuple | None = None  # (start, rate) UsdGeom.Primvar of the static moss mask
 
 
 class SceneReader:
@@ -422,7 +437,12 @@ class SceneReader:
         display = api.GetPrimvar("displayColor")
         if display and display.HasAuthoredValue():
             static.display_pv, static.display_varies = display, _time_varying(display.GetAttr())
+        start, rate = (api.GetPrimvar(n.removeprefix("primvars:")) for n in moss_mask.MASK_NAMES)
+        if start and rate and start.HasAuthoredValue() and rate.HasAuthoredValue():
+            static.mask_pvs = (start, rate)
         for pv in api.GetPrimvars():
+            if static.mask_pvs is not None or moss_mask.is_mask(pv.GetName()):
+                continue
             if "moss" in pv.GetPrimvarName().lower() and pv.GetTypeName().scalarType in (
                     Sdf.ValueTypeNames.Float, Sdf.ValueTypeNames.Double):
                 static.moss_pv, static.moss_varies = pv, _time_varying(pv.GetAttr())
@@ -448,6 +468,16 @@ class SceneReader:
             if values is not None and len(values):
                 moss = _corner_values(np.asarray(values, np.float32).reshape(-1, 1), st.moss_pv.GetInterpolation(),
                                       st.face_indices, st.corner, st.tri_face, n_points, st.n_faces)
+        if st.mask_pvs is not None and need_moss:
+            # the static mask per corner: (t, 3, 2) start and rate; coverage needs the year
+            parts = []
+            for pv in st.mask_pvs:
+                values = _flattened(pv, time)
+                parts.append(None if values is None or not len(values) else _corner_values(
+                    np.asarray(values, np.float32).reshape(-1, 1), pv.GetInterpolation(), st.face_indices,
+                    st.corner, st.tri_face, n_points, st.n_faces))
+            if parts[0] is not None and parts[1] is not None:
+                moss = np.concatenate(parts, axis=-1)
         return colors, moss, st.display_varies or st.moss_varies
 
     def _uvs(self, prim: Usd.Prim, st: _StaticMesh, name: str, n_points: int, time) -> np.ndarray | None:
@@ -512,7 +542,12 @@ class SceneReader:
                 blend = True
             corner_moss = None
             if blend and moss is not None:
-                corner_moss = np.clip(moss if mask is None else moss[mask], 0.0, 1.0)[..., 0].astype(np.float32)
+                m = moss if mask is None else moss[mask]
+                if m.shape[-1] == 2:  # a static mask: coverage at the material's year
+                    corner_moss = (moss_mask.coverage(m[..., 0], m[..., 1], mat.moss_year)
+                                   if mat.moss_year is not None else None)
+                else:
+                    corner_moss = np.clip(m, 0.0, 1.0)[..., 0].astype(np.float32)
             moss_color = np.asarray(mat.moss_color if mat.moss_color is not None else
                                     (prim_moss if prim_moss is not None else DEFAULT_MOSS_COLOR), np.float32)
             name = path if len(st.groups) == 1 else f"{path}:{(mat.path or 'default').rsplit('/', 1)[-1]}"
