@@ -5,8 +5,11 @@ On a machine with no display and no GPU, EGL with Mesa's llvmpipe renders on the
 
 One frame: read the stage at the time code (:mod:`ruinkit.preview.scene_data`), build a
 triangle soup per texture (ivy stems become camera-facing ribbons at least a pixel wide),
-draw a shadow map from the scene's DistantLight (or a default sun), then the lit pass with
-multisampling, and read the pixels back. Colours are linear in the shader and written as sRGB.
+draw a shadow map from the scene's DistantLight (or a default sun) and a depth map from the
+camera, then the lit pass with multisampling, and read the pixels back. The lit pass darkens
+its ambient light by a soft screen-space ambient occlusion read from the camera's depth map
+(crevices, the foot of walls, window reveals). Colours are linear in the shader and written
+as sRGB.
 """
 
 from __future__ import annotations
@@ -349,8 +352,37 @@ _FS = """
 uniform vec3 light_dir; uniform vec3 light_color; uniform vec3 eye; uniform vec3 up;
 uniform sampler2DShadow shadow_map; uniform sampler2D tex; uniform bool use_tex;
 uniform vec2 texel; uniform bool use_shadow;
+uniform sampler2D depth_map; uniform bool use_ao; uniform vec2 viewport; uniform vec2 near_far;
+uniform float ao_pixels;  // pixels per world unit at distance 1
 in vec3 v_pos; in vec3 v_normal; in vec3 v_color; in vec2 v_uv; in vec4 v_light; in vec4 v_moss;
 out vec4 f_color;
+float linear_depth(float d) {
+    float z = d * 2.0 - 1.0;
+    return 2.0 * near_far.x * near_far.y / (near_far.y + near_far.x - z * (near_far.y - near_far.x));
+}
+// Soft ambient occlusion from the camera's depth map: the share of nearby screen samples
+// (a disc about AO_RADIUS world units across) that lie in front of this point, fading with
+// how far in front they are, so crevices and corners darken and open walls do not.
+const float AO_RADIUS = 0.6;
+float ambient_occlusion() {
+    vec2 uv = gl_FragCoord.xy / viewport;
+    float own = linear_depth(gl_FragCoord.z);
+    float radius_px = clamp(ao_pixels * AO_RADIUS / own, 2.0, 60.0);
+    // the depth this face would have at each sample: only what stands in front of the face's
+    // own plane occludes (a wall seen at a slant does not darken itself)
+    vec2 slope = vec2(dFdx(own), dFdy(own));
+    float occluded = 0.0;
+    const int N = 12;
+    for (int i = 0; i < N; ++i) {
+        float a = float(i) * 2.39996 + fract(sin(dot(gl_FragCoord.xy, vec2(12.9898, 78.233))) * 43758.5453) * 6.2832;
+        float r = sqrt((float(i) + 0.5) / float(N)) * radius_px;
+        vec2 offset = vec2(cos(a), sin(a)) * r;
+        float other = linear_depth(texture(depth_map, uv + offset / viewport).r);
+        float closer = own + clamp(dot(slope, offset), -AO_RADIUS, AO_RADIUS) - other;
+        occluded += smoothstep(0.02, 0.12, closer) * (1.0 - smoothstep(AO_RADIUS, 2.0 * AO_RADIUS, closer));
+    }
+    return 1.0 - 0.75 * occluded / float(N);
+}
 void main() {
     vec3 n = v_normal;
     if (dot(n, n) < 1e-12) n = up;
@@ -374,7 +406,8 @@ void main() {
     }
     float hemi = 0.5 + 0.5 * dot(n, up);
     vec3 ambient = mix(vec3(0.32, 0.30, 0.27), vec3(0.58, 0.64, 0.74), hemi) * 0.5;
-    vec3 c = base * (ambient + light_color * ndl * lit * 0.95);
+    float ao = use_ao ? ambient_occlusion() : 1.0;
+    vec3 c = base * (ambient * ao + light_color * ndl * lit * 0.95 * mix(1.0, ao, 0.35));
     f_color = vec4(pow(clamp(c, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
 }
 """
@@ -460,6 +493,10 @@ class Renderer:
         self.shadow_tex.compare_func = "<="
         self.shadow_tex.repeat_x = self.shadow_tex.repeat_y = False
         self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
+        # the camera's depth, for the soft ambient occlusion of the lit pass
+        self.depth_tex = ctx.depth_texture(size)
+        self.depth_tex.repeat_x = self.depth_tex.repeat_y = False
+        self.depth_fbo = ctx.framebuffer(depth_attachment=self.depth_tex)
         self._textures: dict[str, object] = {}
         self._white = ctx.texture((1, 1), 3, b"\xff\xff\xff")
 
@@ -539,6 +576,15 @@ class Renderer:
             for vao, instances in shadow_draws:
                 vao.render(instances=instances) if instances else vao.render()
             ctx.polygon_offset = (0.0, 0.0)
+        use_ao = bool(shadow_draws)
+        if use_ao:  # the depth prepass: the shadow programs, seen from the camera
+            self.depth_fbo.use()
+            self.depth_fbo.clear(depth=1.0)
+            ctx.enable(self.moderngl.DEPTH_TEST)
+            for prog in (self.shadow_prog, self.shadow_prog_inst):
+                prog["light_mvp"].write(_gl(mvp))
+            for vao, instances in shadow_draws:
+                vao.render(instances=instances) if instances else vao.render()
         self.fbo_ms.use()
         self.fbo_ms.clear(*SKY, 1.0, depth=1.0)
         ctx.enable(self.moderngl.DEPTH_TEST)
@@ -549,12 +595,15 @@ class Renderer:
             values = {"light_dir": tuple(float(x) for x in light_dir), "light_color": tuple(float(x) for x in light_color),
                       "eye": tuple(float(x) for x in eye), "up": tuple(float(x) for x in up),
                       "texel": (1.0 / self.shadow_size, 1.0 / self.shadow_size), "use_shadow": use_shadow,
-                      "shadow_map": 0, "tex": 1}
+                      "shadow_map": 0, "tex": 1, "depth_map": 2, "use_ao": use_ao,
+                      "viewport": (float(self.width), float(self.height)),
+                      "near_far": (float(view.near), float(view.far)), "ao_pixels": float(px_per_unit)}
             for name, value in values.items():
                 if name in prog:
                     prog[name].value = value
         self.prog_curve["min_w"].value = 1.2 / px_per_unit
         self.shadow_tex.use(location=0)
+        self.depth_tex.use(location=2)
         for prog, vao, key, instances in draws:
             tex = self._texture(key) if key else self._white
             tex.use(location=1)
