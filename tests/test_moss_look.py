@@ -218,3 +218,24 @@ def test_preview_and_glb_export_show_the_mask(tmp_path):
     base = np.asarray(piece.shaded_colors()).reshape(-1, 3)
     assert np.abs(got.mean(axis=0) - base.mean(axis=0)).max() < 0.05  # the same mossy colours
     assert got.std(axis=0).max() > 0.02  # not one flat colour: the mask shows
+
+
+def test_glb_export_carries_moss_over_textures(tmp_path):
+    """A textured mossy wall keeps its texture in the GLB and gets the moss as COLOR_0, the
+    factor glTF multiplies into the texture: 1 where bare, below 1 (towards moss) where mossy."""
+    import trimesh
+
+    from ruinkit.preview.export import export
+
+    scene = write_wall_scene(tmp_path / "s" / "w.usda", textured=True, ledge=False)
+    out = tmp_path / "o" / "w.ruin.usda"
+    stage = _moss(scene, out)
+    f = moss_mask.prim_coverage(stage.GetPrimAtPath("/World/House/Wall_Front"), stage.GetEndTimeCode())
+    assert f.max() > 0.3 and f.min() < 0.05
+    glb = tmp_path / "x" / "w.glb"
+    export(out, glb, year=50.0)
+    node = next(g for name, g in trimesh.load(glb).geometry.items() if "Wall_Front" in name)
+    assert node.visual.kind == "texture"
+    factor = np.asarray(node.visual.vertex_attributes["color"])[:, :3] / 255.0
+    assert factor.max() > 0.99  # bare corners keep the texture as it is
+    assert factor[:, 0].min() < 0.8  # mossy corners lose red: the moss is green

@@ -8,7 +8,8 @@
 - ``.glb`` / ``.gltf`` / ``.obj``: through trimesh, one node per mesh prim (and material
   subset) with the world transform of that year baked into the vertices, PBR materials with
   base colour and texture (packed in ``.glb``; files beside ``.gltf``/``.obj``), vertex colours
-  where ``displayColor`` or moss vary over the surface; PointInstancer leaves expanded into
+  where ``displayColor`` or moss vary over the surface (over a texture, moss is a COLOR_0
+  factor the texture is multiplied by); PointInstancer leaves expanded into
   geometry, ivy stems as crossed ribbons. glTF is Y-up in metres: Z-up stages are rotated and
   scaled to that unless ``keep_axes``; OBJ follows the same convention.
 """
@@ -314,6 +315,15 @@ def scene_meshes(stage, timecode: float, keep_axes: bool = False) -> list[tuple[
             verts = points[piece.triangles].reshape(-1, 3)
             faces = np.arange(len(verts)).reshape(-1, 3)
             visual = trimesh.visual.TextureVisuals(uv=piece.corner_uvs.reshape(-1, 2), material=material(piece, True))
+            if piece.corner_moss is not None and piece.corner_moss.max() > 0:
+                # moss over a texture: glTF multiplies COLOR_0 into the base colour texture, so
+                # the mix c = tex + (moss - tex) * f becomes tex * ((1 - f) + f * moss / mean(tex)),
+                # exact where the texture shows its mean colour
+                mean = _mean_linear(images[piece.texture]) * np.asarray(piece.corner_colors[0, 0], np.float64)
+                f = piece.corner_moss.reshape(-1, 1).astype(np.float64)
+                factor = (1.0 - f) + f * np.asarray(piece.moss_color, np.float64) / np.maximum(mean, 1e-3)
+                rgba = np.concatenate([np.clip(factor, 0, 1) * 255, np.full((len(factor), 1), 255)], axis=1)
+                visual.vertex_attributes["color"] = rgba.round().astype(np.uint8)
         else:
             used = np.unique(piece.triangles)
             remap = np.full(len(points), -1, np.int64)
@@ -338,6 +348,12 @@ def scene_meshes(stage, timecode: float, keep_axes: bool = False) -> list[tuple[
                                                 visual=trimesh.visual.ColorVisuals(vertex_colors=rgba.round().astype(np.uint8)),
                                                 process=False)))
     return out
+
+
+def _mean_linear(image) -> np.ndarray:
+    """(3,) the mean linear colour of a PIL image in sRGB."""
+    a = np.asarray(image.convert("RGB").resize((64, 64)), np.float64) / 255.0
+    return (a ** 2.2).reshape(-1, 3).mean(axis=0)
 
 
 def export_mesh(stage, output: Path, timecode: float, year: float | None = None, keep_axes: bool = False) -> ExportResult:
