@@ -1,10 +1,16 @@
-"""Moss benchmark: seconds per million vertices (with Embree occlusion) and on the sample town.
+"""Moss benchmark: speed, and where the moss is, on real scenes.
 
-    .venv/bin/python benchmarks/bench_moss.py [--vertices 1000000] [--skip-town]
+    .venv/bin/python benchmarks/bench_moss.py [--vertices 1000000] [--skip-town] [--skip-street]
+                                              [--ruin RUIN.usda ...]
 
-Builds a synthetic street of gridded walls with the requested number of vertices, runs the
-moss processor through ``ruinkit.apply`` (occlusion on, baking off and on), and prints the
-time of each phase. Timings depend on the machine; on a shared machine they vary run to run.
+* Speed: a synthetic street of gridded walls with the requested number of vertices, and the
+  sample town (unfractured), run through ``ruinkit.apply`` with the moss processor alone;
+  prints the wall-clock time of each phase and the process's CPU time (on a shared machine
+  wall clock varies run to run; CPU time less so).
+* Where the moss is (``ruinkit_moss.metrics``) at years 10, 25 and 50 with the issue's
+  thresholds: on the sample town, the Kenney street (samples/kenney) and a Quaternius farm
+  street built from ../shared/assets, and on any ruin given with ``--ruin`` (the demo ruin,
+  fractured and collapsed, say).
 """
 
 from __future__ import annotations
@@ -86,12 +92,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--vertices", type=int, default=1_000_000)
     ap.add_argument("--skip-town", action="store_true")
+    ap.add_argument("--skip-street", action="store_true")
+    ap.add_argument("--ruin", nargs="*", default=[])
     args = ap.parse_args()
     print(f"moss benchmark (cores: {os.cpu_count()}; timings vary on a shared machine)")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         n = synthetic_street(tmp / "street.usda", args.vertices)
-        for label, settings in (("occlusion off", {"occlusion": False, "bake": False}),
+        for label, settings in () if args.skip_street else (("occlusion off", {"occlusion": False, "bake": False}),
                                 ("occlusion on (16 rays/vertex, 8M ray budget)", {"bake": False}),
                                 ("occlusion on, 32M ray budget", {"bake": False, "rayBudget": 32_000_000})):
             secs, rss, marks = timed_apply(tmp / "street.usda", tmp / "o" / "street.ruin.usda", settings)
@@ -107,6 +115,34 @@ def main() -> None:
             print(f"  sample town (unfractured, {verts:,} vertices in the scene), defaults with baking: "
                   f"{secs:.2f} s, peak RSS {rss:.0f} MB")
             print(f"      {phases(marks)}")
+            where_moss("sample town (unfractured, moss alone)", tmp / "t" / "town.ruin.usda")
+        if not args.skip_town:
+            kenney = REPO / "samples" / "kenney" / "kenney.usda"
+            timed_apply(kenney, tmp / "k" / "kenney.ruin.usda", {"bake": False})
+            where_moss("Kenney street (samples/kenney)", tmp / "k" / "kenney.ruin.usda")
+            import sys
+
+            sys.path.insert(0, str(REPO / "tests"))
+            from test_moss_look import QUATERNIUS, write_quaternius_street
+
+            if QUATERNIUS.is_dir():
+                farm = write_quaternius_street(tmp / "q" / "farm.usda")
+                timed_apply(farm, tmp / "q" / "farm.ruin.usda", {"bake": False})
+                where_moss("Quaternius farm street (../shared/assets)", tmp / "q" / "farm.ruin.usda")
+        for ruin in args.ruin:
+            where_moss(ruin, Path(ruin))
+
+
+def where_moss(label: str, ruin: Path) -> None:
+    """The issue's must-show figures at years 10, 25 and 50 (the timeline's 50 years)."""
+    from ruinkit_moss.metrics import figures
+
+    stage = Usd.Stage.Open(str(ruin))
+    end = stage.GetEndTimeCode()
+    print(f"  where the moss is: {label}")
+    for year in (10, 25, 50):
+        f = figures(stage, year, end * year / 50.0)
+        print(f"    year {year}: " + "; ".join(f.lines()))
 
 
 if __name__ == "__main__":

@@ -472,3 +472,25 @@ def test_baked_texture_unchanged_where_no_mesh_maps(tmp_path):
     assert (diff[:, : w // 2 - 2] > 1.5 / 255).mean() > 0.9
     # (the coverage grows two texels past the UV islands, across the wrap too: textures repeat)
     np.testing.assert_allclose(baked[:, w // 2 + 4: w - 4], src[:, w // 2 + 4: w - 4], atol=1 / 255)
+
+
+def test_two_phase_ramp_is_exact_where_it_starts_and_ends():
+    """A fallen fragment's two growth phases stored as one ramp: 0 at its start, and the
+    two-phase coverage where that reaches 1 or at the end of the timeline."""
+    from ruinkit_moss.processor import _two_phase_rate
+
+    rng = np.random.default_rng(5)
+    n = 400
+    start = rng.uniform(0, 30, n)
+    weights = rng.uniform(0, 3, (2, n))
+    phases = np.array([0.0, 21.0])
+    rate = _two_phase_rate(start, phases, weights, 1.0, 40.0, 50.0)
+    exact = coverage_over_time(np.arange(0.0, 51.0), start, phases, weights, 1.0, 40.0)
+    ramp = np.clip((np.arange(0.0, 51.0)[:, None] - start) * rate, 0, 1)
+    assert (rate >= 0).all() and (np.diff(ramp, axis=0) >= 0).all()
+    done = exact[-1] >= 1.0
+    np.testing.assert_allclose(ramp[-1][~done], exact[-1][~done], atol=1e-4)
+    # where it fills, the ramp fills within a year of the exact curve
+    first_exact = np.argmax(exact >= 1.0, axis=0)[done]
+    first_ramp = np.argmax(ramp >= 1.0 - 1e-6, axis=0)[done]
+    assert np.abs(first_exact - first_ramp).max() <= 1

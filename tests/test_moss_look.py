@@ -10,6 +10,7 @@ the GLB export showing the same coverage the mask gives.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from ruinkit_moss.metrics import figures
 from test_moss_scenes import write_wall_scene
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared" / "assets"
+SHARED = Path(os.environ.get("RUINKIT_SHARED", REPO.parent / "shared")) / "assets"  # ../shared beside the repo
 QUATERNIUS = SHARED / "quaternius-buildings"
 PROCS = {"moss": MossProcessor}
 

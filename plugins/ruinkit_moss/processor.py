@@ -80,7 +80,7 @@ class MossProcessor(Processor):
         Param("onset", float, 0.0, "Year moss starts to grow.", min=0, schema_attr="ruin:moss:onset"),
         Param("color", Vec3, Vec3((0.22, 0.32, 0.12)), "Moss colour (linear RGB).",
               schema_attr="ruin:moss:color"),
-        Param("fullYears", float, 100.0, "Years to full coverage on the reference surface (an open "
+        Param("fullYears", float, 130.0, "Years to full coverage on the reference surface (an open "
               "vertical wall at strength 1, rate 1); favourable spots get there sooner.", min=0.01),
         Param("heightWeight", float, 0.7, "beta: weight of the reference height term (1 = pure "
               "(1 - h)).", min=0, max=1),
@@ -96,7 +96,7 @@ class MossProcessor(Processor):
         Param("groundDistance", float, 0.5, "Metres over which the ground cue fades.", min=0),
         Param("vegetationWeight", float, 0.4, "Extra growth near trees and other vegetation.", min=0),
         Param("vegetationDistance", float, 3.0, "Metres over which the vegetation cue fades.", min=0),
-        Param("sunWeight", float, 0.6, "How much faces towards the sun dry out and faces away from it "
+        Param("sunWeight", float, 0.75, "How much faces towards the sun dry out and faces away from it "
               "gather (0: no sun cue).", min=0, max=0.9),
         Param("sun", Vec3, Vec3((0.0, 0.0, 0.0)), "Direction sunlight travels; (0,0,0) takes the scene's "
               "first DistantLight, else the preview's default sun."),
