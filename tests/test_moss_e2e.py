@@ -7,6 +7,8 @@ import pytest
 
 import ruinkit
 from pxr import Usd, UsdGeom, UsdShade
+from ruinkit.preview import moss_mask
+from ruinkit_moss.processor import is_glass
 from conftest import write_small_town
 
 
@@ -33,11 +35,15 @@ def _break_year(prim):
 def test_fragments_gather_moss_monotonically(ruin):
     frags = _fragments(ruin)
     assert frags
+    times = np.linspace(0.0, ruin.GetEndTimeCode(), 11)
     for prim in frags:
-        attr = prim.GetAttribute("primvars:ruin:moss")
-        assert attr, prim.GetPath()
-        f = np.array([np.asarray(attr.Get(t)) for t in attr.GetTimeSamples()])
-        assert f.shape[1] == len(UsdGeom.Mesh(prim).GetPointsAttr().Get())
+        if is_glass(UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0] or None):
+            continue  # glass takes no moss
+        assert prim.GetAttribute(moss_mask.START), prim.GetPath()
+        # the mask is static: fragments stay cheap to play
+        assert not prim.GetAttribute(moss_mask.START).ValueMightBeTimeVarying()
+        f = np.array([moss_mask.prim_coverage(prim, t) for t in times])
+        assert f.shape[1] == len(UsdGeom.Mesh(prim).GetFaceVertexIndicesAttr().Get())
         assert f.min() >= 0 and f.max() <= 1 and (np.diff(f, axis=0) >= 0).all()
         mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
         assert str(mat.GetPath()).startswith("/World/RuinMaterials/Moss_")

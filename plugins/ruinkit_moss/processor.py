@@ -80,11 +80,11 @@ class MossProcessor(Processor):
         Param("onset", float, 0.0, "Year moss starts to grow.", min=0, schema_attr="ruin:moss:onset"),
         Param("color", Vec3, Vec3((0.22, 0.32, 0.12)), "Moss colour (linear RGB).",
               schema_attr="ruin:moss:color"),
-        Param("fullYears", float, 130.0, "Years to full coverage on the reference surface (an open "
+        Param("fullYears", float, 170.0, "Years to full coverage on the reference surface (an open "
               "vertical wall at strength 1, rate 1); favourable spots get there sooner.", min=0.01),
         Param("heightWeight", float, 0.7, "beta: weight of the reference height term (1 = pure "
               "(1 - h)).", min=0, max=1),
-        Param("upWeight", float, 2.0, "Extra growth on up-facing surfaces.", min=0),
+        Param("upWeight", float, 3.0, "Extra growth on up-facing surfaces.", min=0),
         Param("downWeight", float, 0.7, "Less growth on down-facing surfaces.", min=0, max=1),
         Param("occlusion", bool, True, "Ambient occlusion cue (Embree rays): crevices gather more."),
         Param("occlusionWeight", float, 0.8, "Extra growth in fully occluded crevices.", min=0),
@@ -92,11 +92,11 @@ class MossProcessor(Processor):
         Param("occlusionRadius", float, 1.0, "Metres within which a hit counts as occlusion.", min=1e-4),
         Param("rayBudget", int, 8_000_000, "Most occlusion rays per pose; above it fewer rays per "
               "vertex, then a subset of vertices.", min=1),
-        Param("groundWeight", float, 4.0, "Extra growth near the ground (the splash zone).", min=0),
-        Param("groundDistance", float, 0.5, "Metres over which the ground cue fades.", min=0),
+        Param("groundWeight", float, 6.0, "Extra growth near the ground (the splash zone).", min=0),
+        Param("groundDistance", float, 0.4, "Metres over which the ground cue fades.", min=0),
         Param("vegetationWeight", float, 0.4, "Extra growth near trees and other vegetation.", min=0),
         Param("vegetationDistance", float, 3.0, "Metres over which the vegetation cue fades.", min=0),
-        Param("sunWeight", float, 0.75, "How much faces towards the sun dry out and faces away from it "
+        Param("sunWeight", float, 0.85, "How much faces towards the sun dry out and faces away from it "
               "gather (0: no sun cue).", min=0, max=0.9),
         Param("sun", Vec3, Vec3((0.0, 0.0, 0.0)), "Direction sunlight travels; (0,0,0) takes the scene's "
               "first DistantLight, else the preview's default sun."),
