@@ -198,13 +198,15 @@ def _bound_material(prim: Usd.Prim) -> UsdShade.Material | None:
     return mat if mat and mat.GetPrim().IsValid() else None
 
 
-def _cut_faces(prim: Usd.Prim, own_material: str | None) -> np.ndarray | None:
+def _cut_faces(subsets: list, own_material: str | None) -> np.ndarray | None:
     """Face indices of the cut (interior) faces of a fragment: the materialBind GeomSubsets
-    bound to another material than the mesh, or named interior/cut."""
+    bound to another material than the mesh, or named interior/cut.
+
+    subsets : [(UsdGeom.Subset, its bound UsdShade.Material or None)] of the fragment
+    """
     faces = []
-    for subset in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim)):
+    for subset, mat in subsets:
         name = subset.GetPrim().GetName().lower()
-        mat = _bound_material(subset.GetPrim())
         other = mat is not None and str(mat.GetPath()) != own_material
         if other or "interior" in name or "cut" in name:
             idx = subset.GetIndicesAttr().Get()
@@ -258,8 +260,9 @@ def _plan(ctx) -> list[_Target]:
         mat = _bound_material(prim)
         t.material = str(mat.GetPath()) if mat else None
         bare = []
-        for subset in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim)):
-            smat = _bound_material(subset.GetPrim())
+        subsets = [(sub, _bound_material(sub.GetPrim()))
+                   for sub in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim))]
+        for subset, smat in subsets:
             if smat is not None and subset.GetFamilyNameAttr().Get() == UsdShade.Tokens.materialBind:
                 t.subsets.append((str(subset.GetPath()), str(smat.GetPath())))
                 if is_glass(smat, glass_cache):
@@ -281,7 +284,7 @@ def _plan(ctx) -> list[_Target]:
             t.bare_faces = mask
         t.break_year = _break_year(prim)
         if prim.HasAPI(tokens.FRAGMENT_API):
-            cut = _cut_faces(prim, t.material)
+            cut = _cut_faces(subsets, t.material)
             if cut is not None:
                 t.cut_start = _cut_start(prim, geom, cut, t.break_year)
             if t.break_year >= 0:
