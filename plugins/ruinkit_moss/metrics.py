@@ -12,8 +12,8 @@ year (meshes that moved since year 0 are rubble and left out):
 * ``facade_std``: the standard deviation of coverage within each facade (a building's steep
   faces grouped by which of four directions they look), averaged over the facades;
 * ``bare_walls``: the share of steep area whose coverage is under 0.5 (base colour shows);
-* ``glass``: the largest coverage on any face bound to a glass material (0 where none is
-  written).
+* ``glass``: the largest coverage on any face bound to a glass material, standing or fallen
+  (0 where none is written).
 """
 
 from __future__ import annotations
@@ -84,8 +84,7 @@ def figures(stage: Usd.Stage, year: float, timecode: float, sun_travel: np.ndarr
         for prim in meshes:
             m0 = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t0))
             m1 = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(tc))
-            if not np.allclose(m0, m1, atol=1e-6):
-                continue  # rubble
+            rubble = not np.allclose(m0, m1, atol=1e-6)
             mesh = UsdGeom.Mesh(prim)
             pts = np.asarray(mesh.GetPointsAttr().Get(tc) or [], np.float64).reshape(-1, 3)
             counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(tc) or [], np.int64)
@@ -129,6 +128,8 @@ def figures(stage: Usd.Stage, year: float, timecode: float, sun_travel: np.ndarr
                 g = glass[face]
                 glass_max = max(glass_max, float(cov_c[g].max()))
                 glass_faces += int(glass.sum())
+            if rubble:
+                continue
             w = (area / np.maximum(counts, 1))[face] * ~glass[face]
             rows.append((pts[idx], nrm[face], cov_c.astype(np.float64), w))
         if not rows:

@@ -55,6 +55,7 @@ class _Target:
     end_normals: np.ndarray | None = None
     material: str | None = None
     subsets: list[tuple[str, str]] = field(default_factory=list)  # (subset path, material path)
+    subset_faces: dict[str, np.ndarray] = field(default_factory=dict)  # subset path -> its valid face indices
     bare_faces: np.ndarray | None = None  # (faces,) bool: faces moss never grows on (glass)
     st: tuple | None = None  # (values, interpolation)
     # filled by the model: the static per-corner mask
@@ -265,6 +266,8 @@ def _plan(ctx) -> list[_Target]:
         for subset, smat in subsets:
             if smat is not None and subset.GetFamilyNameAttr().Get() == UsdShade.Tokens.materialBind:
                 t.subsets.append((str(subset.GetPath()), str(smat.GetPath())))
+                idx = np.asarray(subset.GetIndicesAttr().Get() or [], np.int64)
+                t.subset_faces[str(subset.GetPath())] = idx[(idx >= 0) & (idx < len(geom.face_counts))]
                 if is_glass(smat, glass_cache):
                     bare.append(np.asarray(subset.GetIndicesAttr().Get() or [], np.int64))
         t.subsets.sort()
@@ -274,8 +277,7 @@ def _plan(ctx) -> list[_Target]:
             covered = np.zeros(len(geom.face_counts), bool)
             for sp, mp in t.subsets:
                 if not is_glass(UsdShade.Material(stage.GetPrimAtPath(mp)), glass_cache):
-                    idx = np.asarray(UsdGeom.Subset(stage.GetPrimAtPath(sp)).GetIndicesAttr().Get() or [], np.int64)
-                    covered[idx[(idx >= 0) & (idx < len(covered))]] = True
+                    covered[t.subset_faces[sp]] = True
             t.bare_faces = ~covered
         if bare:
             faces = np.concatenate(bare)
@@ -731,11 +733,11 @@ def _author(ctx, targets: list[_Target]) -> None:
         num = np.zeros(len(years))
         den = 0
         for i, subset in mm.members:
-            sel = _corner_mask(stage, targets[i], subset)
             t = targets[i]
-            for k, y in enumerate(years):
-                num[k] += float(moss_mask.coverage(t.start[sel], t.rate[sel], y).sum())
-            den += int(np.count_nonzero(sel)) if not isinstance(sel, slice) else len(t.start)
+            sel = _corner_mask(stage, t, subset)
+            start, rate = t.start[sel], t.rate[sel]
+            num += moss_mask.coverage(start[None, :], rate[None, :], years[:, None]).sum(axis=1, dtype=np.float64)
+            den += len(start)
         amounts[key] = num / max(den, 1)
 
     year_codes = (_code(tl, 0.0), _code(tl, tl.years))
@@ -774,10 +776,8 @@ def _faces_of(stage, t: _Target, subset: str | None) -> np.ndarray:
     """Face mask of a target's faces in ``subset`` (None: the faces in no bound subset)."""
     faces = np.zeros(len(t.geom.face_counts), dtype=bool)
     for sp, _ in t.subsets:
-        if subset is not None and sp != subset:
-            continue
-        idx = np.asarray(UsdGeom.Subset(stage.GetPrimAtPath(sp)).GetIndicesAttr().Get() or [], dtype=np.int64)
-        faces[idx[(idx >= 0) & (idx < len(faces))]] = True
+        if subset is None or sp == subset:
+            faces[t.subset_faces[sp]] = True
     return ~faces if subset is None else faces
 
 
