@@ -58,20 +58,17 @@ class MossFigures:
                 f"glass: max coverage {self.glass:.3f} on {self.glass_faces} faces (= 0)"]
 
 
-def figures(stage: Usd.Stage, year: float, timecode: float, sun_travel: np.ndarray | None = None) -> MossFigures:
-    """The figures above at ``year`` (shown at USD time ``timecode``)."""
+def figures(stage: Usd.Stage, year: float, timecode: float, sun: np.ndarray | None = None) -> MossFigures:
+    """The figures above at ``year`` (shown at USD time ``timecode``); ``sun``: the direction
+    sunlight travels, when the ruin was made with ``moss.sun`` (else the scene's light)."""
     from ruinkit.scene import discover
-    from ruinkit_moss.processor import _sun_travel, is_glass
+    from ruinkit_moss.processor import is_glass, sun_travel
 
     info = discover(stage)
     up_i = info.up_index
     up = np.eye(3)[up_i]
     mpu = info.meters_per_unit or 1.0
-    if sun_travel is None:
-        class _Ctx:  # what _sun_travel reads
-            params = {"sun": (0.0, 0.0, 0.0)}
-        _Ctx.stage = stage
-        sun_travel = _sun_travel(_Ctx, up_i)
+    sun = sun_travel(stage, up_i, (0.0, 0.0, 0.0) if sun is None else sun)
     tc, t0 = Usd.TimeCode(timecode), Usd.TimeCode(0.0)
     acc = {k: [0.0, 0.0] for k in ("up", "sunlit", "walls", "bottom", "bare")}
     facade: dict[tuple, list] = {}
@@ -141,8 +138,8 @@ def figures(stage: Usd.Stage, year: float, timecode: float, sun_travel: np.ndarr
         facing = n @ up
         steep = np.abs(facing) < STEEP
         foot = float(p[:, up_i].min())
-        sun = sun_facing(n, up, sun_travel)
-        for key, sel in (("up", facing > UP), ("sunlit", steep & (sun > SUNLIT)), ("walls", steep),
+        sunny = sun_facing(n, up, sun)
+        for key, sel in (("up", facing > UP), ("sunlit", steep & (sunny > SUNLIT)), ("walls", steep),
                          ("bottom", steep & ((p[:, up_i] - foot) * mpu < 1.0))):
             acc[key][0] += float((c[sel] * w[sel]).sum())
             acc[key][1] += float(w[sel].sum())

@@ -404,7 +404,7 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
     scene_min = min(float(t.points0[:, up_i].min()) for t in targets)
     ground = _ground_level(ctx, up_i, t0, scene_min)
     boxes = _vegetation_boxes(ctx, t0)
-    sun = _sun_travel(ctx, up_i)
+    sun = sun_travel(ctx.stage, up_i, ctx.params["sun"])
     use_occ = params["occlusion"] and params["occlusionWeight"] > 0
     if use_occ and not have_embree():
         raise RuinkitError("moss occlusion needs embreex: pip install embreex, or --set moss.occlusion=false")
@@ -542,15 +542,15 @@ def _corner_normals(geom: MeshGeometry, points: np.ndarray, vertex_normals: np.n
     return corner_n
 
 
-def _sun_travel(ctx, up_i: int) -> np.ndarray:
-    """The direction sunlight travels: ``moss.sun`` when set, else the scene's first
-    DistantLight, else the preview's default sun."""
-    given = np.asarray(ctx.params["sun"], np.float64)
+def sun_travel(stage: Usd.Stage, up_i: int, given=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """The direction sunlight travels: ``given`` (``moss.sun``) when not zero, else the
+    scene's first DistantLight, else the preview's default sun."""
+    given = np.asarray(given, np.float64)
     if np.linalg.norm(given) > 1e-9:
         return given / np.linalg.norm(given)
     from pxr import UsdLux
 
-    for prim in ctx.stage.Traverse():
+    for prim in stage.Traverse():
         if prim.IsA(UsdLux.DistantLight):
             m = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode(0.0)))
             d = -m[2, :3]
