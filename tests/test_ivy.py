@@ -374,7 +374,16 @@ def test_output_contract(wall_run, assert_valid_usd):
             assert len(scales.Get(t)) == len(ids)
         assert np.array(scales.Get(res["timeline"].end)).max() > 0
         assert len(leaves.GetOrientationsAttr().Get()) == len(ids)
-        assert len(leaves.GetPrototypesRel().GetTargets()) == 3
+        # three green leaf shapes, then the same three dry (a dying stem's leaves switch to them)
+        assert [t.name for t in leaves.GetPrototypesRel().GetTargets()] == [f"Leaf_{i}" for i in range(6)]
+        # the extent rule (NVIDIA ExtentsChecker): right at every sample of points and widths
+        ext = stems.GetExtentAttr()
+        sample_times = sorted(set(times) | set(stems.GetWidthsAttr().GetTimeSamples()))
+        for t in sample_times or [Usd.TimeCode.Default()]:
+            want = UsdGeom.Curves.ComputeExtent(stems.GetPointsAttr().Get(t), stems.GetWidthsAttr().Get(t))
+            np.testing.assert_allclose(np.array(ext.Get(t)), np.array(want), atol=1e-6)
+        die = UsdGeom.PrimvarsAPI(stems).GetPrimvar("ruin:ivy:diebackYear")
+        assert die.GetInterpolation() == UsdGeom.Tokens.vertex and len(die.Get()) == n
     for name in ("IvyStem", "IvyLeaf"):
         assert stage.GetPrimAtPath(f"/World/RuinMaterials/{name}").IsA(UsdShade_Material())
     # in-memory layers are "unresolvable" to this validator; everything else must pass

@@ -84,7 +84,10 @@ class IvyProcessor(Processor):
         Param("stemWidth", float, 0.012, "Stem diameter at maturity (m).", min=0.0,
               schema_attr=_A + "stemWidth"),
         Param("autoRoots", bool, True, "Place roots at the foot of every building's outer walls."),
-        Param("rootsPerBuilding", int, 4, "Automatic roots per building, spread along its facades.", min=0, max=1000),
+        Param("rootsPerBuilding", int, 0, "Automatic roots per building, spread along its facades "
+              "(0: by rootDensity).", min=0, max=1000),
+        Param("rootDensity", float, 0.3, "Automatic roots per metre of outer wall foot, when "
+              "rootsPerBuilding is 0 (at least one per building).", min=0.0, max=100.0),
         Param("rootHeight", float, 0.02, "Height of automatic roots above the building's lowest point (m).", min=0.0),
         Param("epochYears", float, 1.0, "Years between updates of the standing geometry.", min=0.01),
         Param("sampleYears", float, 2.0, "Years between time samples of the output.", min=0.01),
@@ -94,8 +97,13 @@ class IvyProcessor(Processor):
     )
 
     def describe(self, ctx):
-        n = len(ctx.scene.buildings) * (ctx.params["rootsPerBuilding"] if ctx.params["autoRoots"] else 0)
-        return [f"about {n} automatic root(s) on {len(ctx.scene.buildings)} building(s)"]
+        if not ctx.params["autoRoots"]:
+            return [f"no automatic roots on {len(ctx.scene.buildings)} building(s)"]
+        if ctx.params["rootsPerBuilding"] > 0:
+            n = len(ctx.scene.buildings) * ctx.params["rootsPerBuilding"]
+            return [f"about {n} automatic root(s) on {len(ctx.scene.buildings)} building(s)"]
+        return [f"{ctx.params['rootDensity']:g} automatic root(s) per metre of outer wall on "
+                f"{len(ctx.scene.buildings)} building(s)"]
 
     def run(self, ctx) -> None:
         result = grow_stage(ctx)
@@ -152,9 +160,10 @@ def grow_stage(ctx) -> dict:
     # roots: (name, prim for parameters, position)
     plants_in: list[tuple[str, Usd.Prim | None, np.ndarray]] = []
     used: set = set()
+    building_of: dict[str, str] = {}  # automatic plant -> the building it is rooted at
     for prim, pos in scene_io.user_roots(stage, skip_prefixes=(ivy_path,)):
         plants_in.append((_unique_name(prim.GetName(), used), prim, pos))
-    if ctx.params["autoRoots"] and ctx.params["rootsPerBuilding"] > 0:
+    if ctx.params["autoRoots"] and (ctx.params["rootsPerBuilding"] > 0 or ctx.params["rootDensity"] > 0):
         for b in ctx.scene.buildings:
             bprim = stage.GetPrimAtPath(b.path)
             prefix = b.path + "/"
@@ -168,12 +177,14 @@ def grow_stage(ctx) -> dict:
             pts = rootmod.place_roots(geometry.triangles[mask], index0, up, ctx.params["rootsPerBuilding"],
                                       height=max(ctx.params["rootHeight"] * u, 0.5 * size), offset=size,
                                       spacing=0.25 * u, reach=_horizontal_size(geometry.triangles[mask], up) + 3.0 * u,
-                                      rng=ctx.rng(b.path))
+                                      rng=ctx.rng(b.path), per_length=ctx.params["rootDensity"] / u)
             if not len(pts):
                 notes.append(f"{b.path}: no outer wall foot found, no roots")
             bname = b.path.rsplit("/", 1)[-1]
             for i, p in enumerate(pts):
-                plants_in.append((_unique_name(f"{bname}_{i:02d}", used), bprim, p))
+                pname = _unique_name(f"{bname}_{i:02d}", used)
+                building_of[pname] = b.path
+                plants_in.append((pname, bprim, p))
     if not plants_in:
         notes.append("no roots: no buildings with outer walls and no prims with RuinIvyAPI; no ivy written")
 
@@ -247,6 +258,8 @@ def grow_stage(ctx) -> dict:
             if pname == "startYear":
                 value = float(spec.start[i])
             attrs[_A + suffix] = (tname, int(value) if tname == Sdf.ValueTypeNames.Int else float(value))
+        if name in building_of:
+            attrs[_A + "building"] = (Sdf.ValueTypeNames.String, building_of[name])
         outs.append(author.PlantOut(name, i, attrs, v["stemWidth"] * u, ctx.params["witherYears"]))
     dp_world = matrix_to_numpy(UsdGeom.Xformable(root).ComputeLocalToWorldTransform(Usd.TimeCode.Default())) \
         if root.IsA(UsdGeom.Xformable) else np.eye(4)

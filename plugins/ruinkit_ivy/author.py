@@ -24,10 +24,14 @@ from pxr import Gf, Sdf, Vt
 
 from ruinkit.arrays import float_array, int_array, vec3f_array
 from ruinkit_ivy.growth import GrowthResult
-from ruinkit_ivy.leaves import LEAF_GROW_YEARS, PROTOTYPES, Leaves, leaf_outline, leaf_scale, wither
+from ruinkit_ivy.leaves import (LEAF_GROW_YEARS, PROTOTYPES, Leaves, leaf_dead, leaf_outline, leaf_scale,
+                                stem_factor, wither)
 
 STEM_COLOR = (0.30, 0.22, 0.13)
+YOUNG_STEM_COLOR = (0.26, 0.36, 0.12)
+DEAD_STEM_COLOR = (0.46, 0.39, 0.31)
 LEAF_COLOR = (0.13, 0.30, 0.08)
+DEAD_LEAF_COLOR = (0.45, 0.33, 0.16)
 MATURE_YEARS = 8.0
 
 
@@ -62,8 +66,7 @@ def _attr(spec, name, type_name, value=None, uniform=False, interpolation=None):
 
 def _rel(spec, name, targets):
     r = Sdf.RelationshipSpec(spec, name)
-    for t in targets:
-        r.targetPathList.Prepend(Sdf.Path(t))
+    r.targetPathList.explicitItems = [Sdf.Path(t) for t in targets]  # in order (prototypes index them)
     return r
 
 
@@ -111,6 +114,7 @@ class _Samples:
         self.layer, self.path, self.convert = layer, path, convert
         self.prev = None  # (timecode, bytes, array, written)
         self.count = 0
+        self.times: list[float] = []
 
     def add(self, tc, value: np.ndarray) -> None:
         key = value.tobytes()
@@ -125,6 +129,7 @@ class _Samples:
     def _write(self, tc, value) -> None:
         self.layer.SetTimeSample(self.path, tc, self.convert(value))
         self.count += 1
+        self.times.append(tc)
 
 
 def curve_layout(g: GrowthResult, plant: int):
@@ -161,8 +166,18 @@ def stems_at(g: GrowthResult, nodes: np.ndarray, counts: np.ndarray, years,
     points = np.where(born[..., None], pos[None], tip[:, curve])
     age = np.where(born, years - birth[None, :], 0.0)
     widths = stem_width * np.sqrt(np.clip(age / MATURE_YEARS, 0.0, 1.0))
-    widths *= wither(g.doom[nodes][None, :], years, wither_years)
+    widths *= stem_factor(g.doom[nodes], None if g.fell is None else g.fell[nodes], years, wither_years)
     return points, widths
+
+
+def stem_colors(g: GrowthResult, nodes: np.ndarray, years, wither_years: float) -> np.ndarray:
+    """Colours (s, n, 3) of a plant's stem nodes: green when young, woody brown at
+    maturity, dry grey-brown as a cut-off stem dies back."""
+    years = np.asarray(years, float).reshape(-1, 1)
+    age = np.clip((years - g.birth[nodes][None, :]) / MATURE_YEARS, 0.0, 1.0)[..., None]
+    live = np.asarray(YOUNG_STEM_COLOR) + (np.asarray(STEM_COLOR) - np.asarray(YOUNG_STEM_COLOR)) * age
+    w = wither(g.doom[nodes][None, :], years, wither_years)[..., None]
+    return (np.asarray(DEAD_STEM_COLOR) + (live - np.asarray(DEAD_STEM_COLOR)) * w).astype(np.float32)
 
 
 def write(layer: Sdf.Layer, root: str, ivy_xform: np.ndarray | None, plants: list[PlantOut],
@@ -176,6 +191,7 @@ def write(layer: Sdf.Layer, root: str, ivy_xform: np.ndarray | None, plants: lis
         _spec(layer, mats, "Scope")
         _material(layer, f"{mats}/IvyStem", STEM_COLOR)
         _material(layer, f"{mats}/IvyLeaf", LEAF_COLOR)
+        _material(layer, f"{mats}/IvyLeafDry", DEAD_LEAF_COLOR)
         ivy_spec = _spec(layer, ivy, "Xform")
         if ivy_xform is not None:
             _attr(ivy_spec, "xformOp:transform", Sdf.ValueTypeNames.Matrix4d, Gf.Matrix4d(ivy_xform.tolist()))
@@ -207,28 +223,42 @@ def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, s
     path_len = g.path[nodes]
     growth = path_len / path_len.max() if path_len.max() > 0 else np.zeros(len(nodes))
     _attr(spec, "primvars:growth", Sdf.ValueTypeNames.FloatArray, float_array(growth), interpolation="vertex")
-    _attr(spec, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray,
-          Vt.Vec3fArray([Gf.Vec3f(*STEM_COLOR)]), interpolation="constant")
+    doom = g.doom[nodes]
+    _attr(spec, "primvars:ruin:ivy:diebackYear", Sdf.ValueTypeNames.FloatArray,
+          float_array(np.where(np.isfinite(doom), doom, -1.0)), interpolation="vertex")
     pos = g.pos[nodes]
     pad = plant.stem_width * 0.5
     lo, hi = pos.min(axis=0) - pad, pos.max(axis=0) + pad
-    _attr(spec, "extent", Sdf.ValueTypeNames.Float3Array, vec3f_array(np.stack([lo, hi])))
+    ext_attr = _attr(spec, "extent", Sdf.ValueTypeNames.Float3Array, vec3f_array(np.stack([lo, hi])))
     _rel(spec, "material:binding", [f"{mats}/IvyStem"])
     pts_attr = _attr(spec, "points", Sdf.ValueTypeNames.Point3fArray)
     w_attr = _attr(spec, "widths", Sdf.ValueTypeNames.FloatArray, interpolation="vertex")
+    c_attr = _attr(spec, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray, interpolation="vertex")
     p_samples = _Samples(layer, pts_attr.path, vec3f_array)
     w_samples = _Samples(layer, w_attr.path, float_array)
+    c_samples = _Samples(layer, c_attr.path, vec3f_array)
     settled = _settled(g.birth[nodes], g.doom[nodes], MATURE_YEARS, plant.wither_years)
     use = _years_until(years, timecodes, settled)
+    extents = {}  # timecode -> (2, 3): the extent rule wants it right at every sample
     chunk = max(1, int(2_000_000 // max(len(nodes), 1)))  # bound the (samples, points, 3) arrays
-    for lo in range(0, len(use), chunk):
-        part = use[lo: lo + chunk]
-        all_pts, all_w = stems_at(g, nodes, counts, [y for y, _ in part], plant.stem_width, plant.wither_years)
+    for lo_i in range(0, len(use), chunk):
+        part = use[lo_i: lo_i + chunk]
+        part_years = [y for y, _ in part]
+        all_pts, all_w = stems_at(g, nodes, counts, part_years, plant.stem_width, plant.wither_years)
+        all_c = stem_colors(g, nodes, part_years, plant.wither_years)
         all_pts = all_pts.astype(np.float32)
         all_w = all_w.astype(np.float32)
         for i, (year, tc) in enumerate(part):
             p_samples.add(tc, all_pts[i])
             w_samples.add(tc, all_w[i])
+            c_samples.add(tc, all_c[i])
+            half = float(all_w[i].max()) * 0.5 if len(all_w[i]) else 0.0
+            extents[tc] = np.stack([all_pts[i].min(axis=0) - half, all_pts[i].max(axis=0) + half])
+    ext_times = sorted(set(p_samples.times) | set(w_samples.times))
+    for tc in ext_times:
+        layer.SetTimeSample(ext_attr.path, tc, vec3f_array(extents[tc]))
+    if ext_times:  # read at the default time (a single sample is not time-varying): the last state
+        ext_attr.default = vec3f_array(extents[ext_times[-1]])
     stats["samples"] += p_samples.count
     stats["curves"] += len(counts)
     stats["points"] += len(nodes)
@@ -238,9 +268,9 @@ def _write_leaves(layer, path, g, leaves, sel, plant, years, timecodes, mats, st
     spec = _spec(layer, path, "PointInstancer")
     protos = []
     _spec(layer, f"{path}/Prototypes", "Scope")
-    for v in range(PROTOTYPES):
+    for v in range(2 * PROTOTYPES):  # green shapes, then the same shapes dry
         ppath = f"{path}/Prototypes/Leaf_{v}"
-        pts, fcounts, fidx = leaf_outline(v)
+        pts, fcounts, fidx = leaf_outline(v % PROTOTYPES)
         m = _spec(layer, ppath, "Mesh")
         _apply_api(m, "MaterialBindingAPI")
         _attr(m, "points", Sdf.ValueTypeNames.Point3fArray, vec3f_array(pts))
@@ -251,12 +281,12 @@ def _write_leaves(layer, path, g, leaves, sel, plant, years, timecodes, mats, st
         _attr(m, "doubleSided", Sdf.ValueTypeNames.Bool, True, uniform=True)
         _attr(m, "subdivisionScheme", Sdf.ValueTypeNames.Token, "none", uniform=True)
         _attr(m, "extent", Sdf.ValueTypeNames.Float3Array, vec3f_array(np.stack([pts.min(0), pts.max(0)])))
+        colour = LEAF_COLOR if v < PROTOTYPES else DEAD_LEAF_COLOR
         _attr(m, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray,
-              Vt.Vec3fArray([Gf.Vec3f(*LEAF_COLOR)]), interpolation="constant")
-        _rel(m, "material:binding", [f"{mats}/IvyLeaf"])
+              Vt.Vec3fArray([Gf.Vec3f(*colour)]), interpolation="constant")
+        _rel(m, "material:binding", [f"{mats}/IvyLeaf" if v < PROTOTYPES else f"{mats}/IvyLeafDry"])
         protos.append(ppath)
     _rel(spec, "prototypes", protos)
-    _attr(spec, "protoIndices", Sdf.ValueTypeNames.IntArray, int_array(leaves.proto[sel]))
     pos = leaves.pos[sel]
     _attr(spec, "positions", Sdf.ValueTypeNames.Point3fArray, vec3f_array(pos))
     quat = np.ascontiguousarray(leaves.quat[sel], np.float16)
@@ -266,12 +296,21 @@ def _write_leaves(layer, path, g, leaves, sel, plant, years, timecodes, mats, st
     _attr(spec, "extent", Sdf.ValueTypeNames.Float3Array,
           vec3f_array(np.stack([pos.min(axis=0) - pad, pos.max(axis=0) + pad])))
     sc_attr = _attr(spec, "scales", Sdf.ValueTypeNames.Float3Array)
-    doom = g.doom[leaves.node[sel]]
-    sub = Leaves(leaves.node[sel], pos, leaves.quat[sel], size, leaves.birth[sel], leaves.proto[sel])
+    pi_attr = _attr(spec, "protoIndices", Sdf.ValueTypeNames.IntArray, int_array(leaves.proto[sel]))
+    node = leaves.node[sel]
+    doom = g.doom[node]
+    fell = None if g.fell is None else g.fell[node]
+    hardy = None if leaves.hardy is None else leaves.hardy[sel]
+    sub = Leaves(node, pos, leaves.quat[sel], size, leaves.birth[sel], leaves.proto[sel], hardy)
     samples = _Samples(layer, sc_attr.path, vec3f_array)
+    kinds = _Samples(layer, pi_attr.path, int_array)
     settled = _settled(sub.birth, doom, LEAF_GROW_YEARS, plant.wither_years)
+    browns = bool(np.isfinite(doom).any())
     for year, tc in _years_until(years, timecodes, settled):
-        s = np.ascontiguousarray(np.repeat((size * leaf_scale(sub, doom, year, plant.wither_years))[:, None], 3, axis=1),
-                                 np.float32)
+        s = np.ascontiguousarray(np.repeat((size * leaf_scale(sub, doom, year, plant.wither_years, fell))[:, None],
+                                           3, axis=1), np.float32)
         samples.add(tc, s)
+        if browns:  # only plants that lose a stem get time-sampled prototypes
+            kinds.add(tc, np.where(leaf_dead(doom, year, plant.wither_years), sub.proto + PROTOTYPES,
+                                   sub.proto).astype(np.int32))
     stats["leaves"] += len(sel)

@@ -19,7 +19,8 @@ The model (Luft, "Ivy Generator", 2007), as we implement it:
   ``size`` at a time.)
 * Each step a live branch sprouts a new branch with probability ``branching`` (times 0.3
   where the sprouting node does not cling) from one of its nodes, drawn towards the middle
-  of the branch; at most ``maxBranches`` branches per plant.
+  of the branch; at most ``maxBranches`` branches of a plant grow at once (one that stops
+  makes room for a new one).
 * A branch stops at ``maxLength`` of stem from the root.
 
 Time: a plant steps every ``size / speed`` years from its start year. Growth runs in epochs
@@ -142,6 +143,7 @@ class GrowthResult:
     truncated: bool = False
     timings: dict = field(default_factory=dict)
     epochs: int = 0
+    fell: np.ndarray | None = None  # (n,) year the node's own support falls (inf: never, or floating)
 
     @property
     def count(self) -> int:
@@ -298,6 +300,8 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
             break
 
     order = np.lexsort((nodes.view("k"), nodes.view("branch")))
+    sup = nodes.view("support")[order]
+    fell = np.where(sup >= 0, geometry.break_year[np.maximum(sup, 0)] if len(geometry.break_year) else np.inf, np.inf)
     timings["total"] = _time.perf_counter() - t_all
     timings["cpu"] = _time.process_time() - c_all
     return GrowthResult(
@@ -306,7 +310,7 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         normal=nodes.view("normal")[order], doom=nodes.view("doom")[order], path=nodes.view("path")[order],
         floating=nodes.view("floating")[order], support=nodes.view("support")[order],
         branch_plant=branch_plant.view("plant").copy(), branch_local=branch_plant.view("local").copy(),
-        truncated=truncated, timings=timings, epochs=n_epochs)
+        truncated=truncated, timings=timings, epochs=n_epochs, fell=fell)
 
 
 def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, clearance, up,
@@ -387,8 +391,11 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
         grown = {k: v[live] for k, v in grown.items()}
         birth = birth[live]
 
+    live = np.bincount(grown["plant"], minlength=plants.count)
+    if rest is not None:
+        live += np.bincount(rest["plant"], minlength=plants.count)
     sprouts = _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_plant,
-                      branch_count, birth, up, to_light)
+                      branch_count, live, birth, up, to_light)
     parts = ([rest] if rest is not None else []) + [grown] + ([sprouts] if sprouts else [])
     if len(parts) == 1:
         return grown
@@ -403,7 +410,7 @@ def _sorted(t):
 
 
 def _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_plant, branch_count,
-            birth, up, to_light):
+            live, birth, up, to_light):
     """New branches sprouting from live branches (Luft: more in the middle of a branch)."""
     m = len(grown["plant"])
     if m == 0:
@@ -425,13 +432,15 @@ def _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_pl
     if not ok.any():
         return None
     cand = np.nonzero(ok)[0]
-    # at most max_branches per plant: keep the first candidates of each plant (branch order)
+    # at most max_branches growing at once per plant: keep the first candidates of each
+    # plant (branch order); a branch that stops (its support fell, it reached maxLength)
+    # leaves room for a new one, so a plant keeps taking what still stands
     order = np.argsort(p[cand], kind="stable")
     cand = cand[order]
     pc = p[cand]
     starts = np.searchsorted(pc, pc, side="left")
     rank = np.arange(len(cand)) - starts
-    cand = cand[rank < (plants.max_branches[pc] - branch_count[pc])]
+    cand = cand[rank < (plants.max_branches[pc] - live[pc])]
     if not len(cand):
         return None
     cand = np.sort(cand)

@@ -16,7 +16,12 @@ from ruinkit_ivy.growth import GrowthResult, hash_uniform, hash_unit_vectors
 
 LEAF_DELAY_YEARS = 0.5
 LEAF_GROW_YEARS = 1.0
-PROTOTYPES = 3
+PROTOTYPES = 3  # green leaf shapes; the same shapes browned follow them (index + PROTOTYPES)
+#: a cut-off stem (its support stands, something nearer the root fell) dies back where it is:
+#: it thins to this fraction of its width and browns; this share of its leaves stays on, dry
+DEAD_WIDTH = 0.45
+DEAD_LEAF_KEEP = 0.3
+DEAD_LEAF_SIZE = 0.75
 
 
 @dataclass(frozen=True)
@@ -31,6 +36,7 @@ class Leaves:
     size: np.ndarray
     birth: np.ndarray
     proto: np.ndarray
+    hardy: np.ndarray | None = None  # (l,) bool: stays on (dry) when its stem dies back
 
 
 def place_leaves(g: GrowthResult, seeds: np.ndarray, density: np.ndarray, leaf_len: np.ndarray,
@@ -71,7 +77,8 @@ def place_leaves(g: GrowthResult, seeds: np.ndarray, density: np.ndarray, leaf_l
     pos = g.pos[node] + out * (0.15 * size)[:, None] + jitter * (0.25 * size)[:, None]
     birth = g.birth[node] + LEAF_DELAY_YEARS * (0.5 + hash_uniform(s, key_a, key_b, 17))
     proto = np.minimum((hash_uniform(s, key_a, key_b, 18) * PROTOTYPES).astype(np.int64), PROTOTYPES - 1)
-    return Leaves(node, pos, quat, size, birth, proto)
+    hardy = hash_uniform(s, key_a, key_b, 19) < DEAD_LEAF_KEEP
+    return Leaves(node, pos, quat, size, birth, proto, hardy)
 
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
@@ -96,13 +103,36 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1)[:, None]
 
 
-def leaf_scale(leaves: Leaves, doom: np.ndarray, year: float, wither_years: float) -> np.ndarray:
-    """(l,) scale factor at ``year``: 0 before opening, grows to 1, withers after doom."""
+def leaf_scale(leaves: Leaves, doom: np.ndarray, year: float, wither_years: float,
+               fell: np.ndarray | None = None) -> np.ndarray:
+    """(l,) scale factor at ``year``: 0 before opening, grows to 1; after its stem dies back
+    (``doom``) most leaves drop and the hardy ones shrink a little and stay, dry; a leaf
+    whose own support falls (``fell``) goes with it."""
     grow = np.clip((year - leaves.birth) / LEAF_GROW_YEARS, 0.0, 1.0)
-    return grow * wither(doom, year, wither_years)
+    w = wither(doom, year, wither_years)
+    hardy = leaves.hardy if leaves.hardy is not None else np.zeros(len(grow), bool)
+    after = np.where(hardy, DEAD_LEAF_SIZE + (1.0 - DEAD_LEAF_SIZE) * w, w)
+    if fell is not None:
+        after = after * wither(fell, year, wither_years)
+    return grow * after
 
 
-def wither(doom: np.ndarray, year: float, wither_years: float) -> np.ndarray:
+def leaf_dead(doom: np.ndarray, year: float, wither_years: float) -> np.ndarray:
+    """(l,) bool: the leaf has browned (half way through its stem's dying back)."""
+    return year >= doom + 0.5 * wither_years
+
+
+def stem_factor(doom: np.ndarray, fell: np.ndarray | None, years, wither_years: float) -> np.ndarray:
+    """Width factor of stem nodes: 1 while alive; a cut-off stem thins to ``DEAD_WIDTH``
+    over ``wither_years`` and stays; a stem on a support that falls goes to 0 with it.
+    doom, fell : (n,); years : (s, 1). Returns (s, n)."""
+    f = DEAD_WIDTH + (1.0 - DEAD_WIDTH) * wither(doom[None, :], years, wither_years)
+    if fell is not None:
+        f = f * wither(fell[None, :], years, wither_years)
+    return f
+
+
+def wither(doom: np.ndarray, year, wither_years: float) -> np.ndarray:
     """1 while the support stands, falling to 0 over ``wither_years`` after it falls."""
     return np.clip(1.0 - (year - doom) / max(wither_years, 1e-9), 0.0, 1.0)
 

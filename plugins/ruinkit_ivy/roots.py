@@ -57,14 +57,16 @@ def wall_foot_candidates(triangles: np.ndarray, up: np.ndarray, height: float, s
 
 
 def place_roots(triangles: np.ndarray, index, up: np.ndarray, count: int, *,
-                height: float, offset: float, spacing: float, reach: float, rng) -> np.ndarray:
-    """Up to ``count`` root positions at the foot of the outer walls of one building.
+                height: float, offset: float, spacing: float, reach: float, rng,
+                per_length: float = 0.0) -> np.ndarray:
+    """Up to ``count`` root positions at the foot of the outer walls of one building; with
+    ``count`` = 0, ``per_length`` roots per unit length of outer wall foot (at least one).
 
     triangles : (t, 3, 3) the building's triangles; index: every standing triangle of the
     scene. Returns (r, 3).
     """
     points, normals = wall_foot_candidates(triangles, up, height, spacing)
-    if not len(points) or count <= 0:
+    if not len(points) or (count <= 0 and per_length <= 0):
         return np.zeros((0, 3))
     # horizontal outward direction on each side of the face
     horiz = normals - (normals @ up)[:, None] * up
@@ -82,6 +84,8 @@ def place_roots(triangles: np.ndarray, index, up: np.ndarray, count: int, *,
     score = side_free[np.arange(half), pick]
     pos = np.where((pick == 0)[:, None], starts[:half], starts[half:])
     good = score >= 0.999 * reach
+    if count <= 0:  # by density: the outer foot is about one candidate per spacing
+        count = max(1, int(round(per_length * spacing * max(int(good.sum()), 1))))
     if good.sum() < count:  # crowded scene: take the most open candidates
         good = score >= np.sort(score)[::-1][min(count, half) - 1]
         good &= score > 4 * offset
