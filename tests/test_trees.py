@@ -11,7 +11,8 @@ import ruinkit
 from pxr import Gf, Usd, UsdGeom, UsdShade, Vt
 from ruinkit.errors import RuinkitError
 from ruinkit_trees import TreesProcessor
-from ruinkit_trees.growth import plant_scale, tree_scale
+from ruinkit_trees.growth import plant_height, tree_scale
+from ruinkit_trees.measure import plants_at, rubble_cover, surface_under
 from test_moss_scenes import box_faces
 
 PROCS = {"trees": TreesProcessor}
@@ -48,6 +49,15 @@ def write_garden(path: Path, up: str = "Z", fractured: bool = False) -> Path:
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
     _mesh(stage, "/World/Ground", [(-15, -15, 0), (15, -15, 0), (15, 15, 0), (-15, 15, 0)], [4], [0, 1, 2, 3])
+    # an asphalt street along the south edge (a ground prim by its name) and an intact
+    # cottage with a pitched roof: no plant on either, but along the street's edges and cracks
+    _mesh(stage, "/World/Street", [(-15, -15, 0.01), (15, -15, 0.01), (15, -10, 0.01), (-15, -10, 0.01)],
+          [4], [0, 1, 2, 3])
+    UsdGeom.Xform.Define(stage, "/World/Farmhouse")
+    _box(stage, "/World/Farmhouse/Walls", (-14, -8, 0), (-9, -4, 2.5))
+    _mesh(stage, "/World/Farmhouse/Roof", [(-14.3, -8.3, 2.5), (-8.7, -8.3, 2.5), (-8.7, -6, 4.5), (-14.3, -6, 4.5),
+                                        (-8.7, -3.7, 2.5), (-14.3, -3.7, 2.5)],
+          [4, 4], [0, 1, 2, 3, 3, 2, 4, 5])
     UsdGeom.Xform.Define(stage, "/World/House")
     for i, (lo, hi) in enumerate(WALLS[:4]):
         _box(stage, f"/World/House/Wall_{i}", lo, hi)
@@ -108,8 +118,9 @@ def test_growth_curves():
     assert s[0] == 1 and (np.diff(s) >= 0).all() and s[-1] <= 1.8 and s[-1] > 1.75
     np.testing.assert_allclose((s[1] - s[0]), 0.05, rtol=0.05)
     np.testing.assert_array_equal(tree_scale(y, 0.05, 1.0), 1.0)
-    p = plant_scale(y, np.array([10.0, 50.0]), np.array([2.0, 0.3]), np.array([5.0, 2.0]))
-    assert (p[y <= 10, 0] == 0).all() and p[-1, 0] == 2.0 and (np.diff(p, axis=0) >= 0).all()
+    h = plant_height(y - 10.0, 18.0, 0.035, 1.3)  # a birch born in year 10
+    assert (h[y <= 10] == 0).all() and (np.diff(h) >= 0).all() and h[-1] < 18.0
+    assert 8.0 < plant_height(45.0, 18.0, 0.035, 1.3) < 15.0  # a 45-year-old birch
 
 
 # ---------------------------------------------------------------- trees
@@ -143,7 +154,7 @@ def test_tree_growth_can_be_turned_off(tmp_path):
     run_trees(scene, out, growTrees=False)
     stage = Usd.Stage.Open(str(out))
     assert not stage.GetPrimAtPath("/World/Tree_A").GetAttribute("xformOp:scale:trees")
-    assert stage.GetPrimAtPath("/World/RuinVegetation/Ground")
+    assert stage.GetPrimAtPath("/World/RuinVegetation/Meadow")
 
 
 def test_per_prim_growth_disabled(tmp_path):
@@ -168,54 +179,114 @@ def test_y_up_trees_keep_their_base(tmp_path):
     lo0, hi0 = world_box(stage, "/World/Oak_B", 0.0)
     lo1, hi1 = world_box(stage, "/World/Oak_B", stage.GetEndTimeCode())
     assert abs(lo1[1] - lo0[1]) < 1e-4 and (hi1[1] - lo1[1]) > 1.2 * (hi0[1] - lo0[1])
-    pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/RuinVegetation/Ground"))
-    world = np.asarray(pi.GetPositionsAttr().Get()) @ np.array(
-        UsdGeom.Xformable(pi.GetPrim()).ComputeLocalToWorldTransform(0))[:3, :3]
-    np.testing.assert_allclose(world[:, 1], 0.0, atol=1e-4)  # on the ground, which is at y = 0
+    plants = plants_at(stage, stage.GetEndTimeCode())
+    soil = plants.substrate == "soil"
+    assert soil.sum() > 100
+    np.testing.assert_allclose(plants.points[soil, 1], 0.0, atol=1e-4)  # on the ground, which is at y = 0
+    # and upright: each tree stands on y = 0 and rises along Y to its height
+    pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/RuinVegetation/Trees"))
+    end = stage.GetEndTimeCode()
+    bound = UsdGeom.BBoxCache(end, ["default"]).ComputePointInstanceWorldBounds(
+        pi, list(range(len(pi.GetProtoIndicesAttr().Get()))))
+    lo = np.array([np.array(b.ComputeAlignedRange().GetMin()) for b in bound])
+    hi = np.array([np.array(b.ComputeAlignedRange().GetMax()) for b in bound])
+    h = np.asarray(pi.GetScalesAttr().Get(end))[:, 1]
+    grown = h > 1.0
+    assert grown.any()
+    np.testing.assert_allclose(lo[grown, 1], 0.0, atol=0.05 * h[grown].max())
+    np.testing.assert_allclose(hi[grown, 1], h[grown], rtol=0.08)
 
 
 # ---------------------------------------------------------------- vegetation
+
+LAYERS = ("Meadow", "Shrubs", "Trees")
+
 
 def _instances(stage, path):
     pi = UsdGeom.PointInstancer(stage.GetPrimAtPath(path))
     pos = np.asarray(pi.GetPositionsAttr().Get())
     times = pi.GetScalesAttr().GetTimeSamples()
-    scales = np.array([np.asarray(pi.GetScalesAttr().Get(t))[:, 0] for t in times])
+    scales = np.array([np.asarray(pi.GetScalesAttr().Get(t))[:, 2] for t in times])
     return pi, pos, np.asarray(times), scales
 
 
-def test_vegetation_appears_and_grows_with_a_constant_count(garden_run, assert_valid_usd):
+def test_succession_layers_species_and_prototypes(garden_run, assert_valid_usd):
     _, out = garden_run
     stage = Usd.Stage.Open(str(out))
     assert_valid_usd(stage)
-    pi, pos, times, scales = _instances(stage, "/World/RuinVegetation/Ground")
-    assert len(pos) > 200
-    assert scales.shape == (len(times), len(pos))
-    assert (scales[0] == 0).all()  # nothing at year 0
-    assert (np.diff(scales, axis=0) >= 0).all()
-    assert (scales[-1] > 0).mean() > 0.9
-    counts = [(s > 0).sum() for s in scales]
-    assert counts[0] == 0 and counts[-1] > counts[len(counts) // 2] > 0  # appearing over time
-    assert len(pi.GetProtoIndicesAttr().Get()) == len(pos) == len(pi.GetOrientationsAttr().Get())
-    assert set(np.asarray(pi.GetProtoIndicesAttr().Get())) == {0, 1, 2}
-    protos = pi.GetPrototypesRel().GetTargets()
-    assert [p.name for p in protos] == ["Grass", "Bush", "Sapling"]
-    for p in protos:
-        mesh = UsdGeom.Mesh(stage.GetPrimAtPath(p))
-        assert len(mesh.GetPointsAttr().Get()) > 3
-        assert UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()[0]
+    births, species = {}, set()
+    for name in LAYERS:
+        pi, pos, times, scales = _instances(stage, f"/World/RuinVegetation/{name}")
+        assert len(pos) > 5, name
+        assert scales.shape == (len(times), len(pos))
+        assert (scales[0] == 0).all()  # nothing at year 0
+        assert (np.diff(scales, axis=0) >= -1e-6).all()  # plants only grow
+        assert len(pi.GetProtoIndicesAttr().Get()) == len(pos) == len(pi.GetOrientationsAttr().Get())
+        births[name] = np.asarray(pi.GetPrim().GetAttribute("ruin:vegetation:birthYear").Get())
+        protos = pi.GetPrototypesRel().GetTargets()
+        used = {protos[i].name.rsplit("_", 1)[0] for i in pi.GetProtoIndicesAttr().Get()}
+        species |= used
+        variants = {protos[i].name for i in pi.GetProtoIndicesAttr().Get()}
+        assert len(variants) > len(used)  # several looks per species
+        for p in protos:  # small meshes with outward, face-varying normals and a material
+            mesh = UsdGeom.Mesh(stage.GetPrimAtPath(p))
+            pts = np.asarray(mesh.GetPointsAttr().Get())
+            counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get())
+            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get())
+            normals = np.asarray(mesh.GetNormalsAttr().Get())
+            assert mesh.GetNormalsInterpolation() == UsdGeom.Tokens.faceVarying and len(normals) == len(idx)
+            np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+            start = 0
+            for c in counts:  # each face's normal agrees with its winding
+                a, b, d = pts[idx[start]], pts[idx[start + 1]], pts[idx[start + 2]]
+                wind = np.cross(b - a, d - a)
+                if np.linalg.norm(wind) > 1e-9:
+                    assert wind @ normals[start] > 0
+                start += c
+            assert UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()[0]
+    assert len(species) >= 4 and {"Meadow", "Shrub", "Birch"} <= species
+    # succession: meadow first, then shrubs, then trees
+    assert np.median(births["Meadow"]) < np.median(births["Shrubs"]) < np.median(births["Trees"])
+    # heights that match real growth: the tallest pioneers (birch, willow) 8-15 m at year 50
+    plants = plants_at(stage, stage.GetEndTimeCode())
+    pioneers = np.isin(plants.species, ("Birch", "Willow"))
+    assert pioneers.any() and 8.0 <= plants.height[pioneers].max() <= 15.0
+    assert plants.height[plants.species == "Meadow"].max() < 1.0
 
 
-def test_no_plant_inside_a_wall(garden_run):
+def test_no_plant_inside_a_wall_on_a_roof_or_on_intact_asphalt(garden_run):
     _, out = garden_run
     stage = Usd.Stage.Open(str(out))
-    _, pos, _, scales = _instances(stage, "/World/RuinVegetation/Ground")
-    for lo, hi in WALLS:
+    plants = plants_at(stage, stage.GetEndTimeCode())
+    pos = plants.points
+    for lo, hi in WALLS + [((-14, -8, 0), (-9, -4, 2.5))]:
         lo, hi = np.array(lo, float), np.array(hi, float)
-        inside = ((pos[:, :2] > lo[:2] - 0.2) & (pos[:, :2] < hi[:2] + 0.2)).all(axis=1)
+        inside = ((pos[:, :2] > lo[:2] - 0.02) & (pos[:, :2] < hi[:2] + 0.02)).all(axis=1)
         assert not inside.any(), (lo, hi, pos[inside][:3])
+    on, _ = surface_under(stage, pos, stage.GetEndTimeCode())
+    assert not any(p and p.startswith("/World/Farmhouse") for p in on)  # nothing on the intact roof
     courtyard = ((np.abs(pos[:, 0]) < 4.3) & (np.abs(pos[:, 1]) < 4.3)).sum()
-    assert courtyard > 30  # the open ground inside the house greens up
+    assert courtyard > 30  # the open ground inside the roofless house greens up
+    # the street: plants only within edgeWidth of its edges or on a crack
+    street = np.array([p == "/World/Street" for p in on])
+    assert street.sum() > 5
+    edge = np.minimum.reduce([pos[:, 0] + 15, 15 - pos[:, 0], pos[:, 1] + 15, -10 - pos[:, 1]])
+    cracks = UsdGeom.BasisCurves(stage.GetPrimAtPath("/World/RuinVegetation/Cracks"))
+    crack_pts = np.asarray(cracks.GetPointsAttr().Get())
+    assert len(crack_pts) > 4 and np.array(cracks.GetWidthsAttr().Get(0)).max() == 0  # cracks open over time
+    seg_a, seg_b = crack_pts[:-1], crack_pts[1:]
+    counts = np.asarray(cracks.GetCurveVertexCountsAttr().Get())
+    real = np.ones(len(seg_a), bool)
+    real[np.cumsum(counts)[:-1] - 1] = False
+    seg_a, seg_b = seg_a[real], seg_b[real]
+    for p, e in zip(pos[street], edge[street]):
+        if e <= 0.35 + 1e-6:
+            continue
+        d = seg_b - seg_a
+        t = np.clip(np.einsum("ij,ij->i", p - seg_a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-12), 0, 1)
+        dist = np.linalg.norm((seg_a + d * t[:, None] - p)[:, :2], axis=1).min()
+        assert dist <= 0.061, (p, e, dist)
+    assert (edge[street] > 0.35 + 1e-6).any()  # some grow in the cracks, not only at the edge
 
 
 def test_density_parameter(tmp_path):
@@ -224,33 +295,37 @@ def test_density_parameter(tmp_path):
     for d in (0.5, 2.0):
         out = tmp_path / f"o{d}" / "g.ruin.usda"
         run_trees(scene, out, density=d, growTrees=False)
-        counts.append(len(_instances(Usd.Stage.Open(str(out)), "/World/RuinVegetation/Ground")[1]))
+        counts.append(len(_instances(Usd.Stage.Open(str(out)), "/World/RuinVegetation/Meadow")[1]))
     assert 3.0 < counts[1] / counts[0] < 5.0
 
 
 def test_plants_take_rubble_and_the_ground_a_wall_stood_on_only_after_it_fell(tmp_path):
     scene = write_garden(tmp_path / "s" / "g.usda", fractured=True)
     out = tmp_path / "o" / "g.ruin.usda"
-    run_trees(scene, out, density=3.0)
+    run_trees(scene, out)
     stage = Usd.Stage.Open(str(out))
-    pi, pos, times, scales = _instances(stage, "/World/RuinVegetation/Ground")
-    birth = np.asarray(pi.GetPrim().GetAttribute("ruin:vegetation:birthYear").Get())
+    end = stage.GetEndTimeCode()
+    plants = plants_at(stage, end)
+    pos, birth = plants.points, plants.birth
     lo, hi = np.array(WALLS[4][0], float), np.array(WALLS[4][1], float)
     footprint = ((pos[:, :2] > lo[:2]) & (pos[:, :2] < hi[:2])).all(axis=1)
     assert footprint.sum() > 10  # the block's old footprint greens up...
     assert (birth[footprint] > 10).all()  # ...only after the block fell in year 10
-    years = times / stage.GetEndTimeCode() * YEARS
-    assert (scales[years <= 10][:, footprint] == 0).all()
-    # rubble: plants on the fallen block's top, born after it settled
-    rp, rpos, rtimes, rscales = _instances(stage, "/World/RuinVegetation/Rubble")
-    rbirth = np.asarray(rp.GetPrim().GetAttribute("ruin:vegetation:birthYear").Get())
-    assert len(rpos) > 5 and (rbirth >= 10).all()
-    top = world_box(stage, "/World/House/Block_fragments/frag_0000", stage.GetEndTimeCode())[1][2]
-    np.testing.assert_allclose(rpos[:, 2], top, atol=1e-3)
-    # and no ground plant under the fallen block
-    lo1, hi1 = world_box(stage, "/World/House/Block_fragments/frag_0000", stage.GetEndTimeCode())
-    under = ((pos[:, :2] > lo1[:2]) & (pos[:, :2] < hi1[:2])).all(axis=1)
+    early = plants_at(stage, end * 10.0 / YEARS)
+    assert (early.height[footprint] == 0).all()
+    # rubble: plants on the fallen block's top, born after it settled (2 years)
+    rubble = plants.substrate == "rubble"
+    assert rubble.sum() > 5 and (birth[rubble] >= 12).all()
+    top = world_box(stage, "/World/House/Block_fragments/frag_0000", end)[1][2]
+    np.testing.assert_allclose(pos[rubble, 2], top, atol=1e-3)
+    # no ground plant under the fallen block
+    lo1, hi1 = world_box(stage, "/World/House/Block_fragments/frag_0000", end)
+    under = ((pos[:, :2] > lo1[:2]) & (pos[:, :2] < hi1[:2])).all(axis=1) & ~rubble
     assert not under.any()
+    # at least half the heap's area (as seen from the sky) is covered by year 50
+    area, cover = rubble_cover(stage, end, end)
+    assert 20.0 < area < 28.0  # the block's 4 m x 6 m top
+    assert cover >= 0.5, cover
 
 
 def test_same_seed_same_bytes(tmp_path):
@@ -297,5 +372,6 @@ def test_dry_run_describes_without_writing(tmp_path):
     result = ruinkit.apply(scene, None, dry_run=True,
                            processors={"trees": TreesProcessor, "moss": MossProcessor})
     assert "trees: 2 tree(s) grow" in result.plan
-    assert any(line.startswith("moss: 5 mesh(es)") for line in result.plan)
+    assert any(line.startswith("moss: 7 mesh(es)") for line in result.plan)
+    assert "trees: vegetation on 2 ground prim(s) and rubble" in result.plan
     assert not (tmp_path / "s" / "g_layers").exists()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 #: Growth defaults per species: (relative scale gained per year at the start, largest scale).
@@ -15,13 +17,55 @@ SPECIES = {
     "shrub": (0.05, 1.5),
 }
 
-#: New plants: (name, final height in metres (min, max), years to grow to it, share on ground,
-#: share on rubble).
-PLANTS = (
-    ("Grass", (0.2, 0.45), 2.0, 0.60, 0.45),
-    ("Bush", (0.5, 1.2), 6.0, 0.28, 0.35),
-    ("Sapling", (1.5, 3.5), 15.0, 0.12, 0.20),
+@dataclass(frozen=True)
+class Species:
+    """A kind of new plant. Heights follow Chapman-Richards, ``h = H (1 - exp(-k a))^c`` for
+    age ``a`` (years), with ``H`` drawn per plant in ``height``; ``width`` is crown width over
+    height (drawn per plant). ``delay`` (min, max) is how many years after a site opens up
+    the plant arrives (succession: meadow first, then shrubs, pioneers, slower trees);
+    ``substrates`` the share of sites of each substrate this species takes."""
+
+    name: str
+    layer: str  # "meadow", "shrub" or "tree": one site of each layer holds one plant
+    height: tuple[float, float]  # asymptotic height H in metres (min, max)
+    k: float
+    c: float
+    width: tuple[float, float]
+    delay: tuple[float, float]
+    tilt: float  # largest lean from the vertical (radians)
+    pioneer: bool = False
+
+
+SPECIES_TABLE = (
+    Species("Meadow", "meadow", (0.35, 0.8), 0.9, 1.0, (1.2, 2.6), (1.0, 6.0), 0.0),
+    Species("Shrub", "shrub", (1.6, 3.6), 0.22, 1.2, (0.7, 1.1), (3.0, 20.0), 0.05),
+    Species("Birch", "tree", (14.0, 19.0), 0.035, 1.3, (0.32, 0.45), (4.0, 25.0), 0.06, pioneer=True),
+    Species("Willow", "tree", (8.0, 12.0), 0.06, 1.2, (0.55, 0.8), (4.0, 22.0), 0.05, pioneer=True),
+    Species("Maple", "tree", (20.0, 25.0), 0.02, 1.4, (0.6, 0.8), (15.0, 40.0), 0.03),
 )
+SPECIES_INDEX = {s.name: i for i, s in enumerate(SPECIES_TABLE)}
+#: prototype variants per species (``<Name>_0``, ``<Name>_1``: shape and colour)
+VARIANTS = 2
+
+#: sites per square metre of each layer on each substrate, and which species of the layer
+#: take them (shares). Substrates: soil, rubble, floor (a floor open to the sky), edge
+#: (a hard surface along its edge or a crack). Hard surfaces elsewhere and roofs get none.
+LAYER_DENSITY = {
+    "meadow": {"soil": 1.0, "rubble": 1.2, "floor": 0.8, "edge": 2.5},
+    "shrub": {"soil": 0.04, "rubble": 0.12, "floor": 0.08, "edge": 0.05},
+    "tree": {"soil": 0.012, "rubble": 0.03, "floor": 0.02, "edge": 0.01},
+}
+TREE_SHARES = {  # (Birch, Willow, Maple)
+    "soil": (0.45, 0.25, 0.30), "rubble": (0.6, 0.3, 0.1), "floor": (0.65, 0.35, 0.0), "edge": (0.8, 0.2, 0.0),
+}
+#: a floor farther than this above the lowest ground carries meadow and shrubs, no trees
+TREE_FLOOR_HEIGHT = 1.5
+
+
+def plant_height(age: np.ndarray, h_max: np.ndarray, k: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Chapman-Richards height at ``age`` (0 before birth); arrays broadcast."""
+    a = np.maximum(np.asarray(age, dtype=np.float64), 0.0)
+    return h_max * (1.0 - np.exp(-k * a)) ** c
 
 
 def species_of(name: str, authored: str | None) -> str:
@@ -46,16 +90,6 @@ def tree_scale(years: np.ndarray, rate: float, max_scale: float) -> np.ndarray:
     if room <= 0 or rate <= 0:
         return np.ones_like(years)
     return 1.0 + room * (1.0 - np.exp(-float(rate) * years / room))
-
-
-def plant_scale(years: np.ndarray, birth: np.ndarray, size: np.ndarray, grow_years: np.ndarray) -> np.ndarray:
-    """Size of each new plant at each year: 0 until its birth, then a smoothstep up to ``size``.
-
-    years : (k,); birth, size, grow_years : (n,). Returns (k, n) float.
-    """
-    t = (np.asarray(years, dtype=np.float64)[:, None] - birth[None, :]) / np.maximum(grow_years[None, :], 1e-6)
-    t = np.clip(t, 0.0, 1.0)
-    return size[None, :] * t * t * (3.0 - 2.0 * t)
 
 
 def sample_on_triangles(tris: np.ndarray, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

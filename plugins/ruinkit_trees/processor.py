@@ -12,10 +12,11 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from ruinkit import Param, Processor, tokens
 from ruinkit.arrays import transform_points, world_matrix
 from ruinkit.errors import RuinkitError
-from ruinkit.scene import visible_meshes
+from ruinkit.scene import name_tokens, part_role
 from ruinkit.params import nearest_authored
 from ruinkit_trees import growth as G
-from ruinkit_trees.prototypes import BUILDERS
+from ruinkit_trees import sites as S
+from ruinkit_trees.prototypes import BUILDERS, face_normals
 
 PIVOT_OP = "xformOp:translate:treesPivot"
 SCALE_OP = "xformOp:scale:trees"
@@ -23,12 +24,15 @@ RATE_ATTR = "ruin:growth:rate"
 MAX_ATTR = "ruin:growth:maxScale"
 SPECIES_ATTR = "ruin:growth:species"
 SETTLE_YEARS = 2.0  # a fallen fragment is taken as lying still this long after it breaks
-RUBBLE_FACING = 0.6  # rubble faces at least this up-facing (cos) carry plants
-GROUND_FACING = 0.8
+MOVED_M = 0.2  # a broken fragment whose rest pose is this far (metres) from where it stood is rubble
+CRACK_M = 0.06  # plants on a hard surface within this of a crack line
+#: words of a material, GeomSubset or prim name that make ground hard: (asphalt-like, paving-like)
+HARD_WORDS = (("asphalt", "road", "street", "tarmac", "parking", "highway", "lane"),
+              ("paving", "pavement", "sidewalk", "concrete", "kerb", "curb", "plaza", "cobble", "tile", "stone"))
 
 
 class TreesProcessor(Processor):
-    """Trees grow over the years; grass, bushes and saplings take the ground and the rubble back."""
+    """Trees grow over the years; meadow, shrubs and trees take the ground and the rubble back by succession."""
 
     name = "trees"
     version = "1"
@@ -41,16 +45,21 @@ class TreesProcessor(Processor):
               "prim nor its species says.", min=0, max=10),
         Param("maxScale", float, 2.0, "Largest scale a tree reaches, when neither the prim nor its "
               "species says.", min=1, max=100),
-        Param("vegetation", bool, True, "Grow new vegetation on open ground and rubble."),
-        Param("density", float, 0.3, "New plants per square metre of open ground at full takeover "
-              "(per ground prim: ruin:growth:vegetationDensity).", min=0, max=100,
+        Param("vegetation", bool, True, "Grow new vegetation: meadow, shrubs and trees by succession."),
+        Param("density", float, 1.0, "Multiplier on the number of new plants per square metre of open "
+              "ground (per ground prim: ruin:growth:vegetationDensity).", min=0, max=100,
               schema_attr="ruin:growth:vegetationDensity"),
-        Param("rubbleDensity", float, 2.0, "New plants per square metre of rubble top.", min=0, max=100),
-        Param("onset", float, 2.0, "Year the first new plants appear.", min=0),
-        Param("takeoverYears", float, 30.0, "Years over which new plants keep appearing.", min=0.01),
-        Param("clearance", float, 0.25, "No new plant closer than this (metres) to a standing wall.",
+        Param("rubbleDensity", float, 1.0, "Multiplier on the number of new plants per square metre of "
+              "rubble and roofless floors.", min=0, max=100),
+        Param("onset", float, 0.0, "Years added before anything grows on a site that has opened.", min=0),
+        Param("succession", float, 1.0, "Multiplier on the years each species waits after a site opens "
+              "(meadow 1-6, shrubs 3-20, pioneers 4-25, maples 15-40).", min=0.01, max=100),
+        Param("clearance", float, 0.25, "No new shrub or tree closer than this (metres) to a standing wall.",
               min=0),
-        Param("maxInstances", int, 20000, "Most new plants per instancer (ground, rubble).", min=1),
+        Param("edgeWidth", float, 0.35, "Plants on asphalt and paving only within this (metres) of their "
+              "edge, or on a crack.", min=0),
+        Param("crackDensity", float, 0.03, "Cracks per square metre of asphalt and paving.", min=0, max=10),
+        Param("maxInstances", int, 20000, "Most new plants per instancer (meadow, shrubs, trees).", min=1),
         Param("sampleYears", float, 2.0, "Years between time samples.", min=0.01),
     )
 
@@ -66,16 +75,16 @@ class TreesProcessor(Processor):
             years = np.append(years, tl.years)
         codes = [round(float(tl.timecode(y)), 6) for y in years]
         trees = _plan_trees(ctx, years) if ctx.params["growTrees"] else []
-        veg = _plan_vegetation(ctx, years) if ctx.params["vegetation"] else []
-        root = _root_path(ctx.stage) if veg else None
+        veg, crack_lines = _plan_vegetation(ctx, years) if ctx.params["vegetation"] else ([], [])
+        root = _root_path(ctx.stage) if veg or crack_lines else None
         # instancer positions are in the root prim's space (read now: no Usd calls in the block)
-        to_root = np.linalg.inv(world_matrix(ctx.stage.GetPrimAtPath(root), Usd.TimeCode(0.0))) if veg else None
+        to_root = np.linalg.inv(world_matrix(ctx.stage.GetPrimAtPath(root), Usd.TimeCode(0.0))) if root else None
         with Sdf.ChangeBlock():
             for plan in trees:
                 _write_tree(ctx.layer, plan, codes)
-            if veg:
+            if root:
                 _write_vegetation(ctx.layer, root, to_root, ctx.scene.up_index, ctx.scene.meters_per_unit or 1.0,
-                                  veg, codes)
+                                  veg, crack_lines, years, codes)
 
 
 # ----------------------------------------------------------------------------- trees
@@ -148,33 +157,43 @@ def _write_tree(layer, plan: _TreePlan, codes) -> None:
 
 # ----------------------------------------------------------------------------- vegetation
 
-def _fan(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+def _fan(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fan triangles (t, 3) of every face and the face each comes from (t,)."""
     counts = np.asarray(counts, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else np.zeros(0, np.int64)
     ntri = np.maximum(counts - 2, 0)
     if not ntri.sum():
-        return np.zeros((0, 3), np.int64)
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
     face = np.repeat(np.arange(len(counts)), ntri)
     k = np.arange(int(ntri.sum())) - np.repeat(np.cumsum(ntri) - ntri, ntri)
     s = starts[face]
-    return np.asarray(indices, dtype=np.int64)[np.stack([s, s + k + 1, s + k + 2], axis=1)]
+    return np.asarray(indices, dtype=np.int64)[np.stack([s, s + k + 1, s + k + 2], axis=1)], face
 
 
-def _world_triangles(prim: Usd.Prim, time: Usd.TimeCode) -> np.ndarray:
-    """World-space triangles (t, 3, 3) of a mesh, oriented outwards for right-handed meshes."""
+@dataclass
+class _MeshData:
+    points: np.ndarray  # world (v, 3)
+    counts: np.ndarray
+    indices: np.ndarray
+    tris: np.ndarray  # world (t, 3, 3), outward for right-handed meshes
+    face: np.ndarray  # (t,) face of each triangle
+
+
+def _read_mesh(prim: Usd.Prim, time: Usd.TimeCode, cache: UsdGeom.XformCache) -> _MeshData | None:
     mesh = UsdGeom.Mesh(prim)
     pts = np.asarray(mesh.GetPointsAttr().Get(time) or [], dtype=np.float64).reshape(-1, 3)
     counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], dtype=np.int64)
     idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], dtype=np.int64)
     if counts.sum() != len(idx) or (len(idx) and (idx.min() < 0 or idx.max() >= len(pts))) or (counts < 0).any():
         raise RuinkitError(f"{prim.GetPath()}: faceVertexCounts/faceVertexIndices do not match its points")
-    tris = _fan(counts, idx)
-    if not len(tris):
-        return np.zeros((0, 3, 3))
-    m = world_matrix(prim, time)
-    out = transform_points(pts, m)[tris]
+    tri_idx, face = _fan(counts, idx)
+    if not len(tri_idx):
+        return None
+    m = np.array(cache.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4)
+    world = transform_points(pts, m)
+    tris = world[tri_idx]
     flip = (mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded) != (np.linalg.det(m[:3, :3]) < 0)
-    return out[:, ::-1] if flip else out
+    return _MeshData(world, counts, idx, tris[:, ::-1] if flip else tris, face)
 
 
 def _break_year(prim: Usd.Prim) -> float:
@@ -186,192 +205,342 @@ def _break_year(prim: Usd.Prim) -> float:
     return np.inf
 
 
-class _Obstacles:
-    """Triangles with the year each stops (standing walls) or starts (fallen rubble) being
-    there, in one Embree scene; rays skip triangles absent at the year asked."""
-
-    def __init__(self, tris: np.ndarray, since: np.ndarray, until: np.ndarray):
-        from embreex import rtcore_scene as rtcs
-        from embreex.mesh_construction import TriangleMesh
-
-        self.count = len(tris)
-        self.since, self.until = since, until
-        self.normals = G.triangle_normals(tris) if len(tris) else np.zeros((0, 3))
-        self.scene = rtcs.EmbreeScene()
-        if self.count:
-            self._mesh = TriangleMesh(self.scene, np.ascontiguousarray(tris, dtype=np.float32))
-
-    def first_hit(self, origins, dirs, max_dist: float, years) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(hit (r,) bool, distance (r,), triangle (r,)) of the first triangle present at each
-        ray's year within ``max_dist``."""
-        r = len(origins)
-        hit = np.zeros(r, dtype=bool)
-        dist = np.full(r, np.inf)
-        tri = np.full(r, -1, dtype=np.int64)
-        if not self.count or not r:
-            return hit, dist, tri
-        o = np.array(origins, dtype=np.float64)
-        travelled = np.zeros(r)
-        todo = np.arange(r)
-        for _ in range(16):
-            if not len(todo):
-                break
-            res = self.scene.run(np.ascontiguousarray(o[todo], dtype=np.float32),
-                                 np.ascontiguousarray(dirs[todo], dtype=np.float32),
-                                 dists=np.ascontiguousarray(np.maximum(max_dist - travelled[todo], 0), dtype=np.float32),
-                                 output=1)
-            prim = np.asarray(res["primID"], dtype=np.int64)
-            tfar = np.asarray(res["tfar"], dtype=np.float64)
-            got = prim >= 0
-            idx, p = todo[got], prim[got]
-            yr = years[idx]
-            present = (self.since[p] <= yr) & (yr < self.until[p])
-            done = idx[present]
-            hit[done] = True
-            dist[done] = travelled[done] + tfar[got][present]
-            tri[done] = p[present]
-            again = idx[~present]  # an absent triangle: go on past it
-            step = tfar[got][~present] + 1e-4
-            o[again] += dirs[again] * step[:, None]
-            travelled[again] += step
-            todo = again
-        return hit, dist, tri
+def _hard_class(names) -> int:
+    """0 asphalt-like, 1 paving-like, -1 soft, from the words of the names given."""
+    words = set()
+    for n in names:
+        if n:
+            words.update(name_tokens(str(n)))
+    for cls, group in enumerate(HARD_WORDS):
+        if any(w in words or w + "s" in words for w in group):
+            return cls
+    return -1
 
 
-def _plan_vegetation(ctx, years: np.ndarray) -> list[dict]:
-    stage, params, tl = ctx.stage, ctx.params, ctx.timeline
-    up_i = ctx.scene.up_index
-    up = np.eye(3)[up_i]
-    mpu = ctx.scene.meters_per_unit or 1.0
-    t0, t_end = Usd.TimeCode(0.0), Usd.TimeCode(tl.end)
-    # obstacles: standing building geometry (until it breaks) and fallen fragments at rest
-    standing, rubble = [], []
-    for b in ctx.scene.buildings:
-        root = stage.GetPrimAtPath(b.path)
-        if not root or not root.IsActive():
-            continue
-        for prim in visible_meshes(root):
-            by = _break_year(prim)
-            tris0 = _world_triangles(prim, t0)
-            if not len(tris0):
-                continue
-            standing.append((tris0, 0.0, by))
-            if np.isfinite(by):
-                tris1 = _world_triangles(prim, t_end)
-                if not np.allclose(tris0, tris1, atol=1e-6):
-                    settle = min(by + SETTLE_YEARS, tl.years)
-                    rubble.append((str(prim.GetPath()), tris1, by, settle))
-    walls = _obstacles(standing)
-    # where rubble will lie, no plant at any time (it would be crushed, or poke through)
-    heaps = _obstacles([(t, 0.0, np.inf) for _, t, _, _ in rubble])
-    groups = []
-    if ctx.scene.ground:
-        cand = []
-        for path in ctx.scene.ground:
-            prim = stage.GetPrimAtPath(path)
-            if not prim:
-                continue
-            for mesh in visible_meshes(prim) if not prim.IsA(UsdGeom.Mesh) else [prim]:
-                tris = _world_triangles(mesh, t0)
-                if not len(tris):
-                    continue
-                tris = tris[G.triangle_normals(tris) @ up >= GROUND_FACING]
-                area_m2 = G.triangle_areas(tris).sum() * mpu * mpu
-                density = float(ctx.param_for(mesh, "density"))
-                n = int(min(params["maxInstances"], round(density * area_m2)))
-                rng = ctx.rng("ground:" + str(mesh.GetPath()))
-                pts, _ = G.sample_on_triangles(tris, n, rng)
-                birth = params["onset"] + params["takeoverYears"] * rng.random(len(pts))
-                cand.append((pts, birth, rng))
-        if cand:
-            groups.append(("Ground", cand, 0))
-    if rubble:
-        cand = []
-        for path, tris, by, settle in rubble:
-            top = tris[G.triangle_normals(tris) @ up >= RUBBLE_FACING]
-            area_m2 = G.triangle_areas(top).sum() * mpu * mpu
-            rng = ctx.rng("rubble:" + path)
-            n = int(rng.poisson(params["rubbleDensity"] * area_m2))
-            pts, _ = G.sample_on_triangles(top, n, rng)
-            start = max(settle, params["onset"])
-            birth = start + 0.5 * params["takeoverYears"] * rng.random(len(pts))
-            cand.append((pts, birth, rng))
-        groups.append(("Rubble", cand, 1))
-    out = []
-    for name, cand, share_col in groups:
-        pts = np.concatenate([c[0] for c in cand]) if cand else np.zeros((0, 3))
-        birth = np.concatenate([c[1] for c in cand]) if cand else np.zeros(0)
-        rngs = [c[2] for c in cand]
-        sizes = [len(c[0]) for c in cand]
-        if len(pts) > params["maxInstances"]:
-            keep = np.sort(ctx.rng(name + ":cap").choice(len(pts), params["maxInstances"], replace=False))
-        else:
-            keep = np.arange(len(pts))
-        # species, size, growth time and yaw, drawn from each source's own generator
-        proto, size, grow, yaw = [], [], [], []
-        shares = np.array([p[3 + share_col] for p in G.PLANTS])
-        for rng, k in zip(rngs, sizes):
-            kind = rng.choice(len(G.PLANTS), size=k, p=shares / shares.sum())
-            lo = np.array([G.PLANTS[j][1][0] for j in kind])
-            hi = np.array([G.PLANTS[j][1][1] for j in kind])
-            proto.append(kind)
-            size.append(lo + (hi - lo) * rng.random(k))
-            grow.append(np.array([G.PLANTS[j][2] for j in kind]) * (0.7 + 0.6 * rng.random(k)))
-            yaw.append(rng.uniform(0, 2 * np.pi, k))
-        proto, size, grow, yaw = (np.concatenate(a)[keep] if a else np.zeros(0) for a in (proto, size, grow, yaw))
-        pts, birth = pts[keep], birth[keep]
-        ok = _clear_of_walls(walls, pts, birth, up, mpu, params["clearance"], size)
-        ok &= _clear_of_walls(heaps, pts, birth, up, mpu, 0.0, size)
-        pts, birth, proto, size, grow, yaw = (a[ok] for a in (pts, birth, proto, size, grow, yaw))
-        if not len(pts):
-            continue  # never an empty instancer
-        order = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
-        pts, birth, proto, size, grow, yaw = (a[order] for a in (pts, birth, proto, size, grow, yaw))
-        scales = G.plant_scale(years, birth, size / mpu, grow)  # (k, n) in scene units
-        out.append({"name": name, "points": pts, "proto": proto.astype(np.int32), "yaw": yaw,
-                    "scales": scales, "birth": birth})
+def _ground_face_classes(prim: Usd.Prim, n_faces: int) -> np.ndarray:
+    """Per face: 0 asphalt-like, 1 paving-like, -1 soft (soil), from the names of the prim,
+    its ancestors, its material and the GeomSubsets that bind materials to its faces."""
+    from pxr import UsdShade
+
+    binding = UsdShade.MaterialBindingAPI(prim)
+    names = [p.name for p in prim.GetPath().GetPrefixes()[1:]]
+    mat = binding.ComputeBoundMaterial()[0]
+    base = _hard_class(names + ([mat.GetPrim().GetName()] if mat else []))
+    out = np.full(n_faces, base, dtype=np.int64)
+    for subset in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim)):
+        idx = np.asarray(subset.GetIndicesAttr().Get() or [], dtype=np.int64)
+        idx = idx[(idx >= 0) & (idx < n_faces)]
+        smat = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
+        out[idx] = _hard_class([subset.GetPrim().GetName()] + ([smat.GetPrim().GetName()] if smat else []))
     return out
 
 
-def _obstacles(items) -> _Obstacles:
-    if not items:
-        return _Obstacles(np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0))
-    tris = np.concatenate([t for t, _, _ in items])
-    since = np.concatenate([np.full(len(t), s, dtype=np.float64) for t, s, _ in items])
-    until = np.concatenate([np.full(len(t), u, dtype=np.float64) for t, _, u in items])
-    return _Obstacles(tris, since, until)
+def _meshes(root: Usd.Prim, skip: tuple[str, ...]) -> list[Usd.Prim]:
+    """Visible, active Mesh prims under ``root`` (instance proxies included), not under a
+    PointInstancer or a path of ``skip``."""
+    out = []
+    it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
+    for p in it:
+        path = str(p.GetPath())
+        if any(path == s or path.startswith(s + "/") for s in skip):
+            it.PruneChildren()
+            continue
+        img = UsdGeom.Imageable(p)
+        if img and (img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy)
+                    or img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible):
+            it.PruneChildren()
+            continue
+        if p.IsA(UsdGeom.PointInstancer):
+            it.PruneChildren()
+            continue
+        if p.IsA(UsdGeom.Mesh):
+            out.append(p)
+    return out
 
 
-def _clear_of_walls(obs: _Obstacles, pts, birth, up, mpu, clearance_m, size_m) -> np.ndarray:
-    """Which plants stand clear of every wall and fragment present at their birth year:
-    not inside one (the first surface straight up is not a back face), nothing just above
-    them, and no wall within ``clearance`` around them (8 directions at 0.1 m and 0.5 m)."""
+def _scene_surfaces(ctx):
+    """Every triangle that plants may stand on or must keep clear of, with the years it is
+    there and what it is; the hard ground's edges and cracks. Read with Usd, outside any
+    change block."""
+    stage, tl = ctx.stage, ctx.timeline
+    up = np.eye(3)[ctx.scene.up_index]
+    mpu = ctx.scene.meters_per_unit or 1.0
+    t0, t_end = Usd.TimeCode(0.0), Usd.TimeCode(tl.end)
+    c0, c_end = UsdGeom.XformCache(t0), UsdGeom.XformCache(t_end)
+    tris, since, until, kind, mult, site = [], [], [], [], [], []
+    a, b = S.horizontal_frame(up)
+    edge_pts, crack_lines = [], []
+    root = _root_path(stage)
+    skip = (f"{root}/RuinVegetation", f"{root}/Ivy")
+    building_paths = [bd.path for bd in ctx.scene.buildings]
+    ground_paths = list(ctx.scene.ground)
+    for path in ground_paths:
+        prim = stage.GetPrimAtPath(path)
+        if not prim or not prim.IsActive():
+            continue
+        for mesh in _meshes(prim, skip):
+            data = _read_mesh(mesh, t0, c0)
+            if data is None:
+                continue
+            cls = _ground_face_classes(mesh, len(data.counts))
+            tri_cls = cls[data.face]
+            tris.append(data.tris)
+            since.append(np.zeros(len(data.tris)))
+            until.append(np.full(len(data.tris), np.inf))
+            kind.append(np.where(tri_cls >= 0, S.HARD, S.SOIL))
+            mult.append(np.full(len(data.tris), float(ctx.param_for(mesh, "density"))))
+            site.append(np.ones(len(data.tris), dtype=bool))
+            if (cls >= 0).any():
+                segs = S.hard_edges(cls, data.counts, data.indices, data.points)
+                edge_pts.append(S.sample_segments(segs, 0.1 / mpu, a, b))
+                hard = data.tris[tri_cls >= 0]
+                lines = S.cracks(hard, up, ctx.params["crackDensity"], mpu, ctx.rng("cracks:" + str(mesh.GetPath())))
+                crack_lines += lines
+    for path in building_paths:
+        broot = stage.GetPrimAtPath(path)
+        if not broot or not broot.IsActive():
+            continue
+        roles = {}
+        for bd in ctx.scene.buildings:
+            if bd.path == path:
+                roles = {p.path: p.role for p in bd.parts}
+        for prim in _meshes(broot, skip):
+            src = prim.GetAttribute(tokens.FRAGMENT_SOURCE)
+            src_path = str(src.Get()) if src and src.HasAuthoredValue() else str(prim.GetPath())
+            role = roles.get(src_path) or part_role(prim, path)
+            k = S.ROOF if role == "roof" else S.FLOOR if role in ("floor", "stairs") else S.OTHER
+            by = _break_year(prim)
+            d0 = _read_mesh(prim, t0, c0)
+            if d0 is None:
+                continue
+            tris.append(d0.tris)
+            since.append(np.zeros(len(d0.tris)))
+            until.append(np.full(len(d0.tris), by))
+            kind.append(np.full(len(d0.tris), k))
+            mult.append(np.ones(len(d0.tris)))
+            site.append(np.ones(len(d0.tris), dtype=bool))
+            if np.isfinite(by):
+                d1 = _read_mesh(prim, t_end, c_end)
+                if d1 is not None and np.abs(d1.tris - d0.tris).max() * mpu > MOVED_M:
+                    tris.append(d1.tris)
+                    since.append(np.full(len(d1.tris), min(by + SETTLE_YEARS, tl.years)))
+                    until.append(np.full(len(d1.tris), np.inf))
+                    kind.append(np.full(len(d1.tris), S.RUBBLE))
+                    mult.append(np.full(len(d1.tris), float(ctx.params["rubbleDensity"])))
+                    site.append(np.zeros(len(d1.tris), dtype=bool))
+    # everything else that stands: props, the scene's trees, anything not yet listed
+    taken = tuple(ground_paths + building_paths) + skip
+    for prim in _meshes(stage.GetPseudoRoot(), taken):
+        d0 = _read_mesh(prim, t0, c0)
+        if d0 is None:
+            continue
+        tris.append(d0.tris)
+        since.append(np.zeros(len(d0.tris)))
+        until.append(np.full(len(d0.tris), np.inf))
+        kind.append(np.full(len(d0.tris), S.OTHER))
+        mult.append(np.ones(len(d0.tris)))
+        site.append(np.zeros(len(d0.tris), dtype=bool))
+    if not tris:
+        return None
+    cat = np.concatenate
+    edges = cat(edge_pts) if edge_pts else np.zeros((0, 2))
+    crack2 = cat([S.sample_segments(np.stack([l[:-1], l[1:]], axis=1), 0.03 / mpu, a, b) for l in crack_lines]) \
+        if crack_lines else np.zeros((0, 2))
+    return dict(tris=cat(tris), since=cat(since), until=cat(until), kind=cat(kind).astype(np.int64),
+                mult=cat(mult), site=cat(site), edges=edges, crack_points=crack2, cracks=crack_lines)
+
+
+def _plan_vegetation(ctx, years: np.ndarray):
+    """The new plants of each layer (meadow, shrubs, trees) and the crack lines."""
+    from scipy.spatial import cKDTree
+
+    params, tl = ctx.params, ctx.timeline
+    up = np.eye(3)[ctx.scene.up_index]
+    mpu = ctx.scene.meters_per_unit or 1.0
+    surf = _scene_surfaces(ctx)
+    if surf is None:
+        return [], []
+    obs = S.Obstacles(surf["tris"], surf["since"], surf["until"])
+    solid_sel = ~np.isin(surf["kind"], (S.SOIL, S.HARD))
+    solid = S.Obstacles(surf["tris"][solid_sel], surf["since"][solid_sel], surf["until"][solid_sel])
+    kind = surf["kind"]
+    # the box plants may grow in: the ground and the buildings as they stand at first (rubble
+    # that a simulation threw off the map is not a place to look for plants)
+    box_pts = surf["tris"][surf["site"]].reshape(-1, 3)
+    if not len(box_pts):
+        return [], surf["cracks"]
+    lo, hi = box_pts.min(axis=0), box_pts.max(axis=0)
+    ground = np.isin(kind, (S.SOIL, S.HARD))
+    ground_level = float((surf["tris"][ground].reshape(-1, 3) @ up).min()) if ground.any() else float((lo @ up))
+    a, b = S.horizontal_frame(up)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    area_m2 = float(np.ptp(corners @ a) * np.ptp(corners @ b)) * mpu * mpu
+    edge_tree = cKDTree(surf["edges"]) if len(surf["edges"]) else None
+    crack_tree = cKDTree(surf["crack_points"]) if len(surf["crack_points"]) else None
+    end = float(tl.years)
+    out = []
+    for layer in ("meadow", "shrub", "tree"):
+        dens = G.LAYER_DENSITY[layer]
+        top = max(dens.values()) * max(1.0, float(params["density"]), float(params["rubbleDensity"]))
+        rng = ctx.rng("vegetation:" + layer)
+        # at most a few candidates per instance kept (a guard for vast scenes)
+        n = int(min(rng.poisson(top * area_m2), 8 * params["maxInstances"]))
+        sites = S.drop_sites(obs, kind, lo, hi, up, n, end, rng, mpu, edge_tree, crack_tree,
+                             params["edgeWidth"], CRACK_M, ground_level)
+        if not len(sites.points):
+            continue
+        # keep each at its substrate's density (times the multipliers), patchy for shrubs
+        _, _, tri = obs.first_hit(sites.points + up * (0.01 / mpu), -up, 0.05 / mpu, sites.opens)
+        m = np.where(tri >= 0, surf["mult"][np.maximum(tri, 0)], 1.0)
+        want = np.array([dens[S.SUBSTRATES[i]] for i in sites.substrate]) * m
+        if layer == "shrub":
+            want *= 2.0 * S.noise(np.stack([sites.points @ a, sites.points @ b], axis=1), 12.0, mpu, rng) ** 2
+        elif layer == "meadow":
+            want *= 0.6 + 0.8 * S.noise(np.stack([sites.points @ a, sites.points @ b], axis=1), 6.0, mpu, rng)
+        keep = rng.random(len(sites.points)) < want / top
+        if layer == "tree":
+            keep &= ~((sites.substrate == S.SUBSTRATES.index("floor")) & (sites.height > G.TREE_FLOOR_HEIGHT))
+        sites = sites.take(keep)
+        if not len(sites.points):
+            continue
+        plants = _species_for(layer, sites, rng, params)
+        plants["birth"] = np.maximum(plants["birth"], 0.0)
+        alive = plants["birth"] < end
+        sites, plants = sites.take(alive), {k: v[alive] for k, v in plants.items()}
+        if not len(sites.points):
+            continue
+        ok = _clear(solid, sites.points, plants, layer, up, mpu, params["clearance"])
+        sites, plants = sites.take(ok), {k: v[ok] for k, v in plants.items()}
+        if layer == "tree" and len(sites.points):
+            ok = _spaced(sites.points, plants["birth"], 2.5 / mpu)
+            sites, plants = sites.take(ok), {k: v[ok] for k, v in plants.items()}
+        if len(sites.points) > params["maxInstances"]:
+            sel = np.sort(ctx.rng(layer + ":cap").choice(len(sites.points), params["maxInstances"], replace=False))
+            sites, plants = sites.take(sel), {k: v[sel] for k, v in plants.items()}
+        if not len(sites.points):
+            continue
+        order = np.lexsort((sites.points[:, 2], sites.points[:, 1], sites.points[:, 0]))
+        sites, plants = sites.take(order), {k: v[order] for k, v in plants.items()}
+        sp = plants["species"]
+        age = years[:, None] - plants["birth"][None, :]
+        h = G.plant_height(age, plants["hmax"][None, :], plants["k"][None, :], plants["c"][None, :])
+        h = np.where(age > 0, h, 0.0)
+        w = h * plants["width"][None, :]
+        w = np.minimum(w, plants["wcap"][None, :])
+        names = [G.SPECIES_TABLE[i].name for i in sorted(set(sp.tolist()))]
+        proto_names = [f"{nm}_{v}" for nm in names for v in range(G.VARIANTS)]
+        local = {G.SPECIES_INDEX[nm]: j for j, nm in enumerate(names)}
+        proto = np.array([local[s_] * G.VARIANTS for s_ in sp], dtype=np.int32) + plants["variant"].astype(np.int32)
+        out.append({"name": {"meadow": "Meadow", "shrub": "Shrubs", "tree": "Trees"}[layer],
+                    "points": sites.points, "proto": proto, "protos": proto_names,
+                    "quat": plants["quat"], "height": h / mpu, "width": w / mpu,
+                    "birth": plants["birth"], "substrate": sites.substrate})
+    return out, surf["cracks"]
+
+
+def _species_for(layer: str, sites: S.Sites, rng, params) -> dict:
+    """Species, size, shape and birth year of the plant on each site."""
+    n = len(sites.points)
+    if layer == "meadow":
+        sp = np.full(n, G.SPECIES_INDEX["Meadow"])
+    elif layer == "shrub":
+        sp = np.full(n, G.SPECIES_INDEX["Shrub"])
+    else:
+        names = ("Birch", "Willow", "Maple")
+        sp = np.empty(n, dtype=np.int64)
+        u = rng.random(n)
+        for i in range(n):
+            shares = np.cumsum(G.TREE_SHARES[S.SUBSTRATES[sites.substrate[i]]])
+            sp[i] = G.SPECIES_INDEX[names[int(np.searchsorted(shares / shares[-1], u[i], side="right"))]]
+    table = G.SPECIES_TABLE
+    lo = np.array([table[s].height[0] for s in sp])
+    hi = np.array([table[s].height[1] for s in sp])
+    hmax = lo + (hi - lo) * rng.random(n)
+    wlo = np.array([table[s].width[0] for s in sp])
+    whi = np.array([table[s].width[1] for s in sp])
+    width = wlo + (whi - wlo) * rng.random(n)
+    dlo = np.array([table[s].delay[0] for s in sp])
+    dhi = np.array([table[s].delay[1] for s in sp])
+    # a fallen heap or a floor needs a little soil first; an asphalt edge a little longer
+    extra = np.array([0.0, 2.0, 3.0, 1.0])[sites.substrate]
+    birth = sites.opens + params["onset"] + params["succession"] * (dlo + (dhi - dlo) * rng.random(n) + extra)
+    edge = sites.substrate == S.SUBSTRATES.index("edge")
+    wcap = np.where(edge & (layer != "tree"), 2.0 * params["edgeWidth"], np.inf)
+    hmax = np.where(edge & (layer == "tree"), hmax * 0.8, hmax)  # stunted in a crack
+    yaw = rng.uniform(0, 2 * np.pi, n)
+    tilt = np.array([table[s].tilt for s in sp]) * rng.random(n)
+    tilt_dir = rng.uniform(0, 2 * np.pi, n)
+    return {"species": sp, "hmax": hmax, "k": np.array([table[s].k for s in sp]),
+            "c": np.array([table[s].c for s in sp]), "width": width, "wcap": wcap, "birth": birth,
+            "variant": rng.integers(0, G.VARIANTS, n), "quat": _quats(yaw, tilt, tilt_dir)}
+
+
+def _quats(yaw, tilt, tilt_dir) -> np.ndarray:
+    """(n, 4) w, x, y, z in the prototypes' Z-up frame: a turn about Z, then a lean by
+    ``tilt`` about a horizontal axis at ``tilt_dir``."""
+    qz = np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], axis=1)
+    ax = np.stack([np.cos(tilt_dir), np.sin(tilt_dir), np.zeros_like(yaw)], axis=1)
+    qt = np.concatenate([np.cos(tilt / 2)[:, None], ax * np.sin(tilt / 2)[:, None]], axis=1)
+    w1, v1 = qt[:, 0], qt[:, 1:]
+    w2, v2 = qz[:, 0], qz[:, 1:]
+    w = w1 * w2 - np.einsum("ij,ij->i", v1, v2)
+    v = w1[:, None] * v2 + w2[:, None] * v1 + np.cross(v1, v2)
+    return np.concatenate([w[:, None], v], axis=1)
+
+
+def _clear(obs: S.Obstacles, pts, plants, layer, up, mpu, clearance_m) -> np.ndarray:
+    """Which plants stand clear of every wall and fragment there at their birth: not inside
+    one (the first surface straight up is not a back face), and no wall within the clearance
+    around the stem (8 directions at 0.1 m and 0.5 m); a tree also keeps its crown clear."""
     n = len(pts)
     ok = np.ones(n, dtype=bool)
     if not n or not obs.count:
         return ok
-    eps = 0.02 / mpu
-    base = pts + up * eps
-    far = 1e4 / mpu
-    hit, dist, tri = obs.first_hit(base, np.repeat(up[None], n, axis=0), far, birth)
+    birth = plants["birth"]
+    base = pts + up * (0.02 / mpu)
+    hit, dist, tri = obs.first_hit(base, up, 1e5 / mpu, birth)
     back = np.zeros(n, dtype=bool)
     back[hit] = obs.normals[tri[hit]] @ up > 0  # leaving a solid: we were inside it
     ok &= ~back
-    ok &= ~(hit & (dist < np.maximum(size_m, 0.3) / mpu))  # something just above
-    clearance = clearance_m / mpu
-    if clearance > 0:
-        helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
-        a = np.cross(up, helper)
-        a /= np.linalg.norm(a)
-        b = np.cross(up, a)
+    h_final = plants["hmax"] * 0.9
+    ok &= ~(hit & (dist * mpu < np.minimum(h_final, 3.0)))  # something just above
+    reach = {"meadow": 0.05, "shrub": clearance_m, "tree": clearance_m}[layer]
+    a, b = S.horizontal_frame(up)
+    dirs = [np.cos(2 * np.pi * k / 8) * a + np.sin(2 * np.pi * k / 8) * b for k in range(8)]
+    if reach > 0:
         for h in (0.1, 0.5):
-            for k in range(8):
-                ang = 2 * np.pi * k / 8
-                d = np.cos(ang) * a + np.sin(ang) * b
-                o = pts + up * (h / mpu)
-                h_hit, _, _ = obs.first_hit(o, np.repeat(d[None], n, axis=0), clearance, birth)
-                ok &= ~h_hit
+            for d in dirs:
+                got, _, _ = obs.first_hit(pts + up * (h / mpu), d, reach / mpu, birth)
+                ok &= ~got
+    if layer == "tree":
+        crown = 0.3 * plants["width"] * h_final
+        for f in (0.5, 0.85):
+            for d in dirs:
+                got = _hit_within(obs, pts + up * (f * h_final / mpu)[:, None], d, crown / mpu, birth)
+                ok &= ~got
     return ok
+
+
+def _hit_within(obs: S.Obstacles, origins, d, reach, years) -> np.ndarray:
+    """Per-ray reach: (r,) whether a surface there at each ray's year is within ``reach`` (r,)."""
+    got, dist, _ = obs.first_hit(origins, d, float(np.max(reach)) if len(reach) else 0.0, years)
+    return got & (dist <= reach)
+
+
+def _spaced(pts, birth, spacing) -> np.ndarray:
+    """Trees at least ``spacing`` apart: the first born keeps its place."""
+    from scipy.spatial import cKDTree
+
+    order = np.argsort(birth, kind="stable")
+    tree = cKDTree(pts)
+    keep = np.zeros(len(pts), dtype=bool)
+    taken = np.zeros(len(pts), dtype=bool)
+    for i in order:
+        if taken[i]:
+            continue
+        keep[i] = True
+        taken[tree.query_ball_point(pts[i], spacing)] = True
+    return keep
 
 
 def _root_path(stage: Usd.Stage) -> str:
@@ -383,21 +552,26 @@ def _root_path(stage: Usd.Stage) -> str:
     raise RuinkitError("the stage has no root prim to hold the vegetation")
 
 
-def _yaw_quats(yaw: np.ndarray, up_i: int) -> Vt.QuathArray:
-    half = yaw / 2
-    q = np.zeros((len(yaw), 4))
-    q[:, 0] = np.cos(half)
-    q[:, 1 + up_i] = np.sin(half)
+def _quath(q_wxyz: np.ndarray, up_i: int) -> Vt.QuathArray:
+    """Quaternions from the prototypes' Z-up frame to the stage's (Y up: (x, y, z) -> (x, z, -y))."""
+    q = np.array(q_wxyz, dtype=np.float64)
+    if up_i == 1:
+        q = np.stack([q[:, 0], q[:, 1], q[:, 3], -q[:, 2]], axis=1)
     return Vt.QuathArray([Gf.Quath(float(w), Gf.Vec3h(float(x), float(y), float(z))) for w, x, y, z in q])
 
 
 def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, groups: list[dict],
-                      codes) -> None:
+                      cracks: list, years, codes) -> None:
     """Sdf only (called inside the change block). inv : (4, 4) world -> root prim space."""
     V = Sdf.ValueTypeNames
     holder = Sdf.CreatePrimInLayer(layer, f"{root}/RuinVegetation")
     holder.specifier = Sdf.SpecifierDef
     holder.typeName = "Xform"
+    if not np.allclose(inv, np.eye(4)):  # cancel the root's transform: plants stand in world space
+        op = Sdf.AttributeSpec(holder, "xformOp:transform", V.Matrix4d)
+        op.default = Gf.Matrix4d(inv.tolist())
+        Sdf.AttributeSpec(holder, "xformOpOrder", V.TokenArray, Sdf.VariabilityUniform).default = \
+            Vt.TokenArray(["xformOp:transform"])
     mat_path = f"{root}/RuinMaterials/Trees_Vegetation"
     _vegetation_material(layer, f"{root}/RuinMaterials", mat_path)
     for g in groups:
@@ -405,36 +579,83 @@ def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, 
         spec = Sdf.CreatePrimInLayer(layer, path)
         spec.specifier = Sdf.SpecifierDef
         spec.typeName = "PointInstancer"
-        protos = []
-        for name, builder in BUILDERS.items():
-            protos.append(_prototype(layer, f"{path}/Prototypes/{name}", builder, up_i, mpu, mat_path))
+        protos = [_prototype(layer, f"{path}/Prototypes/{name}", BUILDERS[name], up_i, mat_path)
+                  for name in g["protos"]]
         scope = layer.GetPrimAtPath(f"{path}/Prototypes")
         scope.specifier = Sdf.SpecifierDef
         scope.typeName = "Scope"
         rel = Sdf.RelationshipSpec(spec, "prototypes", False)
         rel.targetPathList.explicitItems = [Sdf.Path(p) for p in protos]
-        local = transform_points(g["points"], inv)
+        local = g["points"]  # world space (the holder cancels the root's transform)
         Sdf.AttributeSpec(spec, "positions", V.Point3fArray).default = Vt.Vec3fArray.FromNumpy(
             np.ascontiguousarray(local, dtype=np.float32))
         Sdf.AttributeSpec(spec, "protoIndices", V.IntArray).default = Vt.IntArray.FromNumpy(g["proto"])
-        Sdf.AttributeSpec(spec, "orientations", V.QuathArray).default = _yaw_quats(g["yaw"], up_i)
+        Sdf.AttributeSpec(spec, "orientations", V.QuathArray).default = _quath(g["quat"], up_i)
         sc = Sdf.AttributeSpec(spec, "scales", V.Float3Array)
-        for tc, row in zip(codes, g["scales"]):
-            layer.SetTimeSample(sc.path, tc, Vt.Vec3fArray.FromNumpy(
-                np.ascontiguousarray(np.repeat(row[:, None], 3, axis=1), dtype=np.float32)))
-        big = float(g["scales"].max())
+        h, w = g["height"], g["width"]
+        rows = [_row(h, w, i, up_i) for i in range(len(codes))]
+        for i, tc in enumerate(codes):
+            held = 0 < i < len(codes) - 1 and np.array_equal(rows[i], rows[i - 1]) \
+                and np.array_equal(rows[i], rows[i + 1])
+            if not held:  # a run of equal samples keeps its ends: USD holds the same values
+                layer.SetTimeSample(sc.path, tc, Vt.Vec3fArray.FromNumpy(rows[i]))
+        big = float(max(h.max(), w.max()))
         lo, hi = local.min(axis=0) - big, local.max(axis=0) + big
         Sdf.AttributeSpec(spec, "extent", V.Float3Array).default = Vt.Vec3fArray.FromNumpy(
             np.array([lo, hi], dtype=np.float32))
         Sdf.AttributeSpec(spec, "ruin:vegetation:birthYear", V.FloatArray).default = Vt.FloatArray.FromNumpy(
             np.ascontiguousarray(g["birth"], dtype=np.float32))
+        Sdf.AttributeSpec(spec, "ruin:vegetation:substrate", V.TokenArray).default = Vt.TokenArray(
+            [S.SUBSTRATES[i] for i in g["substrate"]])
+    if cracks:
+        _write_cracks(layer, f"{root}/RuinVegetation/Cracks", cracks, inv, mpu, years, codes)
 
 
-def _prototype(layer, path: str, builder, up_i: int, mpu: float, mat_path: str) -> str:
+def _row(h, w, i, up_i):
+    row = np.zeros((h.shape[1], 3), dtype=np.float32)
+    row[:, 0] = w[i]
+    row[:, 1 if up_i == 2 else 2] = w[i]
+    row[:, up_i] = h[i]
+    return row
+
+
+CRACK_WIDTH_M = 0.025
+CRACK_OPEN_YEARS = 20.0
+
+
+def _write_cracks(layer, path, lines, inv, mpu, years, codes) -> None:
+    """The cracks plants grow in, as dark linear curves lying on the asphalt; they open
+    (widen from 0) over the first ``CRACK_OPEN_YEARS``."""
+    V = Sdf.ValueTypeNames
+    spec = Sdf.CreatePrimInLayer(layer, path)
+    spec.specifier = Sdf.SpecifierDef
+    spec.typeName = "BasisCurves"
+    pts = np.concatenate(lines)
+    Sdf.AttributeSpec(spec, "type", V.Token, Sdf.VariabilityUniform).default = "linear"
+    Sdf.AttributeSpec(spec, "curveVertexCounts", V.IntArray).default = Vt.IntArray([len(l) for l in lines])
+    Sdf.AttributeSpec(spec, "points", V.Point3fArray).default = Vt.Vec3fArray.FromNumpy(
+        np.ascontiguousarray(pts, dtype=np.float32))
+    wattr = Sdf.AttributeSpec(spec, "widths", V.FloatArray)
+    wattr.SetInfo("interpolation", UsdGeom.Tokens.constant)
+    full = CRACK_WIDTH_M / mpu
+    open_year = min(CRACK_OPEN_YEARS, float(years[-1]))
+    for y, tc in ((0.0, codes[0]), (open_year, float(np.interp(open_year, years, codes)))):
+        layer.SetTimeSample(wattr.path, tc, Vt.FloatArray([float(full * min(1.0, y / max(open_year, 1e-9)))]))
+    dc = Sdf.AttributeSpec(spec, "primvars:displayColor", V.Color3fArray)
+    dc.default = Vt.Vec3fArray([Gf.Vec3f(0.07, 0.07, 0.06)])
+    dc.SetInfo("interpolation", UsdGeom.Tokens.constant)
+    pad = full
+    Sdf.AttributeSpec(spec, "extent", V.Float3Array).default = Vt.Vec3fArray.FromNumpy(
+        np.array([pts.min(axis=0) - pad, pts.max(axis=0) + pad], dtype=np.float32))
+
+
+def _prototype(layer, path: str, builder, up_i: int, mat_path: str) -> str:
     pts, counts, idx, cols = builder()
+    normals = face_normals(pts, counts, idx)
     if up_i == 1:  # built Z up: turn to Y up (x, y, z) -> (x, z, -y)
         pts = np.stack([pts[:, 0], pts[:, 2], -pts[:, 1]], axis=1)
-    # one unit tall: the instancer's scales carry the size in metres / metersPerUnit
+        normals = np.stack([normals[:, 0], normals[:, 2], -normals[:, 1]], axis=1)
+    # one unit tall and across: the instancer's scales carry the size in scene units
     V = Sdf.ValueTypeNames
     spec = Sdf.CreatePrimInLayer(layer, path)
     spec.specifier = Sdf.SpecifierDef
@@ -446,6 +667,9 @@ def _prototype(layer, path: str, builder, up_i: int, mpu: float, mat_path: str) 
         np.ascontiguousarray(counts, dtype=np.int32))
     Sdf.AttributeSpec(spec, "faceVertexIndices", V.IntArray).default = Vt.IntArray.FromNumpy(
         np.ascontiguousarray(idx, dtype=np.int32))
+    nattr = Sdf.AttributeSpec(spec, "normals", V.Normal3fArray)
+    nattr.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(normals, dtype=np.float32))
+    nattr.SetInfo("interpolation", UsdGeom.Tokens.faceVarying)
     Sdf.AttributeSpec(spec, "extent", V.Float3Array).default = Vt.Vec3fArray.FromNumpy(
         np.array([pts.min(axis=0), pts.max(axis=0)], dtype=np.float32))
     Sdf.AttributeSpec(spec, "subdivisionScheme", V.Token, Sdf.VariabilityUniform).default = "none"
@@ -456,8 +680,6 @@ def _prototype(layer, path: str, builder, up_i: int, mpu: float, mat_path: str) 
     rel = Sdf.RelationshipSpec(spec, "material:binding", False)
     rel.targetPathList.explicitItems = [Sdf.Path(mat_path)]
     return path
-
-
 def _vegetation_material(layer, scope_path: str, path: str) -> None:
     V = Sdf.ValueTypeNames
     scope = Sdf.CreatePrimInLayer(layer, scope_path)

@@ -1,0 +1,233 @@
+"""Where new plants can grow: the ruin seen from the sky, surface by surface, year by year.
+
+Pure numpy and Embree, no USD. The processor hands over every triangle of the scene with
+the years it is there (``since`` <= year < ``until``: standing walls until they break,
+fallen fragments from when they lie still) and what it is (:data:`KINDS`). Sites are drawn
+uniformly over the site's horizontal extent and dropped straight down onto what lies there
+at the last year; the surface a drop lands on decides what may grow:
+
+* ``soil`` (ground that is not paved), ``rubble`` (fallen fragments at rest) and ``floor``
+  (a building's floor) take plants;
+* ``hard`` ground (asphalt, paving) takes plants only within ``edge`` of its border with
+  other ground and along its cracks (:func:`cracks`);
+* roofs, walls, props and anything else take none.
+
+A site opens when the sky above it is clear: rays cast straight up at a year pass through
+what is not there that year, and a site blocked by a wall or roof opens in the year that
+falls (never, if it stands to the end).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ruinkit_trees import growth as G
+
+KINDS = ("soil", "hard", "rubble", "floor", "roof", "other")
+SOIL, HARD, RUBBLE, FLOOR, ROOF, OTHER = range(len(KINDS))
+#: the substrates plants grow on (see growth.LAYER_DENSITY)
+SUBSTRATES = ("soil", "rubble", "floor", "edge")
+
+
+class Obstacles:
+    """Triangles with the years they are there, in one Embree scene; rays pass through
+    triangles absent at the year asked."""
+
+    def __init__(self, tris: np.ndarray, since: np.ndarray, until: np.ndarray):
+        from embreex import rtcore_scene as rtcs
+        from embreex.mesh_construction import TriangleMesh
+
+        self.count = len(tris)
+        self.since, self.until = since, until
+        self.normals = G.triangle_normals(tris) if len(tris) else np.zeros((0, 3))
+        self.scene = rtcs.EmbreeScene()
+        if self.count:
+            self._mesh = TriangleMesh(self.scene, np.ascontiguousarray(tris, dtype=np.float32))
+
+    def first_hit(self, origins, dirs, max_dist: float, years) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(hit (r,) bool, distance (r,), triangle (r,)) of the first triangle present at
+        each ray's year within ``max_dist``."""
+        r = len(origins)
+        hit = np.zeros(r, dtype=bool)
+        dist = np.full(r, np.inf)
+        tri = np.full(r, -1, dtype=np.int64)
+        if not self.count or not r:
+            return hit, dist, tri
+        years = np.broadcast_to(np.asarray(years, dtype=np.float64), (r,))
+        dirs = np.broadcast_to(np.asarray(dirs, dtype=np.float64), (r, 3))
+        o = np.array(origins, dtype=np.float64)
+        travelled = np.zeros(r)
+        todo = np.arange(r)
+        for _ in range(32):
+            if not len(todo):
+                break
+            res = self.scene.run(np.ascontiguousarray(o[todo], dtype=np.float32),
+                                 np.ascontiguousarray(dirs[todo], dtype=np.float32),
+                                 dists=np.ascontiguousarray(np.maximum(max_dist - travelled[todo], 0), dtype=np.float32),
+                                 output=1)
+            prim = np.asarray(res["primID"], dtype=np.int64)
+            tfar = np.asarray(res["tfar"], dtype=np.float64)
+            got = prim >= 0
+            idx, p = todo[got], prim[got]
+            yr = years[idx]
+            present = (self.since[p] <= yr) & (yr < self.until[p])
+            done = idx[present]
+            hit[done] = True
+            dist[done] = travelled[done] + tfar[got][present]
+            tri[done] = p[present]
+            again = idx[~present]  # an absent triangle: go on past it
+            step = tfar[got][~present] + 1e-4
+            o[again] += dirs[again] * step[:, None]
+            travelled[again] += step
+            todo = again
+        return hit, dist, tri
+
+
+@dataclass
+class Sites:
+    """Candidate places for plants. points (n, 3) world; substrate (n,) index into
+    :data:`SUBSTRATES`; opens (n,) the year the site is open to the sky and there; height
+    (n,) above the lowest ground (metres)."""
+
+    points: np.ndarray
+    substrate: np.ndarray
+    opens: np.ndarray
+    height: np.ndarray
+
+    def take(self, keep) -> "Sites":
+        return Sites(self.points[keep], self.substrate[keep], self.opens[keep], self.height[keep])
+
+
+def horizontal_frame(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
+    a = np.cross(up, helper)
+    a /= np.linalg.norm(a)
+    return a, np.cross(up, a)
+
+
+def drop_sites(obs: Obstacles, kind: np.ndarray, lo: np.ndarray, hi: np.ndarray, up: np.ndarray,
+               count: int, end_year: float, rng: np.random.Generator, mpu: float,
+               edge_tree: cKDTree | None, crack_tree: cKDTree | None, edge_m: float, crack_m: float,
+               ground_level: float) -> Sites:
+    """``count`` sites drawn over the box ``lo``-``hi`` (world) and dropped onto what lies
+    there at ``end_year``; only those on a substrate are returned, with the year each opens."""
+    a, b = horizontal_frame(up)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    ca, cb, cu = corners @ a, corners @ b, corners @ up
+    u = rng.uniform(ca.min(), ca.max(), count)
+    v = rng.uniform(cb.min(), cb.max(), count)
+    top = cu.max() + 1.0 / mpu
+    origins = u[:, None] * a + v[:, None] * b + top * up
+    down = -up
+    hit, dist, tri = obs.first_hit(origins, down, (cu.max() - cu.min() + 2.0 / mpu), end_year)
+    pts = origins + down * dist[:, None]
+    k = np.where(hit, kind[np.maximum(tri, 0)], OTHER)
+    sub = np.full(count, -1, dtype=np.int64)
+    sub[k == SOIL] = SUBSTRATES.index("soil")
+    sub[k == RUBBLE] = SUBSTRATES.index("rubble")
+    sub[k == FLOOR] = SUBSTRATES.index("floor")
+    hard = np.nonzero(k == HARD)[0]
+    if len(hard):
+        plane = np.stack([pts[hard] @ a, pts[hard] @ b], axis=1)
+        near = np.zeros(len(hard), dtype=bool)
+        if edge_tree is not None:
+            near |= edge_tree.query(plane, distance_upper_bound=edge_m / mpu)[0] < np.inf
+        if crack_tree is not None:
+            near |= crack_tree.query(plane, distance_upper_bound=crack_m / mpu)[0] < np.inf
+        sub[hard[near]] = SUBSTRATES.index("edge")
+    # up-facing only (a drop that grazes a slope or lands on a sill edge is no site)
+    facing = np.zeros(count, dtype=bool)
+    facing[hit] = obs.normals[tri[hit]] @ up >= 0.6
+    keep = (sub >= 0) & facing
+    pts, sub, tri = pts[keep], sub[keep], tri[keep]
+    opens = open_sky_year(obs, pts, up, obs.since[tri], mpu)
+    ok = np.isfinite(opens) & (opens <= end_year)
+    height = (pts @ up - ground_level) * mpu
+    return Sites(pts[ok], sub[ok], opens[ok], height[ok])
+
+
+def open_sky_year(obs: Obstacles, pts: np.ndarray, up: np.ndarray, since: np.ndarray, mpu: float) -> np.ndarray:
+    """The first year from ``since`` on when nothing is straight above each point (inf:
+    never): each blocker found moves the year on to when it goes away."""
+    year = np.array(since, dtype=np.float64)
+    todo = np.arange(len(pts))
+    origins = pts + up * (0.02 / mpu)
+    for _ in range(16):
+        if not len(todo):
+            break
+        hit, _, tri = obs.first_hit(origins[todo], up, 1e5 / mpu, year[todo])
+        blocked = todo[hit]
+        year[blocked] = obs.until[tri[hit]]
+        todo = blocked[np.isfinite(year[blocked])]
+    year[todo] = np.inf  # still blocked after many fallen layers: take it as closed
+    return year
+
+
+def hard_edges(face_class: np.ndarray, counts: np.ndarray, indices: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Segments (s, 2, 3) on the border of each class of a mesh's hard faces (asphalt,
+    paving: ``face_class`` >= 0; soft faces -1): edges used by exactly one face of the
+    class (the mesh's boundary, a kerb where asphalt meets paving, where paving meets soil).
+    points : world (v, 3)."""
+    counts = np.asarray(counts, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else np.zeros(0, np.int64)
+    out = []
+    for cls in np.unique(face_class[face_class >= 0]):
+        faces = np.nonzero(face_class == cls)[0]
+        c = counts[faces]
+        s = starts[faces]
+        owner = np.repeat(np.arange(len(faces)), c)
+        k = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
+        a = indices[s[owner] + k]
+        b = indices[s[owner] + (k + 1) % c[owner]]
+        pair = np.sort(np.stack([a, b], axis=1), axis=1)
+        uniq, n = np.unique(pair, axis=0, return_counts=True)
+        out.append(points[uniq[n == 1]])
+    return np.concatenate(out) if out else np.zeros((0, 2, 3))
+
+
+def sample_segments(segs: np.ndarray, step: float, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Points every ``step`` along segments (s, 2, 3), in the horizontal frame (a, b)."""
+    if not len(segs):
+        return np.zeros((0, 2))
+    length = np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1)
+    n = np.maximum(2, np.ceil(length / step).astype(np.int64) + 1)
+    owner = np.repeat(np.arange(len(segs)), n)
+    t = (np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)) / (n[owner] - 1)
+    p = segs[owner, 0] + (segs[owner, 1] - segs[owner, 0]) * t[:, None]
+    return np.stack([p @ a, p @ b], axis=1)
+
+
+def cracks(tris: np.ndarray, up: np.ndarray, per_m2: float, mpu: float, rng: np.random.Generator) -> list[np.ndarray]:
+    """Crack lines over hard triangles: ``per_m2`` cracks per square metre, each a wandering
+    polyline of 4-9 steps of 0.3-0.9 m from a random start, kept where it stays over the
+    hard surface. Returns a list of (k, 3) polylines (world, lifted 1 mm)."""
+    area = G.triangle_areas(tris).sum() * mpu * mpu if len(tris) else 0.0
+    n = int(rng.poisson(per_m2 * area)) if area > 0 else 0
+    if not n:
+        return []
+    starts, _ = G.sample_on_triangles(tris, n, rng)
+    a, b = horizontal_frame(up)
+    out = []
+    for p0 in starts:
+        ang = rng.uniform(0, 2 * np.pi)
+        pts = [p0]
+        for _ in range(int(rng.integers(4, 10))):
+            ang += rng.normal(0.0, 0.5)
+            step = rng.uniform(0.3, 0.9) / mpu
+            pts.append(pts[-1] + step * (np.cos(ang) * a + np.sin(ang) * b))
+        out.append(np.array(pts) + up * (0.001 / mpu))
+    return out
+
+
+def noise(points2: np.ndarray, scale_m: float, mpu: float, rng: np.random.Generator) -> np.ndarray:
+    """A smooth random field in [0, 1] over the plane, features about ``scale_m`` across
+    (a sum of six random plane waves)."""
+    f = np.zeros(len(points2))
+    for _ in range(6):
+        ang = rng.uniform(0, 2 * np.pi)
+        k = 2 * np.pi / (scale_m / mpu) * rng.uniform(0.6, 1.4)
+        f += np.cos(k * (points2[:, 0] * np.cos(ang) + points2[:, 1] * np.sin(ang)) + rng.uniform(0, 2 * np.pi))
+    return 0.5 + f / 12.0 * 1.7
