@@ -338,6 +338,71 @@ def test_ivy_reaches_where_a_fragment_stood(fragment_run):
     assert (inside & (g.birth > 3.0)).any()  # grown into the hole afterwards
 
 
+def tall_wall_scene():
+    """A 12 m tall, 8 m wide, 0.3 m thick wall in four fragments (two columns of two); the
+    lower left one breaks in year 15, the rest stand."""
+    stage = _stage()
+    _box(stage, "/World/Ground", (-10, -10, -0.1), (18, 10, 0))
+    UsdGeom.Xform.Define(stage, "/World/House")
+    UsdGeom.Xform.Define(stage, "/World/House/Wall_fragments")
+    for i, (col, row, year) in enumerate(((0, 0, 15.0), (1, 0, -1.0), (0, 1, -1.0), (1, 1, -1.0))):
+        m = _box(stage, f"/World/House/Wall_fragments/frag_{i:04d}", (-2.0, -0.15, -3.0), (2.0, 0.15, 3.0))
+        m.GetPrim().AddAppliedSchema("RuinFragmentAPI")
+        m.AddTranslateOp(opSuffix="fracture").Set(Gf.Vec3d(2.0 + 4.0 * col, 0.15, 3.0 + 6.0 * row))
+        m.GetPrim().CreateAttribute("ruin:fragment:breakYear", Sdf.ValueTypeNames.Float).Set(year)
+    return stage
+
+
+@pytest.fixture(scope="module")
+def tall_run():
+    return run_ivy(tall_wall_scene(), years=50.0, rootsPerBuilding=4)
+
+
+def test_ivy_climbs_most_of_a_tall_wall_in_fifty_years(tall_run):
+    from ruinkit_ivy.measure import reach_by_building
+
+    res, stage = tall_run
+    reach = reach_by_building(stage, res["timeline"].end, np.array([0.0, 0.0, 1.0]))
+    house = reach["/World/House"]
+    assert house["plants"] == 4 and house["wall"] == pytest.approx(12.0)
+    assert house["ratio"] >= 0.6, house
+    early = reach_by_building(stage, res["timeline"].timecode(10.0), np.array([0.0, 0.0, 1.0]))
+    assert early["/World/House"]["reach"] < house["reach"]  # over decades, not at once
+
+
+def test_living_ivy_keeps_growing_after_part_of_its_wall_falls(tall_run):
+    from ruinkit_ivy.leaves import DEAD_WIDTH, PROTOTYPES
+    from ruinkit_ivy.measure import living_length
+
+    res, stage = tall_run
+    tl = res["timeline"]
+    lengths = np.array([living_length(stage, tl.timecode(y)) for y in range(0, 51, 5)])
+    assert lengths[-1] >= 0.9 * lengths.max(), lengths
+    g = res["growth"]
+    frag0 = res["supports"].index("/World/House/Wall_fragments/frag_0000")
+    assert ((g.support == frag0) & (g.birth < 15.0)).any()  # ivy grew on the part that fell
+    # stems cut off by the fall die back where they are: thin, dry-brown, still there at year 50
+    end = tl.timecode(tl.years)
+    dead_kept, dry_leaves = 0, 0
+    for plant in stage.GetPrimAtPath("/World/Ivy").GetChildren():
+        stems = UsdGeom.BasisCurves(plant.GetChild("Stems"))
+        die = np.asarray(UsdGeom.PrimvarsAPI(stems).GetPrimvar("ruin:ivy:diebackYear").Get())
+        w = np.asarray(stems.GetWidthsAttr().Get(end))
+        colour = np.asarray(UsdGeom.PrimvarsAPI(stems).GetPrimvar("displayColor").Get(end))
+        cut = (die >= 15.0) & (w > 0)
+        dead_kept += cut.sum()
+        if cut.any():
+            assert (w[cut] <= DEAD_WIDTH * 0.012 + 1e-6).all()  # thinned to DEAD_WIDTH of a full stem
+            assert np.abs(colour[cut] - np.array([0.46, 0.39, 0.31])).max() < 1e-3  # dry grey-brown
+            assert (np.abs(colour[die < 0] - np.array([0.46, 0.39, 0.31])).max(axis=1) > 0.05).all()
+        leaves = UsdGeom.PointInstancer(plant.GetChild("Leaves"))
+        if leaves:
+            ids = np.asarray(leaves.GetProtoIndicesAttr().Get(end))
+            sc = np.asarray(leaves.GetScalesAttr().Get(end))[:, 0]
+            dry_leaves += ((ids >= PROTOTYPES) & (sc > 0)).sum()
+    assert dead_kept > 20 and dry_leaves > 5
+
+
 # ----------------------------------------------------------------------------- output contract
 
 def test_output_contract(wall_run, assert_valid_usd):
@@ -348,7 +413,7 @@ def test_output_contract(wall_run, assert_valid_usd):
     assert len(plants) == 2
     for plant in plants:
         assert "RuinIvyAPI" in plant.GetAppliedSchemas()
-        assert plant.GetAttribute("ruin:ivy:size").Get() == pytest.approx(0.02)
+        assert plant.GetAttribute("ruin:ivy:size").Get() == pytest.approx(0.04)
         stems = UsdGeom.BasisCurves(plant.GetChild("Stems"))
         assert stems.GetTypeAttr().Get() == "linear"
         assert stems.GetWidthsInterpolation() == UsdGeom.Tokens.vertex
@@ -401,10 +466,10 @@ def test_y_up_centimetres():
     res, _ = run_ivy(stage, years=6.0, rootsPerBuilding=1)
     g = res["growth"]
     assert g.count > 100
-    # a step is 2 cm = 2 units; the ivy climbs +Y
+    # a step is 4 cm = 4 units; the ivy climbs +Y
     a, b = segments(g)
     step = np.linalg.norm(g.pos[b] - g.pos[a], axis=1)
-    assert 1.0 < np.median(step) < 2.5
+    assert 2.0 < np.median(step) < 5.0
     assert g.pos[:, 1].max() > 50.0
 
 

@@ -39,6 +39,7 @@ _PLANT_PARAMS = (
     ("growthSpeed", "growthSpeed", Sdf.ValueTypeNames.Float),
     ("startYear", "startYear", Sdf.ValueTypeNames.Float),
     ("lightBias", "lightBias", Sdf.ValueTypeNames.Float),
+    ("climbBias", "climbBias", Sdf.ValueTypeNames.Float),
     ("maxBranches", "maxBranches", Sdf.ValueTypeNames.Int),
     ("stemWidth", "stemWidth", Sdf.ValueTypeNames.Float),
 )
@@ -51,7 +52,7 @@ class IvyProcessor(Processor):
     version = "1.0"
     after = ("fracture", "collapse")
     params = (
-        Param("size", float, 0.02, "Ivy size (m): the step of the growth; everything scales with it.",
+        Param("size", float, 0.04, "Ivy size (m): the step of the growth; everything scales with it.",
               min=1e-4, max=10.0, schema_attr=_A + "size"),
         Param("primaryWeight", float, 0.5, "Weight of the tip's previous direction.", min=0.0,
               schema_attr=_A + "primaryWeight"),
@@ -67,26 +68,29 @@ class IvyProcessor(Processor):
               min=0.0, schema_attr=_A + "maxFloatLength"),
         Param("maxAdhesionDistance", float, 1.0, "Distance within which a surface attracts a tip and it clings (m).",
               min=1e-4, schema_attr=_A + "maxAdhesionDistance"),
-        Param("maxLength", float, 6.0, "Longest stem from the root (m).", min=1e-3,
+        Param("maxLength", float, 30.0, "Longest stem from the root (m).", min=1e-3,
               schema_attr=_A + "maxLength"),
-        Param("leafSize", float, 3.5, "Leaf length relative to the ivy size (Luft: 1.5; see docs/ivy.md).", min=0.0,
+        Param("leafSize", float, 1.75, "Leaf length relative to the ivy size (Luft: 1.5; see docs/ivy.md).", min=0.0,
               schema_attr=_A + "leafSize"),
         Param("leafDensity", float, 1.0, "Leaves per clinging node on average (half on floating nodes).",
               min=0.0, max=20.0, schema_attr=_A + "leafDensity"),
-        Param("growthSpeed", float, 0.3, "Stem length a tip grows per year (m).", min=1e-4,
+        Param("growthSpeed", float, 0.6, "Stem length a tip grows per year (m).", min=1e-4,
               schema_attr=_A + "growthSpeed"),
         Param("startYear", float, -1.0, "Year a plant starts; -1 draws it from the seed in the first tenth of the timeline (at most 5 years).",
               min=-1.0, schema_attr=_A + "startYear"),
         Param("lightBias", float, 0.2, "Bend towards the light (DistantLight, else the sky).", min=0.0,
               schema_attr=_A + "lightBias"),
-        Param("maxBranches", int, 32, "Most branches per plant.", min=1, max=100000,
+        Param("climbBias", float, 0.5, "Upward bend of the random direction (Luft's upward bias, 0.2 in his "
+              "generator): ivy climbs a wall rather than creep along its foot.", min=0.0,
+              schema_attr=_A + "climbBias"),
+        Param("maxBranches", int, 8, "Most branches of a plant growing at once (one that stops makes room).", min=1, max=100000,
               schema_attr=_A + "maxBranches"),
         Param("stemWidth", float, 0.012, "Stem diameter at maturity (m).", min=0.0,
               schema_attr=_A + "stemWidth"),
         Param("autoRoots", bool, True, "Place roots at the foot of every building's outer walls."),
         Param("rootsPerBuilding", int, 0, "Automatic roots per building, spread along its facades "
               "(0: by rootDensity).", min=0, max=1000),
-        Param("rootDensity", float, 0.3, "Automatic roots per metre of outer wall foot, when "
+        Param("rootDensity", float, 0.15, "Automatic roots per metre of outer wall foot, when "
               "rootsPerBuilding is 0 (at least one per building).", min=0.0, max=100.0),
         Param("rootHeight", float, 0.02, "Height of automatic roots above the building's lowest point (m).", min=0.0),
         Param("epochYears", float, 1.0, "Years between updates of the standing geometry.", min=0.01),
@@ -210,7 +214,7 @@ def grow_stage(ctx) -> dict:
         adhesion=arr("adhesionWeight"), gravity=arr("gravityWeight"), branching=arr("branchingProbability"),
         max_float=arr("maxFloatLength", u), max_adhesion=arr("maxAdhesionDistance", u),
         max_length=arr("maxLength", u), speed=arr("growthSpeed", u), light_bias=arr("lightBias"),
-        max_branches=np.array([v["maxBranches"] for v in values], np.int64))
+        max_branches=np.array([v["maxBranches"] for v in values], np.int64), climb=arr("climbBias"))
 
     # bad roots: inside a solid or out of reach of every surface (documented results)
     if P:

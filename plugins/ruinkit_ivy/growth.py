@@ -6,7 +6,7 @@ The model (Luft, "Ivy Generator", 2007), as we implement it:
 * A step moves the tip by ``size * unit(primary * p + random * r + adhesion * a)`` plus
   ``size * gravity * (floating / maxFloat) ** 0.7`` downwards. ``primary`` is the smoothed
   previous direction, ``random`` a random unit vector bent towards the light by
-  ``lightBias``, ``adhesion`` points at the nearest surface within ``maxAdhesion`` with
+  ``lightBias`` and upwards by ``climbBias`` (Luft's own upward bias, 0.2 in his code), ``adhesion`` points at the nearest surface within ``maxAdhesion`` with
   strength ``1 - d / maxAdhesion``. (Luft does not normalise the weighted sum; we do, so
   that a step is ``size`` long and ``growthSpeed`` is the speed of the tip.)
 * A step that would cross a surface is deflected along it (its component into the surface
@@ -110,6 +110,7 @@ class PlantSpec:
     speed: np.ndarray
     light_bias: np.ndarray
     max_branches: np.ndarray
+    climb: np.ndarray
 
     @property
     def count(self) -> int:
@@ -244,7 +245,9 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         bids = np.arange(len(pid), dtype=np.int64)
         branch_plant.append(plant=pid, local=np.zeros(len(pid), np.int32), step=np.zeros(len(pid), np.int64))
         branch_count[pid] = 1
-        doom = np.where(cling, geometry.break_year[np.maximum(support, 0)], np.inf)
+        doom = np.full(len(pid), np.inf)  # a root stands in the soil: what it touches may fall, it stays
+        root_node = np.full(P, -1, np.int64)
+        root_node[pid] = np.arange(len(pid))
         nodes.append(pos=plants.root[pid], birth=plants.start[pid], plant=pid, branch=bids,
                      k=np.zeros(len(pid), np.int32), cling=cling, normal=n, doom=doom,
                      path=np.zeros(len(pid)), floating=np.zeros(len(pid)), support=support,
@@ -258,6 +261,8 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
                    floating=np.zeros(len(pid)), path=np.zeros(len(pid)), doom=doom,
                    plant=pid, branch=bids, local=np.zeros(len(pid), np.int64),
                    k=np.zeros(len(pid), np.int64), node=np.arange(len(pid), dtype=np.int64))
+    else:
+        root_node = np.full(P, -1, np.int64)
     clock = plants.start.astype(float).copy()
 
     n_epochs = max(1, int(np.ceil(end_year / epoch_years - 1e-9)))
@@ -266,6 +271,12 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         y1 = min(end_year, (e + 1) * epoch_years)
         if progress is not None:
             progress(e, n_epochs)
+        if tip and iteration > 0:  # ivy shoots again from its root when stems have stopped
+            shoots, iteration, plant_iters = _basal_shoots(tip, iteration, plants, nodes, plant_iters, plant_steps,
+                                                           branch_plant, branch_count, root_node, clock, y0, y1,
+                                                           up, to_light)
+            if shoots:
+                tip = _sorted({k: np.concatenate([tip[k], shoots[k]]) for k in tip})
         if not tip or not len(tip["pos"]):
             break
         index = index_at(y0)
@@ -327,7 +338,7 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
     size = plants.size[p]
     k_next = T["k"] + 1
     rnd = hash_unit_vectors(seed, T["local"], k_next, 0)
-    rnd = _unit(rnd + plants.light_bias[p][:, None] * to_light[None], rnd)
+    rnd = _unit(rnd + plants.light_bias[p][:, None] * to_light[None] + plants.climb[p][:, None] * up[None], rnd)
     g = (plants.primary[p][:, None] * T["pdir"] + plants.random[p][:, None] * rnd
          + plants.adhesion[p][:, None] * T["adh"])
     grow_v = size[:, None] * _unit(g, T["pdir"])
@@ -402,6 +413,63 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
     merged = {k: np.concatenate([part[k] for part in parts]) for k in grown}
     # sprouts have the newest branch ids: only waiting tips break the order
     return _sorted(merged) if rest is not None else merged
+
+
+def _basal_shoots(tip, iteration, plants, nodes, plant_iters, plant_steps, branch_plant, branch_count,
+                  root_node, clock, y0, y1, up, to_light):
+    """One new shoot from the root of every started plant that grows fewer than
+    ``maxBranches`` stems (ivy shoots again from its base when stems stop: their wall fell,
+    they reached maxLength). Returns (tip table or None, iteration, plant_iters).
+
+    Node keys must stay sorted and a branch's j-th node must lie j plant steps after its
+    first: a plant that stepped in the last iteration gets its shoot as made in that step;
+    a plant with no stem left gets a step of its own (a new iteration), which no other
+    growing branch of it can miss."""
+    P = plants.count
+    live = np.bincount(tip["plant"], minlength=P) if len(tip["plant"]) else np.zeros(P, np.int64)
+    started = (root_node >= 0) & (plant_steps > 0) & (clock < y1) & (branch_count < plants.max_branches * 64)
+    last = plant_iters[np.arange(P), np.maximum(plant_steps - 1, 0)]
+    stepped = np.nonzero(started & (live > 0) & (live < plants.max_branches) & (last == iteration))[0]
+    bare = np.nonzero(started & (live == 0) & (clock >= plants.start))[0]
+    if not len(stepped) and not len(bare):
+        return None, iteration, plant_iters
+    steps = plant_steps.copy()
+    steps[stepped] -= 1
+    key_it = np.full(P, iteration, np.int64)
+    if len(bare):
+        iteration += 1
+        key_it[bare] = iteration
+        clock[bare] = np.maximum(clock[bare], y0)  # a bare plant's clock stood still: it shoots now
+        if plant_iters.shape[1] <= plant_steps.max():
+            plant_iters = np.pad(plant_iters, ((0, 0), (0, plant_iters.shape[1])))
+        plant_iters[bare, plant_steps[bare]] = iteration
+        plant_steps[bare] += 1
+    pc = np.concatenate([stepped, bare])  # in key order: this step's shoots, then the new step's
+    n_new = len(pc)
+    bids = np.arange(branch_plant.n, branch_plant.n + n_new, dtype=np.int64)
+    local = branch_count[pc].copy()
+    branch_count[pc] += 1
+    branch_plant.append(plant=pc.astype(np.int32), local=local.astype(np.int32), step=steps[pc])
+    src = root_node[pc]
+    pos = nodes.view("pos")[src].copy()
+    normal = nodes.view("normal")[src].copy()
+    scling = nodes.view("cling")[src].copy()
+    support = nodes.view("support")[src].copy()
+    seed = plants.seed[pc]
+    r = hash_unit_vectors(seed, local, np.zeros(n_new, np.int64), 7)
+    v = up[None] + 0.5 * r + plants.light_bias[pc][:, None] * to_light[None]
+    v = v - np.where(scling, np.einsum("ij,ij->i", v, normal), 0.0)[:, None] * normal
+    pdir = _unit(v, r)
+    first = nodes.n
+    zeros = np.zeros(n_new)
+    doom = np.full(n_new, np.inf)
+    nodes.append(pos=pos, birth=clock[pc], plant=pc.astype(np.int32), branch=bids, k=np.zeros(n_new, np.int32),
+                 cling=scling, normal=normal, doom=doom, path=zeros, floating=zeros, support=support,
+                 key=(key_it[pc] << np.int64(32)) + bids)
+    adh = np.where(scling[:, None], -0.5 * normal, 0.0)
+    return dict(pos=pos, pdir=pdir, adh=adh, normal=normal, floating=zeros.copy(), path=zeros.copy(), doom=doom,
+                plant=pc, branch=bids, local=local, k=np.zeros(n_new, np.int64),
+                node=np.arange(first, first + n_new, dtype=np.int64)), iteration, plant_iters
 
 
 def _sorted(t):

@@ -93,11 +93,18 @@ def reach_by_building(stage: Usd.Stage, time, up: np.ndarray) -> dict[str, dict]
     highest living stem point at ``time`` above its base, their ratio and the plant count."""
     year_of = _year_of(stage)
     out: dict[str, dict] = {}
+    by_name = None
     for plant, curves in _plants(stage):
         attr = plant.GetAttribute("ruin:ivy:building")
-        if not attr or not attr.HasAuthoredValue():
-            continue
-        b = str(attr.Get())
+        if attr and attr.HasAuthoredValue():
+            b = str(attr.Get())
+        else:  # ivy written before ruin:ivy:building: automatic plants are named <Building>_NN
+            if by_name is None:
+                from ruinkit.scene import discover
+                by_name = {p.rsplit("/", 1)[-1]: p for p in (bd.path for bd in discover(stage).buildings)}
+            b = by_name.get(plant.GetName().rsplit("_", 1)[0])
+            if b is None:
+                continue
         if b not in out:
             base, top = wall_heights(stage, b, up)
             out[b] = {"base": base, "wall": top - base, "reach": 0.0, "plants": 0}

@@ -84,8 +84,8 @@ def place_roots(triangles: np.ndarray, index, up: np.ndarray, count: int, *,
     score = side_free[np.arange(half), pick]
     pos = np.where((pick == 0)[:, None], starts[:half], starts[half:])
     good = score >= 0.999 * reach
-    if count <= 0:  # by density: the outer foot is about one candidate per spacing
-        count = max(1, int(round(per_length * spacing * max(int(good.sum()), 1))))
+    if count <= 0:  # by density: a wall's foot gives a candidate per spacing on each of its two faces
+        count = max(1, int(round(per_length * spacing * half / 2)))
     if good.sum() < count:  # crowded scene: take the most open candidates
         good = score >= np.sort(score)[::-1][min(count, half) - 1]
         good &= score > 4 * offset

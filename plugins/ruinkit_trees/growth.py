@@ -52,8 +52,8 @@ VARIANTS = 2
 #: (a hard surface along its edge or a crack). Hard surfaces elsewhere and roofs get none.
 LAYER_DENSITY = {
     "meadow": {"soil": 1.0, "rubble": 1.2, "floor": 0.8, "edge": 2.5},
-    "shrub": {"soil": 0.04, "rubble": 0.12, "floor": 0.08, "edge": 0.05},
-    "tree": {"soil": 0.012, "rubble": 0.03, "floor": 0.02, "edge": 0.01},
+    "shrub": {"soil": 0.06, "rubble": 0.2, "floor": 0.1, "edge": 0.06},
+    "tree": {"soil": 0.025, "rubble": 0.06, "floor": 0.04, "edge": 0.015},
 }
 TREE_SHARES = {  # (Birch, Willow, Maple)
     "soil": (0.45, 0.25, 0.30), "rubble": (0.6, 0.3, 0.1), "floor": (0.65, 0.35, 0.0), "edge": (0.8, 0.2, 0.0),

@@ -172,11 +172,14 @@ def _fan(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 @dataclass
 class _MeshData:
-    points: np.ndarray  # world (v, 3)
+    local: np.ndarray  # (v, 3) in the mesh's own space
     counts: np.ndarray
     indices: np.ndarray
     tris: np.ndarray  # world (t, 3, 3), outward for right-handed meshes
     face: np.ndarray  # (t,) face of each triangle
+    points: np.ndarray | None = None  # world (v, 3)
+    tri_idx: np.ndarray | None = None
+    left: bool = False
 
 
 def _read_mesh(prim: Usd.Prim, time: Usd.TimeCode, cache: UsdGeom.XformCache) -> _MeshData | None:
@@ -190,10 +193,22 @@ def _read_mesh(prim: Usd.Prim, time: Usd.TimeCode, cache: UsdGeom.XformCache) ->
     if not len(tri_idx):
         return None
     m = np.array(cache.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4)
-    world = transform_points(pts, m)
-    tris = world[tri_idx]
-    flip = (mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded) != (np.linalg.det(m[:3, :3]) < 0)
-    return _MeshData(world, counts, idx, tris[:, ::-1] if flip else tris, face)
+    left = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+    data = _MeshData(pts, counts, idx, np.zeros((0, 3, 3)), face)
+    data.tri_idx, data.left = tri_idx, left
+    return _placed(data, m)
+
+
+def _placed(data: _MeshData, m: np.ndarray) -> _MeshData:
+    """The mesh's local points placed by the matrix ``m`` (row vectors): world points and
+    triangles, wound outwards for right-handed meshes."""
+    world = transform_points(data.local, m)
+    tris = world[data.tri_idx]
+    if data.left != (np.linalg.det(m[:3, :3]) < 0):
+        tris = tris[:, ::-1]
+    out = _MeshData(data.local, data.counts, data.indices, tris, data.face)
+    out.tri_idx, out.left, out.points = data.tri_idx, data.left, world
+    return out
 
 
 def _break_year(prim: Usd.Prim) -> float:
@@ -305,9 +320,13 @@ def _scene_surfaces(ctx):
             if bd.path == path:
                 roles = {p.path: p.role for p in bd.parts}
         for prim in _meshes(broot, skip):
-            src = prim.GetAttribute(tokens.FRAGMENT_SOURCE)
-            src_path = str(src.Get()) if src and src.HasAuthoredValue() else str(prim.GetPath())
-            role = roles.get(src_path) or part_role(prim, path)
+            src = prim.GetRelationship(tokens.FRAGMENT_SOURCE)
+            targets = src.GetTargets() if src else []
+            src_path = str(targets[0]) if targets else str(prim.GetPath())
+            role = roles.get(src_path)
+            if role is None:  # a fragment: its source part's role (the source is inactive now)
+                source = stage.GetPrimAtPath(src_path)
+                role = roles[src_path] = part_role(source if source else prim, path)
             k = S.ROOF if role == "roof" else S.FLOOR if role in ("floor", "stairs") else S.OTHER
             by = _break_year(prim)
             d0 = _read_mesh(prim, t0, c0)
@@ -319,9 +338,9 @@ def _scene_surfaces(ctx):
             kind.append(np.full(len(d0.tris), k))
             mult.append(np.ones(len(d0.tris)))
             site.append(np.ones(len(d0.tris), dtype=bool))
-            if np.isfinite(by):
-                d1 = _read_mesh(prim, t_end, c_end)
-                if d1 is not None and np.abs(d1.tris - d0.tris).max() * mpu > MOVED_M:
+            if np.isfinite(by):  # at rest: the same points, placed where collapse leaves them
+                d1 = _placed(d0, np.array(c_end.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4))
+                if np.abs(d1.tris - d0.tris).max() * mpu > MOVED_M:
                     tris.append(d1.tris)
                     since.append(np.full(len(d1.tris), min(by + SETTLE_YEARS, tl.years)))
                     until.append(np.full(len(d1.tris), np.inf))
