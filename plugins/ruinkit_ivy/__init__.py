@@ -94,7 +94,9 @@ class IvyProcessor(Processor):
               "rootsPerBuilding is 0 (at least one per building).", min=0.0, max=100.0),
         Param("rootHeight", float, 0.02, "Height of automatic roots above the building's lowest point (m).", min=0.0),
         Param("epochYears", float, 1.0, "Years between updates of the standing geometry.", min=0.01),
-        Param("sampleYears", float, 2.0, "Years between time samples of the output.", min=0.01),
+        Param("sampleYears", float, 4.0, "Years between time samples of the output (ivy grows for "
+              "decades: each sample holds every node; lower it for closer playback, at the cost of file size).",
+              min=0.01),
         Param("witherYears", float, 2.0, "Years over which ivy withers after its support falls.", min=0.0),
         Param("maxNodes", int, 2_000_000, "Cap on the total nodes grown (a guard against absurd settings).",
               min=1, max=100_000_000),

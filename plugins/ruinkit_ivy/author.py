@@ -28,7 +28,6 @@ from ruinkit_ivy.leaves import (LEAF_GROW_YEARS, PROTOTYPES, Leaves, leaf_dead, 
                                 stem_factor, wither)
 
 STEM_COLOR = (0.30, 0.22, 0.13)
-YOUNG_STEM_COLOR = (0.26, 0.36, 0.12)
 DEAD_STEM_COLOR = (0.46, 0.39, 0.31)
 LEAF_COLOR = (0.13, 0.30, 0.08)
 DEAD_LEAF_COLOR = (0.45, 0.33, 0.16)
@@ -171,12 +170,12 @@ def stems_at(g: GrowthResult, nodes: np.ndarray, counts: np.ndarray, years,
 
 
 def stem_colors(g: GrowthResult, nodes: np.ndarray, years, wither_years: float) -> np.ndarray:
-    """Colours (s, n, 3) of a plant's stem nodes: green when young, woody brown at
-    maturity, dry grey-brown as a cut-off stem dies back."""
+    """Colours (s, n, 3) of a plant's stem nodes: woody brown while alive, dry grey-brown
+    as a cut-off stem dies back (they change only where something dies back, so a healthy
+    plant's colours are written once)."""
     years = np.asarray(years, float).reshape(-1, 1)
-    age = np.clip((years - g.birth[nodes][None, :]) / MATURE_YEARS, 0.0, 1.0)[..., None]
-    live = np.asarray(YOUNG_STEM_COLOR) + (np.asarray(STEM_COLOR) - np.asarray(YOUNG_STEM_COLOR)) * age
     w = wither(g.doom[nodes][None, :], years, wither_years)[..., None]
+    live = np.asarray(STEM_COLOR)
     return (np.asarray(DEAD_STEM_COLOR) + (live - np.asarray(DEAD_STEM_COLOR)) * w).astype(np.float32)
 
 
@@ -239,6 +238,9 @@ def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, s
     c_samples = _Samples(layer, c_attr.path, vec3f_array)
     settled = _settled(g.birth[nodes], g.doom[nodes], MATURE_YEARS, plant.wither_years)
     use = _years_until(years, timecodes, settled)
+    dies_back = bool(np.isfinite(g.doom[nodes]).any())
+    if not dies_back:  # one colour for good
+        c_attr.default = vec3f_array(np.tile(np.asarray(STEM_COLOR, np.float32), (len(nodes), 1)))
     extents = {}  # timecode -> (2, 3): the extent rule wants it right at every sample
     chunk = max(1, int(2_000_000 // max(len(nodes), 1)))  # bound the (samples, points, 3) arrays
     for lo_i in range(0, len(use), chunk):
@@ -251,7 +253,8 @@ def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, s
         for i, (year, tc) in enumerate(part):
             p_samples.add(tc, all_pts[i])
             w_samples.add(tc, all_w[i])
-            c_samples.add(tc, all_c[i])
+            if dies_back:
+                c_samples.add(tc, all_c[i])
             half = float(all_w[i].max()) * 0.5 if len(all_w[i]) else 0.0
             extents[tc] = np.stack([all_pts[i].min(axis=0) - half, all_pts[i].max(axis=0) + half])
     ext_times = sorted(set(p_samples.times) | set(w_samples.times))

@@ -56,11 +56,33 @@ def wall_foot_candidates(triangles: np.ndarray, up: np.ndarray, height: float, s
     return points, n[owner]
 
 
+def footprint_perimeter(triangles: np.ndarray, up: np.ndarray) -> float:
+    """Perimeter of the convex outline of the triangles seen from above (stage units): about
+    the length of a building's outer wall foot, whatever its inner walls and fragments."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    pts = triangles.reshape(-1, 3)
+    helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
+    a = np.cross(up, helper)
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    flat = np.unique(np.round(np.stack([pts @ a, pts @ b], axis=1), 6), axis=0)
+    if len(flat) < 3:
+        return 0.0
+    try:
+        hull = ConvexHull(flat)
+    except QhullError:  # all in a line: twice its length
+        span = flat.max(axis=0) - flat.min(axis=0)
+        return 2.0 * float(np.linalg.norm(span))
+    ring = flat[hull.vertices]
+    return float(np.linalg.norm(ring - np.roll(ring, -1, axis=0), axis=1).sum())
+
+
 def place_roots(triangles: np.ndarray, index, up: np.ndarray, count: int, *,
                 height: float, offset: float, spacing: float, reach: float, rng,
                 per_length: float = 0.0) -> np.ndarray:
     """Up to ``count`` root positions at the foot of the outer walls of one building; with
-    ``count`` = 0, ``per_length`` roots per unit length of outer wall foot (at least one).
+    ``count`` = 0, ``per_length`` roots per unit length of the footprint's outline (at least one).
 
     triangles : (t, 3, 3) the building's triangles; index: every standing triangle of the
     scene. Returns (r, 3).
@@ -84,8 +106,8 @@ def place_roots(triangles: np.ndarray, index, up: np.ndarray, count: int, *,
     score = side_free[np.arange(half), pick]
     pos = np.where((pick == 0)[:, None], starts[:half], starts[half:])
     good = score >= 0.999 * reach
-    if count <= 0:  # by density: a wall's foot gives a candidate per spacing on each of its two faces
-        count = max(1, int(round(per_length * spacing * half / 2)))
+    if count <= 0:  # by density: along the outline of the building's footprint
+        count = max(1, int(round(per_length * footprint_perimeter(triangles, up))))
     if good.sum() < count:  # crowded scene: take the most open candidates
         good = score >= np.sort(score)[::-1][min(count, half) - 1]
         good &= score > 4 * offset

@@ -129,14 +129,19 @@ def rubble_cover(stage: Usd.Stage, year_time, end, step_m: float = 0.25, heaps=N
     obs = Obstacles(tris, np.zeros(len(tris)), np.full(len(tris), np.inf))
     a, b = horizontal_frame(up)
     hp = tris[is_heap].reshape(-1, 3)
-    ua, ub = hp @ a, hp @ b
-    step = step_m / mpu
+    # the site: rubble a simulation threw far off the rest of the scene is not counted
+    site = tris[~is_heap].reshape(-1, 3)
+    box_a = (site @ a).min(), (site @ a).max()
+    box_b = (site @ b).min(), (site @ b).max()
+    ua = np.clip(hp @ a, *box_a)
+    ub = np.clip(hp @ b, *box_b)
+    step = max(step_m / mpu, np.sqrt(max(np.ptp(ua) * np.ptp(ub), 0.0) / 4e6))  # at most ~4M drops
     ga, gb = np.meshgrid(np.arange(ua.min(), ua.max(), step), np.arange(ub.min(), ub.max(), step), indexing="ij")
     top = float((tris.reshape(-1, 3) @ up).max()) + 1.0
     origins = ga.reshape(-1, 1) * a + gb.reshape(-1, 1) * b + top * up
     hit, dist, tri = obs.first_hit(origins, -up, 1e6, 0.0)
     on_heap = hit & is_heap[np.maximum(tri, 0)]
-    area = float(on_heap.sum()) * step_m * step_m
+    area = float(on_heap.sum()) * (step * mpu) ** 2
     if not on_heap.any():
         return 0.0, 0.0
     plants = plants_at(stage, year_time)
