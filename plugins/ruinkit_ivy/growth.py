@@ -6,7 +6,7 @@ The model (Luft, "Ivy Generator", 2007), as we implement it:
 * A step moves the tip by ``size * unit(primary * p + random * r + adhesion * a)`` plus
   ``size * gravity * (floating / maxFloat) ** 0.7`` downwards. ``primary`` is the smoothed
   previous direction, ``random`` a random unit vector bent towards the light by
-  ``lightBias``, ``adhesion`` points at the nearest surface within ``maxAdhesion`` with
+  ``lightBias`` and upwards by ``climbBias`` (Luft's own upward bias, 0.2 in his code), ``adhesion`` points at the nearest surface within ``maxAdhesion`` with
   strength ``1 - d / maxAdhesion``. (Luft does not normalise the weighted sum; we do, so
   that a step is ``size`` long and ``growthSpeed`` is the speed of the tip.)
 * A step that would cross a surface is deflected along it (its component into the surface
@@ -19,7 +19,8 @@ The model (Luft, "Ivy Generator", 2007), as we implement it:
   ``size`` at a time.)
 * Each step a live branch sprouts a new branch with probability ``branching`` (times 0.3
   where the sprouting node does not cling) from one of its nodes, drawn towards the middle
-  of the branch; at most ``maxBranches`` branches per plant.
+  of the branch; at most ``maxBranches`` branches of a plant grow at once (one that stops
+  makes room for a new one).
 * A branch stops at ``maxLength`` of stem from the root.
 
 Time: a plant steps every ``size / speed`` years from its start year. Growth runs in epochs
@@ -109,6 +110,7 @@ class PlantSpec:
     speed: np.ndarray
     light_bias: np.ndarray
     max_branches: np.ndarray
+    climb: np.ndarray
 
     @property
     def count(self) -> int:
@@ -142,6 +144,7 @@ class GrowthResult:
     truncated: bool = False
     timings: dict = field(default_factory=dict)
     epochs: int = 0
+    fell: np.ndarray | None = None  # (n,) year the node's own support falls (inf: never, or floating)
 
     @property
     def count(self) -> int:
@@ -242,7 +245,9 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         bids = np.arange(len(pid), dtype=np.int64)
         branch_plant.append(plant=pid, local=np.zeros(len(pid), np.int32), step=np.zeros(len(pid), np.int64))
         branch_count[pid] = 1
-        doom = np.where(cling, geometry.break_year[np.maximum(support, 0)], np.inf)
+        doom = np.full(len(pid), np.inf)  # a root stands in the soil: what it touches may fall, it stays
+        root_node = np.full(P, -1, np.int64)
+        root_node[pid] = np.arange(len(pid))
         nodes.append(pos=plants.root[pid], birth=plants.start[pid], plant=pid, branch=bids,
                      k=np.zeros(len(pid), np.int32), cling=cling, normal=n, doom=doom,
                      path=np.zeros(len(pid)), floating=np.zeros(len(pid)), support=support,
@@ -256,6 +261,8 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
                    floating=np.zeros(len(pid)), path=np.zeros(len(pid)), doom=doom,
                    plant=pid, branch=bids, local=np.zeros(len(pid), np.int64),
                    k=np.zeros(len(pid), np.int64), node=np.arange(len(pid), dtype=np.int64))
+    else:
+        root_node = np.full(P, -1, np.int64)
     clock = plants.start.astype(float).copy()
 
     n_epochs = max(1, int(np.ceil(end_year / epoch_years - 1e-9)))
@@ -264,6 +271,12 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         y1 = min(end_year, (e + 1) * epoch_years)
         if progress is not None:
             progress(e, n_epochs)
+        if tip and iteration > 0:  # ivy shoots again from its root when stems have stopped
+            shoots, iteration, plant_iters = _basal_shoots(tip, iteration, plants, nodes, plant_iters, plant_steps,
+                                                           branch_plant, branch_count, root_node, clock, y0, y1,
+                                                           up, to_light)
+            if shoots:
+                tip = _sorted({k: np.concatenate([tip[k], shoots[k]]) for k in tip})
         if not tip or not len(tip["pos"]):
             break
         index = index_at(y0)
@@ -298,6 +311,8 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
             break
 
     order = np.lexsort((nodes.view("k"), nodes.view("branch")))
+    sup = nodes.view("support")[order]
+    fell = np.where(sup >= 0, geometry.break_year[np.maximum(sup, 0)] if len(geometry.break_year) else np.inf, np.inf)
     timings["total"] = _time.perf_counter() - t_all
     timings["cpu"] = _time.process_time() - c_all
     return GrowthResult(
@@ -306,7 +321,7 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         normal=nodes.view("normal")[order], doom=nodes.view("doom")[order], path=nodes.view("path")[order],
         floating=nodes.view("floating")[order], support=nodes.view("support")[order],
         branch_plant=branch_plant.view("plant").copy(), branch_local=branch_plant.view("local").copy(),
-        truncated=truncated, timings=timings, epochs=n_epochs)
+        truncated=truncated, timings=timings, epochs=n_epochs, fell=fell)
 
 
 def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, clearance, up,
@@ -323,7 +338,7 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
     size = plants.size[p]
     k_next = T["k"] + 1
     rnd = hash_unit_vectors(seed, T["local"], k_next, 0)
-    rnd = _unit(rnd + plants.light_bias[p][:, None] * to_light[None], rnd)
+    rnd = _unit(rnd + plants.light_bias[p][:, None] * to_light[None] + plants.climb[p][:, None] * up[None], rnd)
     g = (plants.primary[p][:, None] * T["pdir"] + plants.random[p][:, None] * rnd
          + plants.adhesion[p][:, None] * T["adh"])
     grow_v = size[:, None] * _unit(g, T["pdir"])
@@ -387,8 +402,11 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
         grown = {k: v[live] for k, v in grown.items()}
         birth = birth[live]
 
+    live = np.bincount(grown["plant"], minlength=plants.count)
+    if rest is not None:
+        live += np.bincount(rest["plant"], minlength=plants.count)
     sprouts = _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_plant,
-                      branch_count, birth, up, to_light)
+                      branch_count, live, birth, up, to_light)
     parts = ([rest] if rest is not None else []) + [grown] + ([sprouts] if sprouts else [])
     if len(parts) == 1:
         return grown
@@ -397,13 +415,70 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
     return _sorted(merged) if rest is not None else merged
 
 
+def _basal_shoots(tip, iteration, plants, nodes, plant_iters, plant_steps, branch_plant, branch_count,
+                  root_node, clock, y0, y1, up, to_light):
+    """One new shoot from the root of every started plant that grows fewer than
+    ``maxBranches`` stems (ivy shoots again from its base when stems stop: their wall fell,
+    they reached maxLength). Returns (tip table or None, iteration, plant_iters).
+
+    Node keys must stay sorted and a branch's j-th node must lie j plant steps after its
+    first: a plant that stepped in the last iteration gets its shoot as made in that step;
+    a plant with no stem left gets a step of its own (a new iteration), which no other
+    growing branch of it can miss."""
+    P = plants.count
+    live = np.bincount(tip["plant"], minlength=P) if len(tip["plant"]) else np.zeros(P, np.int64)
+    started = (root_node >= 0) & (plant_steps > 0) & (clock < y1) & (branch_count < plants.max_branches * 64)
+    last = plant_iters[np.arange(P), np.maximum(plant_steps - 1, 0)]
+    stepped = np.nonzero(started & (live > 0) & (live < plants.max_branches) & (last == iteration))[0]
+    bare = np.nonzero(started & (live == 0) & (clock >= plants.start))[0]
+    if not len(stepped) and not len(bare):
+        return None, iteration, plant_iters
+    steps = plant_steps.copy()
+    steps[stepped] -= 1
+    key_it = np.full(P, iteration, np.int64)
+    if len(bare):
+        iteration += 1
+        key_it[bare] = iteration
+        clock[bare] = np.maximum(clock[bare], y0)  # a bare plant's clock stood still: it shoots now
+        if plant_iters.shape[1] <= plant_steps.max():
+            plant_iters = np.pad(plant_iters, ((0, 0), (0, plant_iters.shape[1])))
+        plant_iters[bare, plant_steps[bare]] = iteration
+        plant_steps[bare] += 1
+    pc = np.concatenate([stepped, bare])  # in key order: this step's shoots, then the new step's
+    n_new = len(pc)
+    bids = np.arange(branch_plant.n, branch_plant.n + n_new, dtype=np.int64)
+    local = branch_count[pc].copy()
+    branch_count[pc] += 1
+    branch_plant.append(plant=pc.astype(np.int32), local=local.astype(np.int32), step=steps[pc])
+    src = root_node[pc]
+    pos = nodes.view("pos")[src].copy()
+    normal = nodes.view("normal")[src].copy()
+    scling = nodes.view("cling")[src].copy()
+    support = nodes.view("support")[src].copy()
+    seed = plants.seed[pc]
+    r = hash_unit_vectors(seed, local, np.zeros(n_new, np.int64), 7)
+    v = up[None] + 0.5 * r + plants.light_bias[pc][:, None] * to_light[None]
+    v = v - np.where(scling, np.einsum("ij,ij->i", v, normal), 0.0)[:, None] * normal
+    pdir = _unit(v, r)
+    first = nodes.n
+    zeros = np.zeros(n_new)
+    doom = np.full(n_new, np.inf)
+    nodes.append(pos=pos, birth=clock[pc], plant=pc.astype(np.int32), branch=bids, k=np.zeros(n_new, np.int32),
+                 cling=scling, normal=normal, doom=doom, path=zeros, floating=zeros, support=support,
+                 key=(key_it[pc] << np.int64(32)) + bids)
+    adh = np.where(scling[:, None], -0.5 * normal, 0.0)
+    return dict(pos=pos, pdir=pdir, adh=adh, normal=normal, floating=zeros.copy(), path=zeros.copy(), doom=doom,
+                plant=pc, branch=bids, local=local, k=np.zeros(n_new, np.int64),
+                node=np.arange(first, first + n_new, dtype=np.int64)), iteration, plant_iters
+
+
 def _sorted(t):
     order = np.argsort(t["branch"], kind="stable")
     return {k: v[order] for k, v in t.items()}
 
 
 def _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_plant, branch_count,
-            birth, up, to_light):
+            live, birth, up, to_light):
     """New branches sprouting from live branches (Luft: more in the middle of a branch)."""
     m = len(grown["plant"])
     if m == 0:
@@ -425,13 +500,15 @@ def _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_pl
     if not ok.any():
         return None
     cand = np.nonzero(ok)[0]
-    # at most max_branches per plant: keep the first candidates of each plant (branch order)
+    # at most max_branches growing at once per plant: keep the first candidates of each
+    # plant (branch order); a branch that stops (its support fell, it reached maxLength)
+    # leaves room for a new one, so a plant keeps taking what still stands
     order = np.argsort(p[cand], kind="stable")
     cand = cand[order]
     pc = p[cand]
     starts = np.searchsorted(pc, pc, side="left")
     rank = np.arange(len(cand)) - starts
-    cand = cand[rank < (plants.max_branches[pc] - branch_count[pc])]
+    cand = cand[rank < (plants.max_branches[pc] - live[pc])]
     if not len(cand):
         return None
     cand = np.sort(cand)
