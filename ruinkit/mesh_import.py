@@ -533,3 +533,199 @@ def _write_mesh(stage, path, p: GltfPrimitive, gl, mat_paths, scale):
         UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim())
         UsdShade.MaterialBindingAPI(mesh.GetPrim()).Bind(mat)
     return mesh
+
+
+# ---------------------------------------------------------------------------------------------
+# Wavefront OBJ + MTL
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ObjMaterial:
+    name: str
+    diffuse: tuple  # Kd
+    opacity: float  # d, or 1 - Tr
+
+
+def _read_mtl(path: Path) -> dict:
+    out, cur = {}, None
+    if not path.is_file():
+        return out
+    for line in path.read_text(errors="replace").splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        key, args = parts[0], parts[1:]
+        if key == "newmtl" and args:
+            cur = ObjMaterial(" ".join(args), (0.8, 0.8, 0.8), 1.0)
+            out[cur.name] = cur
+        elif cur is None:
+            continue
+        elif key == "Kd" and len(args) >= 3:
+            cur.diffuse = tuple(float(a) for a in args[:3])
+        elif key == "d" and args:
+            cur.opacity = float(args[0])
+        elif key == "Tr" and args:
+            cur.opacity = 1.0 - float(args[0])
+    return out
+
+
+def read_obj(path):
+    """Read an OBJ file: returns (materials {name: ObjMaterial}, objects [(name, [(material,
+    points (n, 3) float32, counts (f,) int32, indices (k,) int32, normals (k, 3) or None,
+    st (k, 2) or None)])]) with one mesh per material run of each ``o``/``g`` object, its
+    points re-indexed to the ones it uses. Polygons are kept as they are (no triangulation)."""
+    path = Path(path)
+    if not path.is_file():
+        raise _fail(path, "no such file")
+    v, vt, vn = [], [], []
+    objects: list = []  # [name, {material: [faces]}]
+    mtllib: dict = {}
+    cur_obj, cur_mat = None, None
+    for ln, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        if not line or line[0] == "#":
+            continue
+        parts = line.split()
+        if not parts:
+            continue
+        key = parts[0]
+        try:
+            if key == "v":
+                v.append((float(parts[1]), float(parts[2]), float(parts[3])))
+            elif key == "vt":
+                vt.append((float(parts[1]), float(parts[2]) if len(parts) > 2 else 0.0))
+            elif key == "vn":
+                vn.append((float(parts[1]), float(parts[2]), float(parts[3])))
+            elif key == "f":
+                if cur_obj is None:
+                    cur_obj = [path.stem, {}]
+                    objects.append(cur_obj)
+                face = []
+                for c in parts[1:]:
+                    ids = c.split("/")
+                    face.append(tuple(int(i) if i else 0 for i in (ids + ["", ""])[:3]))
+                if len(face) >= 3:
+                    cur_obj[1].setdefault(cur_mat, []).append(face)
+            elif key in ("o", "g") and len(parts) > 1:
+                if key == "g" and cur_obj is not None and not any(cur_obj[1].values()):
+                    cur_obj[0] = " ".join(parts[1:])
+                else:
+                    cur_obj = [" ".join(parts[1:]), {}]
+                    objects.append(cur_obj)
+            elif key == "usemtl":
+                cur_mat = " ".join(parts[1:]) or None
+            elif key == "mtllib":
+                mtllib.update(_read_mtl(path.parent / " ".join(parts[1:])))
+        except (ValueError, IndexError):
+            raise _fail(path, f"line {ln}: cannot read {line.strip()[:60]!r}") from None
+    V, VT, VN = (np.asarray(a, dtype=np.float64).reshape(-1, k) for a, k in ((v, 3), (vt, 2), (vn, 3)))
+
+    def fix(i, n):  # 1-based, negative from the end
+        return np.where(i > 0, i - 1, n + i)
+
+    out = []
+    for name, by_mat in objects:
+        meshes = []
+        for mat, faces in by_mat.items():
+            if not faces:
+                continue
+            counts = np.array([len(f) for f in faces], dtype=np.int32)
+            corners = np.array([c for f in faces for c in f], dtype=np.int64)
+            vi = fix(corners[:, 0], len(V))
+            if vi.min() < 0 or vi.max() >= len(V):
+                raise _fail(path, f"object {name!r}: a face refers to a missing vertex")
+            used, idx = np.unique(vi, return_inverse=True)
+            normals = st = None
+            if len(VN) and (corners[:, 2] != 0).all():
+                ni = fix(corners[:, 2], len(VN))
+                if ni.min() >= 0 and ni.max() < len(VN):
+                    normals = VN[ni].astype(np.float32)
+            if len(VT) and (corners[:, 1] != 0).all():
+                ti = fix(corners[:, 1], len(VT))
+                if ti.min() >= 0 and ti.max() < len(VT):
+                    st = VT[ti].astype(np.float32)
+            meshes.append((mat, V[used].astype(np.float32), counts, idx.astype(np.int32), normals, st))
+        if meshes:
+            out.append((name, meshes))
+    if not out:
+        raise _fail(path, "the OBJ file has no faces")
+    return mtllib, out
+
+
+def write_usd_from_obj(src, dst, *, root_name=None, kind="component", scale: float = 1.0):
+    """Convert ``src`` (.obj, with its .mtl) into a USD file ``dst``; returns the ``Sdf.Layer``.
+
+    Like a DCC import: one ``Xform`` per OBJ object, one ``Mesh`` per material in it (named after
+    the material), the material's ``Kd`` as a ``UsdPreviewSurface`` diffuse colour under
+    ``/<root>/Looks``. Y up, metres (OBJ has no units), points times ``scale``. Opacity is
+    written only where ``d`` is strictly between 0 and 1: exporters (Blender among them) write
+    ``d 0`` for opaque materials that carry an unused transparency setting.
+    """
+    src, dst = Path(src), Path(dst)
+    if not np.isfinite(scale) or scale <= 0:
+        raise RuinkitError(f"scale must be a positive number, got {scale!r}")
+    materials, objects = read_obj(src)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=dst.suffix or ".usda", dir=dst.parent)
+    os.close(fd)
+    try:
+        os.unlink(tmp)
+        stage = Usd.Stage.CreateNew(tmp)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        root = "/" + _identifier(root_name or src.stem)
+        rp = UsdGeom.Xform.Define(stage, root).GetPrim()
+        if kind:
+            Usd.ModelAPI(rp).SetKind(kind)
+        stage.SetDefaultPrim(rp)
+        stage.GetRootLayer().customLayerData = {
+            "importedFrom": {"file": src.name, "converter": "ruinkit.mesh_import", "scale": float(scale)}}
+        used = sorted({m for _, meshes in objects for m, *_ in meshes if m is not None})
+        mat_paths, taken = {}, set()
+        if used:
+            stage.DefinePrim(f"{root}/Looks", "Scope")
+        for name in used:
+            m = materials.get(name) or ObjMaterial(name, (0.8, 0.8, 0.8), 1.0)
+            path = f"{root}/Looks/{_unique(_identifier(name), taken)}"
+            mat = UsdShade.Material.Define(stage, path)
+            surf = UsdShade.Shader.Define(stage, f"{path}/Surface")
+            surf.CreateIdAttr("UsdPreviewSurface")
+            surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*m.diffuse))
+            if 0.0 < m.opacity < 1.0:
+                surf.CreateInput("opacity", Sdf.ValueTypeNames.Float).Set(float(m.opacity))
+            mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+            mat_paths[name] = mat
+        obj_names = {"Looks"}
+        for name, meshes in objects:
+            xf = f"{root}/{_unique(_identifier(name), obj_names)}"
+            UsdGeom.Xform.Define(stage, xf)
+            mesh_names: set = set()
+            for mat, pts, counts, idx, normals, st in meshes:
+                mesh = UsdGeom.Mesh.Define(stage, f"{xf}/{_unique(_identifier(mat or 'mesh'), mesh_names)}")
+                p = (pts.astype(np.float64) * scale).astype(np.float32)
+                mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(p))
+                mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(counts))
+                mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(idx))
+                mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([p.min(axis=0), p.max(axis=0)])))
+                mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+                if normals is not None:
+                    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+                    mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(n.astype(np.float32)))
+                    mesh.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
+                if st is not None:
+                    UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(
+                        "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying).Set(
+                        Vt.Vec2fArray.FromNumpy(st))
+                if mat in mat_paths:
+                    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim())
+                    UsdShade.MaterialBindingAPI(mesh.GetPrim()).Bind(mat_paths[mat])
+        stage.GetRootLayer().Save()
+        del stage
+        os.replace(tmp, dst)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    layer = Sdf.Layer.Find(str(dst))
+    if layer:
+        layer.Reload()
+    return layer or Sdf.Layer.FindOrOpen(str(dst))

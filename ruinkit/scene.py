@@ -1,56 +1,58 @@
 """Scene discovery: which prims are buildings and their parts, the ground, trees and props.
 
 Authored schema wins (``RuinRoleAPI``'s ``ruin:role``, inherited from the nearest ancestor;
-``RuinDestructibleAPI`` marks a building; ``RuinGrowthAPI`` a tree). Elsewhere the documented
-heuristics below decide; ``ruinkit apply --dry-run`` shows the result.
+``RuinDestructibleAPI`` marks a building; ``RuinGrowthAPI`` a tree); an ``--include`` of an exact
+prim path makes that prim a building. Elsewhere names are hints and geometry decides
+(``ruinkit.discovery.geometry``); ``ruinkit apply --dry-run`` shows why each prim got its role.
 
-Heuristics, in order:
-
-1. Prims under a role of ``ignore``, and guides, cameras and lights, are skipped.
-2. A **building** is the outermost prim that has ``RuinDestructibleAPI`` or role ``building``;
-   else a model or Xform (not of kind ``group``) whose name has a building word (building,
-   house, tower, block, apartment, garage, shop, church, hall, facade, ruin, barn, office,
-   hotel, school, factory, warehouse), singular, or a compound ending in one ("Townhouse"),
-   and which holds meshes. Names are split into words ("WallSouth_F0" -> wall, south, f), so
-   "Street" is no tree and "Buildings" (a group of them) no building.
-3. A building's **parts** are its Mesh prims; each part's role comes from its own or its
-   ancestors' names (wall, floor/slab, roof, door, window, glass/pane, column/pillar,
-   stair), else ``part``. Doors, windows and glass are ``small``; the rest ``large``, except
-   parts under 1.5 m across, which count as small.
-4. **Trees**: an Xformable (not a ``group``) named with the word tree, pine, oak,
-   birch, palm, bush or shrub, or with RuinGrowthAPI.
-5. **Ground**: names with the word ground, terrain, landscape, street, road or pavement; failing
-   that, the large, flat, lowest mesh (horizontal extent over 10x its height, lowest top).
+1. Guides, cameras, lights, prims under a role of ``ignore`` and non-geometric prims
+   (materials, shaders) are skipped.
+2. **Buildings**, bottom-up over the prim tree. A mesh, or a group of meshes, is building-like
+   when it stands on the floor at least 2.2 m tall and 1.5 m wide, walled on three sides or more
+   and covered from above. A prim that holds two or more buildings is a container, whatever its
+   name or ``kind`` (a street marked ``component`` is no building). Otherwise a prim is the
+   building when it is building-like, or when its name has a building word (building, house,
+   casa, haus, barn, ...: ``BUILDING_WORDS``), or it is the outermost prim around one building
+   whose other content is small (an asset's root with its doors and windows). One mesh holding
+   several building-like clusters of connected pieces (a merged block) is reported as one
+   building with ``merged`` set and a warning. Buildings inside scene-graph instances are
+   ruined one by one (fracture de-instances each ruined instance; a note says so); a
+   PointInstancer of buildings is refused with a warning, since ruining its prototype would
+   change every copy.
+3. A building's **parts** are its Mesh prims; roles come from ``ruinkit.discovery.roles``: the
+   authored role, the names of the part and its ancestors, its material (names in many
+   languages, then opacity), then its geometry relative to the building. Doors, windows and
+   glass are ``small``; the rest ``large``, except parts under 1.5 m across.
+4. **Trees**: an Xformable (not a ``group``) named with a tree word, or with RuinGrowthAPI.
+5. **Ground**: outside buildings, the outermost prim without trees whose geometry lies like
+   the ground (mostly upward-facing area near its bottom, large, low); a ground word in the
+   name lowers the bar but never makes a prim that holds a building ground. Failing that, the
+   large, flat, lowest mesh.
 6. Everything else with meshes is a **prop** (its outermost model, or the mesh itself).
+
+Doubtful results (no building in a scene with meshes, most of the area ground or props, a
+refused instancer) are listed in ``SceneInfo.warnings`` with the likely candidates and the fix.
 """
 
 from __future__ import annotations
 
 import fnmatch
-import re
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 from pxr import Usd, UsdGeom
 
 from ruinkit import tokens
+from ruinkit.discovery import geometry as G
+from ruinkit.discovery import roles as R
+from ruinkit.discovery.words import (BUILDING_WORDS, GROUND_WORDS, PART_WORDS, TREE_WORDS,  # noqa: F401
+                                     name_tokens, word_match)
 from ruinkit.params import nearest_authored
 
-BUILDING_WORDS = ("building", "house", "tower", "block", "apartment", "garage", "shop", "church",
-                  "hall", "facade", "ruin", "barn", "office", "hotel", "school", "factory", "warehouse")
-TREE_WORDS = ("tree", "pine", "oak", "birch", "palm", "bush", "shrub")
-GROUND_WORDS = ("ground", "terrain", "landscape", "street", "road", "pavement")
-PART_WORDS = (
-    ("window", ("window",)),
-    ("glass", ("glass", "pane")),
-    ("door", ("door", "gate")),
-    ("roof", ("roof", "gable")),
-    ("floor", ("floor", "slab", "ceiling")),
-    ("column", ("column", "pillar")),
-    ("stairs", ("stair", "step")),
-    ("wall", ("wall", "facade", "chimney")),
-)
+log = logging.getLogger("ruinkit.scene")
 SMALL_SIZE_M = 1.5
+_word_match = word_match  # older name
 
 
 @dataclass
@@ -58,12 +60,16 @@ class Part:
     path: str
     role: str
     category: str  # "small" or "large"
+    why: str = ""  # how the role was found (shown by --dry-run)
 
 
 @dataclass
 class Building:
     path: str
     parts: list[Part] = field(default_factory=list)
+    why: str = ""
+    instance: str | None = None  # the instance root it sits in, when it is scene-graph instanced
+    merged: int = 0  # > 1: one mesh holding this many building-like clusters
 
 
 @dataclass
@@ -78,6 +84,9 @@ class SceneInfo:
     vegetation: list[str] = field(default_factory=list)
     props: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (path, why)
+    reasons: dict = field(default_factory=dict)  # path -> why it is ground, a tree or a prop
+    warnings: list[str] = field(default_factory=list)  # doubtful results, with the fix
+    notes: list[str] = field(default_factory=list)  # things a user should know (de-instancing)
 
     @property
     def up_index(self) -> int:
@@ -89,43 +98,26 @@ class SceneInfo:
                 return b
         return None
 
-    def summary_lines(self) -> list[str]:
+    def summary_lines(self, why: bool = False) -> list[str]:
+        """One line per finding; with ``why``, each building's parts and every reason."""
         lines = [f"up axis {self.up_axis}, {self.meters_per_unit:g} m per unit"]
         for b in self.buildings:
             roles = {}
             for p in b.parts:
                 roles[p.role] = roles.get(p.role, 0) + 1
             desc = ", ".join(f"{n} {r}" for r, n in sorted(roles.items()))
-            lines.append(f"building {b.path}: {len(b.parts)} part(s) ({desc})")
+            lines.append(f"building {b.path}: {len(b.parts)} part(s) ({desc})" + (f"  <- {b.why}" if why and b.why else ""))
+            if why:
+                for p in b.parts:
+                    lines.append(f"    {p.role:<7} {p.category:<5} {p.path}  <- {p.why}")
         for label, items in (("ground", self.ground), ("tree", self.trees),
                              ("vegetation", self.vegetation), ("prop", self.props)):
             for path in items:
-                lines.append(f"{label} {path}")
-        for path, why in self.skipped:
-            lines.append(f"skipped {path}: {why}")
+                reason = self.reasons.get(path) if why else None
+                lines.append(f"{label} {path}" + (f"  <- {reason}" if reason else ""))
+        for path, reason in self.skipped:
+            lines.append(f"skipped {path}: {reason}")
         return lines
-
-
-def name_tokens(name: str) -> list[str]:
-    """Lower-case words of a prim name: ``"WallSouth_F0"`` -> ``["wall", "south", "f"]``."""
-    spaced = re.sub(r"([a-z])([A-Z])", r"\1 \2", name)
-    return re.findall(r"[a-z]+", spaced.lower())
-
-
-def _word_match(name: str, words, plural: bool = True, compound: bool = False) -> bool:
-    """Whether a whole word of ``name`` is one of ``words`` (or its plural, or, with
-    ``compound``, a compound ending in it: "townhouse"). "Street" does not match "tree"."""
-    for token in name_tokens(name):
-        for w in words:
-            if token == w or (plural and token in (w + "s", w + "es")):
-                return True
-            if compound and token.endswith(w) and len(token) >= len(w) + 3:
-                return True
-    return False
-
-
-def _has_word(name: str, words) -> bool:
-    return _word_match(name, words)
 
 
 def authored_role(prim: Usd.Prim) -> str | None:
@@ -134,77 +126,59 @@ def authored_role(prim: Usd.Prim) -> str | None:
     return None if value is None else str(value)
 
 
-def part_role(prim: Usd.Prim, building_path: str) -> str:
-    role = authored_role(prim)
-    if role in tokens.PART_ROLES:
-        return role
-    p = prim
-    while p and str(p.GetPath()) != building_path and not p.IsPseudoRoot():
-        for r, words in PART_WORDS:
-            if _has_word(p.GetName(), words):
-                return r
-        mat = _material_name(p)
-        if mat and _has_word(mat, ("glass",)):
-            return "glass"
-        p = p.GetParent()
-    return "part"
-
-
-def _material_name(prim: Usd.Prim) -> str | None:
-    rel = prim.GetRelationship("material:binding")
-    if rel:
-        targets = rel.GetTargets()
-        if targets:
-            return targets[0].name
+def _own_role(prim: Usd.Prim) -> str | None:
+    attr = prim.GetAttribute(tokens.ROLE)
+    if attr and attr.HasAuthoredValue():
+        v = str(attr.Get())
+        return None if v == "auto" else v
     return None
 
 
-def _category(prim: Usd.Prim, role: str, cache: UsdGeom.BBoxCache) -> str:
+def _category_authored(prim: Usd.Prim) -> str | None:
     value, _ = nearest_authored(prim, "ruin:destructible:category", skip=("auto",))
-    if value is not None:
-        return str(value)
+    return None if value is None else str(value)
+
+
+def _category(role: str, md) -> str:
     if role in tokens.SMALL_ROLES:
         return "small"
     if role in ("wall", "floor", "roof"):
         return "large"
-    size = _diagonal(prim, cache)
-    return "small" if size < SMALL_SIZE_M else "large"
+    return "small" if _diagonal(md) < SMALL_SIZE_M else "large"
 
 
-def _diagonal(prim: Usd.Prim, cache: UsdGeom.BBoxCache) -> float:
-    r = cache.ComputeWorldBound(prim).ComputeAlignedRange()
-    if r.IsEmpty():
+def _diagonal(md) -> float:
+    if md is None:
         return 0.0
-    return float(np.linalg.norm(np.array(r.GetMax()) - np.array(r.GetMin())))
+    return float(np.linalg.norm(md.geom.size))
 
 
-def _is_building(prim: Usd.Prim) -> bool:
-    role = authored_role(prim)
-    if role is not None:
-        return role == "building" and (not prim.GetParent() or authored_role(prim.GetParent()) != "building")
-    if prim.HasAPI(tokens.DESTRUCTIBLE_API):
-        return True
-    if not prim.IsA(UsdGeom.Xform) and not Usd.ModelAPI(prim).IsModel():
-        return False
-    if Usd.ModelAPI(prim).GetKind() == "group":
-        return False  # a group of buildings ("Buildings") is not one
-    return _word_match(prim.GetName(), BUILDING_WORDS, plural=False, compound=True)
+_SKIP_TYPES: dict = {}
+
+
+def _skip_type(prim: Usd.Prim) -> bool:
+    """Cameras, lights and non-geometric prims (materials, shaders, subsets), by type name."""
+    t = prim.GetTypeName()
+    if t not in _SKIP_TYPES:
+        _SKIP_TYPES[t] = bool(t) and (prim.IsA(UsdGeom.Camera) or t.endswith("Light")
+                                      or not prim.IsA(UsdGeom.Imageable))
+    return _SKIP_TYPES[t]
 
 
 def _skip(prim: Usd.Prim) -> bool:
-    if prim.IsA(UsdGeom.Camera) or prim.GetTypeName().endswith("Light"):
+    if _skip_type(prim):
         return True
-    img = UsdGeom.Imageable(prim)
-    if img and img.GetPurposeAttr().Get() == UsdGeom.Tokens.guide:
+    purpose = prim.GetAttribute("purpose")
+    if purpose and purpose.HasAuthoredValue() and purpose.Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
         return True
-    return authored_role(prim) == "ignore"
+    return _own_role(prim) == "ignore"
 
 
 def _meshes_under(prim: Usd.Prim) -> list[Usd.Prim]:
     it = iter(Usd.PrimRange(prim, Usd.TraverseInstanceProxies()))
     out = []
     for p in it:
-        if _skip(p):
+        if _skip(p) or p.IsA(UsdGeom.PointInstancer):
             it.PruneChildren()
             continue
         if p.IsA(UsdGeom.Mesh):
@@ -235,88 +209,423 @@ def _matches(path: str, patterns) -> bool:
                for pat in patterns)
 
 
-def discover(stage: Usd.Stage, include=(), exclude=()) -> SceneInfo:
-    """Classify the stage's prims (see the module docstring for the rules).
+# ---------------------------------------------------------------------------------------------
+# The prim tree, summarised bottom-up
+# ---------------------------------------------------------------------------------------------
 
-    ``include``/``exclude`` are prim-path patterns (fnmatch, ``/Town/House_*``) selecting which
-    buildings take part; excluded buildings become props.
-    """
-    info = SceneInfo(up_axis=str(UsdGeom.GetStageUpAxis(stage)),
-                     meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)))
-    cache = UsdGeom.BBoxCache(Usd.TimeCode.Default(), [UsdGeom.Tokens.default_, UsdGeom.Tokens.render])
-    candidates_ground: list[Usd.Prim] = []
-    it = iter(Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()))
-    next(it)  # pseudo-root
-    for prim in it:
-        if _skip(prim):
-            it.PruneChildren()
-            continue
-        path = str(prim.GetPath())
-        role = authored_role(prim)
-        if _is_building(prim):
-            meshes = _meshes_under(prim)
-            it.PruneChildren()
-            if not meshes:
-                info.skipped.append((path, "building without meshes"))
+
+class _Node:
+    __slots__ = ("prim", "path", "parent", "children", "mesh", "fixed", "geom", "units", "building",
+                 "why", "merged", "has_tree", "instancer", "role", "category")
+
+    def __init__(self, prim, path, parent):
+        self.prim, self.path, self.parent = prim, path, parent
+        self.children: list[_Node] = []
+        self.mesh = None  # MeshData of a Mesh prim
+        self.fixed = None  # an authored or forced classification
+        self.geom = None  # all geometry below (buildings, ground, props alike)
+        self.units = 0  # buildings below (this one included)
+        self.building = False
+        self.why = ""
+        self.merged = 0
+        self.has_tree = False
+        self.instancer = False
+        self.role = None  # nearest authored ruin:role (own or inherited)
+        self.category = None  # nearest authored ruin:destructible:category
+
+
+class _Discovery:
+    def __init__(self, stage: Usd.Stage, include, exclude):
+        self.stage = stage
+        self.up_axis = str(UsdGeom.GetStageUpAxis(stage))
+        self.up = 2 if self.up_axis == "Z" else 1
+        self.mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) or 1.0
+        self.include, self.exclude = list(include or ()), list(exclude or ())
+        self.forced = {p for p in self.include if not any(c in p for c in "*?[")}
+        self.reader = G.MeshReader(self.up)
+        self.materials = R.Materials()
+        self.info = SceneInfo(up_axis=self.up_axis, meters_per_unit=self.mpu)
+        self.floor = 0.0
+        self.leftover: list[_Node] = []
+
+    # -- building the tree --------------------------------------------------------------------
+
+    def build(self, root: Usd.Prim) -> list[_Node]:
+        """Nodes of the prims under ``root``, parents before children."""
+        order: list[_Node] = []
+        pred = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
+        stack = [(c, None) for c in reversed(root.GetFilteredChildren(pred))]
+        while stack:
+            prim, parent = stack.pop()
+            if _skip(prim):
                 continue
-            if (include and not _matches(path, include)) or _matches(path, exclude):
-                info.props.append(path)
+            node = _Node(prim, str(prim.GetPath()), parent)
+            if parent is not None:
+                parent.children.append(node)
+            order.append(node)
+            self._fix(node)
+            if prim.IsA(UsdGeom.PointInstancer):
+                node.instancer = True
                 continue
-            b = Building(path)
-            for m in meshes:
-                r = part_role(m, path)
-                b.parts.append(Part(str(m.GetPath()), r, _category(m, r, cache)))
-            info.buildings.append(b)
-            continue
-        if role == "tree" or prim.HasAPI(tokens.GROWTH_API) or (role is None and _word_match(prim.GetName(), TREE_WORDS)
-                                                                  and prim.IsA(UsdGeom.Xformable)
-                                                                  and Usd.ModelAPI(prim).GetKind() != "group"):
-            if _meshes_under(prim) or prim.IsA(UsdGeom.Gprim):
-                (info.vegetation if role == "vegetation" else info.trees).append(path)
-                it.PruneChildren()
+            if node.fixed in ("ground", "prop", "tree", "vegetation"):
                 continue
-        if role == "vegetation":
-            info.vegetation.append(path)
-            it.PruneChildren()
-            continue
-        if role == "ground" or (role is None and _has_word(prim.GetName(), GROUND_WORDS)):
-            if _meshes_under(prim):
-                info.ground.append(path)
-                it.PruneChildren()
+            stack.extend((c, node) for c in reversed(prim.GetFilteredChildren(pred)))
+        self.reader.read_many(n.prim for n in order if n.prim.IsA(UsdGeom.Mesh))
+        for n in order:
+            if n.prim.IsA(UsdGeom.Mesh):
+                n.mesh = self.reader.cache.get(n.prim.GetPath())
+            if n.fixed in ("ground", "prop", "tree", "vegetation"):
+                n.geom = G.Geom.merge(self._geoms(n.prim))
+        return order
+
+    def _geoms(self, prim):
+        meshes = _meshes_under(prim)
+        self.reader.read_many(meshes)
+        return [md.geom for m in meshes if (md := self.reader.cache.get(m.GetPath())) is not None]
+
+    def _fix(self, node: _Node) -> None:
+        prim = node.prim
+        role = _own_role(prim)
+        up = node.parent
+        node.role = role if role is not None else (up.role if up is not None else authored_role(prim))
+        cat = prim.GetAttribute("ruin:destructible:category")
+        cat = str(cat.Get()) if cat and cat.HasAuthoredValue() else None
+        node.category = cat if cat not in (None, "auto") else (up.category if up is not None else _category_authored(prim))
+        if node.path in self.forced:
+            node.fixed, node.why = "building", "--include names it"
+        elif role == "building" or prim.HasAPI(tokens.DESTRUCTIBLE_API):
+            inherited = node.parent is not None and node.parent.fixed == "building"
+            if not inherited:
+                node.fixed = "building"
+                node.why = "authored ruin:role" if role == "building" else "RuinDestructibleAPI"
+        elif role in ("ground", "prop", "tree", "vegetation"):
+            node.fixed, node.why = role, "authored ruin:role"
+        elif prim.HasAPI(tokens.GROWTH_API):
+            node.fixed, node.why = "tree", "RuinGrowthAPI"
+        elif (word_match(prim.GetName(), TREE_WORDS) and prim.IsA(UsdGeom.Xformable)
+              and Usd.ModelAPI(prim).GetKind() != "group" and not self._has_building_word(prim)):
+            if _meshes_under(prim) or prim.IsA(UsdGeom.Gprim) or prim.IsA(UsdGeom.PointInstancer):
+                node.fixed, node.why = "tree", f"name {prim.GetName()!r}"
+
+    @staticmethod
+    def _has_building_word(prim) -> bool:
+        return word_match(prim.GetName(), BUILDING_WORDS, plural=False, compound=True)
+
+    # -- deciding, bottom-up -------------------------------------------------------------------
+
+    def decide(self, order: list[_Node]) -> None:
+        geoms = [n.mesh.geom for n in order if n.mesh is not None] + [n.geom for n in order if n.fixed and n.geom]
+        self.floor = min((g.lo[self.up] for g in geoms if g is not None), default=0.0)
+        for node in reversed(order):
+            own = [node.mesh.geom] if node.mesh is not None else []
+            if node.geom is None:
+                node.geom = G.Geom.merge(own + [c.geom for c in node.children])
+            node.has_tree = node.fixed == "tree" or any(c.has_tree for c in node.children)
+            if node.instancer:
+                self._instancer(node)
                 continue
-        if role == "prop":
+            if node.fixed == "building":
+                node.units, node.building = 1, True
+                continue
+            if node.fixed or _inside_fixed(node):
+                continue
+            self._decide(node)
+
+    def _decide(self, node: _Node) -> None:
+        prim, up, mpu = node.prim, self.up, self.mpu
+        can_be = prim.IsA(UsdGeom.Xformable) or Usd.ModelAPI(prim).IsModel() or not prim.GetTypeName()
+        named = self._has_building_word(prim)
+        kind = Usd.ModelAPI(prim).GetKind()
+        s = sum(c.units for c in node.children)
+        if node.mesh is not None and not node.children:
+            like, why = G.building_like(node.geom, up, mpu, self.floor)
+            if not named and _could_be_block(node.geom, up, mpu):
+                clusters = G.building_clusters(node.mesh, up, mpu, self.floor)
+                if len(clusters) >= 2:
+                    node.units, node.building, node.merged = len(clusters), True, len(clusters)
+                    node.why = f"one mesh holding {len(clusters)} building-like clusters of pieces (a merged block)"
+                    return
+            if like or named:
+                node.units, node.building = 1, True
+                node.why = why if like else f"name {prim.GetName()!r}"
+            else:
+                node.why = why
+            return
+        if s >= 2:
+            node.units = s
+            node.why = f"holds {s} buildings"
+            return
+        grouping = (kind in ("group", "assembly") or prim.IsA(UsdGeom.Scope)
+                    or (not named and word_match(prim.GetName(), BUILDING_WORDS)))  # "Buildings"
+        if s == 1 and can_be and not grouping:
+            inner = next(c for c in node.children if c.units)
+            rest = [c.geom for c in node.children if not c.units and c.geom is not None]
+            rest_area = sum(g.area for g in rest)
+            ground_rest = any(self._ground_like(c)[0] for c in node.children if not c.units and c.geom is not None)
+            if named or kind == "component":
+                node.units, node.building = 1, True
+                node.why = (f"name {prim.GetName()!r}" if named else "kind component") + f", around {inner.path}"
+                return
+            if not ground_rest and not node.has_tree and rest_area <= 0.1 * max(inner.geom.area, 1e-300):
+                node.units, node.building = 1, True
+                node.why = f"the outermost prim around one building ({inner.why})"
+                return
+            node.units = 1
+            node.why = "holds one building and more"
+            return
+        node.units = s
+        if s or not can_be or node.geom is None:
+            return
+        like, why = G.building_like(self._solid_geom(node), up, mpu, self.floor)
+        if like:
+            n = self._clusters(node)
+            if n >= 2:
+                node.why = f"its meshes form {n} building-like clusters with no prim of their own"
+                self.info.warnings.append(
+                    f"{node.path}: its meshes form {n} building-like clusters that share no prim of their own; "
+                    f"put each under an Xform (or give it ruin:role = \"building\") to ruin them")
+                return
+            node.units, node.building, node.why = 1, True, f"its meshes {why}"
+        elif named and not self._ground_like(node)[0]:
+            node.units, node.building, node.why = 1, True, f"name {prim.GetName()!r} (geometry: {why})"
+        else:
+            node.why = why
+
+    def _solid_geom(self, node: _Node):
+        """A group's geometry without the ground-like meshes below it (a house's plot tile)."""
+        geoms = []
+        for c in node.children:
+            if c.geom is None:
+                continue
+            if c.mesh is not None and not c.children and self._ground_like(c)[0]:
+                continue
+            geoms.append(c.geom)
+        if node.mesh is not None:
+            geoms.append(node.mesh.geom)
+        return G.Geom.merge(geoms)
+
+    def _clusters(self, node: _Node) -> int:
+        """How many building-like clusters the meshes below ``node`` form."""
+        leaves = [n for n in _walk(node) if n.mesh is not None]
+        if len(leaves) < 2:
+            return 1
+        lo = np.array([n.mesh.geom.lo for n in leaves])
+        hi = np.array([n.mesh.geom.hi for n in leaves])
+        lab = G.box_clusters(lo, hi, self.up, 0.3 / self.mpu)
+        count = 0
+        for c in np.unique(lab):
+            g = G.Geom.merge([leaves[i].mesh.geom for i in np.nonzero(lab == c)[0]])
+            if G.building_like(g, self.up, self.mpu, self.floor)[0]:
+                count += 1
+        return max(count, 1)
+
+    def _ground_like(self, node: _Node):
+        named = word_match(node.prim.GetName(), GROUND_WORDS)
+        return G.ground_like(node.geom, self.up, self.mpu, self.floor, named)
+
+    def _instancer(self, node: _Node) -> None:
+        pi = UsdGeom.PointInstancer(node.prim)
+        protos = [self.stage.GetPrimAtPath(t) for t in pi.GetPrototypesRel().GetTargets()]
+        bad = []
+        for proto in protos:
+            if not proto:
+                continue
+            sub = _Discovery(self.stage, (), ())
+            sub.reader = self.reader
+            order = [_Node(proto, str(proto.GetPath()), None)]
+            sub._fix(order[0])
+            order[0].mesh = self.reader.read(proto) if proto.IsA(UsdGeom.Mesh) else None
+            for child in proto.GetFilteredChildren(Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
+                order += sub.build_under(child, order[0])
+            sub.decide(order)
+            if order[0].units or self._has_building_word(proto):
+                bad.append(str(proto.GetPath()))
+        if bad:
+            count = len(pi.GetProtoIndicesAttr().Get() or [])
+            why = (f"a PointInstancer placing {count} copies of building prototype(s) {', '.join(bad)}: "
+                   f"not ruined, since ruining a prototype would change all its copies at once")
+            self.info.skipped.append((node.path, why))
+            self.info.warnings.append(
+                f"{node.path} is {why}. Expand it into one prim per building (each then a building of "
+                f"its own), or give it ruin:role = \"prop\" to leave it whole without this warning")
+            node.fixed = "skipped"
+        elif node.fixed is None:
+            node.fixed, node.why = "prop", "a PointInstancer of non-building prototypes"
+
+    def build_under(self, prim, parent):
+        sub_root = _Node(parent.prim, parent.path, None)
+        stack = [(prim, parent)]
+        order = []
+        pred = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
+        while stack:
+            p, par = stack.pop()
+            if _skip(p):
+                continue
+            node = _Node(p, str(p.GetPath()), par)
+            par.children.append(node)
+            order.append(node)
+            self._fix(node)
+            if p.IsA(UsdGeom.Mesh):
+                node.mesh = self.reader.read(p)
+            if p.IsA(UsdGeom.PointInstancer):
+                node.instancer = True
+                continue
+            stack.extend((c, node) for c in reversed(p.GetFilteredChildren(pred)))
+        del sub_root
+        return order
+
+    # -- reporting, top-down -------------------------------------------------------------------
+
+    def collect(self, roots: list[_Node]) -> None:
+        stack = list(reversed(roots))
+        while stack:
+            node = stack.pop()
+            if node.fixed == "skipped":
+                continue
+            if node.building:
+                self._add_building(node)
+                continue
+            if node.units:
+                stack.extend(reversed(node.children))
+                continue
+            self._rest(node, stack)
+
+    def _rest(self, node: _Node, stack) -> None:
+        info = self.info
+        if node.fixed in ("tree", "vegetation"):
+            (info.trees if node.fixed == "tree" else info.vegetation).append(node.path)
+            info.reasons[node.path] = node.why
+            return
+        if node.fixed == "ground":
+            info.ground.append(node.path)
+            info.reasons[node.path] = node.why
+            return
+        if node.fixed == "prop":
+            info.props.append(node.path)
+            info.reasons[node.path] = node.why
+            return
+        if node.geom is not None and not node.has_tree:
+            like, why = self._ground_like(node)
+            if like:
+                info.ground.append(node.path)
+                info.reasons[node.path] = f"lies like the ground: {why}"
+                return
+        if node.mesh is not None:
+            self.leftover.append(node)
+        stack.extend(reversed(node.children))
+
+    def _add_building(self, node: _Node) -> None:
+        info = self.info
+        path = node.path
+        meshes = [n for n in _walk(node) if n.mesh is not None or n.prim.IsA(UsdGeom.Mesh)]
+        meshes = [n for n in meshes if not n.instancer]
+        if not meshes:
+            info.skipped.append((path, "building without meshes"))
+            return
+        if (self.include and not _matches(path, self.include)) or _matches(path, self.exclude):
             info.props.append(path)
-            it.PruneChildren()
-            continue
-        if prim.IsA(UsdGeom.Mesh):
-            candidates_ground.append(prim)
-    if not info.ground and candidates_ground:
-        ground = _flat_lowest(candidates_ground, cache)
-        if ground is not None:
-            info.ground.append(str(ground.GetPath()))
-            candidates_ground.remove(ground)
-    info.props.extend(_prop_roots(candidates_ground))
-    for lst in (info.ground, info.trees, info.vegetation, info.props):
-        lst.sort()
-    info.buildings.sort(key=lambda b: b.path)
-    return info
+            info.reasons[path] = "a building left out by --include/--exclude"
+            return
+        b = Building(path, why=node.why, merged=node.merged)
+        bgeom = G.Geom.merge([m.mesh.geom for m in meshes if m.mesh is not None])
+        for m in meshes:
+            role, why = self._part_role(m, path, bgeom)
+            b.parts.append(Part(m.path, role, m.category or _category(role, m.mesh), why))
+        b.parts.sort(key=lambda p: p.path)
+        inst = _instance_root(node.prim)
+        if inst is not None:
+            b.instance = str(inst.GetPath())
+            proto = inst.GetPrototype()
+            n = len(proto.GetInstances()) if proto else 1
+            info.notes.append(f"{b.path} is scene-graph instanced ({b.instance}, one of {n} instance(s) of one "
+                              f"prototype): fracture de-instances {b.instance} so that only it is ruined")
+        if node.merged:
+            info.warnings.append(
+                f"{path}: one mesh holds {node.merged} building-like clusters (a merged block); it is ruined as one "
+                f"building. Split it into one mesh per building to give each its own collapse")
+        info.buildings.append(b)
+
+    def _part_role(self, m: _Node, building_path: str, bgeom) -> tuple[str, str]:
+        role = m.role
+        if role in tokens.PART_ROLES:
+            return role, "authored ruin:role"
+        found = R.from_names(m.prim, building_path)
+        if found:
+            return found
+        found = R.from_material(*self.materials.of(m.prim))
+        if found:
+            return found
+        if bgeom is None:
+            return "part", "no readable geometry"
+        return R.from_geometry(m.mesh, bgeom, self.up, self.mpu)
+
+    def finish(self) -> None:
+        info = self.info
+        leftover = self.leftover
+        if not info.ground and leftover:
+            best = _flat_lowest(leftover, self.up)
+            if best is not None:
+                info.ground.append(best.path)
+                info.reasons[best.path] = "the large, flat, lowest mesh"
+                leftover = [n for n in leftover if n is not best]
+        for path in _prop_roots([n.prim for n in leftover]):
+            if path not in info.reasons:
+                info.reasons[path] = "not a building, tree or the ground"
+            info.props.append(path)
+        for lst in (info.ground, info.trees, info.vegetation, info.props):
+            lst[:] = sorted(set(lst))
+        info.buildings.sort(key=lambda b: b.path)
 
 
-def _flat_lowest(meshes, cache) -> Usd.Prim | None:
+def _could_be_block(g, up: int, mpu: float) -> bool:
+    """Big enough to hold two buildings side by side."""
+    if g is None:
+        return False
+    h = [i for i in range(3) if i != up]
+    return g.size[up] * mpu >= G.MIN_BUILDING_HEIGHT_M and max(g.size[h]) * mpu >= 2 * G.MIN_BUILDING_WIDTH_M
+
+
+def _inside_fixed(node: _Node) -> bool:
+    p = node.parent
+    while p is not None:
+        if p.fixed == "building":
+            return True
+        p = p.parent
+    return False
+
+
+def _walk(node: _Node):
+    stack = [node]
+    while stack:
+        n = stack.pop()
+        yield n
+        stack.extend(reversed(n.children))
+
+
+def _instance_root(prim: Usd.Prim) -> Usd.Prim | None:
+    p = prim
+    while p and not p.IsPseudoRoot():
+        if p.IsInstance():
+            return p
+        if not p.IsInstanceProxy():
+            return None
+        p = p.GetParent()
+    return None
+
+
+def _flat_lowest(nodes, up) -> "_Node | None":
     best, best_key = None, None
-    up = 2 if UsdGeom.GetStageUpAxis(meshes[0].GetStage()) == "Z" else 1
-    for m in meshes:
-        r = cache.ComputeWorldBound(m).ComputeAlignedRange()
-        if r.IsEmpty():
+    for n in nodes:
+        g = n.mesh.geom if n.mesh is not None else None
+        if g is None:
             continue
-        lo, hi = np.array(r.GetMin()), np.array(r.GetMax())
-        ext = hi - lo
+        ext = g.size
         horiz = [ext[i] for i in range(3) if i != up]
         if min(horiz) <= 0 or ext[up] * 10 > min(horiz):
             continue
-        key = (hi[up], -horiz[0] * horiz[1])
+        key = (g.hi[up], -horiz[0] * horiz[1])
         if best_key is None or key < best_key:
-            best, best_key = m, key
+            best, best_key = n, key
     return best
 
 
@@ -327,8 +636,85 @@ def _prop_roots(meshes) -> list[str]:
         root = m
         p = m.GetParent()
         while p and not p.IsPseudoRoot():
-            if Usd.ModelAPI(p).GetKind() in ("component", "subcomponent") :
+            if Usd.ModelAPI(p).GetKind() in ("component", "subcomponent"):
                 root = p
             p = p.GetParent()
         roots.add(str(root.GetPath()))
     return sorted(roots)
+
+
+def _doubts(d: _Discovery, order: list[_Node]) -> None:
+    """Warnings for results a user should look at, with the likely candidates and the fix."""
+    info = d.info
+    meshes = [n for n in order if n.mesh is not None]
+    if not meshes:
+        return
+    total = sum(n.mesh.geom.area for n in meshes)
+    in_buildings = sum(p for b in info.buildings for p in [_area(d, b)])
+    fix = ("mark the right prim with ruin:role = \"building\" (RuinRoleAPI), or pass "
+           "--include /path/to/it (an exact path forces it)")
+    if not info.buildings:
+        cands = _candidates(d, order)
+        info.warnings.append(f"found no building among {len(meshes)} mesh(es); likely candidates: "
+                             + (", ".join(cands) or "none") + f". To ruin one, {fix}")
+    elif total > 0 and in_buildings < 0.2 * total:
+        cands = _candidates(d, order)
+        info.warnings.append(f"only {in_buildings / total:.0%} of the scene's surface is in the "
+                             f"{len(info.buildings)} building(s) found; most is ground or props. Likely "
+                             f"missed buildings: " + (", ".join(cands) or "none") + f". To add one, {fix}")
+    for b in info.buildings:
+        if len(b.parts) > 1 and all(p.role == "part" for p in b.parts):
+            info.warnings.append(f"{b.path}: no part role found for any of its {len(b.parts)} parts; "
+                                 f"give them ruin:role (wall, floor, roof, door, window, glass)")
+
+
+def _area(d: _Discovery, b: Building) -> float:
+    total = 0.0
+    for p in b.parts:
+        md = d.reader.cache.get(d.stage.GetPrimAtPath(p.path).GetPath())
+        if md is not None:
+            total += md.geom.area
+    return total
+
+
+def _candidates(d: _Discovery, order: list[_Node], n: int = 5) -> list[str]:
+    taken = {b.path for b in d.info.buildings}
+    cands = []
+    for node in order:
+        if node.building or node.units or node.geom is None or node.fixed or node.path in taken:
+            continue
+        if node.prim.IsA(UsdGeom.Scope) or node.has_tree:
+            continue
+        h = node.geom.size[d.up] * d.mpu
+        if h < 1.0:
+            continue
+        cands.append((node.geom.area, node.path, node.why))
+    cands.sort(key=lambda c: (-c[0], c[1]))
+    out, seen = [], []
+    for _, path, why in cands:
+        if any(path.startswith(s + "/") for s in seen):
+            continue
+        seen.append(path)
+        out.append(f"{path} ({why})" if why else path)
+        if len(out) == n:
+            break
+    return out
+
+
+def discover(stage: Usd.Stage, include=(), exclude=()) -> SceneInfo:
+    """Classify the stage's prims (see the module docstring for the rules).
+
+    ``include``/``exclude`` are prim-path patterns (fnmatch, ``/Town/House_*``) selecting which
+    buildings take part; excluded buildings become props. An include that is an exact path
+    (no wildcard) makes that prim a building even where discovery would not.
+    """
+    d = _Discovery(stage, include, exclude)
+    order = d.build(stage.GetPseudoRoot())
+    d.decide(order)
+    roots = [n for n in order if n.parent is None]
+    d.collect(roots)
+    d.finish()
+    _doubts(d, order)
+    for w in d.info.warnings:
+        log.debug("discovery: %s", w)
+    return d.info

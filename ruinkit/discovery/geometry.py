@@ -1,0 +1,319 @@
+"""What the geometry of a prim says: world-space summaries of its triangles, and the tests
+discovery puts them to (does it stand like a building, lie like the ground, hold several
+buildings in one mesh).
+
+Everything is measured in world space with the stage's up axis; sizes in metres go through
+``metersPerUnit``. A summary (``Geom``) adds up: a group's is the sum of its meshes'.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pxr import Usd, UsdGeom
+
+
+# Thresholds, in metres: a building is at least this tall and this wide ...
+MIN_BUILDING_HEIGHT_M = 2.2
+MIN_BUILDING_WIDTH_M = 1.5
+# ... no longer than this many times its height, and stands no higher above the floor than this
+MAX_BUILDING_ELONGATION = 15.0
+STAND_TOLERANCE_M = 1.0
+# ground: at least this much upward-facing area near its bottom
+MIN_GROUND_AREA_M2 = 20.0
+UP_FACING = 0.7  # n . up above this is "facing up"
+SLOPED = 0.2     # |n . up| under this is "vertical"
+
+
+@dataclass
+class Geom:
+    """Area-weighted facts about a set of world-space triangles.
+
+    lo, hi : (3,) bounds. area : total area. a_up / a_down / a_vert : area facing up, down,
+    sideways. a_side : (4,) vertical area facing +h0, -h0, +h1, -h1 (the horizontal axes).
+    cap_h, cap_a : heights and projected (horizontal) areas of the upward-facing triangles.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    area: float
+    a_up: float
+    a_down: float
+    a_vert: float
+    a_side: np.ndarray
+    cap_h: np.ndarray
+    cap_a: np.ndarray
+
+    @property
+    def size(self) -> np.ndarray:
+        return self.hi - self.lo
+
+    @staticmethod
+    def merge(geoms) -> "Geom | None":
+        geoms = [g for g in geoms if g is not None]
+        if not geoms:
+            return None
+        if len(geoms) == 1:
+            return geoms[0]
+        return Geom(np.min([g.lo for g in geoms], axis=0), np.max([g.hi for g in geoms], axis=0),
+                    sum(g.area for g in geoms), sum(g.a_up for g in geoms), sum(g.a_down for g in geoms),
+                    sum(g.a_vert for g in geoms), np.sum([g.a_side for g in geoms], axis=0),
+                    np.concatenate([g.cap_h for g in geoms]), np.concatenate([g.cap_a for g in geoms]))
+
+
+@dataclass
+class MeshData:
+    """One mesh in world space: points (n, 3), triangles (t, 3), and its ``Geom``."""
+
+    points: np.ndarray
+    tris: np.ndarray
+    geom: Geom
+
+
+def fan(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Fan triangles (t, 3) of polygons given as USD face counts and indices (enough for areas
+    and normals; concave polygons only shift area between their own triangles)."""
+    counts = np.asarray(counts, dtype=np.int64)
+    ntri = np.maximum(counts - 2, 0)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    owner = np.repeat(np.arange(len(counts)), ntri)
+    k = np.arange(int(ntri.sum())) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
+    s = starts[owner]
+    return np.stack([indices[s], indices[s + k], indices[s + k + 1]], axis=1)
+
+
+def summarize(points: np.ndarray, tris: np.ndarray, up: int) -> Geom:
+    h0, h1 = [i for i in range(3) if i != up]
+    if len(tris) == 0:
+        lo = points.min(axis=0) if len(points) else np.zeros(3)
+        hi = points.max(axis=0) if len(points) else np.zeros(3)
+        return Geom(lo, hi, 0.0, 0.0, 0.0, 0.0, np.zeros(4), np.zeros(0), np.zeros(0))
+    t = points[tris]
+    cr = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    two_a = np.linalg.norm(cr, axis=1)
+    area = 0.5 * two_a
+    n = cr / np.maximum(two_a, 1e-300)[:, None]
+    nu = n[:, up]
+    vert = np.abs(nu) <= SLOPED
+    side = np.array([area[vert & (n[:, h0] > 0.5)].sum(), area[vert & (n[:, h0] < -0.5)].sum(),
+                     area[vert & (n[:, h1] > 0.5)].sum(), area[vert & (n[:, h1] < -0.5)].sum()])
+    capm = nu > SLOPED
+    cen_h = t[:, :, up].mean(axis=1)
+    used = np.unique(tris)
+    pts = points[used]
+    return Geom(pts.min(axis=0), pts.max(axis=0), float(area.sum()), float(area[nu > UP_FACING].sum()),
+                float(area[nu < -UP_FACING].sum()), float(area[vert].sum()), side,
+                cen_h[capm], (area * nu)[capm])
+
+
+class MeshReader:
+    """Reads meshes into world space; instance proxies share their prototype's arrays.
+
+    ``read_many`` does the arithmetic of all meshes in one numpy pass (a scene of thousands
+    of small meshes would spend its time in per-mesh numpy overhead otherwise)."""
+
+    def __init__(self, up: int):
+        self.up = up
+        self.xcache = UsdGeom.XformCache(Usd.TimeCode.Default())
+        self._local: dict = {}
+        self.cache: dict = {}
+
+    def read(self, prim: Usd.Prim) -> MeshData | None:
+        path = prim.GetPath()
+        if path not in self.cache:
+            self.read_many([prim])
+        return self.cache[path]
+
+    def read_many(self, prims) -> None:
+        up = self.up
+        todo, pts_w, counts, idx = [], [], [], []
+        offset = 0
+        for prim in prims:
+            path = prim.GetPath()
+            if path in self.cache:
+                continue
+            key = prim.GetPrimInPrototype().GetPath() if prim.IsInstanceProxy() else path
+            local = self._local.get(key)
+            if local is None:
+                local = self._local[key] = self._read_local(prim)
+            if local is False:
+                self.cache[path] = None
+                continue
+            p, c, i = local
+            m = np.array(self.xcache.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4)
+            w = p @ m[:3, :3] + m[3, :3]
+            if not np.isfinite(w).all():
+                self.cache[path] = None
+                continue
+            todo.append(path)
+            pts_w.append(w)
+            counts.append(c)
+            idx.append(i + offset)
+            offset += len(p)
+        if not todo:
+            return
+        npts = np.array([len(w) for w in pts_w])
+        P = np.concatenate(pts_w)
+        C = np.concatenate(counts)
+        tris = fan(C, np.concatenate(idx))
+        ntri = np.array([int(np.maximum(c - 2, 0).sum()) for c in counts])
+        owner = np.repeat(np.arange(len(todo)), ntri)
+        k = len(todo)
+        h0, h1 = [i for i in range(3) if i != up]
+        t = P[tris]
+        cr = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        two_a = np.linalg.norm(cr, axis=1)
+        area = 0.5 * two_a
+        n = cr / np.maximum(two_a, 1e-300)[:, None]
+        nu = n[:, up]
+        vert = np.abs(nu) <= SLOPED
+
+        def per_mesh(w):
+            return np.bincount(owner, w, minlength=k)
+
+        a_all = per_mesh(area)
+        a_up, a_dn, a_vt = per_mesh(area * (nu > UP_FACING)), per_mesh(area * (nu < -UP_FACING)), per_mesh(area * vert)
+        sides = np.stack([per_mesh(area * (vert & (n[:, h0] > 0.5))), per_mesh(area * (vert & (n[:, h0] < -0.5))),
+                          per_mesh(area * (vert & (n[:, h1] > 0.5))), per_mesh(area * (vert & (n[:, h1] < -0.5)))], axis=1)
+        pstart = np.concatenate([[0], np.cumsum(npts)[:-1]])
+        lo = np.minimum.reduceat(P, pstart, axis=0)
+        hi = np.maximum.reduceat(P, pstart, axis=0)
+        capm = nu > SLOPED
+        cap_owner = owner[capm]
+        cap_h = t[capm][:, :, up].mean(axis=1)
+        cap_a = (area * nu)[capm]
+        cap_start = np.searchsorted(cap_owner, np.arange(k + 1))
+        tstart = np.concatenate([[0], np.cumsum(ntri)])
+        for j, path in enumerate(todo):
+            g = Geom(lo[j], hi[j], float(a_all[j]), float(a_up[j]), float(a_dn[j]), float(a_vt[j]), sides[j],
+                     cap_h[cap_start[j]:cap_start[j + 1]], cap_a[cap_start[j]:cap_start[j + 1]])
+            self.cache[path] = MeshData(pts_w[j], tris[tstart[j]:tstart[j + 1]] - pstart[j], g)
+
+    @staticmethod
+    def _read_local(prim):
+        mesh = UsdGeom.Mesh(prim)
+        t = Usd.TimeCode.EarliestTime()
+        try:
+            pts = np.asarray(mesh.GetPointsAttr().Get(t) or [], dtype=np.float64).reshape(-1, 3)
+            counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(t) or [], dtype=np.int64)
+            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(t) or [], dtype=np.int64)
+        except Exception:  # unreadable values: the mesh counts as no geometry
+            return False
+        if not len(pts) or not len(counts) or counts.sum() != len(idx) or (counts < 0).any():
+            return False
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(pts)):
+            return False
+        return pts, counts, idx
+
+
+def box_clusters(lo: np.ndarray, hi: np.ndarray, up: int, tol: float) -> np.ndarray:
+    """Labels (k,) grouping boxes whose horizontal footprints touch (within ``tol``)."""
+    k = len(lo)
+    h0, h1 = [i for i in range(3) if i != up]
+    parent = np.arange(k)
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    order = np.argsort(lo[:, h0], kind="stable")
+    slo, shi = lo[order], hi[order]
+    for a in range(k):  # sweep along h0
+        b = a + 1
+        while b < k and slo[b, h0] <= shi[a, h0] + tol:
+            if slo[b, h1] <= shi[a, h1] + tol and slo[a, h1] <= shi[b, h1] + tol:
+                ra, rb = root(order[a]), root(order[b])
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+            b += 1
+    return np.array([root(i) for i in range(k)])
+
+
+def building_like(g: Geom | None, up: int, mpu: float, floor: float) -> tuple[bool, str]:
+    """Whether ``g`` stands like a building: tall and wide enough, on the floor, walled on at
+    least three sides and covered from above. Returns (verdict, the reason in words)."""
+    if g is None or g.area <= 0:
+        return False, "no geometry"
+    h0, h1 = [i for i in range(3) if i != up]
+    ext = g.size
+    H = ext[up] * mpu
+    w, L = min(ext[h0], ext[h1]) * mpu, max(ext[h0], ext[h1]) * mpu
+    if H < MIN_BUILDING_HEIGHT_M:
+        return False, f"{H:.1f} m tall (a building is at least {MIN_BUILDING_HEIGHT_M:g} m)"
+    if w < MIN_BUILDING_WIDTH_M:
+        return False, f"{w:.1f} m wide (a building is at least {MIN_BUILDING_WIDTH_M:g} m)"
+    if L > MAX_BUILDING_ELONGATION * H:
+        return False, f"{L:.0f} m long but {H:.1f} m tall"
+    above = (g.lo[up] - floor) * mpu
+    if above > max(STAND_TOLERANCE_M, 0.15 * H):
+        return False, f"floats {above:.1f} m above the ground"
+    need = 0.15 * np.array([ext[h1], ext[h1], ext[h0], ext[h0]]) * ext[up]
+    walled = int((g.a_side >= need).sum())
+    if walled < 3:
+        return False, f"walled on {walled} side(s) only"
+    top = g.lo[up] + 0.5 * ext[up]
+    covered = float(g.cap_a[g.cap_h >= top].sum()) / max(ext[h0] * ext[h1], 1e-300)
+    if covered < 0.3:
+        return False, f"open above ({covered:.0%} of its footprint covered)"
+    return True, f"stands {H:.1f} m tall on {ext[h0] * mpu:.1f} x {ext[h1] * mpu:.1f} m, walled, covered"
+
+
+def ground_like(g: Geom | None, up: int, mpu: float, floor: float, named: bool) -> tuple[bool, str]:
+    """Whether ``g`` lies like the ground: mostly upward-facing area near its bottom, large,
+    low in the scene. A ground word in the name lowers the bar, never removes it."""
+    if g is None or g.area <= 0:
+        return False, "no geometry"
+    h0, h1 = [i for i in range(3) if i != up]
+    ext = g.size
+    tol = max(0.3 / mpu, 0.05 * max(ext[h0], ext[h1]))
+    low = float(g.cap_a[g.cap_h <= g.lo[up] + tol].sum())
+    share = low / g.area
+    area_m2 = low * mpu * mpu
+    need_share, need_area = (0.2, 1.0) if named else (0.4, MIN_GROUND_AREA_M2)
+    if share < need_share:
+        return False, f"{share:.0%} of its area lies flat at its bottom"
+    if area_m2 < need_area:
+        return False, f"{area_m2:.1f} m2 flat, small for ground"
+    above = (g.lo[up] - floor) * mpu
+    if above > STAND_TOLERANCE_M:
+        return False, f"{above:.1f} m above the lowest geometry"
+    return True, f"{area_m2:.0f} m2 flat, low" + (" (and named so)" if named else "")
+
+
+def building_clusters(md: MeshData, up: int, mpu: float, floor: float) -> list[np.ndarray]:
+    """The building-like clusters of connected pieces of one mesh (a merged block): each a
+    boolean mask over its triangles. Pieces whose footprints touch form one cluster."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    tris = md.tris
+    n = len(md.points)
+    if not len(tris):
+        return []
+    e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]]])
+    graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+    k, lab = connected_components(graph, directed=False)
+    tri_lab = lab[tris[:, 0]]
+    if k < 2:
+        return []
+    used = np.zeros(n, bool)
+    used[tris.reshape(-1)] = True
+    lo = np.full((k, 3), np.inf)
+    hi = np.full((k, 3), -np.inf)
+    np.minimum.at(lo, lab[used], md.points[used])
+    np.maximum.at(hi, lab[used], md.points[used])
+    present = np.isfinite(lo[:, 0])
+    comp_ids = np.nonzero(present)[0]
+    cl = box_clusters(lo[comp_ids], hi[comp_ids], up, 0.05 / mpu)
+    cluster_of = np.full(k, -1)
+    cluster_of[comp_ids] = cl
+    out = []
+    for c in np.unique(cl):
+        mask = cluster_of[tri_lab] == c
+        g = summarize(md.points, tris[mask], up)
+        if building_like(g, up, mpu, floor)[0]:
+            out.append(mask)
+    return out
