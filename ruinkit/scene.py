@@ -47,7 +47,7 @@ from ruinkit import tokens
 from ruinkit.discovery import geometry as G
 from ruinkit.discovery import roles as R
 from ruinkit.discovery.words import (BUILDING_WORDS, GROUND_WORDS, PART_WORDS, TREE_WORDS,  # noqa: F401
-                                     name_tokens, word_match)
+                                     name_tokens, part_word, word_match)
 from ruinkit.params import nearest_authored
 
 log = logging.getLogger("ruinkit.scene")
@@ -309,7 +309,9 @@ class _Discovery:
 
     @staticmethod
     def _has_building_word(prim) -> bool:
-        return word_match(prim.GetName(), BUILDING_WORDS, plural=False, compound=True)
+        """A building word and no part word: "Silo_House" is one, "Barn_Door" is a barn's door."""
+        name = prim.GetName()
+        return word_match(name, BUILDING_WORDS, plural=False, compound=True) and part_word(name) is None
 
     # -- deciding, bottom-up -------------------------------------------------------------------
 
@@ -339,13 +341,13 @@ class _Discovery:
         s = sum(c.units for c in node.children)
         if node.mesh is not None and not node.children:
             like, why = G.building_like(node.geom, up, mpu, self.floor)
-            if not named and _could_be_block(node.geom, up, mpu):
+            if _could_be_block(node.geom, up, mpu):
                 clusters = G.building_clusters(node.mesh, up, mpu, self.floor)
                 if len(clusters) >= 2:
                     node.units, node.building, node.merged = len(clusters), True, len(clusters)
                     node.why = f"one mesh holding {len(clusters)} building-like clusters of pieces (a merged block)"
                     return
-            if like or named:
+            if like or (named and _big_enough(node.geom, up, mpu)):
                 node.units, node.building = 1, True
                 node.why = why if like else f"name {prim.GetName()!r}"
             else:
@@ -357,7 +359,7 @@ class _Discovery:
             return
         grouping = (kind in ("group", "assembly") or prim.IsA(UsdGeom.Scope)
                     or (not named and word_match(prim.GetName(), BUILDING_WORDS)))  # "Buildings"
-        if s == 1 and can_be and not grouping:
+        if s == 1 and can_be and (named or not grouping):
             inner = next(c for c in node.children if c.units)
             rest = [c.geom for c in node.children if not c.units and c.geom is not None]
             rest_area = sum(g.area for g in rest)
@@ -366,9 +368,11 @@ class _Discovery:
                 node.units, node.building = 1, True
                 node.why = (f"name {prim.GetName()!r}" if named else "kind component") + f", around {inner.path}"
                 return
-            if not ground_rest and not node.has_tree and rest_area <= 0.1 * max(inner.geom.area, 1e-300):
+            attached = all(_touch(g, inner.geom, up, 0.5 / mpu) for g in rest)
+            if not ground_rest and not node.has_tree and (attached or rest_area <= 0.1 * max(inner.geom.area, 1e-300)):
                 node.units, node.building = 1, True
-                node.why = f"the outermost prim around one building ({inner.why})"
+                core = inner.why.split(": ", 1)[1] if inner.why.startswith("the outermost prim") else inner.why
+                node.why = f"the outermost prim around one building: {core}"
                 return
             node.units = 1
             node.why = "holds one building and more"
@@ -386,7 +390,7 @@ class _Discovery:
                     f"put each under an Xform (or give it ruin:role = \"building\") to ruin them")
                 return
             node.units, node.building, node.why = 1, True, f"its meshes {why}"
-        elif named and not self._ground_like(node)[0]:
+        elif named and _big_enough(node.geom, up, mpu) and not self._ground_like(node)[0]:
             node.units, node.building, node.why = 1, True, f"name {prim.GetName()!r} (geometry: {why})"
         else:
             node.why = why
@@ -418,6 +422,19 @@ class _Discovery:
             if G.building_like(g, self.up, self.mpu, self.floor)[0]:
                 count += 1
         return max(count, 1)
+
+    def _ground_children(self, node: _Node) -> bool:
+        """A group is ground only if each of its children is ground too, or small beside it
+        (a lamp post on a road tile): a scene's root never is."""
+        for c in node.children:
+            if c.fixed == "skipped" or c.instancer:
+                return False
+            if c.geom is None or (c.geom.area <= 0.1 * node.geom.area
+                                  and not G.house_shaped(c.geom, self.up, self.mpu)):
+                continue
+            if not self._ground_like(c)[0] or not self._ground_children(c):
+                return False
+        return True
 
     def _ground_like(self, node: _Node):
         named = word_match(node.prim.GetName(), GROUND_WORDS)
@@ -504,7 +521,7 @@ class _Discovery:
             info.props.append(node.path)
             info.reasons[node.path] = node.why
             return
-        if node.geom is not None and not node.has_tree:
+        if node.geom is not None and not node.has_tree and self._ground_children(node):
             like, why = self._ground_like(node)
             if like:
                 info.ground.append(node.path)
@@ -575,6 +592,20 @@ class _Discovery:
         for lst in (info.ground, info.trees, info.vegetation, info.props):
             lst[:] = sorted(set(lst))
         info.buildings.sort(key=lambda b: b.path)
+
+
+def _touch(a, b, up: int, tol: float) -> bool:
+    """Whether two boxes' footprints touch (within ``tol``)."""
+    h = [i for i in range(3) if i != up]
+    return bool(np.all(a.lo[h] <= b.hi[h] + tol) and np.all(b.lo[h] <= a.hi[h] + tol))
+
+
+def _big_enough(g, up: int, mpu: float) -> bool:
+    """A named building must still be a metre tall and half a metre wide (not a "House_Sign")."""
+    if g is None:
+        return False
+    h = [i for i in range(3) if i != up]
+    return g.size[up] * mpu >= 1.0 and min(g.size[h]) * mpu >= 0.5
 
 
 def _could_be_block(g, up: int, mpu: float) -> bool:
@@ -649,19 +680,25 @@ def _doubts(d: _Discovery, order: list[_Node]) -> None:
     meshes = [n for n in order if n.mesh is not None]
     if not meshes:
         return
-    total = sum(n.mesh.geom.area for n in meshes)
-    in_buildings = sum(p for b in info.buildings for p in [_area(d, b)])
     fix = ("mark the right prim with ruin:role = \"building\" (RuinRoleAPI), or pass "
            "--include /path/to/it (an exact path forces it)")
+    by_path = {n.path: n for n in order}
+
+    def vertical(paths):
+        return sum(by_path[p].geom.a_vert for p in paths if p in by_path and by_path[p].geom is not None)
+
+    standing = vertical([b.path for b in info.buildings]) + vertical(info.props) + vertical(info.ground)
     if not info.buildings:
         cands = _candidates(d, order)
         info.warnings.append(f"found no building among {len(meshes)} mesh(es); likely candidates: "
                              + (", ".join(cands) or "none") + f". To ruin one, {fix}")
-    elif total > 0 and in_buildings < 0.2 * total:
-        cands = _candidates(d, order)
-        info.warnings.append(f"only {in_buildings / total:.0%} of the scene's surface is in the "
-                             f"{len(info.buildings)} building(s) found; most is ground or props. Likely "
-                             f"missed buildings: " + (", ".join(cands) or "none") + f". To add one, {fix}")
+    elif standing > 0:
+        in_b = vertical([b.path for b in info.buildings]) / standing
+        if in_b < 0.5:
+            cands = _candidates(d, order)
+            info.warnings.append(f"only {in_b:.0%} of the scene's walls (vertical surface) are in the "
+                                 f"{len(info.buildings)} building(s) found; the rest is ground or props. Likely "
+                                 f"missed buildings: " + (", ".join(cands) or "none") + f". To add one, {fix}")
     for b in info.buildings:
         if len(b.parts) > 1 and all(p.role == "part" for p in b.parts):
             info.warnings.append(f"{b.path}: no part role found for any of its {len(b.parts)} parts; "
@@ -679,9 +716,12 @@ def _area(d: _Discovery, b: Building) -> float:
 
 def _candidates(d: _Discovery, order: list[_Node], n: int = 5) -> list[str]:
     taken = {b.path for b in d.info.buildings}
+    ground = d.info.ground
     cands = []
     for node in order:
         if node.building or node.units or node.geom is None or node.fixed or node.path in taken:
+            continue
+        if any(g == node.path or g.startswith(node.path + "/") for g in ground):
             continue
         if node.prim.IsA(UsdGeom.Scope) or node.has_tree:
             continue

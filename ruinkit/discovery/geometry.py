@@ -261,6 +261,21 @@ def building_like(g: Geom | None, up: int, mpu: float, floor: float) -> tuple[bo
     return True, f"stands {H:.1f} m tall on {ext[h0] * mpu:.1f} x {ext[h1] * mpu:.1f} m, walled, covered"
 
 
+def house_shaped(g: Geom | None, up: int, mpu: float) -> bool:
+    """Walled and covered like a building and at least a metre wide, whatever its height
+    (a model house, a car): such a thing on a ground group is not part of the ground."""
+    if g is None or g.area <= 0:
+        return False
+    h0, h1 = [i for i in range(3) if i != up]
+    ext = g.size
+    if min(ext[h0], ext[h1]) * mpu < 1.0:
+        return False
+    need = 0.15 * np.array([ext[h1], ext[h1], ext[h0], ext[h0]]) * ext[up]
+    top = g.lo[up] + 0.5 * ext[up]
+    covered = float(g.cap_a[g.cap_h >= top].sum()) / max(ext[h0] * ext[h1], 1e-300)
+    return int((g.a_side >= need).sum()) >= 3 and covered >= 0.3
+
+
 def ground_like(g: Geom | None, up: int, mpu: float, floor: float, named: bool) -> tuple[bool, str]:
     """Whether ``g`` lies like the ground: mostly upward-facing area near its bottom, large,
     low in the scene. A ground word in the name lowers the bar, never removes it."""
@@ -268,7 +283,7 @@ def ground_like(g: Geom | None, up: int, mpu: float, floor: float, named: bool) 
         return False, "no geometry"
     h0, h1 = [i for i in range(3) if i != up]
     ext = g.size
-    tol = max(0.3 / mpu, 0.05 * max(ext[h0], ext[h1]))
+    tol = max(0.6 / mpu, 0.05 * max(ext[h0], ext[h1]))  # a kerbed pavement tile is 0.5 m high
     low = float(g.cap_a[g.cap_h <= g.lo[up] + tol].sum())
     share = low / g.area
     area_m2 = low * mpu * mpu

@@ -6,7 +6,8 @@ Geometry, relative to the building it belongs to (height H from its base):
 - panels: a part whose area is nearly all vertical and whose connected pieces are each thin
   (under 0.3 m) is a **door** when a piece reaches down to the base, else a **window**;
 - **roof**: a part facing up over a third of its area that reaches the building's top, or that
-  starts above the lower fifth and is mostly sloped;
+  starts above the lower fifth and is mostly sloped, or faces up over half its area above the
+  lower sixth (a porch roof);
 - **floor**: a thin horizontal part (up- and down-facing area, under 0.1 H or 0.5 m thick);
 - **wall**: a mostly vertical part over a quarter of the height (or 5 % of the area), or one that stands from the base over most of the height;
 - anything else is a ``part``.
@@ -21,6 +22,7 @@ from ruinkit.discovery.geometry import Geom, MeshData
 from ruinkit.discovery.words import part_word
 
 PANEL_THICKNESS_M = 0.3
+PANEL_MAX_SIZE_M = 3.5  # a door or window piece is no larger
 
 
 class Materials:
@@ -97,8 +99,8 @@ def _thin_pieces(md: MeshData, up: int, mpu: float) -> tuple[float, float] | Non
     np.minimum.at(lo, lab[flat], pts[flat])
     np.maximum.at(hi, lab[flat], pts[flat])
     h = [i for i in range(3) if i != up]
-    thick = np.min((hi - lo)[:, h], axis=1) * mpu
-    thin = thick <= PANEL_THICKNESS_M
+    ext = (hi - lo) * mpu
+    thin = (np.min(ext[:, h], axis=1) <= PANEL_THICKNESS_M) & (ext.max(axis=1) <= PANEL_MAX_SIZE_M)
     a_comp = np.bincount(tl, area, minlength=k)
     total = a_comp.sum()
     if total <= 0 or not thin.any():
@@ -130,6 +132,8 @@ def from_geometry(md: MeshData | None, b: Geom, up: int, mpu: float) -> tuple[st
         return "roof", "faces up, caps the building"
     if cap >= 0.33 and rel_lo >= 0.2 and g.a_up < 0.5 * float(g.cap_a.sum()):
         return "roof", "sloped, above the ground floor"
+    if g.a_up >= 0.5 * g.area and rel_lo >= 0.15:
+        return "roof", "faces up, above the ground floor"
     if vert >= 0.5 and (rel_hi - rel_lo >= 0.25 or g.area >= 0.05 * b.area):
         return "wall", f"{vert:.0%} vertical"
     if rel_lo <= 0.1 and rel_hi - rel_lo >= 0.6:

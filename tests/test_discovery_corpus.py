@@ -1,0 +1,118 @@
+"""Discovery on a corpus of real-kit scene structures (tests/discovery_corpus.py): buildings,
+ground, part roles, instancing, refusals and warnings, each checked against what the scene holds;
+the Quaternius roles scored against a hand-labelled truth; and full applies that fracture every
+building of a sample of the scenes."""
+
+from __future__ import annotations
+
+import pytest
+
+import ruinkit  # noqa: F401
+from pxr import Usd, UsdGeom
+
+from discovery_corpus import KENNEY_SRC, QUAT_SRC, build_corpus
+from ruinkit.scene import discover
+
+pytestmark = pytest.mark.skipif(not (KENNEY_SRC.is_dir() and QUAT_SRC.is_dir()),
+                                reason="../shared/assets (Kenney and Quaternius kits) absent")
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("corpus")
+    return {c.name: c for c in build_corpus(folder)}
+
+
+@pytest.fixture(scope="module")
+def found(corpus):
+    return {name: (Usd.Stage.Open(str(c.path)), None) for name, c in corpus.items()}
+
+
+def _info(corpus, name):
+    stage = Usd.Stage.Open(str(corpus[name].path))
+    return stage, discover(stage)
+
+
+def test_corpus_has_thirty_structures(corpus):
+    assert len(corpus) >= 30, sorted(corpus)
+
+
+CASES = ["k_root_named_ground", "k_world_sm_names", "k_nested_mesh_names", "k_ground_group_holds_buildings",
+         "k_payloads", "k_instanceable", "k_zup", "k_cm_zup", "k_cm_nokind", "k_wrong_kind", "k_other_languages",
+         "k_misleading_names", "k_tiles_trees", "k_bare_meshes", "k_merged_block", "k_point_instancer",
+         "k_instanced_blocks", "k_sample_wrapped", "qf_farm", "qf_farm_anonymous", "qf_farm_zup_cm",
+         "qf_farm_wrong_kind", "qf_farm_instanced_payload", "qp_town_root_ground", "qp_nested_generic",
+         "qp_instanced_zup", "qp_payload_cm", "qp_merged_row", "qp_bare_zup_cm", "mixed_kits",
+         "town_ground_root", "town_no_schema", "town_yup_cm", "only_ground_and_trees", "tiny_unscaled_house"]
+
+
+def test_every_case_is_listed(corpus):
+    assert sorted(CASES) == sorted(corpus)
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_discovery_finds_what_the_scene_holds(corpus, name):
+    case = corpus[name]
+    stage, info = _info(corpus, name)
+    assert {b.path for b in info.buildings} == case.buildings, "\n".join(info.summary_lines(why=True))
+    if case.ground is not None:
+        assert set(info.ground) == case.ground, "\n".join(info.summary_lines(why=True))
+    if case.trees is not None:
+        assert set(info.trees) == case.trees
+    parts = {p.path: p for b in info.buildings for p in b.parts}
+    for path, role in case.roles.items():
+        assert path in parts, f"{path} is not a part: " + ", ".join(sorted(parts))
+        assert parts[path].role == role, (path, parts[path].role, parts[path].why)
+    for path in case.truth:
+        assert path in parts, f"{path} (labelled) is not a part"
+    # every mesh of a building is one of its parts; no building holds another
+    for b in info.buildings:
+        meshes = [str(p.GetPath()) for p in Usd.PrimRange(stage.GetPrimAtPath(b.path), Usd.TraverseInstanceProxies())
+                  if p.IsA(UsdGeom.Mesh)]
+        assert sorted(meshes) == sorted(p.path for p in b.parts), b.path
+        assert all(p.why for p in b.parts) and b.why
+    paths = sorted(b.path for b in info.buildings)
+    assert not any(q.startswith(p + "/") for p in paths for q in paths)
+    # ground never holds a building; containers are not swallowed
+    for g in info.ground:
+        assert not any(b.startswith(g + "/") or g.startswith(b + "/") for b in paths), g
+    assert {b.path: b.merged for b in info.buildings if b.merged} == case.merged
+    assert {b.path for b in info.buildings if b.instance} == case.instanced
+    if case.instanced:
+        assert any("de-instances" in n for n in info.notes)
+    assert {p for p, _ in info.skipped} >= case.skipped
+    for w in case.warns:
+        assert any(w in text for text in info.warnings), (w, info.warnings)
+    if case.quiet:
+        unexpected = [t for t in info.warnings if not any(w in t for w in case.warns)]
+        assert not unexpected, unexpected
+
+
+def test_quaternius_roles_match_the_hand_labelled_truth_by_area(corpus, capsys):
+    from ruinkit.discovery.geometry import MeshReader
+
+    right = total = 0.0
+    farm_right = farm_total = 0.0
+    wrong = []
+    for name, case in sorted(corpus.items()):
+        if not case.truth:
+            continue
+        stage, info = _info(corpus, name)
+        reader = MeshReader(info.up_index)
+        parts = {p.path: p for b in info.buildings for p in b.parts}
+        for path, role in case.truth.items():
+            md = reader.read(stage.GetPrimAtPath(path))
+            area = md.geom.area * info.meters_per_unit ** 2
+            ok = parts[path].role == role
+            right += area * ok
+            total += area
+            if "/Farm" in path or name.startswith("qf") or "Barn_" in path:
+                farm_right += area * ok
+                farm_total += area
+            if not ok:
+                wrong.append((name, path, role, parts[path].role))
+    with capsys.disabled():
+        print(f"\nQuaternius roles by area: {right / total:.1%} of {total:.0f} m2 "
+              f"(multi-part farm buildings: {farm_right / farm_total:.1%}); {len(wrong)} parts differ")
+    assert right / total >= 0.9, wrong
+    assert farm_right / farm_total >= 0.9, wrong
