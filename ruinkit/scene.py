@@ -601,11 +601,11 @@ def _touch(a, b, up: int, tol: float) -> bool:
 
 
 def _big_enough(g, up: int, mpu: float) -> bool:
-    """A named building must still be a metre tall and half a metre wide (not a "House_Sign")."""
+    """A named building must still be a metre tall and a metre across (not a "House_Sign")."""
     if g is None:
         return False
     h = [i for i in range(3) if i != up]
-    return g.size[up] * mpu >= 1.0 and min(g.size[h]) * mpu >= 0.5
+    return g.size[up] * mpu >= 1.0 and max(g.size[h]) * mpu >= 1.0
 
 
 def _could_be_block(g, up: int, mpu: float) -> bool:

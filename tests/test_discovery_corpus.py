@@ -116,3 +116,53 @@ def test_quaternius_roles_match_the_hand_labelled_truth_by_area(corpus, capsys):
               f"(multi-part farm buildings: {farm_right / farm_total:.1%}); {len(wrong)} parts differ")
     assert right / total >= 0.9, wrong
     assert farm_right / farm_total >= 0.9, wrong
+
+
+# ---------------------------------------------------------------------------------------------
+# Full applies: every building found is fractured
+# ---------------------------------------------------------------------------------------------
+
+APPLY_CASES = ["k_root_named_ground", "k_instanceable", "qf_farm_anonymous", "k_merged_block", "qp_payload_cm"]
+
+
+def _fractured(stage, part_path: str) -> bool:
+    xf = stage.GetPrimAtPath(part_path + "_fragments")
+    return bool(xf) and any(c.IsA(UsdGeom.Mesh) for c in xf.GetChildren())
+
+
+@pytest.mark.parametrize("name", APPLY_CASES)
+def test_apply_fractures_every_building(corpus, name, tmp_path, capsys):
+    """``ruinkit apply --only fracture`` (few, large fragments: CI has two cores) on scenes
+    discovery used to get wrong: each part of each building found gets fragments."""
+    from ruinkit.cli import main
+
+    case = corpus[name]
+    out = tmp_path / "ruin.usda"
+    code = main(["apply", str(case.path), "-o", str(out), "--only", "fracture",
+                 "--set", "fracture.fragmentSize=4", "--set", "fracture.maxFragments=6"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    stage = Usd.Stage.Open(str(out))
+    info = discover(Usd.Stage.Open(str(case.path)))
+    assert {b.path for b in info.buildings} == case.buildings
+    for b in info.buildings:
+        broken = [p.path for p in b.parts if _fractured(stage, p.path)]
+        assert broken == [p.path for p in b.parts], (b.path, len(broken), len(b.parts))
+    if case.instanced:
+        assert "de-instances" in err  # said so
+        for b in info.buildings:
+            assert not stage.GetPrimAtPath(b.instance).IsInstance()
+    for w in case.warns:
+        assert w in err
+
+
+def test_a_ruin_of_one_instance_leaves_the_others_instanced(corpus, tmp_path):
+    case = corpus["k_instanceable"]
+    out = tmp_path / "ruin.usda"
+    ruinkit.apply(case.path, out, only=["fracture"], include=["/Map/Houses/Building_00"],
+                  settings={"fracture": {"fragmentSize": 4.0, "maxFragments": 6}})
+    stage = Usd.Stage.Open(str(out))
+    assert not stage.GetPrimAtPath("/Map/Houses/Building_00").IsInstance()
+    assert _fractured(stage, "/Map/Houses/Building_00/building_small_a")
+    for other in ("/Map/Houses/Building_01", "/Map/Houses/Building_03"):  # same prototype, untouched
+        assert stage.GetPrimAtPath(other).IsInstance()

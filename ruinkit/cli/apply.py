@@ -85,9 +85,13 @@ def run(args, term) -> int:
         progress=term.progress,
         processors=processors,
     )
+    for text in result.scene.warnings:
+        term.warn(text)
+    for text in result.scene.notes:
+        term.info(text)
     if args.dry_run:
-        term.print("scene:")
-        for line in result.scene.summary_lines():
+        term.print("scene (each finding <- why):")
+        for line in result.scene.summary_lines(why=True):
             term.print(f"  {line}")
         term.print("would run:")
         for line in result.plan:

@@ -14,7 +14,7 @@ BUILDING_WORDS = ("building", "bldg", "house", "tower", "block", "apartment", "g
                   "hall", "facade", "ruin", "barn", "office", "hotel", "school", "factory", "warehouse",
                   "casa", "haus", "maison", "edificio", "gebaeude", "gebaude", "immeuble", "palazzo",
                   "flat", "hospital", "bank", "store", "cottage", "villa", "hut", "shed",
-                  "mill", "windmill", "silo", "chapel", "temple", "castle")
+                  "silo", "chapel", "temple", "castle")
 TREE_WORDS = ("tree", "pine", "oak", "birch", "palm", "bush", "shrub", "baum", "arbre", "arbol")
 GROUND_WORDS = ("ground", "terrain", "landscape", "street", "road", "pavement", "floor", "sol",
                 "boden", "suelo", "plaza", "sidewalk", "grass", "land", "heightfield")
