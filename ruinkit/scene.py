@@ -335,9 +335,7 @@ class _Discovery:
 
     def _decide(self, node: _Node) -> None:
         prim, up, mpu = node.prim, self.up, self.mpu
-        can_be = prim.IsA(UsdGeom.Xformable) or Usd.ModelAPI(prim).IsModel() or not prim.GetTypeName()
         named = self._has_building_word(prim)
-        kind = Usd.ModelAPI(prim).GetKind()
         s = sum(c.units for c in node.children)
         if node.mesh is not None and not node.children:
             like, why = G.building_like(node.geom, up, mpu, self.floor)
@@ -357,6 +355,8 @@ class _Discovery:
             node.units = s
             node.why = f"holds {s} buildings"
             return
+        can_be = prim.IsA(UsdGeom.Xformable) or not prim.GetTypeName() or Usd.ModelAPI(prim).IsModel()
+        kind = Usd.ModelAPI(prim).GetKind()
         grouping = (kind in ("group", "assembly") or prim.IsA(UsdGeom.Scope)
                     or (not named and word_match(prim.GetName(), BUILDING_WORDS)))  # "Buildings"
         if s == 1 and can_be and (named or not grouping):
@@ -566,9 +566,12 @@ class _Discovery:
         role = m.role
         if role in tokens.PART_ROLES:
             return role, "authored ruin:role"
-        found = R.from_names(m.prim, building_path)
-        if found:
-            return found
+        n = m
+        while n is not None and n.path != building_path:
+            role = part_word(n.prim.GetName())
+            if role:
+                return role, f"name {n.prim.GetName()!r}"
+            n = n.parent
         found = R.from_material(*self.materials.of(m.prim))
         if found:
             return found
@@ -751,6 +754,7 @@ def discover(stage: Usd.Stage, include=(), exclude=()) -> SceneInfo:
     d = _Discovery(stage, include, exclude)
     order = d.build(stage.GetPseudoRoot())
     d.decide(order)
+    d.materials.prefetch([n.prim for n in order if n.mesh is not None])
     roots = [n for n in order if n.parent is None]
     d.collect(roots)
     d.finish()

@@ -45,9 +45,9 @@ class Geom:
     cap_h: np.ndarray
     cap_a: np.ndarray
 
-    @property
-    def size(self) -> np.ndarray:
-        return self.hi - self.lo
+    def __post_init__(self):
+        self.size = self.hi - self.lo
+        self.cap_sum = float(self.cap_a.sum()) if len(self.cap_a) else 0.0
 
     @staticmethod
     def merge(geoms) -> "Geom | None":
@@ -64,11 +64,17 @@ class Geom:
 
 @dataclass
 class MeshData:
-    """One mesh in world space: points (n, 3), triangles (t, 3), and its ``Geom``."""
+    """One mesh in world space: points (n, 3), triangles (t, 3), its ``Geom``, and its
+    connected pieces: ``tri_piece`` (t,) the piece of each triangle, ``piece_lo``/``piece_hi``
+    (k, 3) their bounds and ``piece_area`` (k,) their areas."""
 
     points: np.ndarray
     tris: np.ndarray
     geom: Geom
+    tri_piece: np.ndarray
+    piece_lo: np.ndarray
+    piece_hi: np.ndarray
+    piece_area: np.ndarray
 
 
 def fan(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -127,7 +133,7 @@ class MeshReader:
 
     def read_many(self, prims) -> None:
         up = self.up
-        todo, pts_w, counts, idx = [], [], [], []
+        todo, pts_l, mats, counts, idx = [], [], [], [], []
         offset = 0
         for prim in prims:
             path = prim.GetPath()
@@ -141,20 +147,37 @@ class MeshReader:
                 self.cache[path] = None
                 continue
             p, c, i = local
-            m = np.array(self.xcache.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4)
-            w = p @ m[:3, :3] + m[3, :3]
-            if not np.isfinite(w).all():
-                self.cache[path] = None
-                continue
             todo.append(path)
-            pts_w.append(w)
+            pts_l.append(p)
+            mats.append(np.asarray(self.xcache.GetLocalToWorldTransform(prim)))
             counts.append(c)
             idx.append(i + offset)
             offset += len(p)
         if not todo:
             return
-        npts = np.array([len(w) for w in pts_w])
-        P = np.concatenate(pts_w)
+        npts = np.array([len(w) for w in pts_l])
+        M = np.array(mats, dtype=np.float64).reshape(-1, 4, 4)
+        powner = np.repeat(np.arange(len(todo)), npts)
+        P = np.concatenate(pts_l)
+        P = np.einsum("ni,nij->nj", P, M[powner, :3, :3]) + M[powner, 3, :3]  # all meshes to world at once
+        bad = ~np.isfinite(P).all(axis=1)
+        if bad.any():  # a singular or broken transform: those meshes count as no geometry
+            drop = set(np.unique(powner[bad]).tolist())
+            keep = [j for j in range(len(todo)) if j not in drop]
+            for j in drop:
+                self.cache[todo[j]] = None
+            if not keep:
+                return
+            pts_l = [pts_l[j] for j in keep]
+            counts = [counts[j] for j in keep]
+            starts = np.concatenate([[0], np.cumsum(npts)])
+            P = np.concatenate([P[starts[j]:starts[j + 1]] for j in keep])
+            offs = np.concatenate([[0], np.cumsum(npts[keep])])
+            idx = [idx[j] - starts[j] + offs[n] for n, j in enumerate(keep)]
+            todo = [todo[j] for j in keep]
+            npts = npts[keep]
+        pstart0 = np.concatenate([[0], np.cumsum(npts)])
+        pts_w = [P[pstart0[j]:pstart0[j + 1]] for j in range(len(todo))]
         C = np.concatenate(counts)
         tris = fan(C, np.concatenate(idx))
         ntri = np.array([int(np.maximum(c - 2, 0).sum()) for c in counts])
@@ -185,19 +208,47 @@ class MeshReader:
         cap_a = (area * nu)[capm]
         cap_start = np.searchsorted(cap_owner, np.arange(k + 1))
         tstart = np.concatenate([[0], np.cumsum(ntri)])
+        # connected pieces of every mesh in one graph (meshes share no points)
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        npt = len(P)
+        e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]]])
+        ncomp, lab = connected_components(coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])),
+                                                     shape=(npt, npt)), directed=False)
+        pt_owner = np.repeat(np.arange(k), npts)
+        comp_owner = np.zeros(ncomp, np.int64)
+        comp_owner[lab] = pt_owner
+        # number the pieces mesh by mesh: piece ids sorted by owner, then by first label
+        order = np.lexsort((np.arange(ncomp), comp_owner))
+        new_id = np.empty(ncomp, np.int64)
+        new_id[order] = np.arange(ncomp)
+        plab = new_id[lab]
+        clo = np.full((ncomp, 3), np.inf)
+        chi = np.full((ncomp, 3), -np.inf)
+        np.minimum.at(clo, plab, P)
+        np.maximum.at(chi, plab, P)
+        tri_p = plab[tris[:, 0]]
+        carea = np.bincount(tri_p, area, minlength=ncomp)
+        cstart = np.searchsorted(comp_owner[order], np.arange(k + 1))
         for j, path in enumerate(todo):
             g = Geom(lo[j], hi[j], float(a_all[j]), float(a_up[j]), float(a_dn[j]), float(a_vt[j]), sides[j],
                      cap_h[cap_start[j]:cap_start[j + 1]], cap_a[cap_start[j]:cap_start[j + 1]])
-            self.cache[path] = MeshData(pts_w[j], tris[tstart[j]:tstart[j + 1]] - pstart[j], g)
+            c0, c1 = cstart[j], cstart[j + 1]
+            self.cache[path] = MeshData(pts_w[j], tris[tstart[j]:tstart[j + 1]] - pstart[j], g,
+                                        tri_p[tstart[j]:tstart[j + 1]] - c0, clo[c0:c1], chi[c0:c1], carea[c0:c1])
 
     @staticmethod
     def _read_local(prim):
-        mesh = UsdGeom.Mesh(prim)
-        t = Usd.TimeCode.EarliestTime()
+        def get(name):  # the default value, else the first time sample
+            attr = prim.GetAttribute(name)
+            v = attr.Get() if attr else None
+            return attr.Get(Usd.TimeCode.EarliestTime()) if v is None and attr else v
+
         try:
-            pts = np.asarray(mesh.GetPointsAttr().Get(t) or [], dtype=np.float64).reshape(-1, 3)
-            counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(t) or [], dtype=np.int64)
-            idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(t) or [], dtype=np.int64)
+            pts = np.asarray(get("points") or [], dtype=np.float64).reshape(-1, 3)
+            counts = np.asarray(get("faceVertexCounts") or [], dtype=np.int64)
+            idx = np.asarray(get("faceVertexIndices") or [], dtype=np.int64)
         except Exception:  # unreadable values: the mesh counts as no geometry
             return False
         if not len(pts) or not len(counts) or counts.sum() != len(idx) or (counts < 0).any():
@@ -281,13 +332,15 @@ def ground_like(g: Geom | None, up: int, mpu: float, floor: float, named: bool) 
     low in the scene. A ground word in the name lowers the bar, never removes it."""
     if g is None or g.area <= 0:
         return False, "no geometry"
+    need_share, need_area = (0.2, 1.0) if named else (0.4, MIN_GROUND_AREA_M2)
+    if g.cap_sum < need_share * g.area:  # not enough faces up at all (walls, most props)
+        return False, f"{g.cap_sum / g.area:.0%} of its area faces up"
     h0, h1 = [i for i in range(3) if i != up]
     ext = g.size
     tol = max(0.6 / mpu, 0.05 * max(ext[h0], ext[h1]))  # a kerbed pavement tile is 0.5 m high
     low = float(g.cap_a[g.cap_h <= g.lo[up] + tol].sum())
     share = low / g.area
     area_m2 = low * mpu * mpu
-    need_share, need_area = (0.2, 1.0) if named else (0.4, MIN_GROUND_AREA_M2)
     if share < need_share:
         return False, f"{share:.0%} of its area lies flat at its bottom"
     if area_m2 < need_area:
@@ -301,34 +354,16 @@ def ground_like(g: Geom | None, up: int, mpu: float, floor: float, named: bool) 
 def building_clusters(md: MeshData, up: int, mpu: float, floor: float) -> list[np.ndarray]:
     """The building-like clusters of connected pieces of one mesh (a merged block): each a
     boolean mask over its triangles. Pieces whose footprints touch form one cluster."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    tris = md.tris
-    n = len(md.points)
-    if not len(tris):
-        return []
-    e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]]])
-    graph = coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
-    k, lab = connected_components(graph, directed=False)
-    tri_lab = lab[tris[:, 0]]
+    k = len(md.piece_area)
     if k < 2:
         return []
-    used = np.zeros(n, bool)
-    used[tris.reshape(-1)] = True
-    lo = np.full((k, 3), np.inf)
-    hi = np.full((k, 3), -np.inf)
-    np.minimum.at(lo, lab[used], md.points[used])
-    np.maximum.at(hi, lab[used], md.points[used])
-    present = np.isfinite(lo[:, 0])
-    comp_ids = np.nonzero(present)[0]
-    cl = box_clusters(lo[comp_ids], hi[comp_ids], up, 0.05 / mpu)
-    cluster_of = np.full(k, -1)
-    cluster_of[comp_ids] = cl
+    cl = box_clusters(md.piece_lo, md.piece_hi, up, 0.05 / mpu)
+    if len(np.unique(cl)) < 2:
+        return []
     out = []
     for c in np.unique(cl):
-        mask = cluster_of[tri_lab] == c
-        g = summarize(md.points, tris[mask], up)
+        mask = cl[md.tri_piece] == c
+        g = summarize(md.points, md.tris[mask], up)
         if building_like(g, up, mpu, floor)[0]:
             out.append(mask)
     return out

@@ -30,12 +30,27 @@ class Materials:
 
     def __init__(self):
         self._info: dict = {}
+        self._bound: dict = {}
+
+    def prefetch(self, prims) -> None:
+        """Resolve the bindings of many prims in one call (much faster than one by one)."""
+        prims = [p for p in prims if p.GetPath() not in self._bound]
+        if not prims:
+            return
+        try:
+            mats, _ = UsdShade.MaterialBindingAPI.ComputeBoundMaterials(prims)
+        except Exception:
+            return
+        for p, m in zip(prims, mats):
+            self._bound[p.GetPath()] = m
 
     def of(self, prim: Usd.Prim) -> tuple[str | None, float]:
-        try:
-            mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
-        except Exception:
-            return None, 1.0
+        mat = self._bound.get(prim.GetPath())
+        if mat is None:
+            try:
+                mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+            except Exception:
+                return None, 1.0
         if not mat:
             return None, 1.0
         path = mat.GetPath()
@@ -81,31 +96,14 @@ def from_material(name: str | None, opacity: float) -> tuple[str, str] | None:
 
 
 def _thin_pieces(md: MeshData, up: int, mpu: float) -> tuple[float, float] | None:
-    """(share of the area in thin pieces, lowest bottom of those pieces) or None."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    tris, pts = md.tris, md.points
-    n = len(pts)
-    e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]]])
-    k, lab = connected_components(coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n, n)),
-                                  directed=False)
-    t = pts[tris]
-    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-    tl = lab[tris[:, 0]]
-    lo = np.full((k, 3), np.inf)
-    hi = np.full((k, 3), -np.inf)
-    flat = tris.reshape(-1)
-    np.minimum.at(lo, lab[flat], pts[flat])
-    np.maximum.at(hi, lab[flat], pts[flat])
+    """(share of the area in thin, door-or-window-sized pieces, lowest bottom of them) or None."""
     h = [i for i in range(3) if i != up]
-    ext = (hi - lo) * mpu
+    ext = (md.piece_hi - md.piece_lo) * mpu
     thin = (np.min(ext[:, h], axis=1) <= PANEL_THICKNESS_M) & (ext.max(axis=1) <= PANEL_MAX_SIZE_M)
-    a_comp = np.bincount(tl, area, minlength=k)
-    total = a_comp.sum()
+    total = md.piece_area.sum()
     if total <= 0 or not thin.any():
         return None
-    return float(a_comp[thin].sum() / total), float(lo[thin, up].min())
+    return float(md.piece_area[thin].sum() / total), float(md.piece_lo[thin, up].min())
 
 
 def from_geometry(md: MeshData | None, b: Geom, up: int, mpu: float) -> tuple[str, str]:

@@ -62,6 +62,11 @@ def name_tokens(name: str) -> list[str]:
 
 
 def word_match(name: str, words, plural: bool = True, compound: bool = False) -> bool:
+    return _word_match(name, tuple(words), plural, compound)
+
+
+@lru_cache(maxsize=65536)
+def _word_match(name: str, words: tuple, plural: bool, compound: bool) -> bool:
     """Whether a whole word of ``name`` is one of ``words`` (or its plural, or, with
     ``compound``, a compound ending in it: "townhouse"). "Street" does not match "tree"."""
     for token in _tokens(name):
