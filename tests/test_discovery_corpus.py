@@ -166,3 +166,76 @@ def test_a_ruin_of_one_instance_leaves_the_others_instanced(corpus, tmp_path):
     assert _fractured(stage, "/Map/Houses/Building_00/building_small_a")
     for other in ("/Map/Houses/Building_01", "/Map/Houses/Building_03"):  # same prototype, untouched
         assert stage.GetPrimAtPath(other).IsInstance()
+
+
+# ---------------------------------------------------------------------------------------------
+# What the user sees: --dry-run reasons, warnings with candidates, --include as the fix
+# ---------------------------------------------------------------------------------------------
+
+
+def test_dry_run_shows_why_each_prim_got_its_role(corpus, capsys):
+    from ruinkit.cli import main
+
+    assert main(["apply", str(corpus["qf_farm_anonymous"].path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "building /Scene/Mesh_000: 14 part(s)" in out
+    assert "door    small /Scene/Mesh_000/Object_1/Mesh_0  <- thin vertical panels at the base" in out
+    assert "roof    large /Scene/Mesh_000/Object_0/Mesh_3  <- material 'RoofBlack'" in out
+    assert "ground /Scene/Mesh_999  <- lies like the ground" in out
+
+
+def test_a_doubtful_scene_warns_with_candidates_and_include_fixes_it(corpus, tmp_path, capsys):
+    from ruinkit.cli import main
+
+    scene = str(corpus["tiny_unscaled_house"].path)
+    assert main(["apply", scene, "--dry-run"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: found no building among 2 mesh(es); likely candidates: /World/Thing_1" in err
+    assert "--include" in err and "ruin:role" in err
+    assert main(["apply", scene, "--dry-run", "--include", "/World/Thing_1"]) == 0
+    cap = capsys.readouterr()
+    assert "building /World/Thing_1: 1 part(s)" in cap.out and "--include names it" in cap.out
+    assert "warning" not in cap.err
+
+
+def test_roles_from_material_names_in_other_languages_and_opacity(ruin_stage):
+    from pxr import Gf, Sdf, UsdShade
+
+    s = ruin_stage
+
+    def box(path, lo, hi, material=None, opacity=None):
+        m = UsdGeom.Mesh.Define(s, path)
+        (x0, y0, z0), (x1, y1, z1) = lo, hi
+        m.CreatePointsAttr([(x0, y0, z0), (x1, y0, z0), (x1, y1, z0), (x0, y1, z0),
+                            (x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)])
+        m.CreateFaceVertexCountsAttr([4] * 6)
+        m.CreateFaceVertexIndicesAttr([0, 3, 2, 1, 4, 5, 6, 7, 0, 1, 5, 4, 1, 2, 6, 5, 2, 3, 7, 6, 3, 0, 4, 7])
+        if material:
+            mat = UsdShade.Material.Define(s, f"/World/Looks/{material}")
+            sh = UsdShade.Shader.Define(s, f"/World/Looks/{material}/S")
+            sh.CreateIdAttr("UsdPreviewSurface")
+            if opacity is not None:
+                sh.CreateInput("opacity", Sdf.ValueTypeNames.Float).Set(opacity)
+            mat.CreateSurfaceOutput().ConnectToSource(sh.ConnectableAPI(), "surface")
+            UsdShade.MaterialBindingAPI.Apply(m.GetPrim()).Bind(mat)
+
+    UsdGeom.Xform.Define(s, "/World/Obj_1")
+    box("/World/Obj_1/M0", (0, 0, 0), (8, 0.3, 6))
+    box("/World/Obj_1/M1", (0, 5.7, 0), (8, 6, 6))
+    box("/World/Obj_1/M2", (0, 0.3, 0), (0.3, 5.7, 6))
+    box("/World/Obj_1/M3", (7.7, 0.3, 0), (8, 5.7, 6))
+    box("/World/Obj_1/M4", (-0.3, -0.3, 6), (8.3, 6.3, 6.4), material="Dachziegel_rot")  # no roof word: geometry
+    box("/World/Obj_1/M5", (1, -0.1, 3.5), (2, 0.0, 4.5), material="Verre_Fenetre")
+    box("/World/Obj_1/M6", (5, -0.1, 3.5), (6, 0.0, 4.5), material="Mat_07", opacity=0.3)
+    box("/World/Obj_1/M7", (3.5, -0.1, 0), (4.5, 0.0, 2.1), material="Holz")
+    box("/World/Obj_1/M8", (2, 0.3, 2.9), (6, 5.7, 3.1))
+    box("/World/Ground_Mesh", (-30, -30, -0.1), (30, 30, 0))
+    info = discover(s)
+    assert [b.path for b in info.buildings] == ["/World/Obj_1"]
+    roles = {p.path.rsplit("/", 1)[1]: (p.role, p.why) for p in info.buildings[0].parts}
+    assert roles["M4"][0] == "roof"
+    assert roles["M5"] == ("window", "material 'Verre_Fenetre'")
+    assert roles["M6"][0] == "glass" and "transparent" in roles["M6"][1]
+    assert roles["M7"][0] == "door" and roles["M8"][0] == "floor"
+    assert all(roles[f"M{i}"][0] == "wall" for i in range(4))
+    assert info.ground == ["/World/Ground_Mesh"]
