@@ -165,13 +165,26 @@ def _skip_type(prim: Usd.Prim) -> bool:
     return _SKIP_TYPES[t]
 
 
-def _skip(prim: Usd.Prim) -> bool:
-    if _skip_type(prim):
-        return True
+_TYPES: dict = {}
+
+
+def _type(prim: Usd.Prim) -> str:
+    """"mesh", "instancer" or "" for a prim, by its type name (cached: IsA is slow)."""
+    t = prim.GetTypeName()
+    if t not in _TYPES:
+        _TYPES[t] = ("mesh" if prim.IsA(UsdGeom.Mesh) else "instancer" if prim.IsA(UsdGeom.PointInstancer)
+                     else "")
+    return _TYPES[t]
+
+
+def _guide(prim: Usd.Prim) -> bool:
     purpose = prim.GetAttribute("purpose")
-    if purpose and purpose.HasAuthoredValue() and purpose.Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
-        return True
-    return _own_role(prim) == "ignore"
+    return bool(purpose) and purpose.HasAuthoredValue() and purpose.Get() in (UsdGeom.Tokens.guide,
+                                                                               UsdGeom.Tokens.proxy)
+
+
+def _skip(prim: Usd.Prim) -> bool:
+    return _skip_type(prim) or _guide(prim) or _own_role(prim) == "ignore"
 
 
 def _meshes_under(prim: Usd.Prim) -> list[Usd.Prim]:
@@ -255,25 +268,32 @@ class _Discovery:
         order: list[_Node] = []
         pred = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
         stack = [(c, None) for c in reversed(root.GetFilteredChildren(pred))]
+        meshes = []
         while stack:
             prim, parent = stack.pop()
-            if _skip(prim):
+            if _skip_type(prim) or _guide(prim):
+                continue
+            role = _own_role(prim)
+            if role == "ignore":
                 continue
             node = _Node(prim, str(prim.GetPath()), parent)
             if parent is not None:
                 parent.children.append(node)
             order.append(node)
-            self._fix(node)
-            if prim.IsA(UsdGeom.PointInstancer):
+            self._fix(node, role)
+            t = _type(prim)
+            if t == "instancer":
                 node.instancer = True
                 continue
+            if t == "mesh":
+                meshes.append(node)
             if node.fixed in ("ground", "prop", "tree", "vegetation"):
                 continue
             stack.extend((c, node) for c in reversed(prim.GetFilteredChildren(pred)))
-        self.reader.read_many(n.prim for n in order if n.prim.IsA(UsdGeom.Mesh))
+        self.reader.read_many(n.prim for n in meshes)
+        for n in meshes:
+            n.mesh = self.reader.cache.get(n.prim.GetPath())
         for n in order:
-            if n.prim.IsA(UsdGeom.Mesh):
-                n.mesh = self.reader.cache.get(n.prim.GetPath())
             if n.fixed in ("ground", "prop", "tree", "vegetation"):
                 n.geom = G.Geom.merge(self._geoms(n.prim))
         return order
@@ -283,9 +303,10 @@ class _Discovery:
         self.reader.read_many(meshes)
         return [md.geom for m in meshes if (md := self.reader.cache.get(m.GetPath())) is not None]
 
-    def _fix(self, node: _Node) -> None:
+    def _fix(self, node: _Node, role=False) -> None:
         prim = node.prim
-        role = _own_role(prim)
+        if role is False:
+            role = _own_role(prim)
         up = node.parent
         node.role = role if role is not None else (up.role if up is not None else authored_role(prim))
         cat = prim.GetAttribute("ruin:destructible:category")
@@ -416,6 +437,8 @@ class _Discovery:
         lo = np.array([n.mesh.geom.lo for n in leaves])
         hi = np.array([n.mesh.geom.hi for n in leaves])
         lab = G.box_clusters(lo, hi, self.up, 0.3 / self.mpu)
+        if (lab == lab[0]).all():
+            return 1
         count = 0
         for c in np.unique(lab):
             g = G.Geom.merge([leaves[i].mesh.geom for i in np.nonzero(lab == c)[0]])

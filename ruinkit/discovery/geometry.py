@@ -45,9 +45,12 @@ class Geom:
     cap_h: np.ndarray
     cap_a: np.ndarray
 
+    cap_sum: float | None = None  # cap_a.sum(), when the caller has it
+
     def __post_init__(self):
         self.size = self.hi - self.lo
-        self.cap_sum = float(self.cap_a.sum()) if len(self.cap_a) else 0.0
+        if self.cap_sum is None:
+            self.cap_sum = float(self.cap_a.sum()) if len(self.cap_a) else 0.0
 
     @staticmethod
     def merge(geoms) -> "Geom | None":
@@ -56,10 +59,11 @@ class Geom:
             return None
         if len(geoms) == 1:
             return geoms[0]
-        return Geom(np.min([g.lo for g in geoms], axis=0), np.max([g.hi for g in geoms], axis=0),
+        return Geom(np.minimum.reduce([g.lo for g in geoms]), np.maximum.reduce([g.hi for g in geoms]),
                     sum(g.area for g in geoms), sum(g.a_up for g in geoms), sum(g.a_down for g in geoms),
-                    sum(g.a_vert for g in geoms), np.sum([g.a_side for g in geoms], axis=0),
-                    np.concatenate([g.cap_h for g in geoms]), np.concatenate([g.cap_a for g in geoms]))
+                    sum(g.a_vert for g in geoms), np.add.reduce([g.a_side for g in geoms]),
+                    np.concatenate([g.cap_h for g in geoms]), np.concatenate([g.cap_a for g in geoms]),
+                    sum(g.cap_sum for g in geoms))
 
 
 @dataclass
@@ -151,11 +155,34 @@ class MeshReader:
             pts_l.append(p)
             mats.append(np.asarray(self.xcache.GetLocalToWorldTransform(prim)))
             counts.append(c)
-            idx.append(i + offset)
-            offset += len(p)
+            idx.append(i)
         if not todo:
             return
+        # validate all meshes at once: counts that add up to the indices, indices in range
         npts = np.array([len(w) for w in pts_l])
+        ncnt = np.array([len(c) for c in counts])
+        nidx = np.array([len(i) for i in idx])
+        ok = (npts > 0) & (ncnt > 0) & (nidx > 0)
+        if ok.any():
+            sel = np.nonzero(ok)[0]
+            Cc = np.concatenate([counts[j] for j in sel])
+            Ii = np.concatenate([idx[j] for j in sel])
+            cst = np.concatenate([[0], np.cumsum(ncnt[sel])[:-1]])
+            ist = np.concatenate([[0], np.cumsum(nidx[sel])[:-1]])
+            good = ((np.add.reduceat(Cc, cst) == nidx[sel]) & (np.minimum.reduceat(Cc, cst) >= 0)
+                    & (np.minimum.reduceat(Ii, ist) >= 0) & (np.maximum.reduceat(Ii, ist) < npts[sel]))
+            ok[sel] = good
+        if not ok.all():
+            for j in np.nonzero(~ok)[0]:
+                self.cache[todo[j]] = None
+            keep = np.nonzero(ok)[0]
+            todo, pts_l, mats = [todo[j] for j in keep], [pts_l[j] for j in keep], [mats[j] for j in keep]
+            counts, idx = [counts[j] for j in keep], [idx[j] for j in keep]
+            npts = npts[keep]
+            if not todo:
+                return
+        offs = np.concatenate([[0], np.cumsum(npts)[:-1]])
+        idx = [i + o for i, o in zip(idx, offs)]
         M = np.array(mats, dtype=np.float64).reshape(-1, 4, 4)
         powner = np.repeat(np.arange(len(todo)), npts)
         P = np.concatenate(pts_l)
@@ -207,6 +234,7 @@ class MeshReader:
         cap_h = t[capm][:, :, up].mean(axis=1)
         cap_a = (area * nu)[capm]
         cap_start = np.searchsorted(cap_owner, np.arange(k + 1))
+        cap_sums = np.bincount(cap_owner, cap_a, minlength=k)
         tstart = np.concatenate([[0], np.cumsum(ntri)])
         # connected pieces of every mesh in one graph (meshes share no points)
         from scipy.sparse import coo_matrix
@@ -233,7 +261,7 @@ class MeshReader:
         cstart = np.searchsorted(comp_owner[order], np.arange(k + 1))
         for j, path in enumerate(todo):
             g = Geom(lo[j], hi[j], float(a_all[j]), float(a_up[j]), float(a_dn[j]), float(a_vt[j]), sides[j],
-                     cap_h[cap_start[j]:cap_start[j + 1]], cap_a[cap_start[j]:cap_start[j + 1]])
+                     cap_h[cap_start[j]:cap_start[j + 1]], cap_a[cap_start[j]:cap_start[j + 1]], float(cap_sums[j]))
             c0, c1 = cstart[j], cstart[j + 1]
             self.cache[path] = MeshData(pts_w[j], tris[tstart[j]:tstart[j + 1]] - pstart[j], g,
                                         tri_p[tstart[j]:tstart[j + 1]] - c0, clo[c0:c1], chi[c0:c1], carea[c0:c1])
@@ -251,17 +279,22 @@ class MeshReader:
             idx = np.asarray(get("faceVertexIndices") or [], dtype=np.int64)
         except Exception:  # unreadable values: the mesh counts as no geometry
             return False
-        if not len(pts) or not len(counts) or counts.sum() != len(idx) or (counts < 0).any():
-            return False
-        if len(idx) and (idx.min() < 0 or idx.max() >= len(pts)):
-            return False
-        return pts, counts, idx
+        return pts, counts, idx  # validated by read_many, for all meshes at once
 
 
 def box_clusters(lo: np.ndarray, hi: np.ndarray, up: int, tol: float) -> np.ndarray:
     """Labels (k,) grouping boxes whose horizontal footprints touch (within ``tol``)."""
     k = len(lo)
     h0, h1 = [i for i in range(3) if i != up]
+    if k <= 64:  # small: a dense overlap matrix and label propagation
+        a0 = (lo[:, None, h0] <= hi[None, :, h0] + tol) & (lo[None, :, h0] <= hi[:, None, h0] + tol)
+        adj = a0 & (lo[:, None, h1] <= hi[None, :, h1] + tol) & (lo[None, :, h1] <= hi[:, None, h1] + tol)
+        lab = np.arange(k)
+        while True:
+            new = np.where(adj, lab[None, :], k).min(axis=1)
+            if (new == lab).all():
+                return lab
+            lab = new
     parent = np.arange(k)
 
     def root(i):
@@ -301,8 +334,9 @@ def building_like(g: Geom | None, up: int, mpu: float, floor: float) -> tuple[bo
     above = (g.lo[up] - floor) * mpu
     if above > max(STAND_TOLERANCE_M, 0.15 * H):
         return False, f"floats {above:.1f} m above the ground"
-    need = 0.15 * np.array([ext[h1], ext[h1], ext[h0], ext[h0]]) * ext[up]
-    walled = int((g.a_side >= need).sum())
+    side = g.a_side.tolist()
+    n0, n1 = float(0.15 * ext[h1] * ext[up]), float(0.15 * ext[h0] * ext[up])  # Python bools add up
+    walled = (side[0] >= n0) + (side[1] >= n0) + (side[2] >= n1) + (side[3] >= n1)
     if walled < 3:
         return False, f"walled on {walled} side(s) only"
     top = g.lo[up] + 0.5 * ext[up]

@@ -98,6 +98,11 @@ def from_material(name: str | None, opacity: float) -> tuple[str, str] | None:
 def _thin_pieces(md: MeshData, up: int, mpu: float) -> tuple[float, float] | None:
     """(share of the area in thin, door-or-window-sized pieces, lowest bottom of them) or None."""
     h = [i for i in range(3) if i != up]
+    if len(md.piece_area) == 1:  # one piece: its bounds are the mesh's
+        e = md.geom.size * mpu
+        if min(e[h[0]], e[h[1]]) <= PANEL_THICKNESS_M and max(e) <= PANEL_MAX_SIZE_M:
+            return 1.0, float(md.geom.lo[up])
+        return None
     ext = (md.piece_hi - md.piece_lo) * mpu
     thin = (np.min(ext[:, h], axis=1) <= PANEL_THICKNESS_M) & (ext.max(axis=1) <= PANEL_MAX_SIZE_M)
     total = md.piece_area.sum()
