@@ -92,7 +92,7 @@ def test_quaternius_roles_match_the_hand_labelled_truth_by_area(corpus, capsys):
     from ruinkit.discovery.geometry import MeshReader
 
     right = total = 0.0
-    farm_right = farm_total = 0.0
+    farm_right = farm_total = anon_right = anon_total = 0.0
     wrong = []
     for name, case in sorted(corpus.items()):
         if not case.truth:
@@ -109,13 +109,20 @@ def test_quaternius_roles_match_the_hand_labelled_truth_by_area(corpus, capsys):
             if "/Farm" in path or name.startswith("qf") or "Barn_" in path:
                 farm_right += area * ok
                 farm_total += area
+            if "/Object_" in path:  # anonymised farm buildings: names say nothing, materials and shape do
+                anon_right += area * ok
+                anon_total += area
             if not ok:
                 wrong.append((name, path, role, parts[path].role))
     with capsys.disabled():
         print(f"\nQuaternius roles by area: {right / total:.1%} of {total:.0f} m2 "
-              f"(multi-part farm buildings: {farm_right / farm_total:.1%}); {len(wrong)} parts differ")
+              f"(multi-part farm buildings: {farm_right / farm_total:.1%}; those with names that say "
+              f"nothing: {anon_right / anon_total:.1%}); {len(wrong)} parts differ:")
+        for w in wrong:
+            print("   ", *w)
     assert right / total >= 0.9, wrong
     assert farm_right / farm_total >= 0.9, wrong
+    assert anon_right / anon_total >= 0.9, wrong
 
 
 # ---------------------------------------------------------------------------------------------
