@@ -229,7 +229,7 @@ def _matches(path: str, patterns) -> bool:
 
 class _Node:
     __slots__ = ("prim", "path", "parent", "children", "mesh", "fixed", "geom", "units", "building",
-                 "why", "merged", "has_tree", "instancer", "role", "category")
+                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok")
 
     def __init__(self, prim, path, parent):
         self.prim, self.path, self.parent = prim, path, parent
@@ -245,6 +245,9 @@ class _Node:
         self.instancer = False
         self.role = None  # nearest authored ruin:role (own or inherited)
         self.category = None  # nearest authored ruin:destructible:category
+        self.inside = parent is not None and (parent.inside or parent.fixed == "building")
+        self.gl = None  # ground_like(...) of this node, once asked
+        self.ground_ok = True  # every child is ground too, or small beside it
 
 
 class _Discovery:
@@ -350,7 +353,8 @@ class _Discovery:
             if node.fixed == "building":
                 node.units, node.building = 1, True
                 continue
-            if node.fixed or _inside_fixed(node):
+            node.ground_ok = not node.inside and self._ground_children(node)
+            if node.fixed or node.inside:
                 continue
             self._decide(node)
 
@@ -455,13 +459,15 @@ class _Discovery:
             if c.geom is None or (c.geom.area <= 0.1 * node.geom.area
                                   and not G.house_shaped(c.geom, self.up, self.mpu)):
                 continue
-            if not self._ground_like(c)[0] or not self._ground_children(c):
+            if not c.ground_ok or not self._ground_like(c)[0]:
                 return False
         return True
 
     def _ground_like(self, node: _Node):
-        named = word_match(node.prim.GetName(), GROUND_WORDS)
-        return G.ground_like(node.geom, self.up, self.mpu, self.floor, named)
+        if node.gl is None:
+            named = word_match(node.prim.GetName(), GROUND_WORDS)
+            node.gl = G.ground_like(node.geom, self.up, self.mpu, self.floor, named)
+        return node.gl
 
     def _instancer(self, node: _Node) -> None:
         pi = UsdGeom.PointInstancer(node.prim)
@@ -544,7 +550,7 @@ class _Discovery:
             info.props.append(node.path)
             info.reasons[node.path] = node.why
             return
-        if node.geom is not None and not node.has_tree and self._ground_children(node):
+        if node.geom is not None and not node.has_tree and node.ground_ok:
             like, why = self._ground_like(node)
             if like:
                 info.ground.append(node.path)
@@ -640,15 +646,6 @@ def _could_be_block(g, up: int, mpu: float) -> bool:
         return False
     h = [i for i in range(3) if i != up]
     return g.size[up] * mpu >= G.MIN_BUILDING_HEIGHT_M and max(g.size[h]) * mpu >= 2 * G.MIN_BUILDING_WIDTH_M
-
-
-def _inside_fixed(node: _Node) -> bool:
-    p = node.parent
-    while p is not None:
-        if p.fixed == "building":
-            return True
-        p = p.parent
-    return False
 
 
 def _walk(node: _Node):
