@@ -229,7 +229,7 @@ def _matches(path: str, patterns) -> bool:
 
 class _Node:
     __slots__ = ("prim", "path", "parent", "children", "mesh", "fixed", "geom", "units", "building",
-                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok")
+                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok", "has_mesh")
 
     def __init__(self, prim, path, parent):
         self.prim, self.path, self.parent = prim, path, parent
@@ -248,6 +248,7 @@ class _Node:
         self.inside = parent is not None and (parent.inside or parent.fixed == "building")
         self.gl = None  # ground_like(...) of this node, once asked
         self.ground_ok = True  # every child is ground too, or small beside it
+        self.has_mesh = False  # a Mesh prim at or below it, readable or not
 
 
 class _Discovery:
@@ -290,6 +291,7 @@ class _Discovery:
                 continue
             if t == "mesh":
                 meshes.append(node)
+                node.has_mesh = True
             if node.fixed in ("ground", "prop", "tree", "vegetation"):
                 continue
             stack.extend((c, node) for c in reversed(prim.GetFilteredChildren(pred)))
@@ -342,11 +344,17 @@ class _Discovery:
     def decide(self, order: list[_Node]) -> None:
         geoms = [n.mesh.geom for n in order if n.mesh is not None] + [n.geom for n in order if n.fixed and n.geom]
         self.floor = min((g.lo[self.up] for g in geoms if g is not None), default=0.0)
+        # large flat meshes (terrain, slabs, road tiles): what a building may stand on, at any height
+        flat = [n.mesh.geom for n in order if n.mesh is not None and n.mesh.geom.cap_sum >= 0.4 * n.mesh.geom.area
+                and n.mesh.geom.cap_sum * self.mpu ** 2 >= G.MIN_GROUND_AREA_M2]
+        self._support_lo = np.array([g.lo for g in flat]).reshape(-1, 3)
+        self._support_hi = np.array([g.hi for g in flat]).reshape(-1, 3)
         for node in reversed(order):
             own = [node.mesh.geom] if node.mesh is not None else []
             if node.geom is None:
                 node.geom = G.Geom.merge(own + [c.geom for c in node.children])
             node.has_tree = node.fixed == "tree" or any(c.has_tree for c in node.children)
+            node.has_mesh = node.has_mesh or any(c.has_mesh for c in node.children)
             if node.instancer:
                 self._instancer(node)
                 continue
@@ -363,9 +371,9 @@ class _Discovery:
         named = self._has_building_word(prim)
         s = sum(c.units for c in node.children)
         if node.mesh is not None and not node.children:
-            like, why = G.building_like(node.geom, up, mpu, self.floor)
+            like, why = G.building_like(node.geom, up, mpu, self._floor_under(node.geom))
             if _could_be_block(node.geom, up, mpu):
-                clusters = G.building_clusters(node.mesh, up, mpu, self.floor)
+                clusters = G.building_clusters(node.mesh, up, mpu, self._floor_under(node.geom))
                 if len(clusters) >= 2:
                     node.units, node.building, node.merged = len(clusters), True, len(clusters)
                     node.why = f"one mesh holding {len(clusters)} building-like clusters of pieces (a merged block)"
@@ -405,7 +413,8 @@ class _Discovery:
         node.units = s
         if s or not can_be or node.geom is None:
             return
-        like, why = G.building_like(self._solid_geom(node), up, mpu, self.floor)
+        solid = self._solid_geom(node)
+        like, why = G.building_like(solid, up, mpu, self._floor_under(solid))
         if like:
             n = self._clusters(node)
             if n >= 2:
@@ -446,7 +455,7 @@ class _Discovery:
         count = 0
         for c in np.unique(lab):
             g = G.Geom.merge([leaves[i].mesh.geom for i in np.nonzero(lab == c)[0]])
-            if G.building_like(g, self.up, self.mpu, self.floor)[0]:
+            if G.building_like(g, self.up, self.mpu, self._floor_under(g))[0]:
                 count += 1
         return max(count, 1)
 
@@ -456,12 +465,28 @@ class _Discovery:
         for c in node.children:
             if c.fixed == "skipped" or c.instancer:
                 return False
-            if c.geom is None or (c.geom.area <= 0.1 * node.geom.area
-                                  and not G.house_shaped(c.geom, self.up, self.mpu)):
+            if c.geom is None:
+                if c.has_mesh:  # meshes that cannot be read: not known to be ground
+                    return False
+                continue
+            if c.geom.area <= 0.1 * node.geom.area and not G.house_shaped(c.geom, self.up, self.mpu):
                 continue
             if not c.ground_ok or not self._ground_like(c)[0]:
                 return False
         return True
+
+    def _floor_under(self, g) -> float:
+        """The height ``g`` stands at when a large flat mesh under its footprint spans its bottom
+        (a terrain with hills and pits, a plinth), else the lowest point of the scene."""
+        if g is None or not len(self._support_lo):
+            return self.floor
+        h = [i for i in range(3) if i != self.up]
+        tol = G.STAND_TOLERANCE_M / self.mpu
+        lo, hi = self._support_lo, self._support_hi
+        over = np.all(lo[:, h] <= g.hi[h], axis=1) & np.all(g.lo[h] <= hi[:, h], axis=1)
+        # strictly below its bottom (a slab of its own is no support) and reaching up to it
+        spans = over & (lo[:, self.up] < g.lo[self.up] - 0.05 / self.mpu) & (g.lo[self.up] <= hi[:, self.up] + tol)
+        return float(g.lo[self.up]) if spans.any() else self.floor
 
     def _ground_like(self, node: _Node):
         if node.gl is None:

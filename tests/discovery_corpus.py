@@ -152,14 +152,19 @@ def _anonymised(src: Path, dst: Path) -> Path:
     return dst
 
 
-def baked(asset: Path, matrix=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """All meshes of an asset as one (points, counts, indices), in the asset's space times ``matrix``."""
+def baked(asset: Path, matrix=None, skip_material: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All meshes of an asset as one (points, counts, indices), in the asset's space times
+    ``matrix``; meshes bound to a material named ``skip_material`` left out."""
     s = Usd.Stage.Open(str(asset))
     cache = UsdGeom.XformCache()
     P, C, I, off = [], [], [], 0
     for prim in s.Traverse():
         if not prim.IsA(UsdGeom.Mesh):
             continue
+        if skip_material:
+            mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+            if mat and mat.GetPath().name == skip_material:
+                continue
         m = UsdGeom.Mesh(prim)
         pts = np.asarray(m.GetPointsAttr().Get(), dtype=np.float64)
         w = np.array(cache.GetLocalToWorldTransform(prim)).reshape(4, 4)
@@ -598,6 +603,20 @@ def build_corpus(folder: Path) -> list[Case]:
     sc.plane("/World/Terrain", lo_m=(-10, -10), hi_m=(10, 10))
     sc.save()
     cases.append(Case("tiny_unscaled_house", sc.path, set(), {"/World/Terrain"}, warns=("/World/Thing_1",)))
+    # a terrain with a quarry pit 8 m deep: the buildings stand on the terrain, not on the pit's floor
+    sc = Scene(folder / "terrain_with_pit" / "scene.usda", root="World")
+    exp, truth = set(), {}
+    for i, stem in enumerate(FARM[:3]):
+        b = f"/World/Item_{i}"
+        sc.place(b, 14.0 * i - 14.0, 10.0, A[stem + ":anon"])
+        exp.add(b)
+        truth.update(quat_truth(b, stem, anon=True))
+    xs = np.linspace(-60, 60, 13)
+    grid = np.array([(x, -8.0 if (abs(x) < 15 and abs(z + 30) < 15) else 0.0, z) for z in xs for x in xs])
+    quads = [(r * 13 + c, (r + 1) * 13 + c, (r + 1) * 13 + c + 1, r * 13 + c + 1) for r in range(12) for c in range(12)]
+    sc.mesh("/World/Mesh_Terrain", grid, [4] * len(quads), [i for q in quads for i in q])
+    sc.save()
+    cases.append(Case("terrain_with_pit", sc.path, exp, {"/World/Mesh_Terrain"}, truth=truth))
     return cases
 
 

@@ -43,7 +43,8 @@ CASES = ["k_root_named_ground", "k_world_sm_names", "k_nested_mesh_names", "k_gr
          "k_instanced_blocks", "k_sample_wrapped", "qf_farm", "qf_farm_anonymous", "qf_farm_zup_cm",
          "qf_farm_wrong_kind", "qf_farm_instanced_payload", "qp_town_root_ground", "qp_nested_generic",
          "qp_instanced_zup", "qp_payload_cm", "qp_merged_row", "qp_bare_zup_cm", "mixed_kits",
-         "town_ground_root", "town_no_schema", "town_yup_cm", "only_ground_and_trees", "tiny_unscaled_house"]
+         "town_ground_root", "town_no_schema", "town_yup_cm", "only_ground_and_trees", "tiny_unscaled_house",
+         "terrain_with_pit"]
 
 
 def test_every_case_is_listed(corpus):
@@ -246,3 +247,26 @@ def test_roles_from_material_names_in_other_languages_and_opacity(ruin_stage):
     assert roles["M7"][0] == "door" and roles["M8"][0] == "floor"
     assert all(roles[f"M{i}"][0] == "wall" for i in range(4))
     assert info.ground == ["/World/Ground_Mesh"]
+
+
+def test_broken_meshes_count_as_no_geometry_and_do_not_stop_discovery(ruin_stage):
+    s = ruin_stage
+    UsdGeom.Xform.Define(s, "/World/House_1")
+    m = UsdGeom.Mesh.Define(s, "/World/House_1/Bad_Indices")
+    m.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (1, 1, 0)])
+    m.CreateFaceVertexCountsAttr([3])
+    m.CreateFaceVertexIndicesAttr([0, 1, 7])
+    n = UsdGeom.Mesh.Define(s, "/World/House_1/NaN_Points")
+    n.CreatePointsAttr([(0, 0, float("nan")), (1, 0, 0), (1, 1, 0)])
+    n.CreateFaceVertexCountsAttr([3])
+    n.CreateFaceVertexIndicesAttr([0, 1, 2])
+    e = UsdGeom.Mesh.Define(s, "/World/House_1/Empty")
+    g = UsdGeom.Mesh.Define(s, "/World/Ground")
+    g.CreatePointsAttr([(-20, -20, 0), (20, -20, 0), (20, 20, 0), (-20, 20, 0)])
+    g.CreateFaceVertexCountsAttr([4])
+    g.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    info = discover(s)
+    assert info.ground == ["/World/Ground"]
+    assert info.buildings == []  # no readable geometry: not a building, and said so
+    assert any("found no building" in w for w in info.warnings)
+    del e
