@@ -371,8 +371,8 @@ class _Discovery:
         named = self._has_building_word(prim)
         s = sum(c.units for c in node.children)
         if node.mesh is not None and not node.children:
-            like, why = G.building_like(node.geom, up, mpu, self._floor_under(node.geom))
-            if _could_be_block(node.geom, up, mpu):
+            like, why = self._building_like(node.geom)
+            if len(node.mesh.piece_area) >= 2 and _could_be_block(node.geom, up, mpu):
                 clusters = G.building_clusters(node.mesh, up, mpu, self._floor_under(node.geom))
                 if len(clusters) >= 2:
                     node.units, node.building, node.merged = len(clusters), True, len(clusters)
@@ -413,8 +413,7 @@ class _Discovery:
         node.units = s
         if s or not can_be or node.geom is None:
             return
-        solid = self._solid_geom(node)
-        like, why = G.building_like(solid, up, mpu, self._floor_under(solid))
+        like, why = self._building_like(self._solid_geom(node))
         if like:
             n = self._clusters(node)
             if n >= 2:
@@ -455,7 +454,7 @@ class _Discovery:
         count = 0
         for c in np.unique(lab):
             g = G.Geom.merge([leaves[i].mesh.geom for i in np.nonzero(lab == c)[0]])
-            if G.building_like(g, self.up, self.mpu, self._floor_under(g))[0]:
+            if self._building_like(g)[0]:
                 count += 1
         return max(count, 1)
 
@@ -474,6 +473,14 @@ class _Discovery:
             if not c.ground_ok or not self._ground_like(c)[0]:
                 return False
         return True
+
+    def _building_like(self, g):
+        like, why = G.building_like(g, self.up, self.mpu, self.floor)
+        if not like and why.startswith("floats"):  # above the lowest point: on a terrain's hill?
+            floor = self._floor_under(g)
+            if floor != self.floor:
+                like, why = G.building_like(g, self.up, self.mpu, floor)
+        return like, why
 
     def _floor_under(self, g) -> float:
         """The height ``g`` stands at when a large flat mesh under its footprint spans its bottom
