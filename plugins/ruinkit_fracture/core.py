@@ -18,6 +18,9 @@ from . import polytope as PT
 from . import prep, shell, volume
 
 
+MIN_NORMAL_COS = 0.05  # source normals closer than ~87 degrees to a face's plane are not kept on it
+
+
 @dataclass
 class PartTask:
     path: str
@@ -197,7 +200,10 @@ def build_fragments_flat(V, vcount, fcount, counts, idx_local, corner_tri, metho
             st[ext] = uv
         if n is not None:
             ln = np.linalg.norm(n, axis=1)
-            good = ln > 1e-12
+            # a source normal that points against the face or lies in its plane (flipped, or
+            # smoothed across a crease by the artist) shades the fragment inside out or black:
+            # the flat normal stays there
+            good = (ln > 1e-12) & (np.einsum("ij,ij->i", n, normals[ext]) > MIN_NORMAL_COS * ln)
             sub = normals[ext]
             sub[good] = n[good] / ln[good, None]
             normals[ext] = sub
@@ -552,7 +558,8 @@ def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
     tri_ids = np.concatenate([pieces[k].tri_ids for k in open_idx])
     piece_of = np.concatenate([np.full(len(pieces[k].tris), k) for k in open_idx])
     uv = None if tri_uv is None else tri_uv[tri_ids]
-    patches = shell.build_patches(wp, tris, uv, tol, piece_of)
+    nrm = None if src.tri_n is None else src.tri_n[tri_ids]
+    patches = shell.build_patches(wp, tris, uv, tol, piece_of, nrm)
     total_area = sum(pa.area for pa in patches)
     n_total = _count(task.sites, task.density_area, total_area, task.fragment_size, 2, task.max_fragments)
     frags: list = []

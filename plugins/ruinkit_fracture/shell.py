@@ -52,11 +52,13 @@ def frame(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | None, tol: float,
-                  piece_of: np.ndarray | None = None) -> list:
+                  piece_of: np.ndarray | None = None, tri_n: np.ndarray | None = None) -> list:
     """Group triangles into flat patches and split each into convex polygons.
 
     points : (n, 3) welded; tris : (t, 3) into points; tri_uv : (t, 3, 2) corner UVs or None;
-    piece_of : (t,) piece of each triangle (patches never cross pieces).
+    piece_of : (t,) piece of each triangle (patches never cross pieces); tri_n : (t, 3, 3)
+    corner normals or None. Two triangles join only where one affine map carries the UVs and
+    normals of both: a fragment face spanning them is drawn with one linear interpolation.
     """
     t = len(tris)
     nrm, area2, offs = triangle_planes(points, tris)
@@ -86,6 +88,26 @@ def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | Non
         ib = np.argmax(r2 == vb1[:, None], axis=1)
         ua2, ub2 = tri_uv[f2, ia], tri_uv[f2, ib]
         ok &= (np.abs(ua1 - ua2).max(axis=1) < 1e-5) & (np.abs(ub1 - ub2).max(axis=1) < 1e-5)
+    if tri_uv is not None or tri_n is not None:
+        # one affine map: f1's map, extended to f2's far corner, gives f2's value there (a
+        # continuous edge alone allows a bend, e.g. UVs unwrapped per triangle or smooth normals)
+        r2 = tris[f2]
+        far = np.argmax((r2 != tris[f1, c1][:, None]) & (r2 != tris[f1, (c1 + 1) % 3][:, None]), axis=1)
+        X = points[r2[np.arange(len(f2)), far]]
+        T1 = points[tris[f1]]
+        e1, e2, d = T1[:, 1] - T1[:, 0], T1[:, 2] - T1[:, 0], X - T1[:, 0]
+        d00, d01, d11 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+        d20, d21 = (d * e1).sum(1), (d * e2).sum(1)
+        den = d00 * d11 - d01 * d01
+        den = np.where(np.abs(den) > 0, den, 1.0)
+        b1 = (d11 * d20 - d01 * d21) / den
+        b2 = (d00 * d21 - d01 * d20) / den
+        bary = np.stack([1 - b1 - b2, b1, b2], axis=1)
+        for vals, eps in ((tri_uv, 1e-5), (tri_n, 1e-4)):
+            if vals is None:
+                continue
+            pred = np.einsum("pc,pcd->pd", bary, vals[f1])
+            ok &= np.abs(pred - vals[f2, far]).max(axis=1) < eps * max(1.0, float(np.abs(vals).max()))
     graph = coo_matrix((np.ones(int(ok.sum())), (f1[ok], f2[ok])), shape=(t, t))
     ncomp, labels = connected_components(graph, directed=False)
     order = np.argsort(labels, kind="stable")

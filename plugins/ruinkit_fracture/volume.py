@@ -641,13 +641,18 @@ def fracture_manifold(points: np.ndarray, piece: Piece, piece_index: int, vor: V
     remap[used] = np.arange(len(used))
     V0 = points[used]
     T0 = remap[piece.tris]
+    # One face id per input triangle: manifold3d then reports, for every output triangle, the
+    # input triangle it lies inside (and merges no coplanar triangles across UV seams). Without
+    # it, or after ``as_original()``, the ids count triangles in manifold3d's own sorted order,
+    # and exterior faces took normals and UVs from some other triangle, often the opposite side
+    # of a wall (issue 14: 18,237 inward-facing, UV-mirrored faces in the town).
     mesh = m3d.Mesh(vert_properties=np.ascontiguousarray(V0, dtype=np.float32),
-                    tri_verts=np.ascontiguousarray(T0, dtype=np.uint32))
+                    tri_verts=np.ascontiguousarray(T0, dtype=np.uint32),
+                    face_id=np.arange(len(T0), dtype=np.uint32))
     solid = m3d.Manifold(mesh)
     if solid.status() != m3d.Error.NoError or solid.is_empty():
         return []
-    solid = solid.as_original()
-    base_id = solid.original_id()
+    base_id = int(solid.to_mesh().run_original_id[0])
     # breadth-first over the Voronoi neighbours, from the cells of the piece's vertices: the
     # cells that meet a connected solid are connected through the cut faces they share in it
     _, near = vor.tree.query(V0)
