@@ -1,11 +1,15 @@
-"""``ruinkit validate FILE``: run pxr.UsdValidation's validators (physics included)."""
+"""``ruinkit validate FILE``: run pxr.UsdValidation's validators (physics included) and
+ruinkit's geometry checks (winding vs normals, closed solids wound outward, extents, UVs,
+degenerate faces: the mesh rules of NVIDIA's asset validator)."""
 
 from __future__ import annotations
 
 
 def add_parser(sub):
-    p = sub.add_parser("validate", help="check a USD file with pxr.UsdValidation",
-                       description="Run every registered USD validator on the composed stage. "
+    p = sub.add_parser("validate", help="check a USD file with pxr.UsdValidation and geometry checks",
+                       description="Run every registered USD validator and ruinkit's geometry checks "
+                                   "(winding vs normals, inside-out solids, extents, UVs, degenerate "
+                                   "faces) on the composed stage. "
                                    "Exits 1 when errors are found (or warnings, with --strict).")
     p.add_argument("file")
     p.add_argument("--strict", action="store_true", help="treat warnings as errors")
