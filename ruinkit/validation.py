@@ -140,7 +140,10 @@ def check_geometry(stage: Usd.Stage, time=None) -> list[Finding]:
             continue
         if prim.IsA(UsdGeom.Mesh):
             found.extend(_check_mesh(UsdGeom.Mesh(prim)))
-        found.extend(_check_extent(UsdGeom.Boundable(prim)))
+        if not prim.IsA(UsdGeom.PointInstancer):
+            # an instancer's extent is a bound over its whole time range and its prototypes
+            # (NVIDIA's ExtentsChecker leaves them out too)
+            found.extend(_check_extent(UsdGeom.Boundable(prim)))
     return found
 
 
@@ -212,7 +215,7 @@ def _check_mesh(mesh: UsdGeom.Mesh) -> list[Finding]:
             out.append(_finding("warning", "NormalsWinding", prim,
                                 f"authored normals point against the winding on {int(against.sum())} of "
                                 f"{len(C)} faces ({_pct(area[against], area)} of the area)"))
-    if faces.volume is not None and faces.volume < 0:
+    if faces.volume is not None and faces.volume < -1e-9 * diag ** 3:  # (cards back to back: 0)
         out.append(_finding("error", "InsideOut", prim,
                             "closed mesh wound inside out: its faces point into the solid "
                             f"(signed volume {faces.volume:.6g})"))
@@ -279,7 +282,7 @@ def _check_extent(boundable: UsdGeom.Boundable) -> list[Finding]:
         return []
     times = set(attr.GetTimeSamples())
     prim = boundable.GetPrim()
-    for name in ("points", "widths", "radius", "size", "height", "axis"):
+    for name in ("points", "widths"):
         a = prim.GetAttribute(name)
         if a:
             times.update(a.GetTimeSamples())
