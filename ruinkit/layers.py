@@ -1,7 +1,8 @@
 """Processor layers: creation with the metadata every layer carries, and atomic writes.
 
 Every layer ruinkit writes carries ``timeCodesPerSecond`` and ``framesPerSecond`` (USD
-retimes a sublayer without them as 24 fps) and a ``customLayerData["ruinkit"]`` record of
+retimes a sublayer without them as 24 fps), the stage's ``upAxis``, ``metersPerUnit``,
+``kilogramsPerUnit`` and ``defaultPrim`` (so one layer opens alone with the right units) and a ``customLayerData["ruinkit"]`` record of
 who wrote it with which parameters, so a ruin explains itself. Nothing time- or
 machine-dependent goes into a layer: the same inputs give the same bytes.
 """
@@ -67,6 +68,20 @@ def set_timing(layer: Sdf.Layer, timeline: Timeline) -> None:
     layer.framesPerSecond = timeline.fps
     layer.startTimeCode = timeline.start
     layer.endTimeCode = timeline.end
+
+
+STAGE_METADATA = ("upAxis", "metersPerUnit", "kilogramsPerUnit")
+
+
+def copy_stage_metadata(root: Sdf.Layer, layer: Sdf.Layer) -> None:
+    """Make ``layer`` self-describing: the ruin root's upAxis, metersPerUnit and
+    kilogramsPerUnit, and its defaultPrim where the layer has that prim, so the layer opens,
+    sublayers or references alone with the right units (timing comes from :func:`new_layer`)."""
+    for key in STAGE_METADATA:
+        if root.pseudoRoot.HasInfo(key):
+            layer.pseudoRoot.SetInfo(key, root.pseudoRoot.GetInfo(key))
+    if root.defaultPrim and layer.GetPrimAtPath(Sdf.Path.absoluteRootPath.AppendChild(root.defaultPrim)):
+        layer.defaultPrim = root.defaultPrim
 
 
 def layer_record(layer: Sdf.Layer) -> dict:

@@ -339,8 +339,9 @@ def _copy_stage_metadata(stage: Usd.Stage, root: Sdf.Layer) -> None:
     root.pseudoRoot.SetInfo(UsdGeom.Tokens.metersPerUnit, UsdGeom.GetStageMetersPerUnit(stage))
     if base.defaultPrim:
         root.defaultPrim = base.defaultPrim
-    if base.pseudoRoot.HasInfo("kilogramsPerUnit"):
-        root.pseudoRoot.SetInfo("kilogramsPerUnit", base.pseudoRoot.GetInfo("kilogramsPerUnit"))
+    # the physics layers' masses and densities are in kilograms (UsdPhysics' fallback): say so
+    kg = base.pseudoRoot.GetInfo("kilogramsPerUnit") if base.pseudoRoot.HasInfo("kilogramsPerUnit") else 1.0
+    root.pseudoRoot.SetInfo("kilogramsPerUnit", kg)
 
 
 def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result: RunResult,
@@ -348,6 +349,7 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
     pending: list[tuple[Path, Path]] = []
     try:
         for lyr, path in written:
+            L.copy_stage_metadata(root, lyr)
             pending.append((L.export_to_temp(lyr, path), path))
         disk_root = Sdf.Layer.CreateAnonymous(".usda")
         for key in (UsdGeom.Tokens.upAxis, UsdGeom.Tokens.metersPerUnit, "kilogramsPerUnit"):

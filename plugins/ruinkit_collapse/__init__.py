@@ -200,17 +200,19 @@ class CollapseProcessor(Processor):
             inv_q = [np.array([q[0], -q[1], -q[2], -q[3]]) for q in rot_q]
             for i, path in enumerate(info.paths):
                 bodies.append((path, dens))
-            jroot = f"{t.path}/RuinJoints"
+            # each joint lives under the fragments Xform of its (first) fragment, which only the
+            # fracture layer defines: mute fracture and the joints go with the fragments they bind
+            jroot = [f"{path.rsplit('/', 1)[0]}/RuinJoints" for path in info.paths]
             if p["joints"]:
                 for e, (i, j) in enumerate(t.edges):
                     mid = (t.centres[i] + t.centres[j]) / 2
                     force = min(t.areas[e] * p["strength"] * t.edge_scale[e] / mpu, f32)
                     torque = min(force * np.sqrt(t.areas[e]) / mpu, f32)
-                    joints.append((f"{jroot}/bond_{e:06d}", info.paths[i], info.paths[j],
+                    joints.append((f"{jroot[i]}/bond_{e:06d}", info.paths[i], info.paths[j],
                                    _to_local(info.world[i], mid), inv_q[i], _to_local(info.world[j], mid), inv_q[j],
                                    force, torque))
             for k, i in enumerate(np.nonzero(t.anchored)[0]):
-                joints.append((f"{jroot}/anchor_{k:06d}", None, info.paths[i], t.centres[i],
+                joints.append((f"{jroot[i]}/anchor_{k:06d}", None, info.paths[i], t.centres[i],
                                np.array([1.0, 0, 0, 0]), np.zeros(3), inv_q[i], f32, f32))
         bodies.sort()
         phys = ctx.sublayer("physics")

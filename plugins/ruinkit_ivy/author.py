@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Gf, Sdf, Vt
+from pxr import Gf, Sdf, UsdGeom, Vt
 
 from ruinkit.arrays import float_array, int_array, vec3f_array
 from ruinkit_ivy.growth import GrowthResult
@@ -209,15 +209,15 @@ def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, s
     _attr(spec, "primvars:growth", Sdf.ValueTypeNames.FloatArray, float_array(growth), interpolation="vertex")
     _attr(spec, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray,
           Vt.Vec3fArray([Gf.Vec3f(*STEM_COLOR)]), interpolation="constant")
-    pos = g.pos[nodes]
-    pad = plant.stem_width * 0.5
-    lo, hi = pos.min(axis=0) - pad, pos.max(axis=0) + pad
-    _attr(spec, "extent", Sdf.ValueTypeNames.Float3Array, vec3f_array(np.stack([lo, hi])))
+    # the extent follows the growing points and widths, sample by sample, as
+    # UsdGeom.Curves.ComputeExtent gives it (a static box fails the extent rule of validators)
+    e_attr = _attr(spec, "extent", Sdf.ValueTypeNames.Float3Array)
     _rel(spec, "material:binding", [f"{mats}/IvyStem"])
     pts_attr = _attr(spec, "points", Sdf.ValueTypeNames.Point3fArray)
     w_attr = _attr(spec, "widths", Sdf.ValueTypeNames.FloatArray, interpolation="vertex")
     p_samples = _Samples(layer, pts_attr.path, vec3f_array)
     w_samples = _Samples(layer, w_attr.path, float_array)
+    e_samples = _Samples(layer, e_attr.path, vec3f_array)
     settled = _settled(g.birth[nodes], g.doom[nodes], MATURE_YEARS, plant.wither_years)
     use = _years_until(years, timecodes, settled)
     chunk = max(1, int(2_000_000 // max(len(nodes), 1)))  # bound the (samples, points, 3) arrays
@@ -229,6 +229,8 @@ def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, s
         for i, (year, tc) in enumerate(part):
             p_samples.add(tc, all_pts[i])
             w_samples.add(tc, all_w[i])
+            e_samples.add(tc, np.asarray(UsdGeom.Curves.ComputeExtent(
+                Vt.Vec3fArray.FromNumpy(all_pts[i]), Vt.FloatArray.FromNumpy(all_w[i])), np.float32))
     stats["samples"] += p_samples.count
     stats["curves"] += len(counts)
     stats["points"] += len(nodes)

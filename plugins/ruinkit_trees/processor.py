@@ -448,6 +448,11 @@ def _prototype(layer, path: str, builder, up_i: int, mpu: float, mat_path: str) 
         np.ascontiguousarray(idx, dtype=np.int32))
     Sdf.AttributeSpec(spec, "extent", V.Float3Array).default = Vt.Vec3fArray.FromNumpy(
         np.array([pts.min(axis=0), pts.max(axis=0)], dtype=np.float32))
+    # flat normals along each face's winding (a polygon mesh with subdivisionScheme none and no
+    # normals is shaded by each renderer's own guess; validators reject it)
+    nrm = Sdf.AttributeSpec(spec, "normals", V.Normal3fArray)
+    nrm.default = Vt.Vec3fArray.FromNumpy(_face_normals(pts, counts, idx))
+    nrm.SetInfo("interpolation", UsdGeom.Tokens.uniform)
     Sdf.AttributeSpec(spec, "subdivisionScheme", V.Token, Sdf.VariabilityUniform).default = "none"
     Sdf.AttributeSpec(spec, "doubleSided", V.Bool, Sdf.VariabilityUniform).default = True
     dc = Sdf.AttributeSpec(spec, "primvars:displayColor", V.Color3fArray)
@@ -456,6 +461,20 @@ def _prototype(layer, path: str, builder, up_i: int, mpu: float, mat_path: str) 
     rel = Sdf.RelationshipSpec(spec, "material:binding", False)
     rel.targetPathList.explicitItems = [Sdf.Path(mat_path)]
     return path
+
+
+def _face_normals(pts, counts, idx) -> np.ndarray:
+    """Unit Newell normals of the polygons, (f, 3) float32."""
+    P = np.asarray(pts, np.float64)[np.asarray(idx, np.int64)]
+    counts = np.asarray(counts, np.int64)
+    face = np.repeat(np.arange(len(counts)), counts)
+    nxt = np.arange(len(P)) + 1
+    starts = np.cumsum(counts) - counts
+    nxt[starts + counts - 1] = starts
+    cr = np.cross(P, P[nxt])
+    n = np.stack([np.bincount(face, cr[:, c], minlength=len(counts)) for c in range(3)], axis=1)
+    n /= np.maximum(np.linalg.norm(n, axis=1), 1e-30)[:, None]
+    return np.ascontiguousarray(n, np.float32)
 
 
 def _vegetation_material(layer, scope_path: str, path: str) -> None:

@@ -1,0 +1,112 @@
+"""A ruin a studio can publish: NVIDIA's Omniverse Asset Validator (``usd-validation-nvidia``)
+reports 0 errors and 0 failures (the one exception, a rule that cannot apply with usd-core, has
+its reason below), every layer is self-describing, and muting the fracture layer takes the
+physics joints with it. Cheap: one small town building, coarse fragments, all processors."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+import ruinkit  # noqa: F401  (registers the schema)
+from pxr import Sdf, Usd
+from ruinkit import apply
+
+try:
+    import usd_validation_nvidia as nv
+except ImportError:  # the dev extra installs it
+    nv = None
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _no_materialx_registry() -> bool:
+    from pxr import Sdr
+
+    return not Sdr.Registry().GetShaderNodeByIdentifier("ND_mix_color3")
+
+
+# rule -> (does this issue fall under the exception, why the rule cannot apply here)
+EXCEPTIONS = {
+    "UsdShadeShaderSdrCompliance": (
+        lambda issue: "shaderId 'ND_" in str(issue.message) and _no_materialx_registry(),
+        "usd-core ships no MaterialX shader registry plugin, so every MaterialX node id (ND_*) of "
+        "the moss materials is 'not found in sdrRegistry'; a USD build with MaterialX knows them",
+    ),
+}
+
+
+def nvidia_issues(path: Path) -> list:
+    """The errors and failures the validator reports on ``path``, less the documented exceptions."""
+    engine = nv.ValidationEngine()
+    results = engine.validate(str(path))
+    bad = []
+    for issue in results.issues():
+        if issue.severity not in (nv.IssueSeverity.ERROR, nv.IssueSeverity.FAILURE):
+            continue
+        rule = issue.rule.__name__ if issue.rule else ""
+        skip = EXCEPTIONS.get(rule)
+        if skip and skip[0](issue):
+            continue
+        bad.append(f"[{rule}] {issue.message} at {issue.at}")
+    return bad
+
+
+@pytest.fixture(scope="module")
+def small_ruin(tmp_path_factory) -> Path:
+    """A ruin of one sample building, its base stored as crate files as a studio would."""
+    tmp = tmp_path_factory.mktemp("nv")
+    town = REPO / "samples" / "town"
+    shutil.copytree(town / "textures", tmp / "textures")
+    (tmp / "buildings").mkdir()
+    for src, dst in ((town / "materials.usda", tmp / "materials.usda"),
+                     (town / "buildings" / "building_08.usda", tmp / "buildings" / "building_08.usdc")):
+        layer = Sdf.Layer.FindOrOpen(str(src))
+        assert layer.Export(str(dst))
+    out = tmp / "out" / "ruin.usda"
+    apply(tmp / "buildings" / "building_08.usdc", out, settings={"fracture": {"fragmentSize": 1.5}})
+    return out
+
+
+@pytest.mark.skipif(nv is None, reason="usd-validation-nvidia is not installed (pip install -e .[dev])")
+def test_ruin_passes_nvidia_asset_validator(small_ruin):
+    assert Usd.Stage.Open(str(small_ruin)).GetPrimAtPath("/Building_08")
+    bad = nvidia_issues(small_ruin)
+    assert not bad, "\n".join(bad[:20])
+
+
+def test_every_processor_layer_is_self_describing(small_ruin):
+    """Opened alone, each layer says its up axis, units, default prim and timing."""
+    root = Sdf.Layer.FindOrOpen(str(small_ruin))
+    assert root.pseudoRoot.GetInfo("kilogramsPerUnit") == 1.0  # it holds physics (masses in kg)
+    layers = sorted((small_ruin.parent / "ruin_layers").glob("*.usdc"))
+    assert {p.stem for p in layers} >= {"fracture", "collapse", "collapse.physics", "ivy", "moss", "trees"}
+    for path in layers:
+        lyr = Sdf.Layer.FindOrOpen(str(path))
+        info = {k: lyr.pseudoRoot.GetInfo(k) for k in ("upAxis", "metersPerUnit", "kilogramsPerUnit")}
+        assert info == {"upAxis": "Z", "metersPerUnit": 1.0, "kilogramsPerUnit": 1.0}, path.name
+        assert lyr.defaultPrim == "Building_08" and lyr.GetPrimAtPath("/Building_08"), path.name
+        assert lyr.timeCodesPerSecond == root.timeCodesPerSecond and lyr.endTimeCode == root.endTimeCode
+
+
+def _joints(stage):
+    return [p for p in stage.Traverse() if p.GetTypeName() == "PhysicsFixedJoint"]
+
+
+def test_muting_fracture_takes_the_joints_with_it(small_ruin):
+    stage = Usd.Stage.Open(str(small_ruin))
+    joints = _joints(stage)
+    assert len(joints) > 10
+    for j in joints:  # with fracture, every joint binds fragments that exist
+        for rel in ("physics:body0", "physics:body1"):
+            for t in j.GetRelationship(rel).GetTargets():
+                assert stage.GetPrimAtPath(t).HasAPI("RuinFragmentAPI"), (j.GetPath(), t)
+    fracture = Sdf.Layer.FindOrOpen(str(small_ruin.parent / "ruin_layers" / "fracture.usdc"))
+    stage.MuteLayer(fracture.identifier)
+    assert not any(p.HasAPI("RuinFragmentAPI") for p in stage.Traverse())
+    assert _joints(stage) == []
+    bodies = [p for p in stage.Traverse() if p.HasAPI("PhysicsRigidBodyAPI")]
+    assert bodies == []
+
