@@ -269,3 +269,26 @@ def test_time_sampled_textures_resolve_in_animated_export(sampled_texture_ruin, 
     attr = stage.GetAttributeAtPath("/World/Looks/Checker/Texture.inputs:file")
     assert attr.GetTimeSamples() == [0.0, 24.0]
     assert "early.png" in attr.Get(0).resolvedPath and "late.png" in attr.Get(30).resolvedPath
+
+
+@pytest.mark.parametrize("animated", [False, True])
+def test_exported_usd_holds_no_absolute_asset_paths(sampled_texture_ruin, tmp_path, animated):
+    """Textures outside the output folder are linked by relative paths: the file moves with
+    the scene's folder, and names no path of the machine that wrote it."""
+    import os
+    import shutil
+
+    from pxr import Sdf, Usd, UsdUtils
+
+    from ruinkit.preview.export import export
+
+    out = tmp_path / "elsewhere" / "flat.usda"
+    export(sampled_texture_ruin, out, **({"animated": True} if animated else {"year": 40}))
+    paths = []
+    UsdUtils.ModifyAssetPaths(Sdf.Layer.FindOrOpen(str(out)), lambda p: paths.append(p) or p)
+    assert paths and not any(os.path.isabs(p) for p in paths), paths
+    shutil.move(str(tmp_path), str(tmp_path.parent / (tmp_path.name + "_moved")))  # both folders move
+    moved = tmp_path.parent / (tmp_path.name + "_moved") / "elsewhere" / "flat.usda"
+    stage = Usd.Stage.Open(str(moved))
+    tex = stage.GetAttributeAtPath("/World/Looks/Checker/Texture.inputs:file").Get(30)
+    assert "late.png" in tex.resolvedPath and os.path.exists(tex.resolvedPath)

@@ -110,3 +110,70 @@ def test_muting_fracture_takes_the_joints_with_it(small_ruin):
     bodies = [p for p in stage.Traverse() if p.HasAPI("PhysicsRigidBodyAPI")]
     assert bodies == []
 
+
+def _asset_paths(layer_file: Path) -> list[str]:
+    from pxr import UsdUtils
+
+    found = []
+    UsdUtils.ModifyAssetPaths(Sdf.Layer.FindOrOpen(str(layer_file)), lambda p: found.append(p) or p)
+    return found
+
+
+def _look(stage) -> tuple[int, list[str]]:
+    """What a viewer gets: the prims, and the texture files the shaders resolve to."""
+    from pxr import UsdShade
+
+    prims = sum(1 for _ in stage.Traverse())
+    textures = []
+    for p in stage.Traverse():
+        if p.IsA(UsdShade.Shader):
+            a = p.GetAttribute("inputs:file")
+            if a and a.Get() is not None:
+                textures.append(Path(a.Get().resolvedPath).name if a.Get().resolvedPath else "MISSING")
+    return prims, sorted(textures)
+
+
+@pytest.mark.parametrize("flatten", [False, True])
+def test_package_opens_from_any_folder_with_relative_paths_only(small_ruin, tmp_path, flatten):
+    import os
+    import shutil
+
+    from ruinkit.cli import main
+
+    out = tmp_path / "pkg"
+    assert main(["package", str(small_ruin), "-o", str(out)] + (["--flatten"] if flatten else [])) == 0
+    files = [f for f in out.rglob("*") if f.is_file()]
+    layers = [f for f in files if f.suffix in (".usda", ".usdc")]
+    assert (len(layers) == 1) == flatten and any(f.suffix == ".png" for f in files)
+    for f in layers:
+        assert not any(os.path.isabs(p) for p in _asset_paths(f)), f
+    before = _look(Usd.Stage.Open(str(small_ruin)))
+    deeper = tmp_path / "a" / "b" / "c"
+    deeper.mkdir(parents=True)
+    shutil.move(str(out), str(deeper / "pkg"))
+    root = deeper / "pkg" / (f"{small_ruin.stem}.usdc" if flatten else small_ruin.name)
+    after = _look(Usd.Stage.Open(str(root)))
+    assert after == before and "MISSING" not in after[1] and len(after[1]) > 5
+
+
+def test_package_as_usdz(small_ruin, tmp_path):
+    import zipfile
+
+    out = tmp_path / "ruin.usdz"
+    from ruinkit.package import package
+
+    package(small_ruin, out)
+    names = zipfile.ZipFile(out).namelist()
+    assert names[0] == small_ruin.name and any(n.endswith(".png") for n in names)
+    assert _look(Usd.Stage.Open(str(out)))[0] == _look(Usd.Stage.Open(str(small_ruin)))[0]
+
+
+def test_package_refuses_a_folder_in_use(small_ruin, tmp_path):
+    from ruinkit.errors import RuinkitError
+    from ruinkit.package import package
+
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("mine")
+    with pytest.raises(RuinkitError, match="not an empty folder"):
+        package(small_ruin, tmp_path / "full")
+    assert (tmp_path / "full" / "keep.txt").read_text() == "mine"

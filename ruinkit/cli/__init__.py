@@ -16,7 +16,7 @@ import sys
 from ruinkit.cli._term import Terminal
 
 #: Command modules, in the order ``--help`` lists them.
-COMMANDS = ("apply", "processors", "inspect", "validate", "render", "export", "report")
+COMMANDS = ("apply", "processors", "inspect", "validate", "render", "export", "package", "report")
 
 EXIT_USER_ERROR = 1
 EXIT_INTERNAL_ERROR = 70

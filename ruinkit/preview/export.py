@@ -154,8 +154,21 @@ def _anchor_sampled_assets(stage, flat) -> None:
                 flat.SetTimeSample(path, t, value)
 
 
-def _relink_assets(layer, out_dir: Path) -> list[str]:
-    """Asset paths relative to ``out_dir`` where the file is below it; returns the files used."""
+def _relative_asset(resolved: str, out_dir: Path, outside: bool):
+    """``resolved`` as an asset path relative to ``out_dir`` (``./x`` below it, ``../x`` beside
+    it when ``outside``), or None to leave it as it is."""
+    from pxr import Sdf
+
+    rel = Path(os.path.relpath(resolved, out_dir)).as_posix()
+    if not rel.startswith(".."):
+        return Sdf.AssetPath("./" + rel)
+    return Sdf.AssetPath(rel) if outside else None
+
+
+def _relink_assets(layer, out_dir: Path, outside: bool = True) -> list[str]:
+    """Asset paths relative to ``out_dir`` (also for files outside it, with ``..``, unless not
+    ``outside``: a written file holds no absolute paths and moves with its textures); returns
+    the files used."""
     from pxr import Sdf
 
     used: list[str] = []
@@ -172,9 +185,9 @@ def _relink_assets(layer, out_dir: Path) -> list[str]:
             resolved = value.resolvedPath or value.path
             if os.path.isabs(resolved) and Path(resolved).exists():
                 used.append(resolved)
-                rel = os.path.relpath(resolved, out_dir)
-                if not rel.startswith(".."):
-                    edits.append((spec, Sdf.AssetPath("./" + Path(rel).as_posix())))
+                new = _relative_asset(resolved, out_dir, outside)
+                if new is not None:
+                    edits.append((spec, new))
 
     layer.Traverse(Sdf.Path.absoluteRootPath, visit)
     for spec, value in edits:
@@ -189,9 +202,9 @@ def _relink_assets(layer, out_dir: Path) -> list[str]:
                     v = layer.QueryTimeSample(path, t)
                     if isinstance(v, Sdf.AssetPath) and os.path.isabs(v.path) and Path(v.path).exists():
                         used.append(v.path)
-                        rel = os.path.relpath(v.path, out_dir)
-                        if not rel.startswith(".."):
-                            sample_edits.append((path, t, Sdf.AssetPath("./" + Path(rel).as_posix())))
+                        new = _relative_asset(v.path, out_dir, outside)
+                        if new is not None:
+                            sample_edits.append((path, t, new))
 
     layer.Traverse(Sdf.Path.absoluteRootPath, visit_samples)
     for path, t, value in sample_edits:
@@ -214,7 +227,7 @@ def export_usd(stage, output: Path, timecode: float | None, year: float | None =
     if suffix == ".usdz":
         with tempfile.TemporaryDirectory(prefix=".ruinkit-usdz-", dir=output.parent) as tmp:
             inner = Path(tmp) / f"{output.stem}.usdc"
-            result.textures = _relink_assets(flat, Path(tmp))
+            result.textures = _relink_assets(flat, Path(tmp), outside=False)  # the package takes them in
             if not flat.Export(str(inner)):
                 raise RuinkitError(f"USD could not write {inner}")
             staged = Path(tmp) / output.name
