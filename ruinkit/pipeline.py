@@ -637,8 +637,9 @@ def _copy_stage_metadata(stage: Usd.Stage, root: Sdf.Layer) -> None:
     root.pseudoRoot.SetInfo(UsdGeom.Tokens.metersPerUnit, UsdGeom.GetStageMetersPerUnit(stage))
     if base.defaultPrim:
         root.defaultPrim = base.defaultPrim
-    if base.pseudoRoot.HasInfo("kilogramsPerUnit"):
-        root.pseudoRoot.SetInfo("kilogramsPerUnit", base.pseudoRoot.GetInfo("kilogramsPerUnit"))
+    # the physics layers' masses and densities are in kilograms (UsdPhysics' fallback): say so
+    kg = base.pseudoRoot.GetInfo("kilogramsPerUnit") if base.pseudoRoot.HasInfo("kilogramsPerUnit") else 1.0
+    root.pseudoRoot.SetInfo("kilogramsPerUnit", kg)
 
 
 def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result: RunResult,
@@ -659,6 +660,7 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
     """
     final_dir = layers_dir(out)
     for lyr, path in written:
+        L.copy_stage_metadata(root, lyr)
         L.export(lyr, staging / path.relative_to(final_dir))
     if kept_from is not None:
         _link_kept(kept_from, staging, rerun)
