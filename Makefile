@@ -1,11 +1,12 @@
 # make demo: set up .venv and ruin the bundled sample town (out/town.ruin.usda + a contact sheet)
 # make test: set up .venv and run the whole test suite
+# make city: generate a 200-building city into out/city/ (samples/city/make_city.py)
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test bench interop system-deps clean
+.PHONY: demo test bench interop city system-deps clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(MAKE) system-deps
@@ -39,6 +40,11 @@ demo: $(STAMP)
 	$(BIN)/ruinkit apply samples/town/town.usda -o out/town.ruin.usda --jobs 2
 	$(BIN)/ruinkit inspect out/town.ruin.usda
 	$(BIN)/ruinkit render out/town.ruin.usda --frames 0,10,25,50 -o out/town.contact.png
+
+# A 200-building city (streets, blocks, the town's building types, Kenney kit buildings, trees,
+# props) for the scale work: out/city/city.usda, not committed.
+city: $(STAMP)
+	$(BIN)/python samples/city/make_city.py --buildings 200 --seed 1 -o out/city
 
 # The suite includes the Blender interoperability test, so its venv is part of the set-up.
 test: $(STAMP) $(BLENDER_VENV)/.installed-stamp

@@ -511,9 +511,10 @@ def _window_openings(length, floor, is_front, shop=False):
     return wins, door
 
 
-def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict) -> dict:
-    """Write ``buildings/<name>.usda``; returns per-building counts."""
-    path = out_dir / "buildings" / f"{spec.name.lower()}.usda"
+def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict, ext: str = ".usda") -> dict:
+    """Write ``buildings/<name><ext>``; returns per-building counts. (``ext=".usdc"``: the
+    city generator's many buildings, smaller and faster to open.)"""
+    path = out_dir / "buildings" / f"{spec.name.lower()}{ext}"
     path.parent.mkdir(parents=True, exist_ok=True)
     stage = new_stage(path)
     root = f"/{spec.name}"
