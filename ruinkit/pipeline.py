@@ -24,7 +24,6 @@ import os
 import shutil
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -34,8 +33,10 @@ from pxr import Sdf, Tf, Usd, UsdGeom
 import ruinkit
 from ruinkit import layers as L
 from ruinkit import params as P
+from ruinkit import blocks as B
 from ruinkit import registry
 from ruinkit.errors import RuinkitError
+from ruinkit.executors import Mapper, UnitRecord, make_executor
 from ruinkit.processor import Context, Processor
 from ruinkit.progress import Progress, ProgressCallback
 from ruinkit.scene import SceneInfo, discover
@@ -53,6 +54,7 @@ class StepRecord:
     seconds: float = 0.0
     peak_rss_mb: float = 0.0
     kept: bool = False  # True when an earlier run's layer was kept (--only/--skip)
+    units: list[UnitRecord] = field(default_factory=list)  # ctx.map's units of work
 
 
 @dataclass
@@ -62,6 +64,13 @@ class RunResult:
     scene: SceneInfo | None = None
     plan: list[str] = field(default_factory=list)  # dry-run lines
     seconds: float = 0.0
+    blocks: B.Blocks | None = None
+    executor: dict = field(default_factory=dict)
+
+    @property
+    def failed(self) -> list[UnitRecord]:
+        """Units of work given up after their retries: what they stand for was left intact."""
+        return [u for s in self.steps for u in s.units if u.error is not None]
 
     @property
     def layer_files(self) -> list[Path]:
@@ -136,29 +145,6 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-class _Mapper:
-    """``ctx.map`` backend: in-process, or a local process pool for ``--jobs N``."""
-
-    def __init__(self, jobs: int):
-        self.jobs = jobs
-        self._pool: ProcessPoolExecutor | None = None
-
-    def __call__(self, func: Callable, tasks: Sequence) -> list:
-        if self.jobs <= 1 or len(tasks) <= 1:
-            return [func(t) for t in tasks]
-        if self._pool is None:
-            import multiprocessing as mp
-
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-            self._pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context(method))
-        return list(self._pool.map(func, tasks))
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
-
-
 class _ProcessorContext(Context):
     """Context with the extra-layer hook; built by the pipeline only."""
 
@@ -199,6 +185,11 @@ def apply(
     include: Iterable[str] = (),
     exclude: Iterable[str] = (),
     jobs: int = 1,
+    executor: str = "local",
+    scheduler: str | None = None,
+    local_cluster: int | None = None,
+    retries: int = 2,
+    block_distance: float = B.DEFAULT_DISTANCE_M,
     dry_run: bool = False,
     layer_format: str = "usdc",
     progress: ProgressCallback | None = None,
@@ -209,6 +200,10 @@ def apply(
     ``only`` re-runs just the named processors and keeps the other layers of an earlier run;
     ``skip`` leaves processors out. ``settings`` maps processor -> {param: value}.
     ``processors`` replaces the installed set (tests, embedding). See the module docstring.
+    ``executor`` runs ``ctx.map``'s work: ``"local"`` (``jobs`` processes) or ``"dask"``
+    (``scheduler`` address or a ``local_cluster`` of N workers), see :mod:`ruinkit.executors`;
+    ``block_distance`` (metres) groups buildings into blocks, its units of work
+    (:mod:`ruinkit.blocks`). Units that keep failing are listed in ``RunResult.failed``.
     """
     t_start = time.perf_counter()
     timeline = timeline or Timeline()
@@ -218,6 +213,9 @@ def apply(
     if not isinstance(jobs, int) or jobs < 1:
         raise RuinkitError(f"--jobs must be a positive integer, not {jobs!r}")
     only, skip = list(only), list(skip)
+    if not isinstance(block_distance, (int, float)) or not block_distance >= 0:
+        raise RuinkitError(f"--block-distance must be a number of metres >= 0, not {block_distance!r}")
+    work = make_executor(executor, jobs=jobs, scheduler=scheduler, local_cluster=local_cluster, retries=retries)
     selected = _select(available, only, skip)
     resolved = P.resolve(available, settings or {})
     seed = int(seed)
@@ -255,6 +253,7 @@ def apply(
     stage_base = Usd.Stage.Open(base_layer)
     _check_stage(stage_base, scene)
     info = discover(stage_base, include=include, exclude=exclude)
+    blocks = B.compute(stage_base, info, block_distance)
 
     root = Sdf.Layer.CreateAnonymous("ruin-root.usda")
     root.subLayerPaths = [base_layer.identifier]
@@ -264,8 +263,8 @@ def apply(
     locked = [lyr for lyr in stage.GetUsedLayers() if lyr is not root and lyr.permissionToEdit]
     for lyr in locked:
         lyr.SetPermissionToEdit(False)
-    mapper = _Mapper(jobs)
-    result = RunResult(out=out_path, scene=info)
+    mapper = Mapper(work, blocks)
+    result = RunResult(out=out_path, scene=info, blocks=blocks, executor=work.describe())
     staging = created_dir = None
     if not dry_run:
         created_dir = None if layers_dir(out_path).exists() else layers_dir(out_path)
@@ -298,11 +297,13 @@ def apply(
             ctx = _ProcessorContext(proc, stage, layer, dict(resolved[name]), seed, timeline, info,
                                     reporter.child(f"{name}: "), mapper, extra_layers=extra, make_layer=make_layer,
                                     output_dir=staging,
-                                    layer_dir=None if dry_run else layers_dir(out_path))
+                                    layer_dir=None if dry_run else layers_dir(out_path), blocks=blocks)
             if dry_run:
                 result.plan.extend(f"{name}: {line}" for line in proc.describe(ctx))
                 continue
             _peak_rss_reset()
+            mapper.processor = name
+            done_before = len(mapper.records)
             t0 = time.perf_counter()
             try:
                 proc.run(ctx)
@@ -310,7 +311,8 @@ def apply(
                 raise
             except Exception as exc:
                 raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
-            step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb())
+            step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb(),
+                              units=mapper.records[done_before:])
             for extra_name, lyr, in [(None, layer)] + sorted(extra.items()):
                 path = _layer_file(out_path, name, extra_name, layer_format)
                 written.append((lyr, path))
@@ -319,6 +321,7 @@ def apply(
         if dry_run:
             return result
         result.seconds = time.perf_counter() - t_start
+        result.executor = work.describe()
         _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging)
         created_dir = None
     finally:
@@ -382,8 +385,13 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
         "seed": seed,
         "timeline": timeline.to_metadata(),
         "seconds": round(result.seconds, 4),
+        "executor": result.executor,
+        "blocks": {"count": len(result.blocks) if result.blocks is not None else 0,
+                   "distance": result.blocks.distance if result.blocks is not None else None},
         "steps": [{"processor": s.processor, "files": s.files, "kept": s.kept,
-                   "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1)}
+                   "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1),
+                   "units": [u.to_json() for u in s.units]}
                   for s in result.steps],
+        "failed": [u.to_json() for u in result.failed],
     }
     L.write_text_atomic(run_record_path(out), json.dumps(record, indent=2) + "\n")

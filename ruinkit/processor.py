@@ -33,10 +33,12 @@ A whole plugin, in a package of its own::
     [project.entry-points."ruinkit.processors"]
     dust = "my_dust:DustProcessor"
 
-Work that is independent per building goes through ``ctx.map(func, tasks)``: ``func`` is a
-module-level function of plain (picklable) data that never touches USD, so the pipeline can
-run it in a local process pool (``--jobs N``) or, later, a distributed engine, and results
-come back in task order so the layer stays deterministic. Seed per-task randomness with
+Work that is independent per building goes through ``ctx.map(func, tasks, keys=paths)``:
+``func`` is a module-level function of plain (picklable) data that never touches USD, so the
+pipeline can run it in a local process pool (``--jobs N``) or on a Dask cluster
+(``--executor dask``), one unit of work per block of ``keys``, and results come back in task
+order so the layer stays deterministic. A block that keeps failing comes back as ``None``
+results: skip them, leaving those buildings intact. Seed per-task randomness with
 ``ctx.seed_for(key)`` (key: usually a prim path), never from shared state.
 """
 
@@ -55,6 +57,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
     from pxr import Sdf, Usd
 
+    from ruinkit.blocks import Blocks
     from ruinkit.progress import Progress
     from ruinkit.scene import SceneInfo
     from ruinkit.timeline import Timeline
@@ -223,6 +226,9 @@ class Context:
     #: The folder the layer itself will be written to (``OUT_layers/``): make paths to files
     #: outside ``output_dir`` (the base scene's textures) relative to this one. None in a dry run.
     layer_dir: "Path | None" = None
+    #: The scene's blocks (:mod:`ruinkit.blocks`): groups of buildings whose ruin can touch,
+    #: the units of work of ``map``. ``ctx.blocks.of(path)`` finds a prim's block.
+    blocks: "Blocks | None" = None
 
     def seed_for(self, key: str) -> int:
         """A 63-bit seed from the global seed, this processor's name and ``key`` (a prim path):
@@ -242,9 +248,16 @@ class Context:
 
         return resolve_for_prim(self.processor, prim, name, self.params)
 
-    def map(self, func: Callable, tasks: Iterable) -> list:
-        """``[func(t) for t in tasks]``, possibly in parallel workers; results in task order."""
+    def map(self, func: Callable, tasks: Iterable, keys: Iterable[str] | None = None) -> list:
+        """``[func(t) for t in tasks]``, possibly on other processes or machines; results in
+        task order.
+
+        ``keys`` (one prim path per task: its building, or a part of it) let the tasks of one
+        block run together as one unit of work. A unit that keeps failing after its retries
+        gives ``None`` for each of its tasks: leave what those tasks stand for untouched (the
+        run completes, reports the unit and exits non-zero).
+        """
         tasks = list(tasks)
         if self.mapper is None:
             return [func(t) for t in tasks]
-        return self.mapper(func, tasks)
+        return self.mapper(func, tasks, keys=None if keys is None else list(keys), progress=self.progress)

@@ -33,7 +33,7 @@ class Lift(Processor):
         tasks = [(b.path, ctx.seed_for(b.path), ctx.param_for(ctx.stage.GetPrimAtPath(b.path), "height"))
                  for b in ctx.scene.buildings]
         task = ctx.progress.task("lifting", total=len(tasks))
-        results = ctx.map(_lift_task, tasks)
+        results = [r for r in ctx.map(_lift_task, tasks, keys=[t[0] for t in tasks]) if r is not None]
         task.advance(len(results))
         task.close()
         if not ctx.params["enabled"]:

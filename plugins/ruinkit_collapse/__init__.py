@@ -143,11 +143,12 @@ class CollapseProcessor(Processor):
                                       float(onset), destruction, expl, dict(p), sim, tl.years_per_second))
             infos.append((info, d))
         task = ctx.progress.task("simulating buildings", total=len(tasks))
-        results = []
-        for r in ctx.map(collapse_building, tasks):
-            results.append(r)
-            task.advance()
+        results = ctx.map(collapse_building, tasks, keys=[t.path for t in tasks])
+        task.advance(len(tasks))
         task.close()
+        # a block that kept failing comes back as None: its buildings stay standing
+        kept = [k for k, r in enumerate(results) if r is not None]
+        tasks, infos, results = [tasks[k] for k in kept], [infos[k] for k in kept], [results[k] for k in kept]
         self._author(ctx, tasks, infos, results, hit)
 
     def _author(self, ctx, tasks, infos, results, hit):

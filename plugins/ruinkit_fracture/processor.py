@@ -90,9 +90,12 @@ class FractureProcessor(Processor):
                 infos.append(info)
         t1 = clock()
         task = ctx.progress.task("fracturing parts", total=len(tasks))
-        results = ctx.map(fracture_part, tasks)
+        results = ctx.map(fracture_part, tasks, keys=[info["path"] for info in infos])
         task.advance(len(tasks))
         task.close()
+        # a block that kept failing comes back as None: its parts are left whole
+        kept = [k for k, r in enumerate(results) if r is not None]
+        infos, results = [infos[k] for k in kept], [results[k] for k in kept]
         for r in results:
             messages.extend(r.messages)
         t2 = clock()

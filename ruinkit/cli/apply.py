@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+#: Exit status of a run that wrote the ruin but gave up some units of work (listed in the
+#: run record's "failed"): the rest of the scene is done, those buildings are left intact.
+EXIT_INCOMPLETE = 3
+
 
 def _csv(values: list[str] | None) -> list[str]:
     out: list[str] = []
@@ -37,6 +41,15 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="re-run only these processors, keeping the other layers of an earlier run")
     p.add_argument("--skip", action="append", metavar="NAME", help="leave these processors out")
     p.add_argument("-j", "--jobs", type=int, help="parallel worker processes for per-building work (default 1)")
+    p.add_argument("--executor", choices=("local", "dask"),
+                   help="where per-block work runs: local (default; --jobs processes) or dask")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="the Dask scheduler of a running cluster")
+    p.add_argument("--local-cluster", type=int, metavar="N",
+                   help="start a dask.distributed LocalCluster of N workers for this run")
+    p.add_argument("--retries", type=int,
+                   help="times a failed unit of work is retried before it is given up (default 2)")
+    p.add_argument("--block-distance", type=float, metavar="M",
+                   help="buildings closer than this (metres) form one block, one unit of work (default 6)")
     p.add_argument("--layer-format", choices=("usdc", "usda"), default="usdc",
                    help="file format of the processor layers (default usdc)")
     p.add_argument("-n", "--dry-run", action="store_true",
@@ -80,6 +93,11 @@ def run(args, term) -> int:
         include=args.include or run_cfg.get("include", ()),
         exclude=args.exclude or run_cfg.get("exclude", ()),
         jobs=int(pick("jobs", 1)),
+        executor=pick("executor", "local"),
+        scheduler=pick("scheduler", None),
+        local_cluster=pick("local_cluster", None),
+        retries=int(pick("retries", 2)),
+        block_distance=float(pick("block_distance", 6.0)),
         dry_run=args.dry_run,
         layer_format=args.layer_format,
         progress=term.progress,
@@ -97,4 +115,9 @@ def run(args, term) -> int:
         what = "kept" if step.kept else f"{step.seconds:.2f} s, peak {step.peak_rss_mb:.0f} MB"
         term.info(f"{step.processor}: {', '.join(step.files)} ({what})")
     term.print(f"wrote {result.out} ({result.seconds:.1f} s; run record {run_record_path(result.out).name})")
+    if result.failed:
+        for u in result.failed:
+            term.error(f"{u.processor}: {u.unit} ({', '.join(u.keys)}) failed after its retries, left intact: "
+                       f"{u.error}")
+        return EXIT_INCOMPLETE
     return 0
