@@ -93,3 +93,30 @@ class Boom(Processor):
 
 
 ALL = {"lift": Lift, "paint": Paint}
+
+
+def _poison_task(task):
+    """Per-building work of Poison: raises for the poisoned buildings, every time."""
+    path, poisoned = task
+    if path in poisoned:
+        raise ValueError(f"{path} is poisoned")
+    return path
+
+
+class Poison(Processor):
+    """Marks every building it visits; its tasks for the ``paths`` buildings always fail."""
+
+    name = "poison"
+    version = "1"
+    after = ("fracture", "lift")
+    params = (Param("paths", list, [], "Buildings whose task raises."),)
+
+    def run(self, ctx):
+        tasks = [(b.path, tuple(ctx.params["paths"])) for b in ctx.scene.buildings]
+        results = ctx.map(_poison_task, tasks, keys=[t[0] for t in tasks])
+        with Sdf.ChangeBlock():
+            for path in results:
+                if path is None:  # its block was given up: leave it alone
+                    continue
+                spec = Sdf.CreatePrimInLayer(ctx.layer, path)
+                Sdf.AttributeSpec(spec, "ruin:test:visited", Sdf.ValueTypeNames.Bool).default = True

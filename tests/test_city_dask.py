@@ -1,0 +1,158 @@
+"""The city on a real dask.distributed LocalCluster (2 workers): the same ruin as the local run,
+a worker killed mid-run loses nothing, a block that keeps failing is reported and the rest done.
+
+A 12-building city from samples/city/make_city.py, with few fragments (fragmentSize 3 m, at
+most 6 per part) and short falls, so the whole file takes about a minute on two cores.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from importlib.metadata import EntryPoint
+from pathlib import Path
+
+import pytest
+from pxr import Usd
+
+import ruinkit
+from ruinkit import registry
+from ruinkit.cli import main
+from ruinkit.pipeline import layers_dir, run_record_path
+
+distributed = pytest.importorskip("distributed")
+
+from conftest import REPO, SHARED  # noqa: E402
+
+from ruin_test_processors import Poison  # noqa: E402
+
+SETTINGS = {"fracture": {"fragmentSize": 3.0, "maxFragments": 6},
+            "collapse": {"maxFallSeconds": 1.0}}
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory) -> Path:
+    sys.path.insert(0, str(REPO / "samples" / "city"))
+    import make_city
+
+    kenney = SHARED / "assets" / "kenney-city-builder"
+    out = tmp_path_factory.mktemp("city")
+    make_city.build_city(out, 12, seed=3, kit_share=0.3 if kenney.is_dir() else 0.0, kenney=kenney)
+    return out / "city.usda"
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """Two worker processes (with nannies, so a killed worker is replaced), which can import
+    the test processors."""
+    tests = str(Path(__file__).resolve().parent)
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join([tests] + ([old] if old else []))
+    try:
+        c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    finally:
+        if old is None:
+            os.environ.pop("PYTHONPATH")
+        else:
+            os.environ["PYTHONPATH"] = old
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def local_run(city, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("local") / "r.usda"
+    ruinkit.apply(city, out, only=["fracture", "collapse"], settings=SETTINGS, seed=4)
+    return out
+
+
+def _layers(out: Path) -> dict[str, bytes]:
+    return {f.name: f.read_bytes() for f in sorted(layers_dir(out).iterdir()) if f.is_file()}
+
+
+def _values(out: Path) -> dict:
+    """Every prim's type and every attribute's value at every authored time (and default)."""
+    stage = Usd.Stage.Open(str(out))
+    values = {}
+    for prim in stage.Traverse():
+        values[str(prim.GetPath())] = prim.GetTypeName()
+        for attr in prim.GetAuthoredAttributes():
+            times = attr.GetTimeSamples()
+            values[str(attr.GetPath())] = [attr.Get()] + [attr.Get(t) for t in times]
+    return values
+
+
+def test_dask_cluster_gives_the_local_ruin(city, cluster, local_run, tmp_path):
+    out = tmp_path / "r.usda"
+    result = ruinkit.apply(city, out, only=["fracture", "collapse"], settings=SETTINGS, seed=4,
+                           executor="dask", scheduler=cluster.scheduler_address)
+    assert not result.failed
+    assert _layers(out) == _layers(local_run)  # byte-identical layers
+    a, b = _values(out), _values(local_run)
+    assert len(a) > 3000 and a == b  # and the same composed values, prim by prim
+    record = json.loads(run_record_path(out).read_text())
+    assert record["executor"]["kind"] == "dask" and record["executor"]["workers"] == 2
+    for step in record["steps"]:
+        assert len(step["units"]) == record["blocks"]["count"] == len(result.blocks) > 1
+        assert all(u["worker"].split("@")[1].startswith("tcp://") and u["seconds"] > 0 for u in step["units"])
+    assert len({u["worker"] for s in record["steps"] for u in s["units"]}) == 2  # both workers took work
+
+
+def test_a_worker_killed_mid_run_loses_nothing(city, cluster, local_run, tmp_path):
+    client = distributed.Client(cluster)
+    pids = client.run(os.getpid)
+    killed = []
+
+    def kill_one_busy_worker():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not killed:
+            for addr, keys in client.processing().items():
+                if any(str(k).startswith("ruinkit-fracture") for k in keys) and addr in pids:
+                    os.kill(pids[addr], signal.SIGKILL)
+                    killed.append(addr)
+                    return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_one_busy_worker)
+    killer.start()
+    out = tmp_path / "r.usda"
+    try:
+        result = ruinkit.apply(city, out, only=["fracture"], settings=SETTINGS, seed=4, executor="dask",
+                               scheduler=cluster.scheduler_address)
+    finally:
+        killer.join()
+        client.close()
+    assert killed, "no worker was busy with a fracture unit to kill"
+    assert not result.failed
+    assert (layers_dir(out) / "fracture.usdc").read_bytes() == (layers_dir(local_run) / "fracture.usdc").read_bytes()
+    cluster.wait_for_workers(2, timeout=60)  # the nanny replaced it, for the next test
+
+
+def test_a_poisoned_block_is_reported_and_the_rest_of_the_city_completes(city, cluster, local_run, tmp_path,
+                                                                         monkeypatch, capsys):
+    eps = [EntryPoint("fracture", "ruinkit_fracture:FractureProcessor", registry.GROUP),
+           EntryPoint("poison", "ruin_test_processors:Poison", registry.GROUP)]
+    monkeypatch.setattr(registry, "entry_points", lambda group: [e for e in eps if e.group == group])
+    stage = Usd.Stage.Open(str(city))
+    target = "/City/Buildings/Building_0004"
+    out = tmp_path / "r.usda"
+    code = main(["-q", "apply", str(city), "-o", str(out), "--seed", "4", "--executor", "dask",
+                 "--scheduler", cluster.scheduler_address, "--retries", "1",
+                 "--set", "fracture.fragmentSize=3", "--set", "fracture.maxFragments=6",
+                 "--set", f'poison.paths=["{target}"]'])
+    err = capsys.readouterr().err
+    assert code == 3
+    record = json.loads(run_record_path(out).read_text())
+    [failed] = record["failed"]
+    assert failed["processor"] == "poison" and target in failed["buildings"]
+    assert f"{target} is poisoned" in failed["error"] and failed["unit"] in err and target in err
+    ruin = Usd.Stage.Open(str(out))
+    buildings = [p.GetPath() for p in stage.GetPrimAtPath("/City/Buildings").GetChildren()]
+    visited = {str(p) for p in buildings if ruin.GetPrimAtPath(p).GetAttribute("ruin:test:visited")}
+    assert visited == {str(p) for p in buildings} - set(failed["buildings"])  # all the others done
+    # the fracture of the whole city is there, as in the local run
+    assert (layers_dir(out) / "fracture.usdc").read_bytes() == (layers_dir(local_run) / "fracture.usdc").read_bytes()
