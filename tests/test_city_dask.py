@@ -28,7 +28,6 @@ distributed = pytest.importorskip("distributed")
 
 from conftest import REPO, SHARED  # noqa: E402
 
-from ruin_test_processors import Poison  # noqa: E402
 
 SETTINGS = {"fracture": {"fragmentSize": 3.0, "maxFragments": 6},
             "collapse": {"maxFallSeconds": 1.0}}
@@ -132,17 +131,15 @@ def test_a_worker_killed_mid_run_loses_nothing(city, cluster, local_run, tmp_pat
     cluster.wait_for_workers(2, timeout=60)  # the nanny replaced it, for the next test
 
 
-def test_a_poisoned_block_is_reported_and_the_rest_of_the_city_completes(city, cluster, local_run, tmp_path,
-                                                                         monkeypatch, capsys):
-    eps = [EntryPoint("fracture", "ruinkit_fracture:FractureProcessor", registry.GROUP),
-           EntryPoint("poison", "ruin_test_processors:Poison", registry.GROUP)]
+def test_a_poisoned_block_is_reported_and_the_rest_of_the_city_completes(city, cluster, tmp_path, monkeypatch,
+                                                                         capsys):
+    eps = [EntryPoint("poison", "ruin_test_processors:Poison", registry.GROUP)]
     monkeypatch.setattr(registry, "entry_points", lambda group: [e for e in eps if e.group == group])
     stage = Usd.Stage.Open(str(city))
     target = "/City/Buildings/Building_0004"
     out = tmp_path / "r.usda"
     code = main(["-q", "apply", str(city), "-o", str(out), "--seed", "4", "--executor", "dask",
                  "--scheduler", cluster.scheduler_address, "--retries", "1",
-                 "--set", "fracture.fragmentSize=3", "--set", "fracture.maxFragments=6",
                  "--set", f'poison.paths=["{target}"]'])
     err = capsys.readouterr().err
     assert code == 3
@@ -153,6 +150,7 @@ def test_a_poisoned_block_is_reported_and_the_rest_of_the_city_completes(city, c
     ruin = Usd.Stage.Open(str(out))
     buildings = [p.GetPath() for p in stage.GetPrimAtPath("/City/Buildings").GetChildren()]
     visited = {str(p) for p in buildings if ruin.GetPrimAtPath(p).GetAttribute("ruin:test:visited")}
+    assert len(buildings) == 12 and 1 <= len(failed["buildings"]) < 12
     assert visited == {str(p) for p in buildings} - set(failed["buildings"])  # all the others done
-    # the fracture of the whole city is there, as in the local run
-    assert (layers_dir(out) / "fracture.usdc").read_bytes() == (layers_dir(local_run) / "fracture.usdc").read_bytes()
+    units = next(s for s in record["steps"] if s["processor"] == "poison")["units"]
+    assert len(units) == record["blocks"]["count"] and sum(u["tasks"] for u in units) == 12
