@@ -120,3 +120,33 @@ class Poison(Processor):
                     continue
                 spec = Sdf.CreatePrimInLayer(ctx.layer, path)
                 Sdf.AttributeSpec(spec, "ruin:test:visited", Sdf.ValueTypeNames.Bool).default = True
+
+
+def _die_once_task(task):
+    """Per-building work of DieOnce: the first worker to run the ``victim`` building kills
+    itself (SIGKILL, as the OOM killer would); every later run of it works."""
+    import os
+    import signal
+
+    path, victim, marker = task
+    if path == victim and not os.path.exists(marker):
+        open(marker, "w").close()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return path
+
+
+class DieOnce(Processor):
+    """Marks every building; the process that first runs ``victim`` dies mid-task."""
+
+    name = "dieonce"
+    version = "1"
+    params = (Param("victim", str, "", "Building whose first run kills its worker."),
+              Param("marker", str, "", "File that records the death."))
+
+    def run(self, ctx):
+        tasks = [(b.path, ctx.params["victim"], ctx.params["marker"]) for b in ctx.scene.buildings]
+        with Sdf.ChangeBlock():
+            for path in ctx.map(_die_once_task, tasks, keys=[t[0] for t in tasks]):
+                if path is not None:
+                    spec = Sdf.CreatePrimInLayer(ctx.layer, path)
+                    Sdf.AttributeSpec(spec, "ruin:test:visited", Sdf.ValueTypeNames.Bool).default = True

@@ -56,3 +56,22 @@ def test_a_block_that_keeps_failing_is_reported_and_the_rest_completes(small_tow
     poison = next(s for s in record["steps"] if s["processor"] == "poison")
     assert sorted(u["unit"] for u in poison["units"]) == ["block_0000", "block_0001"]
     assert all(u["worker"] and u["seconds"] >= 0 for u in poison["units"] if "error" not in u)
+
+
+def test_a_pool_worker_killed_mid_task_loses_nothing(tmp_path):
+    from conftest import write_small_town
+
+    from ruin_test_processors import DieOnce
+
+    scene = write_small_town(tmp_path / "s" / "town.usda", buildings=4)
+    marker = tmp_path / "died"
+    out = tmp_path / "r.usda"
+    result = ruinkit.apply(scene, out, processors={"dieonce": DieOnce}, jobs=2, block_distance=1.0,
+                           settings={"dieonce": {"victim": "/World/House_2", "marker": str(marker)}})
+    assert marker.exists()  # a worker did die
+    assert not result.failed
+    stage = Usd.Stage.Open(str(out))
+    assert all(stage.GetPrimAtPath(f"/World/House_{i}").GetAttribute("ruin:test:visited").Get() for i in range(4))
+    [step] = result.steps
+    victim = next(u for u in step.units if u.unit == "block_0002")
+    assert victim.attempts >= 2 and len(step.units) == 4
