@@ -34,6 +34,8 @@ from ruinkit.errors import RuinkitError
 
 EXECUTORS = ("local", "dask")
 DEFAULT_RETRIES = 2
+#: How long to try to reach a --scheduler before giving up.
+CONNECT_TIMEOUT_S = 20
 
 
 def run_unit(func: Callable, tasks: Sequence) -> tuple[list, float, str]:
@@ -82,6 +84,9 @@ class LocalExecutor:
 
     def describe(self) -> dict:
         return {"kind": self.kind, "jobs": self.jobs, "retries": self.retries}
+
+    def start(self) -> None:
+        """Nothing to start: the pool is made on first use."""
 
     def workers(self) -> int:
         return self.jobs
@@ -194,11 +199,15 @@ class DaskExecutor:
                                                  silence_logs=logging.ERROR)
                     self._client = Client(self._cluster)
                 else:
-                    self._client = Client(self.scheduler, timeout="20s")
+                    self._client = Client(self.scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
             except (OSError, TimeoutError) as exc:
                 self.close()
                 raise RuinkitError(f"cannot reach the Dask scheduler {self.scheduler}: {exc}") from None
         return self._client
+
+    def start(self) -> None:
+        """Connect (or start the LocalCluster) now, so a bad address fails before any work."""
+        self.client  # noqa: B018 - the property connects
 
     def describe(self) -> dict:
         out = {"kind": self.kind, "retries": self.retries, "workers": self.workers()}

@@ -273,6 +273,8 @@ def apply(
     written: list[tuple[Sdf.Layer, Path]] = []
     reporter = Progress(progress)
     try:
+        if not dry_run:
+            work.start()
         for name in running:
             cls = available[name]
             if name in kept:
