@@ -60,7 +60,9 @@ def one_run(scene: str, out: str, workers: int, only: str, sets: list[str]) -> d
     return {"seconds": seconds, "client_peak_mb": _peak_rss_mb(), "blocks": len(result.blocks),
             "buildings": len(result.scene.buildings), "layer_bytes": sum(f.stat().st_size for f in files),
             "failed": len(result.failed),
-            "steps": {s.processor: round(s.seconds, 2) for s in result.steps}}
+            # per step: total, of it waiting on the workers (map), and the workers' own unit seconds
+            "steps": {s.processor: [round(s.seconds, 2), round(s.map_seconds, 2),
+                                    round(sum(u.seconds for u in s.units), 2)] for s in result.steps}}
 
 
 def main(argv=None) -> int:
@@ -83,7 +85,7 @@ def main(argv=None) -> int:
     rows = []
     print(f"processors {args.only}; settings {' '.join(sets)}")
     print(f"{'buildings':>9} {'workers':>7} {'blocks':>6} {'seconds':>8} {'bldg/s':>7} {'client MB':>9} "
-          f"{'KB/block':>8} {'KB/bldg':>8}  steps")
+          f"{'KB/block':>8} {'KB/bldg':>8}  steps: [seconds, of them in map, unit seconds on workers]")
     for n in _ints(args.buildings):
         scene = make_city(n, cache, args.kit_share)
         for w in _ints(args.workers):

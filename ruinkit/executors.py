@@ -47,14 +47,19 @@ def run_unit(func: Callable, tasks: Sequence) -> tuple[list, float, str]:
 
 
 def worker_name() -> str:
-    """``dask-worker NAME@ADDRESS`` on a Dask worker, ``HOST:PID`` elsewhere."""
-    try:
+    """``NAME@ADDRESS`` on a Dask worker, ``HOST:PID`` elsewhere (without importing Dask
+    where it is not loaded already: that import costs seconds)."""
+    import sys
+
+    if "distributed" in sys.modules:
         from distributed import get_worker
 
-        w = get_worker()
-        return f"{w.name}@{w.address}"
-    except (ImportError, ValueError):
-        return f"{socket.gethostname()}:{os.getpid()}"
+        try:
+            w = get_worker()
+            return f"{w.name}@{w.address}"
+        except ValueError:  # not inside a Dask task
+            pass
+    return f"{socket.gethostname()}:{os.getpid()}"
 
 
 def _error_text(exc: BaseException) -> str:
@@ -301,6 +306,7 @@ class Mapper:
         self.blocks = blocks
         self.processor = ""
         self.records: list[UnitRecord] = []
+        self.map_seconds = 0.0  # wall time inside map calls, all processors
 
     @property
     def failures(self) -> list[UnitRecord]:
@@ -324,6 +330,7 @@ class Mapper:
         tasks = list(tasks)
         if not tasks:
             return []
+        t0 = time.perf_counter()
         units = self.units(tasks, keys)
         results: list = [None] * len(tasks)
         bar = progress.task(f"{len(units)} work unit(s), {self.executor.kind}", total=len(units)) \
@@ -342,6 +349,7 @@ class Mapper:
         finally:
             if bar is not None:
                 bar.close()
+            self.map_seconds += time.perf_counter() - t0
         return results
 
     def close(self) -> None:

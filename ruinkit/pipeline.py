@@ -55,6 +55,7 @@ class StepRecord:
     peak_rss_mb: float = 0.0
     kept: bool = False  # True when an earlier run's layer was kept (--only/--skip)
     units: list[UnitRecord] = field(default_factory=list)  # ctx.map's units of work
+    map_seconds: float = 0.0  # of ``seconds``, the wall time spent waiting on ctx.map
 
 
 @dataclass
@@ -305,7 +306,7 @@ def apply(
                 continue
             _peak_rss_reset()
             mapper.processor = name
-            done_before = len(mapper.records)
+            done_before, map_before = len(mapper.records), mapper.map_seconds
             t0 = time.perf_counter()
             try:
                 proc.run(ctx)
@@ -314,7 +315,7 @@ def apply(
             except Exception as exc:
                 raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
             step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb(),
-                              units=mapper.records[done_before:])
+                              units=mapper.records[done_before:], map_seconds=mapper.map_seconds - map_before)
             for extra_name, lyr, in [(None, layer)] + sorted(extra.items()):
                 path = _layer_file(out_path, name, extra_name, layer_format)
                 written.append((lyr, path))
@@ -392,6 +393,7 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
                    "distance": result.blocks.distance if result.blocks is not None else None},
         "steps": [{"processor": s.processor, "files": s.files, "kept": s.kept,
                    "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1),
+                   "map_seconds": round(s.map_seconds, 4),
                    "units": [u.to_json() for u in s.units]}
                   for s in result.steps],
         "failed": [u.to_json() for u in result.failed],
