@@ -29,7 +29,6 @@ import shutil
 import signal
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -39,8 +38,10 @@ from pxr import Sdf, Tf, Usd, UsdGeom
 import ruinkit
 from ruinkit import layers as L
 from ruinkit import params as P
+from ruinkit import blocks as B
 from ruinkit import registry
 from ruinkit.errors import RuinkitError
+from ruinkit.executors import Mapper, UnitRecord, make_executor
 from ruinkit.processor import Context, Processor
 from ruinkit.progress import Progress, ProgressCallback
 from ruinkit.scene import SceneInfo, discover
@@ -65,6 +66,8 @@ class StepRecord:
     seconds: float = 0.0
     peak_rss_mb: float = 0.0
     kept: bool = False  # True when an earlier run's layer was kept (--only/--skip)
+    units: list[UnitRecord] = field(default_factory=list)  # ctx.map's units of work
+    map_seconds: float = 0.0  # of ``seconds``, the wall time spent waiting on ctx.map
 
 
 @dataclass
@@ -75,6 +78,13 @@ class RunResult:
     plan: list[str] = field(default_factory=list)  # dry-run lines
     seconds: float = 0.0
     notes: list[str] = field(default_factory=list)  # what ruinkit changed of the request, and why
+    blocks: B.Blocks | None = None
+    executor: dict = field(default_factory=dict)
+
+    @property
+    def failed(self) -> list[UnitRecord]:
+        """Units of work given up after their retries: what they stand for was left intact."""
+        return [u for s in self.steps for u in s.units if u.error is not None]
 
     @property
     def layer_files(self) -> list[Path]:
@@ -274,29 +284,6 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-class _Mapper:
-    """``ctx.map`` backend: in-process, or a local process pool for ``--jobs N``."""
-
-    def __init__(self, jobs: int):
-        self.jobs = jobs
-        self._pool: ProcessPoolExecutor | None = None
-
-    def __call__(self, func: Callable, tasks: Sequence) -> list:
-        if self.jobs <= 1 or len(tasks) <= 1:
-            return [func(t) for t in tasks]
-        if self._pool is None:
-            import multiprocessing as mp
-
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-            self._pool = ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context(method))
-        return list(self._pool.map(func, tasks))
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
-
-
 class _ProcessorContext(Context):
     """Context with the extra-layer hook; built by the pipeline only."""
 
@@ -337,6 +324,11 @@ def apply(
     include: Iterable[str] = (),
     exclude: Iterable[str] = (),
     jobs: int = 1,
+    executor: str = "local",
+    scheduler: str | None = None,
+    local_cluster: int | None = None,
+    retries: int = 2,
+    block_distance: float = B.DEFAULT_DISTANCE_M,
     dry_run: bool = False,
     layer_format: str = "usdc",
     progress: ProgressCallback | None = None,
@@ -350,6 +342,10 @@ def apply(
     ``skip`` leaves processors out. ``settings`` maps processor -> {param: value}.
     ``processors`` replaces the installed set (tests, embedding). ``contain=True`` opens the
     scene in a child process first (files from others; the CLI does). See the module docstring.
+    ``executor`` runs ``ctx.map``'s work: ``"local"`` (``jobs`` processes) or ``"dask"``
+    (``scheduler`` address or a ``local_cluster`` of N workers), see :mod:`ruinkit.executors`;
+    ``block_distance`` (metres) groups buildings into blocks, its units of work
+    (:mod:`ruinkit.blocks`). Units that keep failing are listed in ``RunResult.failed``.
     """
     t_start = time.perf_counter()
     timeline = timeline or Timeline()
@@ -364,6 +360,9 @@ def apply(
         notes.append(f"--jobs {jobs} capped to {cpus}, the CPUs this process may use")
         jobs = cpus
     only, skip = list(only), list(skip)
+    if not isinstance(block_distance, (int, float)) or not block_distance >= 0:
+        raise RuinkitError(f"--block-distance must be a number of metres >= 0, not {block_distance!r}")
+    work = make_executor(executor, jobs=jobs, scheduler=scheduler, local_cluster=local_cluster, retries=retries)
     selected = _select(available, only, skip)
     resolved = P.resolve(available, settings or {})
     seed = _check_seed(seed)
@@ -412,6 +411,7 @@ def apply(
     _check_stage(stage_base, scene)
     info = discover(stage_base, include=include, exclude=exclude)
     _check_geometry(stage_base, info, fracturing="fracture" in selected)
+    blocks = B.compute(stage_base, info, block_distance)
 
     root = Sdf.Layer.CreateAnonymous("ruin-root.usda")
     root.subLayerPaths = [base_layer.identifier]
@@ -421,8 +421,8 @@ def apply(
     locked = [lyr for lyr in stage.GetUsedLayers() if lyr is not root and lyr.permissionToEdit]
     for lyr in locked:
         lyr.SetPermissionToEdit(False)
-    mapper = _Mapper(jobs)
-    result = RunResult(out=out_path, scene=info, notes=notes)
+    mapper = Mapper(work, blocks)
+    result = RunResult(out=out_path, scene=info, notes=notes, blocks=blocks, executor=work.describe())
     staging = None
     if not dry_run:
         staging = _hidden_dir(out_path, "new")
@@ -431,6 +431,8 @@ def apply(
     reporter = Progress(progress)
     commit_state = {"root_uses_staging": False}
     try:
+        if not dry_run:
+            work.start()
         for name in running:
             cls = available[name]
             if name in kept:
@@ -456,11 +458,13 @@ def apply(
             ctx = _ProcessorContext(proc, stage, layer, dict(resolved[name]), seed, timeline, info,
                                     reporter.child(f"{name}: "), mapper, extra_layers=extra, make_layer=make_layer,
                                     output_dir=staging,
-                                    layer_dir=None if dry_run else layers_dir(out_path))
+                                    layer_dir=None if dry_run else layers_dir(out_path), blocks=blocks)
             if dry_run:
                 result.plan.extend(f"{name}: {line}" for line in proc.describe(ctx))
                 continue
             _peak_rss_reset()
+            mapper.processor = name
+            done_before, map_before = len(mapper.records), mapper.map_seconds
             t0 = time.perf_counter()
             try:
                 proc.run(ctx)
@@ -472,7 +476,8 @@ def apply(
                 raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
             except Exception as exc:
                 raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
-            step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb())
+            step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb(),
+                              units=mapper.records[done_before:], map_seconds=mapper.map_seconds - map_before)
             for extra_name, lyr, in [(None, layer)] + sorted(extra.items()):
                 _check_finite(lyr, name)
                 path = _layer_file(out_path, name, extra_name, layer_format)
@@ -482,6 +487,7 @@ def apply(
         if dry_run:
             return result
         result.seconds = time.perf_counter() - t_start
+        result.executor = work.describe()
         _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging,
                        current if kept else None, [n for n in running if n not in kept], commit_state)
     finally:
@@ -718,10 +724,16 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
         "seed": seed,
         "timeline": timeline.to_metadata(),
         "seconds": round(result.seconds, 4),
+        "executor": result.executor,
+        "blocks": {"count": len(result.blocks) if result.blocks is not None else 0,
+                   "distance": result.blocks.distance if result.blocks is not None else None},
         "steps": [{"processor": s.processor, "files": s.files, "kept": s.kept,
-                   "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1)}
+                   "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1),
+                   "map_seconds": round(s.map_seconds, 4),
+                   "units": [u.to_json() for u in s.units]}
                   for s in result.steps],
         "notes": result.notes,
+        "failed": [u.to_json() for u in result.failed],
     }
     L.write_text_atomic(run_record_path(out), json.dumps(record, indent=2) + "\n")
 

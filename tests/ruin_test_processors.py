@@ -33,7 +33,7 @@ class Lift(Processor):
         tasks = [(b.path, ctx.seed_for(b.path), ctx.param_for(ctx.stage.GetPrimAtPath(b.path), "height"))
                  for b in ctx.scene.buildings]
         task = ctx.progress.task("lifting", total=len(tasks))
-        results = ctx.map(_lift_task, tasks)
+        results = [r for r in ctx.map(_lift_task, tasks, keys=[t[0] for t in tasks]) if r is not None]
         task.advance(len(results))
         task.close()
         if not ctx.params["enabled"]:
@@ -93,3 +93,60 @@ class Boom(Processor):
 
 
 ALL = {"lift": Lift, "paint": Paint}
+
+
+def _poison_task(task):
+    """Per-building work of Poison: raises for the poisoned buildings, every time."""
+    path, poisoned = task
+    if path in poisoned:
+        raise ValueError(f"{path} is poisoned")
+    return path
+
+
+class Poison(Processor):
+    """Marks every building it visits; its tasks for the ``paths`` buildings always fail."""
+
+    name = "poison"
+    version = "1"
+    after = ("fracture", "lift")
+    params = (Param("paths", list, [], "Buildings whose task raises."),)
+
+    def run(self, ctx):
+        tasks = [(b.path, tuple(ctx.params["paths"])) for b in ctx.scene.buildings]
+        results = ctx.map(_poison_task, tasks, keys=[t[0] for t in tasks])
+        with Sdf.ChangeBlock():
+            for path in results:
+                if path is None:  # its block was given up: leave it alone
+                    continue
+                spec = Sdf.CreatePrimInLayer(ctx.layer, path)
+                Sdf.AttributeSpec(spec, "ruin:test:visited", Sdf.ValueTypeNames.Bool).default = True
+
+
+def _die_once_task(task):
+    """Per-building work of DieOnce: the first worker to run the ``victim`` building kills
+    itself (SIGKILL, as the OOM killer would); every later run of it works."""
+    import os
+    import signal
+
+    path, victim, marker = task
+    if path == victim and not os.path.exists(marker):
+        open(marker, "w").close()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return path
+
+
+class DieOnce(Processor):
+    """Marks every building; the process that first runs ``victim`` dies mid-task."""
+
+    name = "dieonce"
+    version = "1"
+    params = (Param("victim", str, "", "Building whose first run kills its worker."),
+              Param("marker", str, "", "File that records the death."))
+
+    def run(self, ctx):
+        tasks = [(b.path, ctx.params["victim"], ctx.params["marker"]) for b in ctx.scene.buildings]
+        with Sdf.ChangeBlock():
+            for path in ctx.map(_die_once_task, tasks, keys=[t[0] for t in tasks]):
+                if path is not None:
+                    spec = Sdf.CreatePrimInLayer(ctx.layer, path)
+                    Sdf.AttributeSpec(spec, "ruin:test:visited", Sdf.ValueTypeNames.Bool).default = True

@@ -164,13 +164,17 @@ class CollapseProcessor(Processor):
         task = ctx.progress.task(f"simulating {len(tasks)} buildings in {len(blocks)} physics world(s)",
                                  total=len(blocks))
         by_index = {}
-        for idx, rs in zip(blocks, ctx.map(collapse_block, [[tasks[i] for i in b] for b in blocks])):
-            by_index.update(zip(idx, rs))
+        worlds = ctx.map(collapse_block, [[tasks[i] for i in b] for b in blocks],
+                         keys=[tasks[b[0]].path for b in blocks])
+        for idx, rs in zip(blocks, worlds):
+            if rs is not None:  # a world that kept failing comes back as None: it stays standing
+                by_index.update(zip(idx, rs))
             task.advance()
         task.close()
-        results = [by_index[i] for i in range(len(tasks))]
+        kept = sorted(by_index)
         world_of = {i: w for w, b in enumerate(blocks) for i in b}
-        self._author(ctx, tasks, infos, results, hit, [world_of[i] for i in range(len(tasks))])
+        self._author(ctx, [tasks[i] for i in kept], [infos[i] for i in kept], [by_index[i] for i in kept],
+                     hit, [world_of[i] for i in kept])
 
     def _author(self, ctx, tasks, infos, results, hit, worlds):
         tl = ctx.timeline
