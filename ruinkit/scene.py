@@ -126,6 +126,18 @@ def authored_role(prim: Usd.Prim) -> str | None:
     return None if value is None else str(value)
 
 
+def part_role(prim: Usd.Prim, building_path: str) -> str:
+    """The role a prim of a building gives itself: its authored ``ruin:role``, else its or its
+    ancestors' names, else its material. For code that reads a stage without a discovery
+    result (metrics, plugins' own reads); ``ctx.scene`` roles also use the building's geometry
+    and are the ones to prefer where they are at hand."""
+    role = authored_role(prim)
+    if role in tokens.PART_ROLES:
+        return role
+    found = R.from_names(prim, building_path) or R.from_material(*R.Materials().of(prim))
+    return found[0] if found else "part"
+
+
 def _own_role(prim: Usd.Prim) -> str | None:
     attr = prim.GetAttribute(tokens.ROLE)
     if attr and attr.HasAuthoredValue():
