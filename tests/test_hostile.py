@@ -491,11 +491,9 @@ CRAFTED = {
 }
 
 
-@pytest.mark.parametrize("command", ["apply", "inspect", "validate"])
-@pytest.mark.parametrize("case", sorted(CRAFTED))
+@pytest.mark.parametrize("case,command", [(c, cmd) for c in sorted(CRAFTED) for cmd in ("apply", "inspect", "validate")
+                                          if cmd == "apply" or c != "30k nested tuples"])  # one costly case
 def test_crafted_files_never_crash_the_process(case, command, tmp_path, monkeypatch, capsys, fake_plugins):
-    if case == "30k nested tuples" and command != "apply":
-        pytest.skip("the same child process as apply's; one costly case is enough")
     monkeypatch.setenv("RUINKIT_OPEN_MEMORY_MB", "2048")  # below ~2 GiB USD cannot start its threads
     monkeypatch.setenv("RUINKIT_OPEN_TIMEOUT", "8" if case == "30k nested tuples" else "60")
     f = tmp_path / "crafted.usda"
