@@ -14,7 +14,7 @@ import ruinkit.arrays
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import apply
-from ruinkit.errors import ParameterError
+from ruinkit.errors import ParameterError, RuinkitError
 from ruinkit_fracture import FractureProcessor
 from ruinkit_fracture.core import PartTask, fracture_part
 
@@ -351,7 +351,13 @@ def test_hostile_parts_get_fragments_or_a_message(tmp_path):
     stage = new_stage(tmp_path)
     nan = box_points((0, 0, 0), (1, 1, 1))
     nan[3] = np.nan
-    add_mesh(stage, "/World/House/nan_wall", nan, BOX_FACES)
+    nan_wall = add_mesh(stage, "/World/House/nan_wall", nan, BOX_FACES)
+    # a NaN point is refused by the pipeline before any processor runs (issue 16: the other
+    # processors cannot use such a mesh either), naming the part and the point
+    stage.Save()
+    with pytest.raises(RuinkitError, match=r"/World/House/nan_wall: point 3 is not finite"):
+        apply(tmp_path / "scene.usda", tmp_path / "out.usda", only=["fracture"], processors=PROCS)
+    stage.RemovePrim(nan_wall.GetPath())
     # duplicate vertices, a zero-area triangle and a concave n-gon
     P = np.array([[0, 0, 0], [2, 0, 0], [2, 2, 0], [1, 1, 0], [0, 2, 0], [2, 0, 0], [2, 0, 0]], float) + [3, 0, 0]
     add_mesh(stage, "/World/House/messy_floor", P, [[0, 1, 2, 3, 4], [1, 5, 6]])
@@ -364,8 +370,6 @@ def test_hostile_parts_get_fragments_or_a_message(tmp_path):
     out, path = run(tmp_path, stage, {"method": "volume", "sites": 10**9})
     layer = Sdf.Layer.FindOrOpen(str(tmp_path / "out_layers" / "fracture.usda"))
     msgs = list(layer.customLayerData["ruinkitFractureMessages"])
-    assert any("/World/House/nan_wall" in m and "NaN" in m for m in msgs)
-    assert out.GetPrimAtPath("/World/House/nan_wall").IsActive()  # left whole, not a hole
     assert any("maxFragments" in m for m in msgs)
     assert any("/World/House/fin_wall" in m for m in msgs)
     for part, area in (("/World/House/messy_floor", 3.0), ("/World/House/one_tri_roof", 0.5),
