@@ -153,3 +153,11 @@ def test_random_meshes_through_every_processor_thorough(tmp_path_factory, reques
 
     examples()
     print(f"\nrandom meshes: {outcomes['ruin']} ruins, {outcomes['refused']} clear refusals")
+
+
+def test_overlapping_soup_that_overflowed_mujocos_arena(tmp_path):
+    """Found by the thorough run: 116 fragments of a 229-triangle soup, all overlapping, made
+    more contacts than collapse's MuJoCo arena estimate ("mj_stackAlloc: out of memory")."""
+    data = np.load(os.path.join(os.path.dirname(__file__), "hostile_collapse_arena_overflow.npz"))
+    mesh = ("bigsoup", data["points"], list(data["counts"]), list(data["indices"]))
+    assert check_mesh(tmp_path, mesh, 0) == "ruin"

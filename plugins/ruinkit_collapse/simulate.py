@@ -47,6 +47,7 @@ class SimSettings:
     reach: float = 3.0  # m: static fragments farther than this from the fall are left out
     sleep: float = 0.05  # m/s: MuJoCo's sleep tolerance (0: off)
     skin: float = 0.003  # m: collision hulls are this much smaller than the fragments
+    arena_scale: float = 1.0  # MuJoCo's arena is this many times the estimate (raised on overflow)
 
 
 @dataclass
@@ -107,7 +108,7 @@ class _World:
         spec.compiler.degree = False
         # MuJoCo's arena (contacts, constraints) is sized up front; its default is too small
         # for thousands of bodies in contact
-        spec.memory = int(32e6 + 40e3 * len(bodies) + 2e3 * len(static_idx))
+        spec.memory = int((32e6 + 40e3 * len(bodies) + 2e3 * len(static_idx)) * s.arena_scale)
         # stiffer contacts than MuJoCo's default (timeconst 0.02 s): resting piles sink less
         spec.default.geom.solref = [max(0.01, 2.5 * step), 1.0]
         spec.default.geom.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
@@ -279,7 +280,30 @@ def nearby(shapes, pose_pos, pose_rot, candidates, moving, reach):
     return cand[gap <= rc]
 
 
+#: Arena sizes tried, as multiples of the estimate, when heavily overlapping fragments (a
+#: triangle soup) make more contacts than the estimate holds: MuJoCo then stops with
+#: "mj_stackAlloc: out of memory"; the fall is simulated again, from the start, with more.
+ARENA_SCALES = (1.0, 8.0, 32.0)
+
+
 def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, up, s: SimSettings) -> Fall:
+    """:func:`_fall`, again with a larger MuJoCo arena when the contacts overflow it."""
+    from dataclasses import replace
+
+    from ruinkit.errors import RuinkitError
+
+    for scale in ARENA_SCALES:
+        try:
+            return _fall(shapes, pose_pos, pose_rot, bodies, static_idx, ground_h, up, replace(s, arena_scale=scale))
+        except mujoco.FatalError as exc:
+            if "out of memory" not in str(exc):
+                raise
+    raise RuinkitError(f"collapse: {sum(len(b.frags) for b in bodies)} falling fragments make more contacts than "
+                       f"{ARENA_SCALES[-1]:g} times MuJoCo's estimated arena holds (the parts overlap heavily); "
+                       "fix the overlapping meshes or --exclude the building")
+
+
+def _fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, up, s: SimSettings) -> Fall:
     """Simulate ``bodies`` falling among the static fragments; see the module docstring.
 
     shapes : list of (k, 3) float vertices per fragment (rest orientation, centroid at 0)
