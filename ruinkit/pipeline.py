@@ -766,7 +766,8 @@ def _link_tree(src: Path, dst: Path) -> None:
 
 def _remove_leftovers(out: Path) -> None:
     """Hidden commit folders of this run and of runs that died (their pid is gone)."""
-    for d in out.parent.glob(f".{out.stem}_layers.*-*-*"):
+    prefix = f".{out.stem}_layers."
+    for d in sorted(p for p in out.parent.iterdir() if p.name.startswith(prefix) and p.is_dir()):
         try:
             pid = int(d.name.rsplit("-", 2)[1])
         except (ValueError, IndexError):
