@@ -86,9 +86,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    from ruinkit.errors import RuinkitError
-
     import signal
+
+    from ruinkit.errors import RuinkitError
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -114,11 +114,10 @@ def _main(argv: list[str] | None) -> int:
         return EXIT_INTERRUPTED
     except OSError as exc:
         message = _os_error_message(exc)
-        if message is None or os.environ.get("RUINKIT_DEBUG"):
-            if os.environ.get("RUINKIT_DEBUG"):
-                raise
-            message = f"internal error: {type(exc).__name__}: {exc} (set RUINKIT_DEBUG=1 for the traceback)"
-            term.error(message)
+        if os.environ.get("RUINKIT_DEBUG"):
+            raise
+        if message is None:
+            term.error(f"internal error: {type(exc).__name__}: {exc} (set RUINKIT_DEBUG=1 for the traceback)")
             return EXIT_INTERNAL_ERROR
         term.error(message)
         return EXIT_USER_ERROR
