@@ -21,7 +21,7 @@ def mesh_scene(path: Path, points, counts, indices, *, mpu: float = 1.0, up: str
     Values are authored as given (no validation): that is the point.
     """
     import ruinkit  # noqa: F401
-    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+    from pxr import Gf, Usd, UsdGeom, Vt
 
     path.parent.mkdir(parents=True, exist_ok=True)
     stage = Usd.Stage.CreateNew(str(path))
