@@ -5,6 +5,7 @@ physics joints with it. Cheap: one small town building, coarse fragments, all pr
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -74,6 +75,24 @@ def small_ruin(tmp_path_factory) -> Path:
 def test_ruin_passes_nvidia_asset_validator(small_ruin):
     assert Usd.Stage.Open(str(small_ruin)).GetPrimAtPath("/Building_08")
     bad = nvidia_issues(small_ruin)
+    assert not bad, "\n".join(bad[:20])
+
+
+KENNEY = Path(os.environ.get("RUINKIT_SHARED", REPO.parent / "shared")) / "assets" / "kenney-city-builder"
+
+
+@pytest.mark.skipif(nv is None, reason="usd-validation-nvidia is not installed (pip install -e .[dev])")
+@pytest.mark.skipif(not (KENNEY / "building-small-a.glb").exists(), reason="../shared not available")
+def test_ruin_of_a_kenney_building_passes_nvidia_asset_validator(tmp_path):
+    """A real kit asset (open, non-manifold, 11+ pieces), converted by our own code."""
+    from ruinkit.mesh_import import write_usd_from_gltf
+
+    scene = tmp_path / "kenney" / "building_a.usdc"
+    write_usd_from_gltf(KENNEY / "building-small-a.glb", scene, scale=4.0)
+    out = tmp_path / "out" / "ruin.usda"
+    result = apply(scene, out, settings={"fracture": {"fragmentSize": 1.0}})
+    assert result.scene.buildings and (out.parent / "ruin_layers" / "fracture.usdc").exists()
+    bad = nvidia_issues(out)
     assert not bad, "\n".join(bad[:20])
 
 
