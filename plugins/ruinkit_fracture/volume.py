@@ -683,8 +683,8 @@ def fracture_manifold(points: np.ndarray, piece: Piece, piece_index: int, vor: V
             mg = comp.to_mesh()
             V = np.asarray(mg.vert_properties, dtype=np.float64)[:, :3]
             T = np.asarray(mg.tri_verts, dtype=np.int64)
-            faces = T.tolist()
-            labels = _manifold_labels(mg, T, V, base_id, piece, J, N, d, len(faces))
+            labels = _manifold_labels(mg, T, V, base_id, piece, J, N, d, len(T))
+            faces, labels = _merge_same_label(T, labels, V, eps)
             out.append(RawCell(V, faces, labels, piece_index, i, False))
             for lab in set(labels):
                 if lab < 0 and (-lab - 1) not in seen:
@@ -693,6 +693,38 @@ def fracture_manifold(points: np.ndarray, piece: Piece, piece_index: int, vor: V
         queue.sort(reverse=True)
     out.sort(key=lambda c: c.cell)
     return out
+
+
+def _merge_same_label(T: np.ndarray, labels: list, V: np.ndarray, eps: float):
+    """Triangles of one label (inside one source triangle, or on one bisector) joined into one
+    polygon where they form a single convex loop: manifold3d triangulates every face, and with
+    one face id per source triangle its triangles would otherwise all stay separate faces."""
+    lab = np.asarray(labels, np.int64)
+    order = np.argsort(lab, kind="stable")
+    bounds = np.concatenate([[0], np.nonzero(np.diff(lab[order]))[0] + 1, [len(lab)]])
+    tl = T.tolist()
+    faces, out_labels = [], []
+    for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        rows = sorted(order[a:b].tolist())
+        loop = _walk([tl[r] for r in rows]) if len(rows) > 1 else None
+        if loop is not None and _convex_loop(V[loop], eps):
+            faces.append(loop)
+            out_labels.append(int(lab[rows[0]]))
+        else:
+            faces.extend(tl[r] for r in rows)
+            out_labels.extend(int(lab[r]) for r in rows)
+    return faces, out_labels
+
+
+def _convex_loop(P: np.ndarray, eps: float) -> bool:
+    """Whether the planar loop P (m, 3) is convex (straight corners allowed)."""
+    e = np.roll(P, -1, axis=0) - P
+    c = np.cross(e, np.roll(e, -1, axis=0))
+    n = c.sum(axis=0)
+    ln = np.linalg.norm(n)
+    if ln <= 0:
+        return False
+    return bool((c @ (n / ln) >= -eps * np.linalg.norm(e, axis=1).max()).all())
 
 
 def _manifold_labels(mg, T, V, base_id, piece, J, N, d, nt) -> list:
