@@ -707,7 +707,7 @@ def _merge_same_label(T: np.ndarray, labels: list, V: np.ndarray, eps: float):
     for a, b in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
         rows = sorted(order[a:b].tolist())
         loop = _walk([tl[r] for r in rows]) if len(rows) > 1 else None
-        if loop is not None and _convex_loop(V[loop], eps):
+        if loop is not None and _convex_loop(V[loop].tolist(), eps):
             faces.append(loop)
             out_labels.append(int(lab[rows[0]]))
         else:
@@ -716,15 +716,21 @@ def _merge_same_label(T: np.ndarray, labels: list, V: np.ndarray, eps: float):
     return faces, out_labels
 
 
-def _convex_loop(P: np.ndarray, eps: float) -> bool:
-    """Whether the planar loop P (m, 3) is convex (straight corners allowed)."""
-    e = np.roll(P, -1, axis=0) - P
-    c = np.cross(e, np.roll(e, -1, axis=0))
-    n = c.sum(axis=0)
-    ln = np.linalg.norm(n)
+def _convex_loop(P: list, eps: float) -> bool:
+    """Whether the planar loop P (m points as lists) is convex (straight corners allowed).
+    Plain Python: loops are a handful of points, where numpy's per-call cost dominates."""
+    m = len(P)
+    E = [(P[(k + 1) % m][0] - P[k][0], P[(k + 1) % m][1] - P[k][1], P[(k + 1) % m][2] - P[k][2]) for k in range(m)]
+    C = []
+    for k in range(m):
+        a, b = E[k], E[(k + 1) % m]
+        C.append((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
+    n = [sum(c[i] for c in C) for i in range(3)]
+    ln = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]) ** 0.5
     if ln <= 0:
         return False
-    return bool((c @ (n / ln) >= -eps * np.linalg.norm(e, axis=1).max()).all())
+    lim = -eps * max((e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) ** 0.5 for e in E) * ln
+    return all(c[0] * n[0] + c[1] * n[1] + c[2] * n[2] >= lim for c in C)
 
 
 def _manifold_labels(mg, T, V, base_id, piece, J, N, d, nt) -> list:
