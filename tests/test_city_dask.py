@@ -128,7 +128,8 @@ def test_a_worker_killed_mid_run_loses_nothing(city, cluster, local_run, tmp_pat
     assert killed, "no worker was busy with a fracture unit to kill"
     assert not result.failed
     assert (layers_dir(out) / "fracture.usdc").read_bytes() == (layers_dir(local_run) / "fracture.usdc").read_bytes()
-    cluster.wait_for_workers(2, timeout=60)  # the nanny replaced it, for the next test
+    # (the nanny starts a replacement; on a loaded box that can take minutes, and the next
+    # test does not need it, so it is not waited for)
 
 
 def test_a_poisoned_block_is_reported_and_the_rest_of_the_city_completes(city, cluster, tmp_path, monkeypatch,
