@@ -245,6 +245,14 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
                     else:
                         rubble[i] = True  # rubble that stays where it lies
                     continue
+                home_shift = task.shapes[i] @ (rots[-1] - np.eye(3)).T + (pos[-1] - rest_pos[i])
+                if np.linalg.norm(home_shift, axis=1).max() * mpu < STUCK_M:
+                    # rubble that rocked back into its place: it never fell, for the bake
+                    result.motions.pop(i, None)
+                    result.break_year[i] = -1.0
+                    pose_pos[i], pose_rot[i] = rest_pos[i], np.eye(3)
+                    back.append(i)
+                    continue
                 result.motions.setdefault(i, []).append(Motion(year, pos, quat))
                 if result.break_year[i] < 0:
                     result.break_year[i] = year
@@ -266,8 +274,11 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
             for k in involved:
                 log[k].append((year, kind, len(removed), len(fell), f.seconds, f.at_rest))
             # resting pieces and rubble that lay on what just fell come down after it
-            again = _undermined(resting | (rubble & (result.break_year >= 0)), np.array(fell, np.int64),
-                                touch, before, pose_pos, radius)
+            lying = resting | (rubble & (result.break_year >= 0))
+            again = _undermined(lying, np.array(fell, np.int64), touch, before, pose_pos, radius)
+            if not again.any():  # and nothing the adjacency missed hangs in the air
+                again = _unsupported(lying, alive | rubble, task.shapes, pose_pos, pose_rot, radius, up, ground,
+                                     0.05 / mpu)
             if not again.any():
                 break
             rubble[again] = False
@@ -287,7 +298,33 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
 
 
 STUCK_M = 0.05  # m: a fragment that moved less than this did not fall
-RETRY_ROUNDS = 3  # falls of undermined resting pieces after an event's fall, at the same year
+RETRY_ROUNDS = 8  # falls of undermined resting pieces after an event's fall, at the same year
+
+
+def _unsupported(lying, solid, shapes, pos, rot, radius, up, ground, tol):
+    """(n,) bool: lying fragments with nothing under them: not on the ground (lowest point
+    within ``tol``) and no other standing or lying fragment whose bounding sphere overlaps
+    theirs with its centre not above their own."""
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(lying), bool)
+    idx = np.nonzero(lying)[0]
+    other = np.nonzero(solid)[0]
+    if not len(idx) or not len(other):
+        return out
+    tree = cKDTree(pos[other])
+    hits = tree.query_ball_point(pos[idx], radius[idx] + radius.max())
+    h_up = pos @ up
+    for i, h in zip(idx, hits):
+        j = other[np.asarray(h, np.int64)]
+        j = j[j != i]
+        if len(j) and ((np.linalg.norm(pos[j] - pos[i], axis=1) <= radius[i] + radius[j])
+                       & (h_up[j] <= h_up[i] + 0.25 * radius[i])).any():
+            continue
+        low = float(((shapes[i] @ rot[i].T) @ up).min() + h_up[i])
+        if low > ground[i] + tol:
+            out[i] = True
+    return out
 
 
 def _undermined(lying, fell, touch, before, now, radius):
