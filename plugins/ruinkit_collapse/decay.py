@@ -117,7 +117,9 @@ def failure_years(rng: np.random.Generator, onset: float, years: float, centres:
     t_open = (min(roof_year) - onset) if roof_year else LIFE["roof"]["masonry"][0] * durability
     crumble = np.array([r not in ("roof", "floor") for r in roles])[part] & ~anchored
     if crumble.any():
-        top = float(tops[crumble].max())
+        # the wall top: a high percentile, so a chimney or a spire does not push every wall
+        # head down the schedule (it crumbles first itself)
+        top = float(np.percentile(tops[crumble], 98))
         # corners: the extremes of the building's footprint along its principal axes
         flat = centres - np.outer(h, up)
         c = flat[crumble] - flat[crumble].mean(0)
@@ -136,7 +138,7 @@ def failure_years(rng: np.random.Generator, onset: float, years: float, centres:
             wave += np.sin(2 * np.pi * along / length + rng.uniform(0, 2 * np.pi))
         jag = (wave / 3.0 * 0.5 + 0.5) * JAG_YEARS * 0.7 + rng.uniform(0.0, JAG_YEARS * 0.3, n)
         rate = np.array([CRUMBLE.get(m, CRUMBLE["masonry"]) for m in materials])[part]
-        depth = (top - tops) * metres  # metres below the wall top
+        depth = np.maximum(top - tops, 0.0) * metres  # metres below the wall top
         t = t_open + (depth / rate * 10.0 + jag + CORNER_YEARS * corner) * durability
         with np.errstate(divide="ignore"):
             y = onset + t / rates[part]
