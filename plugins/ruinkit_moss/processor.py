@@ -194,11 +194,6 @@ class _PrimParams:
         return value
 
 
-def _bound_material(prim: Usd.Prim) -> UsdShade.Material | None:
-    mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
-    return mat if mat and mat.GetPrim().IsValid() else None
-
-
 def _cut_faces(subsets: list, own_material: str | None) -> np.ndarray | None:
     """Face indices of the cut (interior) faces of a fragment: the materialBind GeomSubsets
     bound to another material than the mesh, or named interior/cut.
@@ -216,13 +211,28 @@ def _cut_faces(subsets: list, own_material: str | None) -> np.ndarray | None:
     return np.concatenate(faces) if faces else None
 
 
-def _break_year(prim: Usd.Prim) -> float:
+def _break_year(prim: Usd.Prim, cache: dict | None = None) -> float:
+    """A fragment's ``ruin:fragment:breakYear`` (-1: it stands); ``cache`` (path -> year)
+    saves asking again for the neighbours every fragment lists."""
+    if cache is not None:
+        key = prim.GetPath()
+        if key not in cache:
+            cache[key] = _break_year(prim)
+        return cache[key]
     attr = prim.GetAttribute(tokens.FRAGMENT_BREAK_YEAR)
     if attr and attr.HasAuthoredValue():
         value = attr.Get()
         if value is not None and np.isfinite(value):
             return float(value)
     return -1.0
+
+
+def _bound_materials(prims: list) -> list[UsdShade.Material | None]:
+    """The bound material (or None) of each prim, in one batched call."""
+    if not prims:
+        return []
+    mats = UsdShade.MaterialBindingAPI.ComputeBoundMaterials(prims)[0]
+    return [m if m and m.GetPrim().IsValid() else None for m in mats]
 
 
 def _plan(ctx) -> list[_Target]:
@@ -236,8 +246,15 @@ def _plan(ctx) -> list[_Target]:
     task = ctx.progress.task("reading meshes", total=len(prims))
     param_for = _PrimParams(ctx)
     glass_cache: dict[str, bool] = {}
+    break_years: dict[str, float] = {}
+    # the bindings of every mesh and of every GeomSubset, each in one batched call
+    all_subsets = [UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(p)) for p in prims]
+    bound = _bound_materials(prims)
+    flat = [sub for subs in all_subsets for sub in subs]
+    flat_bound = iter(_bound_materials([sub.GetPrim() for sub in flat]))
+    subset_bound = [[(sub, next(flat_bound)) for sub in subs] for subs in all_subsets]
     targets: list[_Target] = []
-    for prim in prims:
+    for k, prim in enumerate(prims):
         task.advance()
         if not param_for(prim, "enabled"):
             continue
@@ -258,11 +275,10 @@ def _plan(ctx) -> list[_Target]:
         color = np.asarray(param_for(prim, "color"), dtype=np.float64)
         t = _Target(path, geom, group, pts, nrm, float(param_for(prim, "strength")),
                     float(param_for(prim, "onset")), color)
-        mat = _bound_material(prim)
+        mat = bound[k]
         t.material = str(mat.GetPath()) if mat else None
         bare = []
-        subsets = [(sub, _bound_material(sub.GetPrim()))
-                   for sub in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim))]
+        subsets = subset_bound[k]
         for subset, smat in subsets:
             if smat is not None and subset.GetFamilyNameAttr().Get() == UsdShade.Tokens.materialBind:
                 t.subsets.append((str(subset.GetPath()), str(smat.GetPath())))
@@ -284,11 +300,11 @@ def _plan(ctx) -> list[_Target]:
             mask = np.zeros(len(geom.face_counts), bool) if t.bare_faces is None else t.bare_faces
             mask[faces[(faces >= 0) & (faces < len(mask))]] = True
             t.bare_faces = mask
-        t.break_year = _break_year(prim)
+        t.break_year = _break_year(prim, break_years)
         if prim.HasAPI(tokens.FRAGMENT_API):
             cut = _cut_faces(subsets, t.material)
             if cut is not None:
-                t.cut_start = _cut_start(prim, geom, cut, t.break_year)
+                t.cut_start = _cut_start(prim, geom, cut, t.break_year, break_years)
             if t.break_year >= 0:
                 m0 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t0)
                 m1 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t_end)
@@ -306,7 +322,8 @@ def _same_matrix(a, b, tol: float = 1e-6) -> bool:
     return bool(np.allclose(np.array(a), np.array(b), atol=tol))
 
 
-def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_year: float) -> np.ndarray:
+def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_year: float,
+               break_years: dict | None = None) -> np.ndarray:
     """Start year per face corner: the corners of cut faces start when the cut is exposed
     (the fragment's break year, else its first neighbour's; inf when it never is), the others
     at 0."""
@@ -317,7 +334,7 @@ def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_
         for target in (rel.GetTargets() if rel else []):
             other = prim.GetStage().GetPrimAtPath(target)
             if other:
-                y = _break_year(other)
+                y = _break_year(other, break_years)
                 if y >= 0:
                     years.append(y)
         if years:
