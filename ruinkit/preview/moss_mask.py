@@ -51,16 +51,17 @@ def has_moss(prim) -> bool:
     return _coverage_primvar(prim) is not None or _mask(prim) is not None
 
 
-def prim_coverage(prim, time) -> np.ndarray | None:
+def prim_coverage(prim, time, material=None) -> np.ndarray | None:
     """Per-corner (mask) or per-value (coverage primvar) moss coverage of a mesh at ``time``
     (a Usd.TimeCode or number), float32, or None when it carries none. The mask's year is its
-    bound material's ``inputs:mossYear``."""
+    bound material's ``inputs:mossYear`` (``material``: that material, when the caller knows it).
+    """
     from pxr import Usd, UsdShade
 
     time = time if isinstance(time, Usd.TimeCode) else Usd.TimeCode(float(time))
     mask = _mask(prim)
     if mask is not None:
-        mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
+        mat = material if material is not None else UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
         year = material_year(mat, time) if mat else None
         if year is None:
             return None

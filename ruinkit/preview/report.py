@@ -67,7 +67,7 @@ def _fragment_prims(stage):
 
 def collect(stage, timeline, steps: int = 11, progress: ProgressCallback | None = None) -> Series:
     """Sample the series above at ``steps`` years."""
-    from pxr import Usd, UsdGeom
+    from pxr import Usd, UsdGeom, UsdShade
 
     from ruinkit import tokens
     from ruinkit.preview import moss_mask
@@ -95,6 +95,7 @@ def collect(stage, timeline, steps: int = 11, progress: ProgressCallback | None 
             instancers.append(UsdGeom.PointInstancer(prim))
         elif prim.IsA(UsdGeom.Mesh) and moss_mask.has_moss(prim):
             moss_attrs.append(prim)
+    moss_mats = list(UsdShade.MaterialBindingAPI.ComputeBoundMaterials(moss_attrs)[0]) if moss_attrs else []
     s.ivy_plants = len(curves)
     leaf_instancers = [i for i in instancers if any(w in str(i.GetPath()).lower() for w in ("ivy", "leaf", "leaves"))]
     try:
@@ -121,7 +122,8 @@ def collect(stage, timeline, steps: int = 11, progress: ProgressCallback | None 
         s.fallen.append(s.fragments_total - standing)
         s.ivy_length.append(float(sum(_curve_length(c, tc) for c in curves)))
         s.leaves.append(int(sum(_shown_instances(i, tc) for i in leaf_instancers)))
-        values = [v for prim in moss_attrs if (v := moss_mask.prim_coverage(prim, tc)) is not None]
+        values = [v for prim, mat in zip(moss_attrs, moss_mats)
+                  if (v := moss_mask.prim_coverage(prim, tc, mat)) is not None]
         values = np.concatenate(values) if values else np.zeros(0)
         s.moss_points = max(s.moss_points, len(values))
         s.moss_mean.append(float(values.mean()) if len(values) else 0.0)
