@@ -375,3 +375,68 @@ def test_dry_run_describes_without_writing(tmp_path):
     assert any(line.startswith("moss: 7 mesh(es)") for line in result.plan)
     assert "trees: vegetation on 2 ground prim(s) and rubble" in result.plan
     assert not (tmp_path / "s" / "g_layers").exists()
+
+
+# ---------------------------------------------------------------- real kits
+
+QUATERNIUS = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / "quaternius-buildings"
+
+
+def _read_obj(path: Path):
+    verts, faces = [], []
+    for line in path.read_text().splitlines():
+        if line.startswith("v "):
+            verts.append([float(x) for x in line.split()[1:4]])
+        elif line.startswith("f "):
+            idx = [int(tok.split("/")[0]) - 1 for tok in line.split()[1:]]
+            faces.append(idx)
+    return np.array(verts, float), faces
+
+
+def write_quaternius_street(path: Path) -> Path:
+    """Three Quaternius buildings (Y up, metres, one open mesh each) beside an asphalt street
+    on a lawn, as an artist might lay them out: nested under a group, named by use."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, "Y")
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/Set").GetPrim())
+    _mesh(stage, "/Set/Lawn_Ground", [(-30, 0, 30), (30, 0, 30), (30, 0, -30), (-30, 0, -30)], [4], [0, 1, 2, 3])
+    _mesh(stage, "/Set/Road", [(-30, 0.01, 4), (30, 0.01, 4), (30, 0.01, -4), (-30, 0.01, -4)], [4], [0, 1, 2, 3])
+    UsdGeom.Xform.Define(stage, "/Set/Lot")
+    for i, (name, obj, x) in enumerate((("House_A", "House.obj", -14.0), ("Shop_B", "Shop.obj", 0.0),
+                                         ("Farmhouse_C", "Farm_Silo_House.obj", 14.0))):
+        verts, faces = _read_obj(QUATERNIUS / obj)
+        x_form = UsdGeom.Xform.Define(stage, f"/Set/Lot/{name}")
+        x_form.AddTranslateOp().Set(Gf.Vec3d(x, 0.0, -12.0))
+        _mesh(stage, f"/Set/Lot/{name}/Geo", verts, [len(f) for f in faces], [i for f in faces for i in f])
+    stage.GetRootLayer().Save()
+    return path
+
+
+@pytest.mark.skipif(not QUATERNIUS.exists(), reason="../shared/assets not present")
+def test_quaternius_street_gets_vegetation_and_ivy_that_climbs(tmp_path):
+    from ruinkit_ivy import IvyProcessor
+    from ruinkit_ivy.measure import living_length, reach_by_building
+
+    scene = write_quaternius_street(tmp_path / "s" / "street.usda")
+    out = tmp_path / "o" / "street.ruin.usda"
+    ruinkit.apply(scene, out, processors={"trees": TreesProcessor, "ivy": IvyProcessor})
+    stage = Usd.Stage.Open(str(out))
+    end = stage.GetEndTimeCode()
+    plants = plants_at(stage, end)
+    assert len(set(plants.species)) >= 3
+    on, _ = surface_under(stage, plants.points, end)
+    assert not any(p and p.startswith("/Set/Lot/") for p in on)  # nothing on the intact buildings
+    road = np.array([p == "/Set/Road" for p in on])
+    assert road.any()
+    edge = 4.0 - np.abs(plants.points[road, 2])
+    assert ((edge <= 0.35 + 1e-6) | (plants.substrate[road] == "edge")).all()
+    assert (plants.substrate[road] == "edge").all()
+    # ivy: every building is climbed to at least 60 % of its wall height by year 50
+    reach = reach_by_building(stage, end, np.array([0.0, 1.0, 0.0]))
+    assert set(reach) == {"/Set/Lot/House_A", "/Set/Lot/Shop_B", "/Set/Lot/Farmhouse_C"}
+    for b, v in reach.items():
+        assert v["plants"] >= 1 and v["ratio"] >= 0.6, (b, v)
+    tl = [living_length(stage, t) for t in np.linspace(0, end, 11)]
+    assert tl[-1] >= 0.9 * max(tl)

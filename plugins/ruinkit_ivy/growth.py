@@ -21,7 +21,10 @@ The model (Luft, "Ivy Generator", 2007), as we implement it:
   where the sprouting node does not cling) from one of its nodes, drawn towards the middle
   of the branch; at most ``maxBranches`` branches of a plant grow at once (one that stops
   makes room for a new one).
-* A branch stops at ``maxLength`` of stem from the root.
+* A branch stops at ``maxLength`` of stem from the root, and a tip creeping over the ground
+  (clinging to an up-facing surface) stops after ``GROUND_RUN_SIZES`` sizes without
+  finding something to climb (ours, not Luft's: ivy carpets a wall's foot, it does not
+  cross the street).
 
 Time: a plant steps every ``size / speed`` years from its start year. Growth runs in epochs
 of ``epoch`` years; during an epoch every query uses the triangles standing at the start of
@@ -49,6 +52,10 @@ _GOLD = np.uint64(0x9E3779B97F4A7C15)
 _INV53 = 1.0 / float(1 << 53)
 #: a node clings when a surface is this many ivy sizes away or closer (and within maxAdhesion)
 CLING_SIZES = 2.5
+#: a tip creeping over the ground (clinging to an up-facing surface) dies after this many
+#: ivy sizes without finding something to climb (2.4 m at the default 4 cm): ivy carpets
+#: the foot of a wall, it does not cross the street
+GROUND_RUN_SIZES = 60.0
 
 
 def hash_uniform(seed: np.ndarray, a: np.ndarray, b: np.ndarray, channel: int) -> np.ndarray:
@@ -258,7 +265,7 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         adh = np.where(near[:, None], -n * (1.0 - np.minimum(d, reach) / reach)[:, None], 0.0)
         pdir = np.broadcast_to(up, (len(pid), 3)).copy()  # Luft: a root starts upwards
         tip = dict(pos=plants.root[pid].astype(float), pdir=pdir, adh=adh, normal=n,
-                   floating=np.zeros(len(pid)), path=np.zeros(len(pid)), doom=doom,
+                   floating=np.zeros(len(pid)), ground=np.zeros(len(pid)), path=np.zeros(len(pid)), doom=doom,
                    plant=pid, branch=bids, local=np.zeros(len(pid), np.int64),
                    k=np.zeros(len(pid), np.int64), node=np.arange(len(pid), dtype=np.int64))
     else:
@@ -386,6 +393,8 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
     reach = plants.max_adhesion[p]
     adh = np.where(near[:, None], -n * (1.0 - np.minimum(d, reach) / reach)[:, None], 0.0)
     floating = np.where(cling, 0.0, T["floating"] + seg)
+    on_ground = cling & (np.einsum("ij,j->i", n, up) > 0.7)
+    ground = np.where(on_ground, T["ground"] + seg, np.where(cling, 0.0, T["ground"]))
     path = T["path"] + seg
     doom = np.where(cling, np.minimum(T["doom"], geometry.break_year[np.maximum(support, 0)]), T["doom"])
     birth = clock[p] + dt[p]
@@ -395,9 +404,10 @@ def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, 
                  cling=cling, normal=n, doom=doom, path=path, floating=floating, support=support,
                  key=(np.int64(iteration) << np.int64(32)) + T["branch"])
     grown = dict(pos=new, pdir=pdir, adh=adh, normal=np.where(near[:, None], n, T["normal"]),
-                 floating=floating, path=path, doom=doom, plant=p, branch=T["branch"],
+                 floating=floating, ground=ground, path=path, doom=doom, plant=p, branch=T["branch"],
                  local=T["local"], k=k_new, node=np.arange(first, first + m, dtype=np.int64))
-    live = (floating <= plants.max_float[p]) & (path < plants.max_length[p])
+    live = (floating <= plants.max_float[p]) & (path < plants.max_length[p]) \
+        & (ground <= GROUND_RUN_SIZES * plants.size[p])
     if not live.all():
         grown = {k: v[live] for k, v in grown.items()}
         birth = birth[live]
@@ -467,7 +477,8 @@ def _basal_shoots(tip, iteration, plants, nodes, plant_iters, plant_steps, branc
                  cling=scling, normal=normal, doom=doom, path=zeros, floating=zeros, support=support,
                  key=(key_it[pc] << np.int64(32)) + bids)
     adh = np.where(scling[:, None], -0.5 * normal, 0.0)
-    return dict(pos=pos, pdir=pdir, adh=adh, normal=normal, floating=zeros.copy(), path=zeros.copy(), doom=doom,
+    return dict(pos=pos, pdir=pdir, adh=adh, normal=normal, floating=zeros.copy(), ground=zeros.copy(),
+                path=zeros.copy(), doom=doom,
                 plant=pc, branch=bids, local=local, k=np.zeros(n_new, np.int64),
                 node=np.arange(first, first + n_new, dtype=np.int64)), iteration, plant_iters
 
@@ -545,6 +556,7 @@ def _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_pl
                  cling=scling, normal=normal, doom=doom, path=path, floating=floating, support=support,
                  key=(np.int64(iteration) << np.int64(32)) + bids)
     adh = np.where(scling[:, None], -0.5 * normal, 0.0)
-    return dict(pos=pos, pdir=pdir, adh=adh, normal=normal, floating=floating, path=path, doom=doom,
+    return dict(pos=pos, pdir=pdir, adh=adh, normal=normal, floating=floating, ground=np.zeros(n_new), path=path,
+                doom=doom,
                 plant=pc, branch=bids, local=local, k=np.zeros(n_new, np.int64),
                 node=np.arange(first, first + n_new, dtype=np.int64))

@@ -122,4 +122,19 @@ def place_roots(triangles: np.ndarray, index, up: np.ndarray, count: int, *,
             break
         chosen.append(nxt)
         dist = np.minimum(dist, np.linalg.norm(cand - cand[nxt], axis=1))
-    return cand[chosen]
+    return _on_what_is_below(cand[chosen], index, up, height, reach)
+
+
+def _on_what_is_below(points: np.ndarray, index, up: np.ndarray, height: float, reach: float) -> np.ndarray:
+    """Each root lifted onto the surface just below it (ground, plinth, step), ``height``
+    above it: a building's lowest point can lie a little under the ground it stands on, and
+    a root there would grow beneath the ground."""
+    if not len(points):
+        return points
+    lift = min(0.5 * reach, 50.0 * height)
+    start = points + up * lift
+    t, _, _ = index.cast(start, np.repeat(-up[None], len(points), axis=0), np.full(len(points), 2.0 * lift))
+    ok = np.isfinite(t)
+    out = points.copy()
+    out[ok] = start[ok] - up[None, :] * (t[ok] - height)[:, None]
+    return out
