@@ -6,7 +6,7 @@ facade of ``../shared/bench/buildings/`` (one root at the foot of the front wall
 (default settings), with where the time goes; writes a plot of ivy length over the years
 to ``benchmarks/results/ivy_length.png``.
 
-    .venv/bin/python benchmarks/bench_ivy.py [--repeat N] [--no-plot]
+    .venv/bin/python benchmarks/bench_ivy.py [--repeat N] [--no-plot] [--ruin RUIN [--ruin-only]]
 
 Timings are wall-clock on whatever machine runs it; on a shared machine they vary.
 """
@@ -130,11 +130,48 @@ def length_over_time(res):
     return ys, np.array(total)
 
 
+def ruin_figures(ruin: Path) -> None:
+    """What issue 12 asks of ivy, measured on a composed ruin: on every building with walls
+    the highest living stem at the last year over the wall height, and living stem length at
+    the last year over its maximum; with the ivy step's time from the run record."""
+    import json
+
+    from ruinkit.timeline import Timeline
+    from ruinkit_ivy.measure import living_length, reach_by_building
+
+    stage = Usd.Stage.Open(str(ruin))
+    tl = Timeline.from_stage(stage)
+    up = np.eye(3)[2 if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else 1]
+    print(f"ruin {ruin}:")
+    record = ruin.with_name(ruin.name.replace(".usda", ".run.json"))
+    if record.exists():
+        for step in json.loads(record.read_text()).get("steps", []):
+            if step["processor"] == "ivy" and not step.get("kept"):
+                print(f"  ivy step {step['seconds']:.2f} s wall, peak {step['peak_rss_mb']:.0f} MB")
+    reach = reach_by_building(stage, tl.end, up)
+    worst = min((v["ratio"] for v in reach.values()), default=0.0)
+    for b, v in sorted(reach.items()):
+        print(f"  {b.rsplit('/', 1)[-1]:<14} {v['plants']:>3} plants  wall {v['wall']:5.1f} m  "
+              f"living ivy up to {v['reach']:5.1f} m  ({100 * v['ratio']:.0f} %)")
+    print(f"  lowest reach: {100 * worst:.0f} % of wall height (goal: at least 60 %)")
+    lengths = [(y, living_length(stage, tl.timecode(y))) for y in np.arange(0, tl.years + 1e-9, 5.0)]
+    top = max(v for _, v in lengths) or 1.0
+    print("  living stem (m): " + ", ".join(f"y{y:.0f} {v:.0f}" for y, v in lengths))
+    print(f"  at year {tl.years:g}: {100 * lengths[-1][1] / top:.0f} % of its maximum (goal: at least 90 %)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=1, help="runs per scene (the best is printed)")
     ap.add_argument("--no-plot", action="store_true")
+    ap.add_argument("--ruin", help="also print the issue-12 figures of an existing ruin (e.g. the demo "
+                                   "apply's): reach per building, living length, the ivy step's seconds")
+    ap.add_argument("--ruin-only", action="store_true", help="only the --ruin figures")
     args = ap.parse_args(argv)
+    if args.ruin:
+        ruin_figures(Path(args.ruin))
+        if args.ruin_only:
+            return 0
     import os
 
     print(f"ivy benchmark; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "

@@ -160,3 +160,47 @@ def test_layers_are_byte_identical_across_processes(tmp_path):
                                "moss.usdc", "trees.usdc"]
     for name in runs[0]:
         assert runs[0][name] == runs[1][name], name
+
+
+def test_town_vegetation_by_succession(town_ruin):
+    """Issue 12 on the demo ruin: no plant on intact asphalt (but at its edges and cracks) or
+    on a standing roof, at least 3 species, pioneers 8-15 m at year 50, half the rubble green."""
+    import numpy as np
+    from pxr import UsdGeom
+    from ruinkit_trees.measure import plants_at, rubble_cover, surface_under
+
+    out, _ = town_ruin
+    stage = Usd.Stage.Open(str(out))
+    end = stage.GetEndTimeCode()
+    plants = plants_at(stage, end)
+    assert len(set(plants.species)) >= 3
+    pioneers = np.isin(plants.species, ("Birch", "Willow"))
+    assert pioneers.any() and 8.0 <= plants.height[pioneers].max() <= 15.0
+    on, face = surface_under(stage, plants.points, end)
+    ground = stage.GetPrimAtPath("/Town/Ground")
+    streets = set(UsdGeom.Subset(ground.GetChild("Streets")).GetIndicesAttr().Get())
+    on_street = np.array([p == "/Town/Ground" and f in streets for p, f in zip(on, face)])
+    assert on_street.any() and (plants.substrate[on_street] == "edge").all()
+    for path, sub in zip(on, plants.substrate):  # on a roof only where it fell (rubble)
+        if path and "/Roof/" in path:
+            assert sub == "rubble", path
+    area, cover = rubble_cover(stage, end, end)
+    assert area > 100.0 and cover >= 0.5, (area, cover)
+
+
+def test_town_ivy_takes_the_walls(town_ruin):
+    """Issue 12 on the demo ruin: on every building ivy reaches 60 % of the wall height by
+    year 50, and the living ivy at year 50 is at least 90 % of its most."""
+    import numpy as np
+    from ruinkit.timeline import Timeline
+    from ruinkit_ivy.measure import living_length, reach_by_building
+
+    out, _ = town_ruin
+    stage = Usd.Stage.Open(str(out))
+    tl = Timeline.from_stage(stage)
+    reach = reach_by_building(stage, tl.end, np.array([0.0, 0.0, 1.0]))
+    assert len(reach) == 9
+    for b, v in reach.items():
+        assert v["ratio"] >= 0.6, (b, v)
+    lengths = [living_length(stage, tl.timecode(y)) for y in range(0, 51, 5)]
+    assert lengths[-1] >= 0.9 * max(lengths), lengths

@@ -66,7 +66,7 @@ def footprint_perimeter(triangles: np.ndarray, up: np.ndarray) -> float:
     a = np.cross(up, helper)
     a /= np.linalg.norm(a)
     b = np.cross(up, a)
-    flat = np.unique(np.round(np.stack([pts @ a, pts @ b], axis=1), 6), axis=0)
+    flat = np.stack([pts @ a, pts @ b], axis=1)
     if len(flat) < 3:
         return 0.0
     try:

@@ -380,8 +380,8 @@ def _plan_vegetation(ctx, years: np.ndarray):
     if surf is None:
         return [], []
     obs = S.Obstacles(surf["tris"], surf["since"], surf["until"])
-    solid_sel = ~np.isin(surf["kind"], (S.SOIL, S.HARD))
-    solid = S.Obstacles(surf["tris"][solid_sel], surf["since"][solid_sel], surf["until"][solid_sel])
+    ground_sel = np.isin(surf["kind"], (S.SOIL, S.HARD))  # what plants keep clear of: all but the ground
+    solid = obs.with_years(np.where(ground_sel, np.inf, surf["since"]), surf["until"])
     kind = surf["kind"]
     # the box plants may grow in: the ground and the buildings as they stand at first (rubble
     # that a simulation threw off the map is not a place to look for plants)

@@ -47,6 +47,14 @@ class Obstacles:
         if self.count:
             self._mesh = TriangleMesh(self.scene, np.ascontiguousarray(tris, dtype=np.float32))
 
+    def with_years(self, since: np.ndarray, until: np.ndarray) -> "Obstacles":
+        """The same triangles (and Embree scene) with other years: a triangle with
+        ``since`` = inf is never there."""
+        other = object.__new__(Obstacles)
+        other.__dict__.update(self.__dict__)
+        other.since, other.until = since, until
+        return other
+
     def first_hit(self, origins, dirs, max_dist: float, years) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(hit (r,) bool, distance (r,), triangle (r,)) of the first triangle present at
         each ray's year within ``max_dist``."""
@@ -123,7 +131,7 @@ def drop_sites(obs: Obstacles, kind: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     origins = u[:, None] * a + v[:, None] * b + top * up
     down = -up
     hit, dist, tri = obs.first_hit(origins, down, (cu.max() - cu.min() + 2.0 / mpu), end_year)
-    pts = origins + down * dist[:, None]
+    pts = origins + down * np.where(hit, dist, 0.0)[:, None]  # misses are dropped below
     k = np.where(hit, kind[np.maximum(tri, 0)], OTHER)
     sub = np.full(count, -1, dtype=np.int64)
     sub[k == SOIL] = SUBSTRATES.index("soil")
