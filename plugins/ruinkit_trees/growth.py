@@ -51,7 +51,7 @@ VARIANTS = 2
 #: take them (shares). Substrates: soil, rubble, floor (a floor open to the sky), edge
 #: (a hard surface along its edge or a crack). Hard surfaces elsewhere and roofs get none.
 LAYER_DENSITY = {
-    "meadow": {"soil": 1.0, "rubble": 1.2, "floor": 0.8, "edge": 2.5},
+    "meadow": {"soil": 1.0, "rubble": 1.5, "floor": 0.8, "edge": 2.5},
     "shrub": {"soil": 0.06, "rubble": 0.2, "floor": 0.1, "edge": 0.06},
     "tree": {"soil": 0.025, "rubble": 0.06, "floor": 0.04, "edge": 0.015},
 }
