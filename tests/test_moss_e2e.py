@@ -52,14 +52,23 @@ def test_no_plant_inside_what_stands_at_its_birth(ruin):
         boxes.append((np.array(r.GetMin()) + 0.02, np.array(r.GetMax()) - 0.02, _break_year(prim)))
     falls = [b for *_, b in boxes if np.isfinite(b)]
     assert falls, "collapse broke nothing: the rubble path is not exercised"
-    ground = UsdGeom.PointInstancer(ruin.GetPrimAtPath("/World/RuinVegetation/Ground"))
-    pos = np.asarray(ground.GetPositionsAttr().Get())
-    birth = np.asarray(ground.GetPrim().GetAttribute("ruin:vegetation:birthYear").Get())
+    from ruinkit_trees.measure import plants_at  # the Meadow, Shrubs and Trees instancers
+
+    plants = plants_at(ruin, ruin.GetEndTimeCode())
+    pos, birth = plants.points, plants.birth
     assert len(pos) > 50
-    for lo, hi, by in boxes:
+    # a plant in a fragment's bounding box is checked against the solid itself (a Voronoi
+    # cell's box holds points that are not in it)
+    import trimesh
+    from ruinkit_trees.measure import _world_tris
+
+    for prim, (lo, hi, by) in zip(_fragments(ruin), boxes):
         inside = (pos > lo).all(axis=1) & (pos < hi).all(axis=1) & (birth < by)
-        assert not inside.any()
-    rubble = ruin.GetPrimAtPath("/World/RuinVegetation/Rubble")
-    if rubble:  # plants on fallen fragments, born after the first fall
-        rbirth = np.asarray(rubble.GetAttribute("ruin:vegetation:birthYear").Get())
-        assert (rbirth >= min(falls)).all()
+        if inside.any():
+            t = _world_tris(prim, 0.0)
+            solid = trimesh.Trimesh(vertices=t.reshape(-1, 3), faces=np.arange(len(t) * 3).reshape(-1, 3))
+            solid.merge_vertices()
+            assert not solid.contains(pos[inside]).any(), prim.GetPath()
+    rubble = plants.substrate == "rubble"
+    if rubble.any():  # plants on fallen fragments, born after the first fall
+        assert (birth[rubble] >= min(falls)).all()

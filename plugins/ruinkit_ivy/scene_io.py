@@ -4,7 +4,7 @@ the user's roots. The only module of the plugin that reads USD."""
 from __future__ import annotations
 
 import numpy as np
-from pxr import Usd, UsdGeom, UsdLux
+from pxr import Usd, UsdGeom, UsdLux, UsdShade
 
 from ruinkit import tokens
 from ruinkit.arrays import matrix_to_numpy
@@ -68,7 +68,10 @@ def collect_geometry(stage: Usd.Stage, skip_prefixes=()) -> Geometry:
             it.PruneChildren()
             continue
         if not prim.IsA(UsdGeom.Mesh):
+            if prim.IsA(UsdShade.Material):  # shaders below: nothing to stand on
+                it.PruneChildren()
             continue
+        it.PruneChildren()  # a mesh's children are GeomSubsets (gprims do not nest)
         mesh = UsdGeom.Mesh(prim)
         points = np.asarray(mesh.GetPointsAttr().Get() or [], np.float64).reshape(-1, 3)
         counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [], np.int64)

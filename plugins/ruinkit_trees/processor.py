@@ -7,7 +7,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import Param, Processor, tokens
 from ruinkit.arrays import transform_points, world_matrix
@@ -235,8 +235,6 @@ def _hard_class(names) -> int:
 def _ground_face_classes(prim: Usd.Prim, n_faces: int) -> np.ndarray:
     """Per face: 0 asphalt-like, 1 paving-like, -1 soft (soil), from the names of the prim,
     its ancestors, its material and the GeomSubsets that bind materials to its faces."""
-    from pxr import UsdShade
-
     binding = UsdShade.MaterialBindingAPI(prim)
     names = [p.name for p in prim.GetPath().GetPrefixes()[1:]]
     mat = binding.ComputeBoundMaterial()[0]
@@ -265,11 +263,12 @@ def _meshes(root: Usd.Prim, skip: tuple[str, ...]) -> list[Usd.Prim]:
                     or img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible):
             it.PruneChildren()
             continue
-        if p.IsA(UsdGeom.PointInstancer):
+        if p.IsA(UsdGeom.PointInstancer) or p.IsA(UsdShade.Material):
             it.PruneChildren()
             continue
         if p.IsA(UsdGeom.Mesh):
             out.append(p)
+            it.PruneChildren()  # its children are GeomSubsets (gprims do not nest)
     return out
 
 
@@ -382,6 +381,7 @@ def _plan_vegetation(ctx, years: np.ndarray):
     obs = S.Obstacles(surf["tris"], surf["since"], surf["until"])
     ground_sel = np.isin(surf["kind"], (S.SOIL, S.HARD))  # what plants keep clear of: all but the ground
     solid = obs.with_years(np.where(ground_sel, np.inf, surf["since"]), surf["until"])
+    no_rubble = obs.with_years(np.where(surf["kind"] == S.RUBBLE, np.inf, surf["since"]), surf["until"])
     kind = surf["kind"]
     # the box plants may grow in: the ground and the buildings as they stand at first (rubble
     # that a simulation threw off the map is not a place to look for plants)
@@ -406,6 +406,9 @@ def _plan_vegetation(ctx, years: np.ndarray):
         n = int(min(rng.poisson(top * area_m2), 8 * params["maxInstances"]))
         sites = S.drop_sites(obs, kind, lo, hi, up, n, end, rng, mpu, edge_tree, crack_tree,
                              params["edgeWidth"], CRACK_M, ground_level)
+        if not len(sites.points):
+            continue
+        sites = sites.take(~_rubble_on_a_roof(no_rubble, kind, sites, up, mpu))
         if not len(sites.points):
             continue
         # keep each at its substrate's density (times the multipliers), patchy for shrubs
@@ -455,6 +458,20 @@ def _plan_vegetation(ctx, years: np.ndarray):
                     "quat": plants["quat"], "height": h / mpu, "width": w / mpu,
                     "birth": plants["birth"], "substrate": sites.substrate})
     return out, surf["cracks"]
+
+
+def _rubble_on_a_roof(no_rubble: S.Obstacles, kind: np.ndarray, sites: S.Sites, up, mpu) -> np.ndarray:
+    """(n,) bool: rubble sites lying on (or sunk into) a roof that still stands when they
+    open: what is below the rubble, within 1.5 m, is a roof. Nothing grows on a standing roof,
+    not even on the rubble that came to rest on it."""
+    out = np.zeros(len(sites.points), dtype=bool)
+    on_rubble = np.nonzero(sites.substrate == S.SUBSTRATES.index("rubble"))[0]
+    if not len(on_rubble):
+        return out
+    hit, _, tri = no_rubble.first_hit(sites.points[on_rubble] + up * (0.02 / mpu), -up, 1.5 / mpu,
+                                      sites.opens[on_rubble])
+    out[on_rubble[hit]] = kind[tri[hit]] == S.ROOF
+    return out
 
 
 def _species_for(layer: str, sites: S.Sites, rng, params) -> dict:
