@@ -412,7 +412,10 @@ def test_schema_attributes_win_per_prim(tmp_path):
 def test_units_and_up_axis(tmp_path, up, mpu):
     stage = new_stage(tmp_path, up=up, mpu=mpu)
     size = 3.0 / mpu  # a 3 m box in scene units
-    add_mesh(stage, "/World/House/wall", box_points((0, 0, 0), (size, size / 10, size)), BOX_FACES)
+    # a wall standing along the up axis (discovery judges buildings by height, so in Y-up the
+    # 3 m side must be Y)
+    far = (size, size, size / 10) if up == "Y" else (size, size / 10, size)
+    add_mesh(stage, "/World/House/wall", box_points((0, 0, 0), far), BOX_FACES)
     out, _ = run(tmp_path, stage, {"fragmentSize": 1.0})
     frags = fragments(out, "/World/House/wall")
     # about (3 * 0.3 * 3) m^3 / 1 m^3 sites, independent of the units

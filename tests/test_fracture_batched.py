@@ -153,6 +153,7 @@ def test_touching_bench_house_has_no_contacts_of_rounding_noise(tmp_path):
     verts, faces = load_obj(obj)
     stage = Usd.Stage.CreateNew(str(tmp_path / "scene.usda"))
     UsdGeom.SetStageUpAxis(stage, "Z")
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)  # the bench OBJs are in metres (USD's fallback is cm)
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
     UsdGeom.Xform.Define(stage, "/World/House")
     m = UsdGeom.Mesh.Define(stage, "/World/House/walls")
