@@ -256,7 +256,7 @@ def _write_fractured(path: Path) -> Path:
     UsdGeom.SetStageUpAxis(stage, "Z")
     world = UsdGeom.Xform.Define(stage, "/World").GetPrim()
     stage.SetDefaultPrim(world)
-    UsdGeom.Xform.Define(stage, "/World/House")
+    _mark_building(UsdGeom.Xform.Define(stage, "/World/House").GetPrim())  # centimetres: too small to look like one
     src = UsdGeom.Mesh.Define(stage, "/World/House/Wall")
     src.GetPrim().SetActive(False)
     UsdGeom.Xform.Define(stage, "/World/House/Wall_fragments")
@@ -365,8 +365,9 @@ def test_zero_height_object_in_a_scene(tmp_path):
     path.parent.mkdir(parents=True)
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, "Z")
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
-    UsdGeom.Xform.Define(stage, "/World/House")
+    _mark_building(UsdGeom.Xform.Define(stage, "/World/House").GetPrim())  # too flat to look like one
     m = UsdGeom.Mesh.Define(stage, "/World/House/Floor")
     m.CreatePointsAttr([(0, 0, 1), (2, 0, 1), (2, 2, 1), (0, 2, 1)])
     m.CreateFaceVertexCountsAttr([4])
@@ -381,12 +382,18 @@ def test_zero_height_object_in_a_scene(tmp_path):
     assert np.isfinite(f).all() and f[-1].min() > 0 and f.max() <= 1
 
 
+def _mark_building(prim):
+    """Say what discovery cannot see from the geometry: this prim is a building."""
+    prim.ApplyAPI("RuinRoleAPI")
+    prim.GetAttribute("ruin:role").Set("building")
+
+
 def test_broken_topology_is_a_clear_error(tmp_path):
     path = tmp_path / "s" / "bad.usda"
     path.parent.mkdir(parents=True)
     stage = Usd.Stage.CreateNew(str(path))
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
-    UsdGeom.Xform.Define(stage, "/World/House")
+    _mark_building(UsdGeom.Xform.Define(stage, "/World/House").GetPrim())  # unreadable: no shape to judge
     m = UsdGeom.Mesh.Define(stage, "/World/House/Wall")
     m.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (1, 0, 1)])
     m.CreateFaceVertexCountsAttr([4])
@@ -407,6 +414,7 @@ def test_a_million_faces(tmp_path):
     path.parent.mkdir(parents=True)
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, "Z")
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
     UsdGeom.Xform.Define(stage, "/World/House")
     m = UsdGeom.Mesh.Define(stage, "/World/House/Wall")
