@@ -9,7 +9,7 @@ import numpy as np
 #: Settings that keep every real processor to a fraction of a second on one small building.
 CHEAP = {"ivy": {"rootsPerBuilding": 1, "maxLength": 0.5, "maxNodes": 2000},
          "moss": {"occlusionRays": 1, "bake": False, "tileSize": 8},
-         "collapse": {"maxFallSeconds": 0.2, "events": 1},
+         "collapse": {"maxFallSeconds": 0.2},
          "fracture": {"maxFragments": 8},
          "trees": {"maxInstances": 20}}
 
@@ -92,7 +92,10 @@ def too_many_faces_scene(path: Path, faces: int = 1_000_001) -> Path:
 
     stage = Usd.Stage.CreateNew(str(path))
     stage.SetMetadata("upAxis", "Z")
-    UsdGeom.Xform.Define(stage, "/World/House")
+    stage.SetMetadata("metersPerUnit", 1.0)
+    house = UsdGeom.Xform.Define(stage, "/World/House").GetPrim()
+    house.ApplyAPI("RuinRoleAPI")  # one sheet of a wall does not look like a building by itself
+    house.GetAttribute("ruin:role").Set("building")
     m = UsdGeom.Mesh.Define(stage, "/World/House/Wall")
     n = int(np.ceil(np.sqrt(faces / 2))) + 1
     x, z = np.meshgrid(np.linspace(0, 10, n), np.linspace(0, 3, n))

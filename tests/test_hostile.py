@@ -400,7 +400,8 @@ STAGE_CASES = {
     "1e9 m building": (box(), {"xform": BIG}, "ruinkit takes buildings up to"),
     "1e30 m building": (box((0, 0, 0), (1e30, 1e30, 1e30)), {}, "ruinkit takes buildings up to"),
     "1e9 m by units": (box(), {"mpu": 1e9}, "ruinkit takes buildings up to"),
-    "PointInstancer of buildings": (box(), {"extra": _pi_of_buildings}, "PointInstancer"),
+    # left whole with a warning (a documented skip), so no copy falls the way the others do
+    "PointInstancer of buildings": (box(), {"extra": _pi_of_buildings}, "skipped:/World/Town"),
     "prims 300 deep": (box(), {"extra": _deep_xforms}, "levels deep"),
     "index out of range": ((box()[0], [4] * 6, box()[2][:-1] + [99]), {}, "ok-or-error"),
     "negative index": ((box()[0], [4] * 6, box()[2][:-1] + [-1]), {}, "ok-or-error"),
@@ -426,7 +427,8 @@ def test_stage_structure_and_metadata(case, tmp_path):
     snap = snapshot(scene)
     out = tmp_path / "o" / "r.usda"
     try:
-        ruinkit.apply(scene, out, timeline=Timeline(5, 1, 4), settings=CHEAP, contain=case == "prims 300 deep")
+        result = ruinkit.apply(scene, out, timeline=Timeline(5, 1, 4), settings=CHEAP,
+                               contain=case == "prims 300 deep")
     except RuinkitError as exc:
         msg = str(exc)
         assert "\n" not in msg and not re.search(r"failed: \w+(Error|Exception)", msg), msg
@@ -434,7 +436,13 @@ def test_stage_structure_and_metadata(case, tmp_path):
             assert expected.lower() in msg.lower(), msg
         assert not out.exists()
     else:
-        assert expected == "ok-or-error", f"{case} should have been refused"
+        if expected.startswith("skipped:"):
+            skipped = expected.split(":", 1)[1]
+            assert skipped in [p for p, _ in result.scene.skipped], result.scene.skipped
+            assert any(skipped in w for w in result.scene.warnings), result.scene.warnings
+            assert not any(b.path.startswith(skipped) for b in result.scene.buildings)
+        else:
+            assert expected == "ok-or-error", f"{case} should have been refused"
         assert_ruin(out)
     assert_unchanged(snap)
 
