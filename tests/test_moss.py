@@ -416,7 +416,7 @@ def test_a_million_faces(tmp_path):
     UsdGeom.SetStageUpAxis(stage, "Z")
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
-    UsdGeom.Xform.Define(stage, "/World/House")
+    _mark_building(UsdGeom.Xform.Define(stage, "/World/House").GetPrim())  # one sheet of a wall
     m = UsdGeom.Mesh.Define(stage, "/World/House/Wall")
     m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts.astype(np.float32)))
     m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(tris), 3, np.int32)))
