@@ -88,7 +88,8 @@ def _schedule(task: BuildingTask, rng: np.random.Generator):
     # falls play over fallYears per simulated second: automatic events end early enough for
     # the longest fall to end within the timeline (the last frame shows rubble at rest)
     fall_years = p["fallYears"] if p["fallYears"] > 0 else task.years_per_second
-    last = max(0.0, task.years - p["maxFallSeconds"] * fall_years)
+    # (and two frames to spare: the last frames show everything at rest)
+    last = max(0.0, task.years - p["maxFallSeconds"] * fall_years - 2.0 * task.years_per_second / task.sim.fps)
     onset = schedule.draw_onset(rng, task.onset, task.years, p["onsetFrom"], p["onsetTo"])
     events = schedule.plan(rng, onset, task.years, small, members, small_years=p["smallYears"],
                            small_speed=p["smallSpeed"], last_year=last / task.years,
