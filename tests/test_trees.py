@@ -440,3 +440,30 @@ def test_quaternius_street_gets_vegetation_and_ivy_that_climbs(tmp_path):
         assert v["plants"] >= 1 and v["ratio"] >= 0.6, (b, v)
     tl = [living_length(stage, t) for t in np.linspace(0, end, 11)]
     assert tl[-1] >= 0.9 * max(tl)
+
+
+KENNEY = Path(__file__).resolve().parents[1] / "samples" / "kenney" / "kenney.usda"
+
+
+@pytest.mark.skipif(not KENNEY.exists(), reason="samples/kenney not built")
+def test_kenney_street_gets_vegetation_and_ivy_that_climbs(tmp_path):
+    """The Kenney street (real glTF kit, Y up, referenced assets, roads as tiles)."""
+    from ruinkit_ivy import IvyProcessor
+    from ruinkit_ivy.measure import living_length, reach_by_building
+
+    out = tmp_path / "o" / "kenney.ruin.usda"
+    ruinkit.apply(KENNEY, out, processors={"trees": TreesProcessor, "ivy": IvyProcessor})
+    stage = Usd.Stage.Open(str(out))
+    end = stage.GetEndTimeCode()
+    plants = plants_at(stage, end)
+    assert len(set(plants.species)) >= 3
+    on, _ = surface_under(stage, plants.points, end)
+    assert not any(p and "/Buildings/" in p for p in on)  # nothing on the buildings (roofs included)
+    road = np.array([bool(p) and "/Road_" in p for p in on])
+    assert road.any() and (plants.substrate[road] == "edge").all()  # on the road tiles only at edges
+    reach = reach_by_building(stage, end, np.array([0.0, 1.0, 0.0]))
+    assert len(reach) == 5
+    for b, v in reach.items():
+        assert v["ratio"] >= 0.6, (b, v)
+    lengths = [living_length(stage, t) for t in np.linspace(0, end, 11)]
+    assert lengths[-1] >= 0.9 * max(lengths)
