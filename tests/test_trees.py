@@ -274,6 +274,10 @@ def test_no_plant_inside_a_wall_on_a_roof_or_on_intact_asphalt(garden_run):
     cracks = UsdGeom.BasisCurves(stage.GetPrimAtPath("/World/RuinVegetation/Cracks"))
     crack_pts = np.asarray(cracks.GetPointsAttr().Get())
     assert len(crack_pts) > 4 and np.array(cracks.GetWidthsAttr().Get(0)).max() == 0  # cracks open over time
+    # the extent rule (NVIDIA ExtentsChecker): right at every widths sample and at the default time
+    for t in list(cracks.GetWidthsAttr().GetTimeSamples()) + [Usd.TimeCode.Default()]:
+        np.testing.assert_allclose(np.array(cracks.GetExtentAttr().Get(t)),
+                                   np.array(UsdGeom.Boundable.ComputeExtentFromPlugins(cracks, t)), atol=1e-6)
     seg_a, seg_b = crack_pts[:-1], crack_pts[1:]
     counts = np.asarray(cracks.GetCurveVertexCountsAttr().Get())
     real = np.ones(len(seg_a), bool)

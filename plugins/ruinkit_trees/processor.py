@@ -675,14 +675,19 @@ def _write_cracks(layer, path, lines, inv, mpu, years, codes) -> None:
     wattr.SetInfo("interpolation", UsdGeom.Tokens.constant)
     full = CRACK_WIDTH_M / mpu
     open_year = min(CRACK_OPEN_YEARS, float(years[-1]))
+    ext = Sdf.AttributeSpec(spec, "extent", V.Float3Array)
+    lo, hi = pts.min(axis=0).astype(np.float32), pts.max(axis=0).astype(np.float32)
     for y, tc in ((0.0, codes[0]), (open_year, float(np.interp(open_year, years, codes)))):
-        layer.SetTimeSample(wattr.path, tc, Vt.FloatArray([float(full * min(1.0, y / max(open_year, 1e-9)))]))
+        w = np.float32(full * min(1.0, y / max(open_year, 1e-9)))
+        layer.SetTimeSample(wattr.path, tc, Vt.FloatArray([float(w)]))
+        # the extent rule: right at every sample of the widths (points ± half the width)
+        box = Vt.Vec3fArray.FromNumpy(np.array([lo - w / 2, hi + w / 2], dtype=np.float32))
+        layer.SetTimeSample(ext.path, tc, box)
+        if y == 0.0:  # read at the default time (static points): widths then have no value, i.e. 0
+            ext.default = box
     dc = Sdf.AttributeSpec(spec, "primvars:displayColor", V.Color3fArray)
     dc.default = Vt.Vec3fArray([Gf.Vec3f(0.07, 0.07, 0.06)])
     dc.SetInfo("interpolation", UsdGeom.Tokens.constant)
-    pad = full
-    Sdf.AttributeSpec(spec, "extent", V.Float3Array).default = Vt.Vec3fArray.FromNumpy(
-        np.array([pts.min(axis=0) - pad, pts.max(axis=0) + pad], dtype=np.float32))
 
 
 def _prototype(layer, path: str, builder, up_i: int, mat_path: str) -> str:
