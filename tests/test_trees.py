@@ -274,6 +274,10 @@ def test_no_plant_inside_a_wall_on_a_roof_or_on_intact_asphalt(garden_run):
     cracks = UsdGeom.BasisCurves(stage.GetPrimAtPath("/World/RuinVegetation/Cracks"))
     crack_pts = np.asarray(cracks.GetPointsAttr().Get())
     assert len(crack_pts) > 4 and np.array(cracks.GetWidthsAttr().Get(0)).max() == 0  # cracks open over time
+    # the extent rule (NVIDIA ExtentsChecker): right at every widths sample and at the default time
+    for t in list(cracks.GetWidthsAttr().GetTimeSamples()) + [Usd.TimeCode.Default()]:
+        np.testing.assert_allclose(np.array(cracks.GetExtentAttr().Get(t)),
+                                   np.array(UsdGeom.Boundable.ComputeExtentFromPlugins(cracks, t)), atol=1e-6)
     seg_a, seg_b = crack_pts[:-1], crack_pts[1:]
     counts = np.asarray(cracks.GetCurveVertexCountsAttr().Get())
     real = np.ones(len(seg_a), bool)
@@ -440,3 +444,30 @@ def test_quaternius_street_gets_vegetation_and_ivy_that_climbs(tmp_path):
         assert v["plants"] >= 1 and v["ratio"] >= 0.6, (b, v)
     tl = [living_length(stage, t) for t in np.linspace(0, end, 11)]
     assert tl[-1] >= 0.9 * max(tl)
+
+
+KENNEY = Path(__file__).resolve().parents[1] / "samples" / "kenney" / "kenney.usda"
+
+
+@pytest.mark.skipif(not KENNEY.exists(), reason="samples/kenney not built")
+def test_kenney_street_gets_vegetation_and_ivy_that_climbs(tmp_path):
+    """The Kenney street (real glTF kit, Y up, referenced assets, roads as tiles)."""
+    from ruinkit_ivy import IvyProcessor
+    from ruinkit_ivy.measure import living_length, reach_by_building
+
+    out = tmp_path / "o" / "kenney.ruin.usda"
+    ruinkit.apply(KENNEY, out, processors={"trees": TreesProcessor, "ivy": IvyProcessor})
+    stage = Usd.Stage.Open(str(out))
+    end = stage.GetEndTimeCode()
+    plants = plants_at(stage, end)
+    assert len(set(plants.species)) >= 3
+    on, _ = surface_under(stage, plants.points, end)
+    assert not any(p and "/Buildings/" in p for p in on)  # nothing on the buildings (roofs included)
+    road = np.array([bool(p) and "/Road_" in p for p in on])
+    assert road.any() and (plants.substrate[road] == "edge").all()  # on the road tiles only at edges
+    reach = reach_by_building(stage, end, np.array([0.0, 1.0, 0.0]))
+    assert len(reach) == 5
+    for b, v in reach.items():
+        assert v["ratio"] >= 0.6, (b, v)
+    lengths = [living_length(stage, t) for t in np.linspace(0, end, 11)]
+    assert lengths[-1] >= 0.9 * max(lengths)
