@@ -21,8 +21,10 @@ from pxr import Usd, UsdGeom
 
 from ruinkit.scene import SceneInfo
 
-#: Default block distance in metres: a narrow lane or a backyard joins, a street does not.
-DEFAULT_DISTANCE_M = 6.0
+#: Default block distance in metres: a lane, a backyard or a narrow street joins (a falling
+#: facade throws rubble this far, so collapse simulates such buildings in one world); a wide
+#: street does not.
+DEFAULT_DISTANCE_M = 8.0
 
 
 @dataclass(frozen=True)

@@ -74,8 +74,6 @@ class CollapseProcessor(Processor):
               "or the ground are anchored (without RuinAnchorAPI zones).", min=0.0),
         Param("reach", float, 2.0, "Static fragments farther than this (m) from a fall are left out of its "
               "simulation.", min=0.0),
-        Param("blockReach", float, 8.0, "Buildings closer than this (m, bounding box to bounding box) "
-              "collapse in one physics world: rubble lands on the neighbours' rubble and roofs.", min=0.0),
         Param("joints", bool, True, "Write FixedJoints between adjacent fragments in the physics layer."),
     )
 
@@ -160,7 +158,7 @@ class CollapseProcessor(Processor):
                                       float(onset), destruction, expl, dict(p), sim, tl.years_per_second,
                                       roles, materials, rates))
             infos.append((info, d))
-        blocks = _blocks(tasks, p["blockReach"] / mpu, up)
+        blocks = _worlds(ctx, tasks)
         task = ctx.progress.task(f"simulating {len(tasks)} buildings in {len(blocks)} physics world(s)",
                                  total=len(blocks))
         by_index = {}
@@ -287,30 +285,14 @@ def _num(value, default):
         return default
 
 
-def _blocks(tasks, reach, up):
-    """Groups of task indices whose buildings' bounding boxes (horizontal) come within
-    ``reach`` of each other, transitively; each group is one physics world."""
-    boxes = []
-    for t in tasks:
-        pts = np.concatenate([q + c for q, c in zip(t.shapes, t.centres)])
-        boxes.append((pts.min(0), pts.max(0)))
-    parent = list(range(len(tasks)))
-
-    def root(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    flat = np.abs(up) < 0.5
-    for i in range(len(tasks)):
-        for j in range(i + 1, len(tasks)):
-            gap = np.maximum(boxes[i][0] - boxes[j][1], boxes[j][0] - boxes[i][1])[flat].max()
-            if gap <= reach:
-                parent[root(j)] = root(i)
+def _worlds(ctx, tasks):
+    """Groups of task indices, one physics world each: the buildings of one of the scene's
+    blocks (``ctx.blocks``, computed once by the core: buildings whose rubble can reach each
+    other, see ``--block-distance``), so a world is also one unit of work of ``ctx.map``."""
     groups = {}
-    for i in range(len(tasks)):
-        groups.setdefault(root(i), []).append(i)
+    for i, t in enumerate(tasks):
+        blk = ctx.blocks.of(t.path) if ctx.blocks is not None else None
+        groups.setdefault(blk.name if blk is not None else t.path, []).append(i)
     return sorted(groups.values())
 
 

@@ -49,7 +49,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--retries", type=int,
                    help="times a failed unit of work is retried before it is given up (default 2)")
     p.add_argument("--block-distance", type=float, metavar="M",
-                   help="buildings closer than this (metres) form one block, one unit of work (default 6)")
+                   help="buildings closer than this (metres) form one block, one unit of work and one physics world (default 8)")
     p.add_argument("--layer-format", choices=("usdc", "usda"), default="usdc",
                    help="file format of the processor layers (default usdc)")
     p.add_argument("-n", "--dry-run", action="store_true",
@@ -62,6 +62,7 @@ def run(args, term) -> int:
     from ruinkit import params as P
     from ruinkit import registry
     from ruinkit.errors import RuinkitError
+    from ruinkit.blocks import DEFAULT_DISTANCE_M
     from ruinkit.pipeline import apply, run_record_path
     from ruinkit.timeline import Timeline
 
@@ -99,7 +100,7 @@ def run(args, term) -> int:
         scheduler=pick("scheduler", None),
         local_cluster=pick("local_cluster", None),
         retries=int(pick("retries", 2)),
-        block_distance=float(pick("block_distance", 6.0)),
+        block_distance=float(pick("block_distance", DEFAULT_DISTANCE_M)),
         dry_run=args.dry_run,
         layer_format=args.layer_format,
         progress=term.progress,
