@@ -107,3 +107,32 @@ def too_many_faces_scene(path: Path, faces: int = 1_000_001) -> Path:
     m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(tris.astype(np.int32).ravel()))
     stage.GetRootLayer().Save()
     return path
+
+
+def assert_finite_layer(layer, name: str = "") -> None:
+    """No NaN or inf in any value or time sample of an Sdf layer."""
+    import numpy as np
+    from pxr import Sdf
+
+    bad = []
+
+    def visit(path):
+        if bad or not path.IsPropertyPath():
+            return
+        attr = layer.GetAttributeAtPath(path)
+        if attr is None:
+            return
+        values = [attr.default] if attr.HasDefaultValue() else []
+        values += [layer.QueryTimeSample(path, t) for t in layer.ListTimeSamplesForPath(path)]
+        for v in values:
+            if isinstance(v, (str, bool, int)) or v is None:
+                continue
+            try:
+                arr = np.asarray(v)
+            except Exception:
+                continue
+            if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+                bad.append(str(path))
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    assert not bad, f"non-finite values in {name or layer.identifier}: {bad[:3]}"

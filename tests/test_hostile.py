@@ -35,7 +35,7 @@ from ruinkit.errors import RuinkitError
 from ruinkit.timeline import Timeline
 
 from conftest import write_small_town
-from hostile_scenes import (CHEAP, box, mesh_scene, nested_dicts, nested_lists, nested_prims, nested_tuples,
+from hostile_scenes import (CHEAP, assert_finite_layer, box, mesh_scene, nested_dicts, nested_lists, nested_prims, nested_tuples,
                             patched_points_count)
 
 TESTS = Path(__file__).resolve().parent
@@ -89,29 +89,6 @@ def assert_ruin(out: Path, seed=None):
     return rec
 
 
-def assert_finite_layer(layer):
-    bad = []
-
-    def visit(path):
-        if bad or not path.IsPropertyPath():
-            return
-        attr = layer.GetAttributeAtPath(path)
-        if attr is None:
-            return
-        values = [attr.default] if attr.HasDefaultValue() else []
-        values += [layer.QueryTimeSample(path, t) for t in layer.ListTimeSamplesForPath(path)]
-        for v in values:
-            if isinstance(v, (str, bool, int)) or v is None:
-                continue
-            try:
-                arr = np.asarray(v)
-            except Exception:
-                continue
-            if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-                bad.append(str(path))
-
-    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
-    assert not bad, bad[:3]
 
 
 def run_cli(args, capsys):

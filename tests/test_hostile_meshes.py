@@ -24,7 +24,7 @@ import ruinkit
 from ruinkit.errors import RuinkitError
 from ruinkit.timeline import Timeline
 
-from hostile_scenes import CHEAP, box, mesh_scene
+from hostile_scenes import CHEAP, assert_finite_layer, box, mesh_scene
 
 KINDS = ("soup", "bigsoup", "polygons", "box", "sliver", "plane", "duplicate", "broken")
 
@@ -81,28 +81,7 @@ def _finite_layers(out):
     folder = out.parent / f"{out.stem}_layers"
     for f in sorted(folder.glob("*.usd*")):
         layer = Sdf.Layer.OpenAsAnonymous(str(f))
-        bad = []
-
-        def visit(path):
-            if bad or not path.IsPropertyPath():
-                return
-            attr = layer.GetAttributeAtPath(path)
-            if attr is None:
-                return
-            values = [attr.default] if attr.HasDefaultValue() else []
-            values += [layer.QueryTimeSample(path, t) for t in layer.ListTimeSamplesForPath(path)]
-            for v in values:
-                if isinstance(v, (str, bool, int)) or v is None:
-                    continue
-                try:
-                    arr = np.asarray(v)
-                except Exception:
-                    continue
-                if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-                    bad.append(str(path))
-
-        layer.Traverse(Sdf.Path.absoluteRootPath, visit)
-        assert not bad, f"non-finite values in {f.name}: {bad[:3]}"
+        assert_finite_layer(layer, f.name)
 
 
 def check_mesh(tmp_path, mesh, seed):
