@@ -22,7 +22,6 @@ import base64
 import json
 import os
 import re
-import shutil
 import struct
 import tempfile
 from dataclasses import dataclass, field
@@ -372,6 +371,23 @@ def _walk(nodes, roots):
 # ---------------------------------------------------------------------------------------------
 
 
+def _asset_stage(tmp: str, src: Path, root_name: str | None, kind: str | None, scale: float):
+    """A new asset stage for an imported file: Y up, metres, one root prim (the default prim,
+    with ``kind``), and where it came from in customLayerData."""
+    stage = Usd.Stage.CreateNew(tmp)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    root = "/" + _identifier(root_name or src.stem)
+    rp = UsdGeom.Xform.Define(stage, root).GetPrim()
+    if kind:
+        Usd.ModelAPI(rp).SetKind(kind)
+    stage.SetDefaultPrim(rp)
+    # not under "ruinkit": that key marks processor layers (ruinkit.layers)
+    stage.GetRootLayer().customLayerData = {
+        "importedFrom": {"file": src.name, "converter": "ruinkit.mesh_import", "scale": float(scale)}}
+    return stage, root
+
+
 def _identifier(name: str) -> str:
     s = re.sub(r"[^A-Za-z0-9_]", "_", name) or "_"
     return "_" + s if s[0].isdigit() else s
@@ -416,17 +432,7 @@ def write_usd_from_gltf(src, dst, *, texture_dir=None, root_name=None, kind="com
     os.close(fd)
     try:
         os.unlink(tmp)
-        stage = Usd.Stage.CreateNew(tmp)
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-        root = "/" + _identifier(root_name or src.stem)
-        rp = UsdGeom.Xform.Define(stage, root).GetPrim()
-        if kind:
-            Usd.ModelAPI(rp).SetKind(kind)
-        stage.SetDefaultPrim(rp)
-        # not under "ruinkit": that key marks processor layers (ruinkit.layers)
-        stage.GetRootLayer().customLayerData = {
-            "importedFrom": {"file": src.name, "converter": "ruinkit.mesh_import", "scale": float(scale)}}
+        stage, root = _asset_stage(tmp, src, root_name, kind, scale)
         mat_paths = _write_materials(stage, root, gl, tex_paths)
         taken = {"Looks"}
         for r in gl.roots:
@@ -670,16 +676,7 @@ def write_usd_from_obj(src, dst, *, root_name=None, kind="component", scale: flo
     os.close(fd)
     try:
         os.unlink(tmp)
-        stage = Usd.Stage.CreateNew(tmp)
-        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-        root = "/" + _identifier(root_name or src.stem)
-        rp = UsdGeom.Xform.Define(stage, root).GetPrim()
-        if kind:
-            Usd.ModelAPI(rp).SetKind(kind)
-        stage.SetDefaultPrim(rp)
-        stage.GetRootLayer().customLayerData = {
-            "importedFrom": {"file": src.name, "converter": "ruinkit.mesh_import", "scale": float(scale)}}
+        stage, root = _asset_stage(tmp, src, root_name, kind, scale)
         used = sorted({m for _, meshes in objects for m, *_ in meshes if m is not None})
         mat_paths, taken = {}, set()
         if used:
