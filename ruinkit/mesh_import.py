@@ -371,21 +371,37 @@ def _walk(nodes, roots):
 # ---------------------------------------------------------------------------------------------
 
 
-def _asset_stage(tmp: str, src: Path, root_name: str | None, kind: str | None, scale: float):
-    """A new asset stage for an imported file: Y up, metres, one root prim (the default prim,
-    with ``kind``), and where it came from in customLayerData."""
-    stage = Usd.Stage.CreateNew(tmp)
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
-    root = "/" + _identifier(root_name or src.stem)
-    rp = UsdGeom.Xform.Define(stage, root).GetPrim()
-    if kind:
-        Usd.ModelAPI(rp).SetKind(kind)
-    stage.SetDefaultPrim(rp)
-    # not under "ruinkit": that key marks processor layers (ruinkit.layers)
-    stage.GetRootLayer().customLayerData = {
-        "importedFrom": {"file": src.name, "converter": "ruinkit.mesh_import", "scale": float(scale)}}
-    return stage, root
+def _write_asset(dst: Path, src: Path, root_name: str | None, kind: str | None, scale: float,
+                 fill) -> Sdf.Layer:
+    """Write an imported asset atomically: a new stage (Y up, metres, one root prim, the
+    default prim with ``kind``, where it came from in customLayerData) filled by
+    ``fill(stage, root_path)``, saved under a temporary name and renamed to ``dst``."""
+    fd, tmp = tempfile.mkstemp(suffix=dst.suffix or ".usda", dir=dst.parent)
+    os.close(fd)
+    try:
+        os.unlink(tmp)
+        stage = Usd.Stage.CreateNew(tmp)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        root = "/" + _identifier(root_name or src.stem)
+        rp = UsdGeom.Xform.Define(stage, root).GetPrim()
+        if kind:
+            Usd.ModelAPI(rp).SetKind(kind)
+        stage.SetDefaultPrim(rp)
+        # not under "ruinkit": that key marks processor layers (ruinkit.layers)
+        stage.GetRootLayer().customLayerData = {
+            "importedFrom": {"file": src.name, "converter": "ruinkit.mesh_import", "scale": float(scale)}}
+        fill(stage, root)
+        stage.GetRootLayer().Save()
+        del stage
+        os.replace(tmp, dst)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    layer = Sdf.Layer.Find(str(dst))
+    if layer:
+        layer.Reload()
+    return layer or Sdf.Layer.FindOrOpen(str(dst))
 
 
 def _identifier(name: str) -> str:
@@ -428,25 +444,13 @@ def write_usd_from_gltf(src, dst, *, texture_dir=None, root_name=None, kind="com
         rel = os.path.relpath(f, dst.parent).replace(os.sep, "/")
         tex_paths[i] = rel if rel.startswith(".") else "./" + rel
 
-    fd, tmp = tempfile.mkstemp(suffix=dst.suffix or ".usda", dir=dst.parent)
-    os.close(fd)
-    try:
-        os.unlink(tmp)
-        stage, root = _asset_stage(tmp, src, root_name, kind, scale)
+    def fill(stage, root):
         mat_paths = _write_materials(stage, root, gl, tex_paths)
         taken = {"Looks"}
         for r in gl.roots:
             _write_node(stage, root, gl, r, taken, mat_paths, scale)
-        stage.GetRootLayer().Save()
-        del stage
-        os.replace(tmp, dst)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    layer = Sdf.Layer.Find(str(dst))
-    if layer:
-        layer.Reload()
-    return layer or Sdf.Layer.FindOrOpen(str(dst))
+
+    return _write_asset(dst, src, root_name, kind, scale, fill)
 
 
 def _write_materials(stage, root, gl, tex_paths):
@@ -672,11 +676,7 @@ def write_usd_from_obj(src, dst, *, root_name=None, kind="component", scale: flo
         raise RuinkitError(f"scale must be a positive number, got {scale!r}")
     materials, objects = read_obj(src)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=dst.suffix or ".usda", dir=dst.parent)
-    os.close(fd)
-    try:
-        os.unlink(tmp)
-        stage, root = _asset_stage(tmp, src, root_name, kind, scale)
+    def fill(stage, root):
         used = sorted({m for _, meshes in objects for m, *_ in meshes if m is not None})
         mat_paths, taken = {}, set()
         if used:
@@ -716,13 +716,5 @@ def write_usd_from_obj(src, dst, *, root_name=None, kind="component", scale: flo
                 if mat in mat_paths:
                     UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim())
                     UsdShade.MaterialBindingAPI(mesh.GetPrim()).Bind(mat_paths[mat])
-        stage.GetRootLayer().Save()
-        del stage
-        os.replace(tmp, dst)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    layer = Sdf.Layer.Find(str(dst))
-    if layer:
-        layer.Reload()
-    return layer or Sdf.Layer.FindOrOpen(str(dst))
+
+    return _write_asset(dst, src, root_name, kind, scale, fill)
