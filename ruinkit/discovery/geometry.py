@@ -93,19 +93,24 @@ def fan(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     return np.stack([indices[s], indices[s + k], indices[s + k + 1]], axis=1)
 
 
+def triangle_frames(points: np.ndarray, tris: np.ndarray, up: int):
+    """Per triangle: its corners (m, 3, 3), area, unit normal, the normal's up component and
+    whether it counts as vertical (|up| <= SLOPED)."""
+    t = points[tris]
+    cr = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    two_a = np.linalg.norm(cr, axis=1)
+    n = cr / np.maximum(two_a, 1e-300)[:, None]
+    nu = n[:, up]
+    return t, 0.5 * two_a, n, nu, np.abs(nu) <= SLOPED
+
+
 def summarize(points: np.ndarray, tris: np.ndarray, up: int) -> Geom:
     h0, h1 = [i for i in range(3) if i != up]
     if len(tris) == 0:
         lo = points.min(axis=0) if len(points) else np.zeros(3)
         hi = points.max(axis=0) if len(points) else np.zeros(3)
         return Geom(lo, hi, 0.0, 0.0, 0.0, 0.0, np.zeros(4), np.zeros(0), np.zeros(0))
-    t = points[tris]
-    cr = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    two_a = np.linalg.norm(cr, axis=1)
-    area = 0.5 * two_a
-    n = cr / np.maximum(two_a, 1e-300)[:, None]
-    nu = n[:, up]
-    vert = np.abs(nu) <= SLOPED
+    t, area, n, nu, vert = triangle_frames(points, tris, up)
     side = np.array([area[vert & (n[:, h0] > 0.5)].sum(), area[vert & (n[:, h0] < -0.5)].sum(),
                      area[vert & (n[:, h1] > 0.5)].sum(), area[vert & (n[:, h1] < -0.5)].sum()])
     capm = nu > SLOPED
@@ -138,7 +143,6 @@ class MeshReader:
     def read_many(self, prims) -> None:
         up = self.up
         todo, pts_l, mats, counts, idx = [], [], [], [], []
-        offset = 0
         for prim in prims:
             path = prim.GetPath()
             if path in self.cache:
@@ -211,13 +215,7 @@ class MeshReader:
         owner = np.repeat(np.arange(len(todo)), ntri)
         k = len(todo)
         h0, h1 = [i for i in range(3) if i != up]
-        t = P[tris]
-        cr = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-        two_a = np.linalg.norm(cr, axis=1)
-        area = 0.5 * two_a
-        n = cr / np.maximum(two_a, 1e-300)[:, None]
-        nu = n[:, up]
-        vert = np.abs(nu) <= SLOPED
+        t, area, n, nu, vert = triangle_frames(P, tris, up)
 
         def per_mesh(w):
             return np.bincount(owner, w, minlength=k)
