@@ -35,7 +35,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "samples" / "town"))
 
 import make_town as town  # noqa: E402  (the town's building, tree and prop code)
-from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt  # noqa: E402
+from pxr import Kind, Sdf, Usd, UsdGeom, UsdShade, Vt  # noqa: E402
 
 KENNEY = REPO.parent / "shared" / "assets" / "kenney-city-builder"
 KENNEY_BUILDINGS = ("building-small-a", "building-small-b", "building-small-c", "building-small-d",
@@ -216,17 +216,8 @@ def build_city(out_dir: Path, n_buildings: int, seed: int, kit_share: float = 0.
 
     cx, cy = extent[0] / 2 - STREET / 2, extent[1] / 2 - STREET / 2
     span = max(extent)
-    cam = UsdGeom.Camera.Define(stage, "/City/Camera")
-    cam.AddTransformOp().Set(town._look_at((cx + 0.6 * span, cy - 0.7 * span, 0.5 * span), (cx, cy, 4.0)))
-    cam.CreateFocalLengthAttr(24.0)
-    cam.CreateHorizontalApertureAttr(36.0)
-    cam.CreateVerticalApertureAttr(20.25)
-    cam.CreateClippingRangeAttr(Gf.Vec2f(0.5, 10.0 * span))
-    sun = UsdLux.DistantLight.Define(stage, "/City/Sun")
-    sun.AddRotateXYZOp().Set(Gf.Vec3f(45.0, 0.0, 35.0))
-    sun.CreateIntensityAttr(3.0)
-    sun.CreateAngleAttr(0.53)
-    sun.CreateColorAttr(Gf.Vec3f(1.0, 0.95, 0.86))
+    town.add_camera_and_sun(stage, "/City", (cx + 0.6 * span, cy - 0.7 * span, 0.5 * span), (cx, cy, 4.0),
+                            10.0 * span)
     stage.GetRootLayer().Save()
     for k, v in w.stats.items():
         stats[k] = stats.get(k, 0) + v

@@ -744,6 +744,22 @@ PROPS = [  # name, kind, x, y, rotate_z
 ]
 
 
+def add_camera_and_sun(stage, root: str, eye, target, far: float) -> None:
+    """``root/Camera`` looking from ``eye`` at ``target`` (a 24 mm lens, 16:9) and ``root/Sun``,
+    a warm distant light from the south-east at 45 degrees."""
+    cam = UsdGeom.Camera.Define(stage, f"{root}/Camera")
+    cam.AddTransformOp().Set(_look_at(eye, target))
+    cam.CreateFocalLengthAttr(24.0)
+    cam.CreateHorizontalApertureAttr(36.0)
+    cam.CreateVerticalApertureAttr(20.25)
+    cam.CreateClippingRangeAttr(Gf.Vec2f(0.5, far))
+    sun = UsdLux.DistantLight.Define(stage, f"{root}/Sun")
+    sun.AddRotateXYZOp().Set(Gf.Vec3f(45.0, 0.0, 35.0))
+    sun.CreateIntensityAttr(3.0)
+    sun.CreateAngleAttr(0.53)
+    sun.CreateColorAttr(Gf.Vec3f(1.0, 0.95, 0.86))
+
+
 def _look_at(eye, target, up=(0, 0, 1)) -> Gf.Matrix4d:
     eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
     z = eye - target
@@ -808,17 +824,7 @@ def build_town(out_dir: Path) -> dict:
         for part, (data, mat) in makers[kind]().items():
             w.mesh(f"/Town/Props/{name}/{part}", data, mat)
 
-    cam = UsdGeom.Camera.Define(stage, "/Town/Camera")
-    cam.AddTransformOp().Set(_look_at((52.0, -58.0, 38.0), (2.0, 0.0, 4.0)))
-    cam.CreateFocalLengthAttr(24.0)
-    cam.CreateHorizontalApertureAttr(36.0)
-    cam.CreateVerticalApertureAttr(20.25)
-    cam.CreateClippingRangeAttr(Gf.Vec2f(0.5, 1000.0))
-    sun = UsdLux.DistantLight.Define(stage, "/Town/Sun")
-    sun.AddRotateXYZOp().Set(Gf.Vec3f(45.0, 0.0, 35.0))
-    sun.CreateIntensityAttr(3.0)
-    sun.CreateAngleAttr(0.53)
-    sun.CreateColorAttr(Gf.Vec3f(1.0, 0.95, 0.86))
+    add_camera_and_sun(stage, "/Town", (52.0, -58.0, 38.0), (2.0, 0.0, 4.0), 1000.0)
     stage.GetRootLayer().Save()
 
     for k, v in w.stats.items():
