@@ -40,6 +40,7 @@ from ruinkit import layers as L
 from ruinkit import params as P
 from ruinkit import blocks as B
 from ruinkit import registry
+from ruinkit.constant_samples import fold_constant_samples
 from ruinkit.errors import RuinkitError
 from ruinkit.executors import Mapper, UnitRecord, make_executor
 from ruinkit.processor import Context, Processor
@@ -68,6 +69,7 @@ class StepRecord:
     kept: bool = False  # True when an earlier run's layer was kept (--only/--skip)
     units: list[UnitRecord] = field(default_factory=list)  # ctx.map's units of work
     map_seconds: float = 0.0  # of ``seconds``, the wall time spent waiting on ctx.map
+    folded: int = 0  # attributes whose never-changing samples became a default
 
 
 @dataclass
@@ -479,6 +481,7 @@ def apply(
             step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb(),
                               units=mapper.records[done_before:], map_seconds=mapper.map_seconds - map_before)
             for extra_name, lyr, in [(None, layer)] + sorted(extra.items()):
+                step.folded += len(fold_constant_samples(lyr))
                 _check_finite(lyr, name)
                 path = _layer_file(out_path, name, extra_name, layer_format)
                 written.append((lyr, path))
@@ -729,7 +732,7 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
                    "distance": result.blocks.distance if result.blocks is not None else None},
         "steps": [{"processor": s.processor, "files": s.files, "kept": s.kept,
                    "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1),
-                   "map_seconds": round(s.map_seconds, 4),
+                   "map_seconds": round(s.map_seconds, 4), "folded": s.folded,
                    "units": [u.to_json() for u in s.units]}
                   for s in result.steps],
         "notes": result.notes,
