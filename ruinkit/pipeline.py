@@ -40,6 +40,7 @@ from ruinkit import layers as L
 from ruinkit import params as P
 from ruinkit import blocks as B
 from ruinkit import registry
+from ruinkit.asset_info import mark_new_prims
 from ruinkit.constant_samples import fold_constant_samples
 from ruinkit.errors import RuinkitError
 from ruinkit.executors import Mapper, UnitRecord, make_executor
@@ -480,6 +481,8 @@ def apply(
                 raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
             step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb(),
                               units=mapper.records[done_before:], map_seconds=mapper.map_seconds - map_before)
+            with Sdf.ChangeBlock():
+                mark_new_prims(stage, [layer] + [lyr for _, lyr in sorted(extra.items())], name, cls.version)
             for extra_name, lyr, in [(None, layer)] + sorted(extra.items()):
                 step.folded += len(fold_constant_samples(lyr))
                 _check_finite(lyr, name)

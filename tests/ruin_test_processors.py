@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from pxr import Sdf
+from pxr import Sdf, Vt
 
 from ruinkit import Param, Processor
 from ruinkit.processor import Vec3
@@ -150,3 +150,54 @@ class DieOnce(Processor):
                 if path is not None:
                     spec = Sdf.CreatePrimInLayer(ctx.layer, path)
                     Sdf.AttributeSpec(spec, "ruin:test:visited", Sdf.ValueTypeNames.Bool).default = True
+
+
+class Wreck(Processor):
+    """Makes what real processors make, per building, to test the core's output structure:
+    new prims under each building (a moving piece bound to a material of the building's own,
+    joints in a physics sublayer), a part hidden (``active = false``, which the base never
+    authors), an override of a value the base authors (the roof's points), a relationship
+    that leaves the building (to a site prim), and a site-level prim."""
+
+    name = "wreck"
+    version = "1"
+    params = (Param("drop", float, 1.0, "How far the piece falls.", min=0, max=100),)
+
+    def run(self, ctx):
+        layer, t0, t1 = ctx.layer, ctx.timeline.start, ctx.timeline.end
+        phys = ctx.sublayer("physics")
+        with Sdf.ChangeBlock():
+            for i, b in enumerate(ctx.scene.buildings):
+                mat = Sdf.CreatePrimInLayer(layer, f"{b.path}/RuinMaterials/Dust")
+                mat.specifier, mat.typeName = Sdf.SpecifierDef, "Material"
+                Sdf.CreatePrimInLayer(layer, f"{b.path}/RuinMaterials").specifier = Sdf.SpecifierDef
+                debris = Sdf.CreatePrimInLayer(layer, f"{b.path}/Debris")
+                debris.specifier, debris.typeName = Sdf.SpecifierDef, "Xform"
+                piece = Sdf.PrimSpec(debris, "Piece", Sdf.SpecifierDef, "Mesh")
+                pts = Sdf.AttributeSpec(piece, "points", Sdf.ValueTypeNames.Point3fArray)
+                for k, t in enumerate((t0, (t0 + t1) / 2, t1)):
+                    z = 3.0 - ctx.params["drop"] * k / 2 - 0.1 * i
+                    layer.SetTimeSample(pts.path, t, Vt.Vec3fArray([(0, 0, z), (1, 0, z), (1, 1, z)]))
+                Sdf.AttributeSpec(piece, "faceVertexCounts", Sdf.ValueTypeNames.IntArray).default = [3]
+                Sdf.AttributeSpec(piece, "faceVertexIndices", Sdf.ValueTypeNames.IntArray).default = [0, 1, 2]
+                color = Sdf.AttributeSpec(piece, "primvars:displayColor", Sdf.ValueTypeNames.Color3fArray)
+                layer.SetTimeSample(color.path, t0, Vt.Vec3fArray([(0.5, 0.5, 0.5)]))  # never changes: folded
+                layer.SetTimeSample(color.path, t1, Vt.Vec3fArray([(0.5, 0.5, 0.5)]))
+                rel = Sdf.RelationshipSpec(piece, "material:binding")
+                rel.targetPathList.Prepend(Sdf.Path(f"{b.path}/RuinMaterials/Dust"))
+                piece.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=["MaterialBindingAPI"]))
+                leak = Sdf.RelationshipSpec(debris, "ruin:test:site")
+                leak.targetPathList.Prepend(Sdf.Path("/World/Bench"))
+                door = Sdf.CreatePrimInLayer(layer, f"{b.path}/Door")
+                door.SetInfo("active", False)
+                roof = Sdf.CreatePrimInLayer(layer, f"{b.path}/Roof")
+                roof_pts = Sdf.AttributeSpec(roof, "points", Sdf.ValueTypeNames.Point3fArray)
+                base_pts = ctx.stage.GetPrimAtPath(f"{b.path}/Roof").GetAttribute("points").Get()
+                roof_pts.default = [(p[0], p[1], p[2] - 0.5) for p in base_pts]
+                joint = Sdf.CreatePrimInLayer(phys, f"{b.path}/Debris/Joints/J0")
+                joint.specifier, joint.typeName = Sdf.SpecifierDef, "PhysicsFixedJoint"
+                Sdf.CreatePrimInLayer(phys, f"{b.path}/Debris/Joints").specifier = Sdf.SpecifierDef
+                body = Sdf.RelationshipSpec(joint, "physics:body0")
+                body.targetPathList.Prepend(Sdf.Path(f"{b.path}/Debris/Piece"))
+            site = Sdf.CreatePrimInLayer(layer, "/World/RuinVegetation")
+            site.specifier, site.typeName = Sdf.SpecifierDef, "Xform"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from pxr import Sdf, Usd
+from pxr import Sdf, Usd, Vt
 
 import ruinkit
 from ruinkit.constant_samples import fold_constant_samples
@@ -40,7 +40,7 @@ def _layers():
     _attr(mid, "/W", "d", samples={0.0: 5.0, 20.0: 5.0})
     _attr(top, "/W", "d", default=3.0)                                          # a stronger default wins
     _attr(mid, "/W", "pts", Sdf.ValueTypeNames.Float3Array,
-          samples={0.0: [(1, 2, 3)], 10.0: [(1, 2, 3)]})                        # arrays too
+          samples={0.0: Vt.Vec3fArray([(1, 2, 3)]), 10.0: Vt.Vec3fArray([(1, 2, 3)])})                        # arrays too
     _attr(mid, "/W", "blocked", samples={0.0: Sdf.ValueBlock(), 10.0: Sdf.ValueBlock()})
     _attr(base, "/W", "blocked", default=4.0)
     return base, mid, top

@@ -184,7 +184,7 @@ def build_city(out_dir: Path, n_buildings: int, seed: int, kit_share: float = 0.
         w.bind(sub.GetPrim(), mat)
     UsdGeom.Subset.SetFamilyType(gm, UsdShade.Tokens.materialBind, UsdGeom.Tokens.nonOverlapping)
 
-    UsdGeom.Scope.Define(stage, "/City/Buildings")  # no kind: see make_town.BUILDINGS_SCOPE_KIND
+    Usd.ModelAPI(UsdGeom.Scope.Define(stage, "/City/Buildings").GetPrim()).SetKind(town.BUILDINGS_SCOPE_KIND)
     for spec, kit in placed:
         b = town.xform(stage, f"/City/Buildings/{spec.name}", translate=(*spec.position, 0.0),
                        rotate_z=spec.rotate_z)

@@ -651,11 +651,10 @@ def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict, ext: str = ".usd
 # each with 2 m pavements; grass elsewhere. The ground spans [-35, 35]^2.
 GROUND_HALF = 35.0
 
-# /Town/Buildings is a plain Scope without kind: ruinkit.scene's name heuristic takes any model
-# (kind group included) or Xform whose name holds "building" for a building, and would swallow
-# all nine. Scopes are not Xformable, so /Town/Trees and /Town/Props can carry kind group.
-# Set this to Kind.Tokens.group once discovery prefers the RuinDestructibleAPI on the children.
-BUILDINGS_SCOPE_KIND = None
+# /Town/Buildings is a group (a Scope: not Xformable), so the model hierarchy runs unbroken from
+# the /Town assembly to each building component (USD's and NVIDIA's KindChecker). Discovery
+# takes the children for buildings by their RuinDestructibleAPI, not the group by its name.
+BUILDINGS_SCOPE_KIND = Kind.Tokens.group
 STREET_HALF, WALK = 3.0, 2.0
 
 
