@@ -40,6 +40,7 @@ from ruinkit import layers as L
 from ruinkit import params as P
 from ruinkit import blocks as B
 from ruinkit import registry
+from ruinkit import shards as S
 from ruinkit.asset_info import mark_new_prims
 from ruinkit.constant_samples import fold_constant_samples
 from ruinkit.errors import RuinkitError
@@ -71,6 +72,7 @@ class StepRecord:
     units: list[UnitRecord] = field(default_factory=list)  # ctx.map's units of work
     map_seconds: float = 0.0  # of ``seconds``, the wall time spent waiting on ctx.map
     folded: int = 0  # attributes whose never-changing samples became a default
+    shards: list[str] = field(default_factory=list)  # shard files (relative to the output's folder)
 
 
 @dataclass
@@ -83,6 +85,8 @@ class RunResult:
     notes: list[str] = field(default_factory=list)  # what ruinkit changed of the request, and why
     blocks: B.Blocks | None = None
     executor: dict = field(default_factory=dict)
+    shards: str = "none"  # "block": per-building content in per-block payload shards
+    leaks: list[str] = field(default_factory=list)  # relationships leaving their building, kept local
 
     @property
     def failed(self) -> list[UnitRecord]:
@@ -332,6 +336,7 @@ def apply(
     local_cluster: int | None = None,
     retries: int = 2,
     block_distance: float = B.DEFAULT_DISTANCE_M,
+    shards: str = "auto",
     dry_run: bool = False,
     layer_format: str = "usdc",
     progress: ProgressCallback | None = None,
@@ -349,6 +354,9 @@ def apply(
     (``scheduler`` address or a ``local_cluster`` of N workers), see :mod:`ruinkit.executors`;
     ``block_distance`` (metres) groups buildings into blocks, its units of work
     (:mod:`ruinkit.blocks`). Units that keep failing are listed in ``RunResult.failed``.
+    ``shards`` (``"block"``, ``"none"``, or ``"auto"``: block above
+    :data:`ruinkit.shards.AUTO_MIN_BUILDINGS` buildings) moves each building's content into
+    per-block files composed by payloads (:mod:`ruinkit.shards`).
     """
     t_start = time.perf_counter()
     timeline = timeline or Timeline()
@@ -365,6 +373,7 @@ def apply(
     only, skip = list(only), list(skip)
     if not isinstance(block_distance, (int, float)) or not block_distance >= 0:
         raise RuinkitError(f"--block-distance must be a number of metres >= 0, not {block_distance!r}")
+    S.resolve_mode(shards, 0)  # a bad value is refused before any work
     work = make_executor(executor, jobs=jobs, scheduler=scheduler, local_cluster=local_cluster, retries=retries)
     selected = _select(available, only, skip)
     resolved = P.resolve(available, settings or {})
@@ -415,6 +424,7 @@ def apply(
     info = discover(stage_base, include=include, exclude=exclude)
     _check_geometry(stage_base, info, fracturing="fracture" in selected)
     blocks = B.compute(stage_base, info, block_distance)
+    shard_mode = S.resolve_mode(shards, len(info.buildings))
 
     root = Sdf.Layer.CreateAnonymous("ruin-root.usda")
     root.subLayerPaths = [base_layer.identifier]
@@ -425,7 +435,9 @@ def apply(
     for lyr in locked:
         lyr.SetPermissionToEdit(False)
     mapper = Mapper(work, blocks)
-    result = RunResult(out=out_path, scene=info, notes=notes, blocks=blocks, executor=work.describe())
+    result = RunResult(out=out_path, scene=info, notes=notes, blocks=blocks, executor=work.describe(),
+                       shards=shard_mode)
+    kept_layers: dict[str, list[Sdf.Layer]] = {}
     staging = None
     if not dry_run:
         staging = _hidden_dir(out_path, "new")
@@ -442,6 +454,8 @@ def apply(
                 files = kept[name]
                 for f in reversed(files):  # main layer strongest
                     lyr = Sdf.Layer.OpenAsAnonymous(str(f))
+                    _anchor_asset_paths(lyr, f.parent)  # its shards' payloads resolve from its folder
+                    kept_layers.setdefault(name, []).insert(0, lyr)
                     root.subLayerPaths = [lyr.identifier] + list(root.subLayerPaths)
                 result.steps.append(StepRecord(name, [L.relative_path(layers_dir(out_path) / f.name, out_path.parent)
                                                       for f in files], kept=True))
@@ -492,6 +506,9 @@ def apply(
             result.steps.append(step)
         if dry_run:
             return result
+        if shard_mode == "block":
+            written = _shard(written, result, stage, stage_base, root, blocks, info, kept_layers, timeline, out_path,
+                             layer_format)
         result.seconds = time.perf_counter() - t_start
         result.executor = work.describe()
         _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging,
@@ -506,6 +523,57 @@ def apply(
 
 
 _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.ENAMETOOLONG, errno.EACCES, errno.EROFS}
+
+
+def _anchor_asset_paths(layer: Sdf.Layer, folder: Path) -> None:
+    """Relative asset paths of an anonymous copy of a layer file, made absolute from its folder."""
+    from pxr import UsdUtils
+
+    def anchor(asset: str) -> str:
+        if asset.startswith(("./", "../")):
+            return str((folder / asset).resolve())
+        return asset
+
+    UsdUtils.ModifyAssetPaths(layer, anchor)
+
+
+def _shard(written, result: RunResult, stage: Usd.Stage, stage_base: Usd.Stage, root: Sdf.Layer, blocks, info,
+           kept_layers, timeline: Timeline, out: Path, fmt: str):
+    """Split every written layer into itself (what must stay) and per-block shard files, weakest
+    layer first (a layer's local part is what the stronger ones must not undercut)."""
+    buildings = [b.path for b in info.buildings]
+    instanced = {b for b in buildings if stage.GetPrimAtPath(b).IsInstance()}
+    root.subLayerPaths = list(root.subLayerPaths)[-1:]  # the stage stops following the layers we cut
+    held = S.Held(stage_base)
+    by_layer = dict((id(lyr), path) for lyr, path in written)
+    step_layers: dict[str, list[Sdf.Layer]] = {}
+    for lyr, path in written:
+        step_layers.setdefault(path.name.split(".")[0], []).append(lyr)
+    out_written = list(written)
+    for step in result.steps:  # weakest first
+        if step.kept:
+            held.weaker.extend(reversed(kept_layers.get(step.processor, [])))
+            continue
+        for lyr in reversed(step_layers.get(step.processor, [])):  # extras are weaker than the main layer
+            path = by_layer[id(lyr)]
+            stem = path.name[: -len(path.suffix)]
+            record = L.layer_record(lyr)
+
+            def new_shard(block: str, record=record, stem=stem) -> Sdf.Layer:
+                return L.new_layer(timeline, {**record, "shardOf": stem, "block": block}, "." + fmt)
+
+            split = S.split_layer(lyr, held, blocks, [b for b in buildings if b not in instanced], stage,
+                                  new_shard, lambda block, stem=stem: f"./{stem}/{block}.{fmt}")
+            for block, shard in sorted(split.shards.items()):
+                shard_path = layers_dir(out) / stem / f"{block}.{fmt}"
+                out_written.append((shard, shard_path))
+                step.shards.append(L.relative_path(shard_path, out.parent))
+            result.leaks.extend(split.leaks)
+            held.weaker.append(lyr)
+    if result.leaks:
+        result.notes.append(f"{len(result.leaks)} relationship(s) point outside their building and stay in the "
+                            f"processor layer, not its shard (first: {result.leaks[0]})")
+    return out_written
 
 
 def _cpu_count() -> int:
@@ -735,9 +803,11 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
                    "distance": result.blocks.distance if result.blocks is not None else None},
         "steps": [{"processor": s.processor, "files": s.files, "kept": s.kept,
                    "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1),
-                   "map_seconds": round(s.map_seconds, 4), "folded": s.folded,
+                   "map_seconds": round(s.map_seconds, 4), "folded": s.folded, "shards": s.shards,
                    "units": [u.to_json() for u in s.units]}
                   for s in result.steps],
+        "shards": result.shards,
+        "leaks": result.leaks,
         "notes": result.notes,
         "failed": [u.to_json() for u in result.failed],
     }
@@ -755,6 +825,9 @@ def _link_kept(current: Path, staging: Path, rerun: list[str]) -> None:
             first = rel.parts[0]
             if len(rel.parts) == 1 and first.split(".")[0] in rerun and first.endswith(LAYER_FORMATS):
                 continue  # a layer of a processor this run re-made (or dropped)
+            if (len(rel.parts) == 2 and first.split(".")[0] in rerun and rel.name.startswith("block_")
+                    and rel.name.endswith(LAYER_FORMATS)):
+                continue  # the shards of such a layer (OUT_layers/<layer>/<block>.usdc)
             target = staging / rel
             if not target.exists():
                 target.parent.mkdir(parents=True, exist_ok=True)

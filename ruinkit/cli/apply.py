@@ -50,6 +50,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="times a failed unit of work is retried before it is given up (default 2)")
     p.add_argument("--block-distance", type=float, metavar="M",
                    help="buildings closer than this (metres) form one block, one unit of work and one physics world (default 8)")
+    p.add_argument("--shards", choices=("auto", "block", "none"),
+                   help="each building's content in per-block files composed by payloads, so a viewer can open "
+                        "the ruin unloaded: block, none, or auto (default: block above 24 buildings)")
     p.add_argument("--layer-format", choices=("usdc", "usda"), default="usdc",
                    help="file format of the processor layers (default usdc)")
     p.add_argument("-n", "--dry-run", action="store_true",
@@ -101,6 +104,7 @@ def run(args, term) -> int:
         local_cluster=pick("local_cluster", None),
         retries=int(pick("retries", 2)),
         block_distance=float(pick("block_distance", DEFAULT_DISTANCE_M)),
+        shards=pick("shards", "auto"),
         dry_run=args.dry_run,
         layer_format=args.layer_format,
         progress=term.progress,

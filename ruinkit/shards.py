@@ -1,0 +1,216 @@
+"""Payload shards: each processor layer's per-building content moved into one file per block.
+
+A city's processor layer holds every fragment, plant and heap of every building. With shards
+(``--shards block``), what belongs to building ``B`` moves to ``OUT_layers/<layer>/<block>.usdc``
+(one file per block of :mod:`ruinkit.blocks`, the building at its own path there), and the
+processor layer keeps an ``over B`` with a **payload** to it. A viewer opens the ruin unloaded
+(``Usd.Stage.Open(path, load=Usd.Stage.LoadNone)``) and loads the buildings or blocks it looks
+at (``stage.LoadAndUnload(block.buildings, [])``).
+
+Payloads are weaker than everything in the layer stack and than the base's references
+(LIVRPS), so only opinions that nothing weaker holds may move; the rest stays in the processor
+layer, where it was, at the strength it had:
+
+* a new prim (one neither the base nor a weaker processor layer has) moves with its type;
+* a field of a prim (``active``, ``kind``, ``apiSchemas``...) moves unless the base or a
+  weaker layer's local part authors that field on that prim (fracture's ``instanceable =
+  false`` stays; its ``active = false`` on a broken part moves, so an unloaded building looks
+  intact);
+* a property moves unless the base or a weaker layer's local part has it (moss's override of
+  an authored material input stays);
+* composition arcs (references, payloads, inherits, specializes, variants) always stay;
+* a relationship or connection whose targets leave the building stays (a payload cannot
+  target outside its prim) and is **reported**: the layout rule is that a building's content
+  points only inside the building.
+
+Between processor layers the payloads keep their order: a stronger sublayer's payload comes
+first in the composed list, so a later processor's moved opinion still beats an earlier one's.
+Instanced buildings are left whole (a payload would change their prototype).
+
+Shards are written field by field in sorted order, prims in the layer's own order, so the same
+layer gives the same bytes; the composed result is that of the unsharded layer (tested per
+prim, at every authored time).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+from pxr import Sdf, Usd
+
+from ruinkit.blocks import Blocks
+
+SHARD_MODES = ("auto", "block", "none")
+#: ``auto`` shards scenes with more buildings than this; smaller ones keep one file per layer.
+AUTO_MIN_BUILDINGS = 24
+
+_ARC_FIELDS = {"references", "payload", "inheritPaths", "specializes", "variantSetNames",
+               "variantSelection"}
+_LIST_OPS = ("explicitItems", "prependedItems", "appendedItems", "deletedItems", "orderedItems")
+
+
+def resolve_mode(mode: str, n_buildings: int) -> str:
+    if mode not in SHARD_MODES:
+        from ruinkit.errors import RuinkitError
+
+        raise RuinkitError(f"--shards must be one of {', '.join(SHARD_MODES)}, not {mode!r}")
+    if mode == "auto":
+        return "block" if n_buildings > AUTO_MIN_BUILDINGS else "none"
+    return mode
+
+
+@dataclass
+class Split:
+    """What :func:`split_layer` did to one layer."""
+
+    shards: dict[str, Sdf.Layer] = field(default_factory=dict)  # block name -> shard layer
+    leaks: list[str] = field(default_factory=list)  # "PROPERTY -> TARGET" kept local
+
+
+class Held:
+    """Which opinions are held by something weaker than a processor layer's payloads: the base
+    scene (composed, references included) and the local part of the weaker processor layers."""
+
+    def __init__(self, base: Usd.Stage):
+        self.base = base
+        self.weaker: list[Sdf.Layer] = []
+        self._stacks: dict[Sdf.Path, list] = {}
+
+    def _stack(self, path: Sdf.Path) -> list:
+        stack = self._stacks.get(path)
+        if stack is None:
+            prim = self.base.GetPrimAtPath(path)
+            stack = list(prim.GetPrimStack()) if prim else []
+            self._stacks[path] = stack
+        return stack
+
+    def prim(self, path: Sdf.Path) -> bool:
+        if self._stack(path):
+            return True
+        return any((s := lyr.GetPrimAtPath(path)) is not None and s.specifier != Sdf.SpecifierOver
+                   for lyr in self.weaker)
+
+    def field(self, path: Sdf.Path, key: str) -> bool:
+        if any(s.HasInfo(key) for s in self._stack(path)):
+            return True
+        return any((s := lyr.GetPrimAtPath(path)) is not None and s.HasInfo(key) for lyr in self.weaker)
+
+    def prop(self, path: Sdf.Path, name: str) -> bool:
+        if any(s.layer.GetPropertyAtPath(s.path.AppendProperty(name)) for s in self._stack(path)):
+            return True
+        prop_path = path.AppendProperty(name)
+        return any(lyr.GetPropertyAtPath(prop_path) for lyr in self.weaker)
+
+
+def split_layer(layer: Sdf.Layer, held: Held, blocks: Blocks, buildings: Sequence[str], stage: Usd.Stage,
+                new_shard, shard_asset) -> Split:
+    """Move ``layer``'s per-building content into shards (in place: ``layer`` keeps the rest
+    and gains one payload per building). ``new_shard(block_name)`` makes an empty shard layer;
+    ``shard_asset(block_name)`` is the payload's asset path from ``layer``."""
+    out = Split()
+    with Sdf.ChangeBlock():
+        for b in buildings:
+            path = Sdf.Path(b)
+            spec = layer.GetPrimAtPath(path)
+            blk = blocks.of(b)
+            if spec is None or blk is None or stage.GetPrimAtPath(path).IsInstance():
+                continue
+            shard = out.shards.get(blk.name)
+            if shard is None:
+                shard = out.shards[blk.name] = new_shard(blk.name)
+            _move(layer, spec, shard, path, held, out.leaks)
+            if shard.GetPrimAtPath(path) is not None:  # something moved
+                spec = Sdf.CreatePrimInLayer(layer, path)
+                spec.payloadList.Prepend(Sdf.Payload(shard_asset(blk.name), path))
+        for name in [n for n, s in out.shards.items() if not s.rootPrims]:
+            del out.shards[name]
+    return out
+
+
+def _move(layer: Sdf.Layer, spec: Sdf.PrimSpec, shard: Sdf.Layer, root: Sdf.Path, held: Held,
+          leaks: list[str]) -> None:
+    """Move what may move of ``spec`` and its subtree into ``shard``; prune what is left empty."""
+    path = spec.path
+    if spec.HasInfo("variantSetNames") or len(spec.variantSets):
+        return  # variants stay whole where they are
+    new = not held.prim(path)
+    dst = None
+
+    def target() -> Sdf.PrimSpec:
+        nonlocal dst
+        if dst is None:
+            dst = Sdf.CreatePrimInLayer(shard, path)
+        return dst
+
+    if new and spec.specifier != Sdf.SpecifierOver:
+        target().specifier = spec.specifier
+        spec.specifier = Sdf.SpecifierOver
+    if new and spec.HasInfo("typeName"):
+        target().typeName = spec.typeName
+        spec.ClearInfo("typeName")
+    for key in sorted(spec.ListInfoKeys()):
+        if key in _ARC_FIELDS or key in ("specifier", "typeName") or held.field(path, key):
+            continue
+        target().SetInfo(key, spec.GetInfo(key))
+        spec.ClearInfo(key)
+    for prop in list(spec.properties):
+        if held.prop(path, prop.name):
+            continue
+        outside = _targets_outside(prop, root)
+        if outside:
+            leaks.extend(f"{prop.path} -> {t}" for t in outside)
+            continue
+        _copy_property(prop, target(), layer, shard)
+        spec.RemoveProperty(prop)
+    for child in list(spec.nameChildren):
+        _move(layer, child, shard, root, held, leaks)
+        if _empty(child):
+            del spec.nameChildren[child.name]
+
+
+def _empty(spec: Sdf.PrimSpec) -> bool:
+    return (spec.specifier == Sdf.SpecifierOver and not spec.properties and not spec.nameChildren
+            and not [k for k in spec.ListInfoKeys() if k != "specifier"])
+
+
+def _path_lists(prop: Sdf.PropertySpec):
+    if isinstance(prop, Sdf.RelationshipSpec):
+        return [("targetPathList", prop.targetPathList)]
+    return [("connectionPathList", prop.connectionPathList)]
+
+
+def _targets_outside(prop: Sdf.PropertySpec, root: Sdf.Path) -> list[str]:
+    out = []
+    for _, lst in _path_lists(prop):
+        for op in _LIST_OPS:
+            for p in getattr(lst, op):
+                absolute = p.MakeAbsolutePath(prop.path.GetPrimPath())
+                if not absolute.HasPrefix(root):
+                    out.append(str(absolute))
+    return out
+
+
+def _copy_property(src: Sdf.PropertySpec, prim: Sdf.PrimSpec, src_layer: Sdf.Layer, dst_layer: Sdf.Layer) -> None:
+    """Copy one property spec field by field, in sorted order (byte-identical output)."""
+    if isinstance(src, Sdf.RelationshipSpec):
+        dst = Sdf.RelationshipSpec(prim, src.name, src.custom, src.variability)
+        skip = {"custom", "variability", "targetPaths"}
+    else:
+        dst = Sdf.AttributeSpec(prim, src.name, src.typeName, src.variability, src.custom)
+        skip = {"custom", "variability", "typeName", "timeSamples", "connectionPaths"}
+    for key in sorted(src.ListInfoKeys()):
+        if key not in skip:
+            dst.SetInfo(key, src.GetInfo(key))
+    for attr_name, lst in _path_lists(src):
+        out = getattr(dst, attr_name)
+        if lst.isExplicit:
+            out.explicitItems = list(lst.explicitItems)
+        else:
+            for op in ("prependedItems", "appendedItems", "deletedItems", "orderedItems"):
+                items = list(getattr(lst, op))
+                if items:
+                    setattr(out, op, items)
+    if isinstance(src, Sdf.AttributeSpec):
+        for t in src_layer.ListTimeSamplesForPath(src.path):
+            dst_layer.SetTimeSample(dst.path, t, src_layer.QueryTimeSample(src.path, t))

@@ -1,0 +1,159 @@
+"""Payload shards: per-building content in per-block files, the composed ruin unchanged."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pxr import Sdf, Usd, UsdGeom
+
+import ruinkit
+from ruinkit.pipeline import layers_dir, run_record_path
+
+from conftest import write_small_town
+from ruin_test_processors import Lift, Wreck
+
+PROCS = {"wreck": Wreck, "lift": Lift}
+
+
+def composed(stage: Usd.Stage) -> dict:
+    """Every prim's type, active state, kind, relationship targets and attribute values at the
+    default time and every authored sample time: what a viewer or a pipeline reads."""
+    out = {}
+    for prim in stage.TraverseAll():
+        key = str(prim.GetPath())
+        out[key] = ("prim", prim.GetTypeName(), prim.IsActive(), Usd.ModelAPI(prim).GetKind(), prim.IsDefined())
+        for prop in prim.GetProperties():
+            pk = str(prop.GetPath())
+            if isinstance(prop, Usd.Relationship):
+                out[pk] = ("rel", tuple(prop.GetTargets()))
+                continue
+            times = prop.GetTimeSamples()
+            out[pk] = ("attr", prop.Get(), tuple(times), tuple(_plain(prop.Get(t)) for t in times))
+    return {k: _plain(v) for k, v in out.items()}
+
+
+def _plain(v):
+    if isinstance(v, tuple):
+        return tuple(_plain(x) for x in v)
+    try:
+        return tuple(map(tuple, v)) if hasattr(v, "__len__") and len(v) and hasattr(v[0], "__len__") else v
+    except TypeError:
+        return v
+
+
+def _ruin(scene, out, shards, **kw):
+    kw.setdefault("block_distance", 1.0)  # the houses are 3 m apart: one block each
+    return ruinkit.apply(scene, out, processors=PROCS, shards=shards, **kw)
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_sharded_ruin_composes_exactly_as_the_unsharded_one(small_town, tmp_path):
+    flat = tmp_path / "flat" / "town.ruin.usda"
+    sharded = tmp_path / "sharded" / "town.ruin.usda"
+    _ruin(small_town, flat, "none")
+    result = _ruin(small_town, sharded, "block")
+    assert result.shards == "block"
+    a, b = composed(Usd.Stage.Open(str(flat))), composed(Usd.Stage.Open(str(sharded)))
+    assert a.keys() == b.keys()
+    assert a == b
+    assert len(a) > 40
+    files = sorted(p.relative_to(layers_dir(sharded)).as_posix() for p in layers_dir(sharded).rglob("*.usdc"))
+    blocks = [blk.name for blk in result.blocks]
+    assert len(blocks) == 2
+    assert files == sorted(["lift.usdc", "wreck.usdc", "wreck.physics.usdc"]
+                           + [f"{stem}/{blk}.usdc" for stem in ("lift", "wreck", "wreck.physics") for blk in blocks])
+    record = json.loads(run_record_path(sharded).read_text())
+    assert record["shards"] == "block"
+    assert [len(s["shards"]) for s in record["steps"]] == [2, 4]  # lift; wreck + wreck.physics
+
+
+def test_what_moves_and_what_stays(small_town, tmp_path):
+    out = tmp_path / "out" / "town.ruin.usda"
+    result = _ruin(small_town, out, "block")
+    main = Sdf.Layer.FindOrOpen(str(layers_dir(out) / "wreck.usdc"))
+    house = main.GetPrimAtPath("/World/House_0")
+    blk = result.blocks.of("/World/House_0").name
+    assert [p.assetPath for p in house.payloadList.prependedItems] == [f"./wreck/{blk}.usdc"]
+    # the roof's points override a value the base authors: payloads are weaker, so it stays
+    assert main.GetAttributeAtPath("/World/House_0/Roof.points") is not None
+    # the relationship to the site-level bench leaves the building: it stays, and is reported
+    assert main.GetRelationshipAtPath("/World/House_0/Debris.ruin:test:site") is not None
+    assert sorted(result.leaks) == ["/World/House_0/Debris.ruin:test:site -> /World/Bench",
+                                    "/World/House_1/Debris.ruin:test:site -> /World/Bench"]
+    assert any("outside their building" in n for n in result.notes)
+    # site-level content stays in the layer
+    assert main.GetPrimAtPath("/World/RuinVegetation").specifier == Sdf.SpecifierDef
+    # new prims, their values and the door's active = false moved
+    assert main.GetAttributeAtPath("/World/House_0/Debris/Piece.points") is None
+    assert not main.GetPrimAtPath("/World/House_0/Door")
+    shard = Sdf.Layer.FindOrOpen(str(layers_dir(out) / "wreck" / f"{blk}.usdc"))
+    assert shard.GetPrimAtPath("/World/House_0/Door").GetInfo("active") is False
+    assert shard.GetPrimAtPath("/World/House_0/Debris").specifier == Sdf.SpecifierDef
+    assert shard.GetPrimAtPath("/World/House_0/Debris").typeName == "Xform"
+    assert shard.timeCodesPerSecond == main.timeCodesPerSecond  # not retimed as 24 fps
+    assert shard.defaultPrim == "World" and shard.customLayerData["ruinkit"]["block"] == blk
+    # the shard holds only its block's building
+    assert not shard.GetPrimAtPath("/World/House_1")
+
+
+def test_unloaded_the_ruin_shows_the_buildings_intact_and_loads_one_block(small_town, tmp_path):
+    out = tmp_path / "out" / "town.ruin.usda"
+    result = _ruin(small_town, out, "block")
+    stage = Usd.Stage.Open(str(out), load=Usd.Stage.LoadNone)
+    assert not stage.GetPrimAtPath("/World/House_0/Debris").IsDefined()
+    assert stage.GetPrimAtPath("/World/House_0/Door").IsActive()  # intact
+    assert stage.GetPrimAtPath("/World/RuinVegetation").IsDefined()  # site level: no payload
+    blk = result.blocks.of("/World/House_0")
+    stage.LoadAndUnload(list(blk.buildings), [])
+    assert stage.GetPrimAtPath("/World/House_0/Debris/Piece").IsDefined()
+    assert not stage.GetPrimAtPath("/World/House_0/Door").IsActive()
+    assert not stage.GetPrimAtPath("/World/House_1/Debris").IsDefined()  # the other block stays unloaded
+    # its joints (physics sublayer, shard of their own) resolve inside the building
+    joint = stage.GetPrimAtPath("/World/House_0/Debris/Joints/J0")
+    assert joint.GetRelationship("physics:body0").GetTargets() == [Sdf.Path("/World/House_0/Debris/Piece")]
+
+
+def test_shards_are_byte_identical_for_the_same_input_and_mutes_and_retiming_hold(small_town, tmp_path):
+    one, two = tmp_path / "1" / "r.usda", tmp_path / "2" / "r.usda"
+    _ruin(small_town, one, "block", seed=3)
+    _ruin(small_town, two, "block", seed=3)
+    assert _tree(layers_dir(one)) == _tree(layers_dir(two))
+    flat = tmp_path / "flat" / "r.usda"
+    _ruin(small_town, flat, "none", seed=3)
+    # muting a processor layer takes its shards with it; retiming it retimes them
+    for mute in ("wreck.usdc", "lift.usdc"):
+        s1, s2 = Usd.Stage.Open(str(one)), Usd.Stage.Open(str(flat))
+        for st, out in ((s1, one), (s2, flat)):
+            st.MuteLayer(str(layers_dir(out) / mute))
+        assert composed(s1) == composed(s2), mute
+    views = []
+    for out in (one, flat):
+        root = Sdf.Layer.CreateAnonymous("view.usda")
+        root.subLayerPaths = [str(out)]
+        root.subLayerOffsets[0] = Sdf.LayerOffset(offset=12.0, scale=2.0)
+        views.append(composed(Usd.Stage.Open(root)))
+    assert views[0] == views[1]
+
+
+def test_only_rerun_keeps_the_other_layers_shards_and_replaces_its_own(small_town, tmp_path):
+    out = tmp_path / "out" / "r.usda"
+    _ruin(small_town, out, "block")
+    flat = tmp_path / "flat" / "r.usda"
+    _ruin(small_town, flat, "none", settings={"lift": {"height": 3.0}})
+    _ruin(small_town, out, "block", only=["lift"], settings={"lift": {"height": 3.0}})
+    assert composed(Usd.Stage.Open(str(out))) == composed(Usd.Stage.Open(str(flat)))
+    assert (layers_dir(out) / "wreck").is_dir()
+
+
+def test_auto_keeps_small_scenes_in_one_file_per_layer(tmp_path):
+    scene = write_small_town(tmp_path / "scene" / "town.usda", buildings=3)
+    out = tmp_path / "out" / "r.usda"
+    result = _ruin(scene, out, "auto")
+    assert result.shards == "none"
+    assert not [p for p in layers_dir(out).iterdir() if p.is_dir()]
+    stage = Usd.Stage.Open(str(out))
+    assert UsdGeom.Mesh(stage.GetPrimAtPath("/World/House_2/Debris/Piece")).GetPointsAttr().GetTimeSamples()
