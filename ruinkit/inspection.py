@@ -25,6 +25,7 @@ class LayerSummary:
     time_samples: int = 0
     types: Counter = field(default_factory=Counter)
     size_bytes: int = 0
+    shards: int = 0  # per-block payload files of this layer (counted into the figures above)
 
 
 @dataclass
@@ -46,7 +47,8 @@ class RuinSummary:
             out.append(f"  {s.path}: {who}")
             out.append(f"    {s.prims_defined} prims defined ({types or 'none'}), {s.prims_over} overrides, "
                        f"{s.time_sampled_attributes} animated attributes, {s.time_samples} time samples, "
-                       f"{s.size_bytes / 1024:.1f} KiB")
+                       f"{s.size_bytes / 1024:.1f} KiB"
+                       + (f", in {s.shards} block shards" if s.shards else ""))
         return out
 
 
@@ -76,6 +78,22 @@ def summarise_layer(layer: Sdf.Layer, shown_path: str) -> LayerSummary:
     return s
 
 
+def _add_shards(summary: LayerSummary, layer: Sdf.Layer) -> None:
+    """Fold the layer's payload shards (``<layer>/<block>.usdc``, :mod:`ruinkit.shards`) into its summary."""
+    folder = Path(layer.realPath).with_suffix("") if layer.realPath else None
+    if folder is None or not folder.is_dir():
+        return
+    for f in sorted(folder.glob("block_*.usd*")):
+        part = summarise_layer(Sdf.Layer.FindOrOpen(str(f)), str(f))
+        summary.shards += 1
+        summary.size_bytes += part.size_bytes
+        summary.prims_defined += part.prims_defined
+        summary.prims_over += part.prims_over
+        summary.time_sampled_attributes += part.time_sampled_attributes
+        summary.time_samples += part.time_samples
+        summary.types.update(part.types)
+
+
 def inspect_ruin(path: str | Path, contain: bool = False) -> RuinSummary:
     """``contain=True`` opens ``path`` in a child process first (see ruinkit.contain)."""
     root = open_base(path, contain=contain)
@@ -90,6 +108,8 @@ def inspect_ruin(path: str | Path, contain: bool = False) -> RuinSummary:
         lyr = Sdf.Layer.FindOrOpenRelativeToLayer(root, sub)
         if lyr is None:
             raise RuinkitError(f"{path}: sublayer {sub} is missing")
-        layers.append(summarise_layer(lyr, sub))
+        summary = summarise_layer(lyr, sub)
+        _add_shards(summary, lyr)
+        layers.append(summary)
     return RuinSummary(str(path), stage.GetStartTimeCode(), stage.GetEndTimeCode(),
                        stage.GetTimeCodesPerSecond(), years, layers)

@@ -65,12 +65,14 @@ def cluster():
 @pytest.fixture(scope="module")
 def local_run(city, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("local") / "r.usda"
-    ruinkit.apply(city, out, only=["fracture", "collapse"], settings=SETTINGS, seed=4)
+    ruinkit.apply(city, out, only=["fracture", "collapse"], settings=SETTINGS, seed=4, shards="block")
     return out
 
 
 def _layers(out: Path) -> dict[str, bytes]:
-    return {f.name: f.read_bytes() for f in sorted(layers_dir(out).iterdir()) if f.is_file()}
+    """Every file of the layers folder: the processor layers and their per-block shards."""
+    return {f.relative_to(layers_dir(out)).as_posix(): f.read_bytes()
+            for f in sorted(layers_dir(out).rglob("*")) if f.is_file()}
 
 
 def _values(out: Path) -> dict:
@@ -88,9 +90,11 @@ def _values(out: Path) -> dict:
 def test_dask_cluster_gives_the_local_ruin(city, cluster, local_run, tmp_path):
     out = tmp_path / "r.usda"
     result = ruinkit.apply(city, out, only=["fracture", "collapse"], settings=SETTINGS, seed=4,
-                           executor="dask", scheduler=cluster.scheduler_address)
+                           executor="dask", scheduler=cluster.scheduler_address, shards="block")
     assert not result.failed
-    assert _layers(out) == _layers(local_run)  # byte-identical layers
+    layers = _layers(out)
+    assert sum(f.startswith("fracture/block_") for f in layers) == len(result.blocks)  # one shard per block
+    assert layers == _layers(local_run)  # byte-identical layers and shards
     a, b = _values(out), _values(local_run)
     assert len(a) > 3000 and a == b  # and the same composed values, prim by prim
     record = json.loads(run_record_path(out).read_text())
@@ -99,6 +103,16 @@ def test_dask_cluster_gives_the_local_ruin(city, cluster, local_run, tmp_path):
         assert len(step["units"]) == record["blocks"]["count"] == len(result.blocks) > 1
         assert all(u["worker"].split("@")[1].startswith("tcp://") and u["seconds"] > 0 for u in step["units"])
     assert len({u["worker"] for s in record["steps"] for u in s["units"]}) == 2  # both workers took work
+
+
+def test_the_sharded_city_composes_as_the_unsharded_one(city, local_run, tmp_path):
+    flat = tmp_path / "r.usda"
+    ruinkit.apply(city, flat, only=["fracture", "collapse"], settings=SETTINGS, seed=4, shards="none")
+    assert not [p for p in layers_dir(flat).iterdir() if p.is_dir()]
+    a, b = _values(flat), _values(local_run)
+    assert len(a) > 3000 and a == b
+    unloaded = Usd.Stage.Open(str(local_run), load=Usd.Stage.LoadNone)
+    assert len(list(unloaded.Traverse())) < len(list(Usd.Stage.Open(str(flat)).Traverse())) / 4
 
 
 def test_a_worker_killed_mid_run_loses_nothing(city, cluster, local_run, tmp_path):
@@ -121,13 +135,15 @@ def test_a_worker_killed_mid_run_loses_nothing(city, cluster, local_run, tmp_pat
     out = tmp_path / "r.usda"
     try:
         result = ruinkit.apply(city, out, only=["fracture"], settings=SETTINGS, seed=4, executor="dask",
-                               scheduler=cluster.scheduler_address)
+                               scheduler=cluster.scheduler_address, shards="block")
     finally:
         killer.join()
         client.close()
     assert killed, "no worker was busy with a fracture unit to kill"
     assert not result.failed
-    assert (layers_dir(out) / "fracture.usdc").read_bytes() == (layers_dir(local_run) / "fracture.usdc").read_bytes()
+    mine, local = _layers(out), _layers(local_run)
+    assert {f: b for f, b in mine.items() if f.startswith("fracture")} == \
+        {f: b for f, b in local.items() if f.startswith("fracture")}
     # (the nanny starts a replacement; on a loaded box that can take minutes, and the next
     # test does not need it, so it is not waited for)
 

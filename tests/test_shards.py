@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 from pxr import Sdf, Usd, UsdGeom
 
 import ruinkit
@@ -157,3 +158,45 @@ def test_auto_keeps_small_scenes_in_one_file_per_layer(tmp_path):
     assert not [p for p in layers_dir(out).iterdir() if p.is_dir()]
     stage = Usd.Stage.Open(str(out))
     assert UsdGeom.Mesh(stage.GetPrimAtPath("/World/House_2/Debris/Piece")).GetPointsAttr().GetTimeSamples()
+
+
+def test_inspect_validate_package_export_and_render_read_the_shards(small_town, tmp_path):
+    from ruinkit.inspection import inspect_ruin
+    from ruinkit.package import package
+    from ruinkit.preview.export import export, scene_meshes
+    from ruinkit.preview.frames import open_ruin
+    from ruinkit.validation import validate_stage
+
+    flat, sharded = tmp_path / "flat" / "r.usda", tmp_path / "sharded" / "r.usda"
+    _ruin(small_town, flat, "none")
+    _ruin(small_town, sharded, "block")
+    # inspect counts what the shards hold under their layer
+    a, b = inspect_ruin(flat).layers, inspect_ruin(sharded).layers
+    for x, y in zip(a, b):
+        assert (x.path, x.prims_defined, x.time_sampled_attributes, x.time_samples, x.types) == \
+            (y.path, y.prims_defined, y.time_sampled_attributes, y.time_samples, y.types)
+    assert [y.shards for y in b] == [2, 2, 2, 0]
+    assert sorted(map(str, validate_stage(Usd.Stage.Open(str(flat))))) == \
+        sorted(map(str, validate_stage(Usd.Stage.Open(str(sharded)))))
+    want = composed(Usd.Stage.Open(str(flat)))
+    # package: copied (moved elsewhere, shards travel along) and flattened
+    copied = package(sharded, tmp_path / "pkg" / "deeper" / "copy")
+    moved = tmp_path / "elsewhere"
+    copied.output.rename(moved)
+    assert any(p.startswith(("r_layers/wreck/", "wreck/")) or "/wreck/block_" in p for p in copied.layers)
+    assert composed(Usd.Stage.Open(str(moved / copied.layers[0]))) == want
+    flattened = package(sharded, tmp_path / "pkg" / "flat", mode="flatten")
+    fstage = Usd.Stage.Open(str(flattened.output / flattened.layers[0]))
+    assert fstage.GetPrimAtPath("/World/House_0/Debris/Piece").IsDefined()
+    reference = package(flat, tmp_path / "pkg" / "flat-none", mode="flatten")
+    assert composed(fstage) == composed(Usd.Stage.Open(str(reference.output / reference.layers[0])))
+    # export and render draw the same meshes
+    for out in (flat, sharded):
+        export(out, tmp_path / f"{out.parent.name}.usda", year=25)
+    assert (tmp_path / "flat.usda").read_text().count("def ") == (tmp_path / "sharded.usda").read_text().count("def ")
+    t = 5.0
+
+    def drawn(path):
+        return sorted((name, len(np.asarray(m.vertices))) for name, m in scene_meshes(open_ruin(path, drawn_only=True), t))
+
+    assert drawn(flat) == drawn(sharded) and len(drawn(flat)) > 8
