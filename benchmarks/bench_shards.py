@@ -1,0 +1,110 @@
+"""Shards benchmark: what a viewer pays to open a sharded ruin unloaded and to load one block.
+
+    .venv/bin/python benchmarks/bench_shards.py RUIN [--blocks N] [--all]
+
+RUIN is a ruin written with ``--shards block`` (a city: ``ruinkit apply city.usda -o
+ruin.usda --shards block``). Printed:
+
+* opening unloaded: ``Usd.Stage.Open(RUIN, load=Usd.Stage.LoadNone)`` (best of 3) and the
+  prims it composes — target < 2 s for a 1,000-building city;
+* loading one block: ``stage.LoadAndUnload(block's buildings, [])`` on that unloaded stage,
+  for N blocks (the smallest, the median, the largest by shard bytes, ...) — target < 1 s;
+* with ``--all``: opening everything loaded, for comparison;
+* this process's peak memory (VmHWM).
+
+Blocks and their buildings are read from the processor layers' payload arcs, so nothing
+but the ruin is needed. Timings are wall-clock on whatever machine runs it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+OPEN_TARGET_S = 2.0
+LOAD_TARGET_S = 1.0
+
+
+def blocks_of(ruin: Path) -> dict[str, tuple[list[str], int]]:
+    """block name -> (building paths, bytes of its shard files), from the payload arcs."""
+    from pxr import Sdf
+
+    root = Sdf.Layer.FindOrOpen(str(ruin))
+    out: dict[str, tuple[list[str], int]] = {}
+    for sub in root.subLayerPaths:
+        layer = Sdf.Layer.FindOrOpenRelativeToLayer(root, sub)
+        stack = list(layer.rootPrims)
+        while stack:
+            spec = stack.pop()
+            for payload in spec.payloadList.GetAddedOrExplicitItems():
+                block = Path(payload.assetPath).stem
+                shard = Path(layer.realPath).parent / payload.assetPath
+                paths, size = out.get(block, ([], 0))
+                if str(spec.path) not in paths:
+                    paths.append(str(spec.path))
+                out[block] = (paths, size + (shard.stat().st_size if shard.exists() and
+                                             str(spec.path) == paths[0] else 0))
+            stack.extend(spec.nameChildren)
+    return out
+
+
+def peak_mb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("ruin")
+    parser.add_argument("--blocks", type=int, default=3, help="how many blocks to load, one at a time (default 3)")
+    parser.add_argument("--all", action="store_true", help="also open the ruin with everything loaded")
+    args = parser.parse_args(argv)
+    import ruinkit  # noqa: F401
+    from pxr import Sdf, Usd
+
+    ruin = Path(args.ruin)
+    blocks = blocks_of(ruin)
+    if not blocks:
+        print(f"{ruin} has no payload shards: write it with --shards block")
+        return 1
+    n_buildings = sum(len(b) for b, _ in blocks.values())
+    best, stage = float("inf"), None
+    for _ in range(3):
+        t = time.perf_counter()
+        stage = Usd.Stage.Open(str(ruin), load=Usd.Stage.LoadNone)
+        best = min(best, time.perf_counter() - t)
+    n_prims = sum(1 for _ in stage.Traverse())
+    print(f"{len(blocks)} blocks, {n_buildings} buildings with payloads")
+    print(f"open unloaded:      {best:7.3f} s  {n_prims:8d} prims  (target < {OPEN_TARGET_S:g} s: "
+          f"{best / OPEN_TARGET_S:.2f} x target)")
+    order = sorted(blocks, key=lambda b: (blocks[b][1], b))
+    picks = [order[round(k * (len(order) - 1) / max(1, args.blocks - 1))] for k in range(args.blocks)] \
+        if args.blocks > 1 else [order[len(order) // 2]]
+    for name in dict.fromkeys(picks):
+        paths, size = blocks[name]
+        t = time.perf_counter()
+        stage.LoadAndUnload([Sdf.Path(p) for p in paths], [])
+        dt = time.perf_counter() - t
+        n = sum(1 for p in paths for _ in Usd.PrimRange(stage.GetPrimAtPath(p)))
+        print(f"load {name}: {dt:7.3f} s  {len(paths):3d} buildings  {size / 1024:8.1f} KiB of shards  "
+              f"{n:7d} prims under them  (target < {LOAD_TARGET_S:g} s: {dt / LOAD_TARGET_S:.2f} x target)")
+        stage.LoadAndUnload([], [Sdf.Path(p) for p in paths])
+    if args.all:
+        t = time.perf_counter()
+        full = Usd.Stage.Open(str(ruin))
+        dt = time.perf_counter() - t
+        print(f"open loaded:        {dt:7.3f} s  {sum(1 for _ in full.Traverse()):8d} prims")
+    print(f"peak memory of this process: {peak_mb():.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
