@@ -123,7 +123,7 @@ def test_fragment_faces_keep_their_source_normals_and_uvs(asset, tmp_path):
 
 def test_authored_walls_with_windows_face_outward_with_their_own_uvs(tmp_path):
     """The processor's output, as written: a town building whose walls have window openings."""
-    scene = REPO / "samples" / "town" / "buildings" / "building_08.usda"
+    scene = REPO / "samples" / "town" / "buildings" / "building_08.usdc"
     out = tmp_path / "ruin.usda"
     apply(scene, out, only=["fracture"], settings={"fracture": {"fragmentSize": 2.0}},
           processors={"fracture": FractureProcessor})

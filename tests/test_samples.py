@@ -97,7 +97,7 @@ def test_nine_buildings_are_referenced_from_their_own_files(town):
                 if a.GetArcType() == Pcp.ArcTypeReference]
         assert len(arcs) == 1, f"{name}: expected one reference"
         layer = arcs[0].GetTargetLayer()
-        assert Path(layer.realPath) == TOWN_DIR / "buildings" / f"{name.lower()}.usda"
+        assert Path(layer.realPath) == TOWN_DIR / "buildings" / f"{name.lower()}.usdc"
         assert not prim.HasAuthoredPayloads()
         assert Usd.ModelAPI(prim).GetKind() == "component"
         assert prim.HasAPI("RuinDestructibleAPI")
@@ -275,8 +275,8 @@ def test_town_passes_usd_validation(town):
     assert not errors, "\n".join(map(str, errors))
 
 
-@pytest.mark.parametrize("rel", ["samples/town/materials.usda", "samples/town/buildings/building_01.usda",
-                                 "samples/town/buildings/building_08.usda", "samples/kenney/assets/building-small-c.usda"])
+@pytest.mark.parametrize("rel", ["samples/town/materials.usda", "samples/town/buildings/building_01.usdc",
+                                 "samples/town/buildings/building_08.usdc", "samples/kenney/assets/building-small-c.usda"])
 def test_each_asset_file_stands_on_its_own(rel):
     stage = Usd.Stage.Open(str(REPO / rel))
     assert stage.GetDefaultPrim()
@@ -286,20 +286,20 @@ def test_each_asset_file_stands_on_its_own(rel):
 
 @pytest.mark.slow
 def test_town_generator_reproduces_the_checked_in_outputs(tmp_path):
-    """One fresh run gives the checked-in bytes (usda) and pixels (png): deterministic and current."""
+    """One fresh run gives the checked-in bytes (usda, usdc) and pixels (png): deterministic and current."""
     gen = _load_script(TOWN_DIR / "make_town.py", "make_town")
     out = tmp_path / "town"
     report = gen.build_town(out)
     files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
     checked_in = sorted(p.relative_to(TOWN_DIR) for p in TOWN_DIR.rglob("*")
-                        if p.is_file() and p.suffix in (".usda", ".png"))
+                        if p.is_file() and p.suffix in (".usda", ".usdc", ".png"))
     assert files == checked_in
     assert len([f for f in files if f.parts[0] == "buildings"]) == 9
     assert 20_000 <= report["total"]["triangles"] <= 60_000
     import OpenImageIO as oiio
 
     for f in files:
-        if f.suffix == ".usda":
+        if f.suffix in (".usda", ".usdc"):
             assert (out / f).read_bytes() == (TOWN_DIR / f).read_bytes(), f"samples/town/{f} is stale; rerun make_town.py"
         else:
             new = oiio.ImageBuf(str(out / f)).get_pixels(oiio.UINT8)
@@ -316,7 +316,7 @@ def test_town_generator_writes_identical_bytes_twice(tmp_path):
         gen.write_png(tmp_path / d / "brick.png", tex["brick"])
         gen.write_materials(tmp_path / d / "materials.usda")
         gen.build_asset(gen.BUILDINGS[7], tmp_path / d, {})
-    for f in ("brick.png", "materials.usda", "buildings/building_08.usda"):
+    for f in ("brick.png", "materials.usda", "buildings/building_08.usdc"):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
 
 

@@ -511,9 +511,9 @@ def _window_openings(length, floor, is_front, shop=False):
     return wins, door
 
 
-def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict, ext: str = ".usda") -> dict:
-    """Write ``buildings/<name><ext>``; returns per-building counts. (``ext=".usdc"``: the
-    city generator's many buildings, smaller and faster to open.)"""
+def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict, ext: str = ".usdc") -> dict:
+    """Write ``buildings/<name><ext>``; returns per-building counts. Crate (``.usdc``) by
+    default: the meshes' long arrays parse slowly as text (NVIDIA's UsdAsciiPerformance rule)."""
     path = out_dir / "buildings" / f"{spec.name.lower()}{ext}"
     path.parent.mkdir(parents=True, exist_ok=True)
     stage = new_stage(path)
@@ -650,6 +650,7 @@ def build_asset(spec: BuildingSpec, out_dir: Path, stats: dict, ext: str = ".usd
 # street layout: an east-west street (y in [-3, 3]) and a north-south street (x in [-3, 3]),
 # each with 2 m pavements; grass elsewhere. The ground spans [-35, 35]^2.
 GROUND_HALF = 35.0
+SITE_LAYER = "site.usdc"  # town.usda's sublayer holding the ground, trees and props
 
 # /Town/Buildings is a group (a Scope: not Xformable), so the model hierarchy runs unbroken from
 # the /Town assembly to each building component (USD's and NVIDIA's KindChecker). Discovery
@@ -787,6 +788,13 @@ def build_town(out_dir: Path) -> dict:
     stage.SetDefaultPrim(town.GetPrim())
     looks = reference_looks(stage, "/Town", "./materials.usda")
     w = Writer(stage, looks)
+    # the site's meshes (ground, trees, props: long arrays) go into a crate sublayer, so the
+    # town.usda a user opens stays short, readable text (NVIDIA's UsdAsciiPerformance rule)
+    site_path = out_dir / SITE_LAYER
+    site_path.unlink(missing_ok=True)
+    site = Sdf.Layer.CreateNew(str(site_path))
+    stage.GetRootLayer().subLayerPaths = [f"./{SITE_LAYER}"]
+    stage.SetEditTarget(Usd.EditTarget(site))
 
     g, asphalt, paving = ground_mesh()
     gm = w.mesh("/Town/Ground", g, "Grass")
@@ -796,14 +804,16 @@ def build_town(out_dir: Path) -> dict:
         w.bind(sub.GetPrim(), mat)
     UsdGeom.Subset.SetFamilyType(gm, UsdShade.Tokens.materialBind, UsdGeom.Tokens.nonOverlapping)
 
+    stage.SetEditTarget(Usd.EditTarget(stage.GetRootLayer()))  # the buildings: references, in town.usda
     grp = UsdGeom.Scope.Define(stage, "/Town/Buildings")
     if BUILDINGS_SCOPE_KIND:
         Usd.ModelAPI(grp.GetPrim()).SetKind(BUILDINGS_SCOPE_KIND)
     for spec in BUILDINGS:
         b = xform(stage, f"/Town/Buildings/{spec.name}", translate=(*spec.position, 0.0),
                   rotate_z=spec.rotate_z)
-        b.GetPrim().GetReferences().AddReference(f"./buildings/{spec.name.lower()}.usda")
+        b.GetPrim().GetReferences().AddReference(f"./buildings/{spec.name.lower()}.usdc")
 
+    stage.SetEditTarget(Usd.EditTarget(site))
     grp = UsdGeom.Scope.Define(stage, "/Town/Trees")
     Usd.ModelAPI(grp.GetPrim()).SetKind(Kind.Tokens.group)
     for name, species, x, y, h in TREES:
@@ -823,8 +833,11 @@ def build_town(out_dir: Path) -> dict:
         for part, (data, mat) in makers[kind]().items():
             w.mesh(f"/Town/Props/{name}/{part}", data, mat)
 
+    stage.SetEditTarget(Usd.EditTarget(stage.GetRootLayer()))
     add_camera_and_sun(stage, "/Town", (52.0, -58.0, 38.0), (2.0, 0.0, 4.0), 1000.0)
+    town.GetPrim().SetChildrenReorder(["Looks", "Ground", "Buildings", "Trees", "Props", "Camera", "Sun"])
     stage.GetRootLayer().Save()
+    site.Save()
 
     for k, v in w.stats.items():
         stats[k] = stats.get(k, 0) + v
