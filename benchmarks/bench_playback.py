@@ -9,6 +9,7 @@ RUIN defaults to out/town.ruin.usda (``make demo``). Printed:
 * one frame: a ``Usd.AttributeQuery`` per time-varying attribute (as a viewer's scene delegate
   caches them), then ``Get`` of every query at one time code, the median over N frames spread
   over the timeline — target < 40 ms; the number of time-varying attributes;
+* what dominates: the frame's time per attribute name (the six largest);
 * samples that never change: time-sampled attributes whose samples all hold one value (these
   could be a default and cost a viewer an interpolation per frame for nothing).
 
@@ -100,6 +101,19 @@ def main(argv=None) -> int:
     print(f"one frame, all queries: {med:7.1f} ms median over {len(frames)} frames "
           f"(min {min(per):.1f}, max {max(per):.1f}; target < {FRAME_TARGET_MS:g} ms: "
           f"{med / FRAME_TARGET_MS:.2f} x target)")
+    groups: dict[str, list] = {}
+    for q in queries:
+        groups.setdefault(q.GetAttribute().GetName(), []).append(q)
+    share = []
+    for name, qs in groups.items():
+        t = time.perf_counter()
+        for tc in frames:
+            for q in qs:
+                q.Get(tc)
+        share.append(((time.perf_counter() - t) * 1000 / len(frames), name, len(qs)))
+    print("what one frame spends its time on (attribute name: ms per frame, attributes):")
+    for ms, name, n in sorted(share, reverse=True)[:6]:
+        print(f"  {name:32s} {ms:7.1f} ms  {n:6d}")
     same, total = constant_samples(full)
     print(f"time-sampled attributes whose samples never change: {same} of {total}")
     return 0

@@ -87,6 +87,7 @@ class RunResult:
     executor: dict = field(default_factory=dict)
     shards: str = "none"  # "block": per-building content in per-block payload shards
     leaks: list[str] = field(default_factory=list)  # relationships leaving their building, kept local
+    shard_seconds: float = 0.0  # the split of the layers into shards
 
     @property
     def failed(self) -> list[UnitRecord]:
@@ -507,8 +508,10 @@ def apply(
         if dry_run:
             return result
         if shard_mode == "block":
+            t_shard = time.perf_counter()
             written = _shard(written, result, stage, stage_base, root, blocks, info, kept_layers, timeline, out_path,
                              layer_format)
+            result.shard_seconds = time.perf_counter() - t_shard
         result.seconds = time.perf_counter() - t_start
         result.executor = work.describe()
         _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging,
@@ -807,6 +810,7 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
                    "units": [u.to_json() for u in s.units]}
                   for s in result.steps],
         "shards": result.shards,
+        "shardSeconds": round(result.shard_seconds, 4),
         "leaks": result.leaks,
         "notes": result.notes,
         "failed": [u.to_json() for u in result.failed],
