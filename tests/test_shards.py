@@ -200,3 +200,24 @@ def test_inspect_validate_package_export_and_render_read_the_shards(small_town, 
         return sorted((name, len(np.asarray(m.vertices))) for name, m in scene_meshes(open_ruin(path, drawn_only=True), t))
 
     assert drawn(flat) == drawn(sharded) and len(drawn(flat)) > 8
+
+
+def test_shards_are_byte_identical_across_processes(small_town, tmp_path):
+    """The second process has its heap laid out otherwise and USD on all its threads: shards
+    authored in address order (``Sdf.CopySpec``) would differ; ours are field by field, sorted."""
+    import os
+    import subprocess
+    import sys
+
+    tests = str(Path(__file__).resolve().parent)
+    code = ("import sys, ruinkit; from ruin_test_processors import Lift, Wreck; "
+            "ruinkit.apply(sys.argv[1], sys.argv[2], processors={'wreck': Wreck, 'lift': Lift}, "
+            "shards='block', block_distance=1.0, seed=5)")
+    trees = []
+    for name, env in (("a", {}), ("b", {"MALLOC_MMAP_THRESHOLD_": "0", "PXR_WORK_THREAD_LIMIT": "0"})):
+        out = tmp_path / name / "r.usda"
+        env = {**os.environ, **env, "PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])}
+        subprocess.run([sys.executable, "-c", code, str(small_town), str(out)], check=True, timeout=300, env=env)
+        trees.append(_tree(layers_dir(out)))
+    assert len([f for f in trees[0] if "/block_" in f]) == 6
+    assert trees[0] == trees[1]
