@@ -1,9 +1,13 @@
 """Shards benchmark: what a viewer pays to open a sharded ruin unloaded and to load one block.
 
     .venv/bin/python benchmarks/bench_shards.py RUIN [--blocks N] [--all]
+    .venv/bin/python benchmarks/bench_shards.py RUIN --synthetic CITY [--pieces 40]
 
 RUIN is a ruin written with ``--shards block`` (a city: ``ruinkit apply city.usda -o
-ruin.usda --shards block``). Printed:
+ruin.usda --shards block``). ``--synthetic CITY`` first writes RUIN from CITY with a stand-in
+processor that gives every building ``--pieces`` moving meshes (24 points, 11 transform
+samples each: about what coarse fracture + collapse give), to measure the shards alone
+without hours of real processors. Printed:
 
 * opening unloaded: ``Usd.Stage.Open(RUIN, load=Usd.Stage.LoadNone)`` (best of 3) and the
   prims it composes — target < 2 s for a 1,000-building city;
@@ -53,6 +57,53 @@ def blocks_of(ruin: Path) -> dict[str, tuple[list[str], int]]:
     return out
 
 
+def synthetic_ruin(city: Path, ruin: Path, pieces: int) -> None:
+    """Write ``ruin`` from ``city`` with :class:`Debris` only, sharded."""
+    import ruinkit
+
+    t = time.perf_counter()
+    result = ruinkit.apply(city, ruin, processors={"debris": Debris}, settings={"debris": {"pieces": pieces}},
+                           shards="block")
+    print(f"synthetic ruin of {len(result.scene.buildings)} buildings, {len(result.blocks)} blocks: "
+          f"{time.perf_counter() - t:.1f} s (of it the split into shards {result.shard_seconds:.1f} s)")
+
+
+def _debris_class():
+    import numpy as np
+    from pxr import Sdf, Vt
+
+    from ruinkit import Param, Processor
+
+    class Debris(Processor):
+        """Stand-in for fracture + collapse: ``pieces`` small moving meshes per building."""
+
+        name = "debris"
+        version = "1"
+        params = (Param("pieces", int, 40, "Meshes per building.", min=1, max=10_000),)
+
+        def run(self, ctx):
+            cube = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)] * 3, np.float32) * 0.3
+            times = np.linspace(ctx.timeline.start, ctx.timeline.end, 11)
+            with Sdf.ChangeBlock():
+                for i, b in enumerate(ctx.scene.buildings):
+                    root = Sdf.CreatePrimInLayer(ctx.layer, f"{b.path}/Debris")
+                    root.specifier, root.typeName = Sdf.SpecifierDef, "Xform"
+                    for k in range(ctx.params["pieces"]):
+                        m = Sdf.PrimSpec(root, f"piece_{k:04d}", Sdf.SpecifierDef, "Mesh")
+                        Sdf.AttributeSpec(m, "points", Sdf.ValueTypeNames.Point3fArray).default = \
+                            Vt.Vec3fArray.FromNumpy(cube + np.float32(k * 0.01))
+                        Sdf.AttributeSpec(m, "faceVertexCounts", Sdf.ValueTypeNames.IntArray).default = [4] * 6
+                        Sdf.AttributeSpec(m, "faceVertexIndices", Sdf.ValueTypeNames.IntArray).default = \
+                            [0, 1, 3, 2, 4, 6, 7, 5, 0, 4, 5, 1, 2, 3, 7, 6, 0, 2, 6, 4, 1, 5, 7, 3]
+                        op = Sdf.AttributeSpec(m, "xformOp:translate", Sdf.ValueTypeNames.Double3)
+                        for j, t in enumerate(times):
+                            ctx.layer.SetTimeSample(op.path, float(t), (0.0, 0.0, 3.0 - 0.3 * j - 0.001 * i))
+                        Sdf.AttributeSpec(m, "xformOpOrder", Sdf.ValueTypeNames.TokenArray,
+                                          Sdf.VariabilityUniform).default = ["xformOp:translate"]
+
+    return Debris
+
+
 def peak_mb() -> float:
     with open("/proc/self/status") as fh:
         for line in fh:
@@ -66,25 +117,31 @@ def main(argv=None) -> int:
     parser.add_argument("ruin")
     parser.add_argument("--blocks", type=int, default=3, help="how many blocks to load, one at a time (default 3)")
     parser.add_argument("--all", action="store_true", help="also open the ruin with everything loaded")
+    parser.add_argument("--synthetic", metavar="CITY", help="first write RUIN from CITY with a stand-in processor")
+    parser.add_argument("--pieces", type=int, default=40, help="meshes per building with --synthetic (default 40)")
     args = parser.parse_args(argv)
     import ruinkit  # noqa: F401
     from pxr import Sdf, Usd
 
     ruin = Path(args.ruin)
+    if args.synthetic:
+        global Debris
+        Debris = _debris_class()
+        synthetic_ruin(Path(args.synthetic), ruin, args.pieces)
     blocks = blocks_of(ruin)
     if not blocks:
         print(f"{ruin} has no payload shards: write it with --shards block")
         return 1
     n_buildings = sum(len(b) for b, _ in blocks.values())
-    best, stage = float("inf"), None
+    times, stage = [], None
     for _ in range(3):
         t = time.perf_counter()
         stage = Usd.Stage.Open(str(ruin), load=Usd.Stage.LoadNone)
-        best = min(best, time.perf_counter() - t)
+        times.append(time.perf_counter() - t)
     n_prims = sum(1 for _ in stage.Traverse())
     print(f"{len(blocks)} blocks, {n_buildings} buildings with payloads")
-    print(f"open unloaded:      {best:7.3f} s  {n_prims:8d} prims  (target < {OPEN_TARGET_S:g} s: "
-          f"{best / OPEN_TARGET_S:.2f} x target)")
+    print(f"open unloaded:      {times[0]:7.3f} s first (files read), {min(times[1:]):.3f} s again  {n_prims:8d} "
+          f"prims  (target < {OPEN_TARGET_S:g} s: {times[0] / OPEN_TARGET_S:.2f} x target)")
     order = sorted(blocks, key=lambda b: (blocks[b][1], b))
     picks = [order[round(k * (len(order) - 1) / max(1, args.blocks - 1))] for k in range(args.blocks)] \
         if args.blocks > 1 else [order[len(order) // 2]]

@@ -175,9 +175,10 @@ def _empty(spec: Sdf.PrimSpec) -> bool:
 
 
 def _path_lists(prop: Sdf.PropertySpec):
+    """The property's authored target or connection list (none for a plain attribute)."""
     if isinstance(prop, Sdf.RelationshipSpec):
-        return [("targetPathList", prop.targetPathList)]
-    return [("connectionPathList", prop.connectionPathList)]
+        return [("targetPathList", prop.targetPathList)] if prop.HasInfo("targetPaths") else []
+    return [("connectionPathList", prop.connectionPathList)] if prop.HasInfo("connectionPaths") else []
 
 
 def _targets_outside(prop: Sdf.PropertySpec, root: Sdf.Path) -> list[str]:
