@@ -63,7 +63,7 @@ def small_ruin(tmp_path_factory) -> Path:
     shutil.copytree(town / "textures", tmp / "textures")
     (tmp / "buildings").mkdir()
     for src, dst in ((town / "materials.usda", tmp / "materials.usda"),
-                     (town / "buildings" / "building_08.usda", tmp / "buildings" / "building_08.usdc")):
+                     (town / "buildings" / "building_08.usdc", tmp / "buildings" / "building_08.usdc")):
         layer = Sdf.Layer.FindOrOpen(str(src))
         assert layer.Export(str(dst))
     out = tmp / "out" / "ruin.usda"
@@ -196,3 +196,19 @@ def test_package_refuses_a_folder_in_use(small_ruin, tmp_path):
     with pytest.raises(RuinkitError, match="not an empty folder"):
         package(small_ruin, tmp_path / "full")
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
+
+
+TOWN_SETTINGS = {"fracture": {"fragmentSize": 4.0, "maxFragments": 4}, "collapse": {"maxFallSeconds": 1.0}}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(nv is None, reason="usd-validation-nvidia is not installed (pip install -e .[dev])")
+def test_ruin_of_the_sample_town_passes_nvidia_asset_validator(tmp_path):
+    """The demo scene itself (its sample files included: crate building assets, a short
+    town.usda), ruined with every processor at cheap settings and written with payload shards,
+    so the shard files are checked too."""
+    out = tmp_path / "out" / "town.ruin.usda"
+    result = apply(REPO / "samples" / "town" / "town.usda", out, settings=TOWN_SETTINGS, shards="block")
+    assert len(result.scene.buildings) == 9 and any(s.shards for s in result.steps)
+    bad = nvidia_issues(out)
+    assert not bad, "\n".join(bad[:20])
