@@ -17,7 +17,8 @@ layer, where it was, at the strength it had:
   false`` stays; its ``active = false`` on a broken part moves, so an unloaded building looks
   intact);
 * a property moves unless the base or a weaker layer's local part has it (moss's override of
-  an authored material input stays);
+  an authored material input stays); an ``xformOpOrder`` that stays keeps its prim's
+  ``xformOp:*`` attributes with it (an op order naming an unloaded attribute is an error);
 * composition arcs (references, payloads, inherits, specializes, variants) always stay;
 * a relationship or connection whose targets leave the building stays (a payload cannot
   target outside its prim) and is **reported**: the layout rule is that a building's content
@@ -154,8 +155,11 @@ def _move(layer: Sdf.Layer, spec: Sdf.PrimSpec, shard: Sdf.Layer, root: Sdf.Path
             continue
         target().SetInfo(key, spec.GetInfo(key))
         spec.ClearInfo(key)
+    # an op order that must stay (the base authors one) keeps the ops it names beside it, so an
+    # unloaded building has no op order pointing at an attribute in an unloaded shard
+    ops_stay = "xformOpOrder" in spec.properties and held.prop(path, "xformOpOrder")
     for prop in list(spec.properties):
-        if held.prop(path, prop.name):
+        if held.prop(path, prop.name) or (ops_stay and prop.name.startswith("xformOp:")):
             continue
         outside = _targets_outside(prop, root)
         if outside:

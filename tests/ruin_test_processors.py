@@ -194,6 +194,15 @@ class Wreck(Processor):
                 roof_pts = Sdf.AttributeSpec(roof, "points", Sdf.ValueTypeNames.Point3fArray)
                 base_pts = ctx.stage.GetPrimAtPath(f"{b.path}/Roof").GetAttribute("points").Get()
                 roof_pts.default = [(p[0], p[1], p[2] - 0.5) for p in base_pts]
+                wall = ctx.stage.GetPrimAtPath(f"{b.path}/Wall_South")
+                if wall.GetAttribute("xformOpOrder").HasAuthoredValue():  # the fall of a part with ops
+                    spec = Sdf.CreatePrimInLayer(layer, wall.GetPath())
+                    op = Sdf.AttributeSpec(spec, "xformOp:translate:wreck", Sdf.ValueTypeNames.Double3)
+                    layer.SetTimeSample(op.path, t0, (0.0, 0.0, 0.0))
+                    layer.SetTimeSample(op.path, t1, (0.0, 0.0, -1.0))
+                    order = list(wall.GetAttribute("xformOpOrder").Get()) + ["xformOp:translate:wreck"]
+                    Sdf.AttributeSpec(spec, "xformOpOrder", Sdf.ValueTypeNames.TokenArray,
+                                      Sdf.VariabilityUniform).default = order
                 joint = Sdf.CreatePrimInLayer(phys, f"{b.path}/Debris/Joints/J0")
                 joint.specifier, joint.typeName = Sdf.SpecifierDef, "PhysicsFixedJoint"
                 Sdf.CreatePrimInLayer(phys, f"{b.path}/Debris/Joints").specifier = Sdf.SpecifierDef

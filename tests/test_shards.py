@@ -221,3 +221,23 @@ def test_shards_are_byte_identical_across_processes(small_town, tmp_path):
         trees.append(_tree(layers_dir(out)))
     assert len([f for f in trees[0] if "/block_" in f]) == 6
     assert trees[0] == trees[1]
+
+
+def test_an_op_order_the_base_authors_keeps_its_ops_in_the_layer(tmp_path):
+    """The base authors the wall's xformOpOrder, so the processor's longer order must stay in
+    its (strong) layer; the op it names stays with it, so unloaded nothing points at an
+    attribute of an unloaded shard, and loaded the wall falls as without shards."""
+    scene = write_small_town(tmp_path / "scene" / "town.usda")
+    stage = Usd.Stage.Open(str(scene))
+    for i in range(2):
+        UsdGeom.Xformable(stage.GetPrimAtPath(f"/World/House_{i}/Wall_South")).AddTranslateOp().Set((0.0, 0.0, 0.0))
+    stage.GetRootLayer().Save()
+    flat, sharded = tmp_path / "flat" / "r.usda", tmp_path / "sharded" / "r.usda"
+    _ruin(scene, flat, "none")
+    _ruin(scene, sharded, "block")
+    assert composed(Usd.Stage.Open(str(flat))) == composed(Usd.Stage.Open(str(sharded)))
+    main = Sdf.Layer.FindOrOpen(str(layers_dir(sharded) / "wreck.usdc"))
+    assert main.GetAttributeAtPath("/World/House_0/Wall_South.xformOp:translate:wreck") is not None
+    unloaded = Usd.Stage.Open(str(sharded), load=Usd.Stage.LoadNone)
+    wall = UsdGeom.Xformable(unloaded.GetPrimAtPath("/World/House_0/Wall_South"))
+    assert [op.GetOpName() for op in wall.GetOrderedXformOps()] == ["xformOp:translate", "xformOp:translate:wreck"]
