@@ -36,7 +36,9 @@ refused instancer) are listed in ``SceneInfo.warnings`` with the likely candidat
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
+import gc
 import logging
 from dataclasses import dataclass, field
 
@@ -181,11 +183,12 @@ _TYPES: dict = {}
 
 
 def _type(prim: Usd.Prim) -> str:
-    """"mesh", "instancer" or "" for a prim, by its type name (cached: IsA is slow)."""
+    """"mesh", "instancer", "skip" (cameras, lights, non-geometric prims) or "" for a prim, by
+    its type name (cached: IsA is slow)."""
     t = prim.GetTypeName()
     if t not in _TYPES:
-        _TYPES[t] = ("mesh" if prim.IsA(UsdGeom.Mesh) else "instancer" if prim.IsA(UsdGeom.PointInstancer)
-                     else "")
+        _TYPES[t] = ("skip" if _skip_type(prim) else "mesh" if prim.IsA(UsdGeom.Mesh)
+                     else "instancer" if prim.IsA(UsdGeom.PointInstancer) else "")
     return _TYPES[t]
 
 
@@ -241,7 +244,7 @@ def _matches(path: str, patterns) -> bool:
 
 class _Node:
     __slots__ = ("prim", "path", "parent", "children", "mesh", "fixed", "geom", "units", "building",
-                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok", "has_mesh")
+                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok", "has_mesh", "small")
 
     def __init__(self, prim, path, parent):
         self.prim, self.path, self.parent = prim, path, parent
@@ -261,6 +264,7 @@ class _Node:
         self.gl = None  # ground_like(...) of this node, once asked
         self.ground_ok = True  # every child is ground too, or small beside it
         self.has_mesh = False  # a Mesh prim at or below it, readable or not
+        self.small = ""  # why a mesh is too small or thin for a building (found for all at once)
 
 
 class _Discovery:
@@ -271,45 +275,57 @@ class _Discovery:
         self.mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) or 1.0
         self.include, self.exclude = list(include or ()), list(exclude or ())
         self.forced = {p for p in self.include if not any(c in p for c in "*?[")}
-        self.reader = G.MeshReader(self.up)
+        self.reader = G.MeshReader(self.up, self.mpu)
         self.materials = R.Materials()
         self.info = SceneInfo(up_axis=self.up_axis, meters_per_unit=self.mpu)
         self.floor = 0.0
         self.leftover: list[_Node] = []
+        self.by_shape: list = []  # (part, its node, its building's geometry): roles from geometry, done at once
 
     # -- building the tree --------------------------------------------------------------------
 
     def build(self, root: Usd.Prim) -> list[_Node]:
-        """Nodes of the prims under ``root``, parents before children."""
+        """Nodes of the prims under ``root``, parents before children (one ``PrimRange``, pruned
+        below skipped prims, instancers and prims of a fixed non-building role)."""
         order: list[_Node] = []
-        pred = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
-        stack = [(c, None) for c in reversed(root.GetFilteredChildren(pred))]
         meshes = []
-        while stack:
-            prim, parent = stack.pop()
-            if _skip_type(prim) or _guide(prim):
+        nodes: dict = {}
+        it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+        if root.IsPseudoRoot():
+            next(it)
+        for prim in it:
+            t = _type(prim)
+            if t == "skip":
+                it.PruneChildren()
                 continue
-            role = _own_role(prim)
+            props = prim.GetAuthoredPropertyNames()
+            if "purpose" in props and _guide(prim):
+                it.PruneChildren()
+                continue
+            role = _own_role(prim) if tokens.ROLE in props else None
             if role == "ignore":
+                it.PruneChildren()
                 continue
-            node = _Node(prim, str(prim.GetPath()), parent)
+            path = prim.GetPath()
+            parent = nodes.get(path.GetParentPath())
+            node = nodes[path] = _Node(prim, str(path), parent)
             if parent is not None:
                 parent.children.append(node)
             order.append(node)
-            self._fix(node, role)
-            t = _type(prim)
+            self._fix(node, role, "ruin:destructible:category" in props)
             if t == "instancer":
                 node.instancer = True
+                it.PruneChildren()
                 continue
             if t == "mesh":
                 meshes.append(node)
                 node.has_mesh = True
             if node.fixed in ("ground", "prop", "tree", "vegetation"):
-                continue
-            stack.extend((c, node) for c in reversed(prim.GetFilteredChildren(pred)))
-        self.reader.read_many(n.prim for n in meshes)
+                it.PruneChildren()
+        self.reader.read_many([n.prim for n in meshes])
+        cache = self.reader.cache
         for n in meshes:
-            n.mesh = self.reader.cache.get(n.prim.GetPath())
+            n.mesh = cache.get(n.prim.GetPath())
         for n in order:
             if n.fixed in ("ground", "prop", "tree", "vegetation"):
                 n.geom = G.Geom.merge(self._geoms(n.prim))
@@ -320,25 +336,26 @@ class _Discovery:
         self.reader.read_many(meshes)
         return [md.geom for m in meshes if (md := self.reader.cache.get(m.GetPath())) is not None]
 
-    def _fix(self, node: _Node, role=False) -> None:
+    def _fix(self, node: _Node, role=False, has_category=True) -> None:
         prim = node.prim
         if role is False:
             role = _own_role(prim)
         up = node.parent
         node.role = role if role is not None else (up.role if up is not None else authored_role(prim))
-        cat = prim.GetAttribute("ruin:destructible:category")
+        cat = prim.GetAttribute("ruin:destructible:category") if has_category else None
         cat = str(cat.Get()) if cat and cat.HasAuthoredValue() else None
         node.category = cat if cat not in (None, "auto") else (up.category if up is not None else _category_authored(prim))
+        schemas = prim.GetAppliedSchemas()
         if node.path in self.forced:
             node.fixed, node.why = "building", "--include names it"
-        elif role == "building" or prim.HasAPI(tokens.DESTRUCTIBLE_API):
+        elif role == "building" or tokens.DESTRUCTIBLE_API in schemas:
             inherited = node.parent is not None and node.parent.fixed == "building"
             if not inherited:
                 node.fixed = "building"
                 node.why = "authored ruin:role" if role == "building" else "RuinDestructibleAPI"
         elif role in ("ground", "prop", "tree", "vegetation"):
             node.fixed, node.why = role, "authored ruin:role"
-        elif prim.HasAPI(tokens.GROWTH_API):
+        elif tokens.GROWTH_API in schemas:
             node.fixed, node.why = "tree", "RuinGrowthAPI"
         elif (word_match(prim.GetName(), TREE_WORDS) and prim.IsA(UsdGeom.Xformable)
               and Usd.ModelAPI(prim).GetKind() != "group" and not self._has_building_word(prim)):
@@ -361,6 +378,7 @@ class _Discovery:
                 and n.mesh.geom.cap_sum * self.mpu ** 2 >= G.MIN_GROUND_AREA_M2]
         self._support_lo = np.array([g.lo for g in flat]).reshape(-1, 3)
         self._support_hi = np.array([g.hi for g in flat]).reshape(-1, 3)
+        self._quick_verdicts([n for n in order if n.mesh is not None and not n.children])
         for node in reversed(order):
             own = [node.mesh.geom] if node.mesh is not None else []
             if node.geom is None:
@@ -378,12 +396,37 @@ class _Discovery:
                 continue
             self._decide(node)
 
+    def _quick_verdicts(self, leaves: list[_Node]) -> None:
+        """The first tests of ``building_like`` and ``ground_like`` for all single meshes at once, as
+        arrays: most parts of most buildings fail them (too low or thin for a building; too little
+        area facing up for the ground), and a city has tens of thousands."""
+        leaves = [n for n in leaves if n.mesh.geom.area > 0]
+        if not leaves:
+            return
+        up, mpu = self.up, self.mpu
+        h0, h1 = [i for i in range(3) if i != up]
+        ext = np.array([n.mesh.geom.size for n in leaves])
+        area = np.array([n.mesh.geom.area for n in leaves])
+        cap = np.array([n.mesh.geom.cap_sum for n in leaves])
+        H = ext[:, up] * mpu
+        w = np.minimum(ext[:, h0], ext[:, h1]) * mpu
+        low, thin = H < G.MIN_BUILDING_HEIGHT_M, w < G.MIN_BUILDING_WIDTH_M
+        flatless = cap < 0.2 * area  # fails ground_like's share test, named or not
+        for i in np.nonzero(low | thin | flatless)[0].tolist():
+            n = leaves[i]
+            if low[i]:
+                n.small = f"{H[i]:.1f} m tall (a building is at least {G.MIN_BUILDING_HEIGHT_M:g} m)"
+            elif thin[i]:
+                n.small = f"{w[i]:.1f} m wide (a building is at least {G.MIN_BUILDING_WIDTH_M:g} m)"
+            if flatless[i]:
+                n.gl = (False, f"{cap[i] / area[i]:.0%} of its area faces up")
+
     def _decide(self, node: _Node) -> None:
         prim, up, mpu = node.prim, self.up, self.mpu
         named = self._has_building_word(prim)
         s = sum(c.units for c in node.children)
         if node.mesh is not None and not node.children:
-            like, why = self._building_like(node.geom)
+            like, why = (False, node.small) if node.small else self._building_like(node.geom)
             if len(node.mesh.piece_area) >= 2 and _could_be_block(node.geom, up, mpu):
                 clusters = G.building_clusters(node.mesh, up, mpu, self._floor_under(node.geom))
                 if len(clusters) >= 2:
@@ -442,13 +485,16 @@ class _Discovery:
 
     def _solid_geom(self, node: _Node):
         """A group's geometry without the ground-like meshes below it (a house's plot tile)."""
-        geoms = []
+        geoms, dropped = [], False
         for c in node.children:
             if c.geom is None:
                 continue
             if c.mesh is not None and not c.children and self._ground_like(c)[0]:
+                dropped = True
                 continue
             geoms.append(c.geom)
+        if not dropped and node.mesh is None:
+            return node.geom  # the same meshes: no second merge
         if node.mesh is not None:
             geoms.append(node.mesh.geom)
         return G.Geom.merge(geoms)
@@ -607,8 +653,10 @@ class _Discovery:
     def _add_building(self, node: _Node) -> None:
         info = self.info
         path = node.path
-        meshes = [n for n in _walk(node) if n.mesh is not None or n.prim.IsA(UsdGeom.Mesh)]
-        meshes = [n for n in meshes if not n.instancer]
+        below = list(_walk(node))
+        meshes = [n for n in below if (n.mesh is not None or n.prim.IsA(UsdGeom.Mesh)) and not n.instancer]
+        # its geometry is the sum of its meshes', node.geom already, unless a prim below has a fixed role
+        whole = all(n.fixed in (None, "building") for n in below)
         if not meshes:
             info.skipped.append((path, "building without meshes"))
             return
@@ -617,10 +665,17 @@ class _Discovery:
             info.reasons[path] = "a building left out by --include/--exclude"
             return
         b = Building(path, why=node.why, merged=node.merged)
-        bgeom = G.Geom.merge([m.mesh.geom for m in meshes if m.mesh is not None])
+        bgeom = None
         for m in meshes:
-            role, why = self._part_role(m, path, bgeom)
-            b.parts.append(Part(m.path, role, m.category or _category(role, m.mesh), why))
+            found = self._part_role(m, path)
+            if found is None:  # from its shape, for all parts at once in finish()
+                if bgeom is None:
+                    bgeom = node.geom if whole else G.Geom.merge([m.mesh.geom for m in meshes if m.mesh is not None])
+                part = Part(m.path, "part", "")
+                self.by_shape.append((part, m, bgeom))
+            else:
+                part = Part(m.path, found[0], m.category or _category(found[0], m.mesh), found[1])
+            b.parts.append(part)
         b.parts.sort(key=lambda p: p.path)
         inst = _instance_root(node.prim)
         if inst is not None:
@@ -635,7 +690,8 @@ class _Discovery:
                 f"building. Split it into one mesh per building to give each its own collapse")
         info.buildings.append(b)
 
-    def _part_role(self, m: _Node, building_path: str, bgeom) -> tuple[str, str]:
+    def _part_role(self, m: _Node, building_path: str) -> tuple[str, str] | None:
+        """The role a part's authored role, names or material give it; None: its shape decides."""
         role = m.role
         if role in tokens.PART_ROLES:
             return role, "authored ruin:role"
@@ -648,12 +704,20 @@ class _Discovery:
         found = R.from_material(*self.materials.of(m.prim))
         if found:
             return found
-        if bgeom is None:
+        if m.mesh is None:
             return "part", "no readable geometry"
-        return R.from_geometry(m.mesh, bgeom, self.up, self.mpu)
+        return None
+
+    def _roles_by_shape(self) -> None:
+        todo, self.by_shape = self.by_shape, []
+        found = R.from_geometry_many([m.mesh for _, m, _ in todo], [bg for _, _, bg in todo], self.up, self.mpu)
+        for (part, m, _), (role, why) in zip(todo, found):
+            part.role, part.why = role, why
+            part.category = m.category or _category(role, m.mesh)
 
     def finish(self) -> None:
         info = self.info
+        self._roles_by_shape()
         leftover = self.leftover
         if not info.ground and leftover:
             best = _flat_lowest(leftover, self.up)
@@ -815,6 +879,25 @@ def discover(stage: Usd.Stage, include=(), exclude=()) -> SceneInfo:
     buildings take part; excluded buildings become props. An include that is an exact path
     (no wildcard) makes that prim a building even where discovery would not.
     """
+    with _collector_paused():
+        return _discover(stage, include, exclude)
+
+
+@contextlib.contextmanager
+def _collector_paused():
+    """Discovery makes a few objects per prim and no cycles; Python's cyclic collector would
+    walk all of them hundreds of times in a large scene (13 % of the time of a 1,000-building
+    city). It is paused for the call and resumed after, as it was."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _discover(stage: Usd.Stage, include, exclude) -> SceneInfo:
     d = _Discovery(stage, include, exclude)
     order = d.build(stage.GetPseudoRoot())
     d.decide(order)

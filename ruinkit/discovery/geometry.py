@@ -24,6 +24,9 @@ STAND_TOLERANCE_M = 1.0
 MIN_GROUND_AREA_M2 = 20.0
 UP_FACING = 0.7  # n . up above this is "facing up"
 SLOPED = 0.2     # |n . up| under this is "vertical"
+# a door or window panel: a connected piece this thin, and no larger than this
+PANEL_THICKNESS_M = 0.3
+PANEL_MAX_SIZE_M = 3.5
 
 
 @dataclass
@@ -70,7 +73,8 @@ class Geom:
 class MeshData:
     """One mesh in world space: points (n, 3), triangles (t, 3), its ``Geom``, and its
     connected pieces: ``tri_piece`` (t,) the piece of each triangle, ``piece_lo``/``piece_hi``
-    (k, 3) their bounds and ``piece_area`` (k,) their areas."""
+    (k, 3) their bounds and ``piece_area`` (k,) their areas; ``thin_share``: the share of its
+    area in thin, panel-sized pieces (-1 when none), ``thin_bottom`` the lowest of them."""
 
     points: np.ndarray
     tris: np.ndarray
@@ -79,6 +83,8 @@ class MeshData:
     piece_lo: np.ndarray
     piece_hi: np.ndarray
     piece_area: np.ndarray
+    thin_share: float = -1.0
+    thin_bottom: float = 0.0
 
 
 def fan(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -128,8 +134,8 @@ class MeshReader:
     ``read_many`` does the arithmetic of all meshes in one numpy pass (a scene of thousands
     of small meshes would spend its time in per-mesh numpy overhead otherwise)."""
 
-    def __init__(self, up: int):
-        self.up = up
+    def __init__(self, up: int, mpu: float = 1.0):
+        self.up, self.mpu = up, mpu
         self.xcache = UsdGeom.XformCache(Usd.TimeCode.Default())
         self._local: dict = {}
         self.cache: dict = {}
@@ -157,7 +163,7 @@ class MeshReader:
             p, c, i = local
             todo.append(path)
             pts_l.append(p)
-            mats.append(np.asarray(self.xcache.GetLocalToWorldTransform(prim)))
+            mats.append(self.xcache.GetLocalToWorldTransform(prim))
             counts.append(c)
             idx.append(i)
         if not todo:
@@ -256,28 +262,44 @@ class MeshReader:
         np.maximum.at(chi, plab, P)
         tri_p = plab[tris[:, 0]]
         carea = np.bincount(tri_p, area, minlength=ncomp)
-        cstart = np.searchsorted(comp_owner[order], np.arange(k + 1))
+        piece_owner = comp_owner[order]
+        cstart = np.searchsorted(piece_owner, np.arange(k + 1))
+        # door and window panels: pieces thin across and small, per mesh their share and bottom
+        ext = (chi - clo) * self.mpu
+        thin = (np.minimum(ext[:, h0], ext[:, h1]) <= PANEL_THICKNESS_M) & (ext.max(axis=1) <= PANEL_MAX_SIZE_M)
+        total = np.bincount(piece_owner, carea, minlength=k)
+        thin_a = np.bincount(piece_owner, carea * thin, minlength=k)
+        has_thin = (np.bincount(piece_owner, thin, minlength=k) > 0) & (total > 0)
+        thin_share = np.where(has_thin, thin_a / np.where(total > 0, total, 1.0), -1.0).tolist()
+        thin_bot = np.full(k, np.inf)
+        np.minimum.at(thin_bot, piece_owner[thin], clo[thin, up])
+        thin_bot = np.where(has_thin, thin_bot, 0.0).tolist()
         for j, path in enumerate(todo):
             g = Geom(lo[j], hi[j], float(a_all[j]), float(a_up[j]), float(a_dn[j]), float(a_vt[j]), sides[j],
                      cap_h[cap_start[j]:cap_start[j + 1]], cap_a[cap_start[j]:cap_start[j + 1]], float(cap_sums[j]))
             c0, c1 = cstart[j], cstart[j + 1]
             self.cache[path] = MeshData(pts_w[j], tris[tstart[j]:tstart[j + 1]] - pstart[j], g,
-                                        tri_p[tstart[j]:tstart[j + 1]] - c0, clo[c0:c1], chi[c0:c1], carea[c0:c1])
+                                        tri_p[tstart[j]:tstart[j + 1]] - c0, clo[c0:c1], chi[c0:c1], carea[c0:c1],
+                                        thin_share[j], thin_bot[j])
 
     @staticmethod
     def _read_local(prim):
-        def get(name):  # the default value, else the first time sample
-            attr = prim.GetAttribute(name)
-            v = attr.Get() if attr else None
-            return attr.Get(Usd.TimeCode.EarliestTime()) if v is None and attr else v
-
         try:
-            pts = np.asarray(get("points") or [], dtype=np.float64).reshape(-1, 3)
-            counts = np.asarray(get("faceVertexCounts") or [], dtype=np.int64)
-            idx = np.asarray(get("faceVertexIndices") or [], dtype=np.int64)
+            pts, counts, idx = (_value(prim.GetAttribute(n)) for n in ("points", "faceVertexCounts", "faceVertexIndices"))
+            pts = np.asarray(pts if pts is not None else [], dtype=np.float64).reshape(-1, 3)
+            counts = np.asarray(counts if counts is not None else [], dtype=np.int64)
+            idx = np.asarray(idx if idx is not None else [], dtype=np.int64)
         except Exception:  # unreadable values: the mesh counts as no geometry
             return False
         return pts, counts, idx  # validated by read_many, for all meshes at once
+
+
+def _value(attr):
+    """An attribute's default value, else its first time sample (None when it has neither)."""
+    if not attr:
+        return None
+    v = attr.Get()
+    return attr.Get(Usd.TimeCode.EarliestTime()) if v is None else v
 
 
 def box_clusters(lo: np.ndarray, hi: np.ndarray, up: int, tol: float) -> np.ndarray:

@@ -18,11 +18,8 @@ from __future__ import annotations
 import numpy as np
 from pxr import Usd, UsdShade
 
-from ruinkit.discovery.geometry import Geom, MeshData
+from ruinkit.discovery.geometry import PANEL_MAX_SIZE_M, PANEL_THICKNESS_M, Geom, MeshData  # noqa: F401
 from ruinkit.discovery.words import part_word
-
-PANEL_THICKNESS_M = 0.3
-PANEL_MAX_SIZE_M = 3.5  # a door or window piece is no larger
 
 
 class Materials:
@@ -95,50 +92,60 @@ def from_material(name: str | None, opacity: float) -> tuple[str, str] | None:
     return None
 
 
-def _thin_pieces(md: MeshData, up: int, mpu: float) -> tuple[float, float] | None:
-    """(share of the area in thin, door-or-window-sized pieces, lowest bottom of them) or None."""
-    h = [i for i in range(3) if i != up]
-    if len(md.piece_area) == 1:  # one piece: its bounds are the mesh's
-        e = md.geom.size * mpu
-        if min(e[h[0]], e[h[1]]) <= PANEL_THICKNESS_M and max(e) <= PANEL_MAX_SIZE_M:
-            return 1.0, float(md.geom.lo[up])
-        return None
-    ext = (md.piece_hi - md.piece_lo) * mpu
-    thin = (np.min(ext[:, h], axis=1) <= PANEL_THICKNESS_M) & (ext.max(axis=1) <= PANEL_MAX_SIZE_M)
-    total = md.piece_area.sum()
-    if total <= 0 or not thin.any():
-        return None
-    return float(md.piece_area[thin].sum() / total), float(md.piece_lo[thin, up].min())
-
-
 def from_geometry(md: MeshData | None, b: Geom, up: int, mpu: float) -> tuple[str, str]:
-    if md is None or md.geom.area <= 0:
-        return "part", "no readable geometry"
-    g = md.geom
-    H = max(b.size[up], 1e-12)
-    rel_lo = (g.lo[up] - b.lo[up]) / H
-    rel_hi = (g.hi[up] - b.lo[up]) / H
-    vert = g.a_vert / g.area
-    horiz = (g.a_up + g.a_down) / g.area
-    cap = float(g.cap_a.sum()) / g.area
-    if vert >= 0.7 and g.area <= 0.15 * b.area:
-        thin = _thin_pieces(md, up, mpu)
-        if thin is not None and thin[0] >= 0.8:
-            bottom = (thin[1] - b.lo[up]) / H
-            if bottom <= 0.1 or (thin[1] - b.lo[up]) * mpu <= 0.4:
-                return "door", "thin vertical panels at the base"
-            return "window", f"thin vertical panels {bottom:.0%} up the building"
-    thickness = g.size[up]
-    if horiz >= 0.7 and (thickness <= 0.1 * H or thickness * mpu <= 0.5) and rel_hi < 0.9:
-        return "floor", f"thin horizontal slab at {rel_lo:.0%} of the height"
-    if cap >= 0.33 and rel_hi >= 0.85 and rel_lo >= 0.2:
-        return "roof", "faces up, caps the building"
-    if cap >= 0.33 and rel_lo >= 0.2 and g.a_up < 0.5 * float(g.cap_a.sum()):
-        return "roof", "sloped, above the ground floor"
-    if g.a_up >= 0.5 * g.area and rel_lo >= 0.15:
-        return "roof", "faces up, above the ground floor"
-    if vert >= 0.5 and (rel_hi - rel_lo >= 0.25 or g.area >= 0.05 * b.area):
-        return "wall", f"{vert:.0%} vertical"
-    if rel_lo <= 0.1 and rel_hi - rel_lo >= 0.6:
-        return "wall", f"stands from the base over {rel_hi - rel_lo:.0%} of the height"
-    return "part", "no role fits its shape"
+    """The role of one part from its shape relative to its building (see the module docstring)."""
+    return from_geometry_many([md], [b], up, mpu)[0]
+
+
+def from_geometry_many(mds, bgeoms, up: int, mpu: float) -> list[tuple[str, str]]:
+    """``from_geometry`` for many parts at once, each with its building's summary: the rules are
+    evaluated as arrays (a city has tens of thousands of parts)."""
+    n = len(mds)
+    out: list = [("part", "no readable geometry")] * n
+    ok = [i for i, md in enumerate(mds) if md is not None and md.geom.area > 0]
+    if not ok:
+        return out
+    g_rows = [(md.geom.area, md.geom.a_vert, md.geom.a_up, md.geom.a_down, md.geom.cap_sum, md.geom.lo[up],
+               md.geom.hi[up], md.thin_share, md.thin_bottom) for md in (mds[i] for i in ok)]
+    b_rows = [(b.lo[up], b.size[up], b.area) for b in (bgeoms[i] for i in ok)]
+    area, a_vert, a_up, a_down, cap_sum, lo, hi, thin_share, thin_bottom = np.array(g_rows, dtype=np.float64).T
+    b_lo, b_h, b_area = np.array(b_rows, dtype=np.float64).T
+    H = np.maximum(b_h, 1e-12)
+    rel_lo, rel_hi = (lo - b_lo) / H, (hi - b_lo) / H
+    vert, horiz, cap = a_vert / area, (a_up + a_down) / area, cap_sum / area
+    thickness = hi - lo
+    panel = (vert >= 0.7) & (area <= 0.15 * b_area) & (thin_share >= 0.8)  # thin_share is -1 without thin pieces
+    bottom = (thin_bottom - b_lo) / H
+    door = panel & ((bottom <= 0.1) | ((thin_bottom - b_lo) * mpu <= 0.4))
+    rules = np.stack([
+        door,
+        panel & ~door,
+        (horiz >= 0.7) & ((thickness <= 0.1 * H) | (thickness * mpu <= 0.5)) & (rel_hi < 0.9),
+        (cap >= 0.33) & (rel_hi >= 0.85) & (rel_lo >= 0.2),
+        (cap >= 0.33) & (rel_lo >= 0.2) & (a_up < 0.5 * cap_sum),
+        (a_up >= 0.5 * area) & (rel_lo >= 0.15),
+        (vert >= 0.5) & ((rel_hi - rel_lo >= 0.25) | (area >= 0.05 * b_area)),
+        (rel_lo <= 0.1) & (rel_hi - rel_lo >= 0.6),
+        np.ones(len(ok), bool),
+    ])
+    first = rules.argmax(axis=0).tolist()
+    for j, (i, r) in enumerate(zip(ok, first)):
+        if r == 0:
+            out[i] = ("door", "thin vertical panels at the base")
+        elif r == 1:
+            out[i] = ("window", f"thin vertical panels {bottom[j]:.0%} up the building")
+        elif r == 2:
+            out[i] = ("floor", f"thin horizontal slab at {rel_lo[j]:.0%} of the height")
+        elif r == 3:
+            out[i] = ("roof", "faces up, caps the building")
+        elif r == 4:
+            out[i] = ("roof", "sloped, above the ground floor")
+        elif r == 5:
+            out[i] = ("roof", "faces up, above the ground floor")
+        elif r == 6:
+            out[i] = ("wall", f"{vert[j]:.0%} vertical")
+        elif r == 7:
+            out[i] = ("wall", f"stands from the base over {rel_hi[j] - rel_lo[j]:.0%} of the height")
+        else:
+            out[i] = ("part", "no role fits its shape")
+    return out
