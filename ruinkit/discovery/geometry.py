@@ -175,8 +175,8 @@ class MeshReader:
         ok = (npts > 0) & (ncnt > 0) & (nidx > 0)
         if ok.any():
             sel = np.nonzero(ok)[0]
-            Cc = np.concatenate([counts[j] for j in sel])
-            Ii = np.concatenate([idx[j] for j in sel])
+            Cc = np.concatenate([counts[j] for j in sel]).astype(np.int64)
+            Ii = np.concatenate([idx[j] for j in sel]).astype(np.int64)
             cst = np.concatenate([[0], np.cumsum(ncnt[sel])[:-1]])
             ist = np.concatenate([[0], np.cumsum(nidx[sel])[:-1]])
             good = ((np.add.reduceat(Cc, cst) == nidx[sel]) & (np.minimum.reduceat(Cc, cst) >= 0)
@@ -191,35 +191,31 @@ class MeshReader:
             npts = npts[keep]
             if not todo:
                 return
-        offs = np.concatenate([[0], np.cumsum(npts)[:-1]])
-        idx = [i + o for i, o in zip(idx, offs)]
         M = np.array(mats, dtype=np.float64).reshape(-1, 4, 4)
         powner = np.repeat(np.arange(len(todo)), npts)
-        P = np.concatenate(pts_l)
+        P = np.concatenate(pts_l).astype(np.float64)
         P = np.einsum("ni,nij->nj", P, M[powner, :3, :3]) + M[powner, 3, :3]  # all meshes to world at once
         bad = ~np.isfinite(P).all(axis=1)
         if bad.any():  # a singular or broken transform: those meshes count as no geometry
-            drop = set(np.unique(powner[bad]).tolist())
-            keep = [j for j in range(len(todo)) if j not in drop]
-            for j in drop:
+            drop = np.zeros(len(todo), bool)
+            drop[powner[bad]] = True
+            for j in np.nonzero(drop)[0].tolist():
                 self.cache[todo[j]] = None
+            keep = np.nonzero(~drop)[0].tolist()
             if not keep:
                 return
-            pts_l = [pts_l[j] for j in keep]
-            counts = [counts[j] for j in keep]
-            starts = np.concatenate([[0], np.cumsum(npts)])
-            P = np.concatenate([P[starts[j]:starts[j + 1]] for j in keep])
-            offs = np.concatenate([[0], np.cumsum(npts[keep])])
-            idx = [idx[j] - starts[j] + offs[n] for n, j in enumerate(keep)]
-            todo = [todo[j] for j in keep]
+            P = P[~drop[powner]]
+            todo, counts, idx = [todo[j] for j in keep], [counts[j] for j in keep], [idx[j] for j in keep]
             npts = npts[keep]
-        pstart0 = np.concatenate([[0], np.cumsum(npts)])
-        pts_w = [P[pstart0[j]:pstart0[j + 1]] for j in range(len(todo))]
-        C = np.concatenate(counts)
-        tris = fan(C, np.concatenate(idx))
-        ntri = np.array([int(np.maximum(c - 2, 0).sum()) for c in counts])
-        owner = np.repeat(np.arange(len(todo)), ntri)
         k = len(todo)
+        pstart0 = np.concatenate([[0], np.cumsum(npts)])
+        pts_w = [P[pstart0[j]:pstart0[j + 1]] for j in range(k)]
+        C = np.concatenate(counts).astype(np.int64)
+        ncnt = np.array([len(c) for c in counts])
+        nidx = np.array([len(i) for i in idx])
+        tris = fan(C, np.concatenate(idx).astype(np.int64) + np.repeat(pstart0[:-1], nidx))
+        ntri = np.bincount(np.repeat(np.arange(k), ncnt), np.maximum(C - 2, 0), minlength=k).astype(np.int64)
+        owner = np.repeat(np.arange(k), ntri)
         h0, h1 = [i for i in range(3) if i != up]
         t, area, n, nu, vert = triangle_frames(P, tris, up)
 
@@ -284,14 +280,23 @@ class MeshReader:
 
     @staticmethod
     def _read_local(prim):
-        try:
-            pts, counts, idx = (_value(prim.GetAttribute(n)) for n in ("points", "faceVertexCounts", "faceVertexIndices"))
-            pts = np.asarray(pts if pts is not None else [], dtype=np.float64).reshape(-1, 3)
-            counts = np.asarray(counts if counts is not None else [], dtype=np.int64)
-            idx = np.asarray(idx if idx is not None else [], dtype=np.int64)
+        get = prim.GetAttribute
+        try:  # as stored (float32 points, int32 indices): read_many converts all meshes at once
+            pts = _value(get("points"))
+            counts = _value(get("faceVertexCounts"))
+            idx = _value(get("faceVertexIndices"))
+            pts = np.asarray(pts).reshape(-1, 3) if pts is not None else _NO_POINTS
+            counts = np.asarray(counts).reshape(-1) if counts is not None else _NO_INDICES
+            idx = np.asarray(idx).reshape(-1) if idx is not None else _NO_INDICES
         except Exception:  # unreadable values: the mesh counts as no geometry
             return False
+        if pts.dtype.kind != "f" or counts.dtype.kind not in "iu" or idx.dtype.kind not in "iu":
+            return False
         return pts, counts, idx  # validated by read_many, for all meshes at once
+
+
+_NO_POINTS = np.zeros((0, 3))
+_NO_INDICES = np.zeros(0, np.int64)
 
 
 def _value(attr):
