@@ -44,7 +44,8 @@ from ruinkit.errors import RuinkitError
 from ruinkit.executors import Mapper, UnitRecord, make_executor
 from ruinkit.processor import Context, Processor
 from ruinkit.progress import Progress, ProgressCallback
-from ruinkit.scene import SceneInfo, discover
+from ruinkit.discovery.split import discover_split
+from ruinkit.scene import SceneInfo, discover  # noqa: F401  (discover: part of this module's API before)
 from ruinkit.timeline import Timeline
 from ruinkit.tokens import LAYER_DATA_KEY
 
@@ -409,25 +410,40 @@ def apply(
 
     stage_base = Usd.Stage.Open(base_layer)
     _check_stage(stage_base, scene)
-    info = discover(stage_base, include=include, exclude=exclude)
-    _check_geometry(stage_base, info, fracturing="fracture" in selected)
-    blocks = B.compute(stage_base, info, block_distance)
 
     root = Sdf.Layer.CreateAnonymous("ruin-root.usda")
     root.subLayerPaths = [base_layer.identifier]
     _copy_stage_metadata(stage_base, root)
     L.set_timing(root, timeline)
     stage = Usd.Stage.Open(root)
-    locked = [lyr for lyr in stage.GetUsedLayers() if lyr is not root and lyr.permissionToEdit]
+    # discovery; where a merged block or an instancer of buildings must be split first, its own
+    # layer (the weakest of ours, just above the base: ruinkit.discovery.split)
+    include, exclude = list(include), list(exclude)
+    split_layer = L.new_layer(timeline, {"processor": "discovery", "ruinkitVersion": ruinkit.__version__, "seed": seed,
+                                         "parameters": {"include": include, "exclude": exclude},
+                                         "timeline": timeline.to_metadata()}, "." + layer_format)
+    info, split = discover_split(stage, include=include, exclude=exclude, layer=split_layer)
+    _check_geometry(stage, info, fracturing="fracture" in selected)
+    blocks = B.compute(stage, info, block_distance)
+    locked = [lyr for lyr in stage.GetUsedLayers() if lyr is not root and lyr is not split_layer
+              and lyr.permissionToEdit]
     for lyr in locked:
         lyr.SetPermissionToEdit(False)
     mapper = Mapper(work, blocks)
     result = RunResult(out=out_path, scene=info, notes=notes, blocks=blocks, executor=work.describe())
+    written: list[tuple[Sdf.Layer, Path]] = []
+    if split is not None:
+        notes.extend(split.notes)
+        if dry_run:
+            result.plan.extend(f"discovery: {n}" for n in split.notes)
+        else:
+            path = _layer_file(out_path, "discovery", None, layer_format)
+            written.append((split.layer, path))
+            result.steps.append(StepRecord("discovery", [L.relative_path(path, out_path.parent)]))
     staging = None
     if not dry_run:
         staging = _hidden_dir(out_path, "new")
         staging.mkdir(parents=True)
-    written: list[tuple[Sdf.Layer, Path]] = []
     reporter = Progress(progress)
     commit_state = {"root_uses_staging": False}
     try:
@@ -489,7 +505,8 @@ def apply(
         result.seconds = time.perf_counter() - t_start
         result.executor = work.describe()
         _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging,
-                       current if kept else None, [n for n in running if n not in kept], commit_state)
+                       current if kept else None, [n for n in running if n not in kept] + ["discovery"],
+                       commit_state)
     finally:
         mapper.close()
         if staging is not None and not commit_state["root_uses_staging"]:

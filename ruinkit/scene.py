@@ -15,10 +15,11 @@ prim path makes that prim a building. Elsewhere names are hints and geometry dec
    casa, haus, barn, ...: ``BUILDING_WORDS``), or it is the outermost prim around one building
    whose other content is small (an asset's root with its doors and windows). One mesh holding
    several building-like clusters of connected pieces (a merged block) is reported as one
-   building with ``merged`` set and a warning. Buildings inside scene-graph instances are
-   ruined one by one (fracture de-instances each ruined instance; a note says so); a
-   PointInstancer of buildings is refused with a warning, since ruining its prototype would
-   change every copy.
+   building with ``merged`` set, and a ``Split`` in ``SceneInfo.splits``; so is a
+   PointInstancer of buildings (skipped itself: ruining its prototype would change every
+   copy). ``ruinkit.discovery.split`` makes those changes in a layer of their own (one building
+   per cluster; one prim per ruined instance) and discovers again. Buildings inside scene-graph
+   instances are ruined one by one (fracture de-instances each ruined instance; a note says so).
 3. A building's **parts** are its Mesh prims; roles come from ``ruinkit.discovery.roles``: the
    authored role, the names of the part and its ancestors, its material (names in many
    languages, then opacity), then its geometry relative to the building. Doors, windows and
@@ -48,6 +49,7 @@ from pxr import Usd, UsdGeom
 from ruinkit import tokens
 from ruinkit.discovery import geometry as G
 from ruinkit.discovery import roles as R
+from ruinkit.discovery.split import Split
 from ruinkit.discovery.words import (BUILDING_WORDS, GROUND_WORDS, PART_WORDS, TREE_WORDS,  # noqa: F401
                                      name_tokens, part_word, word_match)
 from ruinkit.params import nearest_authored
@@ -89,6 +91,7 @@ class SceneInfo:
     reasons: dict = field(default_factory=dict)  # path -> why it is ground, a tree or a prop
     warnings: list[str] = field(default_factory=list)  # doubtful results, with the fix
     notes: list[str] = field(default_factory=list)  # things a user should know (de-instancing)
+    splits: list = field(default_factory=list)  # changes of structure to make first (discovery.split.Split)
 
     @property
     def up_index(self) -> int:
@@ -244,7 +247,7 @@ def _matches(path: str, patterns) -> bool:
 
 class _Node:
     __slots__ = ("prim", "path", "parent", "children", "mesh", "fixed", "geom", "units", "building",
-                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok", "has_mesh", "small")
+                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok", "has_mesh", "small", "clusters")
 
     def __init__(self, prim, path, parent):
         self.prim, self.path, self.parent = prim, path, parent
@@ -265,6 +268,7 @@ class _Node:
         self.ground_ok = True  # every child is ground too, or small beside it
         self.has_mesh = False  # a Mesh prim at or below it, readable or not
         self.small = ""  # why a mesh is too small or thin for a building (found for all at once)
+        self.clusters = None  # a merged block's building cluster of each triangle (-1: none)
 
 
 class _Discovery:
@@ -431,6 +435,9 @@ class _Discovery:
                 clusters = G.building_clusters(node.mesh, up, mpu, self._floor_under(node.geom))
                 if len(clusters) >= 2:
                     node.units, node.building, node.merged = len(clusters), True, len(clusters)
+                    node.clusters = np.full(len(node.mesh.tris), -1, np.int64)
+                    for k, mask in enumerate(clusters):
+                        node.clusters[mask] = k
                     node.why = f"one mesh holding {len(clusters)} building-like clusters of pieces (a merged block)"
                     return
             if like or (named and _big_enough(node.geom, up, mpu)):
@@ -579,11 +586,14 @@ class _Discovery:
         if bad:
             count = len(pi.GetProtoIndicesAttr().Get() or [])
             why = (f"a PointInstancer placing {count} copies of building prototype(s) {', '.join(bad)}: "
-                   f"not ruined, since ruining a prototype would change all its copies at once")
+                   f"its prototypes are not ruined, since that would change all their copies at once")
             self.info.skipped.append((node.path, why))
-            self.info.warnings.append(
-                f"{node.path} is {why}. Expand it into one prim per building (each then a building of "
-                f"its own), or give it ruin:role = \"prop\" to leave it whole without this warning")
+            targets = [str(t) for t in pi.GetPrototypesRel().GetTargets()]
+            split = Split("instancer", node.path, count, prototypes=[targets.index(b) for b in bad])
+            split.note = (f"{node.path} is {why}; `ruinkit apply` de-instances each instance it ruins (a prim of "
+                          f"its own referencing the prototype, in its discovery layer; --include/--exclude pick "
+                          f"them) and leaves the others instanced")
+            self.info.splits.append(split)
             node.fixed = "skipped"
         elif node.fixed is None:
             node.fixed, node.why = "prop", "a PointInstancer of non-building prototypes"
@@ -660,7 +670,9 @@ class _Discovery:
         if not meshes:
             info.skipped.append((path, "building without meshes"))
             return
-        if (self.include and not _matches(path, self.include)) or _matches(path, self.exclude):
+        # a merged block is split when any of its buildings-to-be is included (they are named so)
+        named = [path] + ([f"{path}_split/Building_{k:02d}" for k in range(node.merged)] if node.merged else [])
+        if (self.include and not any(_matches(p, self.include) for p in named)) or _matches(path, self.exclude):
             info.props.append(path)
             info.reasons[path] = "a building left out by --include/--exclude"
             return
@@ -684,10 +696,16 @@ class _Discovery:
             n = len(proto.GetInstances()) if proto else 1
             info.notes.append(f"{b.path} is scene-graph instanced ({b.instance}, one of {n} instance(s) of one "
                               f"prototype): fracture de-instances {b.instance} so that only it is ruined")
-        if node.merged:
+        if node.merged and node.clusters is not None and not node.prim.IsInstanceProxy():
+            split = Split("merged", path, node.merged, node.clusters)
+            split.note = (f"{path}: one mesh holds {node.merged} building-like clusters (a merged block); "
+                          f"`ruinkit apply` splits it into one building each, in its discovery layer")
+            info.splits.append(split)
+        elif node.merged:
             info.warnings.append(
-                f"{path}: one mesh holds {node.merged} building-like clusters (a merged block); it is ruined as one "
-                f"building. Split it into one mesh per building to give each its own collapse")
+                f"{path}: one mesh holds {node.merged} building-like clusters (a merged block) inside a scene-graph "
+                f"instance; it is ruined as one building. Split it into one mesh per building to give each its own "
+                f"collapse")
         info.buildings.append(b)
 
     def _part_role(self, m: _Node, building_path: str) -> tuple[str, str] | None:
@@ -906,6 +924,7 @@ def _discover(stage: Usd.Stage, include, exclude) -> SceneInfo:
     d.collect(roots)
     d.finish()
     _doubts(d, order)
+    d.info.notes += [s.note for s in d.info.splits]
     for w in d.info.warnings:
         log.debug("discovery: %s", w)
     return d.info

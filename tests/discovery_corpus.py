@@ -88,6 +88,7 @@ class Case:
     merged: dict = field(default_factory=dict)  # building -> clusters in its one mesh
     instanced: set = field(default_factory=set)  # buildings reported as scene-graph instances
     skipped: set = field(default_factory=set)
+    split: set = field(default_factory=set)  # prims the discovery layer re-expresses (merged blocks, instancers)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -175,6 +176,35 @@ def baked(asset: Path, matrix=None, skip_material: str | None = None) -> tuple[n
         I.append(np.asarray(m.GetFaceVertexIndicesAttr().Get()) + off)
         off += len(pts)
     return np.concatenate(P), np.concatenate(C), np.concatenate(I)
+
+
+def baked_with_looks(assets, offsets):
+    """Several assets baked into one mesh, as an exporter merges a block: (points, counts,
+    indices, {material name: face ids}, faceVarying normals). Materials by name, as bound in
+    the assets."""
+    P, C, I, N, faces, off, nface = [], [], [], [], {}, 0, 0
+    for asset, (dx, dz) in zip(assets, offsets):
+        s = Usd.Stage.Open(str(asset))
+        cache = UsdGeom.XformCache()
+        for prim in s.Traverse():
+            if not prim.IsA(UsdGeom.Mesh):
+                continue
+            m = UsdGeom.Mesh(prim)
+            pts = np.asarray(m.GetPointsAttr().Get(), dtype=np.float64)
+            w = np.array(cache.GetLocalToWorldTransform(prim)).reshape(4, 4) @ _translation(dx, 0.0, dz)
+            c = np.asarray(m.GetFaceVertexCountsAttr().Get())
+            i = np.asarray(m.GetFaceVertexIndicesAttr().Get())
+            n = m.GetNormalsAttr().Get()
+            n = np.asarray(n, dtype=np.float64) if n is not None and len(n) == len(i) else np.tile([0.0, 1.0, 0.0], (len(i), 1))
+            mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+            faces.setdefault(mat.GetPath().name if mat else "Default", []).extend(range(nface, nface + len(c)))
+            P.append(pts @ w[:3, :3] + w[3, :3])
+            C.append(c)
+            I.append(i + off)
+            N.append(n @ w[:3, :3])
+            off += len(pts)
+            nface += len(c)
+    return np.concatenate(P), np.concatenate(C), np.concatenate(I), faces, np.concatenate(N)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -406,8 +436,9 @@ def build_corpus(folder: Path) -> list[Case]:
     sc.mesh("/City/Block_Merged_001", P, C, I)
     sc.plane("/City/Slab", thick_m=0.3)
     sc.save()
-    cases.append(Case("k_merged_block", sc.path, {"/City/Block_Merged_001"}, {"/City/Slab"},
-                      warns=("merged block",), merged={"/City/Block_Merged_001": 4}))
+    split = [f"/City/Block_Merged_001_split/Building_{k:02d}" for k in range(4)]
+    cases.append(Case("k_merged_block", sc.path, set(split), {"/City/Slab"}, {f"{b}/Geom": "wall" for b in split},
+                      split={"/City/Block_Merged_001"}))
 
     # 16. a PointInstancer of buildings: refused with a message, never ruined once for all copies
     sc = Scene(folder / "k_point_instancer" / "scene.usda", root="root")
@@ -421,8 +452,29 @@ def build_corpus(folder: Path) -> list[Case]:
     pi.CreatePositionsAttr([Gf.Vec3f(12.0 * i, 0, 20) for i in range(6)])
     sc.plane("/root/Ground")
     sc.save()
-    cases.append(Case("k_point_instancer", sc.path, set(), {"/root/Ground"}, warns=("PointInstancer", "found no building"),
-                      skipped={"/root/Town_PI"}))
+    cases.append(Case("k_point_instancer", sc.path, {f"/root/Town_PI_instances/Proto_{p}_{i}" for i, p in
+                                                     enumerate([0, 1, 0, 1, 0, 0])},
+                      {"/root/Ground"}, roles={f"/root/Town_PI_instances/Proto_{p}_{i}/{n}": "wall" for i, (p, n) in
+                                               enumerate(zip([0, 1, 0, 1, 0, 0], ["building_small_a", "building_garage"] * 3))
+                                               if (p == 0) == (n == "building_small_a")},
+                      skipped={"/root/Town_PI"}, split={"/root/Town_PI"}))
+
+    # 16b. a PointInstancer of buildings, Z up, one instance kept out with --exclude (checked in the tests)
+    sc = Scene(folder / "k_point_instancer_zup" / "scene.usda", up="Z", root="World")
+    pi = UsdGeom.PointInstancer.Define(sc.stage, "/World/Houses")
+    sc.place("/World/Houses/Prototypes/House_A", 0.0, 0.0, A["building-small-b"])
+    sc.place("/World/Houses/Prototypes/House_B", 0.0, 0.0, A["building-small-c"])
+    pi.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Houses/Prototypes/House_A"),
+                                         Sdf.Path("/World/Houses/Prototypes/House_B")])
+    pi.CreateProtoIndicesAttr([0, 1, 1, 0])
+    pi.CreateIdsAttr([10, 11, 12, 13])
+    pi.CreatePositionsAttr([Gf.Vec3f(14.0 * i, -20.0, 0) for i in range(4)])
+    pi.CreateOrientationsAttr([Gf.Quath(1, 0, 0, 0)] * 4)
+    sc.plane("/World/Ground")
+    sc.save()
+    cases.append(Case("k_point_instancer_zup", sc.path, {f"/World/Houses_instances/{n}" for n in (
+        "House_A_10", "House_B_11", "House_B_12", "House_A_13")}, {"/World/Ground"}, skipped={"/World/Houses"},
+        split={"/World/Houses"}))
 
     # 17. an instanceable block of three buildings, referenced twice: the instance root sits above them
     blk = Scene(folder / "k_instanced_blocks" / "block.usda", root="Block")
@@ -526,8 +578,45 @@ def build_corpus(folder: Path) -> list[Case]:
     sc.mesh("/Map/Mesh_0", P, C, I)
     sc.plane("/Map/Mesh_1")
     sc.save()
-    cases.append(Case("qp_merged_row", sc.path, {"/Map/Mesh_0"}, {"/Map/Mesh_1"}, warns=("merged block",),
-                      merged={"/Map/Mesh_0": 4}))
+    split = [f"/Map/Mesh_0_split/Building_{k:02d}" for k in range(4)]
+    cases.append(Case("qp_merged_row", sc.path, set(split), {"/Map/Mesh_1"}, {f"{b}/Geom": "wall" for b in split},
+                      split={"/Map/Mesh_0"}))
+    # three farm buildings merged into one mesh, Z up, in cm, with material GeomSubsets, UVs and
+    # faceVarying normals (what an exporter's "merge by block" gives): split, everything carried over
+    sc = Scene(folder / "qf_merged_block_subsets" / "scene.usda", up="Z", mpu=0.01, root="Farm")
+    sc.xform("/Farm/Looks", scope=True)
+    for stem in ("Farm_Barn", "Farm_SmallBarn", "Farm_Silo_House"):
+        src = Sdf.Layer.FindOrOpen(str(A[stem]))
+        for look in src.GetPrimAtPath(f"/{stem}/Looks").nameChildren:
+            if not sc.stage.GetPrimAtPath(f"/Farm/Looks/{look.name}"):
+                Sdf.CopySpec(src, look.path, sc.stage.GetRootLayer(), f"/Farm/Looks/{look.name}")
+    P, C, I, faces, N = baked_with_looks([A["Farm_Barn"], A["Farm_SmallBarn"], A["Farm_Silo_House"]],
+                                         [(-20.0, 0.0), (0.0, 0.0), (20.0, 0.0)])
+    prim = sc.mesh("/Farm/Block", P, C, I)
+    m = UsdGeom.Mesh(prim)
+    n = N if sc.up == "Y" else np.stack([N[:, 0], -N[:, 2], N[:, 1]], axis=1)
+    m.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(n.astype(np.float32)))
+    m.SetNormalsInterpolation(UsdGeom.Tokens.faceVarying)
+    st = UsdGeom.PrimvarsAPI(prim).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st.Set(Vt.Vec2fArray.FromNumpy((P[I][:, [0, 2]] / 10.0).astype(np.float32)))
+    # which corner and face of the merged mesh each one was (the tests follow them through the split)
+    pv = UsdGeom.PrimvarsAPI(prim)
+    pv.CreatePrimvar("cornerId", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.faceVarying).Set(
+        Vt.IntArray.FromNumpy(np.arange(len(I), dtype=np.int32)))
+    pv.CreatePrimvar("faceId", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
+        Vt.IntArray.FromNumpy(np.arange(len(C), dtype=np.int32)))
+    for name, ids in sorted(faces.items()):
+        looks = sc.stage.GetPrimAtPath(f"/Farm/Looks/{name}")
+        sub = UsdShade.MaterialBindingAPI(prim).CreateMaterialBindSubset(name, Vt.IntArray(ids))
+        if looks:
+            UsdShade.MaterialBindingAPI.Apply(sub.GetPrim()).Bind(UsdShade.Material(looks))
+    sc.plane("/Farm/Field", lo_m=(-40, -20), hi_m=(40, 20), thick_m=0.2)
+    sc.save()
+    split = [f"/Farm/Block_split/Building_{k:02d}" for k in range(3)]
+    roles = {f"{b}/{m}": "wall" for b in split for m in ("DarkRed", "LightRed", "White")}  # one Mesh per material
+    roles.update({f"{b}/RoofBlack": "roof" for b in split[:2]})
+    roles.update({f"{split[2]}/Black": "window", f"{split[2]}/DarkGrey": "roof", f"{split[2]}/Grey": "wall"})
+    cases.append(Case("qf_merged_block_subsets", sc.path, set(split), {"/Farm/Field"}, roles, split={"/Farm/Block"}))
     # every pack building baked into a bare mesh, Z up, centimetres
     sc = Scene(folder / "qp_bare_zup_cm" / "scene.usda", up="Z", mpu=0.01)
     exp = set()

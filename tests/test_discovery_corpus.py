@@ -5,12 +5,16 @@ building of a sample of the scenes."""
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
 import pytest
 
 import ruinkit  # noqa: F401
 from pxr import Usd, UsdGeom
 
 from discovery_corpus import KENNEY_SRC, QUAT_SRC, build_corpus
+from ruinkit.discovery.split import discover_split, stage_over
 from ruinkit.scene import discover
 
 pytestmark = pytest.mark.skipif(not (KENNEY_SRC.is_dir() and QUAT_SRC.is_dir()),
@@ -28,9 +32,12 @@ def found(corpus):
     return {name: (Usd.Stage.Open(str(c.path)), None) for name, c in corpus.items()}
 
 
-def _info(corpus, name):
-    stage = Usd.Stage.Open(str(corpus[name].path))
-    return stage, discover(stage)
+def _info(corpus, name, include=(), exclude=()):
+    """Discovery as ``ruinkit apply`` runs it: with the discovery layer (merged blocks split,
+    ruined instances of a PointInstancer expanded) when the scene asks for one."""
+    stage = stage_over(corpus[name].path)
+    info, _ = discover_split(stage, include, exclude)
+    return stage, info
 
 
 def test_corpus_has_thirty_structures(corpus):
@@ -40,7 +47,7 @@ def test_corpus_has_thirty_structures(corpus):
 CASES = ["k_root_named_ground", "k_world_sm_names", "k_nested_mesh_names", "k_ground_group_holds_buildings",
          "k_payloads", "k_instanceable", "k_zup", "k_cm_zup", "k_cm_nokind", "k_wrong_kind", "k_other_languages",
          "k_misleading_names", "k_tiles_trees", "k_bare_meshes", "k_merged_block", "k_point_instancer",
-         "k_instanced_blocks", "k_sample_wrapped", "qf_farm", "qf_farm_anonymous", "qf_farm_zup_cm",
+         "k_point_instancer_zup", "k_instanced_blocks", "qf_merged_block_subsets", "k_sample_wrapped", "qf_farm", "qf_farm_anonymous", "qf_farm_zup_cm",
          "qf_farm_wrong_kind", "qf_farm_instanced_payload", "qp_town_root_ground", "qp_nested_generic",
          "qp_instanced_zup", "qp_payload_cm", "qp_merged_row", "qp_bare_zup_cm", "mixed_kits",
          "town_ground_root", "town_no_schema", "town_yup_cm", "only_ground_and_trees", "tiny_unscaled_house",
@@ -82,6 +89,9 @@ def test_discovery_finds_what_the_scene_holds(corpus, name):
     if case.instanced:
         assert any("de-instances" in n for n in info.notes)
     assert {p for p, _ in info.skipped} >= case.skipped
+    said = [n for n in info.notes if "discovery layer" in n]
+    assert {n.split(":", 1)[0] for n in said} == case.split, said  # each split said, with the layer
+    assert not info.splits  # nothing left to split
     for w in case.warns:
         assert any(w in text for text in info.warnings), (w, info.warnings)
     if case.quiet:
@@ -130,7 +140,8 @@ def test_quaternius_roles_match_the_hand_labelled_truth_by_area(corpus, capsys):
 # Full applies: every building found is fractured
 # ---------------------------------------------------------------------------------------------
 
-APPLY_CASES = ["k_root_named_ground", "k_instanceable", "qf_farm_anonymous", "k_merged_block", "qp_payload_cm"]
+APPLY_CASES = ["k_root_named_ground", "k_instanceable", "qf_farm_anonymous", "k_merged_block", "qp_payload_cm",
+               "k_point_instancer", "qf_merged_block_subsets"]
 
 
 def _fractured(stage, part_path: str) -> bool:
@@ -151,7 +162,7 @@ def test_apply_fractures_every_building(corpus, name, tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 0, err
     stage = Usd.Stage.Open(str(out))
-    info = discover(Usd.Stage.Open(str(case.path)))
+    _, info = _info(corpus, name)
     assert {b.path for b in info.buildings} == case.buildings
     for b in info.buildings:
         broken = [p.path for p in b.parts if _fractured(stage, p.path)]
@@ -162,6 +173,18 @@ def test_apply_fractures_every_building(corpus, name, tmp_path, capsys):
             assert not stage.GetPrimAtPath(b.instance).IsInstance()
     for w in case.warns:
         assert w in err
+    record = json.loads((tmp_path / "ruin.run.json").read_text())
+    if case.split:  # said on the console and in the run record; the discovery layer just above the base
+        assert "discovery layer" in err
+        assert {n.split(":", 1)[0] for n in record["notes"] if "discovery layer" in n} == case.split
+        assert record["steps"][0]["processor"] == "discovery"
+        assert stage.GetRootLayer().subLayerPaths[-2] == "ruin_layers/discovery.usdc"
+        for path in case.split:  # the base's prim is switched off or masked, in the ruin only
+            prim = stage.GetPrimAtPath(path)
+            assert not prim.IsActive() if prim.IsA(UsdGeom.Mesh) else \
+                not any(UsdGeom.PointInstancer(prim).ComputeMaskAtTime(0))
+    else:
+        assert "discovery" not in [s["processor"] for s in record["steps"]]
 
 
 def test_a_ruin_of_one_instance_leaves_the_others_instanced(corpus, tmp_path):
@@ -174,6 +197,131 @@ def test_a_ruin_of_one_instance_leaves_the_others_instanced(corpus, tmp_path):
     assert _fractured(stage, "/Map/Houses/Building_00/building_small_a")
     for other in ("/Map/Houses/Building_01", "/Map/Houses/Building_03"):  # same prototype, untouched
         assert stage.GetPrimAtPath(other).IsInstance()
+
+
+def _world_triangles(stage, mesh_paths, up):
+    """(area, centroid) of every fan triangle of the meshes, in world space, sorted."""
+    from ruinkit.discovery.geometry import MeshReader
+
+    reader = MeshReader(up)
+    rows = []
+    for path in mesh_paths:
+        md = reader.read(stage.GetPrimAtPath(path))
+        t = md.points[md.tris]
+        area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+        rows.append(np.column_stack([area, t.mean(axis=1)]))
+    rows = np.concatenate(rows)
+    return rows[np.lexsort(rows.T[::-1])]
+
+
+def test_a_merged_block_is_split_with_its_materials_uvs_and_normals(corpus):
+    """One Mesh per building cluster and material subset, in the discovery layer: the same
+    triangles in world space, every corner's UV and normal carried, each part bound to its
+    subset's material; muting the layer gives the merged mesh back."""
+    from pxr import UsdShade
+
+    case = corpus["qf_merged_block_subsets"]
+    base = Usd.Stage.Open(str(case.path))
+    stage, info = _info(corpus, "qf_merged_block_subsets")
+    parts = [p.path for b in info.buildings for p in b.parts]
+    rest = [str(p.GetPath()) for p in Usd.PrimRange(stage.GetPrimAtPath("/Farm/Block_split/Rest"))
+            if p.IsA(UsdGeom.Mesh)] if stage.GetPrimAtPath("/Farm/Block_split/Rest") else []
+    before = _world_triangles(base, ["/Farm/Block"], info.up_index)
+    after = _world_triangles(stage, parts + rest, info.up_index)
+    assert before.shape == after.shape
+    np.testing.assert_allclose(after, before, rtol=1e-6, atol=1e-4)  # float32 points, cm
+    src = UsdGeom.Mesh(base.GetPrimAtPath("/Farm/Block"))
+    src_pts = np.asarray(src.GetPointsAttr().Get())
+    src_idx = np.asarray(src.GetFaceVertexIndicesAttr().Get())
+    src_st = np.asarray(UsdGeom.PrimvarsAPI(src).GetPrimvar("st").Get())
+    src_n = np.asarray(src.GetNormalsAttr().Get())
+    src_counts = np.asarray(src.GetFaceVertexCountsAttr().Get())
+    seen_faces = []
+    looks = {}
+    for path in parts:
+        m = UsdGeom.Mesh(stage.GetPrimAtPath(path))
+        idx = np.asarray(m.GetFaceVertexIndicesAttr().Get())
+        pv = UsdGeom.PrimvarsAPI(m)
+        st = pv.GetPrimvar("st")
+        assert st.GetInterpolation() == UsdGeom.Tokens.faceVarying and m.GetNormalsInterpolation() == "faceVarying"
+        corner = np.asarray(pv.GetPrimvar("cornerId").Get())  # each corner is the merged mesh's corner ...
+        face = np.asarray(pv.GetPrimvar("faceId").Get())  # ... and each face its face (uniform)
+        assert pv.GetPrimvar("faceId").GetInterpolation() == UsdGeom.Tokens.uniform
+        assert len(corner) == len(idx) and len(face) == len(m.GetFaceVertexCountsAttr().Get())
+        np.testing.assert_array_equal(np.asarray(m.GetFaceVertexCountsAttr().Get()), src_counts[face])
+        np.testing.assert_allclose(np.asarray(m.GetPointsAttr().Get())[idx], src_pts[src_idx[corner]])
+        np.testing.assert_allclose(np.asarray(st.Get()), src_st[corner])
+        np.testing.assert_allclose(np.asarray(m.GetNormalsAttr().Get()), src_n[corner])
+        seen_faces.append(face)
+        mat, _ = UsdShade.MaterialBindingAPI(m.GetPrim()).ComputeBoundMaterial()
+        assert mat and mat.GetPath().name == path.rsplit("/", 1)[1]
+        looks[path] = str(mat.GetPath())
+    assert all(v.startswith("/Farm/Looks/") for v in looks.values())
+    seen = np.concatenate(seen_faces)
+    assert len(np.unique(seen)) == len(seen)  # no face twice
+    # the base is untouched; muting the discovery layer gives the scene back as it was
+    assert base.GetPrimAtPath("/Farm/Block").IsActive() and not stage.GetPrimAtPath("/Farm/Block").IsActive()
+    layer = next(lyr for lyr in stage.GetLayerStack() if "discovery" in lyr.identifier)
+    stage.MuteLayer(layer.identifier)
+    assert stage.GetPrimAtPath("/Farm/Block").IsActive() and not stage.GetPrimAtPath("/Farm/Block_split")
+
+
+def test_point_instancer_instances_are_expanded_one_by_one(corpus):
+    """Each instance to ruin becomes a prim referencing its prototype where the instancer put
+    it, masked in the instancer; --exclude and --include keep the others instanced."""
+    case = corpus["k_point_instancer_zup"]
+    base = Usd.Stage.Open(str(case.path))
+    pi = UsdGeom.PointInstancer(base.GetPrimAtPath("/World/Houses"))
+    xf = pi.ComputeInstanceTransformsAtTime(0, 0)
+    bbox = UsdGeom.BBoxCache(Usd.TimeCode.Default(), ["default", "render"])
+    stage, info = _info(corpus, "k_point_instancer_zup", exclude=["/World/Houses_instances/House_B_12"])
+    assert {b.path for b in info.buildings} == case.buildings - {"/World/Houses_instances/House_B_12"}
+    assert not stage.GetPrimAtPath("/World/Houses_instances/House_B_12")
+    mask = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/Houses")).ComputeMaskAtTime(0)
+    assert list(mask) == [False, False, True, False]  # id 12 (the third) still drawn by the instancer
+    assert any("3 instance(s)" in n and "1 left instanced" in n for n in info.notes), info.notes
+    proto = {10: "House_A", 11: "House_B", 13: "House_A"}
+    for k, iid in enumerate((10, 11, 12, 13)):
+        if iid not in proto:
+            continue
+        prim = stage.GetPrimAtPath(f"/World/Houses_instances/{proto[iid]}_{iid}")
+        world = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())
+        np.testing.assert_allclose(np.array(world), np.array(xf[k]), atol=1e-9)  # placed as the instancer did
+        b = bbox.ComputeWorldBound(prim).ComputeAlignedRange()
+        assert b.GetMin()[2] >= -1e-6 and b.GetSize()[2] > 2.0
+    only, info = _info(corpus, "k_point_instancer_zup", include=["/World/Houses_instances/House_A_10"])
+    assert [b.path for b in info.buildings] == ["/World/Houses_instances/House_A_10"]
+    assert list(UsdGeom.PointInstancer(only.GetPrimAtPath("/World/Houses")).ComputeMaskAtTime(0)) == \
+        [False, True, True, True]
+
+
+def test_include_picks_one_building_of_a_merged_block(corpus):
+    _, info = _info(corpus, "k_merged_block", include=["/City/Block_Merged_001_split/Building_01"])
+    assert [b.path for b in info.buildings] == ["/City/Block_Merged_001_split/Building_01"]
+    _, info = _info(corpus, "k_merged_block", exclude=["/City/Block_Merged_001"])
+    assert info.buildings == [] and "/City/Block_Merged_001" in info.props  # left whole, unsplit
+
+
+def test_a_merged_block_falls_through_collapse(corpus, tmp_path):
+    """fracture and collapse on the split buildings of a merged block: each building's
+    fragments get their own motion (cheap settings: large fragments, a short timeline)."""
+    from ruinkit.timeline import Timeline
+
+    case = corpus["k_merged_block"]
+    out = tmp_path / "ruin.usda"
+    res = ruinkit.apply(case.path, out, only=["fracture", "collapse"], seed=2, timeline=Timeline(20.0, 4.0, 12.0),
+                        settings={"fracture": {"fragmentSize": 4.0, "maxFragments": 6}, "collapse": {"onset": 1.0}})
+    assert [s.processor for s in res.steps] == ["discovery", "fracture", "collapse"]
+    stage = Usd.Stage.Open(str(out))
+    moved = set()
+    for b in res.scene.buildings:
+        for prim in Usd.PrimRange(stage.GetPrimAtPath(b.path)):
+            if prim.IsA(UsdGeom.Xformable) and "_fragments/" in str(prim.GetPath()):
+                if any(a.GetNumTimeSamples() > 1 for a in UsdGeom.Xformable(prim).GetOrderedXformOps()
+                       for a in [a.GetAttr()]):
+                    moved.add(b.path)
+                    break
+    assert moved == {b.path for b in res.scene.buildings}, moved
 
 
 # ---------------------------------------------------------------------------------------------

@@ -378,7 +378,7 @@ STAGE_CASES = {
     "1e30 m building": (box((0, 0, 0), (1e30, 1e30, 1e30)), {}, "ruinkit takes buildings up to"),
     "1e9 m by units": (box(), {"mpu": 1e9}, "ruinkit takes buildings up to"),
     # left whole with a warning (a documented skip), so no copy falls the way the others do
-    "PointInstancer of buildings": (box(), {"extra": _pi_of_buildings}, "skipped:/World/Town"),
+    "PointInstancer of buildings": (box(), {"extra": _pi_of_buildings}, "expanded:/World/Town"),
     "prims 300 deep": (box(), {"extra": _deep_xforms}, "levels deep"),
     "index out of range": ((box()[0], [4] * 6, box()[2][:-1] + [99]), {}, "ok-or-error"),
     "negative index": ((box()[0], [4] * 6, box()[2][:-1] + [-1]), {}, "ok-or-error"),
@@ -418,6 +418,12 @@ def test_stage_structure_and_metadata(case, tmp_path):
             assert skipped in [p for p, _ in result.scene.skipped], result.scene.skipped
             assert any(skipped in w for w in result.scene.warnings), result.scene.warnings
             assert not any(b.path.startswith(skipped) for b in result.scene.buildings)
+        elif expected.startswith("expanded:"):  # its instances ruined one by one, never its prototypes
+            pi = expected.split(":", 1)[1]
+            assert pi in [p for p, _ in result.scene.skipped], result.scene.skipped
+            assert any(n.startswith(pi + ":") and "de-instanced" in n for n in result.notes), result.notes
+            assert not any(b.path.startswith(pi + "/") for b in result.scene.buildings)
+            assert {b.path for b in result.scene.buildings} >= {f"{pi}_instances/House_{i}" for i in range(3)}
         else:
             assert expected == "ok-or-error", f"{case} should have been refused"
         assert_ruin(out)

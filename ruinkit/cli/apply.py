@@ -111,7 +111,7 @@ def run(args, term) -> int:
         term.warn(note)
     for text in result.scene.warnings:
         term.warn(text)
-    for text in result.scene.notes:
+    for text in (n for n in result.scene.notes if n not in result.notes):  # said once
         term.info(text)
     if args.dry_run:
         term.print("scene (each finding <- why):")
