@@ -284,6 +284,7 @@ class _Discovery:
         self.info = SceneInfo(up_axis=self.up_axis, meters_per_unit=self.mpu)
         self.floor = 0.0
         self.leftover: list[_Node] = []
+        self._instance_counts: dict = {}  # prototype path -> its number of instances
         self.by_shape: list = []  # (part, its node, its building's geometry): roles from geometry, done at once
 
     # -- building the tree --------------------------------------------------------------------
@@ -693,7 +694,10 @@ class _Discovery:
         if inst is not None:
             b.instance = str(inst.GetPath())
             proto = inst.GetPrototype()
-            n = len(proto.GetInstances()) if proto else 1
+            key = proto.GetPath() if proto else None
+            if key not in self._instance_counts:  # GetInstances() makes a prim object per instance: once each
+                self._instance_counts[key] = len(proto.GetInstances()) if proto else 1
+            n = self._instance_counts[key]
             info.notes.append(f"{b.path} is scene-graph instanced ({b.instance}, one of {n} instance(s) of one "
                               f"prototype): fracture de-instances {b.instance} so that only it is ruined")
         if node.merged and node.clusters is not None and not node.prim.IsInstanceProxy():
