@@ -214,8 +214,9 @@ class _MeshSource:
     def write(self, layer: Sdf.Layer, path: str, faces: np.ndarray, binding: list, carry_subsets: bool) -> None:
         """A Mesh at ``path`` of the faces ``faces`` (sorted) of this mesh."""
         counts, indices, points = self.counts, self.indices, self.points
-        corners = (np.nonzero(np.isin(self.face_of_corner, faces))[0] if len(faces) != len(counts)
-                   else np.arange(len(indices)))
+        chosen = np.zeros(len(counts), bool)
+        chosen[faces] = True
+        corners = np.nonzero(chosen[self.face_of_corner])[0]
         used = np.unique(indices[corners])
         remap = np.full(len(points), -1, np.int64)
         remap[used] = np.arange(len(used))
