@@ -45,7 +45,7 @@ from ruinkit.executors import Mapper, UnitRecord, make_executor
 from ruinkit.processor import Context, Processor
 from ruinkit.progress import Progress, ProgressCallback
 from ruinkit.discovery.split import discover_split
-from ruinkit.scene import SceneInfo, discover  # noqa: F401  (discover: part of this module's API before)
+from ruinkit.scene import SceneInfo
 from ruinkit.timeline import Timeline
 from ruinkit.tokens import LAYER_DATA_KEY
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from pxr import Usd, UsdShade
 
-from ruinkit.discovery.geometry import PANEL_MAX_SIZE_M, PANEL_THICKNESS_M, Geom, MeshData  # noqa: F401
+from ruinkit.discovery.geometry import Geom, MeshData
 from ruinkit.discovery.words import part_word
 
 
