@@ -311,6 +311,13 @@ def box_clusters(lo: np.ndarray, hi: np.ndarray, up: int, tol: float) -> np.ndar
     """Labels (k,) grouping boxes whose horizontal footprints touch (within ``tol``)."""
     k = len(lo)
     h0, h1 = [i for i in range(3) if i != up]
+    if k == 0:
+        return np.zeros(0, np.int64)
+    # most often one box (a roof, a slab) touches all the others: then they are one cluster
+    hub = int(np.argmax((hi[:, h0] - lo[:, h0]) * (hi[:, h1] - lo[:, h1])))
+    if ((lo[:, h0] <= hi[hub, h0] + tol) & (lo[hub, h0] <= hi[:, h0] + tol) & (lo[:, h1] <= hi[hub, h1] + tol)
+            & (lo[hub, h1] <= hi[:, h1] + tol)).all():
+        return np.zeros(k, np.int64)
     if k <= 64:  # small: a dense overlap matrix and label propagation
         a0 = (lo[:, None, h0] <= hi[None, :, h0] + tol) & (lo[None, :, h0] <= hi[:, None, h0] + tol)
         adj = a0 & (lo[:, None, h1] <= hi[None, :, h1] + tol) & (lo[None, :, h1] <= hi[:, None, h1] + tol)
