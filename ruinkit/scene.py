@@ -15,10 +15,11 @@ prim path makes that prim a building. Elsewhere names are hints and geometry dec
    casa, haus, barn, ...: ``BUILDING_WORDS``), or it is the outermost prim around one building
    whose other content is small (an asset's root with its doors and windows). One mesh holding
    several building-like clusters of connected pieces (a merged block) is reported as one
-   building with ``merged`` set and a warning. Buildings inside scene-graph instances are
-   ruined one by one (fracture de-instances each ruined instance; a note says so); a
-   PointInstancer of buildings is refused with a warning, since ruining its prototype would
-   change every copy.
+   building with ``merged`` set, and a ``Split`` in ``SceneInfo.splits``; so is a
+   PointInstancer of buildings (skipped itself: ruining its prototype would change every
+   copy). ``ruinkit.discovery.split`` makes those changes in a layer of their own (one building
+   per cluster; one prim per ruined instance) and discovers again. Buildings inside scene-graph
+   instances are ruined one by one (fracture de-instances each ruined instance; a note says so).
 3. A building's **parts** are its Mesh prims; roles come from ``ruinkit.discovery.roles``: the
    authored role, the names of the part and its ancestors, its material (names in many
    languages, then opacity), then its geometry relative to the building. Doors, windows and
@@ -36,7 +37,9 @@ refused instancer) are listed in ``SceneInfo.warnings`` with the likely candidat
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
+import gc
 import logging
 from dataclasses import dataclass, field
 
@@ -46,6 +49,7 @@ from pxr import Usd, UsdGeom
 from ruinkit import tokens
 from ruinkit.discovery import geometry as G
 from ruinkit.discovery import roles as R
+from ruinkit.discovery.split import Split
 from ruinkit.discovery.words import (BUILDING_WORDS, GROUND_WORDS, PART_WORDS, TREE_WORDS,  # noqa: F401
                                      name_tokens, part_word, word_match)
 from ruinkit.params import nearest_authored
@@ -87,6 +91,7 @@ class SceneInfo:
     reasons: dict = field(default_factory=dict)  # path -> why it is ground, a tree or a prop
     warnings: list[str] = field(default_factory=list)  # doubtful results, with the fix
     notes: list[str] = field(default_factory=list)  # things a user should know (de-instancing)
+    splits: list = field(default_factory=list)  # changes of structure to make first (discovery.split.Split)
 
     @property
     def up_index(self) -> int:
@@ -181,11 +186,12 @@ _TYPES: dict = {}
 
 
 def _type(prim: Usd.Prim) -> str:
-    """"mesh", "instancer" or "" for a prim, by its type name (cached: IsA is slow)."""
+    """"mesh", "instancer", "skip" (cameras, lights, non-geometric prims) or "" for a prim, by
+    its type name (cached: IsA is slow)."""
     t = prim.GetTypeName()
     if t not in _TYPES:
-        _TYPES[t] = ("mesh" if prim.IsA(UsdGeom.Mesh) else "instancer" if prim.IsA(UsdGeom.PointInstancer)
-                     else "")
+        _TYPES[t] = ("skip" if _skip_type(prim) else "mesh" if prim.IsA(UsdGeom.Mesh)
+                     else "instancer" if prim.IsA(UsdGeom.PointInstancer) else "")
     return _TYPES[t]
 
 
@@ -241,7 +247,7 @@ def _matches(path: str, patterns) -> bool:
 
 class _Node:
     __slots__ = ("prim", "path", "parent", "children", "mesh", "fixed", "geom", "units", "building",
-                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok", "has_mesh")
+                 "why", "merged", "has_tree", "instancer", "role", "category", "inside", "gl", "ground_ok", "has_mesh", "small", "clusters")
 
     def __init__(self, prim, path, parent):
         self.prim, self.path, self.parent = prim, path, parent
@@ -261,6 +267,8 @@ class _Node:
         self.gl = None  # ground_like(...) of this node, once asked
         self.ground_ok = True  # every child is ground too, or small beside it
         self.has_mesh = False  # a Mesh prim at or below it, readable or not
+        self.small = ""  # why a mesh is too small or thin for a building (found for all at once)
+        self.clusters = None  # a merged block's building cluster of each triangle (-1: none)
 
 
 class _Discovery:
@@ -271,45 +279,58 @@ class _Discovery:
         self.mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) or 1.0
         self.include, self.exclude = list(include or ()), list(exclude or ())
         self.forced = {p for p in self.include if not any(c in p for c in "*?[")}
-        self.reader = G.MeshReader(self.up)
+        self.reader = G.MeshReader(self.up, self.mpu)
         self.materials = R.Materials()
         self.info = SceneInfo(up_axis=self.up_axis, meters_per_unit=self.mpu)
         self.floor = 0.0
         self.leftover: list[_Node] = []
+        self._instance_counts: dict = {}  # prototype path -> its number of instances
+        self.by_shape: list = []  # (part, its node, its building's geometry): roles from geometry, done at once
 
     # -- building the tree --------------------------------------------------------------------
 
     def build(self, root: Usd.Prim) -> list[_Node]:
-        """Nodes of the prims under ``root``, parents before children."""
+        """Nodes of the prims under ``root``, parents before children (one ``PrimRange``, pruned
+        below skipped prims, instancers and prims of a fixed non-building role)."""
         order: list[_Node] = []
-        pred = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
-        stack = [(c, None) for c in reversed(root.GetFilteredChildren(pred))]
         meshes = []
-        while stack:
-            prim, parent = stack.pop()
-            if _skip_type(prim) or _guide(prim):
+        nodes: dict = {}
+        it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+        if root.IsPseudoRoot():
+            next(it)
+        for prim in it:
+            t = _type(prim)
+            if t == "skip":
+                it.PruneChildren()
                 continue
-            role = _own_role(prim)
+            props = prim.GetAuthoredPropertyNames()
+            if "purpose" in props and _guide(prim):
+                it.PruneChildren()
+                continue
+            role = _own_role(prim) if tokens.ROLE in props else None
             if role == "ignore":
+                it.PruneChildren()
                 continue
-            node = _Node(prim, str(prim.GetPath()), parent)
+            path = prim.GetPath()
+            parent = nodes.get(path.GetParentPath())
+            node = nodes[path] = _Node(prim, str(path), parent)
             if parent is not None:
                 parent.children.append(node)
             order.append(node)
-            self._fix(node, role)
-            t = _type(prim)
+            self._fix(node, role, "ruin:destructible:category" in props)
             if t == "instancer":
                 node.instancer = True
+                it.PruneChildren()
                 continue
             if t == "mesh":
                 meshes.append(node)
                 node.has_mesh = True
             if node.fixed in ("ground", "prop", "tree", "vegetation"):
-                continue
-            stack.extend((c, node) for c in reversed(prim.GetFilteredChildren(pred)))
-        self.reader.read_many(n.prim for n in meshes)
+                it.PruneChildren()
+        self.reader.read_many([n.prim for n in meshes])
+        cache = self.reader.cache
         for n in meshes:
-            n.mesh = self.reader.cache.get(n.prim.GetPath())
+            n.mesh = cache.get(n.prim.GetPath())
         for n in order:
             if n.fixed in ("ground", "prop", "tree", "vegetation"):
                 n.geom = G.Geom.merge(self._geoms(n.prim))
@@ -320,25 +341,26 @@ class _Discovery:
         self.reader.read_many(meshes)
         return [md.geom for m in meshes if (md := self.reader.cache.get(m.GetPath())) is not None]
 
-    def _fix(self, node: _Node, role=False) -> None:
+    def _fix(self, node: _Node, role=False, has_category=True) -> None:
         prim = node.prim
         if role is False:
             role = _own_role(prim)
         up = node.parent
         node.role = role if role is not None else (up.role if up is not None else authored_role(prim))
-        cat = prim.GetAttribute("ruin:destructible:category")
+        cat = prim.GetAttribute("ruin:destructible:category") if has_category else None
         cat = str(cat.Get()) if cat and cat.HasAuthoredValue() else None
         node.category = cat if cat not in (None, "auto") else (up.category if up is not None else _category_authored(prim))
+        schemas = prim.GetAppliedSchemas()
         if node.path in self.forced:
             node.fixed, node.why = "building", "--include names it"
-        elif role == "building" or prim.HasAPI(tokens.DESTRUCTIBLE_API):
+        elif role == "building" or tokens.DESTRUCTIBLE_API in schemas:
             inherited = node.parent is not None and node.parent.fixed == "building"
             if not inherited:
                 node.fixed = "building"
                 node.why = "authored ruin:role" if role == "building" else "RuinDestructibleAPI"
         elif role in ("ground", "prop", "tree", "vegetation"):
             node.fixed, node.why = role, "authored ruin:role"
-        elif prim.HasAPI(tokens.GROWTH_API):
+        elif tokens.GROWTH_API in schemas:
             node.fixed, node.why = "tree", "RuinGrowthAPI"
         elif (word_match(prim.GetName(), TREE_WORDS) and prim.IsA(UsdGeom.Xformable)
               and Usd.ModelAPI(prim).GetKind() != "group" and not self._has_building_word(prim)):
@@ -361,6 +383,7 @@ class _Discovery:
                 and n.mesh.geom.cap_sum * self.mpu ** 2 >= G.MIN_GROUND_AREA_M2]
         self._support_lo = np.array([g.lo for g in flat]).reshape(-1, 3)
         self._support_hi = np.array([g.hi for g in flat]).reshape(-1, 3)
+        self._quick_verdicts([n for n in order if n.mesh is not None and not n.children])
         for node in reversed(order):
             own = [node.mesh.geom] if node.mesh is not None else []
             if node.geom is None:
@@ -378,16 +401,44 @@ class _Discovery:
                 continue
             self._decide(node)
 
+    def _quick_verdicts(self, leaves: list[_Node]) -> None:
+        """The first tests of ``building_like`` and ``ground_like`` for all single meshes at once, as
+        arrays: most parts of most buildings fail them (too low or thin for a building; too little
+        area facing up for the ground), and a city has tens of thousands."""
+        leaves = [n for n in leaves if n.mesh.geom.area > 0]
+        if not leaves:
+            return
+        up, mpu = self.up, self.mpu
+        h0, h1 = [i for i in range(3) if i != up]
+        ext = np.array([n.mesh.geom.size for n in leaves])
+        area = np.array([n.mesh.geom.area for n in leaves])
+        cap = np.array([n.mesh.geom.cap_sum for n in leaves])
+        H = ext[:, up] * mpu
+        w = np.minimum(ext[:, h0], ext[:, h1]) * mpu
+        low, thin = H < G.MIN_BUILDING_HEIGHT_M, w < G.MIN_BUILDING_WIDTH_M
+        flatless = cap < 0.2 * area  # fails ground_like's share test, named or not
+        for i in np.nonzero(low | thin | flatless)[0].tolist():
+            n = leaves[i]
+            if low[i]:
+                n.small = f"{H[i]:.1f} m tall (a building is at least {G.MIN_BUILDING_HEIGHT_M:g} m)"
+            elif thin[i]:
+                n.small = f"{w[i]:.1f} m wide (a building is at least {G.MIN_BUILDING_WIDTH_M:g} m)"
+            if flatless[i]:
+                n.gl = (False, f"{cap[i] / area[i]:.0%} of its area faces up")
+
     def _decide(self, node: _Node) -> None:
         prim, up, mpu = node.prim, self.up, self.mpu
         named = self._has_building_word(prim)
         s = sum(c.units for c in node.children)
         if node.mesh is not None and not node.children:
-            like, why = self._building_like(node.geom)
+            like, why = (False, node.small) if node.small else self._building_like(node.geom)
             if len(node.mesh.piece_area) >= 2 and _could_be_block(node.geom, up, mpu):
                 clusters = G.building_clusters(node.mesh, up, mpu, self._floor_under(node.geom))
                 if len(clusters) >= 2:
                     node.units, node.building, node.merged = len(clusters), True, len(clusters)
+                    node.clusters = np.full(len(node.mesh.tris), -1, np.int64)
+                    for k, mask in enumerate(clusters):
+                        node.clusters[mask] = k
                     node.why = f"one mesh holding {len(clusters)} building-like clusters of pieces (a merged block)"
                     return
             if like or (named and _big_enough(node.geom, up, mpu)):
@@ -442,13 +493,16 @@ class _Discovery:
 
     def _solid_geom(self, node: _Node):
         """A group's geometry without the ground-like meshes below it (a house's plot tile)."""
-        geoms = []
+        geoms, dropped = [], False
         for c in node.children:
             if c.geom is None:
                 continue
             if c.mesh is not None and not c.children and self._ground_like(c)[0]:
+                dropped = True
                 continue
             geoms.append(c.geom)
+        if not dropped and node.mesh is None:
+            return node.geom  # the same meshes: no second merge
         if node.mesh is not None:
             geoms.append(node.mesh.geom)
         return G.Geom.merge(geoms)
@@ -533,11 +587,14 @@ class _Discovery:
         if bad:
             count = len(pi.GetProtoIndicesAttr().Get() or [])
             why = (f"a PointInstancer placing {count} copies of building prototype(s) {', '.join(bad)}: "
-                   f"not ruined, since ruining a prototype would change all its copies at once")
+                   f"its prototypes are not ruined, since that would change all their copies at once")
             self.info.skipped.append((node.path, why))
-            self.info.warnings.append(
-                f"{node.path} is {why}. Expand it into one prim per building (each then a building of "
-                f"its own), or give it ruin:role = \"prop\" to leave it whole without this warning")
+            targets = [str(t) for t in pi.GetPrototypesRel().GetTargets()]
+            split = Split("instancer", node.path, count, prototypes=[targets.index(b) for b in bad])
+            split.note = (f"{node.path} is {why}; `ruinkit apply` de-instances each instance it ruins (a prim of "
+                          f"its own referencing the prototype, in its discovery layer; --include/--exclude pick "
+                          f"them) and leaves the others instanced")
+            self.info.splits.append(split)
             node.fixed = "skipped"
         elif node.fixed is None:
             node.fixed, node.why = "prop", "a PointInstancer of non-building prototypes"
@@ -607,35 +664,56 @@ class _Discovery:
     def _add_building(self, node: _Node) -> None:
         info = self.info
         path = node.path
-        meshes = [n for n in _walk(node) if n.mesh is not None or n.prim.IsA(UsdGeom.Mesh)]
-        meshes = [n for n in meshes if not n.instancer]
+        below = list(_walk(node))
+        meshes = [n for n in below if (n.mesh is not None or n.prim.IsA(UsdGeom.Mesh)) and not n.instancer]
+        # its geometry is the sum of its meshes', node.geom already, unless a prim below has a fixed role
+        whole = all(n.fixed in (None, "building") for n in below)
         if not meshes:
             info.skipped.append((path, "building without meshes"))
             return
-        if (self.include and not _matches(path, self.include)) or _matches(path, self.exclude):
+        # a merged block is split when any of its buildings-to-be is included (they are named so)
+        named = [path] + ([f"{path}_split/Building_{k:02d}" for k in range(node.merged)] if node.merged else [])
+        if (self.include and not any(_matches(p, self.include) for p in named)) or _matches(path, self.exclude):
             info.props.append(path)
             info.reasons[path] = "a building left out by --include/--exclude"
             return
         b = Building(path, why=node.why, merged=node.merged)
-        bgeom = G.Geom.merge([m.mesh.geom for m in meshes if m.mesh is not None])
+        bgeom = None
         for m in meshes:
-            role, why = self._part_role(m, path, bgeom)
-            b.parts.append(Part(m.path, role, m.category or _category(role, m.mesh), why))
+            found = self._part_role(m, path)
+            if found is None:  # from its shape, for all parts at once in finish()
+                if bgeom is None:
+                    bgeom = node.geom if whole else G.Geom.merge([m.mesh.geom for m in meshes if m.mesh is not None])
+                part = Part(m.path, "part", "")
+                self.by_shape.append((part, m, bgeom))
+            else:
+                part = Part(m.path, found[0], m.category or _category(found[0], m.mesh), found[1])
+            b.parts.append(part)
         b.parts.sort(key=lambda p: p.path)
         inst = _instance_root(node.prim)
         if inst is not None:
             b.instance = str(inst.GetPath())
             proto = inst.GetPrototype()
-            n = len(proto.GetInstances()) if proto else 1
+            key = proto.GetPath() if proto else None
+            if key not in self._instance_counts:  # GetInstances() makes a prim object per instance: once each
+                self._instance_counts[key] = len(proto.GetInstances()) if proto else 1
+            n = self._instance_counts[key]
             info.notes.append(f"{b.path} is scene-graph instanced ({b.instance}, one of {n} instance(s) of one "
                               f"prototype): fracture de-instances {b.instance} so that only it is ruined")
-        if node.merged:
+        if node.merged and node.clusters is not None and not node.prim.IsInstanceProxy():
+            split = Split("merged", path, node.merged, node.clusters)
+            split.note = (f"{path}: one mesh holds {node.merged} building-like clusters (a merged block); "
+                          f"`ruinkit apply` splits it into one building each, in its discovery layer")
+            info.splits.append(split)
+        elif node.merged:
             info.warnings.append(
-                f"{path}: one mesh holds {node.merged} building-like clusters (a merged block); it is ruined as one "
-                f"building. Split it into one mesh per building to give each its own collapse")
+                f"{path}: one mesh holds {node.merged} building-like clusters (a merged block) inside a scene-graph "
+                f"instance; it is ruined as one building. Split it into one mesh per building to give each its own "
+                f"collapse")
         info.buildings.append(b)
 
-    def _part_role(self, m: _Node, building_path: str, bgeom) -> tuple[str, str]:
+    def _part_role(self, m: _Node, building_path: str) -> tuple[str, str] | None:
+        """The role a part's authored role, names or material give it; None: its shape decides."""
         role = m.role
         if role in tokens.PART_ROLES:
             return role, "authored ruin:role"
@@ -648,12 +726,20 @@ class _Discovery:
         found = R.from_material(*self.materials.of(m.prim))
         if found:
             return found
-        if bgeom is None:
+        if m.mesh is None:
             return "part", "no readable geometry"
-        return R.from_geometry(m.mesh, bgeom, self.up, self.mpu)
+        return None
+
+    def _roles_by_shape(self) -> None:
+        todo, self.by_shape = self.by_shape, []
+        found = R.from_geometry_many([m.mesh for _, m, _ in todo], [bg for _, _, bg in todo], self.up, self.mpu)
+        for (part, m, _), (role, why) in zip(todo, found):
+            part.role, part.why = role, why
+            part.category = m.category or _category(role, m.mesh)
 
     def finish(self) -> None:
         info = self.info
+        self._roles_by_shape()
         leftover = self.leftover
         if not info.ground and leftover:
             best = _flat_lowest(leftover, self.up)
@@ -815,6 +901,25 @@ def discover(stage: Usd.Stage, include=(), exclude=()) -> SceneInfo:
     buildings take part; excluded buildings become props. An include that is an exact path
     (no wildcard) makes that prim a building even where discovery would not.
     """
+    with _collector_paused():
+        return _discover(stage, include, exclude)
+
+
+@contextlib.contextmanager
+def _collector_paused():
+    """Discovery makes a few objects per prim and no cycles; Python's cyclic collector would
+    walk all of them hundreds of times in a large scene (13 % of the time of a 1,000-building
+    city). It is paused for the call and resumed after, as it was."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _discover(stage: Usd.Stage, include, exclude) -> SceneInfo:
     d = _Discovery(stage, include, exclude)
     order = d.build(stage.GetPseudoRoot())
     d.decide(order)
@@ -823,6 +928,7 @@ def discover(stage: Usd.Stage, include=(), exclude=()) -> SceneInfo:
     d.collect(roots)
     d.finish()
     _doubts(d, order)
+    d.info.notes += [s.note for s in d.info.splits]
     for w in d.info.warnings:
         log.debug("discovery: %s", w)
     return d.info

@@ -24,6 +24,9 @@ STAND_TOLERANCE_M = 1.0
 MIN_GROUND_AREA_M2 = 20.0
 UP_FACING = 0.7  # n . up above this is "facing up"
 SLOPED = 0.2     # |n . up| under this is "vertical"
+# a door or window panel: a connected piece this thin, and no larger than this
+PANEL_THICKNESS_M = 0.3
+PANEL_MAX_SIZE_M = 3.5
 
 
 @dataclass
@@ -70,7 +73,8 @@ class Geom:
 class MeshData:
     """One mesh in world space: points (n, 3), triangles (t, 3), its ``Geom``, and its
     connected pieces: ``tri_piece`` (t,) the piece of each triangle, ``piece_lo``/``piece_hi``
-    (k, 3) their bounds and ``piece_area`` (k,) their areas."""
+    (k, 3) their bounds and ``piece_area`` (k,) their areas; ``thin_share``: the share of its
+    area in thin, panel-sized pieces (-1 when none), ``thin_bottom`` the lowest of them."""
 
     points: np.ndarray
     tris: np.ndarray
@@ -79,6 +83,8 @@ class MeshData:
     piece_lo: np.ndarray
     piece_hi: np.ndarray
     piece_area: np.ndarray
+    thin_share: float = -1.0
+    thin_bottom: float = 0.0
 
 
 def fan(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -128,8 +134,8 @@ class MeshReader:
     ``read_many`` does the arithmetic of all meshes in one numpy pass (a scene of thousands
     of small meshes would spend its time in per-mesh numpy overhead otherwise)."""
 
-    def __init__(self, up: int):
-        self.up = up
+    def __init__(self, up: int, mpu: float = 1.0):
+        self.up, self.mpu = up, mpu
         self.xcache = UsdGeom.XformCache(Usd.TimeCode.Default())
         self._local: dict = {}
         self.cache: dict = {}
@@ -157,7 +163,7 @@ class MeshReader:
             p, c, i = local
             todo.append(path)
             pts_l.append(p)
-            mats.append(np.asarray(self.xcache.GetLocalToWorldTransform(prim)))
+            mats.append(self.xcache.GetLocalToWorldTransform(prim))
             counts.append(c)
             idx.append(i)
         if not todo:
@@ -169,8 +175,8 @@ class MeshReader:
         ok = (npts > 0) & (ncnt > 0) & (nidx > 0)
         if ok.any():
             sel = np.nonzero(ok)[0]
-            Cc = np.concatenate([counts[j] for j in sel])
-            Ii = np.concatenate([idx[j] for j in sel])
+            Cc = np.concatenate([counts[j] for j in sel]).astype(np.int64)
+            Ii = np.concatenate([idx[j] for j in sel]).astype(np.int64)
             cst = np.concatenate([[0], np.cumsum(ncnt[sel])[:-1]])
             ist = np.concatenate([[0], np.cumsum(nidx[sel])[:-1]])
             good = ((np.add.reduceat(Cc, cst) == nidx[sel]) & (np.minimum.reduceat(Cc, cst) >= 0)
@@ -185,35 +191,31 @@ class MeshReader:
             npts = npts[keep]
             if not todo:
                 return
-        offs = np.concatenate([[0], np.cumsum(npts)[:-1]])
-        idx = [i + o for i, o in zip(idx, offs)]
         M = np.array(mats, dtype=np.float64).reshape(-1, 4, 4)
         powner = np.repeat(np.arange(len(todo)), npts)
-        P = np.concatenate(pts_l)
+        P = np.concatenate(pts_l).astype(np.float64)
         P = np.einsum("ni,nij->nj", P, M[powner, :3, :3]) + M[powner, 3, :3]  # all meshes to world at once
         bad = ~np.isfinite(P).all(axis=1)
         if bad.any():  # a singular or broken transform: those meshes count as no geometry
-            drop = set(np.unique(powner[bad]).tolist())
-            keep = [j for j in range(len(todo)) if j not in drop]
-            for j in drop:
+            drop = np.zeros(len(todo), bool)
+            drop[powner[bad]] = True
+            for j in np.nonzero(drop)[0].tolist():
                 self.cache[todo[j]] = None
+            keep = np.nonzero(~drop)[0].tolist()
             if not keep:
                 return
-            pts_l = [pts_l[j] for j in keep]
-            counts = [counts[j] for j in keep]
-            starts = np.concatenate([[0], np.cumsum(npts)])
-            P = np.concatenate([P[starts[j]:starts[j + 1]] for j in keep])
-            offs = np.concatenate([[0], np.cumsum(npts[keep])])
-            idx = [idx[j] - starts[j] + offs[n] for n, j in enumerate(keep)]
-            todo = [todo[j] for j in keep]
+            P = P[~drop[powner]]
+            todo, counts, idx = [todo[j] for j in keep], [counts[j] for j in keep], [idx[j] for j in keep]
             npts = npts[keep]
-        pstart0 = np.concatenate([[0], np.cumsum(npts)])
-        pts_w = [P[pstart0[j]:pstart0[j + 1]] for j in range(len(todo))]
-        C = np.concatenate(counts)
-        tris = fan(C, np.concatenate(idx))
-        ntri = np.array([int(np.maximum(c - 2, 0).sum()) for c in counts])
-        owner = np.repeat(np.arange(len(todo)), ntri)
         k = len(todo)
+        pstart0 = np.concatenate([[0], np.cumsum(npts)])
+        pts_w = [P[pstart0[j]:pstart0[j + 1]] for j in range(k)]
+        C = np.concatenate(counts).astype(np.int64)
+        ncnt = np.array([len(c) for c in counts])
+        nidx = np.array([len(i) for i in idx])
+        tris = fan(C, np.concatenate(idx).astype(np.int64) + np.repeat(pstart0[:-1], nidx))
+        ntri = np.bincount(np.repeat(np.arange(k), ncnt), np.maximum(C - 2, 0), minlength=k).astype(np.int64)
+        owner = np.repeat(np.arange(k), ntri)
         h0, h1 = [i for i in range(3) if i != up]
         t, area, n, nu, vert = triangle_frames(P, tris, up)
 
@@ -256,34 +258,66 @@ class MeshReader:
         np.maximum.at(chi, plab, P)
         tri_p = plab[tris[:, 0]]
         carea = np.bincount(tri_p, area, minlength=ncomp)
-        cstart = np.searchsorted(comp_owner[order], np.arange(k + 1))
+        piece_owner = comp_owner[order]
+        cstart = np.searchsorted(piece_owner, np.arange(k + 1))
+        # door and window panels: pieces thin across and small, per mesh their share and bottom
+        ext = (chi - clo) * self.mpu
+        thin = (np.minimum(ext[:, h0], ext[:, h1]) <= PANEL_THICKNESS_M) & (ext.max(axis=1) <= PANEL_MAX_SIZE_M)
+        total = np.bincount(piece_owner, carea, minlength=k)
+        thin_a = np.bincount(piece_owner, carea * thin, minlength=k)
+        has_thin = (np.bincount(piece_owner, thin, minlength=k) > 0) & (total > 0)
+        thin_share = np.where(has_thin, thin_a / np.where(total > 0, total, 1.0), -1.0).tolist()
+        thin_bot = np.full(k, np.inf)
+        np.minimum.at(thin_bot, piece_owner[thin], clo[thin, up])
+        thin_bot = np.where(has_thin, thin_bot, 0.0).tolist()
         for j, path in enumerate(todo):
             g = Geom(lo[j], hi[j], float(a_all[j]), float(a_up[j]), float(a_dn[j]), float(a_vt[j]), sides[j],
                      cap_h[cap_start[j]:cap_start[j + 1]], cap_a[cap_start[j]:cap_start[j + 1]], float(cap_sums[j]))
             c0, c1 = cstart[j], cstart[j + 1]
             self.cache[path] = MeshData(pts_w[j], tris[tstart[j]:tstart[j + 1]] - pstart[j], g,
-                                        tri_p[tstart[j]:tstart[j + 1]] - c0, clo[c0:c1], chi[c0:c1], carea[c0:c1])
+                                        tri_p[tstart[j]:tstart[j + 1]] - c0, clo[c0:c1], chi[c0:c1], carea[c0:c1],
+                                        thin_share[j], thin_bot[j])
 
     @staticmethod
     def _read_local(prim):
-        def get(name):  # the default value, else the first time sample
-            attr = prim.GetAttribute(name)
-            v = attr.Get() if attr else None
-            return attr.Get(Usd.TimeCode.EarliestTime()) if v is None and attr else v
-
-        try:
-            pts = np.asarray(get("points") or [], dtype=np.float64).reshape(-1, 3)
-            counts = np.asarray(get("faceVertexCounts") or [], dtype=np.int64)
-            idx = np.asarray(get("faceVertexIndices") or [], dtype=np.int64)
+        get = prim.GetAttribute
+        try:  # as stored (float32 points, int32 indices): read_many converts all meshes at once
+            pts = _value(get("points"))
+            counts = _value(get("faceVertexCounts"))
+            idx = _value(get("faceVertexIndices"))
+            pts = np.asarray(pts).reshape(-1, 3) if pts is not None else _NO_POINTS
+            counts = np.asarray(counts).reshape(-1) if counts is not None else _NO_INDICES
+            idx = np.asarray(idx).reshape(-1) if idx is not None else _NO_INDICES
         except Exception:  # unreadable values: the mesh counts as no geometry
             return False
+        if pts.dtype.kind != "f" or counts.dtype.kind not in "iu" or idx.dtype.kind not in "iu":
+            return False
         return pts, counts, idx  # validated by read_many, for all meshes at once
+
+
+_NO_POINTS = np.zeros((0, 3))
+_NO_INDICES = np.zeros(0, np.int64)
+
+
+def _value(attr):
+    """An attribute's default value, else its first time sample (None when it has neither)."""
+    if not attr:
+        return None
+    v = attr.Get()
+    return attr.Get(Usd.TimeCode.EarliestTime()) if v is None else v
 
 
 def box_clusters(lo: np.ndarray, hi: np.ndarray, up: int, tol: float) -> np.ndarray:
     """Labels (k,) grouping boxes whose horizontal footprints touch (within ``tol``)."""
     k = len(lo)
     h0, h1 = [i for i in range(3) if i != up]
+    if k == 0:
+        return np.zeros(0, np.int64)
+    # most often one box (a roof, a slab) touches all the others: then they are one cluster
+    hub = int(np.argmax((hi[:, h0] - lo[:, h0]) * (hi[:, h1] - lo[:, h1])))
+    if ((lo[:, h0] <= hi[hub, h0] + tol) & (lo[hub, h0] <= hi[:, h0] + tol) & (lo[:, h1] <= hi[hub, h1] + tol)
+            & (lo[hub, h1] <= hi[:, h1] + tol)).all():
+        return np.zeros(k, np.int64)
     if k <= 64:  # small: a dense overlap matrix and label propagation
         a0 = (lo[:, None, h0] <= hi[None, :, h0] + tol) & (lo[None, :, h0] <= hi[:, None, h0] + tol)
         adj = a0 & (lo[:, None, h1] <= hi[None, :, h1] + tol) & (lo[None, :, h1] <= hi[:, None, h1] + tol)
