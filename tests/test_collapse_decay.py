@@ -174,9 +174,6 @@ def test_neighbours_collapse_in_one_world(block):
     assert m["airborneMax"] <= 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 must-show not met yet: 2 of the neighbour's fragments end inside "
-                                       "the house 0.4 m away (party walls crumble inwards; the cause of these two "
-                                       "is not found yet)")
 def test_rubble_never_ends_inside_a_neighbour(block):
     _, m = block
     assert all(b["inOther"] == 0 for b in m["buildings"].values())

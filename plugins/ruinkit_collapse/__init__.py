@@ -72,8 +72,6 @@ class CollapseProcessor(Processor):
         Param("maxFallSeconds", float, 4.0, "Longest simulated fall of one event (s).", min=0.05, max=120.0),
         Param("anchorTolerance", float, 0.05, "Fragments whose bottom lies within this (m) of the footprint "
               "or the ground are anchored (without RuinAnchorAPI zones).", min=0.0),
-        Param("reach", float, 2.0, "Static fragments farther than this (m) from a fall are left out of its "
-              "simulation.", min=0.0),
         Param("joints", bool, True, "Write FixedJoints between adjacent fragments in the physics layer."),
     )
 
@@ -95,8 +93,7 @@ class CollapseProcessor(Processor):
                 raise RuinkitError(f"collapse.explosions: explosion {i} is at year {e['year']}, after the "
                                    f"timeline's last year {tl.years:g}")
         sim = SimSettings(fps=tl.fps, meters_per_unit=mpu, density=p["density"], friction=p["friction"],
-                          break_speed=p["breakSpeed"], max_speed=p["maxSpeed"], max_seconds=p["maxFallSeconds"],
-                          reach=p["reach"])
+                          break_speed=p["breakSpeed"], max_speed=p["maxSpeed"], max_seconds=p["maxFallSeconds"])
         tasks, infos = [], []
         hit = np.zeros(len(p["explosions"]), bool)
         for b in ctx.scene.buildings:
@@ -159,6 +156,7 @@ class CollapseProcessor(Processor):
                                       roles, materials, rates))
             infos.append((info, d))
         blocks = _worlds(ctx, tasks)
+        _add_terrain(stage, ctx.scene.ground, tasks, blocks, up, mpu)
         task = ctx.progress.task(f"simulating {len(tasks)} buildings in {len(blocks)} physics world(s)",
                                  total=len(blocks))
         by_index = {}
@@ -294,6 +292,33 @@ def _worlds(ctx, tasks):
         blk = ctx.blocks.of(t.path) if ctx.blocks is not None else None
         groups.setdefault(blk.name if blk is not None else t.path, []).append(i)
     return sorted(groups.values())
+
+
+#: m: spacing of the ground height field, and how far around a block's fragments it reaches
+TERRAIN_CELL, TERRAIN_MARGIN = 0.2, 15.0
+
+
+def _add_terrain(stage, ground_paths, tasks, blocks, up, mpu):
+    """Give each block's tasks the height field of the ground meshes around it (terrain.py),
+    where that ground is not flat at the block's plane (a flat ground stays the plane)."""
+    from ruinkit_collapse import terrain
+    from ruinkit_collapse.simulate import frame_zup
+
+    tris = terrain.ground_triangles(stage, ground_paths)
+    if not len(tris):
+        return
+    frame = frame_zup(up)
+    for idx in blocks:
+        pts = np.concatenate([np.concatenate(tasks[i].shapes) + np.repeat(tasks[i].centres, [len(q) for q in
+                                                                                          tasks[i].shapes], 0)
+                              for i in idx]) @ frame.T
+        floor = min(tasks[i].ground_h for i in idx)
+        margin = TERRAIN_MARGIN / mpu
+        field = terrain.sample(tris, frame, pts.min(0) - margin, pts.max(0) + margin, TERRAIN_CELL / mpu, floor)
+        if field is None or np.abs(field.heights - floor).max() <= 1e-3 / mpu:
+            continue
+        for i in idx:
+            tasks[i].terrain = field
 
 
 def _ground_tops(stage, ground_paths, bcache, up):

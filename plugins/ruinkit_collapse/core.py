@@ -12,7 +12,7 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from ruinkit_collapse import decay, graph, schedule
-from ruinkit_collapse.simulate import Body, SimSettings, fall
+from ruinkit_collapse.simulate import BlockWorld, Body, SimSettings
 
 
 @dataclass
@@ -49,6 +49,7 @@ class BuildingTask:
     roles: list = field(default_factory=list)  # per part: wall, floor, roof, ... (discovery)
     materials: list = field(default_factory=list)  # per part: structural material class (decay.py)
     rates: np.ndarray | None = None  # per part: decay speed multiplier (ruin:decay:rate x decay)
+    terrain: object = None  # terrain.Terrain of the building's physics world (its block), or None
 
 
 @dataclass
@@ -126,7 +127,7 @@ def merge(tasks: list[BuildingTask]) -> BuildingTask:
         t0.up, float(min(t.ground_h for t in tasks)), t0.years, -1.0, [d for t in tasks for d in t.destruction],
         [], t0.params, t0.sim, t0.years_per_second, [r for t in tasks for r in (t.roles or ["part"] * len(t.parts))],
         [m for t in tasks for m in (t.materials or ["masonry"] * len(t.parts))],
-        cat([np.ones(len(t.parts)) if t.rates is None else t.rates for t in tasks]))
+        cat([np.ones(len(t.parts)) if t.rates is None else t.rates for t in tasks]), t0.terrain)
 
 
 def collapse_building(task: BuildingTask) -> BuildingResult:
@@ -196,6 +197,7 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
     pending = np.zeros(n, bool)
     touch = graph.adjacency(n, task.edges) if len(task.edges) else None
     low = np.array([float((q @ up).min()) for q in task.shapes]) if n else np.zeros(0)
+    world = None  # one MuJoCo model for the block, compiled at its first fall
     for group in _groups(events, p["mergeYears"]):
         if not alive.any():
             break
@@ -229,9 +231,10 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
         if not bodies:
             continue
         for _ in range(RETRY_ROUNDS + 1):  # a fall, then the resting pieces it undermined
-            statics = np.nonzero(alive | rubble)[0]
             before = pose_pos.copy()
-            f = fall(task.shapes, pose_pos, pose_rot, bodies, statics, task.ground_h, up, task.sim)
+            if world is None:
+                world = BlockWorld(task.shapes, task.centres, up, task.ground_h, task.sim, task.terrain)
+            f = world.fall(pose_pos, pose_rot, bodies, alive | rubble)
             back, fell = [], []
             for i in np.concatenate([b.frags for b in bodies]):
                 i = int(i)

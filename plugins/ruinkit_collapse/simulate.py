@@ -44,7 +44,6 @@ class SimSettings:
     max_seconds: float = 6.0
     step: float = 1 / 120  # s, upper bound; the real step divides a frame evenly
     iterations: int = 20
-    reach: float = 3.0  # m: static fragments farther than this from the fall are left out
     sleep: float = 0.05  # m/s: MuJoCo's sleep tolerance (0: off)
     skin: float = 0.003  # m: collision hulls are this much smaller than the fragments
     arena_scale: float = 1.0  # MuJoCo's arena is this many times the estimate (raised on overflow)
@@ -84,148 +83,12 @@ def _matrix_to_quat(m):
     return q[..., [3, 0, 1, 2]]
 
 
-def _frame_zup(up: np.ndarray) -> np.ndarray:
+def frame_zup(up: np.ndarray) -> np.ndarray:
     """Rotation taking world vectors into a frame where ``up`` is +z (MuJoCo's gravity)."""
     up = up / np.linalg.norm(up)
     if abs(up[2] - 1.0) < 1e-12:
         return np.eye(3)
     return Rotation.align_vectors([[0, 0, 1]], [up])[0].as_matrix()
-
-
-class _World:
-    """One compiled MuJoCo model of statics + free bodies (rebuilt when an island splits)."""
-
-    def __init__(self, shapes, pose_pos, pose_rot, bodies, static_idx, ground_h, frame, s: SimSettings, step):
-        self.bodies = bodies
-        self.static_idx = np.asarray(static_idx, np.int64)
-        spec = mujoco.MjSpec()
-        spec.option.timestep = step
-        spec.option.solver = mujoco.mjtSolver.mjSOL_CG
-        spec.option.iterations = s.iterations
-        spec.option.gravity = [0.0, 0.0, -G / s.meters_per_unit]
-        if s.sleep > 0:  # MuJoCo 4 puts bodies at rest to sleep: no solver work for them
-            spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
-            spec.option.sleep_tolerance = s.sleep / s.meters_per_unit
-        spec.compiler.degree = False
-        # MuJoCo's arena (contacts, constraints) is sized up front; its default is too small
-        # for thousands of bodies in contact
-        spec.memory = int((32e6 + 40e3 * len(bodies) + 2e3 * len(static_idx)) * s.arena_scale)
-        # stiffer contacts than MuJoCo's default (timeconst 0.02 s): resting piles sink less
-        spec.default.geom.solref = [max(0.01, 2.5 * step), 1.0]
-        spec.default.geom.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
-        w = spec.worldbody
-        plane = w.add_geom()
-        plane.type = mujoco.mjtGeom.mjGEOM_PLANE
-        plane.size = [0, 0, 1]
-        plane.pos = [0.0, 0.0, float(ground_h)]
-        plane.friction = [s.friction, 0.005, 0.0001]
-        dens = s.density * s.meters_per_unit ** 3  # kg per cubic scene unit
-        self.R = frame
-
-        def add_mesh(name, verts):
-            m = spec.add_mesh()
-            m.name = name
-            m.uservert = np.ascontiguousarray(verts, float).ravel().tolist()
-            # static hulls need no inertia: the cheaper legacy computation (about 20 % less
-            # compile time); moving ones get the exact inertia of their convex hull
-            m.inertia = (mujoco.mjtMeshInertia.mjMESH_INERTIA_LEGACY if name.startswith("s")
-                         else mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX)
-
-        # collision classes (contype, conaffinity): ground and statics (1, 1), moving geoms
-        # (3, 3); :meth:`ignore_overlaps` changes them at run time, no recompile
-        for i in static_idx:
-            add_mesh(f"s{i}", (shapes[i] @ (frame @ pose_rot[i]).T))
-            g = w.add_geom()
-            g.type = mujoco.mjtGeom.mjGEOM_MESH
-            g.meshname = f"s{i}"
-            g.pos = (frame @ pose_pos[i]).tolist()
-            g.friction = [s.friction, 0.005, 0.0001]
-        self.origins = []
-        for k, b in enumerate(bodies):
-            origin = frame @ pose_pos[b.frags].mean(0)
-            self.origins.append(origin)
-            body = w.add_body()
-            body.name = f"b{k}"
-            body.pos = origin.tolist()
-            body.add_freejoint()
-            for i in b.frags:
-                add_mesh(f"d{i}", shapes[i] @ (frame @ pose_rot[i]).T + (frame @ pose_pos[i] - origin))
-                g = body.add_geom()
-                g.type = mujoco.mjtGeom.mjGEOM_MESH
-                g.meshname = f"d{i}"
-                g.density = dens
-                g.friction = [s.friction, 0.005, 0.0001]
-                g.contype, g.conaffinity = (2, 1) if b.ghost else (3, 3)
-        self.model = spec.compile()
-        self.data = mujoco.MjData(self.model)
-        for k, b in enumerate(bodies):
-            adr = self.model.jnt_dofadr[k]
-            self.data.qvel[adr:adr + 3] = frame @ b.v
-            self.data.qvel[adr + 3:adr + 6] = frame @ b.w  # body starts unrotated: local == world axes
-        mujoco.mj_forward(self.model, self.data)
-
-    def overlaps(self, depth):
-        """Pairs that start interpenetrating by more than ``depth``: ({(static frag, body)},
-        {(body, body)})."""
-        m, d = self.model, self.data
-        nb = len(self.bodies)
-        statics, dyn = set(), set()
-        if d.ncon == 0:
-            return statics, dyn
-        c = d.contact
-        geoms = np.stack([c.geom1[:d.ncon], c.geom2[:d.ncon]], 1) if hasattr(c, "geom1") else c.geom[:d.ncon]
-        deep = c.dist[:d.ncon] < -depth
-        world_geoms = np.nonzero(m.geom_bodyid == 0)[0]
-        static_of = {int(g): int(i) for g, i in zip(world_geoms[1:], [i for i in self.static_idx])}
-        for (g1, g2) in geoms[deep]:
-            b1, b2 = int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])
-            if 1 <= b1 <= nb and 1 <= b2 <= nb:
-                dyn.add((min(b1, b2) - 1, max(b1, b2) - 1))
-            elif 1 <= b1 <= nb and int(g2) in static_of:
-                statics.add((static_of[int(g2)], b1 - 1))
-            elif 1 <= b2 <= nb and int(g1) in static_of:
-                statics.add((static_of[int(g1)], b2 - 1))
-        return statics, dyn
-
-    def ignore_overlaps(self, statics, dyn):
-        """Stop the pairs that start interpenetrating from colliding (MuJoCo would resolve the
-        overlap by shooting the body out): a static that a body starts inside (a pane in its
-        frame's hull) collides with nothing; bodies that start inside each other collide with
-        the ground, the statics and the other bodies, not with each other (class (2, 1))."""
-        m = self.model
-        world_geoms = np.nonzero(m.geom_bodyid == 0)[0][1:]  # after the ground plane, in static order
-        geom_of = dict(zip(self.static_idx.tolist(), world_geoms.tolist()))
-        for i, _ in statics:
-            g = geom_of[i]
-            m.geom_contype[g] = 0
-            m.geom_conaffinity[g] = 0
-        for pair in dyn:
-            for k in pair:
-                sel = m.geom_bodyid == k + 1
-                m.geom_contype[sel] = 2
-                m.geom_conaffinity[sel] = 1
-        mujoco.mj_forward(m, self.data)
-
-    def states(self):
-        """All free bodies at once: origins (b, 3), rotations (b, 3, 3), linear velocities at
-        the origins (b, 3) and angular velocities (b, 3), world frame (not z-up)."""
-        d, R = self.data, self.R
-        nb = len(self.bodies)
-        rz = d.xmat[1:nb + 1].reshape(nb, 3, 3)
-        qv = d.qvel.reshape(nb, 6)
-        pos = d.xpos[1:nb + 1] @ R
-        rot = np.einsum("ji,bjk,kl->bil", R, rz, R)
-        v = qv[:, :3] @ R
-        w = np.einsum("bij,bj->bi", rz, qv[:, 3:]) @ R
-        return pos, rot, v, w
-
-    def clamp(self, max_lin, max_ang):
-        qv = self.data.qvel.reshape(len(self.bodies), 6)
-        for sl, top in ((slice(0, 3), max_lin), (slice(3, 6), max_ang)):
-            sp = np.linalg.norm(qv[:, sl], axis=1)
-            fast = sp > top
-            if fast.any():
-                qv[fast, sl] *= (top / sp[fast])[:, None]
 
 
 _WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -237,35 +100,6 @@ def warning_count(data) -> int:
     return int(sum(data.warning[w].number for w in _WARNINGS))
 
 
-def _make_world(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step):
-    world = _World(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step)
-    ex, ex_dyn = world.overlaps(0.5 * s.skin / s.meters_per_unit)
-    if ex or ex_dyn:
-        world.ignore_overlaps(sorted(ex), sorted(ex_dyn))
-    return world
-
-
-class _Layout:
-    """Where each moving fragment sits in its body: body index, offset from the body origin
-    and rotation at the body's start (world), and per body its size and reach."""
-
-    def __init__(self, world, shapes, pose_pos, pose_rot, slot):
-        R = world.R
-        self.frags = np.concatenate([b.frags for b in world.bodies])
-        self.slots = np.array([slot[int(i)] for i in self.frags], np.int64)
-        self.bidx = np.concatenate([np.full(len(b.frags), k) for k, b in enumerate(world.bodies)])
-        origins = np.asarray(world.origins) @ R  # z-up frame -> world
-        self.rel = pose_pos[self.frags] - origins[self.bidx]
-        self.start = pose_rot[self.frags].copy()
-        self.size = np.array([len(b.frags) for b in world.bodies])
-        ext = np.zeros(len(world.bodies))
-        np.maximum.at(ext, self.bidx, np.linalg.norm(self.rel, axis=1))
-        for k, b in enumerate(world.bodies):
-            if len(b.frags) == 1:
-                ext[k] = np.linalg.norm(np.ptp(shapes[b.frags[0]], axis=0)) / 2
-        self.extent = ext
-
-
 def shrink(verts: np.ndarray, skin: float) -> np.ndarray:
     """Collision hull pulled in by about ``skin`` (corners move ``skin * sqrt(3)`` towards the
     centroid): neighbours that touch exactly would otherwise start in contact, and a contact
@@ -275,27 +109,554 @@ def shrink(verts: np.ndarray, skin: float) -> np.ndarray:
     return verts - verts / np.maximum(r, 1e-30) * step
 
 
-def nearby(shapes, pose_pos, pose_rot, candidates, moving, reach):
-    """Static candidates whose bounding spheres come within ``reach`` of a moving fragment's
-    bounding sphere. Per fragment, not the bounds of them all: a wall top crumbling on four
-    sides of a building needs the fragments near each piece, not the whole building."""
-    from scipy.spatial import cKDTree
+def _quat_of(m):
+    """(k, 3, 3) rotation matrices -> (k, 4) quaternions (w, x, y, z)."""
+    return Rotation.from_matrix(m).as_quat()[..., [3, 0, 1, 2]]
 
-    if not len(candidates) or not len(moving):
-        return np.zeros(0, np.int64)
-    radius = np.array([np.sqrt((shapes[i] ** 2).sum(axis=1).max()) for i in moving])
-    cand = np.asarray(candidates, np.int64)
-    rc = np.array([np.sqrt((shapes[i] ** 2).sum(axis=1).max()) for i in cand])
-    tree = cKDTree(pose_pos[cand])
-    hits = tree.query_ball_point(pose_pos[moving], radius + reach + rc.max())
-    idx = np.unique(np.concatenate([np.asarray(h, np.int64) for h in hits])) if len(hits) else np.zeros(0, np.int64)
-    if not len(idx):
-        return np.zeros(0, np.int64)
-    # exact test per pair is not needed: the ball already bounds the largest static; trim
-    # the ones that only the largest radius let in
-    d, _ = cKDTree(pose_pos[moving]).query(pose_pos[cand[idx]])
-    keep = d <= radius.max() + reach + rc[idx]
-    return cand[idx[keep]]
+
+def _mat_of(q):
+    """(k, 4) quaternions (w, x, y, z), normalised here -> (k, 3, 3) rotation matrices."""
+    q = np.asarray(q, float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def _hull_inertia(model, mesh_ids, density):
+    """Mass (k,), centre of mass (k, 3) and inertia tensor about it (k, 3, 3) of MuJoCo's
+    processed meshes (their convex hulls, in the mesh frame), from the signed tetrahedra of
+    their faces to the mesh origin: the mass properties of exactly the hull that collides."""
+    k = len(mesh_ids)
+    vol, first, second = np.zeros(k), np.zeros((k, 3)), np.zeros((k, 3, 3))
+    canon = (np.ones((3, 3)) + np.eye(3)) / 120.0
+    for j, m in enumerate(mesh_ids):
+        va, vn = model.mesh_vertadr[m], model.mesh_vertnum[m]
+        fa, fn = model.mesh_faceadr[m], model.mesh_facenum[m]
+        v = model.mesh_vert[va:va + vn].astype(float)
+        tri = v[model.mesh_face[fa:fa + fn]]  # (f, 3 corners, 3)
+        det = np.linalg.det(tri)  # 6 x signed tetra volume (rows = corners)
+        vol[j] = det.sum() / 6.0
+        first[j] = (det[:, None] * tri.sum(1)).sum(0) / 24.0
+        second[j] = np.einsum("f,fai,ab,fbj->ij", det, tri, canon, tri)
+    sign = np.where(vol < 0, -1.0, 1.0)
+    vol, first, second = vol * sign, first * sign[:, None], second * sign[:, None, None]
+    mass = density * np.maximum(vol, 1e-12)
+    com = first / np.maximum(vol, 1e-12)[:, None]
+    eye = np.eye(3)[None]
+    about_origin = density * (np.trace(second, axis1=1, axis2=2)[:, None, None] * eye - second)
+    shift = mass[:, None, None] * ((com ** 2).sum(1)[:, None, None] * eye - np.einsum("ki,kj->kij", com, com))
+    return mass, com, about_origin - shift
+
+
+class BlockWorld:
+    """One compiled MuJoCo model for a physics world (a block), reused by all its falls.
+
+    Compiling a model per fall with the statics near it was about half of the collapse's
+    time (issue 11: 979 falls on the town). Here every fragment is compiled once, as a
+    static convex hull of the world body at its intact pose; a fall only switches them:
+
+    * a static fragment collides (contype/conaffinity 1/1) at its current pose (rubble is
+      re-posed: ``geom_pos``/``geom_quat``, and the world body's bounding-volume tree is
+      refitted so that MuJoCo's midphase still prunes correctly); a moving or gone one
+      collides with nothing;
+    * falling bodies come from a pool of free bodies (slots of 1 geom, and compound slots
+      of 4, 16, 64, ... geoms for islands) whose geoms are pointed at the fragments' hulls
+      at run time (``geom_dataid`` and its bounds); the body's mass, centre of mass and
+      inertia are those of its hulls (:func:`_hull_inertia`, at ``density``). Unused
+      slots are parked: no collisions, gravity compensated, asleep (``mjSLEEP_INIT``).
+
+    The pool grows (one recompile) when a fall needs more slots than it has. Each fall
+    starts from a reset MuJoCo state (``mj_resetData``), so a fall depends only on the
+    poses and bodies it is given: deterministic.
+    """
+
+    def __init__(self, shapes, rest_pos, up, ground_h, s: SimSettings, terrain=None):
+        self.s = s
+        self.terrain = terrain  # terrain.Terrain (physics frame) or None: the plane only
+        self.n = len(shapes)
+        self.F = frame_zup(np.asarray(up, float))
+        sub = max(1, int(np.ceil((1.0 / s.fps) / s.step)))
+        self.sub, self.step = sub, (1.0 / s.fps) / sub
+        self.ground_h = float(ground_h)
+        skin = s.skin / s.meters_per_unit
+        self.verts = [np.ascontiguousarray(shrink(np.asarray(q, float), skin) @ self.F.T) for q in shapes]
+        self.rest = np.asarray(rest_pos, float).reshape(-1, 3)
+        self.caps = []  # geoms per pool slot
+        self.model = None
+        self.compiles = 0
+        self._grow(singles=32, compounds={})
+
+    # -- building the model ---------------------------------------------------------------
+
+    def _grow(self, singles, compounds):
+        """(Re)compile with at least ``singles`` 1-geom slots and ``compounds`` {capacity: count}."""
+        have_single = sum(1 for c in self.caps if c == 1)
+        caps = [1] * max(singles, have_single)
+        have = {}
+        for c in self.caps:
+            if c > 1:
+                have[c] = have.get(c, 0) + 1
+        for c in sorted(set(have) | set(compounds)):
+            caps += [c] * max(have.get(c, 0), compounds.get(c, 0))
+        self._compile(caps)
+
+    def _compile(self, caps, arena_scale=None):
+        s, F = self.s, self.F
+        self.arena_scale = arena_scale if arena_scale is not None else getattr(self, "arena_scale", s.arena_scale)
+        spec = mujoco.MjSpec()
+        spec.option.timestep = self.step
+        spec.option.solver = mujoco.mjtSolver.mjSOL_CG
+        spec.option.iterations = s.iterations
+        spec.option.gravity = [0.0, 0.0, -G / s.meters_per_unit]
+        if s.sleep > 0:  # MuJoCo 4 puts bodies at rest to sleep: no solver work for them
+            spec.option.enableflags |= mujoco.mjtEnableBit.mjENBL_SLEEP
+            spec.option.sleep_tolerance = s.sleep / s.meters_per_unit
+        spec.compiler.degree = False
+        # MuJoCo's arena (contacts, constraints) is sized up front; its default is too small
+        # for hundreds of bodies in contact
+        spec.memory = int((32e6 + 40e3 * len(caps) + 2e3 * self.n) * self.arena_scale)
+        # stiffer contacts than MuJoCo's default (timeconst 0.02 s): resting piles sink less
+        spec.default.geom.solref = [max(0.01, 2.5 * self.step), 1.0]
+        spec.default.geom.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
+        spec.default.geom.friction = [s.friction, 0.005, 0.0001]
+        w = spec.worldbody
+        plane = w.add_geom()
+        plane.type = mujoco.mjtGeom.mjGEOM_PLANE
+        plane.size = [0, 0, 1]
+        plane.pos = [0.0, 0.0, self.ground_h]
+        for i, v in enumerate(self.verts):
+            m = spec.add_mesh()
+            m.name = f"f{i}"
+            m.uservert = v.ravel().tolist()
+            m.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_LEGACY  # the frame only; masses are ours
+        rest_z = self.rest @ F.T
+        for i in range(self.n):
+            g = w.add_geom()
+            g.type = mujoco.mjtGeom.mjGEOM_MESH
+            g.meshname = f"f{i}"
+            g.pos = rest_z[i].tolist()  # compiled to collide (MuJoCo checks), switched at run time
+        if self.terrain is not None:  # the ground meshes as a height field (terrain.py)
+            t = self.terrain
+            h = np.asarray(t.heights, float)
+            ny, nx = h.shape
+            zmin = float(h.min())
+            elev = max(float(h.max()) - zmin, 1e-6)
+            hf = spec.add_hfield()
+            hf.name = "ground"
+            hf.nrow, hf.ncol = ny, nx
+            hf.size = [(nx - 1) * t.cell / 2, (ny - 1) * t.cell / 2, elev, 0.5 / s.meters_per_unit]
+            hf.userdata = ((h - zmin) / elev).ravel().tolist()
+            g = w.add_geom()
+            g.type = mujoco.mjtGeom.mjGEOM_HFIELD
+            g.hfieldname = "ground"
+            g.pos = [t.x0 + (nx - 1) * t.cell / 2, t.y0 + (ny - 1) * t.cell / 2, zmin]
+        park = rest_z.min(0) - [0.0, 0.0, 1e3] if self.n else np.array([0.0, 0.0, -1e3])
+        for k, cap in enumerate(caps):
+            body = w.add_body()
+            body.pos = (park + [3.0 * k, 0.0, 0.0]).tolist()
+            body.add_freejoint()
+            body.gravcomp = 1.0
+            body.simple = False  # its geoms and inertia change at run time
+            for _ in range(cap):
+                g = body.add_geom()
+                g.type = mujoco.mjtGeom.mjGEOM_MESH
+                g.meshname = "f0"
+                g.contype, g.conaffinity = 3, 3
+        model = spec.compile()
+        # geom and inertial frames of the slots (and statics) change at run time: MuJoCo's
+        # shortcuts for frames that coincide must not apply
+        model.body_sameframe[1:] = 0
+        model.body_simple[1:] = 0
+        model.geom_sameframe[1:] = 0
+        self.compiles += 1
+        self.model, self.caps = model, list(caps)
+        self.scratch = mujoco.MjData(model)
+        self.data = mujoco.MjData(model)
+        # geoms: 0 the plane, 1..n the fragments, then the slots' geoms
+        self.sgeom = np.arange(1, self.n + 1)
+        mesh_q = model.geom_quat[self.sgeom].copy()
+        self.mesh_t = model.geom_pos[self.sgeom] - rest_z  # mesh frame in the fragment's frame (z-up)
+        self.mesh_R = _mat_of(mesh_q) if self.n else np.zeros((0, 3, 3))
+        self.mass, self.com, self.inertia = _hull_inertia(model, model.geom_dataid[self.sgeom],
+                                                          s.density * s.meters_per_unit ** 3)
+        self.slot_body = 1 + np.arange(len(caps))
+        self.slot_geom = [model.body_geomadr[b] + np.arange(model.body_geomnum[b]) for b in self.slot_body]
+        self.slot_qpos = model.jnt_qposadr[model.body_jntadr[self.slot_body]]
+        self.slot_dof = model.jnt_dofadr[model.body_jntadr[self.slot_body]]
+        self.tree = model.body_treeid[self.slot_body]
+        self.park_q = model.qpos0.copy()
+        # the world body's tree: refitted when statics move
+        self.placed = np.zeros(self.n, bool)  # static geom currently at a pose other than rest
+        self.pose_key = np.zeros((self.n, 12))
+        self.pose_key[:, :3] = self.rest
+        self.pose_key[:, 3:] = np.eye(3).ravel()
+        self.contype0 = model.geom_contype.copy()
+
+    # -- run-time switching ---------------------------------------------------------------
+
+    def _place_statics(self, idx, pose_pos, pose_rot):
+        """Move the static geoms ``idx`` to their fragments' poses (world)."""
+        m, F = self.model, self.F
+        Rz = np.einsum("ij,kjl,ml->kim", F, pose_rot[idx], F)
+        g = self.sgeom[idx]
+        m.geom_pos[g] = pose_pos[idx] @ F.T + np.einsum("kij,kj->ki", Rz, self.mesh_t[idx])
+        m.geom_quat[g] = _quat_of(Rz @ self.mesh_R[idx])
+
+    def _refit(self, body, frame_pos=None, frame_rot=None):
+        """Refit ``body``'s bounding-volume tree to its geoms' present poses (MuJoCo keeps
+        it in the body's inertial frame; the tree's shape stays, its boxes follow)."""
+        m = self.model
+        adr, num = m.body_bvhadr[body], m.body_bvhnum[body]
+        if num <= 0:
+            return
+        nodes = slice(adr, adr + num)
+        nodeid = m.bvh_nodeid[nodes]
+        child = m.bvh_child[nodes]
+        depth = m.bvh_depth[nodes]
+        aabb = m.bvh_aabb[nodes].copy()
+        leaf = np.nonzero(nodeid >= 0)[0]
+        gid = nodeid[leaf]
+        if frame_pos is None:
+            frame_pos, frame_rot = m.body_ipos[body], _mat_of(m.body_iquat[body][None])[0]
+        Rg = _mat_of(m.geom_quat[gid])
+        R = np.einsum("ji,kjl->kil", frame_rot, Rg)
+        p = (m.geom_pos[gid] - frame_pos) @ frame_rot
+        centre = p + np.einsum("kij,kj->ki", R, m.geom_aabb[gid, :3])
+        half = np.einsum("kij,kj->ki", np.abs(R), m.geom_aabb[gid, 3:])
+        keep = m.geom_type[gid] != mujoco.mjtGeom.mjGEOM_PLANE  # the plane's box is infinite: leave it
+        aabb[leaf[keep], :3] = centre[keep]
+        aabb[leaf[keep], 3:] = half[keep]
+        lo = aabb[:, :3] - aabb[:, 3:]
+        hi = aabb[:, :3] + aabb[:, 3:]
+        for d in range(int(depth.max()) - 1, -1, -1):
+            inner = np.nonzero((depth == d) & (nodeid < 0))[0]
+            if not len(inner):
+                continue
+            a, b = child[inner, 0], child[inner, 1]
+            lo[inner] = np.minimum(lo[a], lo[b])
+            hi[inner] = np.maximum(hi[a], hi[b])
+        m.bvh_aabb[nodes, :3] = (lo + hi) / 2
+        m.bvh_aabb[nodes, 3:] = (hi - lo) / 2
+
+    def _set_slot(self, k, frags, pose_pos, pose_rot, ghost):
+        """Point slot ``k``'s geoms at ``frags`` (their poses, world); returns the body origin
+        (z-up frame): the mean of their centroids, axes of the world."""
+        m, F = self.model, self.F
+        b = self.slot_body[k]
+        geoms = self.slot_geom[k]
+        used, spare = geoms[:len(frags)], geoms[len(frags):]
+        origin = pose_pos[frags].mean(0) @ F.T
+        Rz = np.einsum("ij,kjl,ml->kim", F, pose_rot[frags], F)
+        gR = Rz @ self.mesh_R[frags]
+        gp = pose_pos[frags] @ F.T - origin + np.einsum("kij,kj->ki", Rz, self.mesh_t[frags])
+        sg = self.sgeom[frags]
+        m.geom_dataid[used] = m.geom_dataid[sg]
+        m.geom_size[used] = m.geom_size[sg]
+        m.geom_aabb[used] = m.geom_aabb[sg]
+        m.geom_rbound[used] = m.geom_rbound[sg]
+        m.geom_pos[used] = gp
+        m.geom_quat[used] = _quat_of(gR)
+        ct, ca = (2, 1) if ghost else (3, 3)
+        m.geom_contype[used], m.geom_conaffinity[used] = ct, ca
+        m.geom_contype[spare], m.geom_conaffinity[spare] = 0, 0
+        m.body_contype[b], m.body_conaffinity[b] = ct, ca
+        # mass properties of the hulls, about the body's centre of mass
+        mass = self.mass[frags]
+        com = gp + np.einsum("kij,kj->ki", gR, self.com[frags])
+        total = float(mass.sum())
+        c = (mass[:, None] * com).sum(0) / total
+        d = com - c
+        inertia = np.einsum("kij,kjl,kml->im", gR, self.inertia[frags], gR)
+        inertia += (mass[:, None, None] * ((d ** 2).sum(1)[:, None, None] * np.eye(3)[None]
+                                          - np.einsum("ki,kj->kij", d, d))).sum(0)
+        val, vec = np.linalg.eigh(inertia)
+        if np.linalg.det(vec) < 0:
+            vec[:, 0] = -vec[:, 0]
+        m.body_mass[b] = total
+        m.body_ipos[b] = c
+        m.body_iquat[b] = _quat_of(vec[None])[0]
+        m.body_inertia[b] = np.maximum(val, 1e-9 * max(val.max(), 1e-30))
+        m.body_gravcomp[b] = 0.0
+        if len(spare):  # spare geoms sit at the centre of mass, with no extent, out of the way
+            m.geom_pos[spare] = c
+            m.geom_aabb[spare] = 0.0
+            m.geom_rbound[spare] = 0.0
+        self._refit(b, c, vec)
+        return origin
+
+    def _park_all(self):
+        m = self.model
+        g = np.arange(m.body_geomadr[self.slot_body[0]], m.ngeom)
+        m.geom_contype[g], m.geom_conaffinity[g] = 0, 0
+        m.body_contype[self.slot_body], m.body_conaffinity[self.slot_body] = 0, 0
+        m.body_gravcomp[self.slot_body] = 1.0
+
+    def _park(self, k):
+        m = self.model
+        b = self.slot_body[k]
+        g = self.slot_geom[k]
+        m.geom_contype[g], m.geom_conaffinity[g] = 0, 0
+        m.body_contype[b], m.body_conaffinity[b] = 0, 0
+        m.body_gravcomp[b] = 1.0
+
+    def _slots_for(self, sizes):
+        """Slot indices for bodies of ``sizes`` fragments (growing the pool when short), and
+        enough spare singles for every fragment of a compound (it may split)."""
+        sizes = list(sizes)
+        need_single = sum(1 for z in sizes if z == 1) + sum(z for z in sizes if z > 1)
+        need = {}
+        for z in sizes:
+            if z > 1:
+                c = 4 ** int(np.ceil(np.log(z) / np.log(4) - 1e-9))
+                need[c] = need.get(c, 0) + 1
+        singles = [k for k, c in enumerate(self.caps) if c == 1]
+        short = len(singles) < need_single
+        for c, cnt in need.items():
+            short |= sum(1 for x in self.caps if x == c) < cnt
+        if short:
+            grow = {c: max(cnt, 2 * sum(1 for x in self.caps if x == c)) for c, cnt in need.items()}
+            self._grow(max(need_single, 2 * len(singles)), grow)
+        free = {}
+        for k, c in enumerate(self.caps):
+            free.setdefault(c, []).append(k)
+        for c in free:
+            free[c].reverse()
+        out = []
+        for z in sizes:
+            c = 1 if z == 1 else 4 ** int(np.ceil(np.log(z) / np.log(4) - 1e-9))
+            out.append(free[c].pop())
+        reserve = free.get(1, [])[-sum(z for z in sizes if z > 1):] if any(z > 1 for z in sizes) else []
+        return out, reserve
+
+    # -- a fall ---------------------------------------------------------------------------
+
+    def fall(self, pose_pos, pose_rot, bodies: list[Body], present) -> Fall:
+        """Simulate ``bodies`` falling among the ``present`` fragments (standing, resting,
+        rubble; a bool mask), all at ``pose_pos``/``pose_rot`` (world). See the module
+        docstring; returns the fall's frames."""
+        from ruinkit.errors import RuinkitError
+
+        while True:
+            try:
+                return self._fall(pose_pos, pose_rot, bodies, present)
+            except mujoco.FatalError as exc:
+                bigger = [x for x in ARENA_SCALES if x > self.arena_scale]
+                if "out of memory" not in str(exc):
+                    raise
+                if not bigger:
+                    raise RuinkitError(
+                        f"collapse: {sum(len(b.frags) for b in bodies)} falling fragments make more contacts than "
+                        f"{ARENA_SCALES[-1]:g} times MuJoCo's estimated arena holds (the parts overlap heavily); "
+                        "fix the overlapping meshes or --exclude the building") from exc
+                self._compile(self.caps, arena_scale=bigger[0])
+
+    def _fall(self, pose_pos, pose_rot, bodies, present) -> Fall:
+        s, F = self.s, self.F
+        mpu = s.meters_per_unit
+        out = Fall({}, {})
+        if not bodies:
+            return out
+        max_frames = int(np.floor(s.max_seconds * s.fps + 1e-9))
+        rest_frames = max(1, int(np.ceil(s.rest_time * s.fps)))
+        pose_pos = np.asarray(pose_pos, float).copy()
+        pose_rot = np.asarray(pose_rot, float).copy()
+        bodies = [Body(np.asarray(b.frags, np.int64), np.asarray(b.v, float) / mpu, np.asarray(b.w, float), b.ghost)
+                  for b in bodies]
+        slots, spare = self._slots_for([len(b.frags) for b in bodies])
+        m = self.model
+        # statics: present, not moving, at their poses
+        moving = np.concatenate([b.frags for b in bodies])
+        static = np.asarray(present, bool).copy()
+        static[moving] = False
+        key = np.concatenate([pose_pos, pose_rot.reshape(-1, 9)], axis=1)
+        moved = np.nonzero(static & (np.abs(key - self.pose_key) > 0).any(1))[0]
+        if len(moved):
+            self._place_statics(moved, pose_pos, pose_rot)
+            self.pose_key[moved] = key[moved]
+            self._refit(0, np.zeros(3), np.eye(3))
+        m.geom_contype[self.sgeom] = np.where(static, 1, 0)
+        m.geom_conaffinity[self.sgeom] = np.where(static, 1, 0)
+        out.statics = int(static.sum())
+        self._park_all()
+        origins = [self._set_slot(k, b.frags, pose_pos, pose_rot, b.ghost) for k, b in zip(slots, bodies)]
+        policy = np.full(m.ntree, int(mujoco.mjtSleepPolicy.mjSLEEP_INIT))
+        policy[self.tree[slots]] = int(mujoco.mjtSleepPolicy.mjSLEEP_AUTO_ALLOWED)
+        # the singles an island may split into stay awake, parked (MuJoCo has no call that
+        # wakes a tree in the middle of a run)
+        policy[self.tree[spare]] = int(mujoco.mjtSleepPolicy.mjSLEEP_NEVER)
+        m.tree_sleep_policy[:] = policy
+        mujoco.mj_setConst(m, self.scratch)
+        d = self.data
+        mujoco.mj_resetData(m, d)
+        for k, b, o in zip(slots, bodies, origins):
+            qa, da = self.slot_qpos[k], self.slot_dof[k]
+            d.qpos[qa:qa + 3] = o
+            d.qpos[qa + 3:qa + 7] = [1.0, 0.0, 0.0, 0.0]
+            d.qvel[da:da + 3] = F @ b.v
+            d.qvel[da + 3:da + 6] = F @ b.w  # the body starts unrotated: local == world axes
+        mujoco.mj_forward(m, d)
+        self._ignore_overlaps(slots, 0.5 * s.skin / mpu)
+        order = moving  # fragment order of the frame arrays
+        slot_of = {int(i): k for k, i in enumerate(order)}
+        active = list(zip(slots, bodies))
+        base_rot = pose_rot[order].copy()
+        pos_frames, rot_frames = [pose_pos[order].copy()], [np.repeat(np.eye(3)[None], len(order), axis=0)]
+        lay = self._layout(active, pose_pos, pose_rot, slot_of)
+        prev_v = None
+        quiet = 0
+        frame_no = 0
+        while frame_no < max_frames:
+            mujoco.mj_step(m, d, nstep=self.sub)
+            self._clamp(lay["slots"], s.max_speed / mpu, 60.0)
+            frame_no += 1
+            out.steps += self.sub
+            P, Rw, v, w = self._states(lay["slots"])
+            x = np.einsum("fij,fj->fi", Rw[lay["bidx"]], lay["rel"]) + P[lay["bidx"]]
+            rot = Rw[lay["bidx"]] @ lay["start"]
+            xs = np.empty_like(pos_frames[0])
+            rs = np.empty_like(rot_frames[0])
+            xs[lay["order"]] = x
+            rs[lay["order"]] = rot @ np.transpose(base_rot[lay["order"]], (0, 2, 1))
+            pos_frames.append(xs)
+            rot_frames.append(rs)
+            pose_pos[lay["frags"]] = x
+            pose_rot[lay["frags"]] = rot
+            speed = (np.linalg.norm(v, axis=1) + np.linalg.norm(w, axis=1) * lay["extent"]) * mpu
+            split = None
+            if prev_v is not None:
+                jump = np.linalg.norm(v - prev_v, axis=1) * mpu
+                hard = np.nonzero((lay["size"] > 1) & (jump > s.break_speed))[0]
+                split = set(hard.tolist()) if len(hard) else None  # all islands hit this frame at once
+            prev_v = v.copy()
+            quiet = quiet + 1 if speed.max() < s.rest_speed else 0
+            if s.sleep > 0 and not d.tree_awake[self.tree[lay["slots"]]].any():
+                quiet = rest_frames
+            if quiet >= rest_frames:
+                break
+            if split is not None:
+                out.splits += len(split)
+                active = self._split(active, split, P, v, w, pose_pos, pose_rot, spare)
+                lay = self._layout(active, pose_pos, pose_rot, slot_of)
+                prev_v = None
+        out.warnings += warning_count(d)
+        out.at_rest = quiet >= rest_frames
+        out.seconds = frame_no / s.fps
+        pos_all = np.stack(pos_frames, axis=1)  # (m, frames, 3)
+        rot_all = np.stack(rot_frames, axis=1)  # (m, frames, 3, 3)
+        quat_all = _matrix_to_quat(rot_all.reshape(-1, 3, 3)).reshape(len(order), -1, 4)
+        out.pos = {int(i): pos_all[k] for k, i in enumerate(order)}
+        out.quat = {int(i): quat_all[k] for k, i in enumerate(order)}
+        return out
+
+    def _split(self, active, split, P, v, w, pose_pos, pose_rot, spare):
+        """Islands hit hard this frame break into their fragments: each takes a single slot,
+        with the velocity of its point of the island; the rest of the world goes on as it was."""
+        m, d, F = self.model, self.data, self.F
+        new = []
+        for k, (slot, b) in enumerate(active):
+            if k not in split:
+                new.append((slot, b))
+                continue
+            self._park(slot)
+            qa, da = self.slot_qpos[slot], self.slot_dof[slot]
+            d.qpos[qa:qa + 7] = self.park_q[qa:qa + 7]
+            d.qvel[da:da + 6] = 0.0
+            for i in b.frags:
+                k1 = spare.pop()
+                o = self._set_slot(k1, np.array([i]), pose_pos, pose_rot, b.ghost)
+                qa, da = self.slot_qpos[k1], self.slot_dof[k1]
+                d.qpos[qa:qa + 3] = o
+                d.qpos[qa + 3:qa + 7] = [1.0, 0.0, 0.0, 0.0]
+                vi = v[k] + np.cross(w[k], pose_pos[i] - P[k])
+                d.qvel[da:da + 3] = F @ vi
+                d.qvel[da + 3:da + 6] = F @ w[k]
+                new.append((k1, Body(np.array([i]), vi, w[k], b.ghost)))
+        mujoco.mj_setConst(m, self.scratch)
+        mujoco.mj_forward(m, d)
+        return new
+
+    def _layout(self, active, pose_pos, pose_rot, slot_of):
+        """Where each moving fragment sits in its body: slot, offset from the body origin and
+        rotation at the body's start (world), and per body its size and reach."""
+        R = self.F
+        d = self.data
+        slots = np.array([k for k, _ in active], np.int64)
+        frags = np.concatenate([b.frags for _, b in active])
+        bidx = np.concatenate([np.full(len(b.frags), j) for j, (_, b) in enumerate(active)])
+        origins, rot0, _, _ = self._states(slots)
+        rel = np.einsum("bji,bj->bi", rot0[bidx], pose_pos[frags] - origins[bidx])
+        size = np.array([len(b.frags) for _, b in active])
+        ext = np.zeros(len(active))
+        np.maximum.at(ext, bidx, np.linalg.norm(pose_pos[frags] - origins[bidx], axis=1))
+        for j, (_, b) in enumerate(active):
+            if len(b.frags) == 1:
+                ext[j] = np.linalg.norm(np.ptp(self.verts[b.frags[0]], axis=0)) / 2
+        start = np.einsum("fji,fjk->fik", rot0[bidx], pose_rot[frags])
+        return dict(slots=slots, frags=frags, bidx=bidx, rel=rel, size=size, extent=ext, start=start,
+                    order=np.array([slot_of[int(i)] for i in frags], np.int64))
+
+    def _states(self, slots):
+        """Bodies of ``slots``: origins (b, 3), rotations (b, 3, 3), linear velocities at the
+        origins (b, 3) and angular velocities (b, 3), world frame (not z-up)."""
+        d, R = self.data, self.F
+        # from qpos, not xpos/xmat: after mj_step those are the kinematics before its last
+        # integration (a substep behind)
+        q = d.qpos[self.slot_qpos[slots][:, None] + np.arange(7)]
+        rz = _mat_of(q[:, 3:])
+        qv = d.qvel[self.slot_dof[slots][:, None] + np.arange(6)]
+        pos = q[:, :3] @ R
+        rot = np.einsum("ji,bjk,kl->bil", R, rz, R)
+        v = qv[:, :3] @ R
+        w = np.einsum("bij,bj->bi", rz, qv[:, 3:]) @ R
+        return pos, rot, v, w
+
+    def _clamp(self, slots, max_lin, max_ang):
+        idx = self.slot_dof[slots][:, None] + np.arange(6)
+        qv = self.data.qvel[idx]
+        changed = False
+        for sl, top in ((slice(0, 3), max_lin), (slice(3, 6), max_ang)):
+            sp = np.linalg.norm(qv[:, sl], axis=1)
+            fast = sp > top
+            if fast.any():
+                qv[fast, sl] *= (top / sp[fast])[:, None]
+                changed = True
+        if changed:
+            self.data.qvel[idx] = qv
+
+    def _ignore_overlaps(self, slots, depth):
+        """Pairs that start interpenetrating by more than ``depth`` stop colliding (MuJoCo
+        would resolve the overlap by shooting the body out): a static that a body starts
+        inside (a pane in its frame's hull) collides with nothing in this fall; bodies that
+        start inside each other collide with the ground, the statics and the other bodies,
+        not with each other (class (2, 1))."""
+        m, d = self.model, self.data
+        if d.ncon == 0:
+            return
+        c = d.contact
+        geoms = np.stack([c.geom1[:d.ncon], c.geom2[:d.ncon]], 1) if hasattr(c, "geom1") else c.geom[:d.ncon]
+        deep = c.dist[:d.ncon] < -depth
+        if not deep.any():
+            return
+        body_slot = {int(self.slot_body[k]): k for k in slots}
+        changed = False
+        for g1, g2 in geoms[deep]:
+            b1, b2 = int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])
+            if b1 in body_slot and b2 in body_slot:
+                for b in (b1, b2):
+                    g = self.slot_geom[body_slot[b]]
+                    on = m.geom_contype[g] > 0
+                    m.geom_contype[g[on]], m.geom_conaffinity[g[on]] = 2, 1
+                    m.body_contype[b], m.body_conaffinity[b] = 2, 1
+                changed = True
+            else:
+                for g, b in ((g1, b1), (g2, b2)):
+                    if b == 0 and 1 <= g <= self.n:
+                        m.geom_contype[g], m.geom_conaffinity[g] = 0, 0
+                        changed = True
+        if changed:
+            mujoco.mj_forward(m, d)
 
 
 #: Arena sizes tried, as multiples of the estimate, when heavily overlapping fragments (a
@@ -305,107 +666,10 @@ ARENA_SCALES = (1.0, 8.0, 32.0)
 
 
 def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, up, s: SimSettings) -> Fall:
-    """:func:`_fall`, again with a larger MuJoCo arena when the contacts overflow it."""
-    from dataclasses import replace
-
-    from ruinkit.errors import RuinkitError
-
-    for scale in ARENA_SCALES:
-        try:
-            return _fall(shapes, pose_pos, pose_rot, bodies, static_idx, ground_h, up, replace(s, arena_scale=scale))
-        except mujoco.FatalError as exc:
-            if "out of memory" not in str(exc):
-                raise
-    raise RuinkitError(f"collapse: {sum(len(b.frags) for b in bodies)} falling fragments make more contacts than "
-                       f"{ARENA_SCALES[-1]:g} times MuJoCo's estimated arena holds (the parts overlap heavily); "
-                       "fix the overlapping meshes or --exclude the building")
-
-
-def _fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, up, s: SimSettings) -> Fall:
-    """Simulate ``bodies`` falling among the static fragments; see the module docstring.
-
-    shapes : list of (k, 3) float vertices per fragment (rest orientation, centroid at 0)
-    pose_pos : (n, 3) float; pose_rot : (n, 3, 3) float; current poses of all fragments
-    static_idx : (m,) int, fragments that do not move (standing, rubble)
-    ground_h : height of the ground plane along ``up`` (a unit (3,) vector)
-    """
-    frame = _frame_zup(np.asarray(up, float))
-    sub = max(1, int(np.ceil((1.0 / s.fps) / s.step)))
-    step = (1.0 / s.fps) / sub
-    mpu = s.meters_per_unit
-    max_frames = int(np.floor(s.max_seconds * s.fps + 1e-9))
-    rest_frames = max(1, int(np.ceil(s.rest_time * s.fps)))
-    pose_pos = pose_pos.copy()
-    pose_rot = pose_rot.copy()
-    moving = np.concatenate([b.frags for b in bodies]) if bodies else np.zeros(0, np.int64)
-    out = Fall({}, {})
-    if not bodies:
-        return out
-    statics = nearby(shapes, pose_pos, pose_rot, static_idx, moving, s.reach / mpu + max(
-        [np.linalg.norm(b.v) for b in bodies]) / mpu)
-    out.statics = len(statics)
-    skin = s.skin / mpu
-    shapes = {int(i): shrink(shapes[i], skin) for i in np.concatenate([moving, statics])}
-    bodies = [Body(np.asarray(b.frags, np.int64), np.asarray(b.v, float) / mpu, np.asarray(b.w, float), b.ghost)
-              for b in bodies]
-    order = np.concatenate([b.frags for b in bodies])  # fragment order of the frame arrays
-    slot = {int(i): k for k, i in enumerate(order)}
-    base_rot = pose_rot[order].copy()
-    pos_frames, rot_frames = [pose_pos[order].copy()], [np.repeat(np.eye(3)[None], len(order), axis=0)]
-    world = _make_world(shapes, pose_pos, pose_rot, bodies, statics, ground_h, frame, s, step)
-    lay = _Layout(world, shapes, pose_pos, pose_rot, slot)
-    prev_v = None
-    quiet = 0
-    frame_no = 0
-    while frame_no < max_frames:
-        mujoco.mj_step(world.model, world.data, nstep=sub)
-        world.clamp(s.max_speed / mpu, 60.0)
-        frame_no += 1
-        out.steps += sub
-        P, Rw, v, w = world.states()
-        x = np.einsum("fij,fj->fi", Rw[lay.bidx], lay.rel) + P[lay.bidx]
-        rot = Rw[lay.bidx] @ lay.start
-        xs = np.empty_like(pos_frames[0])
-        rs = np.empty_like(rot_frames[0])
-        xs[lay.slots] = x
-        rs[lay.slots] = rot @ np.transpose(base_rot[lay.slots], (0, 2, 1))
-        pos_frames.append(xs)
-        rot_frames.append(rs)
-        pose_pos[lay.frags] = x
-        pose_rot[lay.frags] = rot
-        speed = (np.linalg.norm(v, axis=1) + np.linalg.norm(w, axis=1) * lay.extent) * mpu
-        split = None
-        if prev_v is not None:
-            jump = np.linalg.norm(v - prev_v, axis=1) * mpu
-            hard = np.nonzero((lay.size > 1) & (jump > s.break_speed))[0]
-            split = set(hard.tolist()) if len(hard) else None  # all islands hit this frame: one rebuild
-        prev_v = v.copy()
-        quiet = quiet + 1 if speed.max() < s.rest_speed else 0
-        if s.sleep > 0 and world.data.nbody_awake <= 1:
-            quiet = rest_frames
-        if quiet >= rest_frames:
-            break
-        if split is not None:
-            out.splits += len(split)
-            new_bodies = []
-            for k, b in enumerate(world.bodies):
-                if k not in split:
-                    new_bodies.append(Body(b.frags, v[k], w[k], b.ghost))
-                    continue
-                for i in b.frags:
-                    new_bodies.append(Body(np.array([i]), v[k] + np.cross(w[k], pose_pos[i] - P[k]), w[k],
-                                           b.ghost))
-            # velocities above are per scene unit: _World takes them as given
-            out.warnings += warning_count(world.data)
-            world = _make_world(shapes, pose_pos, pose_rot, new_bodies, statics, ground_h, frame, s, step)
-            lay = _Layout(world, shapes, pose_pos, pose_rot, slot)
-            prev_v = None
-    out.warnings += warning_count(world.data)
-    out.at_rest = quiet >= rest_frames
-    out.seconds = frame_no / s.fps
-    pos_all = np.stack(pos_frames, axis=1)  # (m, frames, 3)
-    rot_all = np.stack(rot_frames, axis=1)  # (m, frames, 3, 3)
-    quat_all = _matrix_to_quat(rot_all.reshape(-1, 3, 3)).reshape(len(order), -1, 4)
-    out.pos = {int(i): pos_all[k] for k, i in enumerate(order)}
-    out.quat = {int(i): quat_all[k] for k, i in enumerate(order)}
-    return out
+    """One fall in a world of its own: ``bodies`` among the fragments ``static_idx`` (all
+    fragments at ``pose_pos``/``pose_rot``; ``shapes`` per fragment, rest orientation,
+    centroid at 0). The collapse keeps one :class:`BlockWorld` per block instead."""
+    world = BlockWorld(shapes, pose_pos, up, ground_h, s)
+    present = np.zeros(len(shapes), bool)
+    present[np.asarray(static_idx, np.int64)] = True
+    return world.fall(pose_pos, pose_rot, bodies, present)
