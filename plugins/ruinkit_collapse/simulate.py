@@ -505,9 +505,14 @@ class BlockWorld:
         pos_frames, rot_frames = [pose_pos[order].copy()], [np.repeat(np.eye(3)[None], len(order), axis=0)]
         lay = self._layout(active, pose_pos, pose_rot, slot_of)
         prev_v = None
-        quiet = 0
+        # a body at rest leaves the simulation at once and becomes a static collider where it
+        # lies (as rubble is in later falls): slower than rest_speed, or (contact jitter)
+        # within 1 cm and 2 degrees of one pose, for rest_time
+        move_tol, turn_tol = 0.01 / mpu, np.radians(2.0)
+        quiet = np.zeros(len(active), np.int64)
+        ref_P, ref_R, _, _ = self._states(lay["slots"])
         frame_no = 0
-        while frame_no < max_frames:
+        while frame_no < max_frames and active:
             mujoco.mj_step(m, d, nstep=self.sub)
             self._clamp(lay["slots"], s.max_speed / mpu, 60.0)
             frame_no += 1
@@ -515,8 +520,8 @@ class BlockWorld:
             P, Rw, v, w = self._states(lay["slots"])
             x = np.einsum("fij,fj->fi", Rw[lay["bidx"]], lay["rel"]) + P[lay["bidx"]]
             rot = Rw[lay["bidx"]] @ lay["start"]
-            xs = np.empty_like(pos_frames[0])
-            rs = np.empty_like(rot_frames[0])
+            xs = pos_frames[-1].copy()  # frozen bodies keep their last pose
+            rs = rot_frames[-1].copy()
             xs[lay["order"]] = x
             rs[lay["order"]] = rot @ np.transpose(base_rot[lay["order"]], (0, 2, 1))
             pos_frames.append(xs)
@@ -524,24 +529,43 @@ class BlockWorld:
             pose_pos[lay["frags"]] = x
             pose_rot[lay["frags"]] = rot
             speed = (np.linalg.norm(v, axis=1) + np.linalg.norm(w, axis=1) * lay["extent"]) * mpu
+            turn = np.arccos(np.clip((np.trace(np.einsum("bji,bjk->bik", ref_R, Rw), axis1=1, axis2=2) - 1) / 2,
+                                     -1.0, 1.0))
+            still = (np.linalg.norm(P - ref_P, axis=1) < move_tol) & (turn < turn_tol)
+            ref_P[~still], ref_R[~still] = P[~still], Rw[~still]
+            quiet = np.where(still | (speed < s.rest_speed), quiet + 1, 0)
+            if s.sleep > 0:  # asleep in MuJoCo: at rest
+                quiet[d.tree_awake[self.tree[lay["slots"]]] == 0] = rest_frames
             split = None
             if prev_v is not None:
                 jump = np.linalg.norm(v - prev_v, axis=1) * mpu
-                hard = np.nonzero((lay["size"] > 1) & (jump > s.break_speed))[0]
+                hard = np.nonzero((lay["size"] > 1) & (jump > s.break_speed) & (quiet < rest_frames))[0]
                 split = set(hard.tolist()) if len(hard) else None  # all islands hit this frame at once
             prev_v = v.copy()
-            quiet = quiet + 1 if speed.max() < s.rest_speed else 0
-            if s.sleep > 0 and not d.tree_awake[self.tree[lay["slots"]]].any():
-                quiet = rest_frames
-            if quiet >= rest_frames:
-                break
+            done = np.nonzero(quiet >= rest_frames)[0]
+            if split is None and not len(done):
+                continue
+            keep = np.ones(len(active), bool)
+            if len(done):
+                self._freeze([active[k] for k in done], pose_pos, pose_rot)
+                keep[done] = False
             if split is not None:
                 out.splits += len(split)
-                active = self._split(active, split, P, v, w, pose_pos, pose_rot, spare)
-                lay = self._layout(active, pose_pos, pose_rot, slot_of)
-                prev_v = None
+                grown = self._split(active, split, P, v, w, pose_pos, pose_rot, spare)
+                kept = [a for k, a in enumerate(active) if keep[k] and k not in split]
+                active = kept + grown
+                quiet = np.concatenate([quiet[[k for k in range(len(keep)) if keep[k] and k not in split]],
+                                        np.zeros(len(grown), np.int64)])
+            else:
+                active = [a for k, a in enumerate(active) if keep[k]]
+                quiet = quiet[keep]
+            if not active:
+                break
+            lay = self._layout(active, pose_pos, pose_rot, slot_of)
+            ref_P, ref_R, _, _ = self._states(lay["slots"])
+            prev_v = None if split is not None else v[keep]
         out.warnings += warning_count(d)
-        out.at_rest = quiet >= rest_frames
+        out.at_rest = not active
         out.seconds = frame_no / s.fps
         pos_all = np.stack(pos_frames, axis=1)  # (m, frames, 3)
         rot_all = np.stack(rot_frames, axis=1)  # (m, frames, 3, 3)
@@ -550,14 +574,28 @@ class BlockWorld:
         out.quat = {int(i): quat_all[k] for k, i in enumerate(order)}
         return out
 
+    def _freeze(self, done, pose_pos, pose_rot):
+        """Bodies at rest become static colliders where they lie; their slots are parked."""
+        m, d = self.model, self.data
+        frags = np.concatenate([b.frags for _, b in done])
+        self._place_statics(frags, pose_pos, pose_rot)
+        self.pose_key[frags] = np.concatenate([pose_pos[frags], pose_rot[frags].reshape(-1, 9)], axis=1)
+        m.geom_contype[self.sgeom[frags]], m.geom_conaffinity[self.sgeom[frags]] = 1, 1
+        self._refit(0, np.zeros(3), np.eye(3))
+        for slot, _ in done:
+            self._park(slot)
+            qa, da = self.slot_qpos[slot], self.slot_dof[slot]
+            d.qpos[qa:qa + 7] = self.park_q[qa:qa + 7]
+            d.qvel[da:da + 6] = 0.0
+
     def _split(self, active, split, P, v, w, pose_pos, pose_rot, spare):
         """Islands hit hard this frame break into their fragments: each takes a single slot,
-        with the velocity of its point of the island; the rest of the world goes on as it was."""
+        with the velocity of its point of the island; the rest of the world goes on as it was.
+        Returns the new (slot, body) pairs."""
         m, d, F = self.model, self.data, self.F
         new = []
         for k, (slot, b) in enumerate(active):
             if k not in split:
-                new.append((slot, b))
                 continue
             self._park(slot)
             qa, da = self.slot_qpos[slot], self.slot_dof[slot]
