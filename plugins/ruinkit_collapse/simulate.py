@@ -251,6 +251,9 @@ class BlockWorld:
             g = w.add_geom()
             g.type = mujoco.mjtGeom.mjGEOM_HFIELD
             g.hfieldname = "ground"
+            # class (4, 0): it collides with bodies whose conaffinity has bit 4 (all, unless
+            # one starts inside it), not with the static fragments
+            g.contype, g.conaffinity = 4, 0
             g.pos = [t.x0 + (nx - 1) * t.cell / 2, t.y0 + (ny - 1) * t.cell / 2, zmin]
         park = rest_z.min(0) - [0.0, 0.0, 1e3] if self.n else np.array([0.0, 0.0, -1e3])
         for k, cap in enumerate(caps):
@@ -263,7 +266,7 @@ class BlockWorld:
                 g = body.add_geom()
                 g.type = mujoco.mjtGeom.mjGEOM_MESH
                 g.meshname = "f0"
-                g.contype, g.conaffinity = 3, 3
+                g.contype, g.conaffinity = 3, 7
         model = spec.compile()
         # geom and inertial frames of the slots (and statics) change at run time: MuJoCo's
         # shortcuts for frames that coincide must not apply
@@ -358,7 +361,7 @@ class BlockWorld:
         m.geom_rbound[used] = m.geom_rbound[sg]
         m.geom_pos[used] = gp
         m.geom_quat[used] = _quat_of(gR)
-        ct, ca = (2, 1) if ghost else (3, 3)
+        ct, ca = (2, 5) if ghost else (3, 7)
         m.geom_contype[used], m.geom_conaffinity[used] = ct, ca
         m.geom_contype[spare], m.geom_conaffinity[spare] = 0, 0
         m.body_contype[b], m.body_conaffinity[b] = ct, ca
@@ -497,7 +500,10 @@ class BlockWorld:
             d.qvel[da:da + 3] = F @ b.v
             d.qvel[da + 3:da + 6] = F @ b.w  # the body starts unrotated: local == world axes
         mujoco.mj_forward(m, d)
-        self._ignore_overlaps(slots, 0.5 * s.skin / mpu)
+        lifted = self._ignore_overlaps(slots, 0.5 * s.skin / mpu)
+        for k, b in zip(slots, bodies):
+            if k in lifted:  # started inside the ground field: lifted onto it
+                pose_pos[b.frags] += lifted[k] * (F.T @ [0.0, 0.0, 1.0])
         order = moving  # fragment order of the frame arrays
         slot_of = {int(i): k for k, i in enumerate(order)}
         active = list(zip(slots, bodies))
@@ -668,33 +674,48 @@ class BlockWorld:
         would resolve the overlap by shooting the body out): a static that a body starts
         inside (a pane in its frame's hull) collides with nothing in this fall; bodies that
         start inside each other collide with the ground, the statics and the other bodies,
-        not with each other (class (2, 1))."""
+        not with each other (class (2, 1)); a body that starts inside the ground field is
+        lifted onto it. Returns {slot: lift} (physics frame, along z)."""
         m, d = self.model, self.data
         if d.ncon == 0:
-            return
+            return {}
         c = d.contact
         geoms = np.stack([c.geom1[:d.ncon], c.geom2[:d.ncon]], 1) if hasattr(c, "geom1") else c.geom[:d.ncon]
         deep = c.dist[:d.ncon] < -depth
         if not deep.any():
-            return
+            return {}
         body_slot = {int(self.slot_body[k]): k for k in slots}
         changed = False
-        for g1, g2 in geoms[deep]:
+        hfield = m.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD
+        lift = {}
+        for (g1, g2), dist in zip(geoms[deep], c.dist[:d.ncon][deep]):
             b1, b2 = int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])
             if b1 in body_slot and b2 in body_slot:
                 for b in (b1, b2):
                     g = self.slot_geom[body_slot[b]]
                     on = m.geom_contype[g] > 0
-                    m.geom_contype[g[on]], m.geom_conaffinity[g[on]] = 2, 1
-                    m.body_contype[b], m.body_conaffinity[b] = 2, 1
+                    m.geom_contype[g[on]] = 2
+                    m.geom_conaffinity[g[on]] = 1 | (m.geom_conaffinity[g[on]] & 4)
+                    m.body_contype[b] = 2
+                    m.body_conaffinity[b] = 1 | (m.body_conaffinity[b] & 4)
                 changed = True
+            elif hfield[g1] or hfield[g2]:
+                # a body that starts inside the ground field (a wall's foot below the tiles'
+                # top) would be shot out of it: it starts lifted onto the surface instead
+                b = b2 if hfield[g1] else b1
+                if b in body_slot:
+                    lift[b] = max(lift.get(b, 0.0), float(-dist))
             else:
                 for g, b in ((g1, b1), (g2, b2)):
                     if b == 0 and 1 <= g <= self.n:
                         m.geom_contype[g], m.geom_conaffinity[g] = 0, 0
                         changed = True
+        for b, h in sorted(lift.items()):
+            d.qpos[self.slot_qpos[body_slot[b]] + 2] += h
+            changed = True
         if changed:
             mujoco.mj_forward(m, d)
+        return {body_slot[b]: h for b, h in lift.items()}
 
 
 #: Arena sizes tried, as multiples of the estimate, when heavily overlapping fragments (a
