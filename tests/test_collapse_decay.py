@@ -97,7 +97,7 @@ def house(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("house")
     base, frac = cs.write_scene(tmp / "scene", _house_parts())
     out = tmp / "out" / "r.usda"
-    cs.apply_prebuilt(base, frac, out, {"onset": 2.0, "durabilityFrom": 0.8, "durabilityTo": 0.8}, seed=3,
+    cs.apply_prebuilt(base, frac, out, {"onset": 2.0, "durabilityFrom": 0.8, "durabilityTo": 0.8, "sturdyShare": 0.0}, seed=3,
                       timeline=TL50)
     stage = Usd.Stage.Open(str(out))
     return out, stage, metrics.measure(stage)

@@ -98,6 +98,11 @@ def _schedule(task: BuildingTask, rng: np.random.Generator):
                                        for e in task.explosions])
     a, b = sorted((p["durabilityFrom"], p["durabilityTo"]))
     durability = float(np.exp(rng.uniform(np.log(max(a, 1e-6)), np.log(max(b, 1e-6)))))
+    # a share of the buildings is sturdy (well built, or kept up longer): they mostly stand at
+    # the end, beside the others' shells and stumps (a stream of its own: the other draws
+    # do not move)
+    if np.random.default_rng([task.seed, 0x57A7D]).random() < p.get("sturdyShare", 0.0):
+        durability *= p.get("sturdyFactor", 1.0)
     rates = np.asarray(task.rates if task.rates is not None else np.ones(len(task.parts)), float).copy()
     rates[[k for k, (_, cat) in enumerate(task.parts) if cat == "small"]] = 0.0
     tops = np.array([float((q @ up).max()) for q in task.shapes]) + task.centres @ up if n else np.zeros(0)

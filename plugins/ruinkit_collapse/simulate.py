@@ -7,13 +7,15 @@ simulated second, 2,000 hulls 6.6-10.6 s; PyBullet 3.2.7 (10 solver iterations, 
 mesh assets itself and is already a dependency. (Newton needs a CUDA device and Warp; not
 measured here.)
 
-The world, in scene units along the stage's up axis: an infinite ground plane, every
-standing or resting fragment near the fall as a static convex hull, and one free body per
-falling island (the island's fragments are geoms of that body: it falls as one rigid body).
-An island whose velocity changes by more than ``break_speed`` within one frame (a hard
-impact) splits into its fragments, each keeping the velocity of its point of the island;
-the model is rebuilt and the fall goes on. The fall stops when everything has been slower
-than ``rest_speed`` for ``rest_time``, or after ``max_seconds``.
+The world, in scene units along the stage's up axis (:class:`BlockWorld`, one compiled
+model per physics world, switched at run time by every fall): a ground plane and, where the
+ground meshes rise above it, a height field (terrain.py); every fragment of the block as a
+static convex hull, colliding while it stands or lies; one free body per falling island
+(the island's fragments are geoms of that body: it falls as one rigid body), taken from a
+pool. An island whose velocity changes by more than ``break_speed`` within one frame (a
+hard impact) splits into its fragments, each keeping the velocity of its point of the
+island, and the fall goes on. A body at rest leaves the fall (a static where it lies); the
+fall stops when none is left, or after ``max_seconds``.
 
 Poses: a fragment's world vertex is ``R @ q + x`` where ``q`` are its vertices relative to
 its centroid in the orientation it was built in (rest orientation), ``R`` a rotation, ``x``
@@ -345,7 +347,10 @@ class BlockWorld:
 
     def _set_slot(self, k, frags, pose_pos, pose_rot, ghost):
         """Point slot ``k``'s geoms at ``frags`` (their poses, world); returns the body origin
-        (z-up frame): the mean of their centroids, axes of the world."""
+        (z-up frame): the centre of mass of their hulls, axes of the world. The body's mass,
+        inertia and MuJoCo's inverse weights (``*_invweight0``, which scale contact softness)
+        are set here for a free body whose origin is its centre of mass, so no
+        ``mj_setConst`` is needed (it costs as much as a short fall on a block)."""
         m, F = self.model, self.F
         b = self.slot_body[k]
         geoms = self.slot_geom[k]
@@ -355,6 +360,12 @@ class BlockWorld:
         gR = Rz @ self.mesh_R[frags]
         gp = pose_pos[frags] @ F.T - origin + np.einsum("kij,kj->ki", Rz, self.mesh_t[frags])
         sg = self.sgeom[frags]
+        # the origin moves to the centre of mass of the hulls
+        mass = self.mass[frags]
+        total = float(mass.sum())
+        shift = (mass[:, None] * (gp + np.einsum("kij,kj->ki", gR, self.com[frags]))).sum(0) / total
+        origin = origin + shift
+        gp = gp - shift
         m.geom_dataid[used] = m.geom_dataid[sg]
         m.geom_size[used] = m.geom_size[sg]
         m.geom_aabb[used] = m.geom_aabb[sg]
@@ -365,12 +376,9 @@ class BlockWorld:
         m.geom_contype[used], m.geom_conaffinity[used] = ct, ca
         m.geom_contype[spare], m.geom_conaffinity[spare] = 0, 0
         m.body_contype[b], m.body_conaffinity[b] = ct, ca
-        # mass properties of the hulls, about the body's centre of mass
-        mass = self.mass[frags]
-        com = gp + np.einsum("kij,kj->ki", gR, self.com[frags])
-        total = float(mass.sum())
-        c = (mass[:, None] * com).sum(0) / total
-        d = com - c
+        # mass properties of the hulls, about the body's centre of mass (its origin)
+        d = gp + np.einsum("kij,kj->ki", gR, self.com[frags])
+        c = np.zeros(3)
         inertia = np.einsum("kij,kjl,kml->im", gR, self.inertia[frags], gR)
         inertia += (mass[:, None, None] * ((d ** 2).sum(1)[:, None, None] * np.eye(3)[None]
                                           - np.einsum("ki,kj->kij", d, d))).sum(0)
@@ -380,8 +388,14 @@ class BlockWorld:
         m.body_mass[b] = total
         m.body_ipos[b] = c
         m.body_iquat[b] = _quat_of(vec[None])[0]
-        m.body_inertia[b] = np.maximum(val, 1e-9 * max(val.max(), 1e-30))
+        val = np.maximum(val, 1e-9 * max(val.max(), 1e-30))
+        m.body_inertia[b] = val
         m.body_gravcomp[b] = 0.0
+        m.body_subtreemass[b] = total
+        m.body_invweight0[b] = [1.0 / total, float(np.mean(1.0 / val))]
+        da = self.slot_dof[k]
+        m.dof_invweight0[da:da + 3] = 1.0 / total
+        m.dof_invweight0[da + 3:da + 6] = float(np.mean(1.0 / val))  # as mj_setConst: a free joint's mean
         if len(spare):  # spare geoms sit at the centre of mass, with no extent, out of the way
             m.geom_pos[spare] = c
             m.geom_aabb[spare] = 0.0
@@ -490,7 +504,6 @@ class BlockWorld:
         # wakes a tree in the middle of a run)
         policy[self.tree[spare]] = int(mujoco.mjtSleepPolicy.mjSLEEP_NEVER)
         m.tree_sleep_policy[:] = policy
-        mujoco.mj_setConst(m, self.scratch)
         d = self.data
         mujoco.mj_resetData(m, d)
         for k, b, o in zip(slots, bodies, origins):
@@ -617,7 +630,6 @@ class BlockWorld:
                 d.qvel[da:da + 3] = F @ vi
                 d.qvel[da + 3:da + 6] = F @ w[k]
                 new.append((k1, Body(np.array([i]), vi, w[k], b.ghost)))
-        mujoco.mj_setConst(m, self.scratch)
         mujoco.mj_forward(m, d)
         return new
 
