@@ -97,7 +97,7 @@ def house(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("house")
     base, frac = cs.write_scene(tmp / "scene", _house_parts())
     out = tmp / "out" / "r.usda"
-    cs.apply_prebuilt(base, frac, out, {"onset": 2.0, "durabilityFrom": 0.8, "durabilityTo": 0.8}, seed=3,
+    cs.apply_prebuilt(base, frac, out, {"onset": 2.0, "durabilityFrom": 0.8, "durabilityTo": 0.8, "sturdyShare": 0.0}, seed=3,
                       timeline=TL50)
     stage = Usd.Stage.Open(str(out))
     return out, stage, metrics.measure(stage)
@@ -174,9 +174,6 @@ def test_neighbours_collapse_in_one_world(block):
     assert m["airborneMax"] <= 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 must-show not met yet: 2 of the neighbour's fragments end inside "
-                                       "the house 0.4 m away (party walls crumble inwards; the cause of these two "
-                                       "is not found yet)")
 def test_rubble_never_ends_inside_a_neighbour(block):
     _, m = block
     assert all(b["inOther"] == 0 for b in m["buildings"].values())
