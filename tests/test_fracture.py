@@ -134,7 +134,7 @@ def test_volume_box_fills_exactly_with_outward_closed_fragments(tmp_path):
     frags = fragments(out, "/World/House/wall")
     assert len(frags) >= 10
     total = 0.0
-    mat_path = "/World/RuinMaterials/FractureInterior"
+    mat_path = "/World/RuinMaterials/Interior_Default"  # the building here is /World
     assert out.GetPrimAtPath(mat_path).IsA(UsdShade.Material)
     for f in frags:
         P, counts, idx = mesh_arrays(f)

@@ -13,7 +13,7 @@ from pxr import Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import Param, Processor, tokens
 from ruinkit.errors import RuinkitError
-from ruinkit_collapse import author, decay
+from ruinkit_collapse import author, decay, rubble
 from ruinkit_collapse.core import BuildingTask, collapse_block
 from ruinkit_collapse.read import anchor_zones, anchored_mask, authored, read_building, solid_shape, up_vector
 from ruinkit_collapse.schedule import check_explosions
@@ -75,6 +75,12 @@ class CollapseProcessor(Processor):
         Param("reach", float, 2.0, "Static fragments farther than this (m) from a fall are left out of its "
               "simulation.", min=0.0),
         Param("joints", bool, True, "Write FixedJoints between adjacent fragments in the physics layer."),
+        Param("shedMin", float, 0.1, "Rubble heaps: share of a fragment's volume a soft landing sheds into "
+              "the heap where it rests (docs/collapse.md \"Rubble heaps\").", min=0.0, max=0.9),
+        Param("shedMax", float, 0.4, "Rubble heaps: share shed by a hard landing (10 m/s); 0 with shedMin 0: "
+              "no heaps.", min=0.0, max=0.9),
+        Param("heapSize", float, 2.0, "Rubble heaps: rubble resting within one cell of this size (m) feeds one "
+              "heap.", min=0.1),
     )
 
     def describe(self, ctx):
@@ -214,13 +220,14 @@ class CollapseProcessor(Processor):
                 records.append((path, float(r.break_year[i]), times, disp, quat))
         records.sort(key=lambda x: x[0])
         author.write_bake(ctx.layer, records)
+        heaps = rubble.add_heaps(ctx, tasks, infos, results, step)
         data = dict(ctx.layer.customLayerData)
         data["ruinkitCollapse"] = {
             "buildings": {r.path: {"onset": float(r.onset), "events": len(r.events),
                                    "durability": float(round(r.durability, 6)), "putBack": int(r.stuck),
                                    "world": int(w), "mujocoWarnings": int(r.warnings),
                                    "fell": int((r.break_year >= 0).sum()), "standing": int(r.standing.sum()),
-                                   "simulatedSeconds": float(round(r.sim_seconds, 4))}
+                                   "simulatedSeconds": float(round(r.sim_seconds, 4)), **heaps[r.path]}
                           for r, w in zip(results, worlds)},
             "ignoredExplosions": Vt.IntArray([int(k) for k in np.nonzero(~hit)[0]]),
         }

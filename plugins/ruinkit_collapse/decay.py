@@ -28,15 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-MATERIALS = ("timber", "masonry", "concrete", "metal", "glass")
-
-MATERIAL_WORDS = (
-    ("glass", ("glass", "pane", "window")),
-    ("timber", ("wood", "timber", "plank", "log", "shingle", "thatch")),
-    ("concrete", ("concrete", "cement")),
-    ("metal", ("metal", "steel", "iron", "zinc", "tin")),
-    ("masonry", ("brick", "stone", "plaster", "stucco", "tile", "masonry", "rock")),
-)
+from ruinkit.materials import MATERIALS, material_class  # noqa: F401  (one classification, shared with fracture)
 
 #: (median, spread) years after the building's onset at which a roof or floor gives way,
 #: per material class; the top floor goes first, each storey below ``storeyYears`` later.
@@ -55,17 +47,6 @@ CORNER_YEARS = 8.0
 CORNER_M = 3.0
 #: years of unevenness along a wall top: the stepped, jagged outline
 JAG_YEARS = 7.0
-
-
-def material_class(name: str | None) -> str | None:
-    """Material class from words of a material's (or prim's) name, None when none matches."""
-    if not name:
-        return None
-    low = name.lower()
-    for cls, words in MATERIAL_WORDS:
-        if any(w in low for w in words):
-            return cls
-    return None
 
 
 def structural_class(role: str, material: str, building_walls: str) -> str:

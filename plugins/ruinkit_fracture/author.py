@@ -10,8 +10,6 @@ from pxr import Gf, Sdf, Vt
 
 from ruinkit import tokens
 
-INTERIOR_MATERIAL = "FractureInterior"
-
 _T = Sdf.ValueTypeNames
 
 
@@ -31,16 +29,36 @@ def define(layer: Sdf.Layer, path: str, type_name: str) -> Sdf.PrimSpec:
     return spec
 
 
-def interior_material(layer: Sdf.Layer, root: str, color, texture: str) -> str:
-    """A concrete-like UsdPreviewSurface at ``<root>/RuinMaterials/FractureInterior``."""
-    scope = f"{root}/RuinMaterials" if root else "/RuinMaterials"
+#: diffuse colour of the cut faces per surface class (ruinkit.materials): the inside of what breaks
+INTERIOR_COLORS = {
+    "brick": (0.60, 0.32, 0.22),     # fired clay, redder than weathered brick faces
+    "stone": (0.62, 0.60, 0.56),
+    "plaster": (0.78, 0.75, 0.68),   # lime plaster and mortar
+    "concrete": (0.58, 0.57, 0.54),
+    "wood": (0.74, 0.58, 0.38),      # fresh wood at a break
+    "glass": (0.50, 0.62, 0.58),     # the green of a pane's edge
+    "metal": (0.46, 0.45, 0.43),
+}
+
+
+def interior_name(surface: str | None) -> str:
+    return f"Interior_{(surface or 'default').capitalize()}"
+
+
+def interior_material(layer: Sdf.Layer, building: str, surface: str | None, color, texture: str) -> str:
+    """The cut-face material of one surface class, under the building it belongs to:
+    ``<building>/RuinMaterials/Interior_<Class>`` (UsdPreviewSurface; ``color`` for parts of no
+    known class)."""
+    scope = f"{building}/RuinMaterials"
+    color = INTERIOR_COLORS.get(surface or "", color)
+    rough, metal = (0.15, 0.0) if surface == "glass" else ((0.6, 0.8) if surface == "metal" else (0.92, 0.0))
     define(layer, scope, "Scope")
-    mat_path = f"{scope}/{INTERIOR_MATERIAL}"
+    mat_path = f"{scope}/{interior_name(surface)}"
     mat = define(layer, mat_path, "Material")
     shader = define(layer, f"{mat_path}/PreviewSurface", "Shader")
     attr(shader, "info:id", _T.Token, "UsdPreviewSurface", uniform=True)
-    attr(shader, "inputs:roughness", _T.Float, 0.92)
-    attr(shader, "inputs:metallic", _T.Float, 0.0)
+    attr(shader, "inputs:roughness", _T.Float, rough)
+    attr(shader, "inputs:metallic", _T.Float, metal)
     diffuse = attr(shader, "inputs:diffuseColor", _T.Color3f, Gf.Vec3f(*[float(c) for c in color]))
     attr(shader, "outputs:surface", _T.Token, None)
     out = Sdf.AttributeSpec(mat, "outputs:surface", _T.Token)

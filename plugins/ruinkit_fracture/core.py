@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 from ruinkit.arrays import triangulate
 
 from . import polytope as PT
-from . import prep, shell, volume
+from . import patterns, prep, shell, volume
 
 
 MIN_NORMAL_COS = 0.05  # source normals closer than ~87 degrees to a face's plane are not kept on it
@@ -44,6 +44,11 @@ class PartTask:
     max_fragments: int
     unit_m: float                 # metres per local unit (interior UV scale)
     seed: int
+    pattern: str = "uniform"      # break pattern (patterns.PATTERNS)
+    up: np.ndarray | None = None  # (3,) unit world up in local space (courses)
+    course_height: float = 0.0    # local units along ``up``
+    course_origin: float = 0.0    # local coordinate along ``up`` of world height 0
+    grain_stretch: float = 4.0    # planks: cells this many times longer along the grain
 
 
 @dataclass
@@ -304,11 +309,17 @@ def _winding_inside(X: np.ndarray, P: np.ndarray, tris: np.ndarray) -> np.ndarra
     return out
 
 
-def _volume_sites(wp, closed: list, task: PartTask, rng: np.random.Generator) -> np.ndarray:
+def _volume_sites(wp, closed: list, task: PartTask, rng: np.random.Generator, pattern: str) -> np.ndarray:
     total = sum(p.volume for p in closed)
-    n = _count(task.sites, task.density_volume, total, task.fragment_size, 3, task.max_fragments)
+    if pattern == "shards":
+        V = wp[prep.unique_ints(np.concatenate([p.tris for p in closed]))]
+        return patterns.shards(V, task.fragment_size, task.max_fragments, rng)
+    size = task.fragment_size
+    factor = patterns.count_factor(pattern, 3, size, task.course_height) if task.sites <= 0 else 1.0
+    n = _count(task.sites, task.density_volume * factor, total, size / factor ** (1 / 3), 3, task.max_fragments)
+    over = 4 if (task.impact_radius > 0 or pattern == "chunky") else 1
     weights = np.array([p.volume for p in closed])
-    per = rng.multinomial(n * (4 if task.impact_radius > 0 else 1), weights / weights.sum())
+    per = rng.multinomial(n * over, weights / weights.sum())
     chunks = []
     for piece, k in zip(closed, per):
         if k == 0:
@@ -330,7 +341,26 @@ def _volume_sites(wp, closed: list, task: PartTask, rng: np.random.Generator) ->
     if w is not None and len(sites) > n:
         pick = rng.choice(len(sites), size=n, replace=False, p=w / w.sum())
         sites = sites[np.sort(pick)]
-    return sites
+    return _shape_sites(sites, n, total, 3, task, pattern)
+
+
+def _shape_sites(X: np.ndarray, n: int, measure: float, dim: int, task: PartTask, pattern: str) -> np.ndarray:
+    """Uniformly drawn sites X moved or thinned into the part's break pattern."""
+    if pattern == "courses":
+        return patterns.snap_courses(X, task.up, task.course_origin, task.course_height)
+    if pattern == "chunky" and len(X) > n:
+        mean = (measure / max(n, 1)) ** (1.0 / dim)
+        return patterns.blue_noise(X, n, patterns.CHUNKY_SPACING * mean)
+    return X
+
+
+def _pattern(task: PartTask, V: np.ndarray) -> tuple[str, np.ndarray | None]:
+    """The part's break pattern (courses need a part two courses tall) and its Voronoi stretch."""
+    pattern = task.pattern if task.pattern in patterns.PATTERNS else "uniform"
+    if pattern == "courses" and (task.up is None or not patterns.spans_courses(V, task.up, task.course_height)):
+        pattern = "uniform"
+    grain = patterns.axes(V)[0][0] if pattern == "planks" and len(V) >= 2 else None
+    return pattern, patterns.stretch(pattern, task.up, grain, task.grain_stretch)
 
 
 def fracture_part(task: PartTask) -> PartResult:
@@ -384,16 +414,18 @@ def fracture_part(task: PartTask) -> PartResult:
 
 
 def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
+    pattern, stretch = _pattern(task, wp[prep.unique_ints(np.concatenate([p.tris for p in closed]))])
     if task.site_points is not None and len(task.site_points):
         sites = np.asarray(task.site_points, dtype=np.float64).reshape(-1, 3)
         sites = sites[np.isfinite(sites).all(axis=1)]
+        stretch = None  # explicit sites: exactly their cells
     else:
-        sites = _volume_sites(wp, closed, task, rng)
+        sites = _volume_sites(wp, closed, task, rng, pattern)
     if len(sites) == 0:
         sites = np.array([wp[prep.unique_ints(closed[0].tris)].mean(axis=0)])
     sites = np.unique(sites, axis=0) if len(sites) > 1 else sites
     sites = _thin(sites, task.min_fragment_size)
-    vor = volume.Voronoi(sites)
+    vor = volume.Voronoi(sites, stretch)
     cells = volume.fracture_convex_many(
         wp, [(k, p) for k, (p, w) in enumerate(zip(pieces, want_volume)) if w and p.convex], vor, tol,
         src.same_map)
@@ -567,7 +599,12 @@ def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
     expect = np.array([pa.area for pa in patches]) / max(total_area, 1e-300) * n_total
     n_p = np.floor(expect + rng.random(len(patches))).astype(int)
     patch_piece = np.array([piece_of[pa.tris[0]] for pa in patches])
+    pattern, stretch = _pattern(task, wp[prep.unique_ints(tris)])
+    if task.sites <= 0 and pattern in ("courses", "chunky"):  # more (courses) or fewer (chunky) cells
+        factor = patterns.count_factor(pattern, 2, task.fragment_size, task.course_height)
+        n_p = np.floor(expect * factor + rng.random(len(patches))).astype(int)
     ctx = _ShellCtx(wp, tris, tri_ids, task, src, tol, frags, edge_recs)
+    ctx.metric = None if stretch is None else stretch @ stretch
     for k in open_idx:
         mine = np.nonzero(patch_piece == k)[0]
         patch_sites = {}
@@ -580,8 +617,11 @@ def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
                 X = shell.sample_on_triangles(wp, tris[pa.tris], 4 * n, rng)
                 w = _impact_weights(X, task)
                 X = X[np.sort(rng.choice(len(X), size=n, replace=False, p=w / w.sum()))]
+            elif pattern == "shards":
+                X = patterns.shards(wp[prep.unique_ints(tris[pa.tris])], task.fragment_size, task.max_fragments, rng)
             else:
-                X = shell.sample_on_triangles(wp, tris[pa.tris], n, rng)
+                X = shell.sample_on_triangles(wp, tris[pa.tris], n * (4 if pattern == "chunky" else 1), rng)
+                X = _shape_sites(X, n, pa.area, 2, task, pattern)
             patch_sites[pi] = _thin(X, task.min_fragment_size)
         all_sites = np.concatenate([patch_sites[pi] for pi in sorted(patch_sites)]) if patch_sites else None
         groups: dict = {}
@@ -627,6 +667,7 @@ class _ShellCtx:
         self.wp, self.tris, self.tri_ids, self.task = wp, tris, tri_ids, task
         self.src, self.tol, self.frags, self.edge_recs = src, tol, frags, edge_recs
         self.whole: list = []  # (pending fragment, [(normal, rows, loop)]) of uncut outlines
+        self.metric = None  # (3, 3) squared stretch of the break pattern, or None
 
 
 def _to2d(wp, pa, loop):
@@ -646,6 +687,9 @@ def _cut_patch(ctx, pa, X, k):
             poly = (P2, labels0)
             if ns > 1:
                 D = S2 - S2[i]
+                if ctx.metric is not None:  # the pattern's stretched distance, in the patch plane
+                    B = np.stack([pa.u, pa.v], axis=1)
+                    D = D @ (B.T @ ctx.metric @ B)
                 L = np.linalg.norm(D, axis=1)
                 D[i] = 0
                 L[i] = 1

@@ -10,10 +10,11 @@ from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import Param, Processor
 from ruinkit.arrays import matrix_to_numpy
+from ruinkit import materials
 from ruinkit.errors import RuinkitError
 from ruinkit.processor import Vec3
 
-from . import adjacency, author
+from . import adjacency, author, patterns
 from .core import PartTask, fracture_part
 from .prep import unique_ints
 
@@ -58,10 +59,18 @@ class FractureProcessor(Processor):
               schema_attr=_D + "impactPoint"),
         Param("impactRadius", float, 0.0, "Radius (metres) of the impact cluster; 0 disables.", min=0,
               schema_attr=_D + "impactRadius"),
+        Param("pattern", str, "auto", "Break pattern: auto (from the part's material class: courses for brick, "
+              "stone and plaster, chunky for concrete, planks for wood, shards for glass), uniform, courses, "
+              "chunky, planks or shards.", choices=("auto",) + patterns.PATTERNS, schema_attr=_D + "pattern"),
+        Param("courseHeight", float, 0.4, "courses: height of one course of cells in metres.", min=1e-6,
+              schema_attr=_D + "courseHeight"),
+        Param("grainStretch", float, 4.0, "planks: cells are this many times longer along the grain.", min=1.0,
+              schema_attr=_D + "grainStretch"),
         Param("maxFragments", int, 400, "Budget: most sites per part (and so about the most fragments).", min=1,
               max=100000),
-        Param("interiorColor", Vec3, Vec3((0.56, 0.54, 0.51)), "Colour of the cut faces' material."),
-        Param("interiorTexture", str, "", "Optional texture file for the cut faces (UVs in metres)."),
+        Param("interiorColor", Vec3, Vec3((0.56, 0.54, 0.51)),
+              "Colour of the cut faces of parts of no known material class (Interior_Default)."),
+        Param("interiorTexture", str, "", "Optional texture file for every cut face material (UVs in metres)."),
         Param("contactGap", float, 0.01, "Faces this close (metres) and facing count as touching.", min=0),
         Param("anchorTolerance", float, 0.05, "Fragments this close (metres) to a building's base are anchored.",
               min=0),
@@ -83,7 +92,7 @@ class FractureProcessor(Processor):
                 prim = stage.GetPrimAtPath(part.path)
                 if not prim or not prim.IsA(UsdGeom.Mesh):
                     continue
-                info = self._plan(ctx, prim, b.path, mpu, xcache, messages)
+                info = self._plan(ctx, prim, b.path, mpu, up, xcache, messages)
                 if info is None:
                     continue
                 tasks.append(info.pop("task"))
@@ -101,21 +110,24 @@ class FractureProcessor(Processor):
         t2 = clock()
         plans, first = self._adjacency(ctx, infos, results, mpu, up)
         t3 = clock()
-        root = stage.GetDefaultPrim()
-        root_path = str(root.GetPath()) if root else ""
         layer = ctx.layer
         # the Sdf.Path of every fragment, by global id: the neighbour targets
         self._frag_paths = [Sdf.Path(f"{fragments_path(info['path'])}/{_frag_name(i)}")
                             for info, r in zip(infos, results) for i in range(len(r.fragments))]
         with Sdf.ChangeBlock():
-            interior = author.interior_material(layer, root_path, ctx.params["interiorColor"],
-                                                ctx.params["interiorTexture"])
+            interiors = {}  # (building, surface class): the building's own cut-face material
+            for info, r in zip(infos, results):
+                key = (info["building"], info["surface"])
+                if r.fragments and key not in interiors:
+                    interiors[key] = author.interior_material(layer, info["building"], info["surface"],
+                                                              ctx.params["interiorColor"],
+                                                              ctx.params["interiorTexture"])
             for inst in sorted({i["instance_root"] for i in infos if i["instance_root"]}):
                 author.deinstance(layer, inst)
             for info, r, plan in zip(infos, results, plans):
                 if not r.fragments:
                     continue
-                self._author_part(layer, info, r, plan, interior)
+                self._author_part(layer, info, r, plan, interiors[(info["building"], info["surface"])])
         t4 = clock()
         last_timings.clear()
         last_timings.update(read=t1 - t0, fracture=t2 - t1, adjacency=t3 - t2, author=t4 - t3,
@@ -129,7 +141,7 @@ class FractureProcessor(Processor):
 
     # -- planning -------------------------------------------------------------------------------
 
-    def _plan(self, ctx, prim: Usd.Prim, building: str, mpu: float, xcache, messages):
+    def _plan(self, ctx, prim: Usd.Prim, building: str, mpu: float, up: int, xcache, messages):
         path = str(prim.GetPath())
         method = ctx.param_for(prim, "method")
         if method == "none":
@@ -183,6 +195,16 @@ class FractureProcessor(Processor):
         if radius > 0:
             ip = np.append(np.asarray(p("impactPoint"), dtype=np.float64), 1.0)
             impact = (ip @ np.linalg.inv(world))[:3]
+        try:
+            surface = materials.prim_surface_class(prim)
+        except ValueError as exc:
+            raise RuinkitError(str(exc)) from None
+        pattern = p("pattern")
+        if pattern == "auto":
+            pattern = patterns.for_material(surface)
+        g = world[:3, up]  # height = local point . g + world[3, up]
+        g_len = float(np.linalg.norm(g))
+        course_up = g / g_len if g_len > 0 else None
         requested_sites = int(p("sites"))
         budget = int(ctx.params["maxFragments"])
         if requested_sites > budget:
@@ -198,7 +220,10 @@ class FractureProcessor(Processor):
             thickness=float(p("thickness")) / unit_m, shrink=float(p("shrink")),
             min_fragment_size=float(p("minFragmentSize")) / unit_m,
             impact_point=impact, impact_radius=radius / unit_m, max_fragments=budget,
-            unit_m=unit_m, seed=ctx.seed_for(path),
+            unit_m=unit_m, seed=ctx.seed_for(path), pattern=pattern, up=course_up,
+            course_height=float(p("courseHeight")) / (mpu * g_len) if g_len > 0 else 0.0,
+            course_origin=-float(world[3, up]) / g_len if g_len > 0 else 0.0,
+            grain_stretch=float(p("grainStretch")),
         )
         material = None
         binding = UsdShade.MaterialBindingAPI(prim)
@@ -221,7 +246,8 @@ class FractureProcessor(Processor):
             face_mat = (face_mat, mats)
         return {"task": task, "path": path, "building": building, "world": world, "local": local,
                 "material": material, "face_mat": face_mat, "uv_name": uv_name,
-                "instance_root": instance_root, "scale": scale, "mpu": mpu}
+                "instance_root": instance_root, "scale": scale, "mpu": mpu, "surface": surface,
+                "pattern": pattern}
 
     # -- adjacency and anchoring ------------------------------------------------------------------
 

@@ -147,25 +147,41 @@ class Cells:
 
 
 class Voronoi:
-    """Sites with their Voronoi (Delaunay) neighbours and unit bisector planes."""
+    """Sites with their Voronoi (Delaunay) neighbours and unit bisector planes.
 
-    def __init__(self, sites: np.ndarray):
+    ``stretch`` (a symmetric 3x3 matrix A, or None for the identity) measures distances as
+    ``|A (x - s)|``: the cells are the ordinary Voronoi cells of the sites mapped by A, mapped
+    back, so they stay convex and fill space, but are squeezed where A stretches (courses of
+    masonry: A stretches the up axis; timber grain: A shrinks the grain axis). The bisector of
+    sites p and q is then the plane through (p + q) / 2 with normal A^2 (q - p).
+    """
+
+    def __init__(self, sites: np.ndarray, stretch: np.ndarray | None = None):
         self.sites = np.asarray(sites, dtype=np.float64).reshape(-1, 3)
         n = len(self.sites)
-        self.tree = cKDTree(self.sites)
+        self.stretch = None if stretch is None else np.asarray(stretch, np.float64).reshape(3, 3)
+        mapped = self.sites if self.stretch is None else self.sites @ self.stretch
+        self.tree = cKDTree(mapped)
         self.n = n
         # neighbours as CSR rows (ascending), and every bisector plane in one pass
-        self.indptr, self.flat = _neighbors(self.sites)
+        self.indptr, self.flat = _neighbors(mapped)
         deg = np.diff(self.indptr)
         owner = np.repeat(np.arange(n), deg)
         s = self.sites
         N = s[self.flat] - s[owner]
+        if self.stretch is not None:
+            N = N @ (self.stretch @ self.stretch)
         length = np.linalg.norm(N, axis=1)
         N = N / length[:, None]
         self._N = N
         self._d = np.einsum("ij,ij->i", N, (s[self.flat] + s[owner]) * 0.5)
         ends = self.indptr.tolist()
         self.neighbors = [self.flat[a:b] for a, b in zip(ends[:-1], ends[1:])]
+
+    def nearest(self, X: np.ndarray) -> np.ndarray:
+        """The cell (site index) holding each point of X (m, 3)."""
+        X = np.asarray(X, np.float64)
+        return self.tree.query(X if self.stretch is None else X @ self.stretch)[1]
 
     def planes(self, i: int):
         """(J, normals (k, 3) unit, offsets (k,)) of the bisectors around site ``i``."""
@@ -271,7 +287,7 @@ def fracture_convex(points: np.ndarray, piece: Piece, piece_index: int, vor: Vor
     remap[used] = np.arange(len(used))
     V0 = points[used]
     faces0, labels0 = merge_coplanar(remap[piece.tris], piece.tri_ids, V0, eps, same_map)
-    _, near = vor.tree.query(V0)
+    near = vor.nearest(V0)
     seeds = sorted(set(near.tolist()))
     if len(seeds) == 1:
         only = seeds[0]
@@ -498,7 +514,7 @@ def fracture_convex_many(points: np.ndarray, pieces: list, vor: Voronoi, eps: fl
     cs_p = np.cumsum(cnt_p) - cnt_p
     Vall = points[vglob]
     ns = vor.n
-    _, near = vor.tree.query(Vall)
+    near = vor.nearest(Vall)
     skey = unique_ints(vpiece * ns + near)
     spiece = skey // ns
     nseed = np.bincount(spiece, minlength=K)
@@ -655,7 +671,7 @@ def fracture_manifold(points: np.ndarray, piece: Piece, piece_index: int, vor: V
     base_id = int(solid.to_mesh().run_original_id[0])
     # breadth-first over the Voronoi neighbours, from the cells of the piece's vertices: the
     # cells that meet a connected solid are connected through the cut faces they share in it
-    _, near = vor.tree.query(V0)
+    near = vor.nearest(V0)
     queue = sorted(set(near.tolist()), reverse=True)
     seen = set(queue)
     out = []
