@@ -317,7 +317,7 @@ def _volume_sites(wp, closed: list, task: PartTask, rng: np.random.Generator, pa
     size = task.fragment_size
     factor = patterns.count_factor(pattern, 3, size, task.course_height) if task.sites <= 0 else 1.0
     n = _count(task.sites, task.density_volume * factor, total, size / factor ** (1 / 3), 3, task.max_fragments)
-    over = 4 if (task.impact_radius > 0 or pattern == "chunky") else 1
+    over = 4 if (task.impact_radius > 0 or pattern in ("chunky", "courses")) else 1
     weights = np.array([p.volume for p in closed])
     per = rng.multinomial(n * over, weights / weights.sum())
     chunks = []
@@ -341,13 +341,29 @@ def _volume_sites(wp, closed: list, task: PartTask, rng: np.random.Generator, pa
     if w is not None and len(sites) > n:
         pick = rng.choice(len(sites), size=n, replace=False, p=w / w.sum())
         sites = sites[np.sort(pick)]
-    return _shape_sites(sites, n, total, 3, task, pattern)
+    thickness = 0.0
+    if pattern == "courses":  # of a slab: 2 volume / surface
+        T = np.concatenate([p.tris for p in closed])
+        area = 0.5 * np.linalg.norm(np.cross(wp[T[:, 1]] - wp[T[:, 0]], wp[T[:, 2]] - wp[T[:, 0]]), axis=1).sum()
+        thickness = 2.0 * total / max(area, 1e-300)
+    return _shape_sites(sites, n, total, 3, task, pattern, thickness)
 
 
-def _shape_sites(X: np.ndarray, n: int, measure: float, dim: int, task: PartTask, pattern: str) -> np.ndarray:
+def _shape_sites(X: np.ndarray, n: int, measure: float, dim: int, task: PartTask, pattern: str,
+                 thickness: float = 0.0) -> np.ndarray:
     """Uniformly drawn sites X moved or thinned into the part's break pattern."""
     if pattern == "courses":
-        return patterns.snap_courses(X, task.up, task.course_origin, task.course_height)
+        X = patterns.snap_courses(X, task.up, task.course_origin, task.course_height)
+        if len(X) <= n:
+            return X
+        # even joints along each course: blue noise in the stretched distance (courses apart)
+        h = task.course_height
+        per = measure / (n * h)  # volume: horizontal area per site; shell: length per site
+        if dim == 3:  # in a wall thinner than a cell is deep, the sites line up along it
+            per = per / thickness if 0 < thickness < per ** 0.5 else per ** 0.5
+        spacing = 0.75 * per
+        A = patterns.stretch("courses", task.up, None, 1.0)
+        return patterns.blue_noise(X @ A, n, spacing) @ np.linalg.inv(A)
     if pattern == "chunky" and len(X) > n:
         mean = (measure / max(n, 1)) ** (1.0 / dim)
         return patterns.blue_noise(X, n, patterns.CHUNKY_SPACING * mean)
@@ -424,7 +440,7 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
     if len(sites) == 0:
         sites = np.array([wp[prep.unique_ints(closed[0].tris)].mean(axis=0)])
     sites = np.unique(sites, axis=0) if len(sites) > 1 else sites
-    sites = _thin(sites, task.min_fragment_size)
+    sites = _thin(sites, 0.0 if pattern == "shards" else task.min_fragment_size)
     vor = volume.Voronoi(sites, stretch)
     cells = volume.fracture_convex_many(
         wp, [(k, p) for k, (p, w) in enumerate(zip(pieces, want_volume)) if w and p.convex], vor, tol,
@@ -435,7 +451,8 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
         cells = volume.Cells.concat([cells, volume.Cells.from_raw(other)])
         cells = cells.take(np.argsort(cells.piece, kind="stable"))
     built = _build_cells(cells, src, task.unit_m)
-    cells, built = _merge_small(cells, built, task.min_fragment_size, tol,
+    # shards are thin: their volume says nothing of their size, so none is merged away
+    cells, built = _merge_small(cells, built, 0.0 if pattern == "shards" else task.min_fragment_size, tol,
                                 lambda c: _build_cells(volume.Cells.from_raw([c]), src, task.unit_m)[0])
     # slivers of no measurable volume where a cell grazes a piece are dropped
     C = len(cells)
@@ -620,9 +637,10 @@ def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
             elif pattern == "shards":
                 X = patterns.shards(wp[prep.unique_ints(tris[pa.tris])], task.fragment_size, task.max_fragments, rng)
             else:
-                X = shell.sample_on_triangles(wp, tris[pa.tris], n * (4 if pattern == "chunky" else 1), rng)
+                X = shell.sample_on_triangles(wp, tris[pa.tris], n * (4 if pattern in ("chunky", "courses") else 1),
+                                              rng)
                 X = _shape_sites(X, n, pa.area, 2, task, pattern)
-            patch_sites[pi] = _thin(X, task.min_fragment_size)
+            patch_sites[pi] = X if pattern == "shards" else _thin(X, task.min_fragment_size)
         all_sites = np.concatenate([patch_sites[pi] for pi in sorted(patch_sites)]) if patch_sites else None
         groups: dict = {}
         lonely = [pi for pi in mine if pi not in patch_sites]

@@ -9,17 +9,20 @@ mapped by A, mapped back, so they stay convex and still fill the part exactly):
   all parts of a building share them) and distances along the up axis count ``COURSE_STRETCH``
   times. Sites of one course are at one height, so their bisectors are exactly vertical; sites
   of neighbouring courses are far apart in the stretched distance, so their bisectors lie within
-  a fraction of a degree of the course plane. A cell is one course tall and its vertical joints
-  do not line up with those of the course above: stepped cracks. Cells are about
+  a few hundredths of a degree of the course plane (well under a millimetre over a wall). A cell is one course tall and its vertical joints
+  do not line up with those of the course above: stepped cracks. Along a course the sites are
+  blue noise (candidates thinned in the stretched distance), so joints are evenly spread. Cells are about
   ``fragmentSize`` long and deep, so there are ``fragmentSize / courseHeight`` times as many.
 * **chunky** (concrete): blue-noise sites (candidates thinned to a spacing of 0.8 x the mean
   site distance) and cells ``CHUNKY_SIZE`` times the fragment size: compact, even blocks.
 * **planks** (wood): distances along the grain (the part's longest principal axis) count
   1/``grainStretch``: cells ``grainStretch`` times longer along the grain than across, and
   ``PLANK_FACTOR`` times as many as uniform cells (splinters are thin).
-* **shards** (glass): sites on 7-11 rays from a random point of the pane, in the pane's plane,
-  closer together near the centre: long thin radial wedges, finest at the impact. The count
-  follows the pane's area (``SHARD_DENSITY`` per fragmentSize²), not its (tiny) volume.
+* **shards** (glass): sites on 16-24 rays from a random point of the pane, in the pane's plane,
+  on rings whose radii grow geometrically from ``SHARD_CORE`` x fragmentSize: radial wedges
+  ``SHARD_ASPECT`` times longer than wide, finest at the impact. The count follows the pane's
+  extent, not its (tiny) volume, and ``minFragmentSize`` (which reads volume and site
+  spacing) neither thins the sites nor merges shards.
 * **uniform**: the sites fill the part uniformly (the method's own sampling), no stretch.
 
 No USD here.
@@ -35,12 +38,13 @@ PATTERNS = ("uniform", "courses", "chunky", "planks", "shards")
 BY_MATERIAL = {"brick": "courses", "stone": "courses", "plaster": "courses", "concrete": "chunky",
                "wood": "planks", "glass": "shards"}
 
-COURSE_STRETCH = 200.0
+COURSE_STRETCH = 1000.0
 CHUNKY_SIZE = 1.25
 CHUNKY_SPACING = 0.8
-SHARD_DENSITY = 3.0
+SHARD_ASPECT = 4.0
+SHARD_CORE = 0.1  # radius of the innermost ring, fraction of fragmentSize
 PLANK_FACTOR = 2.0
-SHARD_RAYS = (7, 12)
+SHARD_RAYS = (16, 25)
 
 
 def for_material(surface: str | None) -> str:
@@ -107,24 +111,29 @@ def blue_noise(X: np.ndarray, n: int, spacing: float) -> np.ndarray:
 
 
 def shards(V: np.ndarray, size: float, budget: int, rng: np.random.Generator) -> np.ndarray:
-    """Radial shard sites for a pane made of the points V (see the module docstring)."""
+    """Radial shard sites for a pane made of the points V (see the module docstring).
+
+    Sites sit on rings of geometric radii r0 q^j around the impact, one per ray on each ring;
+    a cell then spans r (q - 1/q) / 2 radially and r dtheta across, so q is chosen for
+    cells ``SHARD_ASPECT`` times longer than wide at every radius."""
     vt, _ = axes(V)
     u, v = vt[0], vt[1]
     centre = V.mean(axis=0)
-    q = (V - centre) @ np.stack([u, v], axis=1)
-    lo, hi = q.min(axis=0), q.max(axis=0)
-    area = float(np.prod(np.maximum(hi - lo, 1e-12)))
-    n = int(min(max(round(SHARD_DENSITY * area / size ** 2), 6), budget))
-    hit = lo + (0.2 + 0.6 * rng.random(2)) * (hi - lo)
+    q2 = (V - centre) @ np.stack([u, v], axis=1)
+    lo, hi = q2.min(axis=0), q2.max(axis=0)
+    hit = lo + (0.25 + 0.5 * rng.random(2)) * (hi - lo)
     radius = float(np.linalg.norm(np.maximum(np.abs(lo - hit), np.abs(hi - hit))))
     rays = int(rng.integers(SHARD_RAYS[0], SHARD_RAYS[1]))
-    per = max(int(np.ceil(n / rays)), 1)
-    ang = np.sort(rng.random(rays)) * 2 * np.pi
-    j = (np.arange(per) + 0.5 + 0.3 * (rng.random((rays, per)) - 0.5)) / per
-    r = radius * j ** 1.6
-    a = ang[:, None] + 0.12 * (rng.random((rays, per)) - 0.5)
+    dtheta = 2 * np.pi / rays
+    c = 2 * SHARD_ASPECT * dtheta
+    q = (c + (c * c + 4) ** 0.5) / 2
+    r0 = SHARD_CORE * size
+    rings = max(int(np.ceil(np.log(max(radius / r0, 1.0)) / np.log(q))) + 1, 1)
+    j = np.arange(rings)
+    r = r0 * q ** j[None, :] * (1 + 0.2 * (rng.random((rays, rings)) - 0.5))
+    a = (np.arange(rays)[:, None] + 0.3 * (rng.random((rays, rings)) - 0.5)) * dtheta + rng.random() * dtheta
     P2 = hit + np.stack([r * np.cos(a), r * np.sin(a)], axis=-1).reshape(-1, 2)
-    P2 = P2[(P2 >= lo).all(axis=1) & (P2 <= hi).all(axis=1)][:n]
-    if len(P2) == 0:
-        P2 = hit[None]
+    # sites just outside the pane still shape the wedges at its edge; farther ones do nothing
+    pad = 0.5 * r0 * q ** (rings - 1)
+    P2 = P2[(P2 >= lo - pad).all(axis=1) & (P2 <= hi + pad).all(axis=1)][:budget]
     return centre + P2[:, :1] * u + P2[:, 1:] * v
