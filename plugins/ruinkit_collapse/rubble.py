@@ -249,7 +249,7 @@ def write_heaps(layer: Sdf.Layer, building: str, heaps: list, up: np.ndarray, up
                         if tc >= hp.times[0] else 0.0 for hp in heaps])
         r = radius_m(vol) / mpu  # scene units
         rh = r[heap_of]
-        flank = ASPECT * rh * (1.0 - rho ** 2) * 0.85
+        flank = np.where(is_mound, 0.0, ASPECT * rh * (1.0 - rho ** 2) * 0.85)  # stones on the flanks
         pos = centres[heap_of] + dirs * (rho * rh)[:, None] + up * flank[:, None]
         scale = np.where(is_mound, rh, size * rh)
         return np.append(pos, np.ones((n, 1)), axis=1) @ to_local[:, :3], scale * lscale
