@@ -85,6 +85,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="runs per case; the fastest (total) is shown")
     ap.add_argument("--only", default="", help="substring of the building names to run")
+    ap.add_argument("--patterns", action="store_true",
+                    help="also run each building with the material break patterns (fracture.pattern = uniform, "
+                         "courses, chunky, planks; sites from fragmentSize) to compare their cost")
     ap.add_argument("--profile", default="", help="profile one case, e.g. 'c_facade_8floor_gap6mm:volume 250'")
     args = ap.parse_args(argv)
     if not (SHARED / "bench" / "buildings").is_dir():
@@ -107,6 +110,10 @@ def main(argv=None) -> int:
                     sites = json.loads((SHARED / "bench" / "sites" / f"{base}_gap6mm_bbox_{n}_seed1.json").read_text())
                     cases.append((f"volume {n}", {"method": "volume", "sitePoints": sites["points"],
                                                   "minFragmentSize": 0.0, "maxFragments": 100000}))
+                if args.patterns:
+                    for pat in ("uniform", "courses", "chunky", "planks"):
+                        cases.append((f"vol {pat}", {"method": "volume", "pattern": pat}))
+                    cases.append(("shell course", {"method": "shell", "pattern": "courses"}))
                 for label, settings in cases:
                     key = f"{name}:{label}"
                     if args.profile and args.profile != key:
@@ -130,12 +137,12 @@ def main(argv=None) -> int:
     for name, label, nv, nt, t in rows:
         base = name.replace("_gap6mm", "")
         geo = t["fracture"]
-        if label == "shell":
+        if label.startswith("shell"):
             ref_t, ref_b = THESIS[base], BLENDER_LAPTOP[base]
         else:
             ref_t = THESIS[base]
             cells = BLENDER_CELLS[base]
-            ref_b = cells[0] if label.endswith("100") else cells[1]
+            ref_b = cells[0] if label.endswith("100") else cells[1]  # vol <pattern> rows: as 250 cells
         target = TARGETS.get((base, label))
         ok = "" if target is None else (f"<{target:g} " + ("ok" if t["total"] < target else "MISS"))
         print(f"{name:26s} {label:11s} {nv:6d} {nt:6d} {t['fragments']:6d} {geo:10.3f} {t['adjacency']:9.3f} "

@@ -140,7 +140,9 @@ def test_blast_breaks_fragments_and_unsupported_parts_fall(blasted):
         prim = stage.GetPrimAtPath(p)
         ops = list(UsdGeom.Xformable(prim).GetXformOpOrderAttr().Get())
         if by[p] >= 0:
-            assert ops == ["xformOp:translate:fracture", "xformOp:translate:collapse", "xformOp:orient:collapse"]
+            # a fragment that landed sheds into a rubble heap: one uniform scale op after them
+            base_ops = ["xformOp:translate:fracture", "xformOp:translate:collapse", "xformOp:orient:collapse"]
+            assert ops in (base_ops, base_ops + ["xformOp:scale:rubble"])
             assert prim.GetAttribute("xformOp:translate:collapse").GetNumTimeSamples() >= 2
         else:
             assert ops == ["xformOp:translate:fracture"]
@@ -258,7 +260,10 @@ def test_parent_space_bake_with_rotated_scaled_part_on_a_y_up_stage(tmp_path):
     for p in fallen:
         d0 = np.linalg.norm(pts[p][0][:, None] - pts[p][0][None], axis=2)
         d1 = np.linalg.norm(pts[p][-1][:, None] - pts[p][-1][None], axis=2)
-        assert np.allclose(d0, d1, atol=1e-4)
+        # rigid but for the uniform shrink of a fragment that shed into a rubble heap on landing
+        shed = stage.GetPrimAtPath(p).GetAttribute("xformOp:scale:rubble")
+        s = shed.Get(TL.end)[0] if shed else 1.0
+        assert np.allclose(d0 * s, d1, atol=1e-4)
     # something lies on the ground at the end (within the collision skin)
     assert min(pts[p][-1][:, 1].min() for p in fallen) < 0.02
 

@@ -62,6 +62,10 @@ class FractureProcessor(Processor):
         Param("pattern", str, "auto", "Break pattern: auto (from the part's material class: courses for brick, "
               "stone and plaster, chunky for concrete, planks for wood, shards for glass), uniform, courses, "
               "chunky, planks or shards.", choices=("auto",) + patterns.PATTERNS, schema_attr=_D + "pattern"),
+        Param("material", str, "", "Material class of parts that nothing classifies (no ruin:destructible:material "
+              "or ruin:decay:material, no class word in the bound material's or the part's name): "
+              "brick, stone, plaster, concrete, wood, glass, metal, or empty (uniform cells).",
+              choices=("",) + materials.SURFACES),
         Param("courseHeight", float, 0.4, "courses: height of one course of cells in metres.", min=1e-6,
               schema_attr=_D + "courseHeight"),
         Param("grainStretch", float, 4.0, "planks: cells are this many times longer along the grain.", min=1.0,
@@ -199,6 +203,7 @@ class FractureProcessor(Processor):
             surface = materials.prim_surface_class(prim)
         except ValueError as exc:
             raise RuinkitError(str(exc)) from None
+        surface = surface or (ctx.params["material"] or None)
         pattern = p("pattern")
         if pattern == "auto":
             pattern = patterns.for_material(surface)

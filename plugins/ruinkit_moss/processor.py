@@ -288,8 +288,8 @@ def _plan(ctx) -> list[_Target]:
                     bare.append(np.asarray(subset.GetIndicesAttr().Get() or [], np.int64))
         t.subsets.sort()
         if mat is not None and is_glass(mat, glass_cache):
-            if not t.subsets:
-                continue  # a pane of glass: no moss, nothing written
+            if not any(not is_glass(UsdShade.Material(stage.GetPrimAtPath(mp)), glass_cache) for _, mp in t.subsets):
+                continue  # a pane of glass (its cut faces glass too): no moss, nothing written
             covered = np.zeros(len(geom.face_counts), bool)
             for sp, mp in t.subsets:
                 if not is_glass(UsdShade.Material(stage.GetPrimAtPath(mp)), glass_cache):
