@@ -8,8 +8,9 @@ mapped by A, mapped back, so they stay convex and still fill the part exactly):
   middle of its course (courses of ``courseHeight`` metres, counted from world height 0, so
   all parts of a building share them) and distances along the up axis count ``COURSE_STRETCH``
   times. Sites of one course are at one height, so their bisectors are exactly vertical; sites
-  of neighbouring courses are far apart in the stretched distance, so their bisectors lie within
-  a few hundredths of a degree of the course plane (well under a millimetre over a wall). A cell is one course tall and its vertical joints
+  of different courses are far apart in the stretched distance, and their bisector is the
+  horizontal plane half-way between them (``volume.Voronoi(courses=...)``): a course plane.
+  A cell is one course tall and its vertical joints
   do not line up with those of the course above: stepped cracks. Along a course the sites are
   blue noise (candidates thinned in the stretched distance), so joints are evenly spread. Cells are about
   ``fragmentSize`` long and deep, so there are ``fragmentSize / courseHeight`` times as many.
