@@ -429,6 +429,7 @@ def apply(
         staging.mkdir(parents=True)
     written: list[tuple[Sdf.Layer, Path]] = []
     reporter = Progress(progress)
+    shared: dict = {}  # the run's shared reads (ruinkit.standing), one dict for every processor
     commit_state = {"root_uses_staging": False}
     try:
         if not dry_run:
@@ -458,7 +459,8 @@ def apply(
             ctx = _ProcessorContext(proc, stage, layer, dict(resolved[name]), seed, timeline, info,
                                     reporter.child(f"{name}: "), mapper, extra_layers=extra, make_layer=make_layer,
                                     output_dir=staging,
-                                    layer_dir=None if dry_run else layers_dir(out_path), blocks=blocks)
+                                    layer_dir=None if dry_run else layers_dir(out_path), blocks=blocks,
+                                    shared=shared)
             if dry_run:
                 result.plan.extend(f"{name}: {line}" for line in proc.describe(ctx))
                 continue

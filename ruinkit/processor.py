@@ -244,6 +244,9 @@ class Context:
     #: The scene's blocks (:mod:`ruinkit.blocks`): groups of buildings whose ruin can touch,
     #: the units of work of ``map``. ``ctx.blocks.of(path)`` finds a prim's block.
     blocks: "Blocks | None" = None
+    #: One dict for the whole run, shared by every processor's context: caches of reads that
+    #: several processors need (:func:`ruinkit.standing.of` keeps the standing geometry here).
+    shared: dict = dataclasses.field(default_factory=dict, repr=False)
 
     def seed_for(self, key: str) -> int:
         """A 63-bit seed from the global seed, this processor's name and ``key`` (a prim path):

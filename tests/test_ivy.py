@@ -13,13 +13,14 @@ import pytest
 
 import ruinkit
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
-from ruinkit import params as P
+from ruinkit import params as P, standing
 from ruinkit.errors import ParameterError, RuinkitError
 from ruinkit.processor import Context
 from ruinkit.progress import Progress
 from ruinkit.scene import discover
 from ruinkit.timeline import Timeline
 from ruinkit_ivy import IvyProcessor, grow_stage
+from ruinkit_ivy.geometry import Geometry
 from ruinkit_ivy.growth import CLING_SIZES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -643,22 +644,19 @@ def test_leaf_orientation_quaternions_match_scipy():
 
 
 def test_point_instancer_prototypes_are_not_obstacles():
-    from ruinkit_ivy.scene_io import collect_geometry
-
     stage = wall_scene()
     inst = UsdGeom.PointInstancer.Define(stage, "/World/Grass")
     _box(stage, "/World/Grass/Prototypes/Blade", (0, -1, 0), (6, -0.5, 3))
     inst.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Grass/Prototypes/Blade")])
-    geo = collect_geometry(stage)
+    geo = Geometry.from_standing(standing.read(stage))
     assert "/World/Grass/Prototypes/Blade" not in geo.supports
     assert "/World/House/Wall" in geo.supports
 
 
 def test_standing_index_matches_a_bvh_of_what_stands():
     from ruinkit_ivy.geometry import EmbreeIndex, StandingIndex
-    from ruinkit_ivy.scene_io import collect_geometry
 
-    geo = collect_geometry(fragment_scene())
+    geo = Geometry.from_standing(standing.read(fragment_scene()))
     index = StandingIndex(geo)
     rng = np.random.default_rng(0)
     origins = rng.uniform([-1, -2, 0], [7, 2, 3.5], (4000, 3))

@@ -11,11 +11,11 @@ from __future__ import annotations
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom
 
-from ruinkit import Param, Processor
+from ruinkit import Param, Processor, standing
 from ruinkit.arrays import matrix_to_numpy
 from ruinkit.errors import ParameterError, RuinkitError
 from ruinkit_ivy import author, growth, leaves as leafmod, roots as rootmod, scene_io
-from ruinkit_ivy.geometry import StandingIndex
+from ruinkit_ivy.geometry import Geometry, StandingIndex
 
 __all__ = ["IvyProcessor"]
 
@@ -156,7 +156,7 @@ def grow_stage(ctx) -> dict:
     u = 1.0 / mpu  # stage units per metre
     notes: list[str] = []
 
-    geometry = scene_io.collect_geometry(stage, skip_prefixes=(ivy_path,))
+    geometry = Geometry.from_standing(standing.of(ctx))
     to_light, light_from = scene_io.light_direction(stage, up)
     if np.dot(to_light, up) < 0:
         notes.append(f"the light {light_from} shines from below the horizon; ivy bends towards it anyway")

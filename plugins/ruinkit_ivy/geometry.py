@@ -53,6 +53,13 @@ class Geometry:
             return cls(np.zeros((0, 3, 3)), np.zeros(0, np.int32), (), np.zeros(0))
         return cls(np.concatenate(tris), np.concatenate(owner), tuple(paths), np.asarray(years, float))
 
+    @classmethod
+    def from_standing(cls, standing) -> "Geometry":
+        """From the core's reader (:class:`ruinkit.standing.Standing`): every piece at its rest
+        pose, wound outwards, a support per piece."""
+        return cls(standing.triangles("rest"), standing.tri_piece.astype(np.int32), tuple(standing.paths),
+                   np.asarray(standing.break_year, float))
+
     def standing_mask(self, year: float) -> np.ndarray:
         """(t,) bool: triangles whose support still stands at ``year`` (breakYear > year)."""
         return self.break_year[self.tri_support] > year

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
-from ruinkit import Param, Processor
+from ruinkit import Param, Processor, standing
 from ruinkit import tokens
 from ruinkit.errors import RuinkitError
 from ruinkit.processor import Vec3
@@ -24,8 +24,8 @@ from ruinkit.preview import moss_mask
 from ruinkit_moss.coverage import (CoverageModel, Ledges, contrast, coverage_over_time, exposure_weight,
                                    height_fraction, sun_facing, value_noise)
 from ruinkit_moss.occlusion import Occluders, ambient_occlusion, have_embree
-from ruinkit_moss.scene_read import (BaseLook, MeshGeometry, corner_values, read_geometry, read_look,
-                                     read_primvar, world_pose)
+from ruinkit_moss.scene_read import (BaseLook, MeshGeometry, corner_values, piece_geometry, read_geometry,
+                                     read_look, read_primvar, world_pose)
 
 MOSS_START = moss_mask.START
 MOSS_RATE = moss_mask.RATE
@@ -254,20 +254,26 @@ def _plan(ctx) -> list[_Target]:
     flat_bound = iter(_bound_materials([sub.GetPrim() for sub in flat]))
     subset_bound = [[(sub, next(flat_bound)) for sub in subs] for subs in all_subsets]
     targets: list[_Target] = []
+    st = standing.of(ctx)  # the core's one read of the geometry, shared with ivy and trees
+    piece_of = st.index()
     for k, prim in enumerate(prims):
         task.advance()
         if not param_for(prim, "enabled"):
             continue
         path = str(prim.GetPath())
-        try:
-            geom = read_geometry(prim, t0)
-        except ValueError as exc:
-            raise RuinkitError(f"{path}: {exc}") from None
+        piece = piece_of.get(path)
+        if piece is not None:
+            geom = piece_geometry(st, piece)
+        else:  # not read as standing (invisible, or broken: read_geometry says why)
+            try:
+                geom = read_geometry(prim, t0)
+            except ValueError as exc:
+                raise RuinkitError(f"{path}: {exc}") from None
         if not len(geom.points_local):
             continue
         if not np.isfinite(geom.points_local).all():
             raise RuinkitError(f"{path}: its points are not finite")
-        pts, nrm, _ = world_pose(prim, geom, t0)
+        pts, nrm, _ = world_pose(prim, geom, t0, None if piece is None else st.rest[piece])
         # height is normalised over the object: the whole building (parts are often one
         # floor each, and fragments must keep their wall's gradient), else the mesh itself
         building = ctx.scene.building_of(path)
@@ -306,10 +312,13 @@ def _plan(ctx) -> list[_Target]:
             if cut is not None:
                 t.cut_start = _cut_start(prim, geom, cut, t.break_year, break_years)
             if t.break_year >= 0:
-                m0 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t0)
-                m1 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t_end)
+                if piece is not None and np.isfinite(st.break_year[piece]):
+                    m0, m1 = st.rest[piece], st.end[piece]
+                else:
+                    m0 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t0)
+                    m1 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t_end)
                 if not _same_matrix(m0, m1):
-                    t.end_points, t.end_normals, _ = world_pose(prim, geom, t_end)
+                    t.end_points, t.end_normals, _ = world_pose(prim, geom, t_end, np.asarray(m1, np.float64).reshape(4, 4))
         targets.append(t)
     task.close()
     if not targets:
@@ -345,28 +354,17 @@ def _cut_start(prim: Usd.Prim, geom: MeshGeometry, cut_faces: np.ndarray, break_
     return np.where(np.repeat(is_cut, geom.face_counts), exposed, 0.0)
 
 
-def _all_triangles(stage: Usd.Stage, time: Usd.TimeCode, known: dict[str, np.ndarray]) -> np.ndarray:
-    """World-space triangles (t, 3, 3) of every visible, active mesh at ``time``.
+def _all_triangles(ctx, pose: str, known: dict[str, np.ndarray]) -> np.ndarray:
+    """World-space triangles (t, 3, 3) of every visible mesh in ``pose`` ("rest": year 0,
+    "end": the last time code), from the core's reader.
 
     known : prim path -> (t, 3, 3) triangles already computed (the moss targets)
     """
-    from ruinkit.arrays import transform_points, world_matrix
-
-    chunks = []
-    for prim in visible_meshes(stage.GetPseudoRoot()):
-        path = str(prim.GetPath())
-        if path in known:
-            chunks.append(known[path])
-            continue
-        try:
-            geom = read_geometry(prim, time)
-        except ValueError:
-            continue
-        if not len(geom.triangles):
-            continue
-        pts = transform_points(geom.points_local, world_matrix(prim, time))
-        if np.isfinite(pts).all():
-            chunks.append(pts[geom.triangles])
+    st = standing.of(ctx)
+    rest = np.array([i for i, p in enumerate(st.paths) if p not in known], np.int64)
+    chunks = list(known.values())
+    if len(rest):
+        chunks.append(st.triangles(pose, rest, outward=False))
     return np.concatenate(chunks) if chunks else np.zeros((0, 3, 3))
 
 
@@ -476,7 +474,7 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
     if use_occ:
         task = ctx.progress.task("occlusion rays", total=1)
         known = {t.path: t.points0[t.geom.triangles] for t in targets}
-        occ0 = occlusion_for(Occluders(_all_triangles(ctx.stage, t0, known)), [t.points0 for t in targets],
+        occ0 = occlusion_for(Occluders(_all_triangles(ctx, "rest", known)), [t.points0 for t in targets],
                              [t.normals0 for t in targets], "occlusion:start")
         task.close()
     fallen = [i for i, t in enumerate(targets) if t.end_points is not None]
@@ -485,7 +483,7 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
         # targets that did not fall are where they were (only collapse moves building meshes)
         known = {t.path: (t.points0 if t.end_points is None else t.end_points)[t.geom.triangles]
                  for t in targets}
-        res = occlusion_for(Occluders(_all_triangles(ctx.stage, t_end, known)),
+        res = occlusion_for(Occluders(_all_triangles(ctx, "end", known)),
                             [targets[i].end_points for i in fallen],
                             [targets[i].end_normals for i in fallen], "occlusion:end")
         occ1 = dict(zip(fallen, res))

@@ -29,6 +29,15 @@ class MeshGeometry:
     left_handed: bool
 
 
+def piece_geometry(st, i: int) -> MeshGeometry:
+    """Piece ``i`` of the core's reader (:class:`ruinkit.standing.Standing`) as a MeshGeometry
+    (the same fan triangulation; nothing read again)."""
+    counts, indices = st.piece_faces(i)
+    rows = st.tri_rows([i])
+    return MeshGeometry(st.piece_points(i), counts, indices, st.tri[rows] - st.point_start[i],
+                        st.tri_corner[rows] - st.index_start[i], st.tri_face[rows], bool(st.left_handed[i]))
+
+
 def read_geometry(prim: Usd.Prim, time: Usd.TimeCode) -> MeshGeometry:
     """Points, faces and a fan triangulation of a mesh, validated (ValueError when broken)."""
     mesh = UsdGeom.Mesh(prim)
@@ -46,9 +55,11 @@ def read_geometry(prim: Usd.Prim, time: Usd.TimeCode) -> MeshGeometry:
     return MeshGeometry(points, counts, indices, tris, corners, tri_face, bool(left))
 
 
-def world_pose(prim: Usd.Prim, geom: MeshGeometry, time: Usd.TimeCode) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(world points (n, 3), unit vertex normals (n, 3), world matrix (4, 4)) at ``time``."""
-    m = world_matrix(prim, time)
+def world_pose(prim: Usd.Prim, geom: MeshGeometry, time: Usd.TimeCode,
+               matrix: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(world points (n, 3), unit vertex normals (n, 3), world matrix (4, 4)) at ``time``
+    (or placed by ``matrix`` when it is given)."""
+    m = world_matrix(prim, time) if matrix is None else matrix
     pts = transform_points(geom.points_local, m)
     nrm = vertex_normals(pts, geom.triangles)
     if geom.left_handed:

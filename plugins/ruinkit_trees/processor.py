@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
-from ruinkit import Param, Processor, tokens
+from ruinkit import Param, Processor, standing, tokens
 from ruinkit.arrays import transform_points, world_matrix
 from ruinkit.errors import RuinkitError
 from ruinkit.scene import name_tokens, part_role
@@ -157,69 +157,6 @@ def _write_tree(layer, plan: _TreePlan, codes) -> None:
 
 # ----------------------------------------------------------------------------- vegetation
 
-def _fan(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fan triangles (t, 3) of every face and the face each comes from (t,)."""
-    counts = np.asarray(counts, dtype=np.int64)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else np.zeros(0, np.int64)
-    ntri = np.maximum(counts - 2, 0)
-    if not ntri.sum():
-        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
-    face = np.repeat(np.arange(len(counts)), ntri)
-    k = np.arange(int(ntri.sum())) - np.repeat(np.cumsum(ntri) - ntri, ntri)
-    s = starts[face]
-    return np.asarray(indices, dtype=np.int64)[np.stack([s, s + k + 1, s + k + 2], axis=1)], face
-
-
-@dataclass
-class _MeshData:
-    local: np.ndarray  # (v, 3) in the mesh's own space
-    counts: np.ndarray
-    indices: np.ndarray
-    tris: np.ndarray  # world (t, 3, 3), outward for right-handed meshes
-    face: np.ndarray  # (t,) face of each triangle
-    points: np.ndarray | None = None  # world (v, 3)
-    tri_idx: np.ndarray | None = None
-    left: bool = False
-
-
-def _read_mesh(prim: Usd.Prim, time: Usd.TimeCode, cache: UsdGeom.XformCache) -> _MeshData | None:
-    mesh = UsdGeom.Mesh(prim)
-    pts = np.asarray(mesh.GetPointsAttr().Get(time) or [], dtype=np.float64).reshape(-1, 3)
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], dtype=np.int64)
-    idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], dtype=np.int64)
-    if counts.sum() != len(idx) or (len(idx) and (idx.min() < 0 or idx.max() >= len(pts))) or (counts < 0).any():
-        raise RuinkitError(f"{prim.GetPath()}: faceVertexCounts/faceVertexIndices do not match its points")
-    tri_idx, face = _fan(counts, idx)
-    if not len(tri_idx):
-        return None
-    m = np.array(cache.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4)
-    left = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
-    data = _MeshData(pts, counts, idx, np.zeros((0, 3, 3)), face)
-    data.tri_idx, data.left = tri_idx, left
-    return _placed(data, m)
-
-
-def _placed(data: _MeshData, m: np.ndarray) -> _MeshData:
-    """The mesh's local points placed by the matrix ``m`` (row vectors): world points and
-    triangles, wound outwards for right-handed meshes."""
-    world = transform_points(data.local, m)
-    tris = world[data.tri_idx]
-    if data.left != (np.linalg.det(m[:3, :3]) < 0):
-        tris = tris[:, ::-1]
-    out = _MeshData(data.local, data.counts, data.indices, tris, data.face)
-    out.tri_idx, out.left, out.points = data.tri_idx, data.left, world
-    return out
-
-
-def _break_year(prim: Usd.Prim) -> float:
-    attr = prim.GetAttribute(tokens.FRAGMENT_BREAK_YEAR)
-    if attr and attr.HasAuthoredValue():
-        v = attr.Get()
-        if v is not None and np.isfinite(v) and v >= 0:
-            return float(v)
-    return np.inf
-
-
 def _hard_class(names) -> int:
     """0 asphalt-like, 1 paving-like, -1 soft, from the words of the names given."""
     words = set()
@@ -248,123 +185,110 @@ def _ground_face_classes(prim: Usd.Prim, n_faces: int) -> np.ndarray:
     return out
 
 
-def _meshes(root: Usd.Prim, skip: tuple[str, ...]) -> list[Usd.Prim]:
-    """Visible, active Mesh prims under ``root`` (instance proxies included), not under a
-    PointInstancer or a path of ``skip``."""
-    out = []
-    it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
-    for p in it:
-        path = str(p.GetPath())
-        if any(path == s or path.startswith(s + "/") for s in skip):
-            it.PruneChildren()
-            continue
-        img = UsdGeom.Imageable(p)
-        if img and (img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy)
-                    or img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.PointInstancer) or p.IsA(UsdShade.Material):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.Mesh):
-            out.append(p)
-            it.PruneChildren()  # its children are GeomSubsets (gprims do not nest)
-    return out
-
-
 def _scene_surfaces(ctx):
     """Every triangle that plants may stand on or must keep clear of, with the years it is
-    there and what it is; the hard ground's edges and cracks. Read with Usd, outside any
-    change block."""
+    there and what it is; the hard ground's edges and cracks. The geometry comes from the
+    core's reader of what stands (:mod:`ruinkit.standing`, read once per run); names, roles
+    and materials of the ground with Usd, outside any change block."""
     stage, tl = ctx.stage, ctx.timeline
     up = np.eye(3)[ctx.scene.up_index]
     mpu = ctx.scene.meters_per_unit or 1.0
-    t0, t_end = Usd.TimeCode(0.0), Usd.TimeCode(tl.end)
-    c0, c_end = UsdGeom.XformCache(t0), UsdGeom.XformCache(t_end)
-    tris, since, until, kind, mult, site = [], [], [], [], [], []
+    st = standing.of(ctx)
     a, b = S.horizontal_frame(up)
     edge_pts, crack_lines = [], []
-    root = _root_path(stage)
-    skip = (f"{root}/RuinVegetation", f"{root}/Ivy")
-    building_paths = [bd.path for bd in ctx.scene.buildings]
-    ground_paths = list(ctx.scene.ground)
-    for path in ground_paths:
+    # pieces in the order ground, buildings, the rest; per piece what it is
+    n = len(st)
+    taken = np.zeros(n, bool)
+    order: list[np.ndarray] = []
+    kind_p = np.full(n, S.OTHER, np.int64)
+    mult_p = np.ones(n)
+    tri_kind: dict[int, np.ndarray] = {}  # ground piece -> per-triangle kind
+    for path in ctx.scene.ground:
         prim = stage.GetPrimAtPath(path)
         if not prim or not prim.IsActive():
             continue
-        for mesh in _meshes(prim, skip):
-            data = _read_mesh(mesh, t0, c0)
-            if data is None:
-                continue
-            cls = _ground_face_classes(mesh, len(data.counts))
-            tri_cls = cls[data.face]
-            tris.append(data.tris)
-            since.append(np.zeros(len(data.tris)))
-            until.append(np.full(len(data.tris), np.inf))
-            kind.append(np.where(tri_cls >= 0, S.HARD, S.SOIL))
-            mult.append(np.full(len(data.tris), float(ctx.param_for(mesh, "density"))))
-            site.append(np.ones(len(data.tris), dtype=bool))
+        sel = st.under(path)
+        sel = sel[~taken[sel]]
+        taken[sel] = True
+        order.append(sel)
+        for i in sel:
+            mesh = stage.GetPrimAtPath(st.paths[i])
+            counts, indices = st.piece_faces(i)
+            cls = _ground_face_classes(mesh, len(counts))
+            rows = st.tri_rows([i])
+            tri_cls = cls[st.tri_face[rows]]
+            tri_kind[int(i)] = np.where(tri_cls >= 0, S.HARD, S.SOIL)
+            mult_p[i] = float(ctx.param_for(mesh, "density"))
             if (cls >= 0).any():
-                segs = S.hard_edges(cls, data.counts, data.indices, data.points)
+                world = st.world_points("rest", [i])
+                segs = S.hard_edges(cls, counts, indices, world)
                 edge_pts.append(S.sample_segments(segs, 0.1 / mpu, a, b))
-                hard = data.tris[tri_cls >= 0]
-                lines = S.cracks(hard, up, ctx.params["crackDensity"], mpu, ctx.rng("cracks:" + str(mesh.GetPath())))
-                crack_lines += lines
-    for path in building_paths:
-        broot = stage.GetPrimAtPath(path)
+                hard = st.triangles("rest", [i])[tri_cls >= 0]
+                crack_lines += S.cracks(hard, up, ctx.params["crackDensity"], mpu, ctx.rng("cracks:" + st.paths[i]))
+    site_p = np.zeros(n, bool)
+    site_p[taken] = True
+    bldg_p = np.zeros(n, bool)
+    roles = {p.path: p.role for bd in ctx.scene.buildings for p in bd.parts}
+    for bd in ctx.scene.buildings:
+        broot = stage.GetPrimAtPath(bd.path)
         if not broot or not broot.IsActive():
             continue
-        roles = {}
-        for bd in ctx.scene.buildings:
-            if bd.path == path:
-                roles = {p.path: p.role for p in bd.parts}
-        for prim in _meshes(broot, skip):
-            src = prim.GetRelationship(tokens.FRAGMENT_SOURCE)
-            targets = src.GetTargets() if src else []
-            src_path = str(targets[0]) if targets else str(prim.GetPath())
-            role = roles.get(src_path)
+        sel = st.of_building(bd.path)
+        sel = sel[~taken[sel]]
+        taken[sel] = True
+        order.append(sel)
+        site_p[sel] = True
+        bldg_p[sel] = True
+        for i in sel:
+            src = st.sources[i]
+            role = roles.get(src)
             if role is None:  # a fragment: its source part's role (the source is inactive now)
-                source = stage.GetPrimAtPath(src_path)
-                role = roles[src_path] = part_role(source if source else prim, path)
-            k = S.ROOF if role == "roof" else S.FLOOR if role in ("floor", "stairs") else S.OTHER
-            by = _break_year(prim)
-            d0 = _read_mesh(prim, t0, c0)
-            if d0 is None:
-                continue
-            tris.append(d0.tris)
-            since.append(np.zeros(len(d0.tris)))
-            until.append(np.full(len(d0.tris), by))
-            kind.append(np.full(len(d0.tris), k))
-            mult.append(np.ones(len(d0.tris)))
-            site.append(np.ones(len(d0.tris), dtype=bool))
-            if np.isfinite(by):  # at rest: the same points, placed where collapse leaves them
-                d1 = _placed(d0, np.array(c_end.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4))
-                if np.abs(d1.tris - d0.tris).max() * mpu > MOVED_M:
-                    tris.append(d1.tris)
-                    since.append(np.full(len(d1.tris), min(by + SETTLE_YEARS, tl.years)))
-                    until.append(np.full(len(d1.tris), np.inf))
-                    kind.append(np.full(len(d1.tris), S.RUBBLE))
-                    mult.append(np.full(len(d1.tris), float(ctx.params["rubbleDensity"])))
-                    site.append(np.zeros(len(d1.tris), dtype=bool))
-    # everything else that stands: props, the scene's trees, anything not yet listed
-    taken = tuple(ground_paths + building_paths) + skip
-    for prim in _meshes(stage.GetPseudoRoot(), taken):
-        d0 = _read_mesh(prim, t0, c0)
-        if d0 is None:
-            continue
-        tris.append(d0.tris)
-        since.append(np.zeros(len(d0.tris)))
-        until.append(np.full(len(d0.tris), np.inf))
-        kind.append(np.full(len(d0.tris), S.OTHER))
-        mult.append(np.ones(len(d0.tris)))
-        site.append(np.zeros(len(d0.tris), dtype=bool))
-    if not tris:
+                source = stage.GetPrimAtPath(src)
+                role = roles[src] = part_role(source if source else stage.GetPrimAtPath(st.paths[i]), bd.path)
+            kind_p[i] = S.ROOF if role == "roof" else S.FLOOR if role in ("floor", "stairs") else S.OTHER
+    order.append(np.nonzero(~taken)[0])  # everything else that stands: props, the scene's trees
+    pieces = np.concatenate(order)
+    if not len(pieces) or not len(st.tri_rows(pieces)):
         return None
+    # rubble: a fragment of a building that collapse leaves elsewhere than where it stood
+    rubble = np.zeros(n, bool)
+    cand = np.nonzero(bldg_p & np.isfinite(st.break_year))[0]
+    if len(cand):
+        rubble[cand] = st.moved(MOVED_M / mpu)[cand]
+    until_p = np.where(bldg_p, st.break_year, np.inf)
+    rest_tris = st.triangles("rest", pieces)
+    n_tri = np.diff(st.tri_start)[pieces]
+    rest_start = np.concatenate([[0], np.cumsum(n_tri)])
+    rub = pieces[rubble[pieces]]
+    end_tris = st.triangles("end", rub)
+    end_start = dict(zip(rub.tolist(), np.concatenate([[0], np.cumsum(np.diff(st.tri_start)[rub])])[:-1].tolist()))
+    # the old interleaved order: each piece's triangles, followed by its rubble pose
+    take = []
+    since, until, kind, mult, site = [], [], [], [], []
+    end_off = len(rest_tris)
+    for j, i in enumerate(pieces.tolist()):
+        k = int(n_tri[j])
+        if not k:
+            continue
+        take.append(np.arange(rest_start[j], rest_start[j] + k))
+        since.append(np.zeros(k))
+        until.append(np.full(k, until_p[i]))
+        kind.append(tri_kind[i] if i in tri_kind else np.full(k, kind_p[i]))
+        mult.append(np.full(k, mult_p[i]))
+        site.append(np.full(k, bool(site_p[i])))
+        if rubble[i]:
+            take.append(end_off + end_start[i] + np.arange(k))
+            since.append(np.full(k, min(st.break_year[i] + SETTLE_YEARS, tl.years)))
+            until.append(np.full(k, np.inf))
+            kind.append(np.full(k, S.RUBBLE))
+            mult.append(np.full(k, float(ctx.params["rubbleDensity"])))
+            site.append(np.zeros(k, dtype=bool))
     cat = np.concatenate
+    tris = cat([rest_tris, end_tris])[cat(take)]
     edges = cat(edge_pts) if edge_pts else np.zeros((0, 2))
     crack2 = cat([S.sample_segments(np.stack([l[:-1], l[1:]], axis=1), 0.03 / mpu, a, b) for l in crack_lines]) \
         if crack_lines else np.zeros((0, 2))
-    return dict(tris=cat(tris), since=cat(since), until=cat(until), kind=cat(kind).astype(np.int64),
+    return dict(tris=tris, since=cat(since), until=cat(until), kind=cat(kind).astype(np.int64),
                 mult=cat(mult), site=cat(site), edges=edges, crack_points=crack2, cracks=crack_lines)
 
 
