@@ -385,7 +385,7 @@ def test_living_ivy_keeps_growing_after_part_of_its_wall_falls(tall_run):
     # stems cut off by the fall die back where they are: thin, dry-brown, still there at year 50
     end = tl.timecode(tl.years)
     dead_kept, dry_leaves = 0, 0
-    for plant in stage.GetPrimAtPath("/World/Ivy").GetChildren():
+    for plant in stage.GetPrimAtPath("/World/House/RuinIvy").GetChildren():
         stems = UsdGeom.BasisCurves(plant.GetChild("Stems"))
         die = np.asarray(UsdGeom.PrimvarsAPI(stems).GetPrimvar("ruin:ivy:diebackYear").Get())
         w = np.asarray(stems.GetWidthsAttr().Get(end))
@@ -408,8 +408,15 @@ def test_living_ivy_keeps_growing_after_part_of_its_wall_falls(tall_run):
 
 def test_output_contract(wall_run, assert_valid_usd):
     res, stage = wall_run
-    ivy = stage.GetPrimAtPath("/World/Ivy")
+    # the ivy of a building lives under it, with its materials (encapsulation): nothing of
+    # it at the site level, and no relationship of it leaves the building
+    assert not stage.GetPrimAtPath("/World/Ivy")
+    ivy = stage.GetPrimAtPath("/World/House/RuinIvy")
     assert ivy and ivy.IsA(UsdGeom.Xform)
+    for prim in Usd.PrimRange(ivy):
+        for rel in prim.GetRelationships():
+            for target in rel.GetTargets():
+                assert str(target).startswith("/World/House/"), (prim.GetPath(), target)
     plants = ivy.GetChildren()
     assert len(plants) == 2
     for plant in plants:
@@ -430,7 +437,7 @@ def test_output_contract(wall_run, assert_valid_usd):
         for t in times:
             assert len(stems.GetPointsAttr().Get(t)) == n
         assert stems.GetPrim().GetRelationship("material:binding").GetTargets() == \
-            [Sdf.Path("/World/RuinMaterials/IvyStem")]
+            [Sdf.Path("/World/House/RuinMaterials/IvyStem")]
         leaves = UsdGeom.PointInstancer(plant.GetChild("Leaves"))
         ids = leaves.GetProtoIndicesAttr().Get()
         assert len(ids) > 0
@@ -451,7 +458,7 @@ def test_output_contract(wall_run, assert_valid_usd):
         die = UsdGeom.PrimvarsAPI(stems).GetPrimvar("ruin:ivy:diebackYear")
         assert die.GetInterpolation() == UsdGeom.Tokens.vertex and len(die.Get()) == n
     for name in ("IvyStem", "IvyLeaf"):
-        assert stage.GetPrimAtPath(f"/World/RuinMaterials/{name}").IsA(UsdShade_Material())
+        assert stage.GetPrimAtPath(f"/World/House/RuinMaterials/{name}").IsA(UsdShade_Material())
     # in-memory layers are "unresolvable" to this validator; everything else must pass
     assert_valid_usd(stage, allow=("usdUtilsValidators:MissingReferenceValidator",))
 
@@ -616,7 +623,7 @@ def test_town_end_to_end(tmp_path):
     ruinkit.apply(REPO / "samples" / "town" / "town.usda", out, processors={"ivy": IvyProcessor},
                   settings={"ivy": {"rootsPerBuilding": 2}})
     stage = Usd.Stage.Open(str(out))
-    plants = stage.GetPrimAtPath("/Town/Ivy").GetChildren()
+    plants = [p for prim in stage.Traverse() if prim.GetName() == "RuinIvy" for p in prim.GetChildren()]
     assert len(plants) >= 10
     heights, lengths = [], []
     for t in (0.0, 48.0, 120.0, 240.0):

@@ -332,6 +332,62 @@ def test_plants_take_rubble_and_the_ground_a_wall_stood_on_only_after_it_fell(tm
     assert cover >= 0.5, cover
 
 
+def test_per_instance_colour_and_plants_of_a_building_live_under_it(tmp_path):
+    """Each instancer carries one foliage colour per instance (primvars:displayColor, vertex
+    interpolation), varied from plant to plant; bark and flowers keep theirs (a GeomSubset
+    bound to a material reading another primvar); the preview shows the instance colours.
+    Plants on the house's rubble live under /World/House (with their own materials), the
+    others under /World/RuinVegetation."""
+    from ruinkit.preview.scene_data import SceneReader
+    from ruinkit_trees.measure import holders
+
+    scene = write_garden(tmp_path / "s" / "g.usda", fractured=True)
+    out = tmp_path / "o" / "g.ruin.usda"
+    run_trees(scene, out)
+    stage = Usd.Stage.Open(str(out))
+    homes = [str(h.GetPath()) for h in holders(stage)]
+    assert homes == ["/World/RuinVegetation", "/World/House/RuinVegetation"]
+    house = stage.GetPrimAtPath("/World/House/RuinVegetation")
+    subs = []
+    for prim in Usd.PrimRange(house):
+        for rel in prim.GetRelationships():
+            for target in rel.GetTargets():  # nothing of the house's plants points outside it
+                assert str(target).startswith("/World/House/"), (prim.GetPath(), target)
+        if prim.IsA(UsdGeom.PointInstancer):
+            subs += list(prim.GetAttribute("ruin:vegetation:substrate").Get())
+    assert subs and set(subs) <= {"rubble", "floor"}
+    site_subs = [s for c in stage.GetPrimAtPath("/World/RuinVegetation").GetChildren()
+                 if c.IsA(UsdGeom.PointInstancer) for s in c.GetAttribute("ruin:vegetation:substrate").Get()]
+    assert "rubble" not in site_subs and "soil" in site_subs
+    colours = []
+    for h in holders(stage):
+        for prim in h.GetChildren():
+            if not prim.IsA(UsdGeom.PointInstancer):
+                continue
+            pi = UsdGeom.PointInstancer(prim)
+            pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+            assert pv.GetInterpolation() == UsdGeom.Tokens.vertex
+            c = np.asarray(pv.Get(), float)
+            assert c.shape == (len(pi.GetProtoIndicesAttr().Get()), 3) and not pv.ValueMightBeTimeVarying()
+            colours.append(c)
+            for proto in pi.GetPrototypesRel().GetTargets():
+                fixed = stage.GetPrimAtPath(proto.AppendChild("Fixed"))
+                if fixed:  # bark and flowers: their own material, reading the prototype's colour
+                    mat = UsdShade.MaterialBindingAPI(fixed).ComputeBoundMaterial()[0]
+                    assert mat.GetPath().name == "Trees_Vegetation_Fixed"
+    colours = np.concatenate(colours)
+    assert colours.std(axis=0).max() > 0.03  # no two crowns alike
+    assert (colours[:, 1] >= colours[:, 2]).mean() > 0.9  # still greens and straw, not blue or red
+    data = SceneReader(stage).read(stage.GetEndTimeCode())
+    shown = [s for s in data.instances if "RuinVegetation" in s.path]
+    assert any(s.colors is not None for s in shown)
+    for s in shown:
+        if s.colors is not None:  # the preview draws the per-instance colours, not the prototype's
+            assert len(s.colors) == len(s.matrices)
+        if s.piece.material and s.piece.material.endswith("_Fixed"):
+            assert s.colors is None
+
+
 def test_same_seed_same_bytes(tmp_path):
     scene = write_garden(tmp_path / "s" / "g.usda", fractured=True)
     a, b = tmp_path / "a" / "g.ruin.usda", tmp_path / "b" / "g.ruin.usda"

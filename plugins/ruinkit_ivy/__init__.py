@@ -167,7 +167,8 @@ def grow_stage(ctx) -> dict:
     plants_in: list[tuple[str, Usd.Prim | None, np.ndarray]] = []
     used: set = set()
     building_of: dict[str, str] = {}  # automatic plant -> the building it is rooted at
-    for prim, pos in scene_io.user_roots(stage, skip_prefixes=(ivy_path,)):
+    ours = (ivy_path,) + tuple(f"{b.path}/RuinIvy" for b in ctx.scene.buildings)  # plants of an earlier run
+    for prim, pos in scene_io.user_roots(stage, skip_prefixes=ours):
         plants_in.append((_unique_name(prim.GetName(), used), prim, pos))
     if ctx.params["autoRoots"] and (ctx.params["rootsPerBuilding"] > 0 or ctx.params["rootDensity"] > 0):
         for b in ctx.scene.buildings:
@@ -257,7 +258,7 @@ def grow_stage(ctx) -> dict:
     sample_years = list(np.arange(0.0, years, ctx.params["sampleYears"])) + [years]
     timecodes = [float(ctx.timeline.timecode(y)) for y in sample_years]
     outs = []
-    for i, ((name, _, _), v) in enumerate(zip(plants_in, values)):
+    for i, ((name, prim, _), v) in enumerate(zip(plants_in, values)):
         attrs = {}
         for pname, suffix, tname in _PLANT_PARAMS:
             value = v[pname]
@@ -266,12 +267,14 @@ def grow_stage(ctx) -> dict:
             attrs[_A + suffix] = (tname, int(value) if tname == Sdf.ValueTypeNames.Int else float(value))
         if name in building_of:
             attrs[_A + "building"] = (Sdf.ValueTypeNames.String, building_of[name])
-        outs.append(author.PlantOut(name, i, attrs, v["stemWidth"] * u, ctx.params["witherYears"]))
-    dp_world = matrix_to_numpy(UsdGeom.Xformable(root).ComputeLocalToWorldTransform(Usd.TimeCode.Default())) \
-        if root.IsA(UsdGeom.Xformable) else np.eye(4)
-    ivy_xform = None if np.allclose(dp_world, np.eye(4)) else np.linalg.inv(dp_world)
+        home = building_of.get(name)
+        if home is None and prim is not None:  # a user root below a building belongs to it
+            b = ctx.scene.building_of(str(prim.GetPath()))
+            home = b.path if b is not None else None
+        outs.append(author.PlantOut(name, i, attrs, v["stemWidth"] * u, ctx.params["witherYears"], home))
+    to_home = _homes(stage, root, outs)
     if g.count:
-        stats = author.write(ctx.layer, root_path, ivy_xform, outs, g, lv, sample_years, timecodes)
+        stats = author.write(ctx.layer, root_path, to_home, outs, g, lv, sample_years, timecodes)
     else:
         stats = {"plants": 0, "curves": 0, "points": 0, "leaves": 0, "samples": 0}
     t_write = _time.perf_counter()
@@ -282,6 +285,26 @@ def grow_stage(ctx) -> dict:
             "seconds": {"read": t_read - t0, "grow": t_grow - t_read, "write": t_write - t_grow,
                         "total": t_write - t0, "cpu": _time.process_time() - c0,
                         **{f"grow.{k}": v for k, v in g.timings.items()}}}
+
+
+def _homes(stage: Usd.Stage, root: Usd.Prim, outs: list) -> dict:
+    """Where each plant is written and the matrix that cancels that prim's world transform (the
+    plants are grown in world space): its building (``B/RuinIvy``), else the default prim
+    (``/<defaultPrim>/Ivy``). A building that is an instance cannot hold prims of ours: its
+    plants go to the site."""
+    cache = UsdGeom.XformCache(Usd.TimeCode.Default())
+    out = {}
+    for plant in outs:
+        if plant.home is not None:
+            prim = stage.GetPrimAtPath(plant.home)
+            if not prim or prim.IsInstance() or prim.IsInstanceProxy():
+                plant.home = None
+        home = plant.home or str(root.GetPath())
+        if home not in out:
+            prim = stage.GetPrimAtPath(home)
+            m = matrix_to_numpy(cache.GetLocalToWorldTransform(prim))
+            out[home] = None if np.allclose(m, np.eye(4)) else np.linalg.inv(m)
+    return out
 
 
 def _horizontal_size(triangles: np.ndarray, up: np.ndarray) -> float:

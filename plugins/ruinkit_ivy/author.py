@@ -1,6 +1,8 @@
 """Writing the plants: Sdf-level specs in one change block, arrays through Vt.FromNumpy.
 
-Per plant ``/<defaultPrim>/Ivy/<Plant>`` (Xform with RuinIvyAPI and the values it grew with):
+Per plant ``<Building>/RuinIvy/<Plant>`` for a plant rooted on a building (an automatic root,
+or a user root below the building's prim), else ``/<defaultPrim>/Ivy/<Plant>`` (Xform with
+RuinIvyAPI and the values it grew with):
 
 * ``Stems``: a linear ``BasisCurves``, one curve per branch, constant ``curveVertexCounts``;
   ``points`` and ``widths`` (vertex) are time-sampled every ``sampleYears``: the points not
@@ -11,7 +13,9 @@ Per plant ``/<defaultPrim>/Ivy/<Plant>`` (Xform with RuinIvyAPI and the values i
   constant positions, orientations and protoIndices, time-sampled ``scales`` from 0. A plant
   without leaves gets no instancer (never an empty array).
 
-Materials ``/<defaultPrim>/RuinMaterials/IvyStem`` and ``IvyLeaf`` (UsdPreviewSurface).
+Materials ``IvyStem``, ``IvyLeaf`` and ``IvyLeafDry`` (UsdPreviewSurface) under the same home:
+``<Building>/RuinMaterials`` or ``/<defaultPrim>/RuinMaterials``, so a building referenced on
+its own keeps its ivy's look (no relationship leaves the building).
 Runs of identical samples keep only their ends (USD holds and interpolates the same).
 """
 
@@ -43,6 +47,7 @@ class PlantOut:
     attrs: dict  # ruin:ivy:* name -> (Sdf type, value)
     stem_width: float  # stage units
     wither_years: float
+    home: str | None = None  # the building prim it belongs to; None: the site (the default prim)
 
 
 def _spec(layer, path: str, type_name: str = "", specifier=Sdf.SpecifierDef) -> Sdf.PrimSpec:
@@ -179,38 +184,52 @@ def stem_colors(g: GrowthResult, nodes: np.ndarray, years, wither_years: float) 
     return (np.asarray(DEAD_STEM_COLOR) + (live - np.asarray(DEAD_STEM_COLOR)) * w).astype(np.float32)
 
 
-def write(layer: Sdf.Layer, root: str, ivy_xform: np.ndarray | None, plants: list[PlantOut],
+def write(layer: Sdf.Layer, root: str, to_home: dict, plants: list[PlantOut],
           g: GrowthResult, leaves: Leaves, years: list[float], timecodes: list[float]) -> dict:
-    """Author every plant into ``layer``. Returns counts for the report."""
-    mats = f"{root}/RuinMaterials"
-    ivy = f"{root}/Ivy"
+    """Author every plant into ``layer``, each under its home (``plant.home``, else ``root``).
+
+    to_home : home prim path -> (4, 4) matrix cancelling its world transform (the plants are
+        grown in world space), or None where it has none.
+    Returns counts for the report."""
     stats = {"plants": 0, "curves": 0, "points": 0, "leaves": 0, "samples": 0}
     leaf_plant = g.plant[leaves.node] if len(leaves.node) else np.zeros(0, np.int64)
+    homes: dict[str, list] = {}
+    for plant in plants:
+        nodes, counts = curve_layout(g, plant.index)
+        if len(counts):
+            homes.setdefault(plant.home or root, []).append((plant, nodes, counts))
     with Sdf.ChangeBlock():
-        _spec(layer, mats, "Scope")
-        _material(layer, f"{mats}/IvyStem", STEM_COLOR)
-        _material(layer, f"{mats}/IvyLeaf", LEAF_COLOR)
-        _material(layer, f"{mats}/IvyLeafDry", DEAD_LEAF_COLOR)
-        ivy_spec = _spec(layer, ivy, "Xform")
-        if ivy_xform is not None:
-            _attr(ivy_spec, "xformOp:transform", Sdf.ValueTypeNames.Matrix4d, Gf.Matrix4d(ivy_xform.tolist()))
-            _attr(ivy_spec, "xformOpOrder", Sdf.ValueTypeNames.TokenArray,
-                  Vt.TokenArray(["xformOp:transform"]), uniform=True)
-        for plant in plants:
-            nodes, counts = curve_layout(g, plant.index)
-            if not len(counts):
-                continue
-            ppath = f"{ivy}/{plant.name}"
-            pspec = _spec(layer, ppath, "Xform")
-            _apply_api(pspec, "RuinIvyAPI")
-            for name, (tname, value) in plant.attrs.items():
-                _attr(pspec, name, tname, value, uniform=True)
-            stats["plants"] += 1
-            _write_stems(layer, f"{ppath}/Stems", g, nodes, counts, plant, years, timecodes, mats, stats)
-            sel = np.nonzero(leaf_plant == plant.index)[0]
-            if len(sel):
-                _write_leaves(layer, f"{ppath}/Leaves", g, leaves, sel, plant, years, timecodes, mats, stats)
+        for home, members in homes.items():
+            _write_home(layer, home, "Ivy" if home == root else "RuinIvy", to_home.get(home), members, g, leaves,
+                        leaf_plant, years, timecodes, stats)
     return stats
+
+
+def _write_home(layer, home, holder, xform, members, g, leaves, leaf_plant, years, timecodes, stats) -> None:
+    """The plants of one home (a building, or the site): its ivy materials, the holder Xform
+    that cancels the home's transform, and each plant below it."""
+    mats = f"{home}/RuinMaterials"
+    ivy = f"{home}/{holder}"
+    _spec(layer, mats, "Scope")
+    _material(layer, f"{mats}/IvyStem", STEM_COLOR)
+    _material(layer, f"{mats}/IvyLeaf", LEAF_COLOR)
+    _material(layer, f"{mats}/IvyLeafDry", DEAD_LEAF_COLOR)
+    ivy_spec = _spec(layer, ivy, "Xform")
+    if xform is not None:
+        _attr(ivy_spec, "xformOp:transform", Sdf.ValueTypeNames.Matrix4d, Gf.Matrix4d(xform.tolist()))
+        _attr(ivy_spec, "xformOpOrder", Sdf.ValueTypeNames.TokenArray,
+              Vt.TokenArray(["xformOp:transform"]), uniform=True)
+    for plant, nodes, counts in members:
+        ppath = f"{ivy}/{plant.name}"
+        pspec = _spec(layer, ppath, "Xform")
+        _apply_api(pspec, "RuinIvyAPI")
+        for name, (tname, value) in plant.attrs.items():
+            _attr(pspec, name, tname, value, uniform=True)
+        stats["plants"] += 1
+        _write_stems(layer, f"{ppath}/Stems", g, nodes, counts, plant, years, timecodes, mats, stats)
+        sel = np.nonzero(leaf_plant == plant.index)[0]
+        if len(sel):
+            _write_leaves(layer, f"{ppath}/Leaves", g, leaves, sel, plant, years, timecodes, mats, stats)
 
 
 def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, stats):

@@ -28,15 +28,42 @@ class Plants:
     birth: np.ndarray
 
 
-def plants_at(stage: Usd.Stage, time, root: str | None = None) -> Plants:
-    """Every instance of every instancer under ``<defaultPrim>/RuinVegetation`` at ``time``."""
+def holders(stage: Usd.Stage, root: str | None = None) -> list[Usd.Prim]:
+    """The ``RuinVegetation`` prims of a ruin: the site's (``/<defaultPrim>/RuinVegetation``)
+    first, then each building's (``<Building>/RuinVegetation``), by path."""
     root = root or str(stage.GetDefaultPrim().GetPath())
+    out = []
+    it = iter(Usd.PrimRange(stage.GetPrimAtPath(root)))
+    for prim in it:
+        if prim.IsA(UsdGeom.PointInstancer) or prim.IsA(UsdGeom.Gprim):
+            it.PruneChildren()
+        elif prim.GetName() == "RuinVegetation":
+            out.append(prim)
+            it.PruneChildren()
+    site = f"{root}/RuinVegetation"
+    return sorted(out, key=lambda p: (str(p.GetPath()) != site, str(p.GetPath())))
+
+
+def _meshes(root: Usd.Prim):
+    """Mesh prims under ``root`` (instance proxies included), not the prototypes of a
+    PointInstancer (plants, leaves)."""
+    it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
+    for prim in it:
+        if prim.IsA(UsdGeom.PointInstancer):
+            it.PruneChildren()
+        elif prim.IsA(UsdGeom.Mesh):
+            it.PruneChildren()
+            yield prim
+
+
+def plants_at(stage: Usd.Stage, time, root: str | None = None) -> Plants:
+    """Every instance of every instancer under the ruin's ``RuinVegetation`` prims (the site's
+    and the buildings') at ``time``."""
     up_i = 2 if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else 1
     mpu = UsdGeom.GetStageMetersPerUnit(stage) or 1.0
-    holder = stage.GetPrimAtPath(f"{root}/RuinVegetation")
     parts = []
     tc = Usd.TimeCode(time)
-    for prim in (holder.GetChildren() if holder else []):
+    for prim in (c for h in holders(stage, root) for c in h.GetChildren()):
         if not prim.IsA(UsdGeom.PointInstancer):
             continue
         pi = UsdGeom.PointInstancer(prim)
@@ -116,10 +143,7 @@ def rubble_cover(stage: Usd.Stage, year_time, end, step_m: float = 0.25, heaps=N
     heap_paths = {str(p.GetPath()) for p in heaps}
     tris, is_heap = [], []
     root = stage.GetDefaultPrim()
-    skip = str(root.GetPath()) + "/RuinVegetation"
-    for prim in Usd.PrimRange(root, Usd.TraverseInstanceProxies()):
-        if str(prim.GetPath()).startswith(skip) or not prim.IsA(UsdGeom.Mesh):
-            continue
+    for prim in _meshes(root):
         if UsdGeom.Imageable(prim).ComputeVisibility(Usd.TimeCode(end)) == UsdGeom.Tokens.invisible:
             continue
         t = _world_tris(prim, end)
@@ -168,11 +192,8 @@ def surface_under(stage: Usd.Stage, points: np.ndarray, time, reach_m: float = 0
     up = np.eye(3)[2 if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else 1]
     mpu = UsdGeom.GetStageMetersPerUnit(stage) or 1.0
     root = stage.GetDefaultPrim()
-    skip = str(root.GetPath()) + "/RuinVegetation"
     tris, owner, face, paths = [], [], [], []
-    for prim in Usd.PrimRange(root, Usd.TraverseInstanceProxies()):
-        if str(prim.GetPath()).startswith(skip) or not prim.IsA(UsdGeom.Mesh):
-            continue
+    for prim in _meshes(root):
         if UsdGeom.Imageable(prim).ComputeVisibility(Usd.TimeCode(time)) == UsdGeom.Tokens.invisible:
             continue
         mesh = UsdGeom.Mesh(prim)

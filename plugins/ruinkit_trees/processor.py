@@ -10,7 +10,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import Param, Processor, standing, tokens
-from ruinkit.arrays import transform_points, world_matrix
+from ruinkit.arrays import world_matrix
 from ruinkit.errors import RuinkitError
 from ruinkit.scene import name_tokens, part_role
 from ruinkit.params import nearest_authored
@@ -25,6 +25,8 @@ MAX_ATTR = "ruin:growth:maxScale"
 SPECIES_ATTR = "ruin:growth:species"
 SETTLE_YEARS = 2.0  # a fallen fragment is taken as lying still this long after it breaks
 MOVED_M = 0.2  # a broken fragment whose rest pose is this far (metres) from where it stood is rubble
+FIXED_COLOR = "ruin:vegetation:fixedColor"  # prototype primvar: bark and flowers, the same on every instance
+FIXED_SUFFIX = "_Fixed"  # the material for them: <vegetation material>_Fixed
 CRACK_M = 0.06  # plants on a hard surface within this of a crack line
 #: words of a material, GeomSubset or prim name that make ground hard: (asphalt-like, paving-like)
 HARD_WORDS = (("asphalt", "road", "street", "tarmac", "parking", "highway", "lane"),
@@ -77,13 +79,13 @@ class TreesProcessor(Processor):
         trees = _plan_trees(ctx, years) if ctx.params["growTrees"] else []
         veg, crack_lines = _plan_vegetation(ctx, years) if ctx.params["vegetation"] else ([], [])
         root = _root_path(ctx.stage) if veg or crack_lines else None
-        # instancer positions are in the root prim's space (read now: no Usd calls in the block)
-        to_root = np.linalg.inv(world_matrix(ctx.stage.GetPrimAtPath(root), Usd.TimeCode(0.0))) if root else None
+        # instancer positions are in their home prim's space (read now: no Usd calls in the block)
+        to_home = _homes(ctx.stage, root, veg) if root else {}
         with Sdf.ChangeBlock():
             for plan in trees:
                 _write_tree(ctx.layer, plan, codes)
             if root:
-                _write_vegetation(ctx.layer, root, to_root, ctx.scene.up_index, ctx.scene.meters_per_unit or 1.0,
+                _write_vegetation(ctx.layer, root, to_home, ctx.scene.up_index, ctx.scene.meters_per_unit or 1.0,
                                   veg, crack_lines, years, codes)
 
 
@@ -264,7 +266,8 @@ def _scene_surfaces(ctx):
     end_start = dict(zip(rub.tolist(), np.concatenate([[0], np.cumsum(np.diff(st.tri_start)[rub])])[:-1].tolist()))
     # the old interleaved order: each piece's triangles, followed by its rubble pose
     take = []
-    since, until, kind, mult, site = [], [], [], [], []
+    since, until, kind, mult, site, owner = [], [], [], [], [], []
+    owner_p = np.where(bldg_p, st.building, -1)  # the building a piece belongs to (its rubble too)
     end_off = len(rest_tris)
     for j, i in enumerate(pieces.tolist()):
         k = int(n_tri[j])
@@ -276,6 +279,7 @@ def _scene_surfaces(ctx):
         kind.append(tri_kind[i] if i in tri_kind else np.full(k, kind_p[i]))
         mult.append(np.full(k, mult_p[i]))
         site.append(np.full(k, bool(site_p[i])))
+        owner.append(np.full(k, owner_p[i]))
         if rubble[i]:
             take.append(end_off + end_start[i] + np.arange(k))
             since.append(np.full(k, min(st.break_year[i] + SETTLE_YEARS, tl.years)))
@@ -283,13 +287,15 @@ def _scene_surfaces(ctx):
             kind.append(np.full(k, S.RUBBLE))
             mult.append(np.full(k, float(ctx.params["rubbleDensity"])))
             site.append(np.zeros(k, dtype=bool))
+            owner.append(np.full(k, owner_p[i]))
     cat = np.concatenate
     tris = cat([rest_tris, end_tris])[cat(take)]
     edges = cat(edge_pts) if edge_pts else np.zeros((0, 2))
     crack2 = cat([S.sample_segments(np.stack([l[:-1], l[1:]], axis=1), 0.03 / mpu, a, b) for l in crack_lines]) \
         if crack_lines else np.zeros((0, 2))
     return dict(tris=tris, since=cat(since), until=cat(until), kind=cat(kind).astype(np.int64),
-                mult=cat(mult), site=cat(site), edges=edges, crack_points=crack2, cracks=crack_lines)
+                mult=cat(mult), site=cat(site), owner=cat(owner).astype(np.int64), buildings=st.buildings,
+                edges=edges, crack_points=crack2, cracks=crack_lines)
 
 
 def _plan_vegetation(ctx, years: np.ndarray):
@@ -377,11 +383,50 @@ def _plan_vegetation(ctx, years: np.ndarray):
         proto_names = [f"{nm}_{v}" for nm in names for v in range(G.VARIANTS)]
         local = {G.SPECIES_INDEX[nm]: j for j, nm in enumerate(names)}
         proto = np.array([local[s_] * G.VARIANTS for s_ in sp], dtype=np.int32) + plants["variant"].astype(np.int32)
+        color = _instance_colors(proto, proto_names, layer, ctx.rng("vegetation:colour:" + layer))
+        # a plant in a building's rubble or rooms belongs to that building (written under it)
+        _, _, under = obs.first_hit(sites.points + up * (0.01 / mpu), -up, 0.05 / mpu, sites.opens)
+        inside = np.isin(sites.substrate, (S.SUBSTRATES.index("rubble"), S.SUBSTRATES.index("floor")))
+        owner = np.where((under >= 0) & inside, surf["owner"][np.maximum(under, 0)], -1)
+        home = np.array([surf["buildings"][o] if o >= 0 else "" for o in owner], dtype=object)
         out.append({"name": {"meadow": "Meadow", "shrub": "Shrubs", "tree": "Trees"}[layer],
                     "points": sites.points, "proto": proto, "protos": proto_names,
                     "quat": plants["quat"], "height": h / mpu, "width": w / mpu,
-                    "birth": plants["birth"], "substrate": sites.substrate})
+                    "birth": plants["birth"], "substrate": sites.substrate, "color": color, "home": home})
     return out, surf["cracks"]
+
+
+#: (colour its foliage drifts towards, most of the way) for a positive / negative draw, per layer:
+#: straw-yellow or blue-green; meadow dries out more than a tree's crown
+_DRIFT = {"meadow": (((0.62, 0.56, 0.24), 0.45), ((0.16, 0.38, 0.22), 0.25)),
+          "shrub": (((0.44, 0.44, 0.16), 0.30), ((0.12, 0.30, 0.20), 0.25)),
+          "tree": (((0.56, 0.56, 0.22), 0.30), ((0.18, 0.36, 0.30), 0.25))}
+
+
+def _instance_colors(proto: np.ndarray, proto_names: list, layer: str, rng) -> np.ndarray:
+    """(n, 3) foliage colour of each instance: its prototype's foliage colour, drifted towards
+    straw-yellow or blue-green and made lighter or darker at random (no two crowns alike)."""
+    base = np.array([_foliage_color(name) for name in proto_names])[proto]
+    n = len(proto)
+    s = rng.uniform(-1.0, 1.0, n)
+    bright = rng.uniform(0.8, 1.15, n)
+    (warm, w_amt), (cool, c_amt) = _DRIFT[layer]
+    t = np.where(s > 0, s * w_amt, -s * c_amt)[:, None]
+    target = np.where((s > 0)[:, None], np.asarray(warm), np.asarray(cool))
+    return np.clip(((1.0 - t) * base + t * target) * bright[:, None], 0.0, 1.0).astype(np.float32)
+
+
+_FOLIAGE: dict = {}
+
+
+def _foliage_color(name: str) -> np.ndarray:
+    """Mean vertex colour of a prototype's foliage faces (its bark and flowers left out)."""
+    if name not in _FOLIAGE:
+        pts, counts, idx, cols, fixed = BUILDERS[name]()
+        corner_fixed = np.repeat(fixed, counts)
+        verts = np.unique(idx[~corner_fixed]) if (~corner_fixed).any() else np.unique(idx)
+        _FOLIAGE[name] = cols[verts].mean(axis=0)
+    return _FOLIAGE[name]
 
 
 def _rubble_on_a_roof(no_rubble: S.Obstacles, kind: np.ndarray, sites: S.Sites, up, mpu) -> np.ndarray:
@@ -520,22 +565,65 @@ def _quath(q_wxyz: np.ndarray, up_i: int) -> Vt.QuathArray:
     return Vt.QuathArray([Gf.Quath(float(w), Gf.Vec3h(float(x), float(y), float(z))) for w, x, y, z in q])
 
 
-def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, groups: list[dict],
+def _homes(stage: Usd.Stage, root: str, groups: list[dict]) -> dict:
+    """home prim path -> (4, 4) world -> home space, for the site (``root``) and every building
+    that holds plants; plants of a building that is an instance (it cannot hold prims of ours)
+    move to the site (their ``home`` set to "")."""
+    cache = UsdGeom.XformCache(Usd.TimeCode(0.0))
+    out = {root: np.linalg.inv(np.array(cache.GetLocalToWorldTransform(stage.GetPrimAtPath(root))).reshape(4, 4))}
+    for g in groups:
+        for home in sorted(set(g["home"].tolist()) - {""}):
+            prim = stage.GetPrimAtPath(home)
+            if not prim or prim.IsInstance() or prim.IsInstanceProxy():
+                g["home"] = np.where(g["home"] == home, "", g["home"])
+            elif home not in out:
+                out[home] = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(prim)).reshape(4, 4))
+    return out
+
+
+#: per-instance entries of a vegetation group (axis 0), and the (years, n) ones (axis 1)
+_PER_INSTANCE = ("points", "proto", "quat", "birth", "substrate", "color", "home")
+_PER_YEAR = ("height", "width")
+
+
+def _write_vegetation(layer, root: str, to_home: dict, up_i: int, mpu: float, groups: list[dict],
                       cracks: list, years, codes) -> None:
-    """Sdf only (called inside the change block). inv : (4, 4) world -> root prim space."""
+    """Sdf only (called inside the change block). Plants of a building's rubble and rooms
+    under ``<Building>/RuinVegetation`` (with their own prototypes and a copy of the
+    materials under ``<Building>/RuinMaterials``), the others under
+    ``/<defaultPrim>/RuinVegetation``. to_home : home -> (4, 4) world -> home space."""
+    homes = [root] + sorted(h for h in to_home if h != root)
+    for home in homes:
+        subs = []
+        for g in groups:
+            sel = g["home"] == ("" if home == root else home)
+            if sel.any():
+                sub = dict(g)
+                sub.update({k: g[k][sel] for k in _PER_INSTANCE})
+                sub.update({k: g[k][:, sel] for k in _PER_YEAR})
+                subs.append(sub)
+        if subs or (home == root and cracks):
+            _write_home(layer, home, to_home[home], up_i, subs, codes)
+    if cracks:
+        _write_cracks(layer, f"{root}/RuinVegetation/Cracks", cracks, to_home[root], mpu, years, codes)
+
+
+def _write_home(layer, home: str, inv: np.ndarray, up_i: int, groups: list[dict], codes) -> None:
+    """One RuinVegetation holder (cancelling ``inv``'s home transform), its materials and
+    instancers."""
     V = Sdf.ValueTypeNames
-    holder = Sdf.CreatePrimInLayer(layer, f"{root}/RuinVegetation")
+    holder = Sdf.CreatePrimInLayer(layer, f"{home}/RuinVegetation")
     holder.specifier = Sdf.SpecifierDef
     holder.typeName = "Xform"
-    if not np.allclose(inv, np.eye(4)):  # cancel the root's transform: plants stand in world space
+    if not np.allclose(inv, np.eye(4)):  # cancel the home's transform: plants stand in world space
         op = Sdf.AttributeSpec(holder, "xformOp:transform", V.Matrix4d)
         op.default = Gf.Matrix4d(inv.tolist())
         Sdf.AttributeSpec(holder, "xformOpOrder", V.TokenArray, Sdf.VariabilityUniform).default = \
             Vt.TokenArray(["xformOp:transform"])
-    mat_path = f"{root}/RuinMaterials/Trees_Vegetation"
-    _vegetation_material(layer, f"{root}/RuinMaterials", mat_path)
+    mat_path = f"{home}/RuinMaterials/Trees_Vegetation"
+    _vegetation_material(layer, f"{home}/RuinMaterials", mat_path)
     for g in groups:
-        path = f"{root}/RuinVegetation/{g['name']}"
+        path = f"{home}/RuinVegetation/{g['name']}"
         spec = Sdf.CreatePrimInLayer(layer, path)
         spec.specifier = Sdf.SpecifierDef
         spec.typeName = "PointInstancer"
@@ -546,7 +634,7 @@ def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, 
         scope.typeName = "Scope"
         rel = Sdf.RelationshipSpec(spec, "prototypes", False)
         rel.targetPathList.explicitItems = [Sdf.Path(p) for p in protos]
-        local = g["points"]  # world space (the holder cancels the root's transform)
+        local = g["points"]  # world space (the holder cancels the home's transform)
         Sdf.AttributeSpec(spec, "positions", V.Point3fArray).default = Vt.Vec3fArray.FromNumpy(
             np.ascontiguousarray(local, dtype=np.float32))
         Sdf.AttributeSpec(spec, "protoIndices", V.IntArray).default = Vt.IntArray.FromNumpy(g["proto"])
@@ -563,12 +651,16 @@ def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, 
         lo, hi = local.min(axis=0) - big, local.max(axis=0) + big
         Sdf.AttributeSpec(spec, "extent", V.Float3Array).default = Vt.Vec3fArray.FromNumpy(
             np.array([lo, hi], dtype=np.float32))
+        # one colour per instance (vertex interpolation on a PointInstancer): the foliage of
+        # each plant; the prototypes' foliage material reads displayColor, their bark and
+        # flowers another primvar, so they keep their colour
+        dc = Sdf.AttributeSpec(spec, "primvars:displayColor", V.Color3fArray)
+        dc.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(g["color"], dtype=np.float32))
+        dc.SetInfo("interpolation", UsdGeom.Tokens.vertex)
         Sdf.AttributeSpec(spec, "ruin:vegetation:birthYear", V.FloatArray).default = Vt.FloatArray.FromNumpy(
             np.ascontiguousarray(g["birth"], dtype=np.float32))
         Sdf.AttributeSpec(spec, "ruin:vegetation:substrate", V.TokenArray).default = Vt.TokenArray(
             [S.SUBSTRATES[i] for i in g["substrate"]])
-    if cracks:
-        _write_cracks(layer, f"{root}/RuinVegetation/Cracks", cracks, inv, mpu, years, codes)
 
 
 def _row(h, w, i, up_i):
@@ -615,7 +707,10 @@ def _write_cracks(layer, path, lines, inv, mpu, years, codes) -> None:
 
 
 def _prototype(layer, path: str, builder, up_i: int, mat_path: str) -> str:
-    pts, counts, idx, cols = builder()
+    """A prototype mesh bound to the foliage material (``displayColor``: the instancer's
+    per-instance colour where a host applies it, else the prototype's own); its bark and
+    flowers in a ``Fixed`` GeomSubset bound to the material that reads ``FIXED_COLOR``."""
+    pts, counts, idx, cols, fixed = builder()
     normals = face_normals(pts, counts, idx)
     if up_i == 1:  # built Z up: turn to Y up (x, y, z) -> (x, z, -y)
         pts = np.stack([pts[:, 0], pts[:, 2], -pts[:, 1]], axis=1)
@@ -642,14 +737,38 @@ def _prototype(layer, path: str, builder, up_i: int, mat_path: str) -> str:
     dc = Sdf.AttributeSpec(spec, "primvars:displayColor", V.Color3fArray)
     dc.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(cols, dtype=np.float32))
     dc.SetInfo("interpolation", UsdGeom.Tokens.vertex)
+    fc = Sdf.AttributeSpec(spec, "primvars:" + FIXED_COLOR, V.Color3fArray)
+    fc.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(cols, dtype=np.float32))
+    fc.SetInfo("interpolation", UsdGeom.Tokens.vertex)
     rel = Sdf.RelationshipSpec(spec, "material:binding", False)
     rel.targetPathList.explicitItems = [Sdf.Path(mat_path)]
+    if fixed.any():
+        sub = Sdf.CreatePrimInLayer(layer, f"{path}/Fixed")
+        sub.specifier = Sdf.SpecifierDef
+        sub.typeName = "GeomSubset"
+        sub.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=["MaterialBindingAPI"]))
+        Sdf.AttributeSpec(sub, "elementType", V.Token, Sdf.VariabilityUniform).default = UsdGeom.Tokens.face
+        Sdf.AttributeSpec(sub, "familyName", V.Token, Sdf.VariabilityUniform).default = UsdShade.Tokens.materialBind
+        Sdf.AttributeSpec(sub, "indices", V.IntArray).default = Vt.IntArray.FromNumpy(
+            np.nonzero(fixed)[0].astype(np.int32))
+        srel = Sdf.RelationshipSpec(sub, "material:binding", False)
+        srel.targetPathList.explicitItems = [Sdf.Path(mat_path + FIXED_SUFFIX)]
+        Sdf.AttributeSpec(spec, "subsetFamily:materialBind:familyType", V.Token,
+                          Sdf.VariabilityUniform).default = UsdGeom.Tokens.nonOverlapping
     return path
 def _vegetation_material(layer, scope_path: str, path: str) -> None:
-    V = Sdf.ValueTypeNames
+    """The foliage material (reads ``displayColor``) and its ``Fixed`` twin (reads
+    ``FIXED_COLOR``) for bark and flowers."""
     scope = Sdf.CreatePrimInLayer(layer, scope_path)
     scope.specifier = Sdf.SpecifierDef
     scope.typeName = "Scope"
+    _color_material(layer, path, "displayColor")
+    _color_material(layer, path + FIXED_SUFFIX, FIXED_COLOR)
+
+
+def _color_material(layer, path: str, primvar: str) -> None:
+    """A UsdPreviewSurface material whose diffuse colour is the primvar ``primvar``."""
+    V = Sdf.ValueTypeNames
     mat = Sdf.CreatePrimInLayer(layer, path)
     mat.specifier = Sdf.SpecifierDef
     mat.typeName = "Material"
@@ -657,7 +776,7 @@ def _vegetation_material(layer, scope_path: str, path: str) -> None:
     reader.specifier = Sdf.SpecifierDef
     reader.typeName = "Shader"
     Sdf.AttributeSpec(reader, "info:id", V.Token, Sdf.VariabilityUniform).default = "UsdPrimvarReader_float3"
-    Sdf.AttributeSpec(reader, "inputs:varname", V.String).default = "displayColor"
+    Sdf.AttributeSpec(reader, "inputs:varname", V.String).default = primvar
     Sdf.AttributeSpec(reader, "outputs:result", V.Float3)
     surf = Sdf.CreatePrimInLayer(layer, f"{path}/PreviewSurface")
     surf.specifier = Sdf.SpecifierDef

@@ -12,17 +12,23 @@ import numpy as np
 
 
 def _merge(parts):
-    pts, counts, idx, cols = [], [], [], []
+    """One mesh from parts ``(points, counts, indices, colour[, fixed])``: (points, counts,
+    indices, vertex colours, per-face ``fixed`` flags). Fixed parts (bark, flowers) keep their
+    colour on every instance; the others are foliage, which each instance colours its own way."""
+    pts, counts, idx, cols, fixed = [], [], [], [], []
     base = 0
-    for p, c, i, col in parts:
+    for part in parts:
+        p, c, i, col = part[:4]
         p = np.asarray(p, dtype=float)
         pts.append(p)
         counts.append(np.asarray(c))
         idx.append(np.asarray(i) + base)
         col = np.asarray(col, dtype=float)
         cols.append(np.repeat(col[None, :], len(p), axis=0) if col.ndim == 1 else col)
+        fixed.append(np.full(len(c), bool(part[4]) if len(part) > 4 else False))
         base += len(p)
-    return np.concatenate(pts), np.concatenate(counts), np.concatenate(idx), np.concatenate(cols)
+    return (np.concatenate(pts), np.concatenate(counts), np.concatenate(idx), np.concatenate(cols),
+            np.concatenate(fixed))
 
 
 def face_normals(pts: np.ndarray, counts: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -53,7 +59,7 @@ def _prism(radius: float, z0: float, z1: float, sides: int, color, centre=(0.0, 
     idx = np.concatenate([[k, (k + 1) % sides, sides + (k + 1) % sides, sides + k] for k in range(sides)]
                          + [list(range(sides, 2 * sides)), list(range(sides - 1, -1, -1))])
     counts = np.array([4] * sides + [sides, sides])
-    return pts, counts, idx, color
+    return pts, counts, idx, color, True  # bark keeps its colour
 
 
 def _blob(radius: float, height: float, z0: float, color, centre=(0.0, 0.0), rings: int = 5, sides: int = 8,
@@ -107,7 +113,7 @@ def _blades(n: int, radius: float, seed: int, greens, flowers=None):
             c = tip + [0, 0, 0.02]
             d = 0.04
             head = np.array([c + [-d, 0, 0], c + [0, -d, 0], c + [d, 0, 0], c + [0, d, 0]])
-            parts.append((head, [4, 4], [0, 1, 2, 3, 3, 2, 1, 0], flowers))
+            parts.append((head, [4, 4], [0, 1, 2, 3, 3, 2, 1, 0], flowers, True))
     return parts
 
 
@@ -129,7 +135,7 @@ def shrub(variant: int = 0):
              _blob(0.22, 0.70, 0.0, dark, (-0.22, 0.12), wobble=0.35, seed=5 + variant),
              _blob(0.20, 0.60, 0.0, col, (0.18, -0.2), wobble=0.35, seed=7 + variant)]
     if variant == 1:  # buddleia: a few purple flower spikes
-        parts += [_blob(0.04, 0.18, 0.82, (0.55, 0.35, 0.65), (x, y), rings=3, sides=5)
+        parts += [_blob(0.04, 0.18, 0.82, (0.55, 0.35, 0.65), (x, y), rings=3, sides=5) + (True,)
                   for x, y in ((0.1, 0.1), (-0.15, 0.0), (0.05, -0.15))]
     return _merge(parts)
 

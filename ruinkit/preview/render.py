@@ -227,16 +227,7 @@ def thin_instances(mats: np.ndarray, radius: float, eye: np.ndarray, px_per_unit
     green of a leafy wall) stays the same while k times fewer triangles are drawn.
     mats : (n, 4, 4) row-vector world matrices. Returns the matrices to draw.
     """
-    n = len(mats)
-    if n < LOD_MIN_INSTANCES or radius <= 0:
-        return mats
-    scale = np.cbrt(np.abs(np.linalg.det(mats[:, :3, :3])))
-    dist = np.linalg.norm(mats[:, 3, :3] - eye, axis=1)
-    px = 2 * radius * scale * px_per_unit / np.maximum(dist, 1e-9)
-    size = float(np.median(px))
-    if size >= 1.0 or size <= 0:
-        return mats
-    k = int(min(LOD_MAX_THINNING, max(1, np.floor(1.0 / (size * size)))))
+    k = _thinning(mats, radius, eye, px_per_unit)
     if k <= 1:
         return mats
     kept = mats[::k].copy()
@@ -244,25 +235,46 @@ def thin_instances(mats: np.ndarray, radius: float, eye: np.ndarray, px_per_unit
     return kept
 
 
+def _thinning(mats: np.ndarray, radius: float, eye: np.ndarray, px_per_unit: float) -> int:
+    """k of :func:`thin_instances` (1: draw them all)."""
+    if len(mats) < LOD_MIN_INSTANCES or radius <= 0:
+        return 1
+    scale = np.cbrt(np.abs(np.linalg.det(mats[:, :3, :3])))
+    dist = np.linalg.norm(mats[:, 3, :3] - eye, axis=1)
+    px = 2 * radius * scale * px_per_unit / np.maximum(dist, 1e-9)
+    size = float(np.median(px))
+    if size >= 1.0 or size <= 0:
+        return 1
+    return int(min(LOD_MAX_THINNING, max(1, np.floor(1.0 / (size * size)))))
+
+
 def instance_batches(data: SceneData, eye: np.ndarray | None = None, px_per_unit: float | None = None,
                      lod: bool = True) -> list[tuple[str | None, np.ndarray, np.ndarray]]:
-    """(texture, prototype vertices (n, 15), instance matrices (k, 16) float32) per InstanceSet;
-    a matrix row-major as USD writes it is the column-major GL matrix of the same transform.
-    With ``lod``, huge sets of sub-pixel instances are thinned (:func:`thin_instances`)."""
+    """(texture, prototype vertices (n, 15), instances (k, 20) float32) per InstanceSet: each
+    instance's matrix (16; a matrix row-major as USD writes it is the column-major GL matrix of
+    the same transform) and its colour (rgb and a weight: 1 replaces the prototype's colour,
+    0 keeps it). With ``lod``, huge sets of sub-pixel instances are thinned
+    (:func:`thin_instances`)."""
     out = []
     for inst in data.instances:
         if not len(inst.matrices) or not len(inst.piece.triangles):
             continue
         key, arr = piece_vertices(inst.piece)
         mats = inst.matrices
+        colors = np.zeros((len(mats), 4), np.float32)
+        if inst.colors is not None:
+            colors[:, :3] = inst.colors
+            colors[:, 3] = 1.0
         if lod and eye is not None and px_per_unit:
             used = inst.piece.points[np.unique(inst.piece.triangles)]
             radius = float(np.linalg.norm(used, axis=1).max()) if len(used) else 0.0
-            mats = thin_instances(mats, radius, eye, px_per_unit)
-        mats = mats.reshape(-1, 16).astype(np.float32)
-        mats = mats[np.isfinite(mats).all(axis=1)]
-        if len(arr) and len(mats):
-            out.append((key, arr, np.ascontiguousarray(mats)))
+            k = _thinning(mats, radius, eye, px_per_unit)
+            if k > 1:
+                mats, colors = thin_instances(mats, radius, eye, px_per_unit), colors[::k]
+        rows = np.concatenate([mats.reshape(-1, 16), colors], axis=1).astype(np.float32)
+        rows = rows[np.isfinite(rows).all(axis=1)]
+        if len(arr) and len(rows):
+            out.append((key, arr, np.ascontiguousarray(rows)))
     return out
 
 
@@ -312,11 +324,13 @@ _VS_INSTANCED = """
 uniform mat4 mvp;
 uniform mat4 light_mvp;
 in vec3 in_pos; in vec3 in_normal; in vec3 in_color; in vec2 in_uv; in vec4 in_moss; in mat4 in_model;
+in vec4 in_icolor;
 out vec3 v_pos; out vec3 v_normal; out vec3 v_color; out vec2 v_uv; out vec4 v_light; out vec4 v_moss;
 void main() {
     vec4 world = in_model * vec4(in_pos, 1.0);
     gl_Position = mvp * world;
-    v_pos = world.xyz; v_normal = mat3(in_model) * in_normal; v_color = in_color; v_uv = in_uv; v_moss = in_moss;
+    v_pos = world.xyz; v_normal = mat3(in_model) * in_normal; v_uv = in_uv; v_moss = in_moss;
+    v_color = mix(in_color, in_icolor.rgb, in_icolor.a);  // a per-instance displayColor replaces the prototype's
     v_light = light_mvp * world;
 }
 """
@@ -543,10 +557,11 @@ class Renderer:
         for key, arr, mats in instance_batches(data, eye, px_per_unit, self.lod):
             vbo, ibo = ctx.buffer(arr), ctx.buffer(mats)
             buffers += [vbo, ibo]
-            draws.append((self.prog_inst, ctx.vertex_array(self.prog_inst, [(vbo, *fmt), (ibo, "16f/i", "in_model")]),
+            draws.append((self.prog_inst, ctx.vertex_array(self.prog_inst, [(vbo, *fmt),
+                                                                            (ibo, "16f 4f/i", "in_model", "in_icolor")]),
                           key, len(mats)))
             shadow_draws.append((ctx.vertex_array(self.shadow_prog_inst, [(vbo, "3f 48x", "in_pos"),
-                                                                          (ibo, "16f/i", "in_model")]), len(mats)))
+                                                                          (ibo, "16f 16x/i", "in_model")]), len(mats)))
         segs = segments(data)
         if len(segs):
             sbo = ctx.buffer(segs)

@@ -54,6 +54,7 @@ class MeshPiece:
     diffuse: tuple = tuple(DEFAULT_COLOR)
     opacity: float = 1.0
     instanced: bool = False  # expanded from a PointInstancer
+    reads_display: bool = False  # its colour is displayColor read by its material (an instancer's per-instance displayColor replaces it)
     corner_moss: np.ndarray | None = None  # (t, 3) float32 moss coverage per corner, to mix in
     moss_color: np.ndarray = field(default_factory=lambda: DEFAULT_MOSS_COLOR.copy())
 
@@ -98,11 +99,15 @@ class InstanceSet:
     piece : the prototype's triangles in the prototype root's space
     matrices : (k, 4, 4) float64 row-vector world matrices (instance xform @ instancer world);
         instances with a zero scale (not grown yet) and masked ones are left out
+    colors : (k, 3) float32 or None: each instance's colour, where the instancer has a
+        per-instance ``primvars:displayColor`` (vertex or varying interpolation, one value per
+        instance) and the piece's material reads displayColor: it replaces the prototype's
     """
 
     path: str
     piece: MeshPiece
     matrices: np.ndarray
+    colors: np.ndarray | None = None
 
     def expand(self) -> MeshPiece:
         """All instances as one world-space MeshPiece (for exporters and tests)."""
@@ -116,6 +121,9 @@ class InstanceSet:
             return None if a is None else np.broadcast_to(a, (k,) + a.shape).reshape((-1,) + a.shape[1:])
 
         colors, uvs, moss = rep(piece.corner_colors), rep(piece.corner_uvs), rep(piece.corner_moss)
+        if self.colors is not None:
+            colors = np.repeat(np.asarray(self.colors, np.float32), len(piece.triangles), axis=0)
+            colors = np.broadcast_to(colors[:, None, :], (len(colors), 3, 3))
         return MeshPiece(self.path, pts.reshape(-1, 3), tris, colors, uvs, piece.texture, piece.material,
                          piece.diffuse, piece.opacity, instanced=True, corner_moss=moss, moss_color=piece.moss_color)
 
@@ -246,6 +254,7 @@ class _Material:
     st_name: str = "st"
     opacity: float = 1.0
     uses_display: bool = False  # diffuseColor reads the displayColor primvar
+    primvar: str | None = None  # the primvar a UsdPrimvarReader feeds diffuseColor from (other than displayColor)
     tex_scale: tuple = (1.0, 1.0, 1.0)
     texture_baked: bool = False  # the texture file is time-sampled (moss baked in)
     moss_color: tuple | None = None  # the material's inputs:mossColor (moss materials)
@@ -294,6 +303,7 @@ def _read_material(material: UsdShade.Material | None, time=Usd.TimeCode.Default
     texture = None
     st_name = "st"
     uses_display = False
+    primvar = None
     scale = (1.0, 1.0, 1.0)
     baked = varying = False
     opacity = _input_value(shader, "opacity", time)
@@ -318,7 +328,9 @@ def _read_material(material: UsdShade.Material | None, time=Usd.TimeCode.Default
                 if sc is not None:
                     scale = tuple(float(x) for x in list(sc)[:3])
             elif shader_id and shader_id.startswith("UsdPrimvarReader"):
-                uses_display = str(_input_value(src, "varname") or "") == "displayColor"
+                varname = str(_input_value(src, "varname") or "")
+                uses_display = varname == "displayColor"
+                primvar = varname if varname and not uses_display else None
                 fallback = _input_value(src, "fallback", time)
                 if fallback is not None:
                     diffuse = tuple(float(x) for x in list(fallback)[:3])
@@ -328,7 +340,7 @@ def _read_material(material: UsdShade.Material | None, time=Usd.TimeCode.Default
                 diffuse = tuple(float(x) for x in value)
             varying = inp.GetAttr().ValueMightBeTimeVarying()
     return _Material(path, diffuse, texture, st_name, float(opacity) if opacity is not None else 1.0,
-                     uses_display, scale, baked, moss_color, varying or year_varies, moss_year)
+                     uses_display, primvar, scale, baked, moss_color, varying or year_varies, moss_year)
 
 
 def _st_name(tex: UsdShade.Shader) -> str | None:
@@ -481,18 +493,24 @@ class SceneReader:
         return colors, moss, st.display_varies or st.moss_varies
 
     def _uvs(self, prim: Usd.Prim, st: _StaticMesh, name: str, n_points: int, time) -> np.ndarray | None:
-        if name in st.uv_static:
-            return st.uv_static[name]
+        return self._corner_primvar(prim, st, name, 2, n_points, time)
+
+    def _corner_primvar(self, prim: Usd.Prim, st: _StaticMesh, name: str, width: int, n_points: int,
+                        time) -> np.ndarray | None:
+        """A primvar's values per triangle corner, (t, 3, width), kept while the mesh is static."""
+        key = (name, width)
+        if key in st.uv_static:
+            return st.uv_static[key]
         pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
-        uv = None
+        out = None
         if pv and pv.HasAuthoredValue():
             values = _flattened(pv, time)
-            if values is not None and len(values):
-                uv = _corner_values(np.asarray(values, np.float32).reshape(-1, 2), pv.GetInterpolation(),
-                                    st.face_indices, st.corner, st.tri_face, n_points, st.n_faces)
+            if values is not None and len(values) and np.size(values) % width == 0:
+                out = _corner_values(np.asarray(values, np.float32).reshape(-1, width), pv.GetInterpolation(),
+                                     st.face_indices, st.corner, st.tri_face, n_points, st.n_faces)
         if not st.varying:
-            st.uv_static[name] = uv
-        return uv
+            st.uv_static[key] = out
+        return out
 
     def _mesh_pieces(self, prim: Usd.Prim, world: np.ndarray, time) -> list[MeshPiece]:
         """World-space pieces of one mesh: one per bound material (GeomSubsets split it).
@@ -537,6 +555,9 @@ class SceneReader:
             elif display is not None and (display_varies or mat.uses_display or mat.path is None):
                 base = display if mask is None else display[mask]
                 blend = not display_varies
+            elif mat.primvar and (pv := self._corner_primvar(prim, st, mat.primvar, 3, n_points, time)) is not None:
+                base = pv if mask is None else pv[mask]  # another colour primvar the material reads
+                blend = True
             else:
                 base = np.broadcast_to(np.asarray(mat.diffuse, np.float32), (len(t), 3, 3))
                 blend = True
@@ -552,7 +573,8 @@ class SceneReader:
                                     (prim_moss if prim_moss is not None else DEFAULT_MOSS_COLOR), np.float32)
             name = path if len(st.groups) == 1 else f"{path}:{(mat.path or 'default').rsplit('/', 1)[-1]}"
             pieces.append(MeshPiece(name, points, t, np.asarray(base, np.float32), uv, texture, mat.path,
-                                    mat.diffuse, mat.opacity, corner_moss=corner_moss, moss_color=moss_color))
+                                    mat.diffuse, mat.opacity, corner_moss=corner_moss, moss_color=moss_color,
+                                    reads_display=bool(mat.uses_display and not texture)))
         if not varies and not st.varying and st.color_static is None:
             st.color_static = (display, moss)
         return pieces
@@ -622,6 +644,7 @@ class SceneReader:
         mask = inst.ComputeMaskAtTime(time)
         keep = np.asarray(mask, bool) if mask else np.ones(len(indices), bool)
         keep &= np.abs(np.linalg.det(mats[:, :3, :3])) > 1e-15  # leaves not grown yet
+        colors = _instance_colors(inst, len(indices), time)
         sets = []
         for p, proto_path in enumerate(proto_paths):
             sel = keep & (indices == p)
@@ -630,7 +653,8 @@ class SceneReader:
                 continue
             m = mats[sel] @ world  # (k, 4, 4) row-vector convention
             for piece in self._prototype_pieces(proto, time):
-                sets.append(InstanceSet(f"{prim.GetPath()}[{proto_path.name}/{Path(piece.path).name}]", piece, m))
+                sets.append(InstanceSet(f"{prim.GetPath()}[{proto_path.name}/{Path(piece.path).name}]", piece, m,
+                                        colors[sel] if colors is not None and piece.reads_display else None))
         return sets
 
     # lights ----------------------------------------------------------------------------------
@@ -725,6 +749,19 @@ class SceneReader:
         for m in meshes:
             data.meshes.extend(batched[m] if isinstance(m, int) else m)
         return data
+
+
+def _instance_colors(inst: UsdGeom.PointInstancer, n: int, time) -> np.ndarray | None:
+    """(n, 3) float32 per-instance displayColor of a PointInstancer (vertex or varying
+    interpolation, one value per instance), or None."""
+    pv = UsdGeom.PrimvarsAPI(inst.GetPrim()).GetPrimvar("displayColor")
+    if not pv or not pv.HasAuthoredValue() or pv.GetInterpolation() not in (UsdGeom.Tokens.vertex,
+                                                                           UsdGeom.Tokens.varying):
+        return None
+    values = _flattened(pv, time)
+    if values is None or len(values) != n:
+        return None
+    return np.asarray(values, np.float32).reshape(n, 3)
 
 
 def _kind_of(prim: Usd.Prim) -> tuple[bool, str | None]:
