@@ -29,7 +29,7 @@ def ruin_figures(ruin: Path) -> None:
     import json
 
     import numpy as np
-    from ruinkit_trees.measure import plants_at, rubble_cover, surface_under
+    from ruinkit_trees.measure import heap_cover, plants_at, rubble_cover, surface_under
 
     stage = Usd.Stage.Open(str(ruin))
     end = stage.GetEndTimeCode()
@@ -54,6 +54,11 @@ def ruin_figures(ruin: Path) -> None:
           "(goal: 0; faces of a mixed ground mesh are checked in tests/test_town_e2e.py)")
     area, cover = rubble_cover(stage, end, end)
     print(f"  rubble seen from the sky: {area:.0f} m2, {100 * cover:.0f} % under a plant (goal: at least 50 %)")
+    h_area, h_cover = heap_cover(stage, end)
+    if h_area > 0:
+        print(f"  collapse's rubble heaps: {h_area:.0f} m2, {100 * h_cover:.0f} % under a plant (goal: at least 50 %)")
+    else:
+        print("  collapse's rubble heaps: none in this ruin")
 
 
 def main() -> None:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ruinkit
-from pxr import Gf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 from ruinkit.errors import RuinkitError
 from ruinkit_trees import TreesProcessor
 from ruinkit_trees.growth import plant_height, tree_scale
@@ -386,6 +386,73 @@ def test_per_instance_colour_and_plants_of_a_building_live_under_it(tmp_path):
             assert len(s.colors) == len(s.matrices)
         if s.piece.material and s.piece.material.endswith("_Fixed"):
             assert s.colors is None
+
+
+HEAPS = [((3.0, -8.0, 0.0), ((10.0, 1.2), (20.0, 1.8))),  # (centre, [(year it grew, radius)])
+         ((0.0, 0.0, 0.0), ((15.0, 2.0),))]  # in the roofless courtyard
+
+
+def add_heaps(scene: Path) -> None:
+    """Rubble heaps as the collapse processor writes them (docs/collapse.md, "Rubble heaps"):
+    /World/House/RuinRubble/Heaps, a mound and five stones per heap, time-sampled radii."""
+    stage = Usd.Stage.Open(str(scene))
+    tl_code = 240.0 / 50.0  # time codes per year (50 years in 10 s at 24 fps)
+    heaps = UsdGeom.PointInstancer.Define(stage, "/World/House/RuinRubble/Heaps")
+    mound = _mesh(stage, "/World/House/RuinRubble/Heaps/Prototypes/Mound_Brick",
+                  [(1, 0, 0), (0, 1, 0), (-1, 0, 0), (0, -1, 0), (0, 0, 0.45)], [3, 3, 3, 3],
+                  [0, 1, 4, 1, 2, 4, 2, 3, 4, 3, 0, 4])
+    stone = _box(stage, "/World/House/RuinRubble/Heaps/Prototypes/Stone_Brick", (-1, -1, -1), (1, 1, 1))
+    heaps.CreatePrototypesRel().SetTargets([mound.GetPath(), stone.GetPath()])
+    n = len(HEAPS)
+    pos = []
+    for (c, _) in HEAPS:
+        pos += [c] + [(c[0] + 0.5 * k, c[1], c[2]) for k in range(1, 6)]
+    heaps.CreatePositionsAttr().Set(Vt.Vec3fArray([Gf.Vec3f(*p) for p in pos]))
+    heaps.CreateProtoIndicesAttr().Set(Vt.IntArray(([0] + [1] * 5) * n))
+    heaps.GetPrim().CreateAttribute("ruin:rubble:heapCount", Sdf.ValueTypeNames.Int).Set(n)
+    radius = heaps.GetPrim().CreateAttribute("ruin:rubble:radius", Sdf.ValueTypeNames.FloatArray)
+    years = sorted({y for _, steps in HEAPS for y, _ in steps})
+    radius.Set(Vt.FloatArray([0.0] * n), 0.0)
+    for y in years:
+        before = [max([r for yy, r in steps if yy < y], default=0.0) for _, steps in HEAPS]
+        now = [max([r for yy, r in steps if yy <= y], default=0.0) for _, steps in HEAPS]
+        radius.Set(Vt.FloatArray(before), y * tl_code - 0.001)
+        radius.Set(Vt.FloatArray(now), y * tl_code)
+    stage.GetRootLayer().Save()
+
+
+def test_vegetation_takes_over_the_rubble_heaps(tmp_path):
+    """Collapse's heaps (when it writes them) are rubble: at least half their area is under a
+    plant by year 50; plants stand on the mound (never buried under it), only once the heap
+    has grown over the spot and settled, and belong to the building."""
+    from ruinkit_trees.measure import heap_cover
+
+    scene = write_garden(tmp_path / "s" / "g.usda", fractured=True)
+    out0 = tmp_path / "o0" / "g.ruin.usda"
+    run_trees(scene, out0)
+    assert heap_cover(Usd.Stage.Open(str(out0)), 240.0) == (0.0, 0.0)  # no heaps: nothing to measure
+    add_heaps(scene)
+    out = tmp_path / "o" / "g.ruin.usda"
+    run_trees(scene, out)
+    stage = Usd.Stage.Open(str(out))
+    area, cover = heap_cover(stage, 240.0)
+    assert area == pytest.approx(np.pi * (1.8 ** 2 + 2.0 ** 2), rel=0.03)
+    assert cover >= 0.5, cover
+    assert heap_cover(stage, 240.0)[1] > heap_cover(stage, 120.0)[1]  # it greens over the years
+    plants = plants_at(stage, 240.0)
+    for (c, steps) in HEAPS:
+        r_end = steps[-1][1]
+        d = np.linalg.norm(plants.points[:, :2] - np.array(c[:2]), axis=1)
+        on = d < r_end * 0.98
+        assert on.sum() >= 5
+        assert (plants.substrate[on] == "rubble").all()
+        mound = 0.45 * r_end * (1 - (d[on] / r_end) ** 2)
+        np.testing.assert_allclose(plants.points[on, 2], mound, atol=1e-3)  # on the mound, not under it
+        first = steps[0][0]
+        assert (plants.birth[on] >= first + 2.0).all()
+    heap_plants = [p for p in stage.GetPrimAtPath("/World/House/RuinVegetation").GetChildren()
+                   if p.IsA(UsdGeom.PointInstancer)]
+    assert heap_plants
 
 
 def test_same_seed_same_bytes(tmp_path):

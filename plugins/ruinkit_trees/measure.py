@@ -212,3 +212,21 @@ def surface_under(stage: Usd.Stage, points: np.ndarray, time, reach_m: float = 0
     hit, _, tri = obs.first_hit(np.asarray(points) + up * (0.05 / mpu), -up, (reach_m + 0.05) / mpu, 0.0)
     return ([paths[owner[t]] if h else None for h, t in zip(hit, tri)],
             np.where(hit, face[np.maximum(tri, 0)], -1))
+
+
+def heap_cover(stage: Usd.Stage, time, step_m: float = 0.1) -> tuple[float, float]:
+    """(area m², covered fraction) of collapse's rubble heaps (``<Building>/RuinRubble/Heaps``,
+    their final footprints, union seen from the sky) under the footprint of a plant grown at
+    ``time``; (0, 0) when the ruin has no heaps."""
+    from ruinkit.scene import discover
+    from ruinkit.timeline import Timeline
+    from ruinkit_trees import heaps as H
+
+    up = np.eye(3)[2 if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else 1]
+    mpu = UsdGeom.GetStageMetersPerUnit(stage) or 1.0
+    heaps = H.read(stage, [b.path for b in discover(stage).buildings], Timeline.from_stage(stage), up)
+    if heaps is None:
+        return 0.0, 0.0
+    plants = plants_at(stage, time)
+    grown = plants.height > 0
+    return H.cover(heaps, plants.points[grown], plants.radius[grown] / mpu, up, mpu, step_m)

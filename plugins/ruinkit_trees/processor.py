@@ -15,6 +15,7 @@ from ruinkit.errors import RuinkitError
 from ruinkit.scene import name_tokens, part_role
 from ruinkit.params import nearest_authored
 from ruinkit_trees import growth as G
+from ruinkit_trees import heaps as H
 from ruinkit_trees import sites as S
 from ruinkit_trees.prototypes import BUILDERS, face_normals
 
@@ -327,6 +328,8 @@ def _plan_vegetation(ctx, years: np.ndarray):
     edge_tree = cKDTree(surf["edges"]) if len(surf["edges"]) else None
     crack_tree = cKDTree(surf["crack_points"]) if len(surf["crack_points"]) else None
     end = float(tl.years)
+    # collapse's rubble heaps (instancers, not meshes: the drops do not see them)
+    heaps = H.read(ctx.stage, [b.path for b in ctx.scene.buildings], tl, up)
     out = []
     for layer in ("meadow", "shrub", "tree"):
         dens = G.LAYER_DENSITY[layer]
@@ -336,6 +339,13 @@ def _plan_vegetation(ctx, years: np.ndarray):
         n = int(min(rng.poisson(top * area_m2), 8 * params["maxInstances"]))
         sites = S.drop_sites(obs, kind, lo, hi, up, n, end, rng, mpu, edge_tree, crack_tree,
                              params["edgeWidth"], CRACK_M, ground_level)
+        if heaps is not None:
+            # on a heap, plants grow on the mound (where it has grown over the spot), not under it
+            sites = sites.take(~H.inside(heaps, sites.points, up))
+            pts, opens, home = H.sites(heaps, top, ctx.rng("vegetation:heaps:" + layer), up, mpu, SETTLE_YEARS)
+            keep = opens < end
+            sites = sites.plus(S.Sites(pts[keep], np.full(int(keep.sum()), S.SUBSTRATES.index("rubble")),
+                                       opens[keep], ((pts[keep] @ up) - ground_level) * mpu, home[keep]))
         if not len(sites.points):
             continue
         sites = sites.take(~_rubble_on_a_roof(no_rubble, kind, sites, up, mpu))
@@ -344,6 +354,8 @@ def _plan_vegetation(ctx, years: np.ndarray):
         # keep each at its substrate's density (times the multipliers), patchy for shrubs
         _, _, tri = obs.first_hit(sites.points + up * (0.01 / mpu), -up, 0.05 / mpu, sites.opens)
         m = np.where(tri >= 0, surf["mult"][np.maximum(tri, 0)], 1.0)
+        if sites.home is not None:  # a heap's sites: rubble
+            m = np.where(sites.home != "", float(params["rubbleDensity"]), m)
         want = np.array([dens[S.SUBSTRATES[i]] for i in sites.substrate]) * m
         if layer == "shrub":
             want *= 2.0 * S.noise(np.stack([sites.points @ a, sites.points @ b], axis=1), 12.0, mpu, rng) ** 2
@@ -384,11 +396,13 @@ def _plan_vegetation(ctx, years: np.ndarray):
         local = {G.SPECIES_INDEX[nm]: j for j, nm in enumerate(names)}
         proto = np.array([local[s_] * G.VARIANTS for s_ in sp], dtype=np.int32) + plants["variant"].astype(np.int32)
         color = _instance_colors(proto, proto_names, layer, ctx.rng("vegetation:colour:" + layer))
-        # a plant in a building's rubble or rooms belongs to that building (written under it)
+        # a plant in a building's rubble, heaps or rooms belongs to that building (written under it)
         _, _, under = obs.first_hit(sites.points + up * (0.01 / mpu), -up, 0.05 / mpu, sites.opens)
         inside = np.isin(sites.substrate, (S.SUBSTRATES.index("rubble"), S.SUBSTRATES.index("floor")))
         owner = np.where((under >= 0) & inside, surf["owner"][np.maximum(under, 0)], -1)
         home = np.array([surf["buildings"][o] if o >= 0 else "" for o in owner], dtype=object)
+        if sites.home is not None:
+            home = np.where(sites.home != "", sites.home, home)
         out.append({"name": {"meadow": "Meadow", "shrub": "Shrubs", "tree": "Trees"}[layer],
                     "points": sites.points, "proto": proto, "protos": proto_names,
                     "quat": plants["quat"], "height": h / mpu, "width": w / mpu,

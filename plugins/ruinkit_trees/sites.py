@@ -104,9 +104,18 @@ class Sites:
     substrate: np.ndarray
     opens: np.ndarray
     height: np.ndarray
+    home: np.ndarray | None = None  # (n,) the building a site belongs to ("" unknown); None: all unknown
 
     def take(self, keep) -> "Sites":
-        return Sites(self.points[keep], self.substrate[keep], self.opens[keep], self.height[keep])
+        return Sites(self.points[keep], self.substrate[keep], self.opens[keep], self.height[keep],
+                     None if self.home is None else self.home[keep])
+
+    def plus(self, other: "Sites") -> "Sites":
+        def homes(s):
+            return np.full(len(s.points), "", dtype=object) if s.home is None else s.home
+        return Sites(np.concatenate([self.points, other.points]), np.concatenate([self.substrate, other.substrate]),
+                     np.concatenate([self.opens, other.opens]), np.concatenate([self.height, other.height]),
+                     np.concatenate([homes(self), homes(other)]))
 
 
 def horizontal_frame(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
