@@ -13,13 +13,14 @@ import pytest
 
 import ruinkit
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
-from ruinkit import params as P
+from ruinkit import params as P, standing
 from ruinkit.errors import ParameterError, RuinkitError
 from ruinkit.processor import Context
 from ruinkit.progress import Progress
 from ruinkit.scene import discover
 from ruinkit.timeline import Timeline
 from ruinkit_ivy import IvyProcessor, grow_stage
+from ruinkit_ivy.geometry import Geometry
 from ruinkit_ivy.growth import CLING_SIZES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -384,7 +385,7 @@ def test_living_ivy_keeps_growing_after_part_of_its_wall_falls(tall_run):
     # stems cut off by the fall die back where they are: thin, dry-brown, still there at year 50
     end = tl.timecode(tl.years)
     dead_kept, dry_leaves = 0, 0
-    for plant in stage.GetPrimAtPath("/World/Ivy").GetChildren():
+    for plant in stage.GetPrimAtPath("/World/House/RuinIvy").GetChildren():
         stems = UsdGeom.BasisCurves(plant.GetChild("Stems"))
         die = np.asarray(UsdGeom.PrimvarsAPI(stems).GetPrimvar("ruin:ivy:diebackYear").Get())
         w = np.asarray(stems.GetWidthsAttr().Get(end))
@@ -407,8 +408,15 @@ def test_living_ivy_keeps_growing_after_part_of_its_wall_falls(tall_run):
 
 def test_output_contract(wall_run, assert_valid_usd):
     res, stage = wall_run
-    ivy = stage.GetPrimAtPath("/World/Ivy")
+    # the ivy of a building lives under it, with its materials (encapsulation): nothing of
+    # it at the site level, and no relationship of it leaves the building
+    assert not stage.GetPrimAtPath("/World/Ivy")
+    ivy = stage.GetPrimAtPath("/World/House/RuinIvy")
     assert ivy and ivy.IsA(UsdGeom.Xform)
+    for prim in Usd.PrimRange(ivy):
+        for rel in prim.GetRelationships():
+            for target in rel.GetTargets():
+                assert str(target).startswith("/World/House/"), (prim.GetPath(), target)
     plants = ivy.GetChildren()
     assert len(plants) == 2
     for plant in plants:
@@ -429,7 +437,7 @@ def test_output_contract(wall_run, assert_valid_usd):
         for t in times:
             assert len(stems.GetPointsAttr().Get(t)) == n
         assert stems.GetPrim().GetRelationship("material:binding").GetTargets() == \
-            [Sdf.Path("/World/RuinMaterials/IvyStem")]
+            [Sdf.Path("/World/House/RuinMaterials/IvyStem")]
         leaves = UsdGeom.PointInstancer(plant.GetChild("Leaves"))
         ids = leaves.GetProtoIndicesAttr().Get()
         assert len(ids) > 0
@@ -450,7 +458,7 @@ def test_output_contract(wall_run, assert_valid_usd):
         die = UsdGeom.PrimvarsAPI(stems).GetPrimvar("ruin:ivy:diebackYear")
         assert die.GetInterpolation() == UsdGeom.Tokens.vertex and len(die.Get()) == n
     for name in ("IvyStem", "IvyLeaf"):
-        assert stage.GetPrimAtPath(f"/World/RuinMaterials/{name}").IsA(UsdShade_Material())
+        assert stage.GetPrimAtPath(f"/World/House/RuinMaterials/{name}").IsA(UsdShade_Material())
     # in-memory layers are "unresolvable" to this validator; everything else must pass
     assert_valid_usd(stage, allow=("usdUtilsValidators:MissingReferenceValidator",))
 
@@ -615,7 +623,7 @@ def test_town_end_to_end(tmp_path):
     ruinkit.apply(REPO / "samples" / "town" / "town.usda", out, processors={"ivy": IvyProcessor},
                   settings={"ivy": {"rootsPerBuilding": 2}})
     stage = Usd.Stage.Open(str(out))
-    plants = stage.GetPrimAtPath("/Town/Ivy").GetChildren()
+    plants = [p for prim in stage.Traverse() if prim.GetName() == "RuinIvy" for p in prim.GetChildren()]
     assert len(plants) >= 10
     heights, lengths = [], []
     for t in (0.0, 48.0, 120.0, 240.0):
@@ -643,22 +651,19 @@ def test_leaf_orientation_quaternions_match_scipy():
 
 
 def test_point_instancer_prototypes_are_not_obstacles():
-    from ruinkit_ivy.scene_io import collect_geometry
-
     stage = wall_scene()
     inst = UsdGeom.PointInstancer.Define(stage, "/World/Grass")
     _box(stage, "/World/Grass/Prototypes/Blade", (0, -1, 0), (6, -0.5, 3))
     inst.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Grass/Prototypes/Blade")])
-    geo = collect_geometry(stage)
+    geo = Geometry.from_standing(standing.read(stage))
     assert "/World/Grass/Prototypes/Blade" not in geo.supports
     assert "/World/House/Wall" in geo.supports
 
 
 def test_standing_index_matches_a_bvh_of_what_stands():
     from ruinkit_ivy.geometry import EmbreeIndex, StandingIndex
-    from ruinkit_ivy.scene_io import collect_geometry
 
-    geo = collect_geometry(fragment_scene())
+    geo = Geometry.from_standing(standing.read(fragment_scene()))
     index = StandingIndex(geo)
     rng = np.random.default_rng(0)
     origins = rng.uniform([-1, -2, 0], [7, 2, 3.5], (4000, 3))

@@ -28,15 +28,42 @@ class Plants:
     birth: np.ndarray
 
 
-def plants_at(stage: Usd.Stage, time, root: str | None = None) -> Plants:
-    """Every instance of every instancer under ``<defaultPrim>/RuinVegetation`` at ``time``."""
+def holders(stage: Usd.Stage, root: str | None = None) -> list[Usd.Prim]:
+    """The ``RuinVegetation`` prims of a ruin: the site's (``/<defaultPrim>/RuinVegetation``)
+    first, then each building's (``<Building>/RuinVegetation``), by path."""
     root = root or str(stage.GetDefaultPrim().GetPath())
+    out = []
+    it = iter(Usd.PrimRange(stage.GetPrimAtPath(root)))
+    for prim in it:
+        if prim.IsA(UsdGeom.PointInstancer) or prim.IsA(UsdGeom.Gprim):
+            it.PruneChildren()
+        elif prim.GetName() == "RuinVegetation":
+            out.append(prim)
+            it.PruneChildren()
+    site = f"{root}/RuinVegetation"
+    return sorted(out, key=lambda p: (str(p.GetPath()) != site, str(p.GetPath())))
+
+
+def _meshes(root: Usd.Prim):
+    """Mesh prims under ``root`` (instance proxies included), not the prototypes of a
+    PointInstancer (plants, leaves)."""
+    it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
+    for prim in it:
+        if prim.IsA(UsdGeom.PointInstancer):
+            it.PruneChildren()
+        elif prim.IsA(UsdGeom.Mesh):
+            it.PruneChildren()
+            yield prim
+
+
+def plants_at(stage: Usd.Stage, time, root: str | None = None) -> Plants:
+    """Every instance of every instancer under the ruin's ``RuinVegetation`` prims (the site's
+    and the buildings') at ``time``."""
     up_i = 2 if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else 1
     mpu = UsdGeom.GetStageMetersPerUnit(stage) or 1.0
-    holder = stage.GetPrimAtPath(f"{root}/RuinVegetation")
     parts = []
     tc = Usd.TimeCode(time)
-    for prim in (holder.GetChildren() if holder else []):
+    for prim in (c for h in holders(stage, root) for c in h.GetChildren()):
         if not prim.IsA(UsdGeom.PointInstancer):
             continue
         pi = UsdGeom.PointInstancer(prim)
@@ -116,10 +143,7 @@ def rubble_cover(stage: Usd.Stage, year_time, end, step_m: float = 0.25, heaps=N
     heap_paths = {str(p.GetPath()) for p in heaps}
     tris, is_heap = [], []
     root = stage.GetDefaultPrim()
-    skip = str(root.GetPath()) + "/RuinVegetation"
-    for prim in Usd.PrimRange(root, Usd.TraverseInstanceProxies()):
-        if str(prim.GetPath()).startswith(skip) or not prim.IsA(UsdGeom.Mesh):
-            continue
+    for prim in _meshes(root):
         if UsdGeom.Imageable(prim).ComputeVisibility(Usd.TimeCode(end)) == UsdGeom.Tokens.invisible:
             continue
         t = _world_tris(prim, end)
@@ -168,11 +192,8 @@ def surface_under(stage: Usd.Stage, points: np.ndarray, time, reach_m: float = 0
     up = np.eye(3)[2 if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else 1]
     mpu = UsdGeom.GetStageMetersPerUnit(stage) or 1.0
     root = stage.GetDefaultPrim()
-    skip = str(root.GetPath()) + "/RuinVegetation"
     tris, owner, face, paths = [], [], [], []
-    for prim in Usd.PrimRange(root, Usd.TraverseInstanceProxies()):
-        if str(prim.GetPath()).startswith(skip) or not prim.IsA(UsdGeom.Mesh):
-            continue
+    for prim in _meshes(root):
         if UsdGeom.Imageable(prim).ComputeVisibility(Usd.TimeCode(time)) == UsdGeom.Tokens.invisible:
             continue
         mesh = UsdGeom.Mesh(prim)
@@ -191,3 +212,21 @@ def surface_under(stage: Usd.Stage, points: np.ndarray, time, reach_m: float = 0
     hit, _, tri = obs.first_hit(np.asarray(points) + up * (0.05 / mpu), -up, (reach_m + 0.05) / mpu, 0.0)
     return ([paths[owner[t]] if h else None for h, t in zip(hit, tri)],
             np.where(hit, face[np.maximum(tri, 0)], -1))
+
+
+def heap_cover(stage: Usd.Stage, time, step_m: float = 0.1) -> tuple[float, float]:
+    """(area m², covered fraction) of collapse's rubble heaps (``<Building>/RuinRubble/Heaps``,
+    their final footprints, union seen from the sky) under the footprint of a plant grown at
+    ``time``; (0, 0) when the ruin has no heaps."""
+    from ruinkit.scene import discover
+    from ruinkit.timeline import Timeline
+    from ruinkit_trees import heaps as H
+
+    up = np.eye(3)[2 if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z else 1]
+    mpu = UsdGeom.GetStageMetersPerUnit(stage) or 1.0
+    heaps = H.read(stage, [b.path for b in discover(stage).buildings], Timeline.from_stage(stage), up)
+    if heaps is None:
+        return 0.0, 0.0
+    plants = plants_at(stage, time)
+    grown = plants.height > 0
+    return H.cover(heaps, plants.points[grown], plants.radius[grown] / mpu, up, mpu, step_m)

@@ -9,12 +9,13 @@ from dataclasses import dataclass
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
-from ruinkit import Param, Processor, tokens
-from ruinkit.arrays import transform_points, world_matrix
+from ruinkit import Param, Processor, standing, tokens
+from ruinkit.arrays import world_matrix
 from ruinkit.errors import RuinkitError
 from ruinkit.scene import name_tokens, part_role
 from ruinkit.params import nearest_authored
 from ruinkit_trees import growth as G
+from ruinkit_trees import heaps as H
 from ruinkit_trees import sites as S
 from ruinkit_trees.prototypes import BUILDERS, face_normals
 
@@ -25,6 +26,8 @@ MAX_ATTR = "ruin:growth:maxScale"
 SPECIES_ATTR = "ruin:growth:species"
 SETTLE_YEARS = 2.0  # a fallen fragment is taken as lying still this long after it breaks
 MOVED_M = 0.2  # a broken fragment whose rest pose is this far (metres) from where it stood is rubble
+FIXED_COLOR = "ruin:vegetation:fixedColor"  # prototype primvar: bark and flowers, the same on every instance
+FIXED_SUFFIX = "_Fixed"  # the material for them: <vegetation material>_Fixed
 CRACK_M = 0.06  # plants on a hard surface within this of a crack line
 #: words of a material, GeomSubset or prim name that make ground hard: (asphalt-like, paving-like)
 HARD_WORDS = (("asphalt", "road", "street", "tarmac", "parking", "highway", "lane"),
@@ -77,13 +80,13 @@ class TreesProcessor(Processor):
         trees = _plan_trees(ctx, years) if ctx.params["growTrees"] else []
         veg, crack_lines = _plan_vegetation(ctx, years) if ctx.params["vegetation"] else ([], [])
         root = _root_path(ctx.stage) if veg or crack_lines else None
-        # instancer positions are in the root prim's space (read now: no Usd calls in the block)
-        to_root = np.linalg.inv(world_matrix(ctx.stage.GetPrimAtPath(root), Usd.TimeCode(0.0))) if root else None
+        # instancer positions are in their home prim's space (read now: no Usd calls in the block)
+        to_home = _homes(ctx.stage, root, veg) if root else {}
         with Sdf.ChangeBlock():
             for plan in trees:
                 _write_tree(ctx.layer, plan, codes)
             if root:
-                _write_vegetation(ctx.layer, root, to_root, ctx.scene.up_index, ctx.scene.meters_per_unit or 1.0,
+                _write_vegetation(ctx.layer, root, to_home, ctx.scene.up_index, ctx.scene.meters_per_unit or 1.0,
                                   veg, crack_lines, years, codes)
 
 
@@ -157,69 +160,6 @@ def _write_tree(layer, plan: _TreePlan, codes) -> None:
 
 # ----------------------------------------------------------------------------- vegetation
 
-def _fan(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fan triangles (t, 3) of every face and the face each comes from (t,)."""
-    counts = np.asarray(counts, dtype=np.int64)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else np.zeros(0, np.int64)
-    ntri = np.maximum(counts - 2, 0)
-    if not ntri.sum():
-        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
-    face = np.repeat(np.arange(len(counts)), ntri)
-    k = np.arange(int(ntri.sum())) - np.repeat(np.cumsum(ntri) - ntri, ntri)
-    s = starts[face]
-    return np.asarray(indices, dtype=np.int64)[np.stack([s, s + k + 1, s + k + 2], axis=1)], face
-
-
-@dataclass
-class _MeshData:
-    local: np.ndarray  # (v, 3) in the mesh's own space
-    counts: np.ndarray
-    indices: np.ndarray
-    tris: np.ndarray  # world (t, 3, 3), outward for right-handed meshes
-    face: np.ndarray  # (t,) face of each triangle
-    points: np.ndarray | None = None  # world (v, 3)
-    tri_idx: np.ndarray | None = None
-    left: bool = False
-
-
-def _read_mesh(prim: Usd.Prim, time: Usd.TimeCode, cache: UsdGeom.XformCache) -> _MeshData | None:
-    mesh = UsdGeom.Mesh(prim)
-    pts = np.asarray(mesh.GetPointsAttr().Get(time) or [], dtype=np.float64).reshape(-1, 3)
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], dtype=np.int64)
-    idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], dtype=np.int64)
-    if counts.sum() != len(idx) or (len(idx) and (idx.min() < 0 or idx.max() >= len(pts))) or (counts < 0).any():
-        raise RuinkitError(f"{prim.GetPath()}: faceVertexCounts/faceVertexIndices do not match its points")
-    tri_idx, face = _fan(counts, idx)
-    if not len(tri_idx):
-        return None
-    m = np.array(cache.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4)
-    left = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
-    data = _MeshData(pts, counts, idx, np.zeros((0, 3, 3)), face)
-    data.tri_idx, data.left = tri_idx, left
-    return _placed(data, m)
-
-
-def _placed(data: _MeshData, m: np.ndarray) -> _MeshData:
-    """The mesh's local points placed by the matrix ``m`` (row vectors): world points and
-    triangles, wound outwards for right-handed meshes."""
-    world = transform_points(data.local, m)
-    tris = world[data.tri_idx]
-    if data.left != (np.linalg.det(m[:3, :3]) < 0):
-        tris = tris[:, ::-1]
-    out = _MeshData(data.local, data.counts, data.indices, tris, data.face)
-    out.tri_idx, out.left, out.points = data.tri_idx, data.left, world
-    return out
-
-
-def _break_year(prim: Usd.Prim) -> float:
-    attr = prim.GetAttribute(tokens.FRAGMENT_BREAK_YEAR)
-    if attr and attr.HasAuthoredValue():
-        v = attr.Get()
-        if v is not None and np.isfinite(v) and v >= 0:
-            return float(v)
-    return np.inf
-
-
 def _hard_class(names) -> int:
     """0 asphalt-like, 1 paving-like, -1 soft, from the words of the names given."""
     words = set()
@@ -248,124 +188,115 @@ def _ground_face_classes(prim: Usd.Prim, n_faces: int) -> np.ndarray:
     return out
 
 
-def _meshes(root: Usd.Prim, skip: tuple[str, ...]) -> list[Usd.Prim]:
-    """Visible, active Mesh prims under ``root`` (instance proxies included), not under a
-    PointInstancer or a path of ``skip``."""
-    out = []
-    it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
-    for p in it:
-        path = str(p.GetPath())
-        if any(path == s or path.startswith(s + "/") for s in skip):
-            it.PruneChildren()
-            continue
-        img = UsdGeom.Imageable(p)
-        if img and (img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy)
-                    or img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.PointInstancer) or p.IsA(UsdShade.Material):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.Mesh):
-            out.append(p)
-            it.PruneChildren()  # its children are GeomSubsets (gprims do not nest)
-    return out
-
-
 def _scene_surfaces(ctx):
     """Every triangle that plants may stand on or must keep clear of, with the years it is
-    there and what it is; the hard ground's edges and cracks. Read with Usd, outside any
-    change block."""
+    there and what it is; the hard ground's edges and cracks. The geometry comes from the
+    core's reader of what stands (:mod:`ruinkit.standing`, read once per run); names, roles
+    and materials of the ground with Usd, outside any change block."""
     stage, tl = ctx.stage, ctx.timeline
     up = np.eye(3)[ctx.scene.up_index]
     mpu = ctx.scene.meters_per_unit or 1.0
-    t0, t_end = Usd.TimeCode(0.0), Usd.TimeCode(tl.end)
-    c0, c_end = UsdGeom.XformCache(t0), UsdGeom.XformCache(t_end)
-    tris, since, until, kind, mult, site = [], [], [], [], [], []
+    st = standing.of(ctx)
     a, b = S.horizontal_frame(up)
     edge_pts, crack_lines = [], []
-    root = _root_path(stage)
-    skip = (f"{root}/RuinVegetation", f"{root}/Ivy")
-    building_paths = [bd.path for bd in ctx.scene.buildings]
-    ground_paths = list(ctx.scene.ground)
-    for path in ground_paths:
+    # pieces in the order ground, buildings, the rest; per piece what it is
+    n = len(st)
+    taken = np.zeros(n, bool)
+    order: list[np.ndarray] = []
+    kind_p = np.full(n, S.OTHER, np.int64)
+    mult_p = np.ones(n)
+    tri_kind: dict[int, np.ndarray] = {}  # ground piece -> per-triangle kind
+    for path in ctx.scene.ground:
         prim = stage.GetPrimAtPath(path)
         if not prim or not prim.IsActive():
             continue
-        for mesh in _meshes(prim, skip):
-            data = _read_mesh(mesh, t0, c0)
-            if data is None:
-                continue
-            cls = _ground_face_classes(mesh, len(data.counts))
-            tri_cls = cls[data.face]
-            tris.append(data.tris)
-            since.append(np.zeros(len(data.tris)))
-            until.append(np.full(len(data.tris), np.inf))
-            kind.append(np.where(tri_cls >= 0, S.HARD, S.SOIL))
-            mult.append(np.full(len(data.tris), float(ctx.param_for(mesh, "density"))))
-            site.append(np.ones(len(data.tris), dtype=bool))
+        sel = st.under(path)
+        sel = sel[~taken[sel]]
+        taken[sel] = True
+        order.append(sel)
+        for i in sel:
+            mesh = stage.GetPrimAtPath(st.paths[i])
+            counts, indices = st.piece_faces(i)
+            cls = _ground_face_classes(mesh, len(counts))
+            rows = st.tri_rows([i])
+            tri_cls = cls[st.tri_face[rows]]
+            tri_kind[int(i)] = np.where(tri_cls >= 0, S.HARD, S.SOIL)
+            mult_p[i] = float(ctx.param_for(mesh, "density"))
             if (cls >= 0).any():
-                segs = S.hard_edges(cls, data.counts, data.indices, data.points)
+                world = st.world_points("rest", [i])
+                segs = S.hard_edges(cls, counts, indices, world)
                 edge_pts.append(S.sample_segments(segs, 0.1 / mpu, a, b))
-                hard = data.tris[tri_cls >= 0]
-                lines = S.cracks(hard, up, ctx.params["crackDensity"], mpu, ctx.rng("cracks:" + str(mesh.GetPath())))
-                crack_lines += lines
-    for path in building_paths:
-        broot = stage.GetPrimAtPath(path)
+                hard = st.triangles("rest", [i])[tri_cls >= 0]
+                crack_lines += S.cracks(hard, up, ctx.params["crackDensity"], mpu, ctx.rng("cracks:" + st.paths[i]))
+    site_p = np.zeros(n, bool)
+    site_p[taken] = True
+    bldg_p = np.zeros(n, bool)
+    roles = {p.path: p.role for bd in ctx.scene.buildings for p in bd.parts}
+    for bd in ctx.scene.buildings:
+        broot = stage.GetPrimAtPath(bd.path)
         if not broot or not broot.IsActive():
             continue
-        roles = {}
-        for bd in ctx.scene.buildings:
-            if bd.path == path:
-                roles = {p.path: p.role for p in bd.parts}
-        for prim in _meshes(broot, skip):
-            src = prim.GetRelationship(tokens.FRAGMENT_SOURCE)
-            targets = src.GetTargets() if src else []
-            src_path = str(targets[0]) if targets else str(prim.GetPath())
-            role = roles.get(src_path)
+        sel = st.of_building(bd.path)
+        sel = sel[~taken[sel]]
+        taken[sel] = True
+        order.append(sel)
+        site_p[sel] = True
+        bldg_p[sel] = True
+        for i in sel:
+            src = st.sources[i]
+            role = roles.get(src)
             if role is None:  # a fragment: its source part's role (the source is inactive now)
-                source = stage.GetPrimAtPath(src_path)
-                role = roles[src_path] = part_role(source if source else prim, path)
-            k = S.ROOF if role == "roof" else S.FLOOR if role in ("floor", "stairs") else S.OTHER
-            by = _break_year(prim)
-            d0 = _read_mesh(prim, t0, c0)
-            if d0 is None:
-                continue
-            tris.append(d0.tris)
-            since.append(np.zeros(len(d0.tris)))
-            until.append(np.full(len(d0.tris), by))
-            kind.append(np.full(len(d0.tris), k))
-            mult.append(np.ones(len(d0.tris)))
-            site.append(np.ones(len(d0.tris), dtype=bool))
-            if np.isfinite(by):  # at rest: the same points, placed where collapse leaves them
-                d1 = _placed(d0, np.array(c_end.GetLocalToWorldTransform(prim), dtype=np.float64).reshape(4, 4))
-                if np.abs(d1.tris - d0.tris).max() * mpu > MOVED_M:
-                    tris.append(d1.tris)
-                    since.append(np.full(len(d1.tris), min(by + SETTLE_YEARS, tl.years)))
-                    until.append(np.full(len(d1.tris), np.inf))
-                    kind.append(np.full(len(d1.tris), S.RUBBLE))
-                    mult.append(np.full(len(d1.tris), float(ctx.params["rubbleDensity"])))
-                    site.append(np.zeros(len(d1.tris), dtype=bool))
-    # everything else that stands: props, the scene's trees, anything not yet listed
-    taken = tuple(ground_paths + building_paths) + skip
-    for prim in _meshes(stage.GetPseudoRoot(), taken):
-        d0 = _read_mesh(prim, t0, c0)
-        if d0 is None:
-            continue
-        tris.append(d0.tris)
-        since.append(np.zeros(len(d0.tris)))
-        until.append(np.full(len(d0.tris), np.inf))
-        kind.append(np.full(len(d0.tris), S.OTHER))
-        mult.append(np.ones(len(d0.tris)))
-        site.append(np.zeros(len(d0.tris), dtype=bool))
-    if not tris:
+                source = stage.GetPrimAtPath(src)
+                role = roles[src] = part_role(source if source else stage.GetPrimAtPath(st.paths[i]), bd.path)
+            kind_p[i] = S.ROOF if role == "roof" else S.FLOOR if role in ("floor", "stairs") else S.OTHER
+    order.append(np.nonzero(~taken)[0])  # everything else that stands: props, the scene's trees
+    pieces = np.concatenate(order)
+    if not len(pieces) or not len(st.tri_rows(pieces)):
         return None
+    # rubble: a fragment of a building that collapse leaves elsewhere than where it stood
+    rubble = np.zeros(n, bool)
+    cand = np.nonzero(bldg_p & np.isfinite(st.break_year))[0]
+    if len(cand):
+        rubble[cand] = st.moved(MOVED_M / mpu)[cand]
+    until_p = np.where(bldg_p, st.break_year, np.inf)
+    rest_tris = st.triangles("rest", pieces)
+    n_tri = np.diff(st.tri_start)[pieces]
+    rest_start = np.concatenate([[0], np.cumsum(n_tri)])
+    rub = pieces[rubble[pieces]]
+    end_tris = st.triangles("end", rub)
+    end_start = dict(zip(rub.tolist(), np.concatenate([[0], np.cumsum(np.diff(st.tri_start)[rub])])[:-1].tolist()))
+    # the old interleaved order: each piece's triangles, followed by its rubble pose
+    take = []
+    since, until, kind, mult, site, owner = [], [], [], [], [], []
+    owner_p = np.where(bldg_p, st.building, -1)  # the building a piece belongs to (its rubble too)
+    end_off = len(rest_tris)
+    for j, i in enumerate(pieces.tolist()):
+        k = int(n_tri[j])
+        if not k:
+            continue
+        take.append(np.arange(rest_start[j], rest_start[j] + k))
+        since.append(np.zeros(k))
+        until.append(np.full(k, until_p[i]))
+        kind.append(tri_kind[i] if i in tri_kind else np.full(k, kind_p[i]))
+        mult.append(np.full(k, mult_p[i]))
+        site.append(np.full(k, bool(site_p[i])))
+        owner.append(np.full(k, owner_p[i]))
+        if rubble[i]:
+            take.append(end_off + end_start[i] + np.arange(k))
+            since.append(np.full(k, min(st.break_year[i] + SETTLE_YEARS, tl.years)))
+            until.append(np.full(k, np.inf))
+            kind.append(np.full(k, S.RUBBLE))
+            mult.append(np.full(k, float(ctx.params["rubbleDensity"])))
+            site.append(np.zeros(k, dtype=bool))
+            owner.append(np.full(k, owner_p[i]))
     cat = np.concatenate
+    tris = cat([rest_tris, end_tris])[cat(take)]
     edges = cat(edge_pts) if edge_pts else np.zeros((0, 2))
     crack2 = cat([S.sample_segments(np.stack([l[:-1], l[1:]], axis=1), 0.03 / mpu, a, b) for l in crack_lines]) \
         if crack_lines else np.zeros((0, 2))
-    return dict(tris=cat(tris), since=cat(since), until=cat(until), kind=cat(kind).astype(np.int64),
-                mult=cat(mult), site=cat(site), edges=edges, crack_points=crack2, cracks=crack_lines)
+    return dict(tris=tris, since=cat(since), until=cat(until), kind=cat(kind).astype(np.int64),
+                mult=cat(mult), site=cat(site), owner=cat(owner).astype(np.int64), buildings=st.buildings,
+                edges=edges, crack_points=crack2, cracks=crack_lines)
 
 
 def _plan_vegetation(ctx, years: np.ndarray):
@@ -397,6 +328,8 @@ def _plan_vegetation(ctx, years: np.ndarray):
     edge_tree = cKDTree(surf["edges"]) if len(surf["edges"]) else None
     crack_tree = cKDTree(surf["crack_points"]) if len(surf["crack_points"]) else None
     end = float(tl.years)
+    # collapse's rubble heaps (instancers, not meshes: the drops do not see them)
+    heaps = H.read(ctx.stage, [b.path for b in ctx.scene.buildings], tl, up)
     out = []
     for layer in ("meadow", "shrub", "tree"):
         dens = G.LAYER_DENSITY[layer]
@@ -406,6 +339,13 @@ def _plan_vegetation(ctx, years: np.ndarray):
         n = int(min(rng.poisson(top * area_m2), 8 * params["maxInstances"]))
         sites = S.drop_sites(obs, kind, lo, hi, up, n, end, rng, mpu, edge_tree, crack_tree,
                              params["edgeWidth"], CRACK_M, ground_level)
+        if heaps is not None:
+            # on a heap, plants grow on the mound (where it has grown over the spot), not under it
+            sites = sites.take(~H.inside(heaps, sites.points, up))
+            pts, opens, home = H.sites(heaps, top, ctx.rng("vegetation:heaps:" + layer), up, mpu, SETTLE_YEARS)
+            keep = opens < end
+            sites = sites.plus(S.Sites(pts[keep], np.full(int(keep.sum()), S.SUBSTRATES.index("rubble")),
+                                       opens[keep], ((pts[keep] @ up) - ground_level) * mpu, home[keep]))
         if not len(sites.points):
             continue
         sites = sites.take(~_rubble_on_a_roof(no_rubble, kind, sites, up, mpu))
@@ -414,6 +354,8 @@ def _plan_vegetation(ctx, years: np.ndarray):
         # keep each at its substrate's density (times the multipliers), patchy for shrubs
         _, _, tri = obs.first_hit(sites.points + up * (0.01 / mpu), -up, 0.05 / mpu, sites.opens)
         m = np.where(tri >= 0, surf["mult"][np.maximum(tri, 0)], 1.0)
+        if sites.home is not None:  # a heap's sites: rubble
+            m = np.where(sites.home != "", float(params["rubbleDensity"]), m)
         want = np.array([dens[S.SUBSTRATES[i]] for i in sites.substrate]) * m
         if layer == "shrub":
             want *= 2.0 * S.noise(np.stack([sites.points @ a, sites.points @ b], axis=1), 12.0, mpu, rng) ** 2
@@ -453,11 +395,52 @@ def _plan_vegetation(ctx, years: np.ndarray):
         proto_names = [f"{nm}_{v}" for nm in names for v in range(G.VARIANTS)]
         local = {G.SPECIES_INDEX[nm]: j for j, nm in enumerate(names)}
         proto = np.array([local[s_] * G.VARIANTS for s_ in sp], dtype=np.int32) + plants["variant"].astype(np.int32)
+        color = _instance_colors(proto, proto_names, layer, ctx.rng("vegetation:colour:" + layer))
+        # a plant in a building's rubble, heaps or rooms belongs to that building (written under it)
+        _, _, under = obs.first_hit(sites.points + up * (0.01 / mpu), -up, 0.05 / mpu, sites.opens)
+        inside = np.isin(sites.substrate, (S.SUBSTRATES.index("rubble"), S.SUBSTRATES.index("floor")))
+        owner = np.where((under >= 0) & inside, surf["owner"][np.maximum(under, 0)], -1)
+        home = np.array([surf["buildings"][o] if o >= 0 else "" for o in owner], dtype=object)
+        if sites.home is not None:
+            home = np.where(sites.home != "", sites.home, home)
         out.append({"name": {"meadow": "Meadow", "shrub": "Shrubs", "tree": "Trees"}[layer],
                     "points": sites.points, "proto": proto, "protos": proto_names,
                     "quat": plants["quat"], "height": h / mpu, "width": w / mpu,
-                    "birth": plants["birth"], "substrate": sites.substrate})
+                    "birth": plants["birth"], "substrate": sites.substrate, "color": color, "home": home})
     return out, surf["cracks"]
+
+
+#: (colour its foliage drifts towards, most of the way) for a positive / negative draw, per layer:
+#: straw-yellow or blue-green; meadow dries out more than a tree's crown
+_DRIFT = {"meadow": (((0.62, 0.56, 0.24), 0.45), ((0.16, 0.38, 0.22), 0.25)),
+          "shrub": (((0.44, 0.44, 0.16), 0.30), ((0.12, 0.30, 0.20), 0.25)),
+          "tree": (((0.56, 0.56, 0.22), 0.30), ((0.18, 0.36, 0.30), 0.25))}
+
+
+def _instance_colors(proto: np.ndarray, proto_names: list, layer: str, rng) -> np.ndarray:
+    """(n, 3) foliage colour of each instance: its prototype's foliage colour, drifted towards
+    straw-yellow or blue-green and made lighter or darker at random (no two crowns alike)."""
+    base = np.array([_foliage_color(name) for name in proto_names])[proto]
+    n = len(proto)
+    s = rng.uniform(-1.0, 1.0, n)
+    bright = rng.uniform(0.8, 1.15, n)
+    (warm, w_amt), (cool, c_amt) = _DRIFT[layer]
+    t = np.where(s > 0, s * w_amt, -s * c_amt)[:, None]
+    target = np.where((s > 0)[:, None], np.asarray(warm), np.asarray(cool))
+    return np.clip(((1.0 - t) * base + t * target) * bright[:, None], 0.0, 1.0).astype(np.float32)
+
+
+_FOLIAGE: dict = {}
+
+
+def _foliage_color(name: str) -> np.ndarray:
+    """Mean vertex colour of a prototype's foliage faces (its bark and flowers left out)."""
+    if name not in _FOLIAGE:
+        pts, counts, idx, cols, fixed = BUILDERS[name]()
+        corner_fixed = np.repeat(fixed, counts)
+        verts = np.unique(idx[~corner_fixed]) if (~corner_fixed).any() else np.unique(idx)
+        _FOLIAGE[name] = cols[verts].mean(axis=0)
+    return _FOLIAGE[name]
 
 
 def _rubble_on_a_roof(no_rubble: S.Obstacles, kind: np.ndarray, sites: S.Sites, up, mpu) -> np.ndarray:
@@ -596,22 +579,65 @@ def _quath(q_wxyz: np.ndarray, up_i: int) -> Vt.QuathArray:
     return Vt.QuathArray([Gf.Quath(float(w), Gf.Vec3h(float(x), float(y), float(z))) for w, x, y, z in q])
 
 
-def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, groups: list[dict],
+def _homes(stage: Usd.Stage, root: str, groups: list[dict]) -> dict:
+    """home prim path -> (4, 4) world -> home space, for the site (``root``) and every building
+    that holds plants; plants of a building that is an instance (it cannot hold prims of ours)
+    move to the site (their ``home`` set to "")."""
+    cache = UsdGeom.XformCache(Usd.TimeCode(0.0))
+    out = {root: np.linalg.inv(np.array(cache.GetLocalToWorldTransform(stage.GetPrimAtPath(root))).reshape(4, 4))}
+    for g in groups:
+        for home in sorted(set(g["home"].tolist()) - {""}):
+            prim = stage.GetPrimAtPath(home)
+            if not prim or prim.IsInstance() or prim.IsInstanceProxy():
+                g["home"] = np.where(g["home"] == home, "", g["home"])
+            elif home not in out:
+                out[home] = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(prim)).reshape(4, 4))
+    return out
+
+
+#: per-instance entries of a vegetation group (axis 0), and the (years, n) ones (axis 1)
+_PER_INSTANCE = ("points", "proto", "quat", "birth", "substrate", "color", "home")
+_PER_YEAR = ("height", "width")
+
+
+def _write_vegetation(layer, root: str, to_home: dict, up_i: int, mpu: float, groups: list[dict],
                       cracks: list, years, codes) -> None:
-    """Sdf only (called inside the change block). inv : (4, 4) world -> root prim space."""
+    """Sdf only (called inside the change block). Plants of a building's rubble and rooms
+    under ``<Building>/RuinVegetation`` (with their own prototypes and a copy of the
+    materials under ``<Building>/RuinMaterials``), the others under
+    ``/<defaultPrim>/RuinVegetation``. to_home : home -> (4, 4) world -> home space."""
+    homes = [root] + sorted(h for h in to_home if h != root)
+    for home in homes:
+        subs = []
+        for g in groups:
+            sel = g["home"] == ("" if home == root else home)
+            if sel.any():
+                sub = dict(g)
+                sub.update({k: g[k][sel] for k in _PER_INSTANCE})
+                sub.update({k: g[k][:, sel] for k in _PER_YEAR})
+                subs.append(sub)
+        if subs or (home == root and cracks):
+            _write_home(layer, home, to_home[home], up_i, subs, codes)
+    if cracks:
+        _write_cracks(layer, f"{root}/RuinVegetation/Cracks", cracks, to_home[root], mpu, years, codes)
+
+
+def _write_home(layer, home: str, inv: np.ndarray, up_i: int, groups: list[dict], codes) -> None:
+    """One RuinVegetation holder (cancelling ``inv``'s home transform), its materials and
+    instancers."""
     V = Sdf.ValueTypeNames
-    holder = Sdf.CreatePrimInLayer(layer, f"{root}/RuinVegetation")
+    holder = Sdf.CreatePrimInLayer(layer, f"{home}/RuinVegetation")
     holder.specifier = Sdf.SpecifierDef
     holder.typeName = "Xform"
-    if not np.allclose(inv, np.eye(4)):  # cancel the root's transform: plants stand in world space
+    if not np.allclose(inv, np.eye(4)):  # cancel the home's transform: plants stand in world space
         op = Sdf.AttributeSpec(holder, "xformOp:transform", V.Matrix4d)
         op.default = Gf.Matrix4d(inv.tolist())
         Sdf.AttributeSpec(holder, "xformOpOrder", V.TokenArray, Sdf.VariabilityUniform).default = \
             Vt.TokenArray(["xformOp:transform"])
-    mat_path = f"{root}/RuinMaterials/Trees_Vegetation"
-    _vegetation_material(layer, f"{root}/RuinMaterials", mat_path)
+    mat_path = f"{home}/RuinMaterials/Trees_Vegetation"
+    _vegetation_material(layer, f"{home}/RuinMaterials", mat_path)
     for g in groups:
-        path = f"{root}/RuinVegetation/{g['name']}"
+        path = f"{home}/RuinVegetation/{g['name']}"
         spec = Sdf.CreatePrimInLayer(layer, path)
         spec.specifier = Sdf.SpecifierDef
         spec.typeName = "PointInstancer"
@@ -622,7 +648,7 @@ def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, 
         scope.typeName = "Scope"
         rel = Sdf.RelationshipSpec(spec, "prototypes", False)
         rel.targetPathList.explicitItems = [Sdf.Path(p) for p in protos]
-        local = g["points"]  # world space (the holder cancels the root's transform)
+        local = g["points"]  # world space (the holder cancels the home's transform)
         Sdf.AttributeSpec(spec, "positions", V.Point3fArray).default = Vt.Vec3fArray.FromNumpy(
             np.ascontiguousarray(local, dtype=np.float32))
         Sdf.AttributeSpec(spec, "protoIndices", V.IntArray).default = Vt.IntArray.FromNumpy(g["proto"])
@@ -639,12 +665,16 @@ def _write_vegetation(layer, root: str, inv: np.ndarray, up_i: int, mpu: float, 
         lo, hi = local.min(axis=0) - big, local.max(axis=0) + big
         Sdf.AttributeSpec(spec, "extent", V.Float3Array).default = Vt.Vec3fArray.FromNumpy(
             np.array([lo, hi], dtype=np.float32))
+        # one colour per instance (vertex interpolation on a PointInstancer): the foliage of
+        # each plant; the prototypes' foliage material reads displayColor, their bark and
+        # flowers another primvar, so they keep their colour
+        dc = Sdf.AttributeSpec(spec, "primvars:displayColor", V.Color3fArray)
+        dc.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(g["color"], dtype=np.float32))
+        dc.SetInfo("interpolation", UsdGeom.Tokens.vertex)
         Sdf.AttributeSpec(spec, "ruin:vegetation:birthYear", V.FloatArray).default = Vt.FloatArray.FromNumpy(
             np.ascontiguousarray(g["birth"], dtype=np.float32))
         Sdf.AttributeSpec(spec, "ruin:vegetation:substrate", V.TokenArray).default = Vt.TokenArray(
             [S.SUBSTRATES[i] for i in g["substrate"]])
-    if cracks:
-        _write_cracks(layer, f"{root}/RuinVegetation/Cracks", cracks, inv, mpu, years, codes)
 
 
 def _row(h, w, i, up_i):
@@ -691,7 +721,10 @@ def _write_cracks(layer, path, lines, inv, mpu, years, codes) -> None:
 
 
 def _prototype(layer, path: str, builder, up_i: int, mat_path: str) -> str:
-    pts, counts, idx, cols = builder()
+    """A prototype mesh bound to the foliage material (``displayColor``: the instancer's
+    per-instance colour where a host applies it, else the prototype's own); its bark and
+    flowers in a ``Fixed`` GeomSubset bound to the material that reads ``FIXED_COLOR``."""
+    pts, counts, idx, cols, fixed = builder()
     normals = face_normals(pts, counts, idx)
     if up_i == 1:  # built Z up: turn to Y up (x, y, z) -> (x, z, -y)
         pts = np.stack([pts[:, 0], pts[:, 2], -pts[:, 1]], axis=1)
@@ -718,14 +751,38 @@ def _prototype(layer, path: str, builder, up_i: int, mat_path: str) -> str:
     dc = Sdf.AttributeSpec(spec, "primvars:displayColor", V.Color3fArray)
     dc.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(cols, dtype=np.float32))
     dc.SetInfo("interpolation", UsdGeom.Tokens.vertex)
+    fc = Sdf.AttributeSpec(spec, "primvars:" + FIXED_COLOR, V.Color3fArray)
+    fc.default = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(cols, dtype=np.float32))
+    fc.SetInfo("interpolation", UsdGeom.Tokens.vertex)
     rel = Sdf.RelationshipSpec(spec, "material:binding", False)
     rel.targetPathList.explicitItems = [Sdf.Path(mat_path)]
+    if fixed.any():
+        sub = Sdf.CreatePrimInLayer(layer, f"{path}/Fixed")
+        sub.specifier = Sdf.SpecifierDef
+        sub.typeName = "GeomSubset"
+        sub.SetInfo("apiSchemas", Sdf.TokenListOp.Create(prependedItems=["MaterialBindingAPI"]))
+        Sdf.AttributeSpec(sub, "elementType", V.Token, Sdf.VariabilityUniform).default = UsdGeom.Tokens.face
+        Sdf.AttributeSpec(sub, "familyName", V.Token, Sdf.VariabilityUniform).default = UsdShade.Tokens.materialBind
+        Sdf.AttributeSpec(sub, "indices", V.IntArray).default = Vt.IntArray.FromNumpy(
+            np.nonzero(fixed)[0].astype(np.int32))
+        srel = Sdf.RelationshipSpec(sub, "material:binding", False)
+        srel.targetPathList.explicitItems = [Sdf.Path(mat_path + FIXED_SUFFIX)]
+        Sdf.AttributeSpec(spec, "subsetFamily:materialBind:familyType", V.Token,
+                          Sdf.VariabilityUniform).default = UsdGeom.Tokens.nonOverlapping
     return path
 def _vegetation_material(layer, scope_path: str, path: str) -> None:
-    V = Sdf.ValueTypeNames
+    """The foliage material (reads ``displayColor``) and its ``Fixed`` twin (reads
+    ``FIXED_COLOR``) for bark and flowers."""
     scope = Sdf.CreatePrimInLayer(layer, scope_path)
     scope.specifier = Sdf.SpecifierDef
     scope.typeName = "Scope"
+    _color_material(layer, path, "displayColor")
+    _color_material(layer, path + FIXED_SUFFIX, FIXED_COLOR)
+
+
+def _color_material(layer, path: str, primvar: str) -> None:
+    """A UsdPreviewSurface material whose diffuse colour is the primvar ``primvar``."""
+    V = Sdf.ValueTypeNames
     mat = Sdf.CreatePrimInLayer(layer, path)
     mat.specifier = Sdf.SpecifierDef
     mat.typeName = "Material"
@@ -733,7 +790,7 @@ def _vegetation_material(layer, scope_path: str, path: str) -> None:
     reader.specifier = Sdf.SpecifierDef
     reader.typeName = "Shader"
     Sdf.AttributeSpec(reader, "info:id", V.Token, Sdf.VariabilityUniform).default = "UsdPrimvarReader_float3"
-    Sdf.AttributeSpec(reader, "inputs:varname", V.String).default = "displayColor"
+    Sdf.AttributeSpec(reader, "inputs:varname", V.String).default = primvar
     Sdf.AttributeSpec(reader, "outputs:result", V.Float3)
     surf = Sdf.CreatePrimInLayer(layer, f"{path}/PreviewSurface")
     surf.specifier = Sdf.SpecifierDef
