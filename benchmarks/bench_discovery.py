@@ -6,7 +6,10 @@ Writes a city of ``--buildings`` houses on a grid, each an Xform named ``Object_
 nine meshes named ``Mesh_<j>`` (four walls, a floor slab, a roof, a door and two windows, no
 names or kinds that say what they are, so geometry decides every building and role), on one
 ground plane; then the same city with every house an instanceable reference to one of five
-house files (the prototype meshes are read once). Prints the best of ``--repeat`` runs of
+house files (the prototype meshes are read once); then the same city as one PointInstancer of
+the five houses, which discovery expands into a prim per house (``discover_split``, as
+``ruinkit apply`` runs it: discover, author the discovery layer, discover again). Prints the
+best of ``--repeat`` runs of
 ``ruinkit.scene.discover`` on the opened stage, wall-clock and CPU time of this process (on a
 shared machine the wall clock counts other people's work; the CPU time does not), beside the
 CPU time of a bare traversal that reads every mesh's points; the one-off import of scipy is
@@ -75,27 +78,41 @@ def _new_layer(path: Path) -> Sdf.Layer:
     return layer
 
 
-def city(folder: Path, n: int, instanced: bool) -> Path:
+def city(folder: Path, n: int, instanced: bool, point_instancer: bool = False) -> Path:
     side = int(np.ceil(np.sqrt(n)))
-    path = folder / ("city_instanced.usda" if instanced else "city.usdc")
+    path = folder / ("city_pi.usda" if point_instancer else "city_instanced.usda" if instanced else "city.usdc")
     layer = _new_layer(path)
     protos = []
-    if instanced:
+    if instanced or point_instancer:
         for k in range(5):
             f = folder / f"house_{k}.usdc"
+            protos.append(f.name)
+            if f.exists():  # written for the city before
+                continue
             hl = _new_layer(f)
             _xform_spec(hl, "/House")
             hl.defaultPrim = "House"
             for j, b in enumerate(house_boxes(h=5.0 + k)):
                 _mesh_spec(hl, f"/House/Mesh_{j}", b)
             hl.Save()
-            protos.append(f.name)
     with Sdf.ChangeBlock():
         _xform_spec(layer, "/City")
         layer.defaultPrim = "City"
         g = 14.0 * side
         _mesh_spec(layer, "/City/Mesh_Ground", _box((-10, -10, -0.2), (g, g, 0.0)))
         boxes = house_boxes()
+        if point_instancer:  # one PointInstancer placing every house: discovery expands each one it ruins
+            pi = Sdf.CreatePrimInLayer(layer, "/City/Houses")
+            pi.specifier, pi.typeName = Sdf.SpecifierDef, "PointInstancer"
+            for k, f in enumerate(protos):
+                _xform_spec(layer, f"/City/Houses/Prototypes/House_{k}").referenceList.Prepend(Sdf.Reference("./" + f))
+            rel = Sdf.RelationshipSpec(pi, "prototypes")
+            rel.targetPathList.explicitItems = [f"/City/Houses/Prototypes/House_{k}" for k in range(len(protos))]
+            a = Sdf.AttributeSpec(pi, "protoIndices", Sdf.ValueTypeNames.IntArray)
+            a.default = Vt.IntArray([i % 5 for i in range(n)])
+            a = Sdf.AttributeSpec(pi, "positions", Sdf.ValueTypeNames.Point3fArray)
+            a.default = Vt.Vec3fArray([Gf.Vec3f(14.0 * (i % side), 14.0 * (i // side), 0.0) for i in range(n)])
+            n = 0
         for i in range(n):
             p = f"/City/Object_{i}"
             spec = _xform_spec(layer, p, (14.0 * (i % side), 14.0 * (i // side), 0.0))
@@ -144,6 +161,22 @@ def main(argv=None) -> int:
                   f"traversal reading the points, {floor:.2f} s CPU), {found} found, roles right {right}/{parts}, "
                   f"ground {info.ground}")
             assert found == args.buildings, found
+        # the same city as one PointInstancer of the five houses: discover, expand every instance
+        # into a prim of its own in the discovery layer, discover again (what `ruinkit apply` does)
+        from ruinkit.discovery.split import discover_split, stage_over
+
+        path = city(Path(tmp), args.buildings, False, point_instancer=True)
+        best = cpu = float("inf")
+        for _ in range(args.repeat):
+            stage = stage_over(path)  # a fresh stage each time: the split changes it
+            t, c = time.perf_counter(), time.process_time()
+            info, split = discover_split(stage)
+            best = min(best, time.perf_counter() - t)
+            cpu = min(cpu, time.process_time() - c)
+        print(f"{args.buildings} buildings, one PointInstancer of 5 prototypes, every instance expanded: discover + "
+              f"split + discover {best:.2f} s wall, {cpu:.2f} s CPU (best of {args.repeat}), "
+              f"{len(info.buildings)} found, {split.buildings} prims defined in the discovery layer")
+        assert len(info.buildings) == args.buildings, len(info.buildings)
     return 0
 
 
