@@ -340,6 +340,18 @@ def test_dry_run_shows_why_each_prim_got_its_role(corpus, capsys):
     assert "ground /Scene/Mesh_999  <- lies like the ground" in out
 
 
+def test_dry_run_says_what_the_discovery_layer_would_change(corpus, capsys):
+    from ruinkit.cli import main
+
+    assert main(["apply", str(corpus["k_point_instancer_zup"].path), "--dry-run",
+                 "--exclude", "/World/Houses_instances/House_A_13"]) == 0
+    cap = capsys.readouterr()
+    assert "discovery: /World/Houses: 3 instance(s) of building prototypes de-instanced" in cap.out
+    assert "1 left instanced" in cap.out and cap.err.count("de-instanced") == 1  # said once
+    assert "building /World/Houses_instances/House_B_12" in cap.out
+    assert "House_A_13" not in cap.out.split("would run:")[0]
+
+
 def test_a_doubtful_scene_warns_with_candidates_and_include_fixes_it(corpus, tmp_path, capsys):
     from ruinkit.cli import main
 
