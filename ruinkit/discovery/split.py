@@ -2,10 +2,11 @@
 can ruin a building on its own, authored in one small layer of ours over the untouched base.
 
 - **A merged block** (one mesh holding several building-like clusters of connected pieces) is
-  deactivated and re-expressed as one Mesh per cluster, each under an Xform of its own (the
-  building), with its points, faces, normals, primvars (UVs, any interpolation, indexed or not),
-  material binding and material GeomSubsets carried over; what belongs to no building (a kerb,
-  a lamp) goes to a ``Rest`` prim. ``<mesh>`` becomes ``<mesh>_split/Building_<k>/Geom``.
+  deactivated and re-expressed as one Xform per cluster (the building) holding one Mesh per
+  material subset of the merged mesh (named after it, bound to its material; faces in none
+  form ``Geom``), with points, faces, normals, primvars (UVs and the rest, any interpolation,
+  indexed or not) and the other GeomSubsets carried over; what belongs to no building (a
+  kerb, a lamp) goes to ``Rest``. ``<mesh>`` becomes ``<mesh>_split/Building_<k>/<subset>``.
 - **A PointInstancer of buildings**: a ruin of one instance must not change all its copies.
   Each instance to be ruined (``--include``/``--exclude`` honoured) is masked with
   ``inactiveIds`` and defined as a real prim, ``<instancer>_instances/<prototype>_<id>``, that
@@ -21,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdUtils, Vt
 
 LAYER_NAME = "discovery"
 
@@ -61,18 +62,19 @@ def discover_split(stage: Usd.Stage, include=(), exclude=(), layer: Sdf.Layer | 
     info = discover(stage, include=include, exclude=exclude)
     if not info.splits:
         return info, None
-    result = author(stage, info.splits, include, exclude, layer)
-    if result is None:
-        return info, None
     root = stage.GetRootLayer()
     if not root.anonymous:
         raise ValueError("discover_split needs a stage whose root layer is an anonymous layer of ours")
+    result = author(stage, info.splits, include, exclude, layer)
+    if result is None:
+        return info, None
     root.subLayerPaths.insert(0, result.layer.identifier)
-    done = {s.note for s in info.splits}
     again = discover(stage, include=include, exclude=exclude)
-    again.notes = result.notes + [n for n in again.notes if n not in done and n not in
-                                  {s.note for s in again.splits if s.path in {d.path for d in info.splits}}]
-    again.splits = []
+    # what the first pass announced is now done (an instancer keeps its prototypes and asks again)
+    done = {s.path for s in info.splits}
+    announced = {s.note for s in again.splits if s.path in done}
+    again.notes = result.notes + [n for n in again.notes if n not in announced]
+    again.splits = [s for s in again.splits if s.path not in done]
     return again, result
 
 
@@ -107,7 +109,14 @@ def author(stage: Usd.Stage, splits: list[Split], include=(), exclude=(),
             if not prim or prim.IsInstanceProxy():
                 continue  # inside a scene-graph instance: discovery keeps it whole, with its warning
             if s.kind == "merged":
-                n, root = _split_mesh(layer, stage, prim, s)
+                own = Sdf.Layer.CreateAnonymous()  # all of one split or nothing of it
+                try:
+                    n, root = _split_mesh(own, stage, prim, s)
+                except Exception as exc:  # values USD reads but we cannot use: leave it whole, say so
+                    notes.append(f"{s.path}: a merged block that could not be split ({type(exc).__name__}: {exc}); "
+                                 f"ruined as one building")
+                    continue
+                UsdUtils.StitchLayers(layer, own)
                 if n:
                     count += n
                     notes.append(f"{s.path}: one mesh holding {n} buildings (a merged block), split into "
@@ -120,7 +129,7 @@ def author(stage: Usd.Stage, splits: list[Split], include=(), exclude=(),
                     notes.append(f"{s.path}: {made} instance(s) of building prototypes de-instanced to be ruined, "
                                  f"as prims under {where} referencing their prototype (masked in the instancer by "
                                  f"inactiveIds, in the {LAYER_NAME} layer; mute it to undo); {kept} left instanced")
-    if not count:
+    if not notes:
         return None
     return SplitResult(layer, notes, count)
 
