@@ -14,8 +14,9 @@ layer, where it was, at the strength it had:
 * a new prim (one neither the base nor a weaker processor layer has) moves with its type;
 * a field of a prim (``active``, ``kind``, ``apiSchemas``...) moves unless the base or a
   weaker layer's local part authors that field on that prim (fracture's ``instanceable =
-  false`` stays; its ``active = false`` on a broken part moves, so an unloaded building looks
-  intact);
+  false`` stays; its ``active = false`` on a broken part moves, so an unloaded building
+  composes as the intact asset — though USD's traversal, and so a viewer, skips unloaded
+  prims altogether);
 * a property moves unless the base or a weaker layer's local part has it (moss's override of
   an authored material input stays); an ``xformOpOrder`` that stays keeps its prim's
   ``xformOp:*`` attributes with it (an op order naming an unloaded attribute is an error);

@@ -101,12 +101,17 @@ def test_what_moves_and_what_stays(small_town, tmp_path):
     assert not shard.GetPrimAtPath("/World/House_1")
 
 
-def test_unloaded_the_ruin_shows_the_buildings_intact_and_loads_one_block(small_town, tmp_path):
+def test_unloaded_buildings_hold_nothing_of_the_ruin_and_one_block_loads(small_town, tmp_path):
+    """Unloaded, a building composes as the base made it (the ruin's opinions are all in the
+    payload, but for what must stay strong); USD's default traversal, and so a viewer, skips
+    an unloaded prim and its descendants altogether (documented in scale.md)."""
     out = tmp_path / "out" / "town.ruin.usda"
     result = _ruin(small_town, out, "block")
     stage = Usd.Stage.Open(str(out), load=Usd.Stage.LoadNone)
+    house = stage.GetPrimAtPath("/World/House_0")
+    assert not house.IsLoaded() and not house.GetChildren()  # the default predicate: not drawn
     assert not stage.GetPrimAtPath("/World/House_0/Debris").IsDefined()
-    assert stage.GetPrimAtPath("/World/House_0/Door").IsActive()  # intact
+    assert stage.GetPrimAtPath("/World/House_0/Door").IsActive()  # composed intact
     assert stage.GetPrimAtPath("/World/RuinVegetation").IsDefined()  # site level: no payload
     blk = result.blocks.of("/World/House_0")
     stage.LoadAndUnload(list(blk.buildings), [])
