@@ -214,6 +214,7 @@ def test_batched_pieces_equal_the_prim_by_prim_path(ruin, tmp_path):
                 assert (got.texture, got.material, got.diffuse, got.opacity) == \
                     (want.texture, want.material, want.diffuse, want.opacity), got.path
                 assert np.array_equal(got.moss_color, want.moss_color), got.path
+                assert np.shape(got.moss_color) == (3,), (got.path, got.moss_color)  # a colour, whatever its material
         if path == ruin:  # the mossy fragment shows its time-sampled displayColor (greener later)
             def green(time):
                 (piece,) = [m for m in reader.read(time).meshes

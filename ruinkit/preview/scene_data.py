@@ -254,12 +254,12 @@ class _Material:
     st_name: str = "st"
     opacity: float = 1.0
     uses_display: bool = False  # diffuseColor reads the displayColor primvar
-    primvar: str | None = None  # the primvar a UsdPrimvarReader feeds diffuseColor from (other than displayColor)
     tex_scale: tuple = (1.0, 1.0, 1.0)
     texture_baked: bool = False  # the texture file is time-sampled (moss baked in)
     moss_color: tuple | None = None  # the material's inputs:mossColor (moss materials)
     varying: bool = False
     moss_year: float | None = None  # the material's inputs:mossYear at the time read (moss materials)
+    primvar: str | None = None  # the primvar a UsdPrimvarReader feeds diffuseColor from (other than displayColor)
 
 
 def _input_value(shader: UsdShade.Shader, name: str, time=Usd.TimeCode.Default()):
@@ -295,7 +295,7 @@ def _read_material(material: UsdShade.Material | None, time=Usd.TimeCode.Default
         # it per corner (its baked textures are for viewers that cannot read the mask)
         base = _read_material(UsdShade.Material(base_prim), time)
         return _Material(path, base.diffuse, base.texture, base.st_name, base.opacity, base.uses_display,
-                         base.tex_scale, False, moss_color, True, moss_year)
+                         base.tex_scale, False, moss_color, True, moss_year, base.primvar)
     shader, _, _ = material.ComputeSurfaceSource()
     if not shader or shader.GetShaderId() != "UsdPreviewSurface":
         return _Material(path, moss_color=moss_color, varying=year_varies, moss_year=moss_year)
@@ -340,7 +340,7 @@ def _read_material(material: UsdShade.Material | None, time=Usd.TimeCode.Default
                 diffuse = tuple(float(x) for x in value)
             varying = inp.GetAttr().ValueMightBeTimeVarying()
     return _Material(path, diffuse, texture, st_name, float(opacity) if opacity is not None else 1.0,
-                     uses_display, primvar, scale, baked, moss_color, varying or year_varies, moss_year)
+                     uses_display, scale, baked, moss_color, varying or year_varies, moss_year, primvar)
 
 
 def _st_name(tex: UsdShade.Shader) -> str | None:
