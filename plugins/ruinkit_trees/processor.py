@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
-from ruinkit import Param, Processor, standing, tokens
+from ruinkit import Param, Processor, standing
 from ruinkit.arrays import world_matrix
 from ruinkit.errors import RuinkitError
 from ruinkit.scene import name_tokens, part_role
