@@ -449,7 +449,7 @@ def test_vegetation_takes_over_the_rubble_heaps(tmp_path):
         mound = 0.45 * r_end * (1 - (d[on] / r_end) ** 2)
         np.testing.assert_allclose(plants.points[on, 2], mound, atol=1e-3)  # on the mound, not under it
         first = steps[0][0]
-        assert (plants.birth[on] >= first + 2.0).all()
+        assert (plants.birth[on] >= first + 1.0).all()  # a year for the gravel to settle
     heap_plants = [p for p in stage.GetPrimAtPath("/World/House/RuinVegetation").GetChildren()
                    if p.IsA(UsdGeom.PointInstancer)]
     assert heap_plants

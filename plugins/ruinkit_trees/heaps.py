@@ -20,6 +20,10 @@ from ruinkit.arrays import matrix_to_numpy
 HEAPS = "RuinRubble/Heaps"
 INSTANCES_PER_HEAP = 6  # a mound and five stones
 MOUND_HEIGHT = 0.45  # mound height over its footprint radius
+#: a heap's gravel and dust settle within a year of the landing that brought them; unlike
+#: coarse fragments (2 years, then 2 more for soil to gather) they take ruderals at once
+SETTLE_YEARS = 1.0
+RUBBLE_EXTRA_YEARS = 2.0  # the soil wait fragments' rubble has (trees.processor._species_for) and heaps do not
 
 
 @dataclass

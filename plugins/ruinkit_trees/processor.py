@@ -342,7 +342,8 @@ def _plan_vegetation(ctx, years: np.ndarray):
         if heaps is not None:
             # on a heap, plants grow on the mound (where it has grown over the spot), not under it
             sites = sites.take(~H.inside(heaps, sites.points, up))
-            pts, opens, home = H.sites(heaps, top, ctx.rng("vegetation:heaps:" + layer), up, mpu, SETTLE_YEARS)
+            pts, opens, home = H.sites(heaps, top, ctx.rng("vegetation:heaps:" + layer), up, mpu, H.SETTLE_YEARS)
+            opens = S.open_sky_year(obs, pts, up, opens, mpu)  # a heap under a standing roof waits for it
             keep = opens < end
             sites = sites.plus(S.Sites(pts[keep], np.full(int(keep.sum()), S.SUBSTRATES.index("rubble")),
                                        opens[keep], ((pts[keep] @ up) - ground_level) * mpu, home[keep]))
@@ -368,6 +369,9 @@ def _plan_vegetation(ctx, years: np.ndarray):
         if not len(sites.points):
             continue
         plants = _species_for(layer, sites, rng, params)
+        if sites.home is not None:  # a heap is fine gravel and dust: ruderals need no soil to gather first
+            plants["birth"] = np.where(sites.home != "", plants["birth"] - params["succession"] * H.RUBBLE_EXTRA_YEARS,
+                                       plants["birth"])
         plants["birth"] = np.maximum(plants["birth"], 0.0)
         alive = plants["birth"] < end
         sites, plants = sites.take(alive), {k: v[alive] for k, v in plants.items()}
