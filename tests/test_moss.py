@@ -139,7 +139,7 @@ def test_material_parameter_and_primvars_round_trip(wall_run, assert_valid_usd):
     assert not [a.GetName() for a in mesh.GetAttributes() if a.ValueMightBeTimeVarying()]
     assert not mesh.GetAttribute("primvars:displayColor").HasAuthoredValue()
     mat = UsdShade.MaterialBindingAPI(mesh).ComputeBoundMaterial()[0]
-    assert str(mat.GetPath()) == "/World/RuinMaterials/Moss_Brick"
+    assert str(mat.GetPath()) == "/World/House/RuinMaterials/Moss_Brick"
     assert mesh.HasAPI("RuinMossAPI")
     # the year the mask is read at: time-sampled on the material, linear over the timeline
     year = mat.GetInput("mossYear").GetAttr()
@@ -156,9 +156,9 @@ def test_material_parameter_and_primvars_round_trip(wall_run, assert_valid_usd):
     assert {"UsdPreviewSurface", "UsdUVTexture", "ND_geompropvalue_float", "ND_subtract_float",
             "ND_multiply_float", "ND_clamp_float", "ND_mix_color3", "ND_standard_surface_surfaceshader",
             "ND_image_color3"} <= ids
-    start = UsdShade.Shader(stage.GetPrimAtPath("/World/RuinMaterials/Moss_Brick/MtlxMossStart"))
+    start = UsdShade.Shader(stage.GetPrimAtPath("/World/House/RuinMaterials/Moss_Brick/MtlxMossStart"))
     assert start.GetInput("geomprop").Get() == "ruin:moss:start"
-    age = UsdShade.Shader(stage.GetPrimAtPath("/World/RuinMaterials/Moss_Brick/MtlxMossAge"))
+    age = UsdShade.Shader(stage.GetPrimAtPath("/World/House/RuinMaterials/Moss_Brick/MtlxMossAge"))
     assert age.GetInput("in1").GetConnectedSources()[0][0].sourceName == "mossYear"
     # the base scene is untouched: its wall has no moss of its own
     base = Usd.Stage.Open(str(wall_run[0]))
@@ -170,7 +170,7 @@ def test_baked_textures_exist_and_differ_from_source(wall_run):
 
     scene, out = wall_run
     layer = Sdf.Layer.FindOrOpen(str(out.parent / "wall.ruin_layers" / "moss.usdc"))
-    attr = layer.GetAttributeAtPath("/World/RuinMaterials/Moss_Brick/PreviewTexture.inputs:file")
+    attr = layer.GetAttributeAtPath("/World/House/RuinMaterials/Moss_Brick/PreviewTexture.inputs:file")
     times = layer.ListTimeSamplesForPath(attr.path)
     assert len(times) == 3
     src = oiio.ImageBuf(str(scene.parent / "tex" / "brick.png")).get_pixels(oiio.FLOAT)

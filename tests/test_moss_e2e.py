@@ -46,7 +46,9 @@ def test_fragments_gather_moss_monotonically(ruin):
         assert f.shape[1] == len(UsdGeom.Mesh(prim).GetFaceVertexIndicesAttr().Get())
         assert f.min() >= 0 and f.max() <= 1 and (np.diff(f, axis=0) >= 0).all()
         mat = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
-        assert str(mat.GetPath()).startswith("/World/RuinMaterials/Moss_")
+        assert "/RuinMaterials/Moss_" in str(mat.GetPath())
+        building = str(mat.GetPath()).split("/RuinMaterials/")[0]
+        assert str(prim.GetPath()).startswith(building + "/")  # its moss material lives under its building
 
 
 @pytest.mark.slow

@@ -749,6 +749,12 @@ def _author(ctx, targets: list[_Target]) -> None:
             mm.base_rel = (_rel_to(mm.look.texture, ctx.layer_dir) if out_dir is not None
                            else mm.look.texture_asset)
 
+    # one copy of each moss material per building that uses it, under the building (what belongs to
+    # a building lives under it, so the building referenced alone keeps its look); the baked
+    # textures are shared. Targets outside buildings keep the site-level material.
+    buildings = {b.path for b in ctx.scene.buildings}
+    mats = _per_building(mats, targets, buildings, root)
+
     # the material-wide amount: mean coverage of the corners bound to each moss material
     amounts = {}
     for key, mm in mats.items():
@@ -764,9 +770,10 @@ def _author(ctx, targets: list[_Target]) -> None:
 
     year_codes = (_code(tl, 0.0), _code(tl, tl.years))
     with Sdf.ChangeBlock():
-        scope = Sdf.CreatePrimInLayer(layer, f"{root}/RuinMaterials")
-        scope.specifier = Sdf.SpecifierDef
-        scope.typeName = "Scope"
+        for scope_path in sorted({str(Sdf.Path(mm.path).GetParentPath()) for mm in mats.values()}):
+            scope = Sdf.CreatePrimInLayer(layer, scope_path)
+            scope.specifier = Sdf.SpecifierDef
+            scope.typeName = "Scope"
         for key in sorted(mats, key=lambda k: mats[k].path):
             _write_material(layer, mats[key], amounts[key], codes, year_codes, tl, tile_rel, params)
         for t in targets:
@@ -777,13 +784,32 @@ def _author(ctx, targets: list[_Target]) -> None:
                 a.SetInfo("interpolation", UsdGeom.Tokens.faceVarying)
                 a.default = Vt.FloatArray.FromNumpy(np.ascontiguousarray(values, dtype=np.float32))
             if t.material not in glass:
-                _bind(spec, mats[mat_key[t.material]].path)
+                _bind(spec, mats[(t.group if t.group in buildings else None, mat_key[t.material])].path)
             for sp, mp in t.subsets:
                 if mp in glass:
                     continue
                 sub = Sdf.CreatePrimInLayer(layer, sp)
                 _prepend_api(sub, ["MaterialBindingAPI"])
-                _bind(sub, mats[mat_key[mp]].path)
+                _bind(sub, mats[(t.group if t.group in buildings else None, mat_key[mp])].path)
+
+
+def _per_building(mats: dict, targets: list[_Target], buildings: set[str], root: str) -> dict:
+    """The look-keyed moss materials split into one copy per (building, look) under
+    ``<building>/RuinMaterials`` (None: the site-level copy for meshes outside buildings), each
+    with its own members; the baked textures and base texture are shared."""
+    out: dict[tuple, _MossMaterial] = {}
+    for key in sorted(mats, key=lambda k: mats[k].path):
+        mm = mats[key]
+        name = Sdf.Path(mm.path).name
+        for i, subset in mm.members:
+            group = targets[i].group if targets[i].group in buildings else None
+            copy = out.get((group, key))
+            if copy is None:
+                where = f"{group}/RuinMaterials" if group else f"{root}/RuinMaterials"
+                copy = out[(group, key)] = _MossMaterial(f"{where}/{name}", mm.look, baked=mm.baked,
+                                                         base_rel=mm.base_rel)
+            copy.members.append((i, subset))
+    return out
 
 
 def _corner_mask(stage, t: _Target, subset: str | None):
