@@ -230,7 +230,7 @@ def test_small_parts_go_first_and_onset_is_respected(tmp_path):
     wall = cs.wall(nx=6, nz=4)
     window = cs.PartSpec("Window", np.array([[1.5, 0.25, 1.0]]), np.array([[0.2, 0.05, 0.2]]), role="window",
                          category="small")
-    settings = {"onset": 6.0, "smallYears": 2.0, "decay": 3.0}
+    settings = {"onset": 6.0, "smallYears": 2.0, "decay": 3.0, "sturdyShare": 0.0}  # not a sturdy one
     out, stage = _run(tmp_path, [wall, window], settings)
     by = cs.break_years(stage, cs.fragment_paths(stage))
     win = [y for p, y in by.items() if "/Window_fragments/" in p]
