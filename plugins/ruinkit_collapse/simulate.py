@@ -270,6 +270,7 @@ class BlockWorld:
                 g.meshname = "f0"
                 g.contype, g.conaffinity = 3, 7
         model = spec.compile()
+        self._bvh = {}  # per body: its bounding-volume tree's leaves and levels (_refit)
         # geom and inertial frames of the slots (and statics) change at run time: MuJoCo's
         # shortcuts for frames that coincide must not apply
         model.body_sameframe[1:] = 0
@@ -317,12 +318,20 @@ class BlockWorld:
         if num <= 0:
             return
         nodes = slice(adr, adr + num)
-        nodeid = m.bvh_nodeid[nodes]
-        child = m.bvh_child[nodes]
-        depth = m.bvh_depth[nodes]
+        if body not in self._bvh:  # the tree's shape, once per compile
+            nodeid = m.bvh_nodeid[nodes]
+            depth = m.bvh_depth[nodes]
+            child = m.bvh_child[nodes]
+            leaf = np.nonzero(nodeid >= 0)[0]
+            keep = m.geom_type[nodeid[leaf]] != mujoco.mjtGeom.mjGEOM_PLANE  # the plane's box is infinite
+            levels = []
+            for dd in range(int(depth.max()) - 1, -1, -1):
+                inner = np.nonzero((depth == dd) & (nodeid < 0))[0]
+                if len(inner):
+                    levels.append((inner, child[inner, 0], child[inner, 1]))
+            self._bvh[body] = (leaf[keep], nodeid[leaf[keep]], levels)
+        leaf, gid, levels = self._bvh[body]
         aabb = m.bvh_aabb[nodes].copy()
-        leaf = np.nonzero(nodeid >= 0)[0]
-        gid = nodeid[leaf]
         if frame_pos is None:
             frame_pos, frame_rot = m.body_ipos[body], _mat_of(m.body_iquat[body][None])[0]
         Rg = _mat_of(m.geom_quat[gid])
@@ -330,16 +339,11 @@ class BlockWorld:
         p = (m.geom_pos[gid] - frame_pos) @ frame_rot
         centre = p + np.einsum("kij,kj->ki", R, m.geom_aabb[gid, :3])
         half = np.einsum("kij,kj->ki", np.abs(R), m.geom_aabb[gid, 3:])
-        keep = m.geom_type[gid] != mujoco.mjtGeom.mjGEOM_PLANE  # the plane's box is infinite: leave it
-        aabb[leaf[keep], :3] = centre[keep]
-        aabb[leaf[keep], 3:] = half[keep]
+        aabb[leaf, :3] = centre
+        aabb[leaf, 3:] = half
         lo = aabb[:, :3] - aabb[:, 3:]
         hi = aabb[:, :3] + aabb[:, 3:]
-        for d in range(int(depth.max()) - 1, -1, -1):
-            inner = np.nonzero((depth == d) & (nodeid < 0))[0]
-            if not len(inner):
-                continue
-            a, b = child[inner, 0], child[inner, 1]
+        for inner, a, b in levels:
             lo[inner] = np.minimum(lo[a], lo[b])
             hi[inner] = np.maximum(hi[a], hi[b])
         m.bvh_aabb[nodes, :3] = (lo + hi) / 2
@@ -566,7 +570,7 @@ class BlockWorld:
                 continue
             keep = np.ones(len(active), bool)
             if len(done):
-                self._freeze([active[k] for k in done], pose_pos, pose_rot)
+                self._freeze([active[k] for k in done], pose_pos, pose_rot, 0.5 * s.skin / mpu)
                 keep[done] = False
             if split is not None:
                 out.splits += len(split)
@@ -593,7 +597,7 @@ class BlockWorld:
         out.quat = {int(i): quat_all[k] for k, i in enumerate(order)}
         return out
 
-    def _freeze(self, done, pose_pos, pose_rot):
+    def _freeze(self, done, pose_pos, pose_rot, depth):
         """Bodies at rest become static colliders where they lie; their slots are parked."""
         m, d = self.model, self.data
         frags = np.concatenate([b.frags for _, b in done])
@@ -606,6 +610,20 @@ class BlockWorld:
             qa, da = self.slot_qpos[slot], self.slot_dof[slot]
             d.qpos[qa:qa + 7] = self.park_q[qa:qa + 7]
             d.qvel[da:da + 6] = 0.0
+        # a body that came to rest inside one still moving (chunks of a failing roof pass
+        # through each other) must not shoot it out: such new statics collide with nothing
+        # for the rest of this fall
+        mujoco.mj_forward(m, d)
+        if d.ncon:
+            c = d.contact
+            pairs = np.stack([c.geom1[:d.ncon], c.geom2[:d.ncon]], 1) if hasattr(c, "geom1") else c.geom[:d.ncon]
+            deep = pairs[c.dist[:d.ncon] < -depth]
+            new = np.zeros(m.ngeom, bool)
+            new[self.sgeom[frags]] = True
+            for g1, g2 in deep:
+                for ga, gb in ((g1, g2), (g2, g1)):
+                    if new[ga] and m.geom_bodyid[gb] != 0:
+                        m.geom_contype[ga], m.geom_conaffinity[ga] = 0, 0
 
     def _split(self, active, split, P, v, w, pose_pos, pose_rot, spare):
         """Islands hit hard this frame break into their fragments: each takes a single slot,
