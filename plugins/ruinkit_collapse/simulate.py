@@ -268,7 +268,7 @@ class BlockWorld:
                 g = body.add_geom()
                 g.type = mujoco.mjtGeom.mjGEOM_MESH
                 g.meshname = "f0"
-                g.contype, g.conaffinity = 3, 7
+                g.contype, g.conaffinity = 3, 15
         model = spec.compile()
         self._bvh = {}  # per body: its bounding-volume tree's leaves and levels (_refit)
         # geom and inertial frames of the slots (and statics) change at run time: MuJoCo's
@@ -376,7 +376,7 @@ class BlockWorld:
         m.geom_rbound[used] = m.geom_rbound[sg]
         m.geom_pos[used] = gp
         m.geom_quat[used] = _quat_of(gR)
-        ct, ca = (2, 5) if ghost else (3, 7)
+        ct, ca = (2, 5) if ghost else (3, 15)  # bit 4: the ground field; bit 8: ghosts at rest
         m.geom_contype[used], m.geom_conaffinity[used] = ct, ca
         m.geom_contype[spare], m.geom_conaffinity[spare] = 0, 0
         m.body_contype[b], m.body_conaffinity[b] = ct, ca
@@ -570,7 +570,7 @@ class BlockWorld:
                 continue
             keep = np.ones(len(active), bool)
             if len(done):
-                self._freeze([active[k] for k in done], pose_pos, pose_rot, 0.5 * s.skin / mpu)
+                self._freeze([active[k] for k in done], pose_pos, pose_rot)
                 keep[done] = False
             if split is not None:
                 out.splits += len(split)
@@ -597,33 +597,25 @@ class BlockWorld:
         out.quat = {int(i): quat_all[k] for k, i in enumerate(order)}
         return out
 
-    def _freeze(self, done, pose_pos, pose_rot, depth):
+    def _freeze(self, done, pose_pos, pose_rot):
         """Bodies at rest become static colliders where they lie; their slots are parked."""
         m, d = self.model, self.data
         frags = np.concatenate([b.frags for _, b in done])
         self._place_statics(frags, pose_pos, pose_rot)
         self.pose_key[frags] = np.concatenate([pose_pos[frags], pose_rot[frags].reshape(-1, 9)], axis=1)
-        m.geom_contype[self.sgeom[frags]], m.geom_conaffinity[self.sgeom[frags]] = 1, 1
+        # a body that passes through others (ghost chunks of a failing roof, pairs that
+        # started overlapping: contype 2) may come to rest inside one still moving: as a
+        # static it collides only with the normal bodies (class (8, 0)), not with those
+        for slot, b in done:
+            ghost = m.body_contype[self.slot_body[slot]] == 2
+            m.geom_contype[self.sgeom[b.frags]], m.geom_conaffinity[self.sgeom[b.frags]] = (8, 0) if ghost else (1, 1)
         self._refit(0, np.zeros(3), np.eye(3))
         for slot, _ in done:
             self._park(slot)
             qa, da = self.slot_qpos[slot], self.slot_dof[slot]
             d.qpos[qa:qa + 7] = self.park_q[qa:qa + 7]
             d.qvel[da:da + 6] = 0.0
-        # a body that came to rest inside one still moving (chunks of a failing roof pass
-        # through each other) must not shoot it out: such new statics collide with nothing
-        # for the rest of this fall
-        mujoco.mj_forward(m, d)
-        if d.ncon:
-            c = d.contact
-            pairs = np.stack([c.geom1[:d.ncon], c.geom2[:d.ncon]], 1) if hasattr(c, "geom1") else c.geom[:d.ncon]
-            deep = pairs[c.dist[:d.ncon] < -depth]
-            new = np.zeros(m.ngeom, bool)
-            new[self.sgeom[frags]] = True
-            for g1, g2 in deep:
-                for ga, gb in ((g1, g2), (g2, g1)):
-                    if new[ga] and m.geom_bodyid[gb] != 0:
-                        m.geom_contype[ga], m.geom_conaffinity[ga] = 0, 0
+
 
     def _split(self, active, split, P, v, w, pose_pos, pose_rot, spare):
         """Islands hit hard this frame break into their fragments: each takes a single slot,
