@@ -61,7 +61,7 @@ class CollapseProcessor(Processor):
         Param("sturdyShare", float, 0.25, "Share of the buildings (drawn per building from the seed) that are "
               "sturdy: their durability is multiplied by sturdyFactor, so they mostly stand at the end.",
               min=0.0, max=1.0),
-        Param("sturdyFactor", float, 4.0, "Durability multiplier of the sturdy buildings.", min=0.01, max=100.0),
+        Param("sturdyFactor", float, 8.0, "Durability multiplier of the sturdy buildings.", min=0.01, max=100.0),
         Param("destruction", float, 1.0, "Largest fraction of a large part that decay takes out "
               "(ruin:destructible:destruction >= 0 overrides it).", min=0.0, max=1.0),
         Param("fallYears", float, 0.2, "Years of the timeline one simulated second of a fall plays over "
