@@ -268,8 +268,9 @@ class BlockWorld:
                 g = body.add_geom()
                 g.type = mujoco.mjtGeom.mjGEOM_MESH
                 g.meshname = "f0"
-                g.contype, g.conaffinity = 3, 7
+                g.contype, g.conaffinity = 3, 15
         model = spec.compile()
+        self._bvh = {}  # per body: its bounding-volume tree's leaves and levels (_refit)
         # geom and inertial frames of the slots (and statics) change at run time: MuJoCo's
         # shortcuts for frames that coincide must not apply
         model.body_sameframe[1:] = 0
@@ -317,12 +318,20 @@ class BlockWorld:
         if num <= 0:
             return
         nodes = slice(adr, adr + num)
-        nodeid = m.bvh_nodeid[nodes]
-        child = m.bvh_child[nodes]
-        depth = m.bvh_depth[nodes]
+        if body not in self._bvh:  # the tree's shape, once per compile
+            nodeid = m.bvh_nodeid[nodes]
+            depth = m.bvh_depth[nodes]
+            child = m.bvh_child[nodes]
+            leaf = np.nonzero(nodeid >= 0)[0]
+            keep = m.geom_type[nodeid[leaf]] != mujoco.mjtGeom.mjGEOM_PLANE  # the plane's box is infinite
+            levels = []
+            for dd in range(int(depth.max()) - 1, -1, -1):
+                inner = np.nonzero((depth == dd) & (nodeid < 0))[0]
+                if len(inner):
+                    levels.append((inner, child[inner, 0], child[inner, 1]))
+            self._bvh[body] = (leaf[keep], nodeid[leaf[keep]], levels)
+        leaf, gid, levels = self._bvh[body]
         aabb = m.bvh_aabb[nodes].copy()
-        leaf = np.nonzero(nodeid >= 0)[0]
-        gid = nodeid[leaf]
         if frame_pos is None:
             frame_pos, frame_rot = m.body_ipos[body], _mat_of(m.body_iquat[body][None])[0]
         Rg = _mat_of(m.geom_quat[gid])
@@ -330,16 +339,11 @@ class BlockWorld:
         p = (m.geom_pos[gid] - frame_pos) @ frame_rot
         centre = p + np.einsum("kij,kj->ki", R, m.geom_aabb[gid, :3])
         half = np.einsum("kij,kj->ki", np.abs(R), m.geom_aabb[gid, 3:])
-        keep = m.geom_type[gid] != mujoco.mjtGeom.mjGEOM_PLANE  # the plane's box is infinite: leave it
-        aabb[leaf[keep], :3] = centre[keep]
-        aabb[leaf[keep], 3:] = half[keep]
+        aabb[leaf, :3] = centre
+        aabb[leaf, 3:] = half
         lo = aabb[:, :3] - aabb[:, 3:]
         hi = aabb[:, :3] + aabb[:, 3:]
-        for d in range(int(depth.max()) - 1, -1, -1):
-            inner = np.nonzero((depth == d) & (nodeid < 0))[0]
-            if not len(inner):
-                continue
-            a, b = child[inner, 0], child[inner, 1]
+        for inner, a, b in levels:
             lo[inner] = np.minimum(lo[a], lo[b])
             hi[inner] = np.maximum(hi[a], hi[b])
         m.bvh_aabb[nodes, :3] = (lo + hi) / 2
@@ -372,7 +376,7 @@ class BlockWorld:
         m.geom_rbound[used] = m.geom_rbound[sg]
         m.geom_pos[used] = gp
         m.geom_quat[used] = _quat_of(gR)
-        ct, ca = (2, 5) if ghost else (3, 7)
+        ct, ca = (2, 5) if ghost else (3, 15)  # bit 4: the ground field; bit 8: ghosts at rest
         m.geom_contype[used], m.geom_conaffinity[used] = ct, ca
         m.geom_contype[spare], m.geom_conaffinity[spare] = 0, 0
         m.body_contype[b], m.body_conaffinity[b] = ct, ca
@@ -599,13 +603,19 @@ class BlockWorld:
         frags = np.concatenate([b.frags for _, b in done])
         self._place_statics(frags, pose_pos, pose_rot)
         self.pose_key[frags] = np.concatenate([pose_pos[frags], pose_rot[frags].reshape(-1, 9)], axis=1)
-        m.geom_contype[self.sgeom[frags]], m.geom_conaffinity[self.sgeom[frags]] = 1, 1
+        # a body that passes through others (ghost chunks of a failing roof, pairs that
+        # started overlapping: contype 2) may come to rest inside one still moving: as a
+        # static it collides only with the normal bodies (class (8, 0)), not with those
+        for slot, b in done:
+            ghost = m.body_contype[self.slot_body[slot]] == 2
+            m.geom_contype[self.sgeom[b.frags]], m.geom_conaffinity[self.sgeom[b.frags]] = (8, 0) if ghost else (1, 1)
         self._refit(0, np.zeros(3), np.eye(3))
         for slot, _ in done:
             self._park(slot)
             qa, da = self.slot_qpos[slot], self.slot_dof[slot]
             d.qpos[qa:qa + 7] = self.park_q[qa:qa + 7]
             d.qvel[da:da + 6] = 0.0
+
 
     def _split(self, active, split, P, v, w, pose_pos, pose_rot, spare):
         """Islands hit hard this frame break into their fragments: each takes a single slot,
