@@ -20,10 +20,11 @@ mapped by A, mapped back, so they stay convex and still fill the part exactly):
   1/``grainStretch``: cells ``grainStretch`` times longer along the grain than across, and
   ``PLANK_FACTOR`` times as many as uniform cells (splinters are thin).
 * **shards** (glass): sites on 16-24 rays from a random point of the pane, in the pane's plane,
-  on rings whose radii grow geometrically from ``SHARD_CORE`` x fragmentSize: radial wedges
-  ``SHARD_ASPECT`` times longer than wide, finest at the impact. The count follows the pane's
-  extent, not its (tiny) volume, and ``minFragmentSize`` (which reads volume and site
-  spacing) neither thins the sites nor merges shards.
+  on rings whose radii grow geometrically from ``SHARD_CORE`` x fragmentSize around a small
+  crushed centre: radial wedges ``SHARD_ASPECT`` times longer than wide, finest at the impact.
+  The count follows the pane's extent, not its (tiny) volume; ``minFragmentSize`` does not
+  thin the sites, and merges shards by their area (a shard of area under minFragmentSize²
+  joins a neighbour), not their volume.
 * **uniform**: the sites fill the part uniformly (the method's own sampling), no stretch.
 
 No USD here.
@@ -43,7 +44,7 @@ COURSE_STRETCH = 1000.0
 CHUNKY_SIZE = 1.25
 CHUNKY_SPACING = 0.8
 SHARD_ASPECT = 4.0
-SHARD_CORE = 0.1  # radius of the innermost ring, fraction of fragmentSize
+SHARD_CORE = 0.25  # radius of the innermost ring, fraction of fragmentSize
 PLANK_FACTOR = 2.0
 SHARD_RAYS = (16, 25)
 
@@ -133,7 +134,8 @@ def shards(V: np.ndarray, size: float, budget: int, rng: np.random.Generator) ->
     j = np.arange(rings)
     r = r0 * q ** j[None, :] * (1 + 0.2 * (rng.random((rays, rings)) - 0.5))
     a = (np.arange(rays)[:, None] + 0.3 * (rng.random((rays, rings)) - 0.5)) * dtheta + rng.random() * dtheta
-    P2 = hit + np.stack([r * np.cos(a), r * np.sin(a)], axis=-1).reshape(-1, 2)
+    # a site at the impact itself: the crushed centre (no wedge tips thinner than a finger)
+    P2 = np.vstack([hit[None], hit + np.stack([r * np.cos(a), r * np.sin(a)], axis=-1).reshape(-1, 2)])
     # sites just outside the pane still shape the wedges at its edge; farther ones do nothing
     pad = 0.5 * r0 * q ** (rings - 1)
     P2 = P2[(P2 >= lo - pad).all(axis=1) & (P2 <= hi + pad).all(axis=1)][:budget]
