@@ -42,9 +42,10 @@ ASPECT = 0.45  # mound height / radius
 STONES = 5  # stones per heap
 SCALE_OP = "xformOp:scale:rubble"
 #: dust colour of each surface class (ruinkit.materials); None: unknown material
-DUST = {"brick": (0.55, 0.36, 0.28), "stone": (0.58, 0.56, 0.52), "plaster": (0.70, 0.67, 0.60),
-        "concrete": (0.55, 0.55, 0.53), "wood": (0.40, 0.31, 0.22), "glass": (0.52, 0.56, 0.54),
-        "metal": (0.40, 0.36, 0.32), None: (0.52, 0.50, 0.47)}
+#: (dirty: a heap is darker than the walls it came from, rendered in full sun it read as snow)
+DUST = {"brick": (0.47, 0.31, 0.24), "stone": (0.49, 0.47, 0.44), "plaster": (0.56, 0.53, 0.47),
+        "concrete": (0.46, 0.46, 0.44), "wood": (0.34, 0.26, 0.19), "glass": (0.44, 0.47, 0.45),
+        "metal": (0.34, 0.31, 0.27), None: (0.44, 0.42, 0.40)}
 
 
 @dataclass
