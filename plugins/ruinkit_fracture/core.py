@@ -453,11 +453,11 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
         cells = cells.take(np.argsort(cells.piece, kind="stable"))
     built = _build_cells(cells, src, task.unit_m)
     min_size = task.min_fragment_size
-    if pattern == "shards":  # thin: a shard's size is its area (min_size^2) times the pane's thickness
+    if pattern == "shards":  # thin: a shard's size is its area ((2 min_size)^2) times the pane's thickness
         T = np.concatenate([p.tris for p in closed])
         area = 0.5 * np.linalg.norm(np.cross(wp[T[:, 1]] - wp[T[:, 0]], wp[T[:, 2]] - wp[T[:, 0]]), axis=1).sum()
         thick = 2.0 * sum(p.volume for p in closed) / max(area, 1e-300)
-        min_size = (thick * min_size ** 2) ** (1.0 / 3.0)
+        min_size = (thick * (2.0 * min_size) ** 2) ** (1.0 / 3.0)  # crumbs make the physics unstable
     cells, built = _merge_small(cells, built, min_size, tol,
                                 lambda c: _build_cells(volume.Cells.from_raw([c]), src, task.unit_m)[0])
     # slivers of no measurable volume where a cell grazes a piece are dropped

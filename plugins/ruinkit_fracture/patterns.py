@@ -23,8 +23,8 @@ mapped by A, mapped back, so they stay convex and still fill the part exactly):
   on rings whose radii grow geometrically from ``SHARD_CORE`` x fragmentSize around a small
   crushed centre: radial wedges ``SHARD_ASPECT`` times longer than wide, finest at the impact.
   The count follows the pane's extent, not its (tiny) volume; ``minFragmentSize`` does not
-  thin the sites, and merges shards by their area (a shard of area under minFragmentSize²
-  joins a neighbour), not their volume.
+  thin the sites, and merges shards by their area (a shard of area under
+  (2 minFragmentSize)² joins a neighbour), not their volume.
 * **uniform**: the sites fill the part uniformly (the method's own sampling), no stretch.
 
 No USD here.
