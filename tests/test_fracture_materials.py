@@ -83,12 +83,12 @@ def test_brick_cells_are_bounded_by_course_planes_with_stepped_joints(house):
     frags = fragments(out, "/World/House/BrickWall")
     ext = _extents(frags)
     lo, hi = ext[:, 0], ext[:, 1]
-    # every fragment lies in one course: bottom and top on course planes (or the wall's own
+    # every fragment lies in one course: bottom and top on course planes within 2 mm (or the wall's own
     # bottom and top, 3 m = 7.5 courses)
     for z in np.concatenate([lo[:, 2], hi[:, 2]]):
-        on_plane = abs(z / COURSE - round(z / COURSE)) * COURSE < 1e-5
+        on_plane = abs(z / COURSE - round(z / COURSE)) * COURSE < 2e-3
         assert on_plane or abs(z - 3.0) < 1e-4, z
-    assert (hi[:, 2] - lo[:, 2] <= COURSE + 1e-5).all()
+    assert (hi[:, 2] - lo[:, 2] <= COURSE + 2e-3).all()
     courses = np.round(lo[:, 2] / COURSE).astype(int)
     assert len(set(courses.tolist())) == 8
     # the vertical joints of one course do not line up with those of the next: stepped cracks
@@ -192,7 +192,7 @@ def test_open_brick_facade_breaks_along_courses_too(tmp_path):
         P, counts, idx = mesh_arrays(f)
         outer = P[np.abs(P[:, 1]) < 1e-6]  # the face on the source surface
         for z in (outer[:, 2].min(), outer[:, 2].max()):
-            assert abs(z / COURSE - round(z / COURSE)) * COURSE < 1e-5 or abs(z - 2.8) < 1e-4
+            assert abs(z / COURSE - round(z / COURSE)) * COURSE < 2e-3 or abs(z - 2.8) < 1e-4
     assert all(_interior_binding(f).endswith("/Interior_Brick") for f in frags)
 
 

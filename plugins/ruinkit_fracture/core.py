@@ -441,8 +441,7 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
         sites = np.array([wp[prep.unique_ints(closed[0].tris)].mean(axis=0)])
     sites = np.unique(sites, axis=0) if len(sites) > 1 else sites
     sites = _thin(sites, 0.0 if pattern == "shards" else task.min_fragment_size)
-    courses = (task.up, task.course_height) if pattern == "courses" and stretch is not None else None
-    vor = volume.Voronoi(sites, stretch, courses)
+    vor = volume.Voronoi(sites, stretch)
     cells = volume.fracture_convex_many(
         wp, [(k, p) for k, (p, w) in enumerate(zip(pieces, want_volume)) if w and p.convex], vor, tol,
         src.same_map)
@@ -628,7 +627,6 @@ def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
         n_p = np.floor(expect * factor + rng.random(len(patches))).astype(int)
     ctx = _ShellCtx(wp, tris, tri_ids, task, src, tol, frags, edge_recs)
     ctx.metric = None if stretch is None else stretch @ stretch
-    ctx.courses = (task.up, task.course_height) if pattern == "courses" and stretch is not None else None
     for k in open_idx:
         mine = np.nonzero(patch_piece == k)[0]
         patch_sites = {}
@@ -693,7 +691,6 @@ class _ShellCtx:
         self.src, self.tol, self.frags, self.edge_recs = src, tol, frags, edge_recs
         self.whole: list = []  # (pending fragment, [(normal, rows, loop)]) of uncut outlines
         self.metric = None  # (3, 3) squared stretch of the break pattern, or None
-        self.courses = None  # (up, course height) of the courses pattern, or None
 
 
 def _to2d(wp, pa, loop):
@@ -716,13 +713,6 @@ def _cut_patch(ctx, pa, X, k):
                 if ctx.metric is not None:  # the pattern's stretched distance, in the patch plane
                     B = np.stack([pa.u, pa.v], axis=1)
                     D = D @ (B.T @ ctx.metric @ B)
-                    if ctx.courses is not None:  # sites of different courses: the course line between
-                        up, height = ctx.courses
-                        dz = (X - X[i]) @ up
-                        up2 = B.T @ up
-                        across = np.abs(dz) > 0.25 * height
-                        if across.any() and np.linalg.norm(up2) > 1e-9:
-                            D[across] = np.sign(dz[across])[:, None] * (up2 / np.linalg.norm(up2))
                 L = np.linalg.norm(D, axis=1)
                 D[i] = 0
                 L[i] = 1

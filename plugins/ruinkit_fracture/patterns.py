@@ -8,8 +8,10 @@ mapped by A, mapped back, so they stay convex and still fill the part exactly):
   middle of its course (courses of ``courseHeight`` metres, counted from world height 0, so
   all parts of a building share them) and distances along the up axis count ``COURSE_STRETCH``
   times. Sites of one course are at one height, so their bisectors are exactly vertical; sites
-  of different courses are far apart in the stretched distance, and their bisector is the
-  horizontal plane half-way between them (``volume.Voronoi(courses=...)``): a course plane.
+  of different courses are far apart in the stretched distance, so their bisector lies within
+  a small fraction of a degree of the course plane (about 1 mm off it over a wall). Each
+  neighbour keeps its own plane, so the fracture's contacts (cut-face labels) stay right; an
+  exact shared course plane would hide which cells above a cell touch it.
   A cell is one course tall and its vertical joints
   do not line up with those of the course above: stepped cracks. Along a course the sites are
   blue noise (candidates thinned in the stretched distance), so joints are evenly spread. Cells are about
@@ -40,7 +42,7 @@ PATTERNS = ("uniform", "courses", "chunky", "planks", "shards")
 BY_MATERIAL = {"brick": "courses", "stone": "courses", "plaster": "courses", "concrete": "chunky",
                "wood": "planks", "glass": "shards"}
 
-COURSE_STRETCH = 1000.0
+COURSE_STRETCH = 200.0
 CHUNKY_SIZE = 1.25
 CHUNKY_SPACING = 0.8
 SHARD_ASPECT = 4.0

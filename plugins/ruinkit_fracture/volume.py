@@ -154,15 +154,9 @@ class Voronoi:
     back, so they stay convex and fill space, but are squeezed where A stretches (courses of
     masonry: A stretches the up axis; timber grain: A shrinks the grain axis). The bisector of
     sites p and q is then the plane through (p + q) / 2 with normal A^2 (q - p).
-
-    ``courses = (up, height)``: sites lie at the middles of courses of that height (masonry).
-    The bisector of two sites of different courses is then the horizontal plane half-way
-    between them (the limit of an infinite stretch along ``up``), so cells are bounded exactly
-    by course planes; ``stretch`` should stretch ``up`` strongly, so that the neighbours and
-    the nearest site agree with that limit.
     """
 
-    def __init__(self, sites: np.ndarray, stretch: np.ndarray | None = None, courses=None):
+    def __init__(self, sites: np.ndarray, stretch: np.ndarray | None = None):
         self.sites = np.asarray(sites, dtype=np.float64).reshape(-1, 3)
         n = len(self.sites)
         self.stretch = None if stretch is None else np.asarray(stretch, np.float64).reshape(3, 3)
@@ -177,11 +171,6 @@ class Voronoi:
         N = s[self.flat] - s[owner]
         if self.stretch is not None:
             N = N @ (self.stretch @ self.stretch)
-        if courses is not None:
-            up, height = np.asarray(courses[0], np.float64), float(courses[1])
-            dz = (s[self.flat] - s[owner]) @ up
-            across = np.abs(dz) > 0.25 * height
-            N[across] = np.sign(dz[across])[:, None] * up
         length = np.linalg.norm(N, axis=1)
         N = N / length[:, None]
         self._N = N
