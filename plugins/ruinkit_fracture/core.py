@@ -441,8 +441,7 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
         sites = np.array([wp[prep.unique_ints(closed[0].tris)].mean(axis=0)])
     sites = np.unique(sites, axis=0) if len(sites) > 1 else sites
     sites = _thin(sites, 0.0 if pattern == "shards" else task.min_fragment_size)
-    courses = (task.up, task.course_height) if pattern == "courses" and stretch is not None else None
-    vor = volume.Voronoi(sites, stretch, courses)
+    vor = volume.Voronoi(sites, stretch)
     cells = volume.fracture_convex_many(
         wp, [(k, p) for k, (p, w) in enumerate(zip(pieces, want_volume)) if w and p.convex], vor, tol,
         src.same_map)
@@ -452,8 +451,13 @@ def _volume(wp, pieces, want_volume, closed, task, src, rng, tol, msgs) -> list:
         cells = volume.Cells.concat([cells, volume.Cells.from_raw(other)])
         cells = cells.take(np.argsort(cells.piece, kind="stable"))
     built = _build_cells(cells, src, task.unit_m)
-    # shards are thin: their volume says nothing of their size, so none is merged away
-    cells, built = _merge_small(cells, built, 0.0 if pattern == "shards" else task.min_fragment_size, tol,
+    min_size = task.min_fragment_size
+    if pattern == "shards":  # thin: a shard's size is its area ((2 min_size)^2) times the pane's thickness
+        T = np.concatenate([p.tris for p in closed])
+        area = 0.5 * np.linalg.norm(np.cross(wp[T[:, 1]] - wp[T[:, 0]], wp[T[:, 2]] - wp[T[:, 0]]), axis=1).sum()
+        thick = 2.0 * sum(p.volume for p in closed) / max(area, 1e-300)
+        min_size = (thick * (2.0 * min_size) ** 2) ** (1.0 / 3.0)  # crumbs make the physics unstable
+    cells, built = _merge_small(cells, built, min_size, tol,
                                 lambda c: _build_cells(volume.Cells.from_raw([c]), src, task.unit_m)[0])
     # slivers of no measurable volume where a cell grazes a piece are dropped
     C = len(cells)
@@ -623,7 +627,6 @@ def _shell(wp, pieces, open_idx, task, src, rng, tol, tri_uv) -> list:
         n_p = np.floor(expect * factor + rng.random(len(patches))).astype(int)
     ctx = _ShellCtx(wp, tris, tri_ids, task, src, tol, frags, edge_recs)
     ctx.metric = None if stretch is None else stretch @ stretch
-    ctx.courses = (task.up, task.course_height) if pattern == "courses" and stretch is not None else None
     for k in open_idx:
         mine = np.nonzero(patch_piece == k)[0]
         patch_sites = {}
@@ -688,7 +691,6 @@ class _ShellCtx:
         self.src, self.tol, self.frags, self.edge_recs = src, tol, frags, edge_recs
         self.whole: list = []  # (pending fragment, [(normal, rows, loop)]) of uncut outlines
         self.metric = None  # (3, 3) squared stretch of the break pattern, or None
-        self.courses = None  # (up, course height) of the courses pattern, or None
 
 
 def _to2d(wp, pa, loop):
@@ -711,13 +713,6 @@ def _cut_patch(ctx, pa, X, k):
                 if ctx.metric is not None:  # the pattern's stretched distance, in the patch plane
                     B = np.stack([pa.u, pa.v], axis=1)
                     D = D @ (B.T @ ctx.metric @ B)
-                    if ctx.courses is not None:  # sites of different courses: the course line between
-                        up, height = ctx.courses
-                        dz = (X - X[i]) @ up
-                        up2 = B.T @ up
-                        across = np.abs(dz) > 0.25 * height
-                        if across.any() and np.linalg.norm(up2) > 1e-9:
-                            D[across] = np.sign(dz[across])[:, None] * (up2 / np.linalg.norm(up2))
                 L = np.linalg.norm(D, axis=1)
                 D[i] = 0
                 L[i] = 1
