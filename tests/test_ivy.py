@@ -117,7 +117,11 @@ def world_triangles(stage, year=None):
     at ``year`` (None: all), computed independently of the plugin (no Embree)."""
     out = []
     cache = UsdGeom.XformCache(Usd.TimeCode(0))  # year 0: every fragment at rest
-    for prim in stage.Traverse():
+    it = iter(stage.Traverse())
+    for prim in it:
+        if prim.IsA(UsdGeom.PointInstancer):  # its prototypes stand where it places them, not here
+            it.PruneChildren()
+            continue
         if not prim.IsA(UsdGeom.Mesh) or "/Ivy/" in str(prim.GetPath()):
             continue
         by = prim.GetAttribute("ruin:fragment:breakYear")

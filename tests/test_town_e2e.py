@@ -180,7 +180,8 @@ def test_town_vegetation_by_succession(town_ruin):
     ground = stage.GetPrimAtPath("/Town/Ground")
     streets = set(UsdGeom.Subset(ground.GetChild("Streets")).GetIndicesAttr().Get())
     on_street = np.array([p == "/Town/Ground" and f in streets for p, f in zip(on, face)])
-    assert on_street.any() and (plants.substrate[on_street] == "edge").all()
+    # over a street: at its edges, or on a rubble heap lying on it (asphalt no longer intact there)
+    assert on_street.any() and np.isin(plants.substrate[on_street], ("edge", "rubble")).all()
     for path, sub in zip(on, plants.substrate):  # on a roof only where it fell (rubble)
         if path and "/Roof/" in path:
             assert sub == "rubble", path
