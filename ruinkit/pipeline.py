@@ -47,7 +47,8 @@ from ruinkit.errors import RuinkitError
 from ruinkit.executors import Mapper, UnitRecord, make_executor
 from ruinkit.processor import Context, Processor
 from ruinkit.progress import Progress, ProgressCallback
-from ruinkit.scene import SceneInfo, discover
+from ruinkit.discovery.split import discover_split
+from ruinkit.scene import SceneInfo
 from ruinkit.timeline import Timeline
 from ruinkit.tokens import LAYER_DATA_KEY
 
@@ -422,28 +423,43 @@ def apply(
 
     stage_base = Usd.Stage.Open(base_layer)
     _check_stage(stage_base, scene)
-    info = discover(stage_base, include=include, exclude=exclude)
-    _check_geometry(stage_base, info, fracturing="fracture" in selected)
-    blocks = B.compute(stage_base, info, block_distance)
-    shard_mode = S.resolve_mode(shards, len(info.buildings))
 
     root = Sdf.Layer.CreateAnonymous("ruin-root.usda")
     root.subLayerPaths = [base_layer.identifier]
     _copy_stage_metadata(stage_base, root)
     L.set_timing(root, timeline)
     stage = Usd.Stage.Open(root)
-    locked = [lyr for lyr in stage.GetUsedLayers() if lyr is not root and lyr.permissionToEdit]
+    # discovery; where a merged block or an instancer of buildings must be split first, its own
+    # layer (the weakest of ours, just above the base: ruinkit.discovery.split)
+    include, exclude = list(include), list(exclude)
+    split_layer = L.new_layer(timeline, {"processor": "discovery", "ruinkitVersion": ruinkit.__version__, "seed": seed,
+                                         "parameters": {"include": include, "exclude": exclude},
+                                         "timeline": timeline.to_metadata()}, "." + layer_format)
+    info, split = discover_split(stage, include=include, exclude=exclude, layer=split_layer)
+    _check_geometry(stage, info, fracturing="fracture" in selected)
+    blocks = B.compute(stage, info, block_distance)
+    shard_mode = S.resolve_mode(shards, len(info.buildings))
+    locked = [lyr for lyr in stage.GetUsedLayers() if lyr is not root and lyr is not split_layer
+              and lyr.permissionToEdit]
     for lyr in locked:
         lyr.SetPermissionToEdit(False)
     mapper = Mapper(work, blocks)
     result = RunResult(out=out_path, scene=info, notes=notes, blocks=blocks, executor=work.describe(),
                        shards=shard_mode)
     kept_layers: dict[str, list[Sdf.Layer]] = {}
+    written: list[tuple[Sdf.Layer, Path]] = []
+    if split is not None:
+        notes.extend(split.notes)
+        if dry_run:
+            result.plan.extend(f"discovery: {n}" for n in split.notes)
+        else:
+            path = _layer_file(out_path, "discovery", None, layer_format)
+            written.append((split.layer, path))
+            result.steps.append(StepRecord("discovery", [L.relative_path(path, out_path.parent)]))
     staging = None
     if not dry_run:
         staging = _hidden_dir(out_path, "new")
         staging.mkdir(parents=True)
-    written: list[tuple[Sdf.Layer, Path]] = []
     reporter = Progress(progress)
     commit_state = {"root_uses_staging": False}
     try:
@@ -515,7 +531,8 @@ def apply(
         result.seconds = time.perf_counter() - t_start
         result.executor = work.describe()
         _write_outputs(out_path, root, base_layer, written, result, timeline, seed, staging,
-                       current if kept else None, [n for n in running if n not in kept], commit_state)
+                       current if kept else None, [n for n in running if n not in kept] + ["discovery"],
+                       commit_state)
     finally:
         mapper.close()
         if staging is not None and not commit_state["root_uses_staging"]:
@@ -546,14 +563,20 @@ def _shard(written, result: RunResult, stage: Usd.Stage, stage_base: Usd.Stage, 
     layer first (a layer's local part is what the stronger ones must not undercut)."""
     buildings = [b.path for b in info.buildings]
     instanced = {b for b in buildings if stage.GetPrimAtPath(b).IsInstance()}
-    root.subLayerPaths = list(root.subLayerPaths)[-1:]  # the stage stops following the layers we cut
+    # the stage stops following the layers we cut; the discovery layer stays whole (it defines what
+    # an unloaded building looks like) and counts as the base for what must stay local
+    discovery_layers = [lyr for lyr, path in written if path.name.split(".")[0] == "discovery"]
+    root.subLayerPaths = [lyr.identifier for lyr in discovery_layers] + list(root.subLayerPaths)[-1:]
     held = S.Held(stage_base)
     by_layer = dict((id(lyr), path) for lyr, path in written)
     step_layers: dict[str, list[Sdf.Layer]] = {}
     for lyr, path in written:
         step_layers.setdefault(path.name.split(".")[0], []).append(lyr)
     out_written = list(written)
+    held.weaker.extend(discovery_layers)
     for step in result.steps:  # weakest first
+        if step.processor == "discovery":
+            continue
         if step.kept:
             held.weaker.extend(reversed(kept_layers.get(step.processor, [])))
             continue
