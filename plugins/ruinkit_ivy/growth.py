@@ -94,6 +94,14 @@ def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     return out
 
 
+def _climb_direction(up, r, light_bias, to_light, cling, normal) -> np.ndarray:
+    """A new shoot's direction: upwards (Luft), a little at random (``r``) and towards the
+    light, kept in the surface of the nodes that cling."""
+    v = up[None] + 0.5 * r + light_bias[:, None] * to_light[None]
+    v = v - np.where(cling, np.einsum("ij,ij->i", v, normal), 0.0)[:, None] * normal
+    return _unit(v, r)
+
+
 @dataclass(frozen=True)
 class PlantSpec:
     """Per-plant inputs, all lengths in stage units, speed in units per year.
@@ -467,9 +475,7 @@ def _basal_shoots(tip, iteration, plants, nodes, plant_iters, plant_steps, branc
     support = nodes.view("support")[src].copy()
     seed = plants.seed[pc]
     r = hash_unit_vectors(seed, local, np.zeros(n_new, np.int64), 7)
-    v = up[None] + 0.5 * r + plants.light_bias[pc][:, None] * to_light[None]
-    v = v - np.where(scling, np.einsum("ij,ij->i", v, normal), 0.0)[:, None] * normal
-    pdir = _unit(v, r)
+    pdir = _climb_direction(up, r, plants.light_bias[pc], to_light, scling, normal)
     first = nodes.n
     zeros = np.zeros(n_new)
     doom = np.full(n_new, np.inf)
@@ -546,10 +552,7 @@ def _branch(grown, iteration, plants, nodes, plant_iters, plant_steps, branch_pl
     support = nodes.view("support")[src].copy()
     seed = plants.seed[pc]
     r = hash_unit_vectors(seed, local, np.zeros(n_new, np.int64), 6)
-    # upwards (Luft), a little at random and towards the light, along the surface it is on
-    v = up[None] + 0.5 * r + plants.light_bias[pc][:, None] * to_light[None]
-    v = v - np.where(scling, np.einsum("ij,ij->i", v, normal), 0.0)[:, None] * normal
-    pdir = _unit(v, r)
+    pdir = _climb_direction(up, r, plants.light_bias[pc], to_light, scling, normal)
     nb = birth[cand]
     first = nodes.n
     nodes.append(pos=pos, birth=nb, plant=pc.astype(np.int32), branch=bids, k=np.zeros(n_new, np.int32),
