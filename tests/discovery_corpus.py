@@ -235,6 +235,14 @@ class Scene:
             Usd.ModelAPI(p).SetKind(kind)
         return p
 
+    def groups(self, group: str | None, kind=None) -> str:
+        """Nested Xforms ``"A/B"`` under the root (each of ``kind``); the innermost path."""
+        parent = self.root
+        for g in (group.split("/") if group else ()):
+            parent = f"{parent}/{g}"
+            self.xform(parent, kind=kind)
+        return parent
+
     def place(self, path: str, x_m: float, z_m: float, asset: Path | None = None, *, payload=False,
               instanceable=False, kind=None, rot=0.0):
         """An Xform at ground position (x, z) metres (z is the second horizontal axis) holding
@@ -335,11 +343,7 @@ def build_corpus(folder: Path) -> list[Case]:
                root_kind=None, nokind=False):
         """Five Kenney buildings in a row (optionally inside ``group``) and a ground plane."""
         sc = Scene(folder / name / "scene.usda", up, mpu, root, root_kind)
-        parent = sc.root
-        if group:
-            for g in group.split("/"):
-                parent = f"{parent}/{g}"
-                sc.xform(parent, kind=group_kind)
+        parent = sc.groups(group, kind=group_kind)
         stems = assets or KENNEY_BUILDINGS
         names = names or [f"Building_{i:02d}" for i in range(len(stems))]
         exp, roles = set(), {}
@@ -506,11 +510,7 @@ def build_corpus(folder: Path) -> list[Case]:
     def farm(name, root="Farm", up="Y", mpu=1.0, anon=False, group=None, root_kind=None, kind_each=None,
              instanceable=False, payload=False, names=None, ground="Ground"):
         sc = Scene(folder / name / "scene.usda", up, mpu, root, root_kind)
-        parent = sc.root
-        if group:
-            for g in group.split("/"):
-                parent = f"{parent}/{g}"
-                sc.xform(parent)
+        parent = sc.groups(group)
         exp, truth = set(), {}
         names = names or FARM
         for i, (stem, n) in enumerate(zip(FARM, names)):
@@ -540,11 +540,7 @@ def build_corpus(folder: Path) -> list[Case]:
     def pack(name, root="Town", up="Y", mpu=1.0, group=None, instanceable=False, payload=False, names=None,
              ground="Terrain", ground_group=None):
         sc = Scene(folder / name / "scene.usda", up, mpu, root)
-        parent = sc.root
-        if group:
-            for g in group.split("/"):
-                parent = f"{parent}/{g}"
-                sc.xform(parent)
+        parent = sc.groups(group)
         exp, truth = set(), {}
         names = names or PACK
         for i, (stem, n) in enumerate(zip(PACK, names)):
