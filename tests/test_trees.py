@@ -387,14 +387,18 @@ QUATERNIUS = Path(__file__).resolve().parents[1].parent / "shared" / "assets" / 
 
 
 def _read_obj(path: Path):
-    verts, faces = [], []
-    for line in path.read_text().splitlines():
-        if line.startswith("v "):
-            verts.append([float(x) for x in line.split()[1:4]])
-        elif line.startswith("f "):
-            idx = [int(tok.split("/")[0]) - 1 for tok in line.split()[1:]]
-            faces.append(idx)
-    return np.array(verts, float), faces
+    """The whole OBJ as one mesh: points (n, 3), counts, indices (ruinkit's own OBJ reader)."""
+    from ruinkit.mesh_import import read_obj
+
+    _, objects = read_obj(path)
+    points, counts, indices, base = [], [], [], 0
+    for _, meshes in objects:
+        for _, pts, cnt, idx, *_ in meshes:
+            points.append(pts)
+            counts.append(cnt)
+            indices.append(idx + base)
+            base += len(pts)
+    return np.concatenate(points).astype(float), np.concatenate(counts), np.concatenate(indices)
 
 
 def write_quaternius_street(path: Path) -> Path:
@@ -410,10 +414,10 @@ def write_quaternius_street(path: Path) -> Path:
     UsdGeom.Xform.Define(stage, "/Set/Lot")
     for i, (name, obj, x) in enumerate((("House_A", "House.obj", -14.0), ("Shop_B", "Shop.obj", 0.0),
                                          ("Farmhouse_C", "Farm_Silo_House.obj", 14.0))):
-        verts, faces = _read_obj(QUATERNIUS / obj)
+        verts, counts, indices = _read_obj(QUATERNIUS / obj)
         x_form = UsdGeom.Xform.Define(stage, f"/Set/Lot/{name}")
         x_form.AddTranslateOp().Set(Gf.Vec3d(x, 0.0, -12.0))
-        _mesh(stage, f"/Set/Lot/{name}/Geo", verts, [len(f) for f in faces], [i for f in faces for i in f])
+        _mesh(stage, f"/Set/Lot/{name}/Geo", verts, counts, indices)
     stage.GetRootLayer().Save()
     return path
 
