@@ -683,7 +683,7 @@ def _emit(ctx, outlines, k, convex: bool):
 
     outlines : [(patch, 2D outline or None for the whole loop, edge labels or None, rows, loop)]
     """
-    wp, tris, task = ctx.wp, ctx.tris, ctx.task
+    wp, tris = ctx.wp, ctx.tris
     fi = len(ctx.frags)
     if all(o[1] is None for o in outlines):
         # only uncut polygons: their arrays are made for all such fragments at once (_emit_whole)

@@ -285,5 +285,4 @@ def _frames(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, w
 
 
-__all__ = ["clip", "compact", "fan", "mass_properties", "mass_properties_tris", "face_areas", "box",
-           "Batch", "clip_batch"]
+__all__ = ["clip", "compact", "box", "Batch", "clip_batch"]

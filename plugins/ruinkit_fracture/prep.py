@@ -160,7 +160,6 @@ def split_pieces(points: np.ndarray, tris: np.ndarray, tri_ids: np.ndarray, weld
 def _classify_all(points, tris, labels, n, tol):
     """Per piece: closed (manifold, consistently wound), volume (after orienting closed pieces
     outward; the triangles are flipped in place where needed) and convex."""
-    t = len(tris)
     m = np.int64(len(points) + 1)
     a = tris.ravel().astype(np.int64)
     b = tris[:, [1, 2, 0]].ravel().astype(np.int64)

@@ -72,7 +72,7 @@ def build_patches(points: np.ndarray, tris: np.ndarray, tri_uv: np.ndarray | Non
     ks = key[order]
     same = ks[1:] == ks[:-1]
     f1, f2 = fid[order[:-1]][same], fid[order[1:]][same]
-    c1, c2 = corner[order[:-1]][same], corner[order[1:]][same]
+    c1 = corner[order[:-1]][same]
     ok = np.einsum("ij,ij->i", nrm[f1], nrm[f2]) > np.cos(ANGLE_TOL)
     if piece_of is not None:
         ok &= piece_of[f1] == piece_of[f2]
