@@ -433,6 +433,31 @@ def test_island_falls_rigidly_and_breaks_on_a_hard_impact():
         assert all(p[-1][2] > 0.05 for p in f.pos.values())
 
 
+def test_a_fall_larger_than_the_pool_falls_in_waves_onto_each_other(monkeypatch):
+    """More bodies than the pool holds: the fall goes in waves, the pool stops growing at its
+    cap (each compile costs about the square of its bodies), and a later wave lands on the
+    earlier one instead of passing through it."""
+    from ruinkit_collapse import simulate
+    from ruinkit_collapse.simulate import BlockWorld, Body, SimSettings
+
+    monkeypatch.setattr(simulate, "POOL_SINGLES", 4)
+    box = np.array([[x, y, z] for x in (-.2, .2) for y in (-.2, .2) for z in (-.2, .2)], float)
+    n = 10  # a column of boxes 0.6 m apart: the lowest four fall first
+    pos = np.array([[0.0, 0.0, 0.5 + 0.6 * k] for k in range(n)])
+    rot = np.repeat(np.eye(3)[None], n, axis=0)
+    world = BlockWorld([box] * n, pos, np.array([0, 0, 1.0]), 0.0, SimSettings(max_seconds=4.0))
+    assert world._waves([1] * n) == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9]]
+    f = world.fall(pos, rot, [Body(np.array([i])) for i in range(n)], np.zeros(n, bool))
+    assert sorted(f.pos) == list(range(n))
+    assert sum(1 for c in world.caps if c == 1) <= 4
+    tops = np.array([f.pos[i][-1][2] for i in range(n)])
+    assert tops.min() > 0.15  # on the ground, not in it
+    # ten boxes cannot all lie in one layer on a 0.4 m footprint column: later waves rest on
+    # earlier ones (a box on a box has its centre about 0.6 m up)
+    assert tops.max() > 0.45
+    assert f.at_rest
+
+
 def test_part_strength_multiplies_the_joint_break_force(tmp_path):
     a = cs.wall("WallA", nx=2, nz=1, origin=(0, 0, 0))
     b = cs.wall("WallB", nx=2, nz=1, origin=(0, 1.0, 0), authored={"strength": 4.0})

@@ -44,9 +44,6 @@ def _drawn(stage: Usd.Stage, root: str, type_name: str) -> list[str]:
                   if p.GetTypeName() == type_name and UsdGeom.Imageable(p).ComputeVisibility() != "invisible")
 
 
-@pytest.mark.xfail(strict=True, reason="issue 14 encapsulation: fracture's interior material, ivy, vegetation and "
-                   "moss materials still live at site level on main; their move under each building is on "
-                   "branch s4-integ, not landed yet")
 def test_one_building_referenced_alone_keeps_its_bindings_ivy_and_vegetation(ruin):
     full = Usd.Stage.Open(str(ruin))
     alone = _alone(ruin)

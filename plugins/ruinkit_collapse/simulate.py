@@ -169,7 +169,8 @@ class BlockWorld:
       inertia are those of its hulls (:func:`_hull_inertia`, at ``density``). Unused
       slots are parked: no collisions, gravity compensated, asleep (``mjSLEEP_INIT``).
 
-    The pool grows (one recompile) when a fall needs more slots than it has. Each fall
+    The pool grows (one recompile, doubling) when a fall needs more slots than it has, up
+    to :data:`POOL_SINGLES`/:data:`POOL_COMPOUNDS`; a fall of more bodies falls in waves. Each fall
     starts from a reset MuJoCo state (``mj_resetData``), so a fall depends only on the
     poses and bodies it is given: deterministic.
     """
@@ -188,7 +189,7 @@ class BlockWorld:
         self.caps = []  # geoms per pool slot
         self.model = None
         self.compiles = 0
-        self._grow(singles=32, compounds={})
+        self._grow(singles=min(32, POOL_SINGLES), compounds={})
 
     # -- building the model ---------------------------------------------------------------
 
@@ -423,40 +424,93 @@ class BlockWorld:
         m.body_gravcomp[b] = 1.0
 
     def _slots_for(self, sizes):
-        """Slot indices for bodies of ``sizes`` fragments (growing the pool when short), and
-        enough spare singles for every fragment of a compound (it may split)."""
+        """Slot indices for bodies of ``sizes`` fragments (growing the pool when short, up to
+        its caps), and spare singles an island may split into: one per fragment of the
+        compounds, as many as the pool has left (an island with too few stays whole)."""
         sizes = list(sizes)
-        need_single = sum(1 for z in sizes if z == 1) + sum(z for z in sizes if z > 1)
+        singles_used = sum(1 for z in sizes if z == 1)
+        need_single = min(POOL_SINGLES, singles_used + sum(z for z in sizes if z > 1))
         need = {}
         for z in sizes:
             if z > 1:
-                c = 4 ** int(np.ceil(np.log(z) / np.log(4) - 1e-9))
+                c = _capacity(z)
                 need[c] = need.get(c, 0) + 1
         singles = [k for k, c in enumerate(self.caps) if c == 1]
         short = len(singles) < need_single
         for c, cnt in need.items():
             short |= sum(1 for x in self.caps if x == c) < cnt
-        if short:
-            grow = {c: max(cnt, 2 * sum(1 for x in self.caps if x == c)) for c, cnt in need.items()}
-            self._grow(max(need_single, 2 * len(singles)), grow)
+        if short:  # doubling, so that a block compiles a handful of times, not once per fall
+            grow = {c: min(max(cnt, 2 * sum(1 for x in self.caps if x == c)), POOL_COMPOUNDS)
+                    for c, cnt in need.items()}
+            self._grow(min(max(need_single, 2 * len(singles)), POOL_SINGLES), grow)
         free = {}
         for k, c in enumerate(self.caps):
             free.setdefault(c, []).append(k)
         for c in free:
             free[c].reverse()
-        out = []
-        for z in sizes:
-            c = 1 if z == 1 else 4 ** int(np.ceil(np.log(z) / np.log(4) - 1e-9))
-            out.append(free[c].pop())
-        reserve = free.get(1, [])[-sum(z for z in sizes if z > 1):] if any(z > 1 for z in sizes) else []
+        out = [free[_capacity(z)].pop() for z in sizes]
+        splittable = sum(z for z in sizes if z > 1)
+        reserve = free.get(1, [])[-splittable:] if splittable else []
         return out, reserve
+
+    def _waves(self, sizes):
+        """Bodies (indices into ``sizes``) in waves that fit the pool: a fall of more bodies
+        than the pool holds is simulated wave after wave, each landing on the ones before."""
+        waves, cur, singles, comp = [], [], 0, {}
+        for j, z in enumerate(sizes):
+            c = _capacity(z)
+            full = singles + (c == 1) > POOL_SINGLES or (c > 1 and comp.get(c, 0) + 1 > POOL_COMPOUNDS)
+            if cur and full:
+                waves.append(cur)
+                cur, singles, comp = [], 0, {}
+            cur.append(j)
+            if c == 1:
+                singles += 1
+            else:
+                comp[c] = comp.get(c, 0) + 1
+        if cur:
+            waves.append(cur)
+        return waves
 
     # -- a fall ---------------------------------------------------------------------------
 
     def fall(self, pose_pos, pose_rot, bodies: list[Body], present) -> Fall:
         """Simulate ``bodies`` falling among the ``present`` fragments (standing, resting,
         rubble; a bool mask), all at ``pose_pos``/``pose_rot`` (world). See the module
-        docstring; returns the fall's frames."""
+        docstring; returns the fall's frames.
+
+        More bodies than the pool holds (:data:`POOL_SINGLES`, :data:`POOL_COMPOUNDS`) fall
+        in waves (:meth:`_waves`): the bodies of later waves do not collide while an earlier
+        one falls, then it lies where it came to rest and they land on it. Each wave's frames
+        start at the fall's start."""
+        waves = self._waves([len(b.frags) for b in bodies])
+        if len(waves) <= 1:
+            return self._fall_sized(pose_pos, pose_rot, bodies, present)
+        pose_pos = np.asarray(pose_pos, float).copy()
+        pose_rot = np.asarray(pose_rot, float).copy()
+        present = np.asarray(present, bool).copy()
+        frags = [np.concatenate([np.asarray(bodies[j].frags, np.int64) for j in w]) for w in waves]
+        for f in frags:
+            present[f] = False
+        out = Fall({}, {}, at_rest=True)
+        for w, f in zip(waves, frags):
+            got = self._fall_sized(pose_pos, pose_rot, [bodies[j] for j in w], present)
+            out.pos.update(got.pos)
+            out.quat.update(got.quat)
+            out.seconds = max(out.seconds, got.seconds)
+            out.splits += got.splits
+            out.at_rest &= got.at_rest
+            out.steps += got.steps
+            out.statics = max(out.statics, got.statics)
+            out.warnings += got.warnings
+            for i in f.tolist():  # where it came to rest: a static for the next waves
+                pose_pos[i] = got.pos[i][-1]
+                pose_rot[i] = _mat_of(got.quat[i][-1][None])[0] @ pose_rot[i]
+            present[f] = True
+        return out
+
+    def _fall_sized(self, pose_pos, pose_rot, bodies, present) -> Fall:
+        """One wave, simulated again with a larger MuJoCo arena when it runs out of memory."""
         from ruinkit.errors import RuinkitError
 
         while True:
@@ -563,7 +617,12 @@ class BlockWorld:
             if prev_v is not None:
                 jump = np.linalg.norm(v - prev_v, axis=1) * mpu
                 hard = np.nonzero((lay["size"] > 1) & (jump > s.break_speed) & (quiet < rest_frames))[0]
-                split = set(hard.tolist()) if len(hard) else None  # all islands hit this frame at once
+                split = None  # all islands hit this frame at once, as many as the spare singles take
+                room = len(spare)
+                for k in hard.tolist():
+                    if lay["size"][k] <= room:
+                        split = (split or set()) | {k}
+                        room -= int(lay["size"][k])
             prev_v = v.copy()
             done = np.nonzero(quiet >= rest_frames)[0]
             if split is None and not len(done):
@@ -744,6 +803,17 @@ class BlockWorld:
 #: triangle soup) make more contacts than the estimate holds: MuJoCo then stops with
 #: "mj_stackAlloc: out of memory"; the fall is simulated again, from the start, with more.
 ARENA_SCALES = (1.0, 8.0, 32.0)
+
+#: The most 1-geom slots and the most slots of each compound capacity a world's pool holds:
+#: compiling a model costs about the square of its bodies (10,475 slots: 69 s; 1,000: ~1 s),
+#: so a fall with more bodies falls in waves (:meth:`BlockWorld.fall`).
+POOL_SINGLES = 1024
+POOL_COMPOUNDS = 64
+
+
+def _capacity(z):
+    """Geoms of the pool slot a body of ``z`` fragments takes: 1, or the next power of 4."""
+    return 1 if z == 1 else 4 ** int(np.ceil(np.log(z) / np.log(4) - 1e-9))
 
 
 def fall(shapes, pose_pos, pose_rot, bodies: list[Body], static_idx, ground_h, up, s: SimSettings) -> Fall:
