@@ -510,12 +510,18 @@ class BlockWorld:
         return out
 
     def _fall_sized(self, pose_pos, pose_rot, bodies, present) -> Fall:
-        """One wave, simulated again with a larger MuJoCo arena when it runs out of memory."""
+        """One wave, simulated again with a larger MuJoCo arena when it runs out of memory,
+        and with steps :data:`FINER` times shorter when MuJoCo finds it unstable (it then
+        resets its state: the bodies would jump to their parking places). Still unstable, the
+        fall stops at its last sound frame (counted in :attr:`Fall.warnings`)."""
         from ruinkit.errors import RuinkitError
 
+        finer = 1
         while True:
             try:
-                return self._fall(pose_pos, pose_rot, bodies, present)
+                return self._fall(pose_pos, pose_rot, bodies, present, finer=finer)
+            except _Unstable:
+                finer *= FINER
             except mujoco.FatalError as exc:
                 bigger = [x for x in ARENA_SCALES if x > self.arena_scale]
                 if "out of memory" not in str(exc):
@@ -527,7 +533,7 @@ class BlockWorld:
                         "fix the overlapping meshes or --exclude the building") from exc
                 self._compile(self.caps, arena_scale=bigger[0])
 
-    def _fall(self, pose_pos, pose_rot, bodies, present) -> Fall:
+    def _fall(self, pose_pos, pose_rot, bodies, present, finer=1) -> Fall:
         s, F = self.s, self.F
         mpu = s.meters_per_unit
         out = Fall({}, {})
@@ -572,6 +578,8 @@ class BlockWorld:
             d.qvel[da + 3:da + 6] = F @ b.w  # the body starts unrotated: local == world axes
         mujoco.mj_forward(m, d)
         lifted = self._ignore_overlaps(slots, 0.5 * s.skin / mpu)
+        m.opt.timestep = self.step / finer
+        sound = warning_count(d)
         for k, b in zip(slots, bodies):
             if k in lifted:  # started inside the ground field: lifted onto it
                 pose_pos[b.frags] += lifted[k] * (F.T @ [0.0, 0.0, 1.0])
@@ -590,7 +598,15 @@ class BlockWorld:
         ref_P, ref_R, _, _ = self._states(lay["slots"])
         frame_no = 0
         while frame_no < max_frames and active:
-            mujoco.mj_step(m, d, nstep=self.sub)
+            mujoco.mj_step(m, d, nstep=self.sub * finer)
+            if warning_count(d) > sound:  # MuJoCo reset its state: this frame is lost
+                if finer < FINER ** 2:
+                    m.opt.timestep = self.step
+                    raise _Unstable()
+                out.warnings += warning_count(d) - sound
+                self._freeze(active, pose_pos, pose_rot)
+                active = []
+                break
             self._clamp(lay["slots"], s.max_speed / mpu, 60.0)
             frame_no += 1
             out.steps += self.sub
@@ -646,7 +662,7 @@ class BlockWorld:
             lay = self._layout(active, pose_pos, pose_rot, slot_of)
             ref_P, ref_R, _, _ = self._states(lay["slots"])
             prev_v = None if split is not None else v[keep]
-        out.warnings += warning_count(d)
+        m.opt.timestep = self.step
         out.at_rest = not active
         out.seconds = frame_no / s.fps
         pos_all = np.stack(pos_frames, axis=1)  # (m, frames, 3)
@@ -803,6 +819,14 @@ class BlockWorld:
 #: triangle soup) make more contacts than the estimate holds: MuJoCo then stops with
 #: "mj_stackAlloc: out of memory"; the fall is simulated again, from the start, with more.
 ARENA_SCALES = (1.0, 8.0, 32.0)
+
+#: A fall MuJoCo finds unstable is simulated again with steps this many times shorter, then
+#: that again; still unstable, it stops at its last sound frame.
+FINER = 4
+
+
+class _Unstable(Exception):
+    """MuJoCo warned (bad accelerations) in a fall: simulate it again with shorter steps."""
 
 #: The most 1-geom slots and the most slots of each compound capacity a world's pool holds:
 #: compiling a model costs about the square of its bodies (10,475 slots: 69 s; 1,000: ~1 s),
