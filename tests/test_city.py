@@ -1,14 +1,17 @@
-"""samples/city/make_city.py: a deterministic city of N buildings, each from its own asset file,
-cut by ruinkit.blocks into blocks that the streets keep apart."""
+"""samples/city/make_city.py: a deterministic city of N buildings, each from its own asset file
+composed by a payload (so the city opens unloaded without reading them), cut by ruinkit.blocks
+into blocks that the streets keep apart."""
 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Usd, UsdGeom
+from pxr import Sdf, Usd, UsdGeom
 
+import ruinkit
 from ruinkit import blocks as B
 from ruinkit.scene import discover
 
@@ -48,7 +51,8 @@ def test_each_building_is_its_own_asset_and_discovery_finds_all(make_city, tmp_p
     refs = {}
     for b in info.buildings:
         prim = stage.GetPrimAtPath(b.path)
-        [arc] = prim.GetPrimStack()[0].referenceList.prependedItems
+        [arc] = prim.GetPrimStack()[0].payloadList.prependedItems  # a payload, not a reference
+        assert not prim.HasAuthoredReferences()
         refs[b.path] = arc.assetPath
         assert b.parts, b.path
     own = [r for r in refs.values() if r.startswith("./buildings/")]
@@ -86,3 +90,61 @@ def test_streets_keep_blocks_apart_and_rows_hold_together(make_city, tmp_path):
     for blk in blocks:
         centres = [(foot[k, :2] + foot[k, 2:]) / 2 for k, b in enumerate(info.buildings) if b.path in blk.buildings]
         assert len({(int(x // cell_w), int(y // cell_d)) for x, y in centres}) == 1, blk
+
+
+def _asset_files(stage: Usd.Stage) -> set[Path]:
+    """The files of the layers ``stage`` composes, resolved."""
+    return {Path(lyr.realPath).resolve() for lyr in stage.GetUsedLayers() if lyr.realPath}
+
+
+def test_unloaded_city_reads_no_building_file_and_one_block_loads_its_buildings_and_shards(make_city, tmp_path):
+    """A viewer opens the city (and its sharded ruin) with LoadNone without reading a single
+    building file; loading one block's buildings brings in their assets (the base's payloads)
+    and their ruin shards (the processor layer's payloads on the same prims) together, and
+    nothing of the other blocks."""
+    kit = 0.3 if KENNEY.is_dir() else 0.0
+    city = tmp_path / "city"
+    make_city.build_city(city, 8, seed=3, kit_share=kit, kenney=KENNEY)
+    layer = Sdf.Layer.FindOrOpen(str(city / "city.usda"))
+    asset_of = {}  # building path -> the asset file its payload names
+    for spec in layer.GetPrimAtPath("/City/Buildings").nameChildren:
+        [arc] = spec.payloadList.prependedItems
+        asset_of[str(spec.path)] = (city / arc.assetPath).resolve()
+    assets = set(asset_of.values())
+    assert len(asset_of) == 8 and len(assets) >= 6 and all(a.is_file() for a in assets)
+    del layer
+
+    stage = Usd.Stage.Open(str(city / "city.usda"), load=Usd.Stage.LoadNone)
+    assert not _asset_files(stage) & assets
+    assert all(Sdf.Layer.Find(str(a)) is None for a in assets)  # not even read, not only not composed
+    buildings = stage.GetPrimAtPath("/City/Buildings").GetAllChildren()  # unloaded: not default-traversed
+    assert len(buildings) == 8
+    for prim in buildings:  # there, unloaded, a component of the model hierarchy, placed
+        assert not prim.IsLoaded() and not prim.GetChildren()
+        assert prim.IsComponent() and prim.GetAttribute("xformOp:translate").Get()
+    del stage, buildings
+
+    out = tmp_path / "ruin" / "r.usda"  # discovery opens the city loaded: it finds every building
+    result = ruinkit.apply(city / "city.usda", out, only=["fracture"], seed=2, shards="block",
+                           settings={"fracture": {"fragmentSize": 6.0, "maxFragments": 3}})
+    assert sorted(b.path for b in result.scene.buildings) == sorted(asset_of)
+    assert not result.failed and len(result.blocks) >= 2
+    shard_dir = out.parent / "r_layers" / "fracture"
+    shards = {p.resolve() for p in shard_dir.glob("*.usdc")}
+    assert len(shards) == len(result.blocks)
+
+    ruin = Usd.Stage.Open(str(out), load=Usd.Stage.LoadNone)
+    assert not _asset_files(ruin) & (assets | shards)
+    blk = max(result.blocks, key=lambda b: len(b.buildings))
+    others = sorted(set(asset_of) - set(blk.buildings))
+    ruin.LoadAndUnload([Sdf.Path(b) for b in blk.buildings], [])
+    used = _asset_files(ruin)
+    assert {asset_of[b] for b in blk.buildings} <= used  # the block's buildings' assets...
+    assert used & shards == {(shard_dir / f"{blk.name}.usdc").resolve()}  # ...and its shard alone
+    assert not used & ({asset_of[b] for b in others} - {asset_of[b] for b in blk.buildings})
+    for path in blk.buildings:  # loaded: the asset's parts and the ruin's fragments
+        prim = ruin.GetPrimAtPath(path)
+        assert prim.IsLoaded() and prim.GetChildren()
+        assert any(p.GetName().endswith("_fragments") for p in Usd.PrimRange(prim)), path
+    for path in others:
+        assert not ruin.GetPrimAtPath(path).IsLoaded() and not ruin.GetPrimAtPath(path).GetChildren()

@@ -3,16 +3,19 @@ variation, trees and props, and (optionally) real kit buildings from the shared 
 
 Run ``python samples/city/make_city.py --buildings 200 --seed 1 -o out/city``. The same
 arguments give the same bytes. The buildings are made by the sample town's own code
-(``samples/town/make_town.py``, imported, not copied): one asset file per building, referenced
-from ``city.usda`` like the town's.
+(``samples/town/make_town.py``, imported, not copied): one asset file per building, composed
+into ``city.usda`` by a **payload** on the building's prim (the town references its nine), so a
+viewer opens the city unloaded (``Usd.Stage.Open(path, load=Usd.Stage.LoadNone)``) without
+reading any building file and loads the buildings it looks at.
 
 Layout of the output::
 
     city.usda                   /City (assembly): Looks, Ground, Buildings, Trees, Props, Camera, Sun
     materials.usda, textures/   the town's materials and procedural textures
-    buildings/building_NNNN.usdc  one asset per building (component, RuinDestructibleAPI)
+    buildings/building_NNNN.usdc  one asset per building (component, RuinDestructibleAPI),
+                                the payload of /City/Buildings/Building_NNNN
     kits/kenney/*.usda          Kenney kit buildings (converted once by ruinkit.mesh_import),
-                                referenced by the buildings drawn from the kit
+                                the payload of the buildings drawn from the kit
 
 Z is up, one unit is one metre. Blocks are ``BLOCK_W`` x ``BLOCK_D`` m rectangles between
 ``STREET`` m wide streets (asphalt between pavements); each block has a row of buildings along
@@ -186,13 +189,16 @@ def build_city(out_dir: Path, n_buildings: int, seed: int, kit_share: float = 0.
 
     Usd.ModelAPI(UsdGeom.Scope.Define(stage, "/City/Buildings").GetPrim()).SetKind(town.BUILDINGS_SCOPE_KIND)
     for spec, kit in placed:
-        b = town.xform(stage, f"/City/Buildings/{spec.name}", translate=(*spec.position, 0.0),
-                       rotate_z=spec.rotate_z)
+        # Each building is a payload (not a reference) to its asset, so a stage opened with
+        # Usd.Stage.LoadNone reads no building file; its kind is authored here too, so the model
+        # hierarchy (assembly > group > component) is there before anything is loaded.
+        b = town.xform(stage, f"/City/Buildings/{spec.name}", kind=Kind.Tokens.component,
+                       translate=(*spec.position, 0.0), rotate_z=spec.rotate_z)
         if kit is None:
-            b.GetPrim().GetReferences().AddReference(f"./buildings/{spec.name.lower()}.usdc")
+            b.GetPrim().GetPayloads().AddPayload(f"./buildings/{spec.name.lower()}.usdc")
         else:  # a Y-up kit model: stood up by a quarter turn about x
             b.AddRotateXOp().Set(90.0)
-            b.GetPrim().GetReferences().AddReference(kits[kit])
+            b.GetPrim().GetPayloads().AddPayload(kits[kit])
             b.GetPrim().AddAppliedSchema("RuinDestructibleAPI")
 
     trees, props = _street_furniture(rng, placed, extent)
