@@ -12,12 +12,19 @@ without hours of real processors. Printed:
 * opening unloaded: ``Usd.Stage.Open(RUIN, load=Usd.Stage.LoadNone)`` (best of 3) and the
   prims it composes — target < 2 s for a 1,000-building city;
 * loading one block: ``stage.LoadAndUnload(block's buildings, [])`` on that unloaded stage,
-  for N blocks (the smallest, the median, the largest by shard bytes, ...) — target < 1 s;
+  for N blocks (the smallest, the median, the largest by shard bytes, ...) — target < 1 s.
+  Where the base composes its buildings by payload (``make_city.py`` does), this one call
+  loads both the buildings' assets and their ruin shards (the base's payload and the
+  processor layer's sit on the same prim); the files each load reads are counted;
 * with ``--all``: opening everything loaded, for comparison;
 * this process's peak memory (VmHWM).
 
 Blocks and their buildings are read from the processor layers' payload arcs, so nothing
-but the ruin is needed. Timings are wall-clock on whatever machine runs it.
+but the ruin is needed; how the base composes its buildings (payload or reference) is read
+from the base layer and printed, as it decides the open: a base that references its building
+assets directly is read whole even with every shard unloaded. Timings are wall-clock on
+whatever machine runs it, with this process's CPU time beside them (wall time is noisy on a
+shared machine).
 """
 
 from __future__ import annotations
@@ -35,12 +42,14 @@ LOAD_TARGET_S = 1.0
 
 
 def blocks_of(ruin: Path) -> dict[str, tuple[list[str], int]]:
-    """block name -> (building paths, bytes of its shard files), from the payload arcs."""
+    """block name -> (building paths, bytes of its shard files), from the processor layers'
+    payload arcs (the root's sublayers but the last, the base scene, whose own payloads are
+    its buildings' assets)."""
     from pxr import Sdf
 
     root = Sdf.Layer.FindOrOpen(str(ruin))
     out: dict[str, tuple[list[str], int]] = {}
-    for sub in root.subLayerPaths:
+    for sub in root.subLayerPaths[:-1]:
         layer = Sdf.Layer.FindOrOpenRelativeToLayer(root, sub)
         stack = list(layer.rootPrims)
         while stack:
@@ -55,6 +64,21 @@ def blocks_of(ruin: Path) -> dict[str, tuple[list[str], int]]:
                                              str(spec.path) == paths[0] else 0))
             stack.extend(spec.nameChildren)
     return out
+
+
+def base_arcs(ruin: Path, buildings: list[str]) -> dict[str, int]:
+    """How the base scene (the root's last sublayer: ``apply`` puts it under the processor
+    layers) composes the buildings: {"payload": n, "reference": m} over their prim specs."""
+    from pxr import Sdf
+
+    root = Sdf.Layer.FindOrOpen(str(ruin))
+    base = Sdf.Layer.FindOrOpenRelativeToLayer(root, root.subLayerPaths[-1])
+    counts = {"payload": 0, "reference": 0}
+    for path in buildings:
+        spec = base.GetPrimAtPath(path)
+        counts["payload"] += bool(spec and spec.payloadList.GetAddedOrExplicitItems())
+        counts["reference"] += bool(spec and spec.referenceList.GetAddedOrExplicitItems())
+    return counts
 
 
 def synthetic_ruin(city: Path, ruin: Path, pieces: int) -> None:
@@ -133,32 +157,41 @@ def main(argv=None) -> int:
         print(f"{ruin} has no payload shards: write it with --shards block")
         return 1
     n_buildings = sum(len(b) for b, _ in blocks.values())
-    times, stage = [], None
+    arcs = base_arcs(ruin, [p for paths, _ in blocks.values() for p in paths])
+    times, cpus, stage = [], [], None
     for _ in range(3):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         stage = Usd.Stage.Open(str(ruin), load=Usd.Stage.LoadNone)
         times.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
     n_prims = sum(1 for _ in stage.Traverse())
-    print(f"{len(blocks)} blocks, {n_buildings} buildings with payloads")
-    print(f"open unloaded:      {times[0]:7.3f} s first (files read), {min(times[1:]):.3f} s again  {n_prims:8d} "
-          f"prims  (target < {OPEN_TARGET_S:g} s: {times[0] / OPEN_TARGET_S:.2f} x target)")
+    n_files = len(stage.GetUsedLayers())
+    print(f"{len(blocks)} blocks, {n_buildings} buildings with payloads; the base composes "
+          f"{arcs['payload']} of them by payload, {arcs['reference']} by reference"
+          + ("  (referenced assets are read at open)" if arcs["reference"] else ""))
+    print(f"open unloaded:      {times[0]:7.3f} s first (files read; CPU {cpus[0]:.3f} s), {min(times[1:]):.3f} s "
+          f"again (CPU {min(cpus[1:]):.3f} s)  {n_prims:8d} prims  {n_files:5d} layers  "
+          f"(target < {OPEN_TARGET_S:g} s: {times[0] / OPEN_TARGET_S:.2f} x target)")
     order = sorted(blocks, key=lambda b: (blocks[b][1], b))
     picks = [order[round(k * (len(order) - 1) / max(1, args.blocks - 1))] for k in range(args.blocks)] \
         if args.blocks > 1 else [order[len(order) // 2]]
     for name in dict.fromkeys(picks):
         paths, size = blocks[name]
-        t = time.perf_counter()
+        before = set(stage.GetUsedLayers())
+        t, c = time.perf_counter(), time.process_time()
         stage.LoadAndUnload([Sdf.Path(p) for p in paths], [])
-        dt = time.perf_counter() - t
+        dt, dc = time.perf_counter() - t, time.process_time() - c
         n = sum(1 for p in paths for _ in Usd.PrimRange(stage.GetPrimAtPath(p)))
-        print(f"load {name}: {dt:7.3f} s  {len(paths):3d} buildings  {size / 1024:8.1f} KiB of shards  "
-              f"{n:7d} prims under them  (target < {LOAD_TARGET_S:g} s: {dt / LOAD_TARGET_S:.2f} x target)")
+        read = len(set(stage.GetUsedLayers()) - before)
+        print(f"load {name}: {dt:7.3f} s (CPU {dc:.3f} s)  {len(paths):3d} buildings  {size / 1024:8.1f} KiB of "
+              f"shards  {read:3d} layers read  {n:7d} prims under them  "
+              f"(target < {LOAD_TARGET_S:g} s: {dt / LOAD_TARGET_S:.2f} x target)")
         stage.LoadAndUnload([], [Sdf.Path(p) for p in paths])
     if args.all:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         full = Usd.Stage.Open(str(ruin))
-        dt = time.perf_counter() - t
-        print(f"open loaded:        {dt:7.3f} s  {sum(1 for _ in full.Traverse()):8d} prims")
+        dt, dc = time.perf_counter() - t, time.process_time() - c
+        print(f"open loaded:        {dt:7.3f} s (CPU {dc:.3f} s)  {sum(1 for _ in full.Traverse()):8d} prims")
     print(f"peak memory of this process: {peak_mb():.0f} MB")
     return 0
 
