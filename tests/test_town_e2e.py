@@ -31,7 +31,7 @@ def town_ruin(tmp_path_factory):
     assert not broken, broken
     before = _digests(TOWN.parent)
     out = tmp_path_factory.mktemp("town") / "town.ruin.usda"
-    code = main(["-q", "apply", str(TOWN), "-o", str(out), "--seed", "0"])
+    code = main(["-q", "apply", str(TOWN), "-o", str(out), "--seed", "0", "--jobs", "2"])  # as `make demo`
     assert code == 0
     return out, before
 
