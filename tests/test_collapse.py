@@ -458,6 +458,46 @@ def test_a_fall_larger_than_the_pool_falls_in_waves_onto_each_other(monkeypatch)
     assert f.at_rest
 
 
+def test_refitting_the_moved_statics_gives_the_tree_a_full_refit_gives():
+    """The world body's bounding-volume tree refitted for a few moved statics (their leaves
+    and the nodes above) is the tree refitted whole, and every box holds its geoms."""
+    from ruinkit_collapse.simulate import BlockWorld, SimSettings
+
+    rng = np.random.default_rng(3)
+    box = np.array([[x, y, z] for x in (-.2, .2) for y in (-.1, .1) for z in (-.3, .3)], float)
+    n = 200
+    pos = rng.uniform(-10, 10, (n, 3)) + [0, 0, 12]
+    world = BlockWorld([box] * n, pos, np.array([0, 0, 1.0]), 0.0, SimSettings())
+    moved = np.array([3, 50, 51, 199])
+    new_pos = pos.copy()
+    new_pos[moved] += rng.uniform(-30, 30, (len(moved), 3))
+    rot = np.repeat(np.eye(3)[None], n, axis=0)
+    world._place_statics(moved, new_pos, rot)
+    m = world.model
+    nodes = slice(m.body_bvhadr[0], m.body_bvhadr[0] + m.body_bvhnum[0])
+    world._refit(0, np.zeros(3), np.eye(3), geoms=world.sgeom[moved])
+    part = m.bvh_aabb[nodes].copy()
+    world._refit(0, np.zeros(3), np.eye(3))
+    np.testing.assert_allclose(part, m.bvh_aabb[nodes], atol=1e-12)
+    assert not np.allclose(part[0], np.zeros(6))
+
+
+def test_rotation_matrices_to_quaternions_match_scipy_and_stay_in_one_hemisphere():
+    from scipy.spatial.transform import Rotation
+
+    from ruinkit_collapse.core import _matrix_quat_all
+    from ruinkit_collapse.simulate import quat_of_matrix
+
+    r = Rotation.random(500, random_state=2)
+    mats = np.concatenate([np.eye(3)[None], r.as_matrix()])
+    ref = np.concatenate([[[0, 0, 0, 1.0]], r.as_quat()])[:, [3, 0, 1, 2]]
+    q = quat_of_matrix(mats)
+    assert np.allclose(np.abs((q * ref).sum(1)), 1.0)  # the same rotations
+    path = Rotation.from_rotvec(np.linspace(0, 3 * np.pi, 90)[:, None] * [0, 0, 1.0]).as_matrix()
+    qs = _matrix_quat_all(path)
+    assert ((qs[1:] * qs[:-1]).sum(1) > 0).all()  # a turn of 540 degrees: no flip between samples
+
+
 def test_part_strength_multiplies_the_joint_break_force(tmp_path):
     a = cs.wall("WallA", nx=2, nz=1, origin=(0, 0, 0))
     b = cs.wall("WallB", nx=2, nz=1, origin=(0, 1.0, 0), authored={"strength": 4.0})

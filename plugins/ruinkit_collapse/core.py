@@ -12,7 +12,7 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from ruinkit_collapse import decay, graph, schedule
-from ruinkit_collapse.simulate import BlockWorld, Body, SimSettings
+from ruinkit_collapse.simulate import BlockWorld, Body, SimSettings, quat_of_matrix
 
 
 @dataclass
@@ -526,13 +526,11 @@ def _quat_matrix_all(q):
 
 
 def _matrix_quat_all(m):
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_matrix(m).as_quat()[:, [3, 0, 1, 2]]
-    for k in range(1, len(q)):  # one hemisphere: interpolation takes the short way
-        if q[k] @ q[k - 1] < 0:
-            q[k] = -q[k]
-    return q
+    q = quat_of_matrix(m)
+    # one hemisphere: interpolation takes the short way (each sample flips when it points
+    # away from the one before as that one ends up)
+    turn = np.where((q[1:] * q[:-1]).sum(1) < 0, -1.0, 1.0)
+    return q * np.concatenate([[1.0], np.cumprod(turn)])[:, None]
 
 
 def _quat_matrix(q):

@@ -80,10 +80,36 @@ class Fall:
     warnings: int = 0  # MuJoCo warnings (unstable simulation, full contact/constraint buffers)
 
 
-def _matrix_to_quat(m):
-    q = Rotation.from_matrix(m).as_quat()
-    return q[..., [3, 0, 1, 2]]
-
+def quat_of_matrix(m):
+    """(..., 3, 3) rotation matrices -> (..., 4) quaternions (w, x, y, z), unit length:
+    scipy's method (the largest of the trace and the diagonal picks the stable formula),
+    without its per-call checks (they were ~10 % of a block's collapse)."""
+    m = np.asarray(m, float)
+    shape = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    n = len(m)
+    dec = np.empty((n, 4))
+    dec[:, 0], dec[:, 1], dec[:, 2] = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    dec[:, 3] = dec[:, :3].sum(1)
+    choice = dec.argmax(1)
+    q = np.empty((n, 4))  # x, y, z, w
+    ind = np.nonzero(choice != 3)[0]
+    if len(ind):
+        i = choice[ind]
+        j = (i + 1) % 3
+        k = (j + 1) % 3
+        q[ind, i] = 1 - dec[ind, 3] + 2 * m[ind, i, i]
+        q[ind, j] = m[ind, j, i] + m[ind, i, j]
+        q[ind, k] = m[ind, k, i] + m[ind, i, k]
+        q[ind, 3] = m[ind, k, j] - m[ind, j, k]
+    ind = np.nonzero(choice == 3)[0]
+    if len(ind):
+        q[ind, 0] = m[ind, 2, 1] - m[ind, 1, 2]
+        q[ind, 1] = m[ind, 0, 2] - m[ind, 2, 0]
+        q[ind, 2] = m[ind, 1, 0] - m[ind, 0, 1]
+        q[ind, 3] = 1 + dec[ind, 3]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q[:, [3, 0, 1, 2]].reshape(shape + (4,))
 
 def frame_zup(up: np.ndarray) -> np.ndarray:
     """Rotation taking world vectors into a frame where ``up`` is +z (MuJoCo's gravity)."""
@@ -109,11 +135,6 @@ def shrink(verts: np.ndarray, skin: float) -> np.ndarray:
     r = np.linalg.norm(verts, axis=1, keepdims=True)
     step = np.minimum(skin * np.sqrt(3.0), 0.25 * r)
     return verts - verts / np.maximum(r, 1e-30) * step
-
-
-def _quat_of(m):
-    """(k, 3, 3) rotation matrices -> (k, 4) quaternions (w, x, y, z)."""
-    return Rotation.from_matrix(m).as_quat()[..., [3, 0, 1, 2]]
 
 
 def _mat_of(q):
@@ -309,11 +330,14 @@ class BlockWorld:
         Rz = np.einsum("ij,kjl,ml->kim", F, pose_rot[idx], F)
         g = self.sgeom[idx]
         m.geom_pos[g] = pose_pos[idx] @ F.T + np.einsum("kij,kj->ki", Rz, self.mesh_t[idx])
-        m.geom_quat[g] = _quat_of(Rz @ self.mesh_R[idx])
+        m.geom_quat[g] = quat_of_matrix(Rz @ self.mesh_R[idx])
 
-    def _refit(self, body, frame_pos=None, frame_rot=None):
+    def _refit(self, body, frame_pos=None, frame_rot=None, geoms=None):
         """Refit ``body``'s bounding-volume tree to its geoms' present poses (MuJoCo keeps
-        it in the body's inertial frame; the tree's shape stays, its boxes follow)."""
+        it in the body's inertial frame; the tree's shape stays, its boxes follow). With
+        ``geoms``, only those moved: their leaves and the nodes above them are refitted (the
+        world body's tree has a leaf per fragment; refitting it all whenever a few pieces came
+        to rest was ~15 % of a block's collapse)."""
         m = self.model
         adr, num = m.body_bvhadr[body], m.body_bvhnum[body]
         if num <= 0:
@@ -330,8 +354,18 @@ class BlockWorld:
                 inner = np.nonzero((depth == dd) & (nodeid < 0))[0]
                 if len(inner):
                     levels.append((inner, child[inner, 0], child[inner, 1]))
-            self._bvh[body] = (leaf[keep], nodeid[leaf[keep]], levels)
-        leaf, gid, levels = self._bvh[body]
+            parent = np.full(num, -1)
+            inner = np.nonzero(nodeid < 0)[0]
+            parent[child[inner, 0]] = inner
+            parent[child[inner, 1]] = inner
+            leaf_of = {int(g): int(n) for g, n in zip(nodeid[leaf[keep]], leaf[keep])}
+            self._bvh[body] = (leaf[keep], nodeid[leaf[keep]], levels, parent, depth.copy(), child.copy(), leaf_of)
+        leaf, gid, levels, parent, depth, child, leaf_of = self._bvh[body]
+        if geoms is not None:
+            leaf = np.array([leaf_of[int(g)] for g in geoms if int(g) in leaf_of], np.int64)
+            if not len(leaf):
+                return
+            gid = np.asarray(m.bvh_nodeid[adr + leaf])
         aabb = m.bvh_aabb[nodes].copy()
         if frame_pos is None:
             frame_pos, frame_rot = m.body_ipos[body], _mat_of(m.body_iquat[body][None])[0]
@@ -344,11 +378,27 @@ class BlockWorld:
         aabb[leaf, 3:] = half
         lo = aabb[:, :3] - aabb[:, 3:]
         hi = aabb[:, :3] + aabb[:, 3:]
-        for inner, a, b in levels:
-            lo[inner] = np.minimum(lo[a], lo[b])
-            hi[inner] = np.maximum(hi[a], hi[b])
-        m.bvh_aabb[nodes, :3] = (lo + hi) / 2
-        m.bvh_aabb[nodes, 3:] = (hi - lo) / 2
+        if geoms is None:
+            for inner, a, b in levels:
+                lo[inner] = np.minimum(lo[a], lo[b])
+                hi[inner] = np.maximum(hi[a], hi[b])
+            m.bvh_aabb[nodes, :3] = (lo + hi) / 2
+            m.bvh_aabb[nodes, 3:] = (hi - lo) / 2
+            return
+        above, cur = [], parent[leaf]
+        while len(cur := np.unique(cur[cur >= 0])):
+            above.append(cur)
+            cur = parent[cur]
+        inner = np.unique(np.concatenate(above)) if above else np.zeros(0, np.int64)
+        d = depth[inner]
+        for dd in np.unique(d)[::-1]:  # the deepest first: children before their parents
+            ids = inner[d == dd]
+            a, b = child[ids, 0], child[ids, 1]
+            lo[ids] = np.minimum(lo[a], lo[b])
+            hi[ids] = np.maximum(hi[a], hi[b])
+        touched = np.concatenate([leaf, inner])
+        m.bvh_aabb[adr + touched, :3] = (lo[touched] + hi[touched]) / 2
+        m.bvh_aabb[adr + touched, 3:] = (hi[touched] - lo[touched]) / 2
 
     def _set_slot(self, k, frags, pose_pos, pose_rot, ghost):
         """Point slot ``k``'s geoms at ``frags`` (their poses, world); returns the body origin
@@ -376,7 +426,7 @@ class BlockWorld:
         m.geom_aabb[used] = m.geom_aabb[sg]
         m.geom_rbound[used] = m.geom_rbound[sg]
         m.geom_pos[used] = gp
-        m.geom_quat[used] = _quat_of(gR)
+        m.geom_quat[used] = quat_of_matrix(gR)
         ct, ca = (2, 5) if ghost else (3, 15)  # bit 4: the ground field; bit 8: ghosts at rest
         m.geom_contype[used], m.geom_conaffinity[used] = ct, ca
         m.geom_contype[spare], m.geom_conaffinity[spare] = 0, 0
@@ -392,7 +442,7 @@ class BlockWorld:
             vec[:, 0] = -vec[:, 0]
         m.body_mass[b] = total
         m.body_ipos[b] = c
-        m.body_iquat[b] = _quat_of(vec[None])[0]
+        m.body_iquat[b] = quat_of_matrix(vec[None])[0]
         val = np.maximum(val, 1e-9 * max(val.max(), 1e-30))
         m.body_inertia[b] = val
         m.body_gravcomp[b] = 0.0
@@ -556,7 +606,7 @@ class BlockWorld:
         if len(moved):
             self._place_statics(moved, pose_pos, pose_rot)
             self.pose_key[moved] = key[moved]
-            self._refit(0, np.zeros(3), np.eye(3))
+            self._refit(0, np.zeros(3), np.eye(3), geoms=self.sgeom[moved])
         m.geom_contype[self.sgeom] = np.where(static, 1, 0)
         m.geom_conaffinity[self.sgeom] = np.where(static, 1, 0)
         out.statics = int(static.sum())
@@ -667,7 +717,7 @@ class BlockWorld:
         out.seconds = frame_no / s.fps
         pos_all = np.stack(pos_frames, axis=1)  # (m, frames, 3)
         rot_all = np.stack(rot_frames, axis=1)  # (m, frames, 3, 3)
-        quat_all = _matrix_to_quat(rot_all.reshape(-1, 3, 3)).reshape(len(order), -1, 4)
+        quat_all = quat_of_matrix(rot_all.reshape(-1, 3, 3)).reshape(len(order), -1, 4)
         out.pos = {int(i): pos_all[k] for k, i in enumerate(order)}
         out.quat = {int(i): quat_all[k] for k, i in enumerate(order)}
         return out
@@ -684,7 +734,7 @@ class BlockWorld:
         for slot, b in done:
             ghost = m.body_contype[self.slot_body[slot]] == 2
             m.geom_contype[self.sgeom[b.frags]], m.geom_conaffinity[self.sgeom[b.frags]] = (8, 0) if ghost else (1, 1)
-        self._refit(0, np.zeros(3), np.eye(3))
+        self._refit(0, np.zeros(3), np.eye(3), geoms=self.sgeom[frags])
         for slot, _ in done:
             self._park(slot)
             qa, da = self.slot_qpos[slot], self.slot_dof[slot]
