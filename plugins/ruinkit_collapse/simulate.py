@@ -41,6 +41,7 @@ class SimSettings:
     friction: float = 0.8
     break_speed: float = 3.0  # m/s
     max_speed: float = 40.0  # m/s
+    max_push: float = 4.0  # m/s: most speed a contact gives a body along its push (:meth:`BlockWorld._clamp`)
     rest_speed: float = 0.15  # m/s
     rest_time: float = 0.3  # s
     max_seconds: float = 6.0
@@ -648,6 +649,7 @@ class BlockWorld:
         ref_P, ref_R, _, _ = self._states(lay["slots"])
         frame_no = 0
         while frame_no < max_frames and active:
+            before = d.qvel[self.slot_dof[lay["slots"]][:, None] + np.arange(3)]
             mujoco.mj_step(m, d, nstep=self.sub * finer)
             if warning_count(d) > sound:  # MuJoCo reset its state: this frame is lost
                 if finer < FINER ** 2:
@@ -657,7 +659,7 @@ class BlockWorld:
                 self._freeze(active, pose_pos, pose_rot)
                 active = []
                 break
-            self._clamp(lay["slots"], s.max_speed / mpu, 60.0)
+            self._clamp(lay["slots"], s.max_speed / mpu, 60.0, before, s.max_push / mpu)
             frame_no += 1
             out.steps += self.sub
             P, Rw, v, w = self._states(lay["slots"])
@@ -803,10 +805,26 @@ class BlockWorld:
         w = np.einsum("bij,bj->bi", rz, qv[:, 3:]) @ R
         return pos, rot, v, w
 
-    def _clamp(self, slots, max_lin, max_ang):
+    def _clamp(self, slots, max_lin, max_ang, before=None, max_push=None):
+        """Speed limits after a frame: linear and angular, and what contacts gave each body
+        beyond gravity (the change of its velocity from ``before``, z-up frame), at most
+        ``max_push`` along that change. A thin piece that goes deeper into another than its
+        thickness in one step is pushed out by MuJoCo's stiff contact spring at tens of m/s
+        (glass shards of the town flew 40-90 m); a contact without restitution only stops
+        what comes in, so the outgoing part of a push is what is limited (PhysX has the same
+        limit, maxDepenetrationVelocity)."""
         idx = self.slot_dof[slots][:, None] + np.arange(6)
         qv = self.data.qvel[idx]
         changed = False
+        if before is not None:
+            dv = qv[:, :3] - before - self.model.opt.gravity * (self.sub * self.step)
+            size = np.linalg.norm(dv, axis=1)
+            n = dv / np.maximum(size, 1e-12)[:, None]
+            out = (qv[:, :3] * n).sum(1) - max_push
+            hard = (out > 0) & (size > max_push)
+            if hard.any():
+                qv[hard, :3] -= out[hard, None] * n[hard]
+                changed = True
         for sl, top in ((slice(0, 3), max_lin), (slice(3, 6), max_ang)):
             sp = np.linalg.norm(qv[:, sl], axis=1)
             fast = sp > top
