@@ -52,8 +52,8 @@ class TreesProcessor(Processor):
         Param("density", float, 1.0, "Multiplier on the number of new plants per square metre of open "
               "ground (per ground prim: ruin:growth:vegetationDensity).", min=0, max=100,
               schema_attr="ruin:growth:vegetationDensity"),
-        Param("rubbleDensity", float, 1.0, "Multiplier on the number of new plants per square metre of "
-              "rubble and roofless floors.", min=0, max=100),
+        Param("rubbleDensity", float, 4.0, "Multiplier on the number of new plants per square metre of "
+              "rubble and roofless floors (docs/trees.md: why 4).", min=0, max=100),
         Param("onset", float, 0.0, "Years added before anything grows on a site that has opened.", min=0),
         Param("succession", float, 1.0, "Multiplier on the years each species waits after a site opens "
               "(meadow 1-6, shrubs 3-20, pioneers 4-25, maples 15-40).", min=0.01, max=100),
