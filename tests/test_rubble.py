@@ -48,6 +48,27 @@ def test_shed_share_follows_the_impact():
     assert rubble.radius_m(np.pi / 2 * rubble.ASPECT) == pytest.approx(1.0)
 
 
+def test_a_fragment_that_falls_again_sheds_where_it_finally_lies():
+    """Its hardest landing sets how much it sheds; the dust lies where its last fall ends (a
+    piece resting on something that fell later came down with its dust)."""
+    from types import SimpleNamespace
+
+    from ruinkit_collapse.core import Motion
+
+    cube = np.array([[x, y, z] for x in (-.5, .5) for y in (-.5, .5) for z in (-.5, .5)], float)
+    ident = np.tile([1.0, 0, 0, 0], (3, 1))
+    hard = Motion(10.0, np.array([[0, 0, 20.0], [0, 0, 12.0], [0, 0, 12.0]]), ident)  # a 8 m drop, stops dead
+    soft = Motion(30.0, np.array([[0, 0, 12.0], [3, 0, 6.0], [6, 0, 0.5]]), ident)
+    task = SimpleNamespace(up=[0, 0, 1.0], shapes=[cube], volume=[1.0], part=[0])
+    result = SimpleNamespace(motions={0: [hard, soft]})
+    got = rubble.landings(task, result, ["brick"], 24.0, 1.0, lambda m: m.year * 10.0, 0.05, 0.3)
+    assert len(got) == 1
+    assert got[0].shed == pytest.approx(0.3)  # the hard landing's share
+    np.testing.assert_allclose(got[0].pos, [6, 0, 0.5])  # where it lies at the end
+    assert got[0].bottom == pytest.approx(0.0)
+    assert got[0].time == pytest.approx(300.0)
+
+
 def test_heaps_grow_monotonically_and_hold_what_the_fragments_shed(house):
     pi = _heaps(house)
     prim = pi.GetPrim()

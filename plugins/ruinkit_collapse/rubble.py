@@ -7,12 +7,12 @@ at rest sheds a share of the fragment's volume, more the harder it landed:
 
 with v the largest change of velocity (m/s) between two frames of that fall (the impact) and
 SOFT, HARD = 2, 10 m/s (a drop from about 0.2 m and 5 m). The fragment keeps the rest: from
-the end of that fall it is scaled about its centroid by (1 - shed)^(1/3) (a uniform
+the end of its last fall (where it finally lies) it is scaled about its centroid by (1 - shed)^(1/3) (a uniform
 ``xformOp:scale:rubble`` appended to its collapse xform ops; the volume is conserved, the
 fragment's bottom rises by the same fraction of its half height, inside the heap). Only the
 hardest landing of a fragment sheds (a piece that falls again does not shed twice).
 
-The shed volume goes to the heap of the ground cell where the fall ended (cells of
+The shed volume goes to the heap of the ground cell where its last fall ended (cells of
 ``heapSize`` metres in the horizontal plane, per building): a heap's volume at year t is the
 sum of the shed volumes of the falls that ended in its cell by then, so heaps only grow, and
 grow where rubble falls. Each heap is a paraboloid mound of radius r and height
@@ -67,7 +67,8 @@ def shed_share(impact: float, lo: float, hi: float) -> float:
 
 
 def landings(task, result, surfaces: list, fps: float, mpu: float, tc_of, lo: float, hi: float) -> list:
-    """The shedding landings of one building: the hardest landing of each fallen fragment.
+    """The shedding landings of one building: per fallen fragment, the share its hardest
+    landing sheds, where and when its last fall ends.
 
     task/result: collapse's BuildingTask and BuildingResult; surfaces: per part surface class;
     ``tc_of(motion)``: the time code at which that fall ends."""
@@ -85,10 +86,14 @@ def landings(task, result, surfaces: list, fps: float, mpu: float, tc_of, lo: fl
                 best = (impact, m)
         if best is None:
             continue
-        impact, m = best
+        impact, _ = best
         share = shed_share(impact, lo, hi)
         if share <= 0:
             continue
+        # it sheds where it finally lies: a piece that came to rest on something that fell
+        # later falls again, and its dust with it (a heap left at the first rest pose stood
+        # 29 m up in the air over the town's street)
+        m = result.motions[i][-1]
         q = np.asarray(m.quat[-1], float)
         R = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
         shape = np.asarray(task.shapes[i], float)
