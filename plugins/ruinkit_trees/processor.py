@@ -330,10 +330,14 @@ def _plan_vegetation(ctx, years: np.ndarray):
     end = float(tl.years)
     # collapse's rubble heaps (instancers, not meshes: the drops do not see them)
     heaps = H.read(ctx.stage, [b.path for b in ctx.scene.buildings], tl, up)
+    # candidates are dropped at ``top`` per m² and kept at want / top: rubbleDensity raises
+    # ``top`` only where there is rubble (a scene without rubble keeps its draws)
+    rubble_here = heaps is not None or bool((kind == S.RUBBLE).any())
     out = []
     for layer in ("meadow", "shrub", "tree"):
         dens = G.LAYER_DENSITY[layer]
-        top = max(dens.values()) * max(1.0, float(params["density"]), float(params["rubbleDensity"]))
+        top = max(dens.values()) * max(1.0, float(params["density"]),
+                                       float(params["rubbleDensity"]) if rubble_here else 1.0)
         rng = ctx.rng("vegetation:" + layer)
         # at most a few candidates per instance kept (a guard for vast scenes)
         n = int(min(rng.poisson(top * area_m2), 8 * params["maxInstances"]))
