@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import importlib.util
 import json
+import os
 import struct
 import sys
 from pathlib import Path
@@ -565,3 +566,43 @@ def test_converter_reads_strips_and_fans_with_front_faces_kept(tmp_path, mode, i
     p = prim.points[prim.triangles]
     normals = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     assert (normals[:, 2] > 0).all()  # counter-clockwise seen from +Z, like the source quad
+
+
+def test_town_cameras_layer_looks_where_it_says_and_leaves_physics_out(tmp_path):
+    """samples/town/cameras.py over a ruin-shaped root (processor layers, a physics layer, the
+    base by a relative path), written into another folder: the cameras stand where the table
+    says and look at their targets, upright; the drawn layers compose, the physics one not."""
+    cams = _load_script(TOWN_DIR / "cameras.py", "town_cameras")
+    ruin_dir = tmp_path / "ruin"
+    (ruin_dir / "layers").mkdir(parents=True)
+    extra = Sdf.Layer.CreateNew(str(ruin_dir / "layers" / "extra.usda"))
+    Sdf.CreatePrimInLayer(extra, "/Town/Extra").specifier = Sdf.SpecifierDef
+    extra.Save()
+    phys = Sdf.Layer.CreateNew(str(ruin_dir / "layers" / "collapse.physics.usda"))
+    Sdf.CreatePrimInLayer(phys, "/Town/PhysicsOnly").specifier = Sdf.SpecifierDef
+    phys.Save()
+    root = Sdf.Layer.CreateNew(str(ruin_dir / "town.ruin.usda"))
+    root.subLayerPaths = ["layers/extra.usda", "layers/collapse.physics.usda",
+                          Path(os.path.relpath(TOWN, ruin_dir)).as_posix()]
+    root.defaultPrim, root.endTimeCode = "Town", 240
+    root.Save()
+
+    out = cams.write_cameras(ruin_dir / "town.ruin.usda", tmp_path / "elsewhere" / "deeper" / "cams.usda")
+    stage = Usd.Stage.Open(str(out))
+    assert stage.GetPrimAtPath("/Town/Extra") and stage.GetPrimAtPath("/Town/Buildings/Building_03")
+    assert not stage.GetPrimAtPath("/Town/PhysicsOnly")
+    assert stage.GetEndTimeCode() == 240 and stage.GetDefaultPrim().GetName() == "Town"
+    assert all(not Path(p).is_absolute() for p in Sdf.Layer.FindOrOpen(str(out)).subLayerPaths)
+    for name, (eye, target, focal) in cams.CAMERAS.items():
+        cam = UsdGeom.Camera(stage.GetPrimAtPath(f"/Cameras/{name}"))
+        assert cam.GetFocalLengthAttr().Get() == pytest.approx(focal)
+        m = np.array(cam.ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
+        assert np.allclose(m[3, :3], eye)
+        view = (np.asarray(target) - eye) / np.linalg.norm(np.asarray(target) - eye)
+        assert np.allclose(-m[2, :3], view, atol=1e-9)       # looks along -Z at the target
+        assert m[1, 2] > 0 and abs(m[0, 2]) < 1e-9           # upright: no roll
+    street = np.array(UsdGeom.Camera(stage.GetPrimAtPath("/Cameras/Street")).ComputeLocalToWorldTransform(0))
+    assert street[3, 2] == pytest.approx(1.7)                  # eye height over the town's ground (z = 0)
+    # a scene whose root holds prims (the town itself) is sublayered whole
+    whole = Usd.Stage.Open(str(cams.write_cameras(TOWN, tmp_path / "t" / "cams.usda")))
+    assert whole.GetPrimAtPath("/Town/Sun") and whole.GetPrimAtPath("/Cameras/Facade")
