@@ -240,3 +240,27 @@ def test_glb_export_carries_moss_over_textures(tmp_path):
     factor = np.asarray(node.visual.vertex_attributes["color"])[:, :3] / 255.0
     assert factor.max() > 0.99  # bare corners keep the texture as it is
     assert factor[:, 0].min() < 0.8  # mossy corners lose red: the moss is green
+
+
+def test_figures_leave_out_point_instancer_prototypes(tmp_path):
+    """Rubble heaps, ivy leaves and new plants are PointInstancers under a building; their
+    prototypes (meshes at the building's origin, the heap stones reaching 1.2 m below its foot)
+    are not drawn by themselves, and the figures must not count them as the building's walls
+    (on the integrated demo ruin they put every foot under the ground: bottom metre 0.000)."""
+    scene = write_wall_scene(tmp_path / "s" / "wall.usda", ledge=False, textured=False)
+    stage = _moss(scene, tmp_path / "o" / "wall.ruin.usda")
+    before = _at_year(stage, 50)
+    assert before.walls > 0 and before.bottom > before.walls
+    heaps = UsdGeom.PointInstancer.Define(stage, "/World/House/RuinRubble/Heaps")
+    stone = UsdGeom.Mesh.Define(stage, "/World/House/RuinRubble/Heaps/Prototypes/Stone")
+    corners = [(x, y, z) for z in (-1.2, 0.8) for y in (-1.0, 1.0) for x in (-1.0, 1.0)]
+    stone.CreatePointsAttr(corners)
+    stone.CreateFaceVertexCountsAttr([4] * 6)
+    stone.CreateFaceVertexIndicesAttr([0, 2, 3, 1, 4, 5, 7, 6, 0, 1, 5, 4, 2, 6, 7, 3, 0, 4, 6, 2, 1, 3, 7, 5])
+    heaps.CreatePrototypesRel().SetTargets([stone.GetPath()])
+    heaps.CreatePositionsAttr([(2.0, -2.0, 0.0)])
+    heaps.CreateProtoIndicesAttr([0])
+    after = _at_year(stage, 50)
+    assert after.bottom == pytest.approx(before.bottom)
+    assert after.walls == pytest.approx(before.walls)
+    assert after.bare_walls == pytest.approx(before.bare_walls)

@@ -2,7 +2,8 @@
 year, see ``ruinkit.preview.moss_mask``): the figures the tests and ``bench_moss`` check.
 
 Every figure is area-weighted over the face corners of the standing building meshes at a
-year (meshes that moved since year 0 are rubble and left out):
+year (meshes that moved since year 0 are rubble and left out, and so are the prototypes under a
+PointInstancer: heap stones, ivy leaves and plants are drawn only as instances):
 
 * ``up``: mean coverage of up-facing faces (``n . up > 0.7``: ledges, sills, roofs, tops);
 * ``sunlit``: mean coverage of steep faces (``|n . up| < 0.3``) that look within 60 degrees of
@@ -58,6 +59,20 @@ class MossFigures:
                 f"glass: max coverage {self.glass:.3f} on {self.glass_faces} faces (= 0)"]
 
 
+def _drawn_meshes(root: Usd.Prim) -> list[Usd.Prim]:
+    """The meshes under ``root`` that are drawn by themselves: a PointInstancer's subtree
+    (rubble heap stones, ivy leaves, plants: prototypes at the building's origin, drawn only as
+    instances) is left out, or its stones would set the building's foot below the ground."""
+    meshes = []
+    it = iter(Usd.PrimRange(root))
+    for prim in it:
+        if prim.IsA(UsdGeom.PointInstancer):
+            it.PruneChildren()
+        elif prim.IsA(UsdGeom.Mesh):
+            meshes.append(prim)
+    return meshes
+
+
 def figures(stage: Usd.Stage, year: float, timecode: float, sun: np.ndarray | None = None) -> MossFigures:
     """The figures above at ``year`` (shown at USD time ``timecode``); ``sun``: the direction
     sunlight travels, when the ruin was made with ``moss.sun`` (else the scene's light)."""
@@ -75,8 +90,8 @@ def figures(stage: Usd.Stage, year: float, timecode: float, sun: np.ndarray | No
     glass_max, glass_faces = 0.0, 0
     for b in info.buildings:
         root = stage.GetPrimAtPath(b.path)
-        meshes = [p for p in Usd.PrimRange(root) if p.IsA(UsdGeom.Mesh)
-                  and UsdGeom.Imageable(p).ComputeVisibility(tc) != UsdGeom.Tokens.invisible]
+        meshes = [p for p in _drawn_meshes(root)
+                  if UsdGeom.Imageable(p).ComputeVisibility(tc) != UsdGeom.Tokens.invisible]
         rows = []
         for prim in meshes:
             m0 = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t0))
