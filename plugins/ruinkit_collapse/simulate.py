@@ -543,7 +543,7 @@ class BlockWorld:
         frags = [np.concatenate([np.asarray(bodies[j].frags, np.int64) for j in w]) for w in waves]
         for f in frags:
             present[f] = False
-        out = Fall({}, {}, at_rest=True)
+        out = Fall({}, {})
         for w, f in zip(waves, frags):
             got = self._fall_sized(pose_pos, pose_rot, [bodies[j] for j in w], present)
             out.pos.update(got.pos)
@@ -567,12 +567,12 @@ class BlockWorld:
         fall stops at its last sound frame (counted in :attr:`Fall.warnings`)."""
         from ruinkit.errors import RuinkitError
 
-        finer = 1
+        tries = [FINER ** k for k in range(3)]  # steps 1, 4, 16 times shorter
         while True:
             try:
-                return self._fall(pose_pos, pose_rot, bodies, present, finer=finer)
+                return self._fall(pose_pos, pose_rot, bodies, present, finer=tries[0], last_try=len(tries) == 1)
             except _Unstable:
-                finer *= FINER
+                tries.pop(0)
             except mujoco.FatalError as exc:
                 bigger = [x for x in ARENA_SCALES if x > self.arena_scale]
                 if "out of memory" not in str(exc):
@@ -584,7 +584,9 @@ class BlockWorld:
                         "fix the overlapping meshes or --exclude the building") from exc
                 self._compile(self.caps, arena_scale=bigger[0])
 
-    def _fall(self, pose_pos, pose_rot, bodies, present, finer=1) -> Fall:
+    def _fall(self, pose_pos, pose_rot, bodies, present, finer=1, last_try=True) -> Fall:
+        """One wave with steps ``finer`` times shorter; unstable, it raises :class:`_Unstable`
+        unless ``last_try`` (then it stops at its last sound frame)."""
         s, F = self.s, self.F
         mpu = s.meters_per_unit
         out = Fall({}, {})
@@ -652,7 +654,7 @@ class BlockWorld:
             before = d.qvel[self.slot_dof[lay["slots"]][:, None] + np.arange(3)]
             mujoco.mj_step(m, d, nstep=self.sub * finer)
             if warning_count(d) > sound:  # MuJoCo reset its state: this frame is lost
-                if finer < FINER ** 2:
+                if not last_try:
                     m.opt.timestep = self.step
                     raise _Unstable()
                 out.warnings += warning_count(d) - sound
@@ -661,7 +663,7 @@ class BlockWorld:
                 break
             self._clamp(lay["slots"], s.max_speed / mpu, 60.0, before, s.max_push / mpu)
             frame_no += 1
-            out.steps += self.sub
+            out.steps += self.sub * finer
             P, Rw, v, w = self._states(lay["slots"])
             x = np.einsum("fij,fj->fi", Rw[lay["bidx"]], lay["rel"]) + P[lay["bidx"]]
             rot = Rw[lay["bidx"]] @ lay["start"]
@@ -895,6 +897,7 @@ FINER = 4
 
 class _Unstable(Exception):
     """MuJoCo warned (bad accelerations) in a fall: simulate it again with shorter steps."""
+
 
 #: The most 1-geom slots and the most slots of each compound capacity a world's pool holds:
 #: compiling a model costs about the square of its bodies (10,475 slots: 69 s; 1,000: ~1 s),

@@ -25,6 +25,7 @@ import numpy as np
 from pxr import Usd, UsdGeom, UsdShade
 
 from ruinkit.preview import moss_mask
+from ruinkit.scene import visible_meshes
 from ruinkit_moss.coverage import sun_facing
 
 UP, STEEP, SUNLIT = 0.7, 0.3, 0.5
@@ -59,20 +60,6 @@ class MossFigures:
                 f"glass: max coverage {self.glass:.3f} on {self.glass_faces} faces (= 0)"]
 
 
-def _drawn_meshes(root: Usd.Prim) -> list[Usd.Prim]:
-    """The meshes under ``root`` that are drawn by themselves: a PointInstancer's subtree
-    (rubble heap stones, ivy leaves, plants: prototypes at the building's origin, drawn only as
-    instances) is left out, or its stones would set the building's foot below the ground."""
-    meshes = []
-    it = iter(Usd.PrimRange(root))
-    for prim in it:
-        if prim.IsA(UsdGeom.PointInstancer):
-            it.PruneChildren()
-        elif prim.IsA(UsdGeom.Mesh):
-            meshes.append(prim)
-    return meshes
-
-
 def figures(stage: Usd.Stage, year: float, timecode: float, sun: np.ndarray | None = None) -> MossFigures:
     """The figures above at ``year`` (shown at USD time ``timecode``); ``sun``: the direction
     sunlight travels, when the ruin was made with ``moss.sun`` (else the scene's light)."""
@@ -90,7 +77,7 @@ def figures(stage: Usd.Stage, year: float, timecode: float, sun: np.ndarray | No
     glass_max, glass_faces = 0.0, 0
     for b in info.buildings:
         root = stage.GetPrimAtPath(b.path)
-        meshes = [p for p in _drawn_meshes(root)
+        meshes = [p for p in visible_meshes(root)
                   if UsdGeom.Imageable(p).ComputeVisibility(tc) != UsdGeom.Tokens.invisible]
         rows = []
         for prim in meshes:

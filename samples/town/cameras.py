@@ -12,14 +12,12 @@ layer holds prims of its own (``samples/town/town.usda`` itself) is sublayered w
 from __future__ import annotations
 
 import os
-import re
 import sys
 from pathlib import Path
 
-import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom
 
-PHYSICS_LAYER = re.compile(r"\.physics\.usd[ac]?$")
+from ruinkit.preview.frames import PHYSICS_LAYER  # importing ruinkit registers its schema
 
 # name: (eye, point looked at, focal length in mm), world metres, Z up (the town's frame)
 CAMERAS = {
@@ -30,18 +28,6 @@ CAMERAS = {
 }
 METADATA = ("upAxis", "metersPerUnit", "kilogramsPerUnit", "startTimeCode", "endTimeCode",
             "timeCodesPerSecond", "framesPerSecond", "defaultPrim", "customLayerData")
-
-
-def look_at(eye, target) -> Gf.Matrix4d:
-    """A camera transform at ``eye`` looking at ``target`` (its -Z), its up as near +Z as can be."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    m = np.eye(4)
-    m[0, :3], m[1, :3], m[2, :3], m[3, :3] = right, up, -forward, eye
-    return Gf.Matrix4d(m.tolist())
 
 
 def write_cameras(ruin: str | Path, out: str | Path, cameras: dict = CAMERAS) -> Path:
@@ -64,7 +50,9 @@ def write_cameras(ruin: str | Path, out: str | Path, cameras: dict = CAMERAS) ->
     UsdGeom.Scope.Define(stage, "/Cameras")
     for name, (eye, target, focal) in cameras.items():
         cam = UsdGeom.Camera.Define(stage, f"/Cameras/{name}")
-        cam.AddTransformOp().Set(look_at(eye, target))
+        # a view matrix's inverse: the camera at ``eye``, looking at ``target`` along its -Z, upright
+        view = Gf.Matrix4d().SetLookAt(Gf.Vec3d(*eye), Gf.Vec3d(*target), Gf.Vec3d(0, 0, 1))
+        cam.AddTransformOp().Set(view.GetInverse())
         cam.CreateFocalLengthAttr(float(focal))
         cam.CreateHorizontalApertureAttr(36.0)
         cam.CreateVerticalApertureAttr(20.25)
@@ -76,6 +64,4 @@ def write_cameras(ruin: str | Path, out: str | Path, cameras: dict = CAMERAS) ->
 if __name__ == "__main__":
     if len(sys.argv) != 3:
         raise SystemExit(__doc__)
-    import ruinkit  # noqa: F401  (registers the schema before the first stage opens)
-
     print(write_cameras(sys.argv[1], sys.argv[2]))
