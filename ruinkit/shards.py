@@ -36,6 +36,7 @@ prim, at every authored time).
 
 from __future__ import annotations
 
+import posixpath
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -121,18 +122,20 @@ def split_layer(layer: Sdf.Layer, held: Held, blocks: Blocks, buildings: Sequenc
             shard = out.shards.get(blk.name)
             if shard is None:
                 shard = out.shards[blk.name] = new_shard(blk.name)
-            _move(layer, spec, shard, path, held, out.leaks)
+            asset = shard_asset(blk.name)
+            _move(layer, spec, shard, path, held, out.leaks, posixpath.relpath(".", posixpath.dirname(asset) or "."))
             if shard.GetPrimAtPath(path) is not None:  # something moved
                 spec = Sdf.CreatePrimInLayer(layer, path)
-                spec.payloadList.Prepend(Sdf.Payload(shard_asset(blk.name), path))
+                spec.payloadList.Prepend(Sdf.Payload(asset, path))
         for name in [n for n, s in out.shards.items() if not s.rootPrims]:
             del out.shards[name]
     return out
 
 
 def _move(layer: Sdf.Layer, spec: Sdf.PrimSpec, shard: Sdf.Layer, root: Sdf.Path, held: Held,
-          leaks: list[str]) -> None:
-    """Move what may move of ``spec`` and its subtree into ``shard``; prune what is left empty."""
+          leaks: list[str], up: str) -> None:
+    """Move what may move of ``spec`` and its subtree into ``shard``; prune what is left empty.
+    ``up``: the way from the shard's folder back to ``layer``'s (``..``)."""
     path = spec.path
     if spec.HasInfo("variantSetNames") or len(spec.variantSets):
         return  # variants stay whole where they are
@@ -166,10 +169,10 @@ def _move(layer: Sdf.Layer, spec: Sdf.PrimSpec, shard: Sdf.Layer, root: Sdf.Path
         if outside:
             leaks.extend(f"{prop.path} -> {t}" for t in outside)
             continue
-        _copy_property(prop, target(), layer, shard)
+        _copy_property(prop, target(), layer, shard, up)
         spec.RemoveProperty(prop)
     for child in list(spec.nameChildren):
-        _move(layer, child, shard, root, held, leaks)
+        _move(layer, child, shard, root, held, leaks, up)
         if _empty(child):
             del spec.nameChildren[child.name]
 
@@ -197,8 +200,30 @@ def _targets_outside(prop: Sdf.PropertySpec, root: Sdf.Path) -> list[str]:
     return out
 
 
-def _copy_property(src: Sdf.PropertySpec, prim: Sdf.PrimSpec, src_layer: Sdf.Layer, dst_layer: Sdf.Layer) -> None:
-    """Copy one property spec field by field, in sorted order (byte-identical output)."""
+def _reanchor(value, up: str):
+    """An asset path (or array of them) relative to the processor layer, made relative to its
+    shard, which lies in the folder ``up`` leads back from (``..``): a shard's
+    ``moss_textures/x.png`` would otherwise resolve beside the shard, where there is none."""
+    def one(a: Sdf.AssetPath) -> Sdf.AssetPath:
+        p = a.path
+        if not p or p.startswith("/") or ":" in p.split("/")[0] or posixpath.isabs(p):
+            return a
+        return Sdf.AssetPath(posixpath.normpath(posixpath.join(up, p)))
+
+    if isinstance(value, Sdf.AssetPath):
+        return one(value)
+    if isinstance(value, Sdf.AssetPathArray):
+        return Sdf.AssetPathArray([one(a) for a in value])
+    return value
+
+
+def _copy_property(src: Sdf.PropertySpec, prim: Sdf.PrimSpec, src_layer: Sdf.Layer, dst_layer: Sdf.Layer,
+                   up: str) -> None:
+    """Copy one property spec field by field, in sorted order (byte-identical output).
+
+    The default goes through the typed setter: ``SetInfo("default", ...)`` stores a token as a
+    string, which Python reads back the same but C++ readers (a shader's ``info:id``, a mesh's
+    ``subdivisionScheme``) do not see at all. ``up``: see :func:`_reanchor`."""
     if isinstance(src, Sdf.RelationshipSpec):
         dst = Sdf.RelationshipSpec(prim, src.name, src.custom, src.variability)
         skip = {"custom", "variability", "targetPaths"}
@@ -206,7 +231,9 @@ def _copy_property(src: Sdf.PropertySpec, prim: Sdf.PrimSpec, src_layer: Sdf.Lay
         dst = Sdf.AttributeSpec(prim, src.name, src.typeName, src.variability, src.custom)
         skip = {"custom", "variability", "typeName", "timeSamples", "connectionPaths"}
     for key in sorted(src.ListInfoKeys()):
-        if key not in skip:
+        if key == "default" and isinstance(src, Sdf.AttributeSpec):
+            dst.default = _reanchor(src.default, up)
+        elif key not in skip:
             dst.SetInfo(key, src.GetInfo(key))
     for attr_name, lst in _path_lists(src):
         out = getattr(dst, attr_name)
@@ -219,4 +246,4 @@ def _copy_property(src: Sdf.PropertySpec, prim: Sdf.PrimSpec, src_layer: Sdf.Lay
                     setattr(out, op, items)
     if isinstance(src, Sdf.AttributeSpec):
         for t in src_layer.ListTimeSamplesForPath(src.path):
-            dst_layer.SetTimeSample(dst.path, t, src_layer.QueryTimeSample(src.path, t))
+            dst_layer.SetTimeSample(dst.path, t, _reanchor(src_layer.QueryTimeSample(src.path, t), up))

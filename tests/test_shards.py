@@ -6,10 +6,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom
+from pxr import Sdf, Usd, UsdGeom, UsdShade
 
 import ruinkit
 from ruinkit.pipeline import layers_dir, run_record_path
+from ruinkit.processor import Processor
 
 from conftest import write_small_town
 from ruin_test_processors import Lift, Wreck
@@ -246,3 +247,68 @@ def test_an_op_order_the_base_authors_keeps_its_ops_in_the_layer(tmp_path):
     unloaded = Usd.Stage.Open(str(sharded), load=Usd.Stage.LoadNone)
     wall = UsdGeom.Xformable(unloaded.GetPrimAtPath("/World/House_0/Wall_South"))
     assert [op.GetOpName() for op in wall.GetOrderedXformOps()] == ["xformOp:translate", "xformOp:translate:wreck"]
+
+
+class Looks(Processor):
+    """Gives each building a textured material of its own, as fracture's interiors and moss do."""
+
+    name = "looks"
+    version = "1"
+
+    def run(self, ctx):
+        tex = ctx.output_dir / "looks_textures" / "t.png"
+        tex.parent.mkdir(parents=True, exist_ok=True)
+        tex.write_bytes(b"\x89PNG not read here")
+        layer = ctx.layer
+
+        def define(path, type_name):
+            spec = Sdf.CreatePrimInLayer(layer, path)
+            spec.specifier, spec.typeName = Sdf.SpecifierDef, type_name
+            return spec
+
+        def attr(spec, name, type_name, value, uniform=False):
+            a = Sdf.AttributeSpec(spec, name, type_name, Sdf.VariabilityUniform if uniform else Sdf.VariabilityVarying)
+            if value is not None:
+                a.default = value
+            return a
+
+        for b in ctx.scene.buildings:
+            mat = f"{b.path}/RuinMaterials/Look"
+            define(f"{b.path}/RuinMaterials", "Scope")
+            m = define(mat, "Material")
+            surf = define(f"{mat}/Surface", "Shader")
+            attr(surf, "info:id", Sdf.ValueTypeNames.Token, "UsdPreviewSurface", uniform=True)
+            out = attr(surf, "outputs:surface", Sdf.ValueTypeNames.Token, None)
+            tex_spec = define(f"{mat}/Texture", "Shader")
+            attr(tex_spec, "info:id", Sdf.ValueTypeNames.Token, "UsdUVTexture", uniform=True)
+            attr(tex_spec, "inputs:file", Sdf.ValueTypeNames.Asset, Sdf.AssetPath("looks_textures/t.png"))
+            rgb = attr(tex_spec, "outputs:rgb", Sdf.ValueTypeNames.Float3, None)
+            attr(surf, "inputs:diffuseColor", Sdf.ValueTypeNames.Color3f, None).connectionPathList.Prepend(rgb.path)
+            attr(m, "outputs:surface", Sdf.ValueTypeNames.Token, None).connectionPathList.Prepend(out.path)
+
+
+def test_shaders_and_textures_in_shards_read_as_in_the_flat_ruin(small_town, tmp_path):
+    """A shader's info:id is a token C++ readers (renderers, NVIDIA's validator) read typed, and a
+    texture path is anchored at the layer that holds it: both must survive the move to a shard
+    one folder down (a copied default once turned tokens into strings, and textures pointed
+    beside the shard)."""
+    looks = {"looks": Looks}
+    flat, sharded = tmp_path / "flat" / "r.usda", tmp_path / "sharded" / "r.usda"
+    ruinkit.apply(small_town, flat, processors=looks, shards="none", block_distance=1.0)
+    ruinkit.apply(small_town, sharded, processors=looks, shards="block", block_distance=1.0)
+    assert list((layers_dir(sharded) / "looks").glob("*.usdc"))  # the looks did move
+    a, b = Usd.Stage.Open(str(flat)), Usd.Stage.Open(str(sharded))
+    shaders = [p for p in b.Traverse() if p.IsA(UsdShade.Shader)]
+    assert len(shaders) == 4
+    for prim in shaders:
+        path = prim.GetPath()
+        assert prim.GetPrimStack()[0].layer.identifier.endswith(".usdc")
+        assert "/looks/" in prim.GetPrimStack()[0].layer.identifier
+        assert UsdShade.Shader(prim).GetShaderId() == UsdShade.Shader(a.GetPrimAtPath(path)).GetShaderId()
+        assert UsdShade.Shader(prim).GetShaderId() in ("UsdPreviewSurface", "UsdUVTexture")
+        file = prim.GetAttribute("inputs:file")
+        if file:
+            resolved = file.Get().resolvedPath
+            assert resolved and Path(resolved).is_file()
+            flat_file = Path(a.GetPrimAtPath(path).GetAttribute("inputs:file").Get().resolvedPath)
+            assert Path(resolved).relative_to(sharded.parent) == flat_file.relative_to(flat.parent)
