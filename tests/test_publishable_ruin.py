@@ -204,16 +204,14 @@ TOWN_SETTINGS = {"fracture": {"fragmentSize": 4.0, "maxFragments": 4}, "collapse
 
 @pytest.mark.slow
 @pytest.mark.skipif(nv is None, reason="usd-validation-nvidia is not installed (pip install -e .[dev])")
-def test_ruin_of_the_sample_town_passes_nvidia_asset_validator(tmp_path):
+@pytest.mark.parametrize("shards", ["none", "block"])
+def test_ruin_of_the_sample_town_passes_nvidia_asset_validator(tmp_path, shards):
     """The demo scene itself (its sample files included: crate building assets, a short
-    town.usda), ruined with every processor at cheap settings.
-
-    Written without payload shards: with their materials now under each building the shard files
-    hold shaders, and the validator's ShaderImplementationSourceChecker reports each shader in a
-    shard as an invalid 'info:id' though the composed stage reads UsdPreviewSurface (open,
-    docs/scale.md, Shards, "Limits")."""
+    town.usda), ruined with every processor at cheap settings, as one file per layer (the
+    default for a town) and in payload shards (a city's layout: every building's materials and
+    textures in a shard one folder down)."""
     out = tmp_path / "out" / "town.ruin.usda"
-    result = apply(REPO / "samples" / "town" / "town.usda", out, settings=TOWN_SETTINGS, shards="none")
+    result = apply(REPO / "samples" / "town" / "town.usda", out, settings=TOWN_SETTINGS, shards=shards)
     assert len(result.scene.buildings) == 9
     bad = nvidia_issues(out)
     assert not bad, "\n".join(bad[:20])
