@@ -123,7 +123,7 @@ def _count_samples(layer) -> int:
 
     def visit(path):
         nonlocal count
-        if path.IsPropertyPath() and path.name == "xformOp:translate:collapse":
+        if path.IsPropertyPath() and path.name == "xformOp:transform:collapse":
             count += layer.GetNumTimeSamplesForPath(path)
 
     layer.Traverse(layer.pseudoRoot.path, visit)
@@ -158,7 +158,7 @@ def bench_fall(n: int) -> None:
     records = []
     for i in range(n):
         d, q = author.to_parent_space(np.eye(3), f.pos[i], f.quat[i])
-        records.append((f"/W/f{i:05d}", 1.0, np.arange(len(d), dtype=float), d, q))
+        records.append((f"/W/f{i:05d}", 1.0, np.arange(len(d), dtype=float), d, q, None))
     t0 = time.perf_counter()
     written = author.write_bake(layer, records)
     wr = time.perf_counter() - t0

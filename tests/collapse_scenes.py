@@ -269,3 +269,13 @@ def break_years(stage, paths):
         a = stage.GetPrimAtPath(p).GetAttribute(tokens.FRAGMENT_BREAK_YEAR)
         out[p] = float(a.Get()) if a and a.HasAuthoredValue() else -1.0
     return out
+
+
+def shed_scale(prim, time) -> float:
+    """The uniform shrink a fragment's collapse transform carries at ``time`` (1: whole), i.e.
+    what its landing shed into a rubble heap: the cube root of the 3x3 determinant."""
+    attr = prim.GetAttribute("xformOp:transform:collapse")
+    if not attr or not attr.HasAuthoredValue():
+        return 1.0
+    m = np.array(attr.Get(time))
+    return float(np.cbrt(np.linalg.det(m[:3, :3])))

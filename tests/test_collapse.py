@@ -140,13 +140,12 @@ def test_blast_breaks_fragments_and_unsupported_parts_fall(blasted):
         prim = stage.GetPrimAtPath(p)
         ops = list(UsdGeom.Xformable(prim).GetXformOpOrderAttr().Get())
         if by[p] >= 0:
-            # a fragment that landed sheds into a rubble heap: one uniform scale op after them
-            base_ops = ["xformOp:translate:fracture", "xformOp:translate:collapse", "xformOp:orient:collapse"]
-            assert ops in (base_ops, base_ops + ["xformOp:scale:rubble"])
-            assert prim.GetAttribute("xformOp:translate:collapse").GetNumTimeSamples() >= 2
+            # one matrix carries the fall (and the shrink of a landing that shed into a heap)
+            assert ops == ["xformOp:translate:fracture", "xformOp:transform:collapse"]
+            assert prim.GetAttribute("xformOp:transform:collapse").GetNumTimeSamples() >= 2
         else:
             assert ops == ["xformOp:translate:fracture"]
-            assert not prim.GetAttribute("xformOp:translate:collapse")
+            assert not prim.GetAttribute("xformOp:transform:collapse")
     # nothing moves before the event's time code
     t0 = int(np.floor(TL.timecode(5.0)))
     for p in paths:
@@ -261,8 +260,7 @@ def test_parent_space_bake_with_rotated_scaled_part_on_a_y_up_stage(tmp_path):
         d0 = np.linalg.norm(pts[p][0][:, None] - pts[p][0][None], axis=2)
         d1 = np.linalg.norm(pts[p][-1][:, None] - pts[p][-1][None], axis=2)
         # rigid but for the uniform shrink of a fragment that shed into a rubble heap on landing
-        shed = stage.GetPrimAtPath(p).GetAttribute("xformOp:scale:rubble")
-        s = shed.Get(TL.end)[0] if shed else 1.0
+        s = cs.shed_scale(stage.GetPrimAtPath(p), TL.end)
         assert np.allclose(d0 * s, d1, atol=1e-4)
     # something lies on the ground at the end (within the collision skin)
     assert min(pts[p][-1][:, 1].min() for p in fallen) < 0.02
@@ -519,3 +517,99 @@ def test_schema_impact_point_is_a_blast_at_the_onset(tmp_path):
     hit = [p for p, y in by.items() if y >= 0]
     assert hit and all(by[p] == pytest.approx(7.0) for p in hit)
     assert "/World/House/Wall_fragments/frag_0016" in hit  # the fragment centred on the point
+
+
+def test_the_fall_matrix_is_what_translate_then_orient_then_scale_compose_to():
+    """One xformOp:transform:collapse per fragment stands for [translate, orient, scale] (what a
+    viewer then reads is one attribute a frame, not three): the same matrix USD composes."""
+    from pxr import Gf
+
+    from ruinkit_collapse import author
+
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(5, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    d = rng.normal(size=(5, 3))
+    mats = author.matrices(d, q)
+    times, shrunk = author.with_shed(np.arange(5.0), mats, 3.0, 0.8, 0.0)
+    assert times.tolist() == [0.0, 1.0, 2.0, 3.0 - 1e-3, 3.0, 4.0]
+    stage = Usd.Stage.CreateInMemory()
+    for k in range(5):
+        x = UsdGeom.Xform.Define(stage, f"/f{k}")
+        x.AddTranslateOp(opSuffix="collapse").Set(Gf.Vec3d(*d[k]))
+        x.AddOrientOp(UsdGeom.XformOp.PrecisionDouble, opSuffix="collapse").Set(Gf.Quatd(*q[k]))
+        x.AddScaleOp(opSuffix="rubble").Set(Gf.Vec3f(0.8 if k >= 3 else 1.0))
+        ref = np.array(x.GetLocalTransformation())
+        assert np.allclose(shrunk[list(times).index(float(k))], ref, atol=1e-6)
+    # just before the landing the piece is whole, at the pose a viewer reads there
+    assert np.allclose(shrunk[3], mats[2] + (1 - 1e-3) * (mats[3] - mats[2]))
+
+
+def test_a_tumbling_fragment_keeps_its_size_between_samples(blasted):
+    """A viewer interpolates a matrix element by element: the samples are dense enough in turn
+    (author.MAX_TURN) that halfway between two of them no fallen piece reads more than 2 % shrunk
+    or grown (beyond its shed)."""
+    out, stage, paths, _, _ = blasted
+    checked = worst = 0
+    for p in paths:
+        attr = stage.GetPrimAtPath(p).GetAttribute("xformOp:transform:collapse")
+        if not attr:
+            continue
+        times = attr.GetTimeSamples()
+        for t0, t1 in zip(times[:-1], times[1:]):
+            a, b = np.array(attr.Get(t0))[:3, :3], np.array(attr.Get(t1))[:3, :3]
+            s0, s1 = np.cbrt(np.linalg.det(a)), np.cbrt(np.linalg.det(b))
+            if abs(s0 - s1) > 1e-9:
+                continue  # the step of a shed
+            sv = np.linalg.svd(np.array(attr.Get(0.5 * (t0 + t1)))[:3, :3], compute_uv=False) / s0
+            worst = max(worst, float(np.abs(sv - 1).max()))
+            checked += 1
+    assert checked > 20
+    assert worst < 0.02, worst
+
+
+def test_a_spinning_piece_is_densified_until_it_keeps_its_size_between_samples():
+    """A piece spinning 0.06 rad a frame, sampled every 8th frame, would read 2.9 % shrunk
+    halfway between samples; densified, under 2 %, with no sample where none is needed."""
+    from ruinkit_collapse import author
+
+    frames = np.arange(0, 60, 8)
+    angle = 0.06 * frames
+    axis = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
+    q = np.column_stack([np.cos(angle / 2), np.sin(angle / 2)[:, None] * axis])
+    d = np.zeros((len(frames), 3))
+
+    def worst(m):
+        mid = 0.5 * (m[1:, :3, :3] + m[:-1, :3, :3])
+        return float(np.abs(np.linalg.svd(mid, compute_uv=False) - 1).max())
+
+    assert worst(author.matrices(d, q)) > 0.025
+    times, disp, quat = author.densify(frames.astype(float), d, q)
+    assert worst(author.matrices(disp, quat)) < 0.02
+    assert len(times) == 2 * len(frames) - 1  # 0.48 rad steps: one sample inside each
+    still = author.densify(np.arange(3.0), np.zeros((3, 3)), np.tile([1.0, 0, 0, 0], (3, 1)))[0]
+    assert still.tolist() == [0.0, 1.0, 2.0]
+
+
+def test_a_flip_between_two_samples_is_slerped_into_the_matrix_track():
+    """A tumbling shard can turn by nearly pi between two samples; interpolated element by
+    element its matrix would pass through a flat sliver. densify adds slerped samples (what USD
+    showed between two quaternion samples), so it keeps its size within 2 %."""
+    from ruinkit_collapse import author
+
+    a = 3.0
+    q = np.array([[1.0, 0, 0, 0], [np.cos(a / 2), 0, np.sin(a / 2), 0], [np.cos(a / 2), 0, np.sin(a / 2), 0]])
+    d = np.array([[0.0, 0, 0], [0, 0, -1.0], [0, 0, -1.0]])
+    t = np.array([10.0, 10.04, 11.0])
+    times, disp, quat = author.densify(t, d, q)
+    assert times[0] == 10.0 and times[-1] == 11.0 and 10.04 in times and (np.diff(times) > 0).all()
+    assert len(times) == 2 + int(np.ceil(a / author.MAX_TURN))
+    m = author.matrices(disp, quat)
+    fine = np.linspace(0, 1, 9)[:, None, None]
+    between = (m[:-1, None] * (1 - fine[None]) + m[1:, None] * fine[None]).reshape(-1, 4, 4)
+    sv = np.linalg.svd(between[:, :3, :3], compute_uv=False)
+    assert np.abs(sv - 1).max() < 0.02
+    # the rotation reached at the simulated frame is the simulated one, and the path is the short arc
+    assert np.allclose(m[list(times).index(10.04)], author.matrices(d[1:2], q[1:2])[0])
+    raw = author.matrices(d, q)
+    assert np.linalg.svd(0.5 * (raw[0, :3, :3] + raw[1, :3, :3]), compute_uv=False).min() < 0.1

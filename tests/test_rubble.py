@@ -90,15 +90,14 @@ def test_heaps_grow_monotonically_and_hold_what_the_fragments_shed(house):
     lost = 0.0
     for p in cs.fragment_paths(house):
         f = house.GetPrimAtPath(p)
-        a = f.GetAttribute(rubble.SCALE_OP)
-        if not a:
+        s = cs.shed_scale(f, TL50.end)
+        if s == pytest.approx(1.0, abs=1e-9):
             continue
-        s = a.Get(TL50.end)[0]
         xf = UsdGeom.Xformable(f.GetParent()).ComputeLocalToWorldTransform(Usd.TimeCode.Default())
         det = abs(np.linalg.det(np.array(xf).reshape(4, 4)[:3, :3]))
         lost += f.GetAttribute("ruin:fragment:volume").Get() * det * (1 - s ** 3)
         assert 0.6 ** (1 / 3) - 1e-6 <= s <= 0.9 ** (1 / 3) + 1e-6  # shed between shedMin and shedMax
-        assert a.Get(0)[0] == 1.0  # whole until it lands
+        assert cs.shed_scale(f, 0) == pytest.approx(1.0, abs=1e-9)  # whole until it lands
     assert lost > 0
     assert vols[-1].sum() == pytest.approx(lost, rel=1e-4)
 
@@ -109,7 +108,7 @@ def test_heaps_lie_where_the_rubble_rests(house):
     n = pi.GetPrim().GetAttribute("ruin:rubble:heapCount").Get()
     centres = np.asarray(pi.GetPositionsAttr().Get(end))[:: 1 + rubble.STONES]
     assert len(centres) == n
-    shed = [p for p in cs.fragment_paths(house) if house.GetPrimAtPath(p).GetAttribute(rubble.SCALE_OP)]
+    shed = [p for p in cs.fragment_paths(house) if cs.shed_scale(house.GetPrimAtPath(p), end) < 1 - 1e-9]
     rest = cs.world_points(house, shed, [end])
     rest_c = np.array([v[0].mean(axis=0) for v in rest.values()])
     lows = np.array([v[0][:, 2].min() for v in rest.values()])

@@ -128,7 +128,7 @@ def test_fallen_fragments_end_at_rest_above_the_ground(town_ruin):
     last, before = UsdGeom.XformCache(end), UsdGeom.XformCache(end - 1)
     moved = 0
     for prim in stage.Traverse():
-        attr = prim.GetAttribute("xformOp:translate:collapse")
+        attr = prim.GetAttribute("xformOp:transform:collapse")
         if not attr or not attr.GetNumTimeSamples():
             continue
         moved += 1
@@ -212,3 +212,29 @@ def test_town_ivy_takes_the_walls(town_ruin):
 #: Measured on the merged branches (collapse redesign + ivy): Building_08's ivy reaches 0.586 of
 #: its 5.8 m wall by year 50 (the other eight 0.73-1.1).
 KNOWN_SHORT_IVY = {"/Town/Buildings/Building_08"}
+
+
+def test_falling_fragments_keep_their_size_between_samples(town_ruin):
+    """One matrix per fragment is interpolated element by element by a viewer: on the town's
+    real falls (tumbling shards included) no piece reads more than 2 % shrunk or grown halfway
+    between two of its samples (beyond the step of what it shed into a rubble heap)."""
+    import numpy as np
+
+    out, _ = town_ruin
+    layer = Sdf.Layer.FindOrOpen(str(layers_dir(out) / "collapse.usdc"))
+    paths = []
+    layer.Traverse(layer.pseudoRoot.path, lambda p: paths.append(p) if p.IsPropertyPath()
+                   and p.name == "xformOp:transform:collapse" else None)
+    assert len(paths) > 1000
+    worst, checked = 0.0, 0
+    for p in paths[::7]:
+        ts = layer.ListTimeSamplesForPath(p)
+        m = np.array([np.array(layer.QueryTimeSample(p, t)) for t in ts])[:, :3, :3]
+        scale = np.cbrt(np.linalg.det(m))
+        same = np.abs(np.diff(scale)) < 1e-9
+        sv = np.linalg.svd(0.5 * (m[1:] + m[:-1]), compute_uv=False) / scale[:-1, None]
+        if same.any():
+            worst = max(worst, float(np.abs(sv[same] - 1).max()))
+            checked += int(same.sum())
+    assert checked > 10000
+    assert worst < 0.02, f"a piece reads {worst:.1%} off its size between two samples"

@@ -188,8 +188,10 @@ class CollapseProcessor(Processor):
         # time codes per simulated frame: fallYears per simulated second (real speed: one)
         fy = ctx.params["fallYears"]
         step = 1.0 if fy <= 0 else fy / tl.fps * tl.end / tl.years
+        sheds = rubble.plan_sheds(ctx, tasks, results, step)
         records = []
-        for t, (info, d), r in zip(tasks, infos, results):
+        for t, (info, d), r, landed in zip(tasks, infos, results, sheds):
+            shed_of = {ld.frag: (ld.time, ld.shed, tl.start) for ld in landed}
             for i, path in enumerate(info.paths):
                 if r.break_year[i] < 0:
                     continue
@@ -198,9 +200,8 @@ class CollapseProcessor(Processor):
                 for m in r.motions.get(i, []):
                     dsp, qt = author.to_parent_space(info.parent_inv[i], m.pos, m.quat, t.centres[i])
                     k = author.trim(dsp, qt, 1e-6 / mpu)
-                    frames = np.arange(k)
                     stride = max(1, int(np.floor(1.0 / (SAMPLES_PER_FRAME * step))))
-                    frames = np.unique(np.append(frames[::stride], k - 1))
+                    frames = np.unique(np.append(np.arange(0, k, stride), k - 1))
                     tc = tl.timecode(m.year) + frames * step
                     if parts and tc[0] <= parts[-1][0][-1]:
                         tc = tc + (parts[-1][0][-1] - tc[0]) + 1e-3  # strictly after the last fall
@@ -219,10 +220,11 @@ class CollapseProcessor(Processor):
                         quat = np.vstack([quat[keep], quat[-1:]])
                     if len(times) == 1 and not np.abs(disp).max() > 0:
                         times = disp = quat = None
-                records.append((path, float(r.break_year[i]), times, disp, quat))
+                records.append((path, float(r.break_year[i]), times, disp, quat,
+                                None if times is None else shed_of.get(i)))
         records.sort(key=lambda x: x[0])
         author.write_bake(ctx.layer, records)
-        heaps = rubble.add_heaps(ctx, tasks, infos, results, step)
+        heaps = rubble.add_heaps(ctx, tasks, sheds)
         data = dict(ctx.layer.customLayerData)
         data["ruinkitCollapse"] = {
             "buildings": {r.path: {"onset": float(r.onset), "events": len(r.events),

@@ -12,9 +12,12 @@ from scipy.spatial.transform import Rotation
 
 from ruinkit import tokens
 
-ORDER = Vt.TokenArray(["xformOp:translate:fracture", "xformOp:translate:collapse", "xformOp:orient:collapse"])
-TRANSLATE = "xformOp:translate:collapse"
-ORIENT = "xformOp:orient:collapse"
+TRANSFORM = "xformOp:transform:collapse"
+ORDER = Vt.TokenArray(["xformOp:translate:fracture", TRANSFORM])
+#: largest turn (radians) of a fragment between two of its samples. A viewer interpolates a
+#: matrix element by element, so halfway between two samples a piece that turned by a reads
+#: shrunk by 1 - cos(a / 2) across the turn: 2 % at 0.4 rad. Denser costs file size
+MAX_TURN = 0.4
 
 
 def to_parent_space(parent_inv: np.ndarray, pos: np.ndarray, quat: np.ndarray, origin: np.ndarray | None = None):
@@ -47,13 +50,86 @@ def trim(disp: np.ndarray, quat: np.ndarray, tol: float) -> int:
     return k
 
 
-def write_bake(layer: Sdf.Layer, records) -> int:
-    """records: sorted (path, break_year, times (k,) or None, disp (k, 3), quat (k, 4)).
+def densify(times: np.ndarray, disp: np.ndarray, quat: np.ndarray, max_turn: float = MAX_TURN):
+    """The track with slerped samples inside every step that turns more than ``max_turn`` (a
+    tumbling shard turns by up to pi between two samples of its fall): what USD's slerp of
+    quaternion samples showed between them, so the matrix track reads the same within 2 %."""
+    if len(times) < 2:
+        return times, disp, quat
+    q0, q1 = quat[:-1], quat[1:].copy()
+    dots = np.einsum("ij,ij->i", q0, q1)
+    q1[dots < 0] *= -1.0
+    turn = 2.0 * np.arccos(np.clip(np.abs(dots), 0.0, 1.0))
+    parts = np.maximum(1, np.ceil(turn / max_turn - 1e-9).astype(int))
+    if (parts == 1).all():
+        return times, disp, quat
+    seg = np.repeat(np.arange(len(parts)), parts)
+    u = np.arange(len(seg)) - np.repeat(np.cumsum(parts) - parts, parts)
+    u = u / parts[seg]
+    half = 0.5 * turn[seg]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sin = np.sin(half)
+        w0 = np.where(sin > 1e-9, np.sin((1.0 - u) * half) / sin, 1.0 - u)
+        w1 = np.where(sin > 1e-9, np.sin(u * half) / sin, u)
+    q = w0[:, None] * q0[seg] + w1[:, None] * q1[seg]
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    t = times[:-1][seg] + u * (times[1:] - times[:-1])[seg]
+    d = disp[:-1][seg] + u[:, None] * (disp[1:] - disp[:-1])[seg]
+    return (np.concatenate([t, times[-1:]]), np.vstack([d, disp[-1:]]), np.vstack([q, quat[-1:]]))
 
-    Returns the number of time samples written."""
+
+def matrices(disp: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """(k, 4, 4) row-vector matrices of translate(disp) after orient(quat) (wxyz), as USD composes
+    ``[translate, orient]``: a point p goes to p R^T + disp."""
+    m = np.zeros((len(disp), 4, 4))
+    m[:, :3, :3] = Rotation.from_quat(quat[:, [1, 2, 3, 0]]).as_matrix().transpose(0, 2, 1)
+    m[:, 3, :3] = disp
+    m[:, 3, 3] = 1.0
+    return m
+
+
+def _at(times: np.ndarray, mats: np.ndarray, t: float) -> np.ndarray:
+    """The matrix a viewer reads at ``t``: held outside the samples, linear between them."""
+    if t <= times[0]:
+        return mats[0]
+    if t >= times[-1]:
+        return mats[-1]
+    k = int(np.searchsorted(times, t))
+    if times[k] == t:
+        return mats[k]
+    u = (t - times[k - 1]) / (times[k] - times[k - 1])
+    return mats[k - 1] + u * (mats[k] - mats[k - 1])
+
+
+def with_shed(times: np.ndarray, mats: np.ndarray, tc: float, scale: float, start: float):
+    """The track with a uniform shrink by ``scale`` about the centroid from time code ``tc`` on
+    (what a landing shed into a rubble heap, see rubble.py): samples from ``tc`` on are scaled,
+    and a sample just before ``tc`` keeps the viewer's interpolation from shrinking the piece
+    early."""
+    keys = [tc - 1e-3, tc] if tc - 1e-3 > start else [tc]
+    extra = [t for t in keys if not np.any(times == t)]
+    if extra:
+        add = np.stack([_at(times, mats, t) for t in extra])
+        times = np.concatenate([times, extra])
+        mats = np.concatenate([mats, add])
+        order = np.argsort(times, kind="stable")
+        times, mats = times[order], mats[order]
+    mats = mats.copy()
+    late = times >= tc
+    # scale first (row-vector order: p S R + d), so the centroid's move stays as it is
+    mats[late, :3, :3] *= scale
+    return times, mats
+
+
+def write_bake(layer: Sdf.Layer, records) -> int:
+    """records: sorted (path, break_year, times (k,) or None, disp (k, 3), quat (k, 4), shed),
+    shed None or (time code, share of the volume shed).
+
+    Each moving fragment gets one ``xformOp:transform:collapse`` (a viewer reads one attribute
+    per fragment and frame, not three). Returns the number of time samples written."""
     count = 0
     with Sdf.ChangeBlock():
-        for path, year, times, disp, quat in records:
+        for path, year, times, disp, quat, shed in records:
             spec = Sdf.CreatePrimInLayer(layer, path)
             by = Sdf.AttributeSpec(spec, tokens.FRAGMENT_BREAK_YEAR, Sdf.ValueTypeNames.Float, Sdf.VariabilityUniform)
             by.default = float(year)
@@ -61,16 +137,16 @@ def write_bake(layer: Sdf.Layer, records) -> int:
                 continue
             order = Sdf.AttributeSpec(spec, "xformOpOrder", Sdf.ValueTypeNames.TokenArray, Sdf.VariabilityUniform)
             order.default = ORDER
-            t = Sdf.AttributeSpec(spec, TRANSLATE, Sdf.ValueTypeNames.Double3)
-            o = Sdf.AttributeSpec(spec, ORIENT, Sdf.ValueTypeNames.Quatf)
-            tp, op = t.path, o.path
-            d = disp.tolist()
-            q = quat.tolist()
-            for k, tc in enumerate(times.tolist()):
-                layer.SetTimeSample(tp, tc, Gf.Vec3d(*d[k]))
-                w, x, y, z = q[k]
-                layer.SetTimeSample(op, tc, Gf.Quatf(w, x, y, z))
-            count += 2 * len(times)
+            times, disp, quat = densify(np.asarray(times, float), disp, quat)
+            mats = matrices(disp, quat)
+            if shed is not None:
+                times, mats = with_shed(np.asarray(times, float), mats, shed[0], (1.0 - shed[1]) ** (1.0 / 3.0),
+                                        shed[2])
+            a = Sdf.AttributeSpec(spec, TRANSFORM, Sdf.ValueTypeNames.Matrix4d)
+            ap = a.path
+            for tc, m in zip(times.tolist(), mats.tolist()):
+                layer.SetTimeSample(ap, tc, Gf.Matrix4d(m))
+            count += len(times)
     return count
 
 

@@ -39,7 +39,7 @@ from ruinkit.arrays import matrix_to_numpy
 from ruinkit.scene import part_role
 from ruinkit.timeline import Timeline
 
-TRANSLATE = "xformOp:translate:collapse"
+TRANSFORM = "xformOp:transform:collapse"  # its row 3 is the centroid's move, in parent space
 
 
 def _up(stage):
@@ -172,7 +172,7 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
             roles.append(part_role(sp, bpath) if sp else "part")
             b = p.GetAttribute(tokens.FRAGMENT_BREAK_YEAR)
             by[i] = float(b.Get()) if b and b.HasAuthoredValue() else -1.0
-            tr_attrs.append(p.GetAttribute(TRANSLATE))
+            tr_attrs.append(p.GetAttribute(TRANSFORM))
             parent.append(matrix_to_numpy(cache_0.GetParentToWorldTransform(p))[:3, :3])
         data[bpath] = dict(frags=frags, verts0=verts0, verts1=verts1, cent0=cent0, cent1=cent1, vol=vol,
                            roles=np.array(roles), parts=parts, by=by, tr=tr_attrs, parent=parent)
@@ -277,7 +277,7 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
             times = np.asarray(a.GetTimeSamples(), float)
             if len(times) < 2:
                 continue
-            vals = np.array([a.Get(t) for t in times], float) @ d["parent"][i] * mpu
+            vals = np.array([a.Get(t)[3] for t in times], float)[:, :3] @ d["parent"][i] * mpu
             # falls: runs of samples that move; between them the fragment lies still
             still = np.linalg.norm(np.diff(vals, axis=0), axis=1) < 1e-6
             start = 0
@@ -288,7 +288,8 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
                         for y in counts:
                             t = tl.timecode(float(y))
                             if t0 + win_tc <= t < t1:  # still falling after the fall window
-                                if np.linalg.norm(np.asarray(a.Get(t), float) @ d["parent"][i] * mpu - end) > 0.02:
+                                if np.linalg.norm(np.asarray(a.Get(t)[3], float)[:3] @ d["parent"][i] * mpu
+                                                  - end) > 0.02:
                                     counts[y] += 1
                     start = k + 1
     out["airborne"] = {y: float(c / max(total, 1)) for y, c in counts.items()}

@@ -8,7 +8,7 @@ at rest sheds a share of the fragment's volume, more the harder it landed:
 with v the largest change of velocity (m/s) between two frames of that fall (the impact) and
 SOFT, HARD = 2, 10 m/s (a drop from about 0.2 m and 5 m). The fragment keeps the rest: from
 the end of its last fall (where it finally lies) it is scaled about its centroid by (1 - shed)^(1/3) (a uniform
-``xformOp:scale:rubble`` appended to its collapse xform ops; the volume is conserved, the
+scale folded into its ``xformOp:transform:collapse`` samples from then on; the volume is conserved, the
 fragment's bottom rises by the same fraction of its half height, inside the heap). Only the
 hardest landing of a fragment sheds (a piece that falls again does not shed twice).
 
@@ -40,7 +40,6 @@ from ruinkit.arrays import vec3f_array
 SOFT, HARD = 2.0, 10.0  # m/s of impact: shedMin below SOFT, shedMax above HARD
 ASPECT = 0.45  # mound height / radius
 STONES = 5  # stones per heap
-SCALE_OP = "xformOp:scale:rubble"
 #: dust colour of each surface class (ruinkit.materials); None: unknown material
 #: (dirty: a heap is darker than the walls it came from, rendered in full sun it read as snow)
 DUST = {"brick": (0.47, 0.31, 0.24), "stone": (0.49, 0.47, 0.44), "plaster": (0.56, 0.53, 0.47),
@@ -309,35 +308,16 @@ def write_heaps(layer: Sdf.Layer, building: str, heaps: list, up: np.ndarray, up
     return n
 
 
-def write_shed(layer: Sdf.Layer, path: str, tc: float, share: float, start: float) -> None:
-    """Scale the fragment at ``path`` by (1 - share)^(1/3) from time code ``tc`` (module docstring)."""
-    spec = Sdf.CreatePrimInLayer(layer, path)
-    order = spec.attributes.get("xformOpOrder")
-    ops = list(order.default) if order is not None and order.default else []
-    if not ops or SCALE_OP in ops:
-        return
-    order.default = Vt.TokenArray(ops + [SCALE_OP])
-    a = Sdf.AttributeSpec(spec, SCALE_OP, Sdf.ValueTypeNames.Float3)
-    s = float((1.0 - share) ** (1.0 / 3.0))
-    if tc - 1e-3 > start:
-        layer.SetTimeSample(a.path, tc - 1e-3, Gf.Vec3f(1.0, 1.0, 1.0))
-    layer.SetTimeSample(a.path, tc, Gf.Vec3f(s, s, s))
+def plan_sheds(ctx, tasks, results, step: float) -> list:
+    """Per building, its shedding landings (:func:`landings`), for the bake (which shrinks the
+    fragments) and for :func:`add_heaps` (which gathers what they shed).
 
-
-def add_heaps(ctx, tasks, infos, results, step: float) -> dict:
-    """The collapse processor's one call after its bake: sheds and heaps of every building.
-
-    ``step``: time codes per simulated frame (the bake's). Returns per building its heap count
-    and shed volume (m^3), for the run record."""
+    ``step``: time codes per simulated frame (the bake's)."""
     p = ctx.params
     tl = ctx.timeline
-    mpu = ctx.scene.meters_per_unit
     stage = ctx.stage
-    layer = ctx.layer
-    xcache = UsdGeom.XformCache(Usd.TimeCode.Default())
-    cell = p["heapSize"] / mpu
-    stats = {}
-    for t, (info, _), r in zip(tasks, infos, results):
+    out = []
+    for t, r in zip(tasks, results):
         surfaces = []
         for path, _ in t.parts:
             try:
@@ -348,17 +328,27 @@ def add_heaps(ctx, tasks, infos, results, step: float) -> dict:
         def tc_of(m):
             return min(tl.timecode(m.year) + (len(m.pos) - 1) * step, tl.end)
 
-        items = landings(t, r, surfaces, tl.fps, mpu, tc_of, p["shedMin"], p["shedMax"])
-        items = [ld for ld in items if ld.volume_m3 > 0]
-        paths = info.paths
-        with Sdf.ChangeBlock():
-            for ld in items:
-                write_shed(layer, paths[ld.frag], ld.time, ld.shed, tl.start)
+        items = landings(t, r, surfaces, tl.fps, ctx.scene.meters_per_unit, tc_of, p["shedMin"], p["shedMax"])
+        out.append([ld for ld in items if ld.volume_m3 > 0])
+    return out
+
+
+def add_heaps(ctx, tasks, sheds: list) -> dict:
+    """The collapse processor's one call after its bake: the heaps of every building, from
+    :func:`plan_sheds`. Returns per building its heap count and shed volume (m^3), for the run
+    record."""
+    tl = ctx.timeline
+    mpu = ctx.scene.meters_per_unit
+    stage = ctx.stage
+    xcache = UsdGeom.XformCache(Usd.TimeCode.Default())
+    cell = ctx.params["heapSize"] / mpu
+    stats = {}
+    for t, items in zip(tasks, sheds):
         heaps = gather(items, t.up, t.ground_h, cell, 0.3 / mpu)
         bprim = stage.GetPrimAtPath(t.path)
         to_local = np.linalg.inv(np.array(xcache.GetLocalToWorldTransform(bprim)))
         up_index = int(np.argmax(np.abs(t.up)))
-        write_heaps(layer, t.path, heaps, t.up, up_index, mpu, to_local, tl.start,
+        write_heaps(ctx.layer, t.path, heaps, t.up, up_index, mpu, to_local, tl.start,
                     np.random.default_rng(ctx.seed_for(t.path + "/RuinRubble")))
         stats[t.path] = {"heaps": len(heaps), "shedM3": float(round(sum(ld.volume_m3 for ld in items), 6))}
     return stats

@@ -2,8 +2,9 @@
 
 ``lit_cube(path)``: a red cube on a grey plane under a DistantLight, with a camera.
 ``tiny_ruin(path)``: a ground, a textured wall, a fractured wall whose fragments fall
-(``xformOp:translate:collapse`` / ``xformOp:orient:collapse`` samples and
-``ruin:fragment:breakYear``), a mossy wall (time-sampled ``displayColor`` and
+(``xformOp:translate:collapse`` / ``xformOp:orient:collapse`` samples, as a third-party
+collapse may write them: ruinkit's own writes one ``xformOp:transform:collapse``; the preview
+reads any xform ops, and ``ruin:fragment:breakYear``), a mossy wall (time-sampled ``displayColor`` and
 ``primvars:ruin:moss``), an ivy BasisCurves with widths and a leaf PointInstancer, written as a
 root layer with the ``ruinkit`` timeline record, as ``ruinkit apply`` writes it.
 """
