@@ -13,7 +13,8 @@ RUIN defaults to out/town.ruin.usda (``make demo``). Printed:
 * samples that never change: time-sampled attributes whose samples all hold one value (these
   could be a default and cost a viewer an interpolation per frame for nothing).
 
-Timings are wall-clock on whatever machine runs it (the figures depend on its load).
+Timings are wall-clock on whatever machine runs it (the figures depend on its load); the frame
+is also given in CPU time of the process, which load changes much less.
 """
 
 from __future__ import annotations
@@ -90,17 +91,21 @@ def main(argv=None) -> int:
     t_q = time.perf_counter() - t0
     start, end = view.GetStartTimeCode(), view.GetEndTimeCode()
     frames = [start + (end - start) * (k + 0.5) / args.frames for k in range(args.frames)]
-    per = []
+    per, cpu = [], []
     for tc in frames:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for q in queries:
             q.Get(tc)
         per.append((time.perf_counter() - t) * 1000)
+        cpu.append((time.process_time() - c) * 1000)
     med = statistics.median(per)
     print(f"time-varying attributes: {len(queries)} (queries built in {t_q:.3f} s)")
     print(f"one frame, all queries: {med:7.1f} ms median over {len(frames)} frames "
           f"(min {min(per):.1f}, max {max(per):.1f}; target < {FRAME_TARGET_MS:g} ms: "
           f"{med / FRAME_TARGET_MS:.2f} x target)")
+    # CPU time of this (single-threaded) loop: what the frame costs when the machine is shared
+    print(f"one frame, CPU time:    {statistics.median(cpu):7.1f} ms median "
+          f"({statistics.median(cpu) / FRAME_TARGET_MS:.2f} x target)")
     groups: dict[str, list] = {}
     for q in queries:
         groups.setdefault(q.GetAttribute().GetName(), []).append(q)

@@ -21,7 +21,7 @@ mapped by A, mapped back, so they stay convex and still fill the part exactly):
 * **planks** (wood): distances along the grain (the part's longest principal axis) count
   1/``grainStretch``: cells ``grainStretch`` times longer along the grain than across, and
   ``PLANK_FACTOR`` times as many as uniform cells (splinters are thin).
-* **shards** (glass): sites on 16-24 rays from a random point of the pane, in the pane's plane,
+* **shards** (glass): sites on 12-16 rays from a random point of the pane, in the pane's plane,
   on rings whose radii grow geometrically from ``SHARD_CORE`` x fragmentSize around a small
   crushed centre: radial wedges ``SHARD_ASPECT`` times longer than wide, finest at the impact.
   The count follows the pane's extent, not its (tiny) volume; ``minFragmentSize`` does not
@@ -48,7 +48,7 @@ CHUNKY_SPACING = 0.8
 SHARD_ASPECT = 4.0
 SHARD_CORE = 0.25  # radius of the innermost ring, fraction of fragmentSize
 PLANK_FACTOR = 2.0
-SHARD_RAYS = (16, 25)
+SHARD_RAYS = (12, 17)  # rays per pane (high exclusive): on the town, glass is 82 % of what falls at 16-24
 
 
 def for_material(surface: str | None) -> str:
