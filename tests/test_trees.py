@@ -455,6 +455,37 @@ def test_vegetation_takes_over_the_rubble_heaps(tmp_path):
     assert heap_plants
 
 
+def test_a_heap_sunk_into_a_floor_slab_grows_on_the_slab(tmp_path):
+    """Collapse snaps a heap's base to the ground when its fragments rest within 0.3 m of it, so
+    on a ground-floor slab the mound's flanks lie inside the slab: its plants stand on the slab's
+    top there (not buried, not shut out as if a floor stood over them), and the heap is still
+    at least half covered by year 50."""
+    from ruinkit_trees.measure import heap_cover
+
+    scene = write_garden(tmp_path / "s" / "g.usda", fractured=True)
+    add_heaps(scene)
+    stage = Usd.Stage.Open(str(scene))
+    _box(stage, "/World/House/Floor", (-4.5, -4.5, 0.0), (4.5, 4.5, 0.5))  # the courtyard's slab, 0.5 m thick
+    stage.GetRootLayer().Save()
+    out = tmp_path / "o" / "g.ruin.usda"
+    run_trees(scene, out)
+    stage = Usd.Stage.Open(str(out))
+    plants = plants_at(stage, 240.0)
+    c, steps = HEAPS[1]  # the courtyard's heap, radius 2 m: its mound is under 0.5 m beyond 1.33 m
+    r_end = steps[-1][1]
+    d = np.linalg.norm(plants.points[:, :2] - np.array(c[:2]), axis=1)
+    on = d < r_end * 0.98
+    mound = 0.45 * r_end * (1 - (d / r_end) ** 2)
+    flank = on & (mound < 0.49)
+    assert flank.sum() >= 5
+    np.testing.assert_allclose(plants.points[flank, 2], 0.5, atol=1e-3)  # on the slab's top
+    top = on & (mound > 0.51)
+    np.testing.assert_allclose(plants.points[top, 2], mound[top], atol=1e-3)  # on the mound where it rises above
+    assert (plants.points[on, 2] >= 0.5 - 1e-3).all()  # none under the slab
+    area, cover = heap_cover(stage, 240.0)
+    assert cover >= 0.5, cover
+
+
 def test_same_seed_same_bytes(tmp_path):
     scene = write_garden(tmp_path / "s" / "g.usda", fractured=True)
     a, b = tmp_path / "a" / "g.ruin.usda", tmp_path / "b" / "g.ruin.usda"

@@ -345,8 +345,11 @@ def _plan_vegetation(ctx, years: np.ndarray):
                              params["edgeWidth"], CRACK_M, ground_level)
         if heaps is not None:
             # on a heap, plants grow on the mound (where it has grown over the spot), not under it
-            sites = sites.take(~H.inside(heaps, sites.points, up))
+            # (a drop that lands on a fallen fragment lying in the heap is a rubble site on its top)
+            sites = sites.take(~H.inside(heaps, sites.points, up) | (sites.substrate == S.SUBSTRATES.index("rubble")))
             pts, opens, home = H.sites(heaps, top, ctx.rng("vegetation:heaps:" + layer), up, mpu, H.SETTLE_YEARS)
+            # a mound sunk into a floor slab or around its fragments: its plants stand on their top
+            pts = S.out_of_solids(obs, kind, pts, up, opens, mpu)
             opens = S.open_sky_year(obs, pts, up, opens, mpu)  # a heap under a standing roof waits for it
             keep = opens < end
             sites = sites.plus(S.Sites(pts[keep], np.full(int(keep.sum()), S.SUBSTRATES.index("rubble")),

@@ -183,6 +183,39 @@ def open_sky_year(obs: Obstacles, pts: np.ndarray, up: np.ndarray, since: np.nda
     return year
 
 
+def out_of_solids(obs: Obstacles, kind: np.ndarray, pts: np.ndarray, up: np.ndarray, years: np.ndarray,
+                  mpu: float, reach_m: float = 0.5, kinds=(SOIL, HARD, RUBBLE, FLOOR)) -> np.ndarray:
+    """Points that lie inside a solid of one of ``kinds`` at their year (the first surface
+    straight up, within ``reach_m``, is the top face of it, seen from inside) moved up onto
+    that face; the others as they are. A heap's mound snapped to the ground under a floor
+    slab, or sunk around the fragments that shed it, shows its dust on the slab's or the
+    fragment's top: that is where a plant of the heap stands (at most three solids deep)."""
+    out = np.array(pts, dtype=np.float64, copy=True)
+    if not len(out) or not obs.count:
+        return out
+    years = np.broadcast_to(np.asarray(years, dtype=np.float64), (len(out),))
+    todo = np.arange(len(out))
+    lift = np.zeros(len(out))
+    for _ in range(3):
+        if not len(todo):
+            break
+        left = reach_m / mpu - lift[todo]
+        go = left > 0
+        todo, left = todo[go], left[go]
+        if not len(todo):
+            break
+        hit, dist, tri = obs.first_hit(out[todo] + up * (1e-4 / mpu), up, float(left.max()), years[todo])
+        hit &= dist <= left
+        inside = np.zeros(len(todo), dtype=bool)
+        inside[hit] = (obs.normals[tri[hit]] @ up > 0) & np.isin(kind[tri[hit]], kinds)
+        moved = todo[inside]
+        step = dist[inside] + 1e-4 / mpu
+        out[moved] += up * step[:, None]
+        lift[moved] += step
+        todo = moved
+    return out
+
+
 def hard_edges(face_class: np.ndarray, counts: np.ndarray, indices: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Segments (s, 2, 3) on the border of each class of a mesh's hard faces (asphalt,
     paving: ``face_class`` >= 0; soft faces -1): edges used by exactly one face of the
