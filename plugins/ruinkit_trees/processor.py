@@ -264,38 +264,38 @@ def _scene_surfaces(ctx):
     rest_start = np.concatenate([[0], np.cumsum(n_tri)])
     rub = pieces[rubble[pieces]]
     end_tris = st.triangles("end", rub)
-    end_start = dict(zip(rub.tolist(), np.concatenate([[0], np.cumsum(np.diff(st.tri_start)[rub])])[:-1].tolist()))
-    # the old interleaved order: each piece's triangles, followed by its rubble pose
-    take = []
-    since, until, kind, mult, site, owner = [], [], [], [], [], []
+    # the old interleaved order: each piece's triangles, followed by its rubble pose (built
+    # for all pieces at once: row r of the table is local triangle ``local`` of piece ``j``)
     owner_p = np.where(bldg_p, st.building, -1)  # the building a piece belongs to (its rubble too)
     end_off = len(rest_tris)
-    for j, i in enumerate(pieces.tolist()):
-        k = int(n_tri[j])
-        if not k:
-            continue
-        take.append(np.arange(rest_start[j], rest_start[j] + k))
-        since.append(np.zeros(k))
-        until.append(np.full(k, until_p[i]))
-        kind.append(tri_kind[i] if i in tri_kind else np.full(k, kind_p[i]))
-        mult.append(np.full(k, mult_p[i]))
-        site.append(np.full(k, bool(site_p[i])))
-        owner.append(np.full(k, owner_p[i]))
-        if rubble[i]:
-            take.append(end_off + end_start[i] + np.arange(k))
-            since.append(np.full(k, min(st.break_year[i] + SETTLE_YEARS, tl.years)))
-            until.append(np.full(k, np.inf))
-            kind.append(np.full(k, S.RUBBLE))
-            mult.append(np.full(k, float(ctx.params["rubbleDensity"])))
-            site.append(np.zeros(k, dtype=bool))
-            owner.append(np.full(k, owner_p[i]))
+    rub_j = rubble[pieces]
+    end_first = np.zeros(len(pieces), np.int64)  # where each rubble piece's end pose starts in end_tris
+    end_first[rub_j] = np.concatenate([[0], np.cumsum(n_tri[rub_j])])[:-1]
+    block = n_tri * (1 + rub_j)
+    j_of = np.repeat(np.arange(len(pieces)), block)
+    pos = np.arange(int(block.sum())) - np.repeat(np.cumsum(block) - block, block)
+    in_end = pos >= n_tri[j_of]
+    local = np.where(in_end, pos - n_tri[j_of], pos)
+    take = np.where(in_end, end_off + end_first[j_of] + local, rest_start[j_of] + local)
+    pc = pieces[j_of]
+    kind_rest = kind_p[pc]
+    for i, per_tri in tri_kind.items():  # ground pieces: a kind per triangle
+        rows = np.nonzero((pc == i) & ~in_end)[0]
+        kind_rest[rows] = per_tri[local[rows]]
+    settled = np.minimum(st.break_year[pc] + SETTLE_YEARS, tl.years)
+    since = np.where(in_end, settled, 0.0)
+    until = np.where(in_end, np.inf, until_p[pc])
+    kind = np.where(in_end, S.RUBBLE, kind_rest)
+    mult = np.where(in_end, float(ctx.params["rubbleDensity"]), mult_p[pc])
+    site = ~in_end & site_p[pc]
+    owner = owner_p[pc].astype(np.int64)
     cat = np.concatenate
-    tris = cat([rest_tris, end_tris])[cat(take)]
+    tris = cat([rest_tris, end_tris])[take]
     edges = cat(edge_pts) if edge_pts else np.zeros((0, 2))
     crack2 = cat([S.sample_segments(np.stack([l[:-1], l[1:]], axis=1), 0.03 / mpu, a, b) for l in crack_lines]) \
         if crack_lines else np.zeros((0, 2))
-    return dict(tris=tris, since=cat(since), until=cat(until), kind=cat(kind).astype(np.int64),
-                mult=cat(mult), site=cat(site), owner=cat(owner).astype(np.int64), buildings=st.buildings,
+    return dict(tris=tris, since=since, until=until, kind=kind.astype(np.int64),
+                mult=mult, site=site, owner=owner, buildings=st.buildings,
                 edges=edges, crack_points=crack2, cracks=crack_lines)
 
 
