@@ -75,6 +75,31 @@ def test_coverage_clamped_and_monotone_through_phase_changes():
     assert f[-1].max() == 1.0
 
 
+def test_splash_zone_of_a_shaded_wall_is_a_band_not_patches():
+    """groundBand: at the foot of a wall facing away from the sun the patches merge (splashed
+    rain and rising damp wet all of it); a foot facing the sun, and the wall a few metres up,
+    stay as patchy as the patchiness says; groundBand 0 is the old model."""
+    up = np.array([0.0, 0.0, 1.0])
+    nrm = np.array([[1.0, 0.0, 0.0]] * 2)
+    patch = np.array([0.0, 1.0])  # bare and lush spots of the patch field
+
+    def w(band, ground_m, sun):
+        model = CoverageModel(ground_weight=6.0, ground_distance=0.5, sun_weight=0.85, patchiness=0.85,
+                              ground_band=band)
+        return exposure_weight(np.zeros(2), nrm, up, None, np.full(2, ground_m), None, model,
+                               sun=np.full(2, sun), patch=patch)
+
+    shaded_foot = w(1.0, 0.0, -1.0)
+    assert shaded_foot[0] == pytest.approx(shaded_foot[1])  # one even band
+    assert w(1.0, 0.0, 1.0)[1] / w(1.0, 0.0, 1.0)[0] == pytest.approx(1.85 / 0.15)  # sunlit foot: patches
+    high = w(1.0, 4.0, -1.0)
+    assert high[1] / high[0] > 10  # four metres up: patches
+    np.testing.assert_allclose(w(0.0, 0.0, -1.0), w(0.0, 4.0, -1.0) * (1 + 6.0) / (1 + 6.0 * np.exp(-8.0)))
+    assert w(0.0, 0.0, -1.0)[1] / w(0.0, 0.0, -1.0)[0] == pytest.approx(1.85 / 0.15)  # off: as before
+    # the band's mean growth is the patch field's mean: moss is more even there, not more of it
+    assert shaded_foot.mean() == pytest.approx(w(0.0, 0.0, -1.0).mean())
+
+
 def test_zero_height_object_does_not_divide_by_zero():
     with warnings.catch_warnings():
         warnings.simplefilter("error")

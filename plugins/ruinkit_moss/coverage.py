@@ -32,6 +32,11 @@ class CoverageModel:
     drip_weight : gain in the drip streak below a ledge, sill or roof edge (``drip`` in [0, 1]).
     patchiness : in [0, 1): ``w *= (1 - p) + 2 p * patch`` with ``patch`` in [0, 1] a noise
         field about a metre across, so moss grows in patches, not as a tint.
+    ground_band : in [0, 1]: in the splash zone of a shaded wall the patches merge into a band
+        (splashed rain and rising damp keep the whole foot of the wall wet): ``p`` is lowered to
+        ``p (1 - ground_band * exp(-dist_ground / ground_distance) * clip(1 - sun, 0, 1))``
+        (only with the ground cue on; a face towards the sun dries between showers and stays
+        patchier, one looking straight at it as patchy as anywhere).
     """
 
     full_years: float = 40.0
@@ -46,6 +51,7 @@ class CoverageModel:
     sun_weight: float = 0.0
     drip_weight: float = 0.0
     patchiness: float = 0.0
+    ground_band: float = 0.0
 
 
 def height_fraction(heights: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -82,8 +88,10 @@ def exposure_weight(height01: np.ndarray, normals: np.ndarray, up: np.ndarray,
                        - model.down_weight * np.maximum(-facing, 0.0), 0.0)
     if occlusion is not None:
         w = w * (1.0 + model.occlusion_weight * np.clip(occlusion, 0.0, 1.0))
+    splash = None
     if ground_dist_m is not None and model.ground_distance > 0:
-        w = w * (1.0 + model.ground_weight * np.exp(-np.maximum(ground_dist_m, 0.0) / model.ground_distance))
+        splash = np.exp(-np.maximum(ground_dist_m, 0.0) / model.ground_distance)
+        w = w * (1.0 + model.ground_weight * splash)
     if vegetation_dist_m is not None and model.vegetation_distance > 0:
         w = w * (1.0 + model.vegetation_weight
                  * np.exp(-np.maximum(vegetation_dist_m, 0.0) / model.vegetation_distance))
@@ -93,6 +101,10 @@ def exposure_weight(height01: np.ndarray, normals: np.ndarray, up: np.ndarray,
         w = w * (1.0 + model.drip_weight * np.clip(drip, 0.0, 1.0))
     if patch is not None and model.patchiness > 0:
         p = min(model.patchiness, 0.999)
+        if splash is not None and model.ground_weight > 0 and model.ground_band > 0:
+            # where the sun dries the foot of a wall between showers it stays patchy
+            shade = 1.0 if sun is None or model.sun_weight <= 0 else np.clip(1.0 - np.asarray(sun), 0.0, 1.0)
+            p = p * (1.0 - min(model.ground_band, 1.0) * splash * shade)
         w = w * ((1.0 - p) + 2.0 * p * np.clip(patch, 0.0, 1.0))
     return np.where(np.isfinite(w), w, 0.0)
 

@@ -24,8 +24,10 @@ from ruinkit.preview import moss_mask
 from ruinkit_moss.coverage import (CoverageModel, Ledges, contrast, coverage_over_time, exposure_weight,
                                    height_fraction, sun_facing, value_noise)
 from ruinkit_moss.occlusion import Occluders, ambient_occlusion, have_embree
+from ruinkit.arrays import transform_points, world_matrix
+from ruinkit_moss.coverage import vertex_normals
 from ruinkit_moss.scene_read import (BaseLook, MeshGeometry, corner_values, piece_geometry, read_geometry,
-                                     read_look, read_primvar, world_pose)
+                                     read_look, read_primvar)
 
 MOSS_START = moss_mask.START
 MOSS_RATE = moss_mask.RATE
@@ -94,7 +96,9 @@ class MossProcessor(Processor):
         Param("rayBudget", int, 8_000_000, "Most occlusion rays per pose; above it fewer rays per "
               "vertex, then a subset of vertices.", min=1),
         Param("groundWeight", float, 6.0, "Extra growth near the ground (the splash zone).", min=0),
-        Param("groundDistance", float, 0.4, "Metres over which the ground cue fades.", min=0),
+        Param("groundDistance", float, 0.5, "Metres over which the ground cue fades.", min=0),
+        Param("groundBand", float, 1.0, "How far the patches merge into one damp band at the foot of "
+              "shaded walls (0: as patchy as anywhere; 1: no patches at the very foot).", min=0, max=1),
         Param("vegetationWeight", float, 0.4, "Extra growth near trees and other vegetation.", min=0),
         Param("vegetationDistance", float, 3.0, "Metres over which the vegetation cue fades.", min=0),
         Param("sunWeight", float, 0.85, "How much faces towards the sun dry out and faces away from it "
@@ -142,7 +146,7 @@ def _model(params) -> CoverageModel:
                          vegetation_weight=params["vegetationWeight"],
                          vegetation_distance=params["vegetationDistance"],
                          sun_weight=params["sunWeight"], drip_weight=params["dripWeight"],
-                         patchiness=params["patchiness"])
+                         patchiness=params["patchiness"], ground_band=params["groundBand"])
 
 
 def _target_prims(ctx) -> list[Usd.Prim]:
@@ -171,18 +175,34 @@ class _PrimParams:
 
     def __init__(self, ctx):
         self.ctx = ctx
-        self.cache: dict[tuple[str, str], object] = {}
+        self.cache: dict[tuple[Sdf.Path, str], object] = {}
+        self.attr = {p.name: p.schema_attr for p in ctx.processor.params if p.schema_attr}
+        # one question per prim (its authored ruin:moss:* properties) answers every parameter
+        spaces = {a.rsplit(":", 1)[0] for a in self.attr.values()}
+        self.namespace = spaces.pop() if len(spaces) == 1 else None
+        self.authored: dict[Sdf.Path, frozenset] = {}
+
+    def _has(self, p: Usd.Prim, path: Sdf.Path, attr_name: str) -> bool:
+        if self.namespace is not None:
+            names = self.authored.get(path)
+            if names is None:
+                names = self.authored[path] = frozenset(
+                    prop.GetName() for prop in p.GetAuthoredPropertiesInNamespace(self.namespace))
+            if attr_name not in names:
+                return False
+        attr = p.GetAttribute(attr_name)
+        return bool(attr and attr.HasAuthoredValue())
 
     def __call__(self, prim: Usd.Prim, name: str):
-        attr_name = self.ctx.processor.param(name).schema_attr
+        attr_name = self.attr[name]
         chain, p = [], prim
         while p and p.IsValid() and not p.IsPseudoRoot():
-            key = (str(p.GetPath()), name)
+            path = p.GetPath()
+            key = (path, name)
             if key in self.cache:
                 value = self.cache[key]
                 break
-            attr = p.GetAttribute(attr_name)
-            if attr and attr.HasAuthoredValue():
+            if self._has(p, path, attr_name):
                 value = self.cache[key] = self.ctx.param_for(p, name)
                 break
             chain.append(key)
@@ -254,6 +274,8 @@ def _plan(ctx) -> list[_Target]:
     flat_bound = iter(_bound_materials([sub.GetPrim() for sub in flat]))
     subset_bound = [[(sub, next(flat_bound)) for sub in subs] for subs in all_subsets]
     targets: list[_Target] = []
+    rest_poses: list[np.ndarray] = []  # world matrix of each target at year 0
+    end_poses: dict[int, np.ndarray] = {}  # target index -> its world matrix at the end, when it moved
     st = standing.of(ctx)  # the core's one read of the geometry, shared with ivy and trees
     piece_of = st.index()
     for k, prim in enumerate(prims):
@@ -273,13 +295,13 @@ def _plan(ctx) -> list[_Target]:
             continue
         if not np.isfinite(geom.points_local).all():
             raise RuinkitError(f"{path}: its points are not finite")
-        pts, nrm, _ = world_pose(prim, geom, t0, None if piece is None else st.rest[piece])
+        m_rest = world_matrix(prim, t0) if piece is None else st.rest[piece]
         # height is normalised over the object: the whole building (parts are often one
         # floor each, and fragments must keep their wall's gradient), else the mesh itself
         building = ctx.scene.building_of(path)
         group = building.path if building is not None else path
         color = np.asarray(param_for(prim, "color"), dtype=np.float64)
-        t = _Target(path, geom, group, pts, nrm, float(param_for(prim, "strength")),
+        t = _Target(path, geom, group, None, None, float(param_for(prim, "strength")),
                     float(param_for(prim, "onset")), color)
         mat = bound[k]
         t.material = str(mat.GetPath()) if mat else None
@@ -318,13 +340,35 @@ def _plan(ctx) -> list[_Target]:
                     m0 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t0)
                     m1 = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t_end)
                 if not _same_matrix(m0, m1):
-                    t.end_points, t.end_normals, _ = world_pose(prim, geom, t_end, np.asarray(m1, np.float64).reshape(4, 4))
+                    end_poses[len(targets)] = np.asarray(m1, np.float64).reshape(4, 4)
         targets.append(t)
+        rest_poses.append(m_rest)
     task.close()
     if not targets:
         return targets
+    # world points and vertex normals of every target in one pass (rest pose; end pose of the fallen)
+    for (pts, nrm), t in zip(_world_poses([t.geom for t in targets], rest_poses), targets):
+        t.points0, t.normals0 = pts, nrm
+    fallen = sorted(end_poses)
+    for (pts, nrm), i in zip(_world_poses([targets[i].geom for i in fallen], [end_poses[i] for i in fallen]), fallen):
+        targets[i].end_points, targets[i].end_normals = pts, nrm
     _exposure(ctx, targets, model, up, up_i, mpu, t0, t_end)
     return targets
+
+
+def _world_poses(geoms: list[MeshGeometry], mats: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``world_pose`` of many meshes at once: (world points, unit vertex normals) of each
+    mesh placed by its matrix (the normals of all meshes in one pass; the same numbers)."""
+    if not geoms:
+        return []
+    pts = [transform_points(g.points_local, m) for g, m in zip(geoms, mats)]
+    sizes = np.array([len(p) for p in pts], np.int64)
+    off = np.concatenate([[0], np.cumsum(sizes)])
+    tris = np.concatenate([g.triangles + off[i] for i, g in enumerate(geoms)])
+    nrm = vertex_normals(np.concatenate(pts), tris)
+    det = np.linalg.det(np.stack([np.asarray(m)[:3, :3] for m in mats]))
+    flip = np.array([g.left_handed for g in geoms]) != (det < 0)  # a mirroring transform flips the winding
+    return [(p, -nrm[off[i]:off[i + 1]] if flip[i] else nrm[off[i]:off[i + 1]]) for i, p in enumerate(pts)]
 
 
 def _same_matrix(a, b, tol: float = 1e-6) -> bool:
@@ -437,7 +481,7 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
                                    offset=offset, budget=params["rayBudget"], rng=ctx.rng(key))
         return np.split(occ, np.cumsum(sizes)[:-1])
 
-    corner_normals0 = [_corner_normals(t.geom, t.points0, t.normals0) for t in targets]
+    corner_normals0 = _corner_normals_of(targets, [t.points0 for t in targets], [t.normals0 for t in targets])
     # drip streaks run down from what catches rain: points on up-facing faces (sill tops,
     # cornices, ledges, roof edges), each face's corners and centre
     ledges = []
@@ -458,17 +502,23 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
     patches = (np.split(contrast(value_noise(all_points, patch_cell, seed, octaves=2)), sizes)
                if model.patchiness > 0 else [None] * len(targets))
     arrival = np.split(value_noise(all_points, 2.0 * patch_cell, seed ^ 0x5EED, octaves=1), sizes)
+    # height over the object as built, per corner of each target
+    h01 = [height_fraction(t.points0[:, up_i], *groups[t.group])[t.geom.face_indices] for t in targets]
 
-    def weights(t, pts, nrm, cnrm, occ, standing: bool, patch):
-        cv = t.geom.face_indices
-        lo, hi = groups[t.group]
-        h01 = height_fraction(t.points0[:, up_i], lo, hi)[cv]  # height over the object as built
+    def weights(sel, pts_list, cnrm, occ_list, standing: bool):
+        """The exposure weight of every corner of the targets ``sel`` (indices), posed at
+        ``pts_list``, in one pass (each cue is per corner: the same numbers as target by target)."""
+        off = np.concatenate([[0], np.cumsum([len(p) for p in pts_list])]).astype(np.int64)
+        cv = np.concatenate([targets[i].geom.face_indices + off[k] for k, i in enumerate(sel)])
+        pts = np.concatenate(pts_list)
         gd = ((pts[:, up_i] - ground) * mpu)[cv]
         vd = _box_distance(pts, boxes)
         drip = ledges.streaks(pts[cv], cnrm) if standing else None
-        return exposure_weight(h01, cnrm, up, None if occ is None else occ[cv], gd,
+        occ = None if occ_list is None or occ_list[0] is None else np.concatenate(occ_list)[cv]
+        patch = None if patches[0] is None else np.concatenate([patches[i] for i in sel])[cv]
+        return exposure_weight(np.concatenate([h01[i] for i in sel]), cnrm, up, occ, gd,
                                None if vd is None else (vd * mpu)[cv], model,
-                               sun=sun_facing(cnrm, up, sun), drip=drip, patch=None if patch is None else patch[cv])
+                               sun=sun_facing(cnrm, up, sun), drip=drip, patch=patch)
 
     occ0 = [None] * len(targets)
     if use_occ:
@@ -478,41 +528,116 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
                              [t.normals0 for t in targets], "occlusion:start")
         task.close()
     fallen = [i for i, t in enumerate(targets) if t.end_points is not None]
-    occ1 = {}
+    occ1 = [None] * len(fallen)
     if fallen and use_occ:
         # targets that did not fall are where they were (only collapse moves building meshes)
         known = {t.path: (t.points0 if t.end_points is None else t.end_points)[t.geom.triangles]
                  for t in targets}
-        res = occlusion_for(Occluders(_all_triangles(ctx, "end", known)),
-                            [targets[i].end_points for i in fallen],
-                            [targets[i].end_normals for i in fallen], "occlusion:end")
-        occ1 = dict(zip(fallen, res))
+        occ1 = occlusion_for(Occluders(_all_triangles(ctx, "end", known)),
+                             [targets[i].end_points for i in fallen],
+                             [targets[i].end_normals for i in fallen], "occlusion:end")
     colonise = params["colonisationYears"]
     rate_scale_ = 1.0 / max(model.full_years, 1e-9)
     end_year = float(ctx.timeline.years)
-    task = ctx.progress.task("moss masks", total=len(targets))
+    task = ctx.progress.task("moss masks", total=1)
+    every = list(range(len(targets)))
+    corners = np.array([len(t.geom.face_indices) for t in targets], np.int64)
+    c_off = np.concatenate([[0], np.cumsum(corners)])
+    w0 = weights(every, [t.points0 for t in targets], np.concatenate(corner_normals0), occ0, True)
+    # patches arrive at their own time: a slow noise field delays colonisation
+    delay = colonise * np.concatenate([arrival[i][t.geom.face_indices] for i, t in enumerate(targets)])
+    start = np.repeat([t.onset for t in targets], corners) + delay
     for i, t in enumerate(targets):
-        task.advance()
-        w0 = weights(t, t.points0, t.normals0, corner_normals0[i], occ0[i], True, patches[i])
-        # patches arrive at their own time: a slow noise field delays colonisation
-        delay = colonise * arrival[i][t.geom.face_indices]
-        start = t.onset + delay
         if t.cut_start is not None:
-            start = np.maximum(start, t.cut_start + np.where(np.isfinite(t.cut_start), delay, 0.0))
-        rate = t.strength * rate_scale_ * w0
-        if t.end_points is not None:
-            # a fallen fragment: the integral over its two poses, as one ramp that is exact
-            # where moss starts and where it is full (or at the end of the timeline)
-            w1 = weights(t, t.end_points, t.end_normals, _corner_normals(t.geom, t.end_points, t.end_normals),
-                         occ1.get(i), False, patches[i])
-            rate = _two_phase_rate(start, np.array([0.0, t.break_year + SETTLE_YEARS]), np.stack([w0, w1]),
-                                   t.strength, model.full_years, end_year)
-        if t.bare_faces is not None:
-            rate = np.where(np.repeat(t.bare_faces, t.geom.face_counts), 0.0, rate)
-        never = ~np.isfinite(start)
-        t.start = np.where(never, 0.0, start).astype(np.float32)
-        t.rate = np.where(never, 0.0, rate).astype(np.float32)
+            a, b = c_off[i], c_off[i + 1]
+            start[a:b] = np.maximum(start[a:b], t.cut_start + np.where(np.isfinite(t.cut_start), delay[a:b], 0.0))
+    rate = np.repeat([t.strength * rate_scale_ for t in targets], corners) * w0
+    if fallen:
+        # a fallen fragment: the integral over its two poses, as one ramp that is exact
+        # where moss starts and where it is full (or at the end of the timeline)
+        ends = [targets[i].end_points for i in fallen]
+        w1 = weights(fallen, ends, np.concatenate(
+            _corner_normals_of([targets[i] for i in fallen], ends, [targets[i].end_normals for i in fallen])),
+            occ1, False)
+        f_off = np.concatenate([[0], np.cumsum(corners[fallen])])
+        chunk: list[int] = []
+        for k, i in enumerate(fallen + [None]):  # in chunks of about a million corners (the yearly table)
+            if i is not None:
+                chunk.append(k)
+                if f_off[k + 1] - f_off[chunk[0]] < 1_000_000 and k + 1 < len(fallen):
+                    continue
+            if not chunk:
+                break
+            rows = np.concatenate([np.arange(c_off[fallen[j]], c_off[fallen[j] + 1]) for j in chunk])
+            fr = slice(f_off[chunk[0]], f_off[chunk[-1] + 1])
+            settle = np.repeat([targets[fallen[j]].break_year + SETTLE_YEARS for j in chunk], corners[[fallen[j] for j in chunk]])
+            strength = np.repeat([targets[fallen[j]].strength for j in chunk], corners[[fallen[j] for j in chunk]])
+            rate[rows] = _two_phase_rate_of(start[rows], settle, w0[rows], w1[fr], strength, model.full_years,
+                                            end_year)
+            chunk = []
+    bare = [np.repeat(t.bare_faces, t.geom.face_counts) if t.bare_faces is not None
+            else np.zeros(corners[i], bool) for i, t in enumerate(targets)]
+    rate = np.where(np.concatenate(bare), 0.0, rate)
+    never = ~np.isfinite(start)
+    start = np.where(never, 0.0, start).astype(np.float32)
+    rate = np.where(never, 0.0, rate).astype(np.float32)
+    for i, t in enumerate(targets):
+        t.start, t.rate = start[c_off[i]:c_off[i + 1]], rate[c_off[i]:c_off[i + 1]]
     task.close()
+
+
+def _two_phase_rate_of(start, settle, w0, w1, strength, full_years, end_year) -> np.ndarray:
+    """:func:`_two_phase_rate` of many corners at once, each with its own second phase year
+    ``settle`` and ``strength`` (the same numbers, corner by corner)."""
+    years = np.arange(0.0, np.ceil(end_year) + 1.0)[:, None]
+    st = np.where(np.isfinite(start), start, np.inf)[None, :]
+    acc = np.zeros((years.shape[0], len(start)))
+    for lo_year, hi_year, w in ((np.zeros(len(start)), settle, w0), (settle, None, w1)):
+        lo = np.maximum(lo_year[None, :], st)
+        hi = np.inf if hi_year is None else hi_year[None, :]
+        acc += np.clip(np.minimum(years, hi) - lo, 0.0, None) * np.maximum(w, 0.0)
+    rate = np.asarray(strength, dtype=np.float64) / max(float(full_years), 1e-9)
+    cov = np.clip(acc * rate, 0.0, 1.0)
+    cov[~np.isfinite(cov)] = 0.0
+    cov = cov.astype(np.float32).astype(np.float64)
+    return _ramp(cov, years[:, 0], start)
+
+
+def _corner_normals_of(targets, points_list, normals_list) -> list[np.ndarray]:
+    """:func:`_corner_normals` of many targets in one pass (the same numbers)."""
+    if not targets:
+        return []
+    geoms = [t.geom for t in targets]
+    p_off = np.concatenate([[0], np.cumsum([len(p) for p in points_list])]).astype(np.int64)
+    f_off = np.concatenate([[0], np.cumsum([len(g.face_counts) for g in geoms])]).astype(np.int64)
+    c_off = np.concatenate([[0], np.cumsum([len(g.face_indices) for g in geoms])]).astype(np.int64)
+    pts = np.concatenate(points_list)
+    tris = np.concatenate([g.triangles + p_off[i] for i, g in enumerate(geoms)])
+    tri_face = np.concatenate([g.tri_face + f_off[i] for i, g in enumerate(geoms)])
+    counts = np.concatenate([g.face_counts for g in geoms])
+    n_faces = len(counts)
+    face_n = np.zeros((n_faces, 3))
+    if len(tris):
+        p = pts[tris]
+        tri_n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        for c in range(3):
+            face_n[:, c] = np.bincount(tri_face, weights=tri_n[:, c], minlength=n_faces)
+    length = np.linalg.norm(face_n, axis=1, keepdims=True)
+    face_n = np.divide(face_n, length, out=np.zeros_like(face_n), where=length > 0)
+    vn = np.concatenate([nrm[g.face_indices] for nrm, g in zip(normals_list, geoms)])
+    corner_n = face_n[np.repeat(np.arange(n_faces), counts)]
+    out = []
+    for i in range(len(geoms)):
+        cn, v = corner_n[c_off[i]:c_off[i + 1]], vn[c_off[i]:c_off[i + 1]]
+        # the vertex normals carry the orientation fixes (leftHanded, mirroring): follow them
+        if (cn * v).sum() < 0:
+            cn = -cn
+        bad = np.linalg.norm(cn, axis=1) < 0.5
+        if bad.any():
+            cn = cn.copy()
+            cn[bad] = v[bad]
+        out.append(cn)
+    return out
 
 
 def _two_phase_rate(start, phase_years, weights, strength, full_years, end_year) -> np.ndarray:
@@ -521,6 +646,11 @@ def _two_phase_rate(start, phase_years, weights, strength, full_years, end_year)
     years = np.arange(0.0, np.ceil(end_year) + 1.0)
     cov = coverage_over_time(years, np.where(np.isfinite(start), start, np.inf), phase_years, weights,
                              strength, full_years).astype(np.float64)  # (k, n)
+    return _ramp(cov, years, start)
+
+
+def _ramp(cov: np.ndarray, years: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """The ramp's rate from the yearly coverage table ``cov`` (k, n) of :func:`_two_phase_rate`."""
     full = cov >= 1.0
     reached = full.any(axis=0)
     first = np.argmax(full, axis=0)
