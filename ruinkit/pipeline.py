@@ -72,6 +72,7 @@ class StepRecord:
     kept: bool = False  # True when an earlier run's layer was kept (--only/--skip)
     units: list[UnitRecord] = field(default_factory=list)  # ctx.map's units of work
     map_seconds: float = 0.0  # of ``seconds``, the wall time spent waiting on ctx.map
+    cpu_seconds: float = 0.0  # CPU time (user + system) of this process during the step (not ctx.map's workers)
     folded: int = 0  # attributes whose never-changing samples became a default
     shards: list[str] = field(default_factory=list)  # shard files (relative to the output's folder)
 
@@ -502,6 +503,7 @@ def apply(
             mapper.processor = name
             done_before, map_before = len(mapper.records), mapper.map_seconds
             t0 = time.perf_counter()
+            c0 = time.process_time()
             try:
                 proc.run(ctx)
             except (RuinkitError, KeyboardInterrupt, MemoryError):
@@ -513,6 +515,7 @@ def apply(
             except Exception as exc:
                 raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
             step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb(),
+                              cpu_seconds=time.process_time() - c0,
                               units=mapper.records[done_before:], map_seconds=mapper.map_seconds - map_before)
             with Sdf.ChangeBlock():
                 mark_new_prims(stage, [layer] + [lyr for _, lyr in sorted(extra.items())], name, cls.version)
@@ -830,7 +833,8 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
         "blocks": {"count": len(result.blocks) if result.blocks is not None else 0,
                    "distance": result.blocks.distance if result.blocks is not None else None},
         "steps": [{"processor": s.processor, "files": s.files, "kept": s.kept,
-                   "seconds": round(s.seconds, 4), "peak_rss_mb": round(s.peak_rss_mb, 1),
+                   "seconds": round(s.seconds, 4), "cpu_seconds": round(s.cpu_seconds, 4),
+                   "peak_rss_mb": round(s.peak_rss_mb, 1),
                    "map_seconds": round(s.map_seconds, 4), "folded": s.folded, "shards": s.shards,
                    "units": [u.to_json() for u in s.units]}
                   for s in result.steps],

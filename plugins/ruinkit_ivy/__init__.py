@@ -246,7 +246,7 @@ def grow_stage(ctx) -> dict:
     task = ctx.progress.task("growing", total=max(1, int(np.ceil(years / ctx.params["epochYears"]))))
     g = growth.grow(geometry, spec, up=up, to_light=to_light, end_year=years,
                     epoch_years=ctx.params["epochYears"], max_nodes=ctx.params["maxNodes"],
-                    progress=lambda e, n: task.advance())
+                    progress=lambda e, n: task.advance(), index=index0)
     task.close()
     if g.truncated:
         notes.append(f"growth stopped at maxNodes = {ctx.params['maxNodes']} nodes")

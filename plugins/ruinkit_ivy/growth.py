@@ -193,11 +193,13 @@ class _Buffer:
 
 def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.ndarray,
          end_year: float, epoch_years: float = 1.0, max_nodes: int = 2_000_000,
-         progress=None) -> GrowthResult:
+         progress=None, index: StandingIndex | None = None) -> GrowthResult:
     """Grow every plant from its start year to ``end_year`` over the standing geometry.
 
     up, to_light : (3,) unit vectors. ``max_nodes`` caps the total (the result says when
-    it was reached). ``progress``: optional callable(epoch_index, epoch_count).
+    it was reached). ``progress``: optional callable(epoch_index, epoch_count). ``index``:
+    a :class:`StandingIndex` of ``geometry`` already built (the caller's, to build its BVHs
+    once; it is moved on through the years).
     """
     up = np.asarray(up, float)
     to_light = np.asarray(to_light, float)
@@ -223,7 +225,7 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
     # tips (one per live branch), kept sorted by global branch id
     tip = {}
     t0 = _time.perf_counter()
-    standing = StandingIndex(geometry)
+    standing = StandingIndex(geometry) if index is None or index.geometry is not geometry else index
     timings["index"] += _time.perf_counter() - t0
 
     def index_at(year: float) -> StandingIndex:
