@@ -33,7 +33,7 @@ def piece_geometry(st, i: int) -> MeshGeometry:
     """Piece ``i`` of the core's reader (:class:`ruinkit.standing.Standing`) as a MeshGeometry
     (the same fan triangulation; nothing read again)."""
     counts, indices = st.piece_faces(i)
-    rows = st.tri_rows([i])
+    rows = slice(int(st.tri_start[i]), int(st.tri_start[i + 1]))  # a piece's triangles are one run of rows
     return MeshGeometry(st.piece_points(i), counts, indices, st.tri[rows] - st.point_start[i],
                         st.tri_corner[rows] - st.index_start[i], st.tri_face[rows], bool(st.left_handed[i]))
 
