@@ -17,7 +17,7 @@ from ruinkit.params import nearest_authored
 from ruinkit_trees import growth as G
 from ruinkit_trees import heaps as H
 from ruinkit_trees import sites as S
-from ruinkit_trees.prototypes import BUILDERS, face_normals
+from ruinkit_trees.prototypes import BUILDERS, corner_normals
 
 PIVOT_OP = "xformOp:translate:treesPivot"
 SCALE_OP = "xformOp:scale:trees"
@@ -423,9 +423,9 @@ def _plan_vegetation(ctx, years: np.ndarray):
 
 #: (colour its foliage drifts towards, most of the way) for a positive / negative draw, per layer:
 #: straw-yellow or blue-green; meadow dries out more than a tree's crown
-_DRIFT = {"meadow": (((0.62, 0.56, 0.24), 0.45), ((0.16, 0.38, 0.22), 0.25)),
-          "shrub": (((0.44, 0.44, 0.16), 0.30), ((0.12, 0.30, 0.20), 0.25)),
-          "tree": (((0.56, 0.56, 0.22), 0.30), ((0.18, 0.36, 0.30), 0.25))}
+_DRIFT = {"meadow": (((0.30, 0.27, 0.08), 0.30), ((0.04, 0.15, 0.06), 0.25)),  # linear, like the foliage
+          "shrub": (((0.16, 0.15, 0.04), 0.30), ((0.025, 0.09, 0.05), 0.25)),
+          "tree": (((0.20, 0.19, 0.05), 0.30), ((0.03, 0.11, 0.07), 0.25))}
 
 
 def _instance_colors(proto: np.ndarray, proto_names: list, layer: str, rng) -> np.ndarray:
@@ -447,7 +447,7 @@ _FOLIAGE: dict = {}
 def _foliage_color(name: str) -> np.ndarray:
     """Mean vertex colour of a prototype's foliage faces (its bark and flowers left out)."""
     if name not in _FOLIAGE:
-        pts, counts, idx, cols, fixed = BUILDERS[name]()
+        pts, counts, idx, cols, fixed, _ = BUILDERS[name]()
         corner_fixed = np.repeat(fixed, counts)
         verts = np.unique(idx[~corner_fixed]) if (~corner_fixed).any() else np.unique(idx)
         _FOLIAGE[name] = cols[verts].mean(axis=0)
@@ -731,15 +731,29 @@ def _write_cracks(layer, path, lines, inv, mpu, years, codes) -> None:
     dc.SetInfo("interpolation", UsdGeom.Tokens.constant)
 
 
+_BUILT: dict = {}
+
+
+def _built(builder, up_i: int):
+    """A prototype's arrays (points, counts, indices, colours, fixed, corner normals) on the
+    stage's up axis, built once per run of the interpreter (every building's holder writes the
+    same prototypes)."""
+    key = (builder, up_i)
+    if key not in _BUILT:
+        pts, counts, idx, cols, fixed, smooth = builder()
+        normals = corner_normals(pts, counts, idx, smooth)
+        if up_i == 1:  # built Z up: turn to Y up (x, y, z) -> (x, z, -y)
+            pts = np.stack([pts[:, 0], pts[:, 2], -pts[:, 1]], axis=1)
+            normals = np.stack([normals[:, 0], normals[:, 2], -normals[:, 1]], axis=1)
+        _BUILT[key] = (pts, counts, idx, cols, fixed, normals)
+    return _BUILT[key]
+
+
 def _prototype(layer, path: str, builder, up_i: int, mat_path: str) -> str:
     """A prototype mesh bound to the foliage material (``displayColor``: the instancer's
     per-instance colour where a host applies it, else the prototype's own); its bark and
     flowers in a ``Fixed`` GeomSubset bound to the material that reads ``FIXED_COLOR``."""
-    pts, counts, idx, cols, fixed = builder()
-    normals = face_normals(pts, counts, idx)
-    if up_i == 1:  # built Z up: turn to Y up (x, y, z) -> (x, z, -y)
-        pts = np.stack([pts[:, 0], pts[:, 2], -pts[:, 1]], axis=1)
-        normals = np.stack([normals[:, 0], normals[:, 2], -normals[:, 1]], axis=1)
+    pts, counts, idx, cols, fixed, normals = _built(builder, up_i)
     # one unit tall and across: the instancer's scales carry the size in scene units
     V = Sdf.ValueTypeNames
     spec = Sdf.CreatePrimInLayer(layer, path)
