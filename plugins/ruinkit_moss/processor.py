@@ -171,47 +171,52 @@ def _target_prims(ctx) -> list[Usd.Prim]:
 
 class _PrimParams:
     """``ctx.param_for`` with the answers of ancestors remembered: thousands of fragments
-    under one building ask the same ancestors."""
+    under one building ask the same ancestors. Each prim is asked once for its authored
+    ``ruin:moss:*`` properties; a prim with none of them shares its parent's answers."""
 
     def __init__(self, ctx):
         self.ctx = ctx
-        self.cache: dict[tuple[Sdf.Path, str], object] = {}
         self.attr = {p.name: p.schema_attr for p in ctx.processor.params if p.schema_attr}
-        # one question per prim (its authored ruin:moss:* properties) answers every parameter
         spaces = {a.rsplit(":", 1)[0] for a in self.attr.values()}
         self.namespace = spaces.pop() if len(spaces) == 1 else None
-        self.authored: dict[Sdf.Path, frozenset] = {}
+        self.values: dict[Sdf.Path, dict] = {}
 
-    def _has(self, p: Usd.Prim, path: Sdf.Path, attr_name: str) -> bool:
+    def _authored(self, p: Usd.Prim) -> list[str]:
+        """The parameters authored (with a value) on ``p`` itself."""
         if self.namespace is not None:
-            names = self.authored.get(path)
-            if names is None:
-                names = self.authored[path] = frozenset(
-                    prop.GetName() for prop in p.GetAuthoredPropertiesInNamespace(self.namespace))
-            if attr_name not in names:
-                return False
-        attr = p.GetAttribute(attr_name)
-        return bool(attr and attr.HasAuthoredValue())
+            names = {prop.GetName() for prop in p.GetAuthoredPropertiesInNamespace(self.namespace)}
+            cand = [n for n, a in self.attr.items() if a in names]
+        else:
+            cand = list(self.attr)
+        out = []
+        for n in cand:
+            attr = p.GetAttribute(self.attr[n])
+            if attr and attr.HasAuthoredValue():
+                out.append(n)
+        return out
 
-    def __call__(self, prim: Usd.Prim, name: str):
-        attr_name = self.attr[name]
-        chain, p = [], prim
+    def _of(self, prim: Usd.Prim) -> dict:
+        chain, p, base = [], prim, None
         while p and p.IsValid() and not p.IsPseudoRoot():
             path = p.GetPath()
-            key = (path, name)
-            if key in self.cache:
-                value = self.cache[key]
+            if path in self.values:
+                base = self.values[path]
                 break
-            if self._has(p, path, attr_name):
-                value = self.cache[key] = self.ctx.param_for(p, name)
-                break
-            chain.append(key)
+            chain.append((p, path))
             p = p.GetParent()
-        else:
-            value = self.ctx.params[name]
-        for key in chain:
-            self.cache[key] = value
-        return value
+        if base is None:  # nothing above is authored: the run's values
+            base = {n: self.ctx.params[n] for n in self.attr}
+        for q, path in reversed(chain):  # from the highest ancestor not asked yet down to the prim
+            own = self._authored(q)
+            if own:
+                base = dict(base)
+                for n in own:
+                    base[n] = self.ctx.param_for(q, n)
+            self.values[path] = base
+        return base
+
+    def __call__(self, prim: Usd.Prim, name: str):
+        return self._of(prim)[name]
 
 
 def _cut_faces(subsets: list, own_material: str | None) -> np.ndarray | None:
