@@ -187,6 +187,24 @@ def test_town_vegetation_by_succession(town_ruin):
             assert sub == "rubble", path
     area, cover = rubble_cover(stage, end, end)
     assert area > 100.0 and cover >= 0.5, (area, cover)
+    from ruinkit_trees.measure import heap_cover
+
+    area, cover = heap_cover(stage, end)  # collapse's heaps (B/RuinRubble/Heaps), their whole footprints
+    assert area > 100.0 and cover >= 0.5, (area, cover)
+
+
+def test_town_moss_at_year_50(town_ruin):
+    """Issue 12's moss figures on the demo ruin (fractured, collapsed, with ivy and trees)."""
+    from ruinkit_moss.metrics import figures
+
+    out, _ = town_ruin
+    stage = Usd.Stage.Open(str(out))
+    f = figures(stage, 50.0, stage.GetEndTimeCode())
+    assert f.up_over_sunlit >= 2.0, f.lines()
+    assert f.bottom_over_walls >= 1.5, f.lines()
+    assert f.facade_std >= 0.15, f.lines()
+    assert f.bare_walls >= 0.40, f.lines()
+    assert f.glass == 0.0 and f.glass_faces > 0, f.lines()
 
 
 def test_town_ivy_takes_the_walls(town_ruin):
