@@ -103,7 +103,7 @@ def main() -> None:
                 results[label].append(r)
                 print(line(f"{label} #{k + 1}", r, names), flush=True)
     if args.baseline:
-        print("  best of each (lowest CPU), this / baseline:")
+        print("  best of each (lowest wall clock), this / baseline:")
         for n in names:
             def best(label, i):
                 vals = [r["steps"][n][i] for r in results[label] if n in r["steps"] and r["steps"][n][i] is not None]
