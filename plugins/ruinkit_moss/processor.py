@@ -18,7 +18,6 @@ from ruinkit import Param, Processor, standing
 from ruinkit import tokens
 from ruinkit.errors import RuinkitError
 from ruinkit.processor import Vec3
-from ruinkit.scene import visible_meshes
 from ruinkit_moss import textures as T
 from ruinkit.preview import moss_mask
 from ruinkit_moss.coverage import (CoverageModel, Ledges, contrast, coverage_over_time, exposure_weight,
@@ -161,12 +160,33 @@ def _target_prims(ctx) -> list[Usd.Prim]:
         prim = stage.GetPrimAtPath(path)
         if not prim or not prim.IsActive():
             continue
-        for m in visible_meshes(prim):
+        for m in _meshes_under(prim):
             key = str(m.GetPath())
             if key not in seen:
                 seen.add(key)
                 out.append(m)
     return sorted(out, key=lambda p: str(p.GetPath()))
+
+
+def _meshes_under(root: Usd.Prim) -> list[Usd.Prim]:
+    """:func:`ruinkit.scene.visible_meshes`, not looking inside a Mesh (its children are its
+    GeomSubsets: gprims do not nest, as ruinkit.standing reads them too): a fragment's
+    subsets are not visited one by one."""
+    out = []
+    it = iter(Usd.PrimRange(root))
+    for p in it:
+        if p.IsA(UsdGeom.Mesh):
+            it.PruneChildren()
+        img = UsdGeom.Imageable(p)
+        if img and img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
+            it.PruneChildren()
+            continue
+        if p.IsA(UsdGeom.PointInstancer):
+            it.PruneChildren()
+            continue
+        if p.IsA(UsdGeom.Mesh):
+            out.append(p)
+    return out
 
 
 class _PrimParams:
