@@ -586,10 +586,10 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
             occ1, False)
         f_off = np.concatenate([[0], np.cumsum(corners[fallen])])
         chunk: list[int] = []
-        for k, i in enumerate(fallen + [None]):  # in chunks of about a million corners (the yearly table)
+        for k, i in enumerate(fallen + [None]):  # in chunks of about 250k corners (the yearly table: 51 rows)
             if i is not None:
                 chunk.append(k)
-                if f_off[k + 1] - f_off[chunk[0]] < 1_000_000 and k + 1 < len(fallen):
+                if f_off[k + 1] - f_off[chunk[0]] < 250_000 and k + 1 < len(fallen):
                     continue
             if not chunk:
                 break
