@@ -17,7 +17,7 @@ from ruinkit.params import nearest_authored
 from ruinkit_trees import growth as G
 from ruinkit_trees import heaps as H
 from ruinkit_trees import sites as S
-from ruinkit_trees.prototypes import BUILDERS, face_normals
+from ruinkit_trees.prototypes import BUILDERS, corner_normals
 
 PIVOT_OP = "xformOp:translate:treesPivot"
 SCALE_OP = "xformOp:scale:trees"
@@ -264,38 +264,38 @@ def _scene_surfaces(ctx):
     rest_start = np.concatenate([[0], np.cumsum(n_tri)])
     rub = pieces[rubble[pieces]]
     end_tris = st.triangles("end", rub)
-    end_start = dict(zip(rub.tolist(), np.concatenate([[0], np.cumsum(np.diff(st.tri_start)[rub])])[:-1].tolist()))
-    # the old interleaved order: each piece's triangles, followed by its rubble pose
-    take = []
-    since, until, kind, mult, site, owner = [], [], [], [], [], []
+    # the old interleaved order: each piece's triangles, followed by its rubble pose (built
+    # for all pieces at once: row r of the table is local triangle ``local`` of piece ``j``)
     owner_p = np.where(bldg_p, st.building, -1)  # the building a piece belongs to (its rubble too)
     end_off = len(rest_tris)
-    for j, i in enumerate(pieces.tolist()):
-        k = int(n_tri[j])
-        if not k:
-            continue
-        take.append(np.arange(rest_start[j], rest_start[j] + k))
-        since.append(np.zeros(k))
-        until.append(np.full(k, until_p[i]))
-        kind.append(tri_kind[i] if i in tri_kind else np.full(k, kind_p[i]))
-        mult.append(np.full(k, mult_p[i]))
-        site.append(np.full(k, bool(site_p[i])))
-        owner.append(np.full(k, owner_p[i]))
-        if rubble[i]:
-            take.append(end_off + end_start[i] + np.arange(k))
-            since.append(np.full(k, min(st.break_year[i] + SETTLE_YEARS, tl.years)))
-            until.append(np.full(k, np.inf))
-            kind.append(np.full(k, S.RUBBLE))
-            mult.append(np.full(k, float(ctx.params["rubbleDensity"])))
-            site.append(np.zeros(k, dtype=bool))
-            owner.append(np.full(k, owner_p[i]))
+    rub_j = rubble[pieces]
+    end_first = np.zeros(len(pieces), np.int64)  # where each rubble piece's end pose starts in end_tris
+    end_first[rub_j] = np.concatenate([[0], np.cumsum(n_tri[rub_j])])[:-1]
+    block = n_tri * (1 + rub_j)
+    j_of = np.repeat(np.arange(len(pieces)), block)
+    pos = np.arange(int(block.sum())) - np.repeat(np.cumsum(block) - block, block)
+    in_end = pos >= n_tri[j_of]
+    local = np.where(in_end, pos - n_tri[j_of], pos)
+    take = np.where(in_end, end_off + end_first[j_of] + local, rest_start[j_of] + local)
+    pc = pieces[j_of]
+    kind_rest = kind_p[pc]
+    for i, per_tri in tri_kind.items():  # ground pieces: a kind per triangle
+        rows = np.nonzero((pc == i) & ~in_end)[0]
+        kind_rest[rows] = per_tri[local[rows]]
+    settled = np.minimum(st.break_year[pc] + SETTLE_YEARS, tl.years)
+    since = np.where(in_end, settled, 0.0)
+    until = np.where(in_end, np.inf, until_p[pc])
+    kind = np.where(in_end, S.RUBBLE, kind_rest)
+    mult = np.where(in_end, float(ctx.params["rubbleDensity"]), mult_p[pc])
+    site = ~in_end & site_p[pc]
+    owner = owner_p[pc].astype(np.int64)
     cat = np.concatenate
-    tris = cat([rest_tris, end_tris])[cat(take)]
+    tris = cat([rest_tris, end_tris])[take]
     edges = cat(edge_pts) if edge_pts else np.zeros((0, 2))
     crack2 = cat([S.sample_segments(np.stack([l[:-1], l[1:]], axis=1), 0.03 / mpu, a, b) for l in crack_lines]) \
         if crack_lines else np.zeros((0, 2))
-    return dict(tris=tris, since=cat(since), until=cat(until), kind=cat(kind).astype(np.int64),
-                mult=cat(mult), site=cat(site), owner=cat(owner).astype(np.int64), buildings=st.buildings,
+    return dict(tris=tris, since=since, until=until, kind=kind.astype(np.int64),
+                mult=mult, site=site, owner=owner, buildings=st.buildings,
                 edges=edges, crack_points=crack2, cracks=crack_lines)
 
 
@@ -345,8 +345,11 @@ def _plan_vegetation(ctx, years: np.ndarray):
                              params["edgeWidth"], CRACK_M, ground_level)
         if heaps is not None:
             # on a heap, plants grow on the mound (where it has grown over the spot), not under it
-            sites = sites.take(~H.inside(heaps, sites.points, up))
+            # (a drop that lands on a fallen fragment lying in the heap is a rubble site on its top)
+            sites = sites.take(~H.inside(heaps, sites.points, up) | (sites.substrate == S.SUBSTRATES.index("rubble")))
             pts, opens, home = H.sites(heaps, top, ctx.rng("vegetation:heaps:" + layer), up, mpu, H.SETTLE_YEARS)
+            # a mound sunk into a floor slab or around its fragments: its plants stand on their top
+            pts = S.out_of_solids(obs, kind, pts, up, opens, mpu)
             opens = S.open_sky_year(obs, pts, up, opens, mpu)  # a heap under a standing roof waits for it
             keep = opens < end
             sites = sites.plus(S.Sites(pts[keep], np.full(int(keep.sum()), S.SUBSTRATES.index("rubble")),
@@ -420,9 +423,9 @@ def _plan_vegetation(ctx, years: np.ndarray):
 
 #: (colour its foliage drifts towards, most of the way) for a positive / negative draw, per layer:
 #: straw-yellow or blue-green; meadow dries out more than a tree's crown
-_DRIFT = {"meadow": (((0.62, 0.56, 0.24), 0.45), ((0.16, 0.38, 0.22), 0.25)),
-          "shrub": (((0.44, 0.44, 0.16), 0.30), ((0.12, 0.30, 0.20), 0.25)),
-          "tree": (((0.56, 0.56, 0.22), 0.30), ((0.18, 0.36, 0.30), 0.25))}
+_DRIFT = {"meadow": (((0.30, 0.27, 0.08), 0.30), ((0.04, 0.15, 0.06), 0.25)),  # linear, like the foliage
+          "shrub": (((0.16, 0.15, 0.04), 0.30), ((0.025, 0.09, 0.05), 0.25)),
+          "tree": (((0.20, 0.19, 0.05), 0.30), ((0.03, 0.11, 0.07), 0.25))}
 
 
 def _instance_colors(proto: np.ndarray, proto_names: list, layer: str, rng) -> np.ndarray:
@@ -444,7 +447,7 @@ _FOLIAGE: dict = {}
 def _foliage_color(name: str) -> np.ndarray:
     """Mean vertex colour of a prototype's foliage faces (its bark and flowers left out)."""
     if name not in _FOLIAGE:
-        pts, counts, idx, cols, fixed = BUILDERS[name]()
+        pts, counts, idx, cols, fixed, _ = BUILDERS[name]()
         corner_fixed = np.repeat(fixed, counts)
         verts = np.unique(idx[~corner_fixed]) if (~corner_fixed).any() else np.unique(idx)
         _FOLIAGE[name] = cols[verts].mean(axis=0)
@@ -728,15 +731,29 @@ def _write_cracks(layer, path, lines, inv, mpu, years, codes) -> None:
     dc.SetInfo("interpolation", UsdGeom.Tokens.constant)
 
 
+_BUILT: dict = {}
+
+
+def _built(builder, up_i: int):
+    """A prototype's arrays (points, counts, indices, colours, fixed, corner normals) on the
+    stage's up axis, built once per run of the interpreter (every building's holder writes the
+    same prototypes)."""
+    key = (builder, up_i)
+    if key not in _BUILT:
+        pts, counts, idx, cols, fixed, smooth = builder()
+        normals = corner_normals(pts, counts, idx, smooth)
+        if up_i == 1:  # built Z up: turn to Y up (x, y, z) -> (x, z, -y)
+            pts = np.stack([pts[:, 0], pts[:, 2], -pts[:, 1]], axis=1)
+            normals = np.stack([normals[:, 0], normals[:, 2], -normals[:, 1]], axis=1)
+        _BUILT[key] = (pts, counts, idx, cols, fixed, normals)
+    return _BUILT[key]
+
+
 def _prototype(layer, path: str, builder, up_i: int, mat_path: str) -> str:
     """A prototype mesh bound to the foliage material (``displayColor``: the instancer's
     per-instance colour where a host applies it, else the prototype's own); its bark and
     flowers in a ``Fixed`` GeomSubset bound to the material that reads ``FIXED_COLOR``."""
-    pts, counts, idx, cols, fixed = builder()
-    normals = face_normals(pts, counts, idx)
-    if up_i == 1:  # built Z up: turn to Y up (x, y, z) -> (x, z, -y)
-        pts = np.stack([pts[:, 0], pts[:, 2], -pts[:, 1]], axis=1)
-        normals = np.stack([normals[:, 0], normals[:, 2], -normals[:, 1]], axis=1)
+    pts, counts, idx, cols, fixed, normals = _built(builder, up_i)
     # one unit tall and across: the instancer's scales carry the size in scene units
     V = Sdf.ValueTypeNames
     spec = Sdf.CreatePrimInLayer(layer, path)
