@@ -219,10 +219,14 @@ def _meshes_under(prim: Usd.Prim) -> list[Usd.Prim]:
 
 def visible_meshes(root: Usd.Prim) -> list[Usd.Prim]:
     """Mesh prims under ``root`` (itself included) that stand in the scene: not guides or
-    proxies, and not the prototypes of a PointInstancer (they are only placed by it)."""
+    proxies, and not the prototypes of a PointInstancer (they are only placed by it). A Mesh's
+    children are not visited: they are its GeomSubsets (gprims do not nest, as
+    :mod:`ruinkit.standing` reads them too), thousands on a fractured building."""
     out = []
     it = iter(Usd.PrimRange(root))
     for p in it:
+        if p.IsA(UsdGeom.Mesh):
+            it.PruneChildren()
         img = UsdGeom.Imageable(p)
         if img and img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
             it.PruneChildren()

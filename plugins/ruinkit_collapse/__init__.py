@@ -191,7 +191,7 @@ class CollapseProcessor(Processor):
         sheds = rubble.plan_sheds(ctx, tasks, results, step)
         records = []
         for t, (info, d), r, landed in zip(tasks, infos, results, sheds):
-            shed_of = {ld.frag: (ld.time, ld.shed, tl.start) for ld in landed}
+            shed_of = {ld.frag: (ld.time, ld.shed) for ld in landed}
             for i, path in enumerate(info.paths):
                 if r.break_year[i] < 0:
                     continue
@@ -223,7 +223,7 @@ class CollapseProcessor(Processor):
                 records.append((path, float(r.break_year[i]), times, disp, quat,
                                 None if times is None else shed_of.get(i)))
         records.sort(key=lambda x: x[0])
-        author.write_bake(ctx.layer, records)
+        author.write_bake(ctx.layer, records, tl.start)
         heaps = rubble.add_heaps(ctx, tasks, sheds)
         data = dict(ctx.layer.customLayerData)
         data["ruinkitCollapse"] = {

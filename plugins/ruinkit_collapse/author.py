@@ -121,9 +121,10 @@ def with_shed(times: np.ndarray, mats: np.ndarray, tc: float, scale: float, star
     return times, mats
 
 
-def write_bake(layer: Sdf.Layer, records) -> int:
+def write_bake(layer: Sdf.Layer, records, start: float = 0.0) -> int:
     """records: sorted (path, break_year, times (k,) or None, disp (k, 3), quat (k, 4), shed),
-    shed None or (time code, share of the volume shed).
+    shed None or (time code, share of the volume shed); ``start``: the timeline's first time
+    code (no sample before it).
 
     Each moving fragment gets one ``xformOp:transform:collapse`` (a viewer reads one attribute
     per fragment and frame, not three). Returns the number of time samples written."""
@@ -140,8 +141,7 @@ def write_bake(layer: Sdf.Layer, records) -> int:
             times, disp, quat = densify(np.asarray(times, float), disp, quat)
             mats = matrices(disp, quat)
             if shed is not None:
-                times, mats = with_shed(np.asarray(times, float), mats, shed[0], (1.0 - shed[1]) ** (1.0 / 3.0),
-                                        shed[2])
+                times, mats = with_shed(times, mats, shed[0], (1.0 - shed[1]) ** (1.0 / 3.0), start)
             a = Sdf.AttributeSpec(spec, TRANSFORM, Sdf.ValueTypeNames.Matrix4d)
             ap = a.path
             for tc, m in zip(times.tolist(), mats.tolist()):

@@ -220,14 +220,16 @@ def coverage_over_time(years: np.ndarray, start: np.ndarray, phase_years: np.nda
 
     years : (k,) float, the sampled years
     start : (n,) float, the year each vertex starts to gather moss (inf: never)
-    phase_years : (p,) float, increasing: phase j's weights apply from phase_years[j] on
+    phase_years : (p,) float, increasing: phase j's weights apply from phase_years[j] on;
+        or (p, n): each vertex's own phase years (a fallen fragment's settle year)
     weights : (p, n) float >= 0
     strength : float or (n,) float >= 0
     Returns (k, n) float32 in [0, 1], non-decreasing along k when ``years`` increases.
     """
     years = np.asarray(years, dtype=np.float64).reshape(-1, 1)
     start = np.asarray(start, dtype=np.float64).reshape(1, -1)
-    phase_years = np.asarray(phase_years, dtype=np.float64).ravel()
+    phase_years = np.asarray(phase_years, dtype=np.float64)
+    phase_years = phase_years.reshape(len(phase_years), -1) if phase_years.ndim > 1 else phase_years.ravel()
     weights = np.asarray(weights, dtype=np.float64).reshape(len(phase_years), -1)
     if weights.shape[1] != start.shape[1]:
         raise ValueError(f"weights have {weights.shape[1]} vertices, start {start.shape[1]}")

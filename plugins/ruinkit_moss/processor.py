@@ -18,6 +18,7 @@ from ruinkit import Param, Processor, standing
 from ruinkit import tokens
 from ruinkit.errors import RuinkitError
 from ruinkit.processor import Vec3
+from ruinkit.scene import visible_meshes
 from ruinkit_moss import textures as T
 from ruinkit.preview import moss_mask
 from ruinkit_moss.coverage import (CoverageModel, Ledges, contrast, coverage_over_time, exposure_weight,
@@ -160,33 +161,12 @@ def _target_prims(ctx) -> list[Usd.Prim]:
         prim = stage.GetPrimAtPath(path)
         if not prim or not prim.IsActive():
             continue
-        for m in _meshes_under(prim):
+        for m in visible_meshes(prim):
             key = str(m.GetPath())
             if key not in seen:
                 seen.add(key)
                 out.append(m)
     return sorted(out, key=lambda p: str(p.GetPath()))
-
-
-def _meshes_under(root: Usd.Prim) -> list[Usd.Prim]:
-    """:func:`ruinkit.scene.visible_meshes`, not looking inside a Mesh (its children are its
-    GeomSubsets: gprims do not nest, as ruinkit.standing reads them too): a fragment's
-    subsets are not visited one by one."""
-    out = []
-    it = iter(Usd.PrimRange(root))
-    for p in it:
-        if p.IsA(UsdGeom.Mesh):
-            it.PruneChildren()
-        img = UsdGeom.Imageable(p)
-        if img and img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.PointInstancer):
-            it.PruneChildren()
-            continue
-        if p.IsA(UsdGeom.Mesh):
-            out.append(p)
-    return out
 
 
 class _PrimParams:
@@ -597,8 +577,8 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
             fr = slice(f_off[chunk[0]], f_off[chunk[-1] + 1])
             settle = np.repeat([targets[fallen[j]].break_year + SETTLE_YEARS for j in chunk], corners[[fallen[j] for j in chunk]])
             strength = np.repeat([targets[fallen[j]].strength for j in chunk], corners[[fallen[j] for j in chunk]])
-            rate[rows] = _two_phase_rate_of(start[rows], settle, w0[rows], w1[fr], strength, model.full_years,
-                                            end_year)
+            rate[rows] = _two_phase_rate(start[rows], np.stack([np.zeros_like(settle), settle]),
+                                         np.stack([w0[rows], w1[fr]]), strength, model.full_years, end_year)
             chunk = []
     bare = [np.repeat(t.bare_faces, t.geom.face_counts) if t.bare_faces is not None
             else np.zeros(corners[i], bool) for i, t in enumerate(targets)]
@@ -609,23 +589,6 @@ def _exposure(ctx, targets: list[_Target], model: CoverageModel, up, up_i, mpu, 
     for i, t in enumerate(targets):
         t.start, t.rate = start[c_off[i]:c_off[i + 1]], rate[c_off[i]:c_off[i + 1]]
     task.close()
-
-
-def _two_phase_rate_of(start, settle, w0, w1, strength, full_years, end_year) -> np.ndarray:
-    """:func:`_two_phase_rate` of many corners at once, each with its own second phase year
-    ``settle`` and ``strength`` (the same numbers, corner by corner)."""
-    years = np.arange(0.0, np.ceil(end_year) + 1.0)[:, None]
-    st = np.where(np.isfinite(start), start, np.inf)[None, :]
-    acc = np.zeros((years.shape[0], len(start)))
-    for lo_year, hi_year, w in ((np.zeros(len(start)), settle, w0), (settle, None, w1)):
-        lo = np.maximum(lo_year[None, :], st)
-        hi = np.inf if hi_year is None else hi_year[None, :]
-        acc += np.clip(np.minimum(years, hi) - lo, 0.0, None) * np.maximum(w, 0.0)
-    rate = np.asarray(strength, dtype=np.float64) / max(float(full_years), 1e-9)
-    cov = np.clip(acc * rate, 0.0, 1.0)
-    cov[~np.isfinite(cov)] = 0.0
-    cov = cov.astype(np.float32).astype(np.float64)
-    return _ramp(cov, years[:, 0], start)
 
 
 def _corner_normals_of(targets, points_list, normals_list) -> list[np.ndarray]:
@@ -667,7 +630,8 @@ def _corner_normals_of(targets, points_list, normals_list) -> list[np.ndarray]:
 
 def _two_phase_rate(start, phase_years, weights, strength, full_years, end_year) -> np.ndarray:
     """The rate of one ramp from ``start`` that meets the two-phase integral where it reaches
-    full coverage, or at ``end_year`` where it does not (monotone, exact at both ends)."""
+    full coverage, or at ``end_year`` where it does not (monotone, exact at both ends).
+    ``phase_years``: (p,) or per corner (p, n), as :func:`coverage_over_time`."""
     years = np.arange(0.0, np.ceil(end_year) + 1.0)
     cov = coverage_over_time(years, np.where(np.isfinite(start), start, np.inf), phase_years, weights,
                              strength, full_years).astype(np.float64)  # (k, n)
