@@ -447,7 +447,7 @@ _FOLIAGE: dict = {}
 def _foliage_color(name: str) -> np.ndarray:
     """Mean vertex colour of a prototype's foliage faces (its bark and flowers left out)."""
     if name not in _FOLIAGE:
-        pts, counts, idx, cols, fixed, _ = BUILDERS[name]()
+        _, counts, idx, cols, fixed, _ = _built(BUILDERS[name], 2)  # the prototype's own arrays, built once
         corner_fixed = np.repeat(fixed, counts)
         verts = np.unique(idx[~corner_fixed]) if (~corner_fixed).any() else np.unique(idx)
         _FOLIAGE[name] = cols[verts].mean(axis=0)
