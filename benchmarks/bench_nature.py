@@ -27,16 +27,15 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 
-
-def _layers(ruin: Path) -> Path:
-    return ruin.with_name(ruin.name.replace(".usda", "_layers"))
+from ruinkit.pipeline import layers_dir, run_record_path  # noqa: E402
 
 
 def _base_scene(ruin: Path, given: str | None) -> str:
     if given:
         return given
-    record = ruin.with_name(ruin.name.replace(".usda", ".run.json"))
+    record = run_record_path(ruin)
     if record.exists():
         scene = json.loads(record.read_text()).get("scene")
         if scene and Path(scene).exists():
@@ -52,10 +51,10 @@ def run_once(code: Path, ruin: Path, scene: str, only: str, tmp: Path) -> dict:
     work.mkdir(parents=True)
     out = work / ruin.name
     shutil.copy(ruin, out)
-    record = ruin.with_name(ruin.name.replace(".usda", ".run.json"))
+    record = run_record_path(ruin)
     if record.exists():
         shutil.copy(record, work / record.name)
-    shutil.copytree(_layers(ruin), _layers(out), symlinks=False)
+    shutil.copytree(layers_dir(ruin), layers_dir(out), symlinks=False)
     env = dict(os.environ, PYTHONPATH=f"{code}{os.pathsep}{code / 'plugins'}")
     load0 = os.getloadavg()
     t0 = time.perf_counter()
@@ -65,7 +64,7 @@ def run_once(code: Path, ruin: Path, scene: str, only: str, tmp: Path) -> dict:
     wall = time.perf_counter() - t0
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"the run with {code} failed (exit {os.waitstatus_to_exitcode(status)})")
-    steps = json.loads(out.with_name(out.name.replace(".usda", ".run.json")).read_text())["steps"]
+    steps = json.loads(run_record_path(out).read_text())["steps"]
     return {"wall": wall, "cpu": usage.ru_utime + usage.ru_stime, "load": (load0[0], os.getloadavg()[0]),
             "steps": {s["processor"]: (s["seconds"], s.get("cpu_seconds")) for s in steps if not s["kept"]}}
 
