@@ -114,14 +114,16 @@ class Standing:
         sel = np.arange(len(self)) if pieces is None else np.asarray(pieces, np.int64)
         tri_sel = self.tri_rows(sel)
         m = self._pose(pose)
-        # transform only the points the triangles use, each with its piece's matrix
-        used, inverse = np.unique(self.tri[tri_sel].ravel(), return_inverse=True)
-        owner = np.searchsorted(self.point_start, used, side="right") - 1
-        world = self._apply(self.points[used], m, owner)
-        tris = world[inverse.reshape(-1, 3)]
+        # every point of the pieces, each by its piece's matrix (no sort to find the used ones);
+        # the triangles' global point indices then shift to their piece's place in ``world``
+        pts, owner = self._points_of(sel)
+        world = self._apply(pts, m, owner)
+        shift = np.repeat(_starts(np.diff(self.point_start)[sel])[:-1] - self.point_start[sel],
+                          np.diff(self.tri_start)[sel])
+        tris = world[self.tri[tri_sel] + shift[:, None]]
         if outward and len(tris):
-            piece = self.tri_piece[tri_sel]
-            flip = self.left_handed[piece] != (np.linalg.det(m[piece][:, :3, :3]) < 0)
+            mirrored = np.linalg.det(m[sel][:, :3, :3]) < 0  # once per piece, not per triangle
+            flip = np.repeat(self.left_handed[sel] != mirrored, np.diff(self.tri_start)[sel])
             tris[flip] = tris[flip][:, ::-1]
         return tris
 
@@ -203,33 +205,74 @@ def _fan(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([s, s + k + 1, s + k + 2], axis=1), face
 
 
-def _hidden(prim: Usd.Prim) -> bool:
+def _hidden(prim: Usd.Prim, names=None) -> bool:
+    """Its own purpose is guide or proxy, or it is invisible (ancestors aside). Neither
+    attribute's fallback hides, so only authored ones are read (``names``: the prim's
+    authored property names, when the caller has them)."""
+    if names is None:
+        names = prim.GetAuthoredPropertyNames()
+    if "purpose" not in names and "visibility" not in names:
+        return False
     img = UsdGeom.Imageable(prim)
     if not img:
         return False
     return img.GetPurposeAttr().Get() in _SKIP_PURPOSES or img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible
 
 
-def _meshes(stage: Usd.Stage, roots) -> list[Usd.Prim]:
+_OTHER, _MESH, _PRUNE = 0, 1, 2
+
+
+def _meshes(stage: Usd.Stage, roots) -> list[tuple[Usd.Prim, list]]:
     """Visible, active Mesh prims (instance proxies included), not prototypes of a
-    PointInstancer (it places them elsewhere) and not inside materials."""
+    PointInstancer (it places them elsewhere) and not inside materials, each with its
+    authored property names (the reader needs them too).
+
+    A ruin has five prims for every mesh (joints, subsets, curves), so the walk asks each
+    prim only its type name (what it is, cached per name) and checks visibility and purpose
+    on the meshes and their ancestors (memoised), not on every prim.
+    """
     out, seen = [], set()
     starts = [stage.GetPseudoRoot()] if roots is None else [stage.GetPrimAtPath(r) for r in roots]
     for start in starts:
         if not start or not start.IsValid() or not start.IsActive():
             continue
+        kinds: dict = {}
+        hidden = {start.GetPath().GetParentPath(): False}  # the walk starts at ``start``, as it always did
         it = iter(Usd.PrimRange(start, Usd.TraverseInstanceProxies()))
         for p in it:
-            if p.IsA(UsdGeom.PointInstancer) or p.IsA(UsdShade.Material) or _hidden(p):
-                it.PruneChildren()
+            name = p.GetTypeName()
+            kind = kinds.get(name)
+            if kind is None:
+                kind = kinds[name] = (_PRUNE if p.IsA(UsdGeom.PointInstancer) or p.IsA(UsdShade.Material)
+                                      else _MESH if p.IsA(UsdGeom.Mesh) else _OTHER)
+            if kind == _OTHER:
                 continue
-            if p.IsA(UsdGeom.Mesh):
-                it.PruneChildren()  # its children are GeomSubsets (gprims do not nest)
-                key = p.GetPath()
-                if key not in seen:
-                    seen.add(key)
-                    out.append(p)
+            it.PruneChildren()  # a mesh's children are GeomSubsets (gprims do not nest)
+            if kind == _PRUNE:
+                continue
+            names = p.GetAuthoredPropertyNames()
+            if _hidden(p, names) or _hidden_within(p.GetParent(), hidden):
+                continue
+            key = p.GetPath()
+            if key not in seen:
+                seen.add(key)
+                out.append((p, names))
     return out
+
+
+def _hidden_within(prim: Usd.Prim, memo: dict) -> bool:
+    """``prim`` or an ancestor below the walk's start is hidden (:func:`_hidden`)."""
+    path = prim.GetPath()
+    chain = []
+    while path not in memo:
+        chain.append((path, prim))
+        prim = prim.GetParent()
+        path = path.GetParentPath()
+    value = memo[path]
+    for path, prim in reversed(chain):
+        value = value or _hidden(prim)
+        memo[path] = value
+    return value
 
 
 def read(stage: Usd.Stage, buildings=(), end_time: float | None = None, roots=None,
@@ -251,41 +294,63 @@ def read(stage: Usd.Stage, buildings=(), end_time: float | None = None, roots=No
     prefixes = [b.rstrip("/") + "/" for b in blds]
     paths, sources, bidx, years, left, rest, end = [], [], [], [], [], [], []
     pts, cnts, idxs = [], [], []
-    for prim in _meshes(stage, roots):
-        mesh = UsdGeom.Mesh(prim)
-        p = np.asarray(mesh.GetPointsAttr().Get(t0) or [], np.float64).reshape(-1, 3)
-        c = np.asarray(mesh.GetFaceVertexCountsAttr().Get(t0) or [], np.int64)
-        ix = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(t0) or [], np.int64)
-        if not len(p) or not len(c) or (c < 0).any() or c.sum() != len(ix) or (
-                len(ix) and (ix.min() < 0 or ix.max() >= len(p))) or not np.isfinite(p).all():
-            continue
+    for prim, authored in _meshes(stage, roots):
+        p = np.asarray(prim.GetAttribute("points").Get(t0) or [], np.float64).reshape(-1, 3)
+        c = np.asarray(prim.GetAttribute("faceVertexCounts").Get(t0) or [], np.int64)
+        ix = np.asarray(prim.GetAttribute("faceVertexIndices").Get(t0) or [], np.int64)
         path = str(prim.GetPath())
         year = np.inf
-        attr = prim.GetAttribute(tokens.FRAGMENT_BREAK_YEAR)
-        if attr and attr.HasAuthoredValue():
-            v = attr.Get(Usd.TimeCode.EarliestTime())
+        if tokens.FRAGMENT_BREAK_YEAR in authored:
+            v = prim.GetAttribute(tokens.FRAGMENT_BREAK_YEAR).Get(Usd.TimeCode.EarliestTime())
             if v is not None and np.isfinite(v) and v >= 0:
                 year = float(v)
         src = path
-        rel = prim.GetRelationship(tokens.FRAGMENT_SOURCE)
-        if rel:
-            targets = rel.GetTargets()
+        if tokens.FRAGMENT_SOURCE in authored:
+            targets = prim.GetRelationship(tokens.FRAGMENT_SOURCE).GetTargets()
             if targets:
                 src = str(targets[0])
         m0 = np.array(c0.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4)
-        m1 = np.array(c1.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4) if np.isfinite(year) else m0
+        m1 = np.array(c1.GetLocalToWorldTransform(prim), np.float64).reshape(4, 4) if year < np.inf else m0
         b = next((k for k, pre in enumerate(prefixes) if path.startswith(pre) or path == blds[k]), -1)
         paths.append(path)
         sources.append(src)
         bidx.append(b)
         years.append(year)
-        left.append(mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded)
+        left.append("orientation" in authored
+                    and prim.GetAttribute("orientation").Get() == UsdGeom.Tokens.leftHanded)
         rest.append(m0)
         end.append(m1)
         pts.append(p)
         cnts.append(c)
         idxs.append(ix)
+    keep = _readable(pts, cnts, idxs)
+    if not keep.all():
+        lists = (paths, sources, bidx, years, left, rest, end, pts, cnts, idxs)
+        paths, sources, bidx, years, left, rest, end, pts, cnts, idxs = (
+            [x for x, k in zip(lst, keep) if k] for lst in lists)
     return _assemble(paths, sources, blds, bidx, years, left, rest, end, pts, cnts, idxs)
+
+
+def _readable(pts, cnts, idxs) -> np.ndarray:
+    """(p,) bool: the piece has points, all finite, and faces whose counts are not negative,
+    add up to its index list and index its points. Checked on the concatenated arrays at once."""
+    n_pt = np.array([len(p) for p in pts], np.int64)
+    n_fc = np.array([len(c) for c in cnts], np.int64)
+    n_ix = np.array([len(i) for i in idxs], np.int64)
+    ok = (n_pt > 0) & (n_fc > 0)
+    if not len(ok):
+        return ok
+    owner_pt = np.repeat(np.arange(len(ok)), n_pt)
+    owner_fc = np.repeat(np.arange(len(ok)), n_fc)
+    owner_ix = np.repeat(np.arange(len(ok)), n_ix)
+    points = np.concatenate(pts) if n_pt.sum() else np.zeros((0, 3))
+    counts = np.concatenate(cnts) if n_fc.sum() else np.zeros(0, np.int64)
+    indices = np.concatenate(idxs) if n_ix.sum() else np.zeros(0, np.int64)
+    ok &= np.bincount(owner_pt, weights=~np.isfinite(points).all(axis=1), minlength=len(ok)) == 0
+    ok &= np.bincount(owner_fc, weights=counts < 0, minlength=len(ok)) == 0
+    ok &= np.bincount(owner_fc, weights=counts, minlength=len(ok)) == n_ix
+    ok &= np.bincount(owner_ix, weights=(indices < 0) | (indices >= n_pt[owner_ix]), minlength=len(ok)) == 0
+    return ok
 
 
 def _assemble(paths, sources, blds, bidx, years, left, rest, end, pts, cnts, idxs) -> Standing:
@@ -343,7 +408,11 @@ def of(ctx, roots=None) -> Standing:
            None if roots is None else tuple(roots))
     stage = ctx.stage
     if cache is not None and key in cache and _still_valid(cache[key], stage):
-        return cache[key].standing
+        entry = cache[key]
+        # the layers just checked are finished processors' layers: the next call need not look again
+        edit = stage.GetEditTarget().GetLayer()
+        entry.layers = frozenset(lyr.identifier for lyr in stage.GetLayerStack(False) if lyr is not edit)
+        return entry.standing
     standing = read(stage, [b.path for b in ctx.scene.buildings], end_time=float(ctx.timeline.end), roots=roots,
                     time=float(ctx.timeline.timecode(0.0)))
     if cache is not None:

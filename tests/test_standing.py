@@ -75,6 +75,42 @@ def test_reads_what_stands_and_where_it_lies():
                                   - st.point_start[2])
 
 
+def test_leaves_out_what_is_not_drawn_or_cannot_be_read():
+    """Hidden ancestors, guides and proxies, materials, instancer prototypes and broken face
+    lists are left out; instance proxies and a left-handed mesh are read; the skip rules hold
+    whichever prim sets them (mesh or ancestor) and on a walk from a root below the top."""
+    stage = ruin_stage()
+    UsdGeom.Xform.Define(stage, "/World/Off").MakeInvisible()
+    _box(stage, "/World/Off/Deep/Box", (0, 0, 0), (1, 1, 1))
+    guide = UsdGeom.Xform.Define(stage, "/World/Guides")
+    guide.CreatePurposeAttr(UsdGeom.Tokens.guide)
+    _box(stage, "/World/Guides/Box", (0, 0, 0), (1, 1, 1))
+    _box(stage, "/World/Proxy", (0, 0, 0), (1, 1, 1)).CreatePurposeAttr(UsdGeom.Tokens.proxy)
+    _box(stage, "/World/Render", (0, 0, 0), (1, 1, 1)).CreatePurposeAttr(UsdGeom.Tokens.render)
+    stage.DefinePrim("/World/Looks/Mat", "Material")
+    _box(stage, "/World/Looks/Mat/Preview", (0, 0, 0), (1, 1, 1))
+    bad = _box(stage, "/World/Bad", (0, 0, 0), (1, 1, 1))
+    bad.CreateFaceVertexIndicesAttr([0, 2, 3, 99] + [0] * 20)  # an index past the points
+    nan = _box(stage, "/World/NaN", (0, 0, 0), (1, 1, 1))
+    nan.CreatePointsAttr([Gf.Vec3f(float("nan"), 0, 0)] + [Gf.Vec3f(1, 1, 1)] * 7)
+    lefty = _box(stage, "/World/Lefty", (0, 0, 0), (1, 1, 1))
+    lefty.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    proto = UsdGeom.Xform.Define(stage, "/Kit/Crate").GetPrim()
+    _box(stage, "/Kit/Crate/Box", (0, 0, 0), (1, 1, 1))
+    for name in ("CrateA", "CrateB"):
+        prim = stage.DefinePrim(f"/World/{name}", "Xform")
+        prim.GetReferences().AddInternalReference(proto.GetPath())
+        prim.SetInstanceable(True)
+    st = standing.read(stage, ["/World/House"])
+    assert set(st.paths) == {"/World/Ground", "/World/House/Wall_fragments/frag_0",
+                             "/World/House/Wall_fragments/frag_1", "/World/Render", "/World/Lefty",
+                             "/World/CrateA/Box", "/World/CrateB/Box", "/Kit/Crate/Box"}
+    assert [st.left_handed[st.paths.index(p)] for p in ("/World/Lefty", "/World/Render")] == [True, False]
+    # a walk from below the top: the hidden ancestor above the root is not the walk's business
+    assert standing.read(stage, roots=["/World/Off/Deep"]).paths == ("/World/Off/Deep/Box",)
+    assert standing.read(stage, roots=["/World/Off"]).paths == ()
+
+
 def test_subset_is_the_same_geometry():
     st = standing.read(ruin_stage(), ["/World/House"])
     sub = st.subset(st.of_building("/World/House"))

@@ -47,10 +47,10 @@ def user_roots(stage: Usd.Stage, skip_prefixes=()) -> list[tuple[Usd.Prim, np.nd
     cache = UsdGeom.XformCache(Usd.TimeCode.Default())
     out = []
     for prim in stage.Traverse():
+        if tokens.IVY_API not in prim.GetAppliedSchemas():  # first: the cheap test, on every prim
+            continue
         path = str(prim.GetPath())
         if any(path == s or path.startswith(s + "/") for s in skip_prefixes):
-            continue
-        if tokens.IVY_API not in prim.GetAppliedSchemas():
             continue
         if prim.IsA(UsdGeom.Xformable):
             m = matrix_to_numpy(cache.GetLocalToWorldTransform(prim))
