@@ -44,7 +44,7 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from pxr import Usd, UsdGeom
+from pxr import Usd, UsdGeom, UsdShade
 
 from ruinkit import tokens
 from ruinkit.discovery import geometry as G
@@ -222,21 +222,75 @@ def visible_meshes(root: Usd.Prim) -> list[Usd.Prim]:
     proxies, and not the prototypes of a PointInstancer (they are only placed by it). A Mesh's
     children are not visited: they are its GeomSubsets (gprims do not nest, as
     :mod:`ruinkit.standing` reads them too), thousands on a fractured building."""
+    return [p for p, _ in walk_meshes(root)]
+
+
+_OTHER, _MESH, _PRUNE = 0, 1, 2
+_HIDING_PURPOSES = (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy)
+
+
+def walk_meshes(root: Usd.Prim, *, instance_proxies: bool = False, skip_invisible: bool = False,
+                skip_materials: bool = False) -> list[tuple[Usd.Prim, list]]:
+    """Mesh prims under ``root`` (itself included), each with its authored property names:
+    the one walk of the core's mesh readers (:func:`visible_meshes`, :mod:`ruinkit.standing`).
+
+    Left out: meshes whose purpose, or an ancestor's (from ``root`` down), is guide or proxy;
+    a PointInstancer's subtree (its prototypes are only placed by it); with
+    ``skip_invisible``, meshes that are or sit below an invisible prim; with
+    ``skip_materials``, anything inside a Material. A Mesh's children (GeomSubsets) are not
+    visited.
+
+    A ruin has five prims for every mesh (physics joints, subsets, curves), so each prim is
+    only asked its type name (its kind cached per name) and purpose and visibility are read
+    on the meshes and their ancestors (memoised), and only where authored (neither
+    attribute's fallback hides anything).
+    """
+    kinds: dict = {}
+    hidden = {root.GetPath().GetParentPath(): False}
     out = []
-    it = iter(Usd.PrimRange(root))
+    it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()) if instance_proxies else Usd.PrimRange(root))
     for p in it:
-        if p.IsA(UsdGeom.Mesh):
-            it.PruneChildren()
-        img = UsdGeom.Imageable(p)
-        if img and img.GetPurposeAttr().Get() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
-            it.PruneChildren()
+        name = p.GetTypeName()
+        kind = kinds.get(name)
+        if kind is None:
+            prune = p.IsA(UsdGeom.PointInstancer) or (skip_materials and p.IsA(UsdShade.Material))
+            kind = kinds[name] = _PRUNE if prune else _MESH if p.IsA(UsdGeom.Mesh) else _OTHER
+        if kind == _OTHER:
             continue
-        if p.IsA(UsdGeom.PointInstancer):
-            it.PruneChildren()
+        it.PruneChildren()
+        if kind == _PRUNE:
             continue
-        if p.IsA(UsdGeom.Mesh):
-            out.append(p)
+        names = p.GetAuthoredPropertyNames()
+        if _hides(p, names, skip_invisible) or _hidden_within(p.GetParent(), hidden, skip_invisible):
+            continue
+        out.append((p, names))
     return out
+
+
+def _hides(prim: Usd.Prim, names, invisible: bool) -> bool:
+    if "purpose" not in names and not (invisible and "visibility" in names):
+        return False
+    img = UsdGeom.Imageable(prim)
+    if not img:
+        return False
+    if img.GetPurposeAttr().Get() in _HIDING_PURPOSES:
+        return True
+    return invisible and img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible
+
+
+def _hidden_within(prim: Usd.Prim, memo: dict, invisible: bool) -> bool:
+    """``prim`` or an ancestor of it below the walk's root hides what is under it."""
+    path = prim.GetPath()
+    chain = []
+    while path not in memo:
+        chain.append((path, prim))
+        prim = prim.GetParent()
+        path = path.GetParentPath()
+    value = memo[path]
+    for path, prim in reversed(chain):
+        value = value or _hides(prim, prim.GetAuthoredPropertyNames(), invisible)
+        memo[path] = value
+    return value
 
 
 def _matches(path: str, patterns) -> bool:

@@ -22,13 +22,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, UsdShade
+from pxr import Sdf, Usd, UsdGeom
 
 from ruinkit import tokens
+from ruinkit.scene import walk_meshes
 
 __all__ = ["Standing", "read", "of"]
-
-_SKIP_PURPOSES = (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy)
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,74 +204,21 @@ def _fan(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([s, s + k + 1, s + k + 2], axis=1), face
 
 
-def _hidden(prim: Usd.Prim, names=None) -> bool:
-    """Its own purpose is guide or proxy, or it is invisible (ancestors aside). Neither
-    attribute's fallback hides, so only authored ones are read (``names``: the prim's
-    authored property names, when the caller has them)."""
-    if names is None:
-        names = prim.GetAuthoredPropertyNames()
-    if "purpose" not in names and "visibility" not in names:
-        return False
-    img = UsdGeom.Imageable(prim)
-    if not img:
-        return False
-    return img.GetPurposeAttr().Get() in _SKIP_PURPOSES or img.GetVisibilityAttr().Get() == UsdGeom.Tokens.invisible
-
-
-_OTHER, _MESH, _PRUNE = 0, 1, 2
-
-
 def _meshes(stage: Usd.Stage, roots) -> list[tuple[Usd.Prim, list]]:
     """Visible, active Mesh prims (instance proxies included), not prototypes of a
     PointInstancer (it places them elsewhere) and not inside materials, each with its
-    authored property names (the reader needs them too).
-
-    A ruin has five prims for every mesh (joints, subsets, curves), so the walk asks each
-    prim only its type name (what it is, cached per name) and checks visibility and purpose
-    on the meshes and their ancestors (memoised), not on every prim.
-    """
+    authored property names (:func:`ruinkit.scene.walk_meshes`)."""
     out, seen = [], set()
     starts = [stage.GetPseudoRoot()] if roots is None else [stage.GetPrimAtPath(r) for r in roots]
     for start in starts:
         if not start or not start.IsValid() or not start.IsActive():
             continue
-        kinds: dict = {}
-        hidden = {start.GetPath().GetParentPath(): False}  # the walk starts at ``start``, as it always did
-        it = iter(Usd.PrimRange(start, Usd.TraverseInstanceProxies()))
-        for p in it:
-            name = p.GetTypeName()
-            kind = kinds.get(name)
-            if kind is None:
-                kind = kinds[name] = (_PRUNE if p.IsA(UsdGeom.PointInstancer) or p.IsA(UsdShade.Material)
-                                      else _MESH if p.IsA(UsdGeom.Mesh) else _OTHER)
-            if kind == _OTHER:
-                continue
-            it.PruneChildren()  # a mesh's children are GeomSubsets (gprims do not nest)
-            if kind == _PRUNE:
-                continue
-            names = p.GetAuthoredPropertyNames()
-            if _hidden(p, names) or _hidden_within(p.GetParent(), hidden):
-                continue
+        for p, names in walk_meshes(start, instance_proxies=True, skip_invisible=True, skip_materials=True):
             key = p.GetPath()
             if key not in seen:
                 seen.add(key)
                 out.append((p, names))
     return out
-
-
-def _hidden_within(prim: Usd.Prim, memo: dict) -> bool:
-    """``prim`` or an ancestor below the walk's start is hidden (:func:`_hidden`)."""
-    path = prim.GetPath()
-    chain = []
-    while path not in memo:
-        chain.append((path, prim))
-        prim = prim.GetParent()
-        path = path.GetParentPath()
-    value = memo[path]
-    for path, prim in reversed(chain):
-        value = value or _hidden(prim)
-        memo[path] = value
-    return value
 
 
 def read(stage: Usd.Stage, buildings=(), end_time: float | None = None, roots=None,

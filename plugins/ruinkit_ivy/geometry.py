@@ -14,11 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-try:
-    from embreex import rtcore_scene as rtcs
-    from embreex.mesh_construction import TriangleMesh
-except ImportError as exc:  # pragma: no cover - embreex is a hard dependency
-    raise ImportError("the ivy processor needs embreex (pip install embreex)") from exc
+from ruinkit.rays import Triangles
 
 
 @dataclass(frozen=True)
@@ -75,10 +71,8 @@ class EmbreeIndex:
         idx = np.arange(len(geometry.triangles)) if mask is None else np.nonzero(mask)[0]
         self.tri_index = idx.astype(np.int64)
         self.geometry = geometry
-        self.scene = rtcs.EmbreeScene()
+        self.bvh = Triangles(geometry.triangles[idx])
         self.empty = len(idx) == 0
-        if not self.empty:
-            TriangleMesh(self.scene, np.ascontiguousarray(geometry.triangles[idx], dtype=np.float32))
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray, facing: bool = True):
         """First hit of each ray within ``tmax``.
@@ -90,13 +84,9 @@ class EmbreeIndex:
         n = len(origins)
         if self.empty or n == 0:
             return np.full(n, np.inf), np.zeros((n, 3)), np.full(n, -1, np.int64)
-        res = self.scene.run(np.ascontiguousarray(origins, dtype=np.float32),
-                             np.ascontiguousarray(dirs, dtype=np.float32),
-                             dists=np.ascontiguousarray(tmax, dtype=np.float32), output=1)
-        prim = res["primID"].astype(np.int64)
+        prim, t, ng = self.bvh.intersect(origins, dirs, tmax)
         hit = prim >= 0
-        t = np.where(hit, res["tfar"].astype(np.float64), np.inf)
-        ng = res["Ng"].astype(np.float64)
+        ng = ng.astype(np.float64)
         length = np.linalg.norm(ng, axis=1)
         ng = ng / np.where(length > 0, length, 1.0)[:, None]
         if facing:

@@ -9,48 +9,31 @@ from __future__ import annotations
 
 import numpy as np
 
+from ruinkit import rays
 from ruinkit_moss.coverage import hemisphere_directions, tangent_frames
-
-try:  # a real ray engine; ships with ruinkit's dependencies
-    from embreex import rtcore_scene as rtcs
-    from embreex.mesh_construction import TriangleMesh
-except ImportError:  # pragma: no cover - depends on the install
-    rtcs = TriangleMesh = None
 
 MIN_RAYS = 2
 
 
 def have_embree() -> bool:
-    return rtcs is not None
+    return rays.available()
 
 
 class Occluders:
-    """An Embree scene of world-space triangles.
+    """An Embree scene of world-space triangles (:class:`ruinkit.rays.Triangles`).
 
     triangles : (t, 3, 3) float, world-space corner positions
     """
 
     def __init__(self, triangles: np.ndarray):
-        if rtcs is None:  # pragma: no cover
+        if not rays.available():  # pragma: no cover
             raise ImportError("embreex is missing: pip install embreex (or set moss.occlusion=false)")
-        tris = np.ascontiguousarray(np.asarray(triangles, dtype=np.float32).reshape(-1, 3, 3))
-        self.count = len(tris)
-        self.scene = rtcs.EmbreeScene()
-        if self.count:
-            self._mesh = TriangleMesh(self.scene, tris)
+        self.bvh = rays.Triangles(triangles)
+        self.count = self.bvh.count
 
-    def hits(self, origins: np.ndarray, directions: np.ndarray, max_dist: float,
-             chunk: int = 1 << 21) -> np.ndarray:
+    def hits(self, origins: np.ndarray, directions: np.ndarray, max_dist: float) -> np.ndarray:
         """Whether each ray hits something within ``max_dist``: (r,) bool."""
-        out = np.zeros(len(origins), dtype=bool)
-        if not self.count or not len(origins):
-            return out
-        for a in range(0, len(origins), chunk):
-            o = np.ascontiguousarray(origins[a:a + chunk], dtype=np.float32)
-            d = np.ascontiguousarray(directions[a:a + chunk], dtype=np.float32)
-            dist = np.full(len(o), max_dist, dtype=np.float32)
-            out[a:a + chunk] = self.scene.run(o, d, dists=dist, query="OCCLUDED") >= 0
-        return out
+        return self.bvh.occluded(origins, directions, max_dist)
 
 
 def ambient_occlusion(occluders: Occluders, points: np.ndarray, normals: np.ndarray, *,

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ruinkit import rays
 from ruinkit_trees import growth as G
 
 KINDS = ("soil", "hard", "rubble", "floor", "roof", "other")
@@ -37,15 +38,10 @@ class Obstacles:
     triangles absent at the year asked."""
 
     def __init__(self, tris: np.ndarray, since: np.ndarray, until: np.ndarray):
-        from embreex import rtcore_scene as rtcs
-        from embreex.mesh_construction import TriangleMesh
-
         self.count = len(tris)
         self.since, self.until = since, until
         self.normals = G.triangle_normals(tris) if len(tris) else np.zeros((0, 3))
-        self.scene = rtcs.EmbreeScene()
-        if self.count:
-            self._mesh = TriangleMesh(self.scene, np.ascontiguousarray(tris, dtype=np.float32))
+        self.bvh = rays.Triangles(tris)
 
     def with_years(self, since: np.ndarray, until: np.ndarray) -> "Obstacles":
         """The same triangles (and Embree scene) with other years: a triangle with
@@ -72,12 +68,7 @@ class Obstacles:
         for _ in range(32):
             if not len(todo):
                 break
-            res = self.scene.run(np.ascontiguousarray(o[todo], dtype=np.float32),
-                                 np.ascontiguousarray(dirs[todo], dtype=np.float32),
-                                 dists=np.ascontiguousarray(np.maximum(max_dist - travelled[todo], 0), dtype=np.float32),
-                                 output=1)
-            prim = np.asarray(res["primID"], dtype=np.int64)
-            tfar = np.asarray(res["tfar"], dtype=np.float64)
+            prim, tfar, _ = self.bvh.intersect(o[todo], dirs[todo], np.maximum(max_dist - travelled[todo], 0))
             got = prim >= 0
             idx, p = todo[got], prim[got]
             yr = years[idx]

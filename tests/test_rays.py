@@ -1,0 +1,90 @@
+"""The core's Embree rays (ruinkit.rays): right answers, and the same bits on any number of threads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ruinkit import rays
+
+pytestmark = pytest.mark.skipif(not rays.available(), reason="embreex not installed")
+
+
+def _scene(rng, n=400):
+    centres = rng.uniform(0, 10, (n, 1, 3))
+    return centres + rng.normal(size=(n, 3, 3)) * 0.4
+
+
+def _rays(rng, n):
+    o = rng.uniform(-1, 11, (n, 3))
+    d = rng.normal(size=(n, 3))
+    return o, d / np.linalg.norm(d, axis=1)[:, None]
+
+
+def _brute(tris, o, d, tmax):
+    """Nearest hit by Moller-Trumbore over every triangle (float64)."""
+    e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+    best_t = np.full(len(o), np.inf)
+    best = np.full(len(o), -1)
+    for i in range(len(o)):
+        p = np.cross(d[i], e2)
+        det = np.einsum("ij,ij->i", e1, p)
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        s = o[i] - tris[:, 0]
+        u = np.einsum("ij,ij->i", s, p) * inv
+        q = np.cross(s, e1)
+        v = (q @ d[i]) * inv
+        t = np.einsum("ij,ij->i", e2, q) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t <= tmax)
+        if hit.any():
+            j = np.argmin(np.where(hit, t, np.inf))
+            best_t[i], best[i] = t[j], j
+    return best, best_t
+
+
+def test_intersect_and_occluded_find_the_nearest_triangle():
+    rng = np.random.default_rng(3)
+    tris = _scene(rng, 1500)
+    o, d = _rays(rng, 300)
+    bvh = rays.Triangles(tris)
+    tri, t, ng = bvh.intersect(o, d, 4.0)
+    ref, ref_t = _brute(tris, o, d, 4.0)
+    assert (tri >= 0).sum() > 30  # the draw hits something
+    # the same triangle, at the same distance (float32 inside Embree), bar grazing rays
+    assert (tri == ref).mean() > 0.98
+    same = tri == ref
+    np.testing.assert_allclose(t[same & (tri >= 0)], ref_t[same & (ref >= 0)], rtol=1e-4, atol=1e-4)
+    assert np.isinf(t[tri < 0]).all() and (ng[tri < 0] == 0).all()
+    # the normal is the triangle's (up to length)
+    n_ref = np.cross(tris[tri[tri >= 0], 1] - tris[tri[tri >= 0], 0], tris[tri[tri >= 0], 2] - tris[tri[tri >= 0], 0])
+    cos = np.einsum("ij,ij->i", ng[tri >= 0], n_ref) / np.linalg.norm(ng[tri >= 0], axis=1) / np.linalg.norm(n_ref, axis=1)
+    assert (np.abs(cos) > 0.999).all()
+    np.testing.assert_array_equal(bvh.occluded(o, d, 4.0), tri >= 0)
+
+
+def test_threads_give_the_same_bits(monkeypatch):
+    rng = np.random.default_rng(5)
+    bvh = rays.Triangles(_scene(rng, 3000))
+    o, d = _rays(rng, 50_000)
+    tmax = rng.uniform(0.5, 6.0, len(o))
+    monkeypatch.setattr(rays, "MIN_RAYS_PER_THREAD", 1000)
+    monkeypatch.setattr(rays, "CHUNK", 20_000)  # chunks and threads both
+    out = {}
+    for k in ("1", "2", "3"):
+        monkeypatch.setenv("RUINKIT_THREADS", k)
+        out[k] = bvh.intersect(o, d, tmax) + (bvh.occluded(o, d, tmax),)
+    for k in ("2", "3"):
+        for a, b in zip(out["1"], out[k]):
+            np.testing.assert_array_equal(a, b)
+    assert (out["1"][0] >= 0).mean() > 0.2
+
+
+def test_empty_scene_and_bad_thread_setting(monkeypatch):
+    bvh = rays.Triangles(np.zeros((0, 3, 3)))
+    tri, t, _ = bvh.intersect(np.zeros((4, 3)), np.tile([0, 0, 1.0], (4, 1)), 1.0)
+    assert (tri == -1).all() and np.isinf(t).all()
+    assert not bvh.occluded(np.zeros((4, 3)), [0, 0, 1.0], 1.0).any()
+    monkeypatch.setenv("RUINKIT_THREADS", "many")
+    with pytest.raises(ValueError, match="RUINKIT_THREADS"):
+        rays.threads()
