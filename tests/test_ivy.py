@@ -672,18 +672,13 @@ def test_standing_index_matches_a_bvh_of_what_stands():
     origins = rng.uniform([-1, -2, 0], [7, 2, 3.5], (4000, 3))
     dirs = rng.normal(size=(4000, 3))
     dirs /= np.linalg.norm(dirs, axis=1)[:, None]
-    # fallen triangles stepped over (8 passes), or handed to the exact BVH after 1 or at once
-    for passes in (8, 1, 0):
-        index = StandingIndex(geo)
-        index.GHOST_PASSES = passes
-        for year in (0.0, 4.0, 7.0):
-            t, _, tri = index.at(year).cast(origins, dirs, np.full(4000, 20.0))
-            t_ref, _, tri_ref = EmbreeIndex(geo, geo.standing_mask(year)).cast(origins, dirs, np.full(4000, 20.0))
-            assert np.allclose(t, t_ref)  # (the triangle may differ where two touch: ties)
-            assert (tri == tri_ref).mean() > 0.98
-            assert np.all(geo.break_year[geo.tri_support[tri[tri >= 0]]] > year)
-        # the exact BVH only for years that left rays in ghosts: none here with 8 passes
-        assert (index.builds == 2) == (passes == 8)
+    index = StandingIndex(geo)
+    for year in (0.0, 4.0, 7.0):
+        t, _, tri = index.at(year).cast(origins, dirs, np.full(4000, 20.0))
+        t_ref, _, tri_ref = EmbreeIndex(geo, geo.standing_mask(year)).cast(origins, dirs, np.full(4000, 20.0))
+        assert np.allclose(t, t_ref)  # (the triangle may differ where two touch: ties)
+        assert (tri == tri_ref).mean() > 0.98
+        assert np.all(geo.break_year[geo.tri_support[tri[tri >= 0]]] > year)
 
 
 @pytest.mark.slow

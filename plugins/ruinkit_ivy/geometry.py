@@ -101,43 +101,38 @@ class EmbreeIndex:
 
 
 class StandingIndex:
-    """The triangles standing at a year, as two Embree BVHs built once: one over what never
-    falls and one over every triangle that ever breaks. A ray takes the nearer hit of the two.
-
-    Building a BVH of what stands each year cost 44 builds on the sample town (3 s). Instead a
-    hit on a triangle that has already fallen (a *ghost*) is stepped over: the ray goes on
-    from just past it, a few times if it must; a ray still in ghosts after
-    :data:`GHOST_PASSES` is answered by a BVH of exactly what stands, built the first time
-    the year needs one. The first standing hit is what that BVH would give.
-    """
-
-    #: times a ray is stepped past fallen triangles before the exact BVH answers it
-    GHOST_PASSES = 8
+    """The triangles standing at a year, as two Embree BVHs: one over what never falls
+    (built once) and one over the fragments that break (rebuilt when that set changes).
+    A ray takes the nearer hit of the two."""
 
     def __init__(self, geometry: Geometry):
         self.geometry = geometry
         falls = np.isfinite(geometry.break_year)[geometry.tri_support]
         self.static = EmbreeIndex(geometry, ~falls)
-        self.falling = EmbreeIndex(geometry, falls)
-        self.year = -np.inf
-        self._exact_key, self._exact = None, None
-        self.builds = 2
+        self._falls = falls
+        self._key = None
+        self.dynamic = None
+        self.builds = 1
 
     def at(self, year: float) -> "StandingIndex":
-        """Answer queries with what stands at ``year`` (nothing is rebuilt)."""
-        self.year = float(year)
+        """Point the dynamic part at ``year`` (rebuilt only when the standing set changed)."""
+        key = self.geometry.standing_key(year)
+        if key != self._key:
+            self._key = key
+            mask = self._falls & self.geometry.standing_mask(year)
+            self.dynamic = EmbreeIndex(self.geometry, mask) if mask.any() else None
+            self.builds += 1
         return self
 
     @property
     def empty(self) -> bool:
-        return self.static.empty and self.falling.empty
+        return self.static.empty and (self.dynamic is None or self.dynamic.empty)
 
     def cast(self, origins, dirs, tmax, facing: bool = True):
         t, ng, tri = self.static.cast(origins, dirs, tmax, facing)
-        if self.falling.empty or not len(origins):
+        if self.dynamic is None or self.dynamic.empty or not len(origins):
             return t, ng, tri
-        t2, ng2, tri2 = self._cast_standing(np.asarray(origins, float), np.asarray(dirs, float),
-                                            np.minimum(tmax, t), facing)
+        t2, ng2, tri2 = self.dynamic.cast(origins, dirs, np.minimum(tmax, t), facing)
         nearer = t2 < t
         t = np.where(nearer, t2, t)
         ng = np.where(nearer[:, None], ng2, ng)
@@ -146,42 +141,6 @@ class StandingIndex:
 
     def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
         return _nearest(self, points, dirs, reach)
-
-    def _ghost(self, tri: np.ndarray) -> np.ndarray:
-        g = self.geometry
-        return (tri >= 0) & (g.break_year[g.tri_support[np.maximum(tri, 0)]] <= self.year)
-
-    def _cast_standing(self, origins, dirs, tmax, facing):
-        """First hit on a falling triangle that still stands at ``self.year``."""
-        t, ng, tri = self.falling.cast(origins, dirs, tmax, facing)
-        rows = np.nonzero(self._ghost(tri))[0]
-        for _ in range(self.GHOST_PASSES):
-            if not len(rows):
-                return t, ng, tri
-            # just past the ghost: some ten float32 roundings of the coordinates, far below any feature
-            o = origins[rows]
-            skip = t[rows] + 1e-6 * (np.abs(o).max(axis=1) + t[rows] + 1e-3)
-            left = tmax[rows] - skip
-            t_r, ng_r, tri_r = self.falling.cast(o + dirs[rows] * skip[:, None], dirs[rows],
-                                                 np.maximum(left, 0.0), facing)
-            hit = np.isfinite(t_r) & (left > 0)
-            t[rows] = np.where(hit, skip + t_r, np.inf)
-            ng[rows] = np.where(hit[:, None], ng_r, 0.0)
-            tri[rows] = np.where(hit, tri_r, -1)
-            rows = rows[self._ghost(tri[rows])]
-        if len(rows):
-            exact = self._exact_index()
-            t[rows], ng[rows], tri[rows] = exact.cast(origins[rows], dirs[rows], tmax[rows], facing)
-        return t, ng, tri
-
-    def _exact_index(self) -> EmbreeIndex:
-        key = self.geometry.standing_key(self.year)
-        if key != self._exact_key:
-            g = self.geometry
-            mask = np.isfinite(g.break_year)[g.tri_support] & g.standing_mask(self.year)
-            self._exact_key, self._exact = key, EmbreeIndex(g, mask)
-            self.builds += 1
-        return self._exact
 
 
 def _nearest(index, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
