@@ -629,3 +629,24 @@ def test_kenney_street_gets_vegetation_and_ivy_that_climbs(tmp_path):
         assert v["ratio"] >= 0.6, (b, v)
     lengths = [living_length(stage, t) for t in np.linspace(0, end, 11)]
     assert lengths[-1] >= 0.9 * max(lengths)
+
+
+def test_cracks_stay_on_the_hard_surface():
+    """Crack lines end where they would leave the asphalt: on a 3 m wide strip (cracks walk
+    up to 8 m) every corner and step middle lies over the strip, many lines are cut short,
+    and the same draw gives the same lines."""
+    from ruinkit_trees import sites as S
+
+    # a 40 x 3 m strip of two triangles, z up, 5 cm above the origin
+    quad = np.array([[0, 0, 0.05], [40, 0, 0.05], [40, 3, 0.05], [0, 3, 0.05]], float)
+    tris = np.stack([quad[[0, 1, 2]], quad[[0, 2, 3]]])
+    up = np.array([0, 0, 1.0])
+    lines = S.cracks(tris, up, 0.5, 1.0, np.random.default_rng(4))
+    assert len(lines) > 20
+    pts = np.concatenate([np.concatenate([ln, 0.5 * (ln[1:] + ln[:-1])]) for ln in lines])
+    assert (pts[:, 0] >= 0).all() and (pts[:, 0] <= 40).all() and (pts[:, 1] >= 0).all() and (pts[:, 1] <= 3).all()
+    assert min(len(ln) for ln in lines) >= 2
+    assert np.mean([len(ln) for ln in lines]) < 6  # uncut lines have 5-10 corners
+    np.testing.assert_allclose(pts[:, 2], 0.051)
+    again = S.cracks(tris, up, 0.5, 1.0, np.random.default_rng(4))
+    assert all(np.array_equal(x, y) for x, y in zip(lines, again)) and len(lines) == len(again)

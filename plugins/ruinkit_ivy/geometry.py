@@ -11,6 +11,7 @@ fan of rays per tip). Both are batched over all tips in one call.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -63,6 +64,11 @@ class Geometry:
     def standing_key(self, year: float) -> bytes:
         return np.packbits(self.break_year > year).tobytes()
 
+    @cached_property
+    def triangles32(self) -> np.ndarray:
+        """``triangles`` as Embree takes them (float32), converted once for every BVH built."""
+        return np.ascontiguousarray(self.triangles, dtype=np.float32)
+
 
 class EmbreeIndex:
     """Embree BVH over a subset of a :class:`Geometry`'s triangles."""
@@ -71,7 +77,7 @@ class EmbreeIndex:
         idx = np.arange(len(geometry.triangles)) if mask is None else np.nonzero(mask)[0]
         self.tri_index = idx.astype(np.int64)
         self.geometry = geometry
-        self.bvh = Triangles(geometry.triangles[idx])
+        self.bvh = Triangles(geometry.triangles32[idx])
         self.empty = len(idx) == 0
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, tmax: np.ndarray, facing: bool = True):

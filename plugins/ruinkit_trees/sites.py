@@ -243,15 +243,17 @@ def sample_segments(segs: np.ndarray, step: float, a: np.ndarray, b: np.ndarray)
 
 def cracks(tris: np.ndarray, up: np.ndarray, per_m2: float, mpu: float, rng: np.random.Generator) -> list[np.ndarray]:
     """Crack lines over hard triangles: ``per_m2`` cracks per square metre, each a wandering
-    polyline of 4-9 steps of 0.3-0.9 m from a random start, kept where it stays over the
-    hard surface. Returns a list of (k, 3) polylines (world, lifted 1 mm)."""
+    polyline of 4-9 steps of 0.3-0.9 m from a random start, ending where it would leave the
+    hard surface (a step whose end or middle has no hard triangle below or above it within
+    1 m: the kerb, the lawn, the ground's edge). Returns a list of (k, 3) polylines, k >= 2
+    (world, lifted 1 mm)."""
     area = G.triangle_areas(tris).sum() * mpu * mpu if len(tris) else 0.0
     n = int(rng.poisson(per_m2 * area)) if area > 0 else 0
     if not n:
         return []
     starts, _ = G.sample_on_triangles(tris, n, rng)
     a, b = horizontal_frame(up)
-    out = []
+    lines = []
     for p0 in starts:
         ang = rng.uniform(0, 2 * np.pi)
         pts = [p0]
@@ -259,7 +261,20 @@ def cracks(tris: np.ndarray, up: np.ndarray, per_m2: float, mpu: float, rng: np.
             ang += rng.normal(0.0, 0.5)
             step = rng.uniform(0.3, 0.9) / mpu
             pts.append(pts[-1] + step * (np.cos(ang) * a + np.sin(ang) * b))
-        out.append(np.array(pts) + up * (0.001 / mpu))
+        lines.append(np.array(pts))
+    # every corner and step middle at once: over the hard surface (a vertical ray meets it)?
+    probes = np.concatenate([np.concatenate([ln, 0.5 * (ln[1:] + ln[:-1])]) for ln in lines])
+    lift = 1.0 / mpu
+    over = rays.Triangles(tris).occluded(probes + up * lift, np.broadcast_to(-up, probes.shape), 2.0 * lift)
+    out, at = [], 0
+    for ln in lines:
+        corner = over[at:at + len(ln)]
+        middle = over[at + len(ln):at + 2 * len(ln) - 1]
+        at += 2 * len(ln) - 1
+        ok_to = corner[1:] & middle  # the step into corner i + 1 stays over the surface
+        k = 1 + (len(ok_to) if ok_to.all() else int(np.argmin(ok_to)))
+        if corner[0] and k >= 2:
+            out.append(ln[:k] + up * (0.001 / mpu))
     return out
 
 

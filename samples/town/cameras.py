@@ -23,7 +23,9 @@ from ruinkit.preview.frames import PHYSICS_LAYER  # importing ruinkit registers 
 CAMERAS = {
     "Overview": ((40.0, -46.0, 30.0), (0.0, 0.0, 2.0), 24.0),    # the town from the south-east
     "Street": ((-9.0, -1.0, 1.7), (20.0, 0.5, 8.5), 14.0),       # eye height, the east-west street, looking east
-    "Facade": ((-5.0, -10.4, 1.7), (7.0, -10.4, 5.5), 18.0),     # 12 m from Building_03's west facade
+    # 14 m from Building_03's west facade, from the north-south street's asphalt (no tree grows
+    # there; one grew on the lawn at the old spot, 12 m straight out, and filled the view by year 50)
+    "Facade": ((-1.0, -22.0, 1.7), (7.0, -10.4, 5.5), 18.0),
     "Heap": ((33.2, -4.6, 3.4), (31.4, -9.8, 0.2), 20.0),        # a rubble heap at Building_07's east wall, from 3.4 m
 }
 METADATA = ("upAxis", "metersPerUnit", "kilogramsPerUnit", "startTimeCode", "endTimeCode",
