@@ -171,19 +171,20 @@ def grow_stage(ctx) -> dict:
     for prim, pos in scene_io.user_roots(stage, skip_prefixes=ours):
         plants_in.append((_unique_name(prim.GetName(), used), prim, pos))
     if ctx.params["autoRoots"] and (ctx.params["rootsPerBuilding"] > 0 or ctx.params["rootDensity"] > 0):
+        standing0 = geometry.standing_mask(0.0)
         for b in ctx.scene.buildings:
             bprim = stage.GetPrimAtPath(b.path)
             prefix = b.path + "/"
-            sel = [i for i, s in enumerate(geometry.supports) if s.startswith(prefix)]
-            if not sel:
+            own = np.fromiter((s.startswith(prefix) for s in geometry.supports), bool, len(geometry.supports))
+            if not own.any():
                 notes.append(f"{b.path}: no standing meshes, no roots")
                 continue
-            mask = np.isin(geometry.tri_support, sel) & geometry.standing_mask(0.0)
+            tris = geometry.triangles[own[geometry.tri_support] & standing0]
             vals = _plant_values(ctx, bprim)
             size = vals["size"] * u
-            pts = rootmod.place_roots(geometry.triangles[mask], index0, up, ctx.params["rootsPerBuilding"],
+            pts = rootmod.place_roots(tris, index0, up, ctx.params["rootsPerBuilding"],
                                       height=max(ctx.params["rootHeight"] * u, 0.5 * size), offset=size,
-                                      spacing=0.25 * u, reach=_horizontal_size(geometry.triangles[mask], up) + 3.0 * u,
+                                      spacing=0.25 * u, reach=_horizontal_size(tris, up) + 3.0 * u,
                                       rng=ctx.rng(b.path), per_length=ctx.params["rootDensity"] / u)
             if not len(pts):
                 notes.append(f"{b.path}: no outer wall foot found, no roots")
@@ -311,6 +312,13 @@ def _horizontal_size(triangles: np.ndarray, up: np.ndarray) -> float:
     """Diagonal of the triangles' bounds across the up axis (a ray from an inner wall
     meets the opposite wall within it)."""
     pts = triangles.reshape(-1, 3)
+    if not len(pts):
+        return 0.0
+    axis = np.flatnonzero(np.abs(up) == 1.0)
+    if len(axis):  # up is an axis: the bounds of the other two columns, no projected copy
+        span = pts.max(axis=0) - pts.min(axis=0)
+        span[axis[0]] = 0.0
+        return float(np.linalg.norm(span))
     flat = pts - np.outer(pts @ up, up)
     return float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))
 

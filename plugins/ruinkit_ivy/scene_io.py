@@ -24,8 +24,12 @@ def light_direction(stage: Usd.Stage, up: np.ndarray) -> tuple[np.ndarray, str]:
     else the sky (``up``). Returns (direction, where it came from)."""
     best, best_key = None, None
     cache = UsdGeom.XformCache(Usd.TimeCode.Default())
+    lights: dict = {}  # type name -> is a DistantLight (asked once per name, not per prim)
     for prim in stage.Traverse():
-        if not prim.IsA(UsdLux.DistantLight):
+        name = prim.GetTypeName()
+        if name not in lights:
+            lights[name] = prim.IsA(UsdLux.DistantLight)
+        if not lights[name]:
             continue
         intensity = UsdLux.DistantLight(prim).GetIntensityAttr().Get()
         key = (-(float(intensity) if intensity is not None else 1.0), str(prim.GetPath()))
