@@ -190,17 +190,20 @@ class CollapseProcessor(Processor):
         step = 1.0 if fy <= 0 else fy / tl.fps * tl.end / tl.years
         sheds = rubble.plan_sheds(ctx, tasks, results, step)
         records = []
+        stride = max(1, int(np.floor(1.0 / (SAMPLES_PER_FRAME * step))))
         for t, (info, d), r, landed in zip(tasks, infos, results, sheds):
             shed_of = {ld.frag: (ld.time, ld.shed) for ld in landed}
+            falls = [(i, m) for i in range(len(info.paths)) if r.break_year[i] >= 0 for m in r.motions.get(i, [])]
+            local = iter(author.to_parent_space_many([(info.parent_inv[i], m.pos, m.quat, t.centres[i])
+                                                      for i, m in falls]))
             for i, path in enumerate(info.paths):
                 if r.break_year[i] < 0:
                     continue
                 times = disp = quat = None
                 parts = []  # (times, disp, quat) per fall (rubble can fall again)
                 for m in r.motions.get(i, []):
-                    dsp, qt = author.to_parent_space(info.parent_inv[i], m.pos, m.quat, t.centres[i])
+                    dsp, qt = next(local)
                     k = author.trim(dsp, qt, 1e-6 / mpu)
-                    stride = max(1, int(np.floor(1.0 / (SAMPLES_PER_FRAME * step))))
                     frames = np.unique(np.append(np.arange(0, k, stride), k - 1))
                     tc = tl.timecode(m.year) + frames * step
                     if parts and tc[0] <= parts[-1][0][-1]:
@@ -209,10 +212,7 @@ class CollapseProcessor(Processor):
                 if parts:
                     times = np.concatenate([x[0] for x in parts])
                     disp = np.vstack([x[1] for x in parts])
-                    quat = np.vstack([x[2] for x in parts])
-                    for k in range(1, len(quat)):
-                        if quat[k] @ quat[k - 1] < 0:
-                            quat[k] = -quat[k]
+                    quat = author.hemisphere(np.vstack([x[2] for x in parts]))
                     if times[-1] > tl.end:
                         keep = times < tl.end
                         times = np.append(times[keep], tl.end)
@@ -248,8 +248,9 @@ class CollapseProcessor(Processor):
         dens = p["density"] * mpu ** 3
         f32 = float(np.finfo(np.float32).max)
         for t, (info, d), r in zip(tasks, infos, results):
-            rot_q = [_rotation_quat(info.world[i]) for i in range(len(info.paths))]
-            inv_q = [np.array([q[0], -q[1], -q[2], -q[3]]) for q in rot_q]
+            rot_q = _rotation_quats(info.world)
+            inv_q = rot_q * [1.0, -1.0, -1.0, -1.0]
+            inv_world = np.linalg.inv(info.world[:, :3, :3]) if len(info.world) else np.zeros((0, 3, 3))
             for i, path in enumerate(info.paths):
                 bodies.append((path, dens))
             # each joint lives under the fragments Xform of its (first) fragment, which only the
@@ -261,7 +262,8 @@ class CollapseProcessor(Processor):
                     force = min(t.areas[e] * p["strength"] * t.edge_scale[e] / mpu, f32)
                     torque = min(force * np.sqrt(t.areas[e]) / mpu, f32)
                     joints.append((f"{jroot[i]}/bond_{e:06d}", info.paths[i], info.paths[j],
-                                   _to_local(info.world[i], mid), inv_q[i], _to_local(info.world[j], mid), inv_q[j],
+                                   _to_local(info.world[i], mid, inv_world[i]), inv_q[i],
+                                   _to_local(info.world[j], mid, inv_world[j]), inv_q[j],
                                    force, torque))
             for k, i in enumerate(np.nonzero(t.anchored)[0]):
                 joints.append((f"{jroot[i]}/anchor_{k:06d}", None, info.paths[i], t.centres[i],
@@ -346,19 +348,22 @@ def _ground_tops(stage, ground_paths, bcache, up):
     return out
 
 
-def _to_local(world: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """A world point in a prim's local space (``world`` row-vector local-to-world)."""
-    return (point - world[3, :3]) @ np.linalg.inv(world[:3, :3])
+def _to_local(world: np.ndarray, point: np.ndarray, inv: np.ndarray | None = None) -> np.ndarray:
+    """A world point in a prim's local space (``world`` row-vector local-to-world; ``inv``
+    the inverse of its linear part, when the caller has it)."""
+    return (point - world[3, :3]) @ (np.linalg.inv(world[:3, :3]) if inv is None else inv)
 
 
-def _rotation_quat(world: np.ndarray) -> np.ndarray:
-    """The rotation part of a local-to-world matrix as (w, x, y, z), scale removed."""
+def _rotation_quats(world: np.ndarray) -> np.ndarray:
+    """(n, 4) the rotation parts of local-to-world matrices (n, 4, 4) as (w, x, y, z), scale
+    removed (one batch: each matrix goes through the same kernels as alone)."""
     from scipy.spatial.transform import Rotation
 
-    a = world[:3, :3].T
+    if not len(world):
+        return np.zeros((0, 4))
+    a = np.transpose(world[:, :3, :3], (0, 2, 1))
     u, _, vt = np.linalg.svd(a)
     r = u @ vt
-    if np.linalg.det(r) < 0:
-        r = -r
+    r[np.linalg.det(r) < 0] *= -1.0
     q = Rotation.from_matrix(r).as_quat()
-    return np.array([q[3], q[0], q[1], q[2]])
+    return q[:, [3, 0, 1, 2]]

@@ -27,27 +27,79 @@ def to_parent_space(parent_inv: np.ndarray, pos: np.ndarray, quat: np.ndarray, o
     rotation and uniform scale (a non-uniform scale cannot carry a rigid rotation).
     ``origin``: the centroid's rest place (default: the track's first position).
     """
-    disp = (pos - (pos[0] if origin is None else origin)) @ parent_inv.T
-    a = np.linalg.inv(parent_inv)
-    r = Rotation.from_quat(quat[:, [1, 2, 3, 0]]).as_matrix()
-    local = parent_inv[None] @ r @ a[None]
+    return to_parent_space_many([(parent_inv, pos, quat, origin)])[0]
+
+
+#: frames converted per batch by :func:`to_parent_space_many` (bounds its memory)
+BATCH_FRAMES = 200_000
+
+
+def to_parent_space_many(tracks) -> list:
+    """:func:`to_parent_space` of many tracks ``(parent_inv, pos, quat, origin)``: the same
+    numbers, with the rotations of all tracks converted in a few large batches (one call of
+    scipy and LAPACK per track was most of the collapse's authoring time on the town: 15,000
+    falls). Every matrix goes through the same per-matrix kernels as one track alone."""
+    out = []
+    start = 0
+    while start < len(tracks):
+        stop, frames = start, 0
+        while stop < len(tracks) and (stop == start or frames + len(tracks[stop][1]) <= BATCH_FRAMES):
+            frames += len(tracks[stop][1])
+            stop += 1
+        out += _to_parent_space_batch(tracks[start:stop])
+        start = stop
+    return out
+
+
+def _to_parent_space_batch(tracks) -> list:
+    disps, P, A, Q, sizes = [], [], [], [], []
+    for parent_inv, pos, quat, origin in tracks:
+        disps.append((pos - (pos[0] if origin is None else origin)) @ parent_inv.T)
+        k = len(quat)
+        P.append(np.broadcast_to(parent_inv, (k, 3, 3)))
+        A.append(np.broadcast_to(np.linalg.inv(parent_inv), (k, 3, 3)))
+        Q.append(quat)
+        sizes.append(k)
+    r = Rotation.from_quat(np.concatenate(Q)[:, [1, 2, 3, 0]]).as_matrix()
+    local = np.concatenate(P) @ r @ np.concatenate(A)
     # remove the (uniform) scale the product can carry numerically, then back to quaternions
     u, _, vt = np.linalg.svd(local)
     rq = Rotation.from_matrix(u @ vt).as_quat()[:, [3, 0, 1, 2]]
+    ends = np.cumsum(sizes)
     # keep the hemisphere continuous so interpolation between samples takes the short way
-    for k in range(1, len(rq)):
-        if rq[k] @ rq[k - 1] < 0:
-            rq[k] = -rq[k]
-    return disp, rq
+    return [(d, hemisphere(rq[e - k:e])) for d, k, e in zip(disps, sizes, ends)]
+
+
+def hemisphere(q: np.ndarray) -> np.ndarray:
+    """Quaternions (k, 4), each negated where it points away from the one before as that one
+    ends up: the loop ``if q[k] @ q[k - 1] < 0: q[k] = -q[k]`` over k, vectorised (a
+    negation is exact, so each sign is the product of the signs of the original neighbours'
+    dot products; where one is within rounding of 0 the loop's own dot decides)."""
+    q = np.array(q, float)
+    if len(q) < 2:
+        return q
+    dots = np.einsum("ij,ij->i", q[1:], q[:-1])
+    close = np.nonzero(np.abs(dots) < 1e-9)[0]
+    if len(close):
+        dots[close] = [q[k + 1] @ q[k] for k in close]
+    if (dots == 0).any():  # the loop keeps q[k] when its dot is 0: no running product there
+        for k in range(1, len(q)):
+            if q[k] @ q[k - 1] < 0:
+                q[k] = -q[k]
+        return q
+    sign = np.cumprod(np.where(dots < 0, -1.0, 1.0))
+    q[1:] *= sign[:, None]
+    return q
 
 
 def trim(disp: np.ndarray, quat: np.ndarray, tol: float) -> int:
     """Number of samples worth writing: up to the first of the trailing frames at rest."""
     k = len(disp)
-    last_d, last_q = disp[-1], quat[-1]
-    while k > 1 and np.abs(disp[k - 2] - last_d).max() <= tol and np.abs(quat[k - 2] - last_q).max() <= 1e-6:
-        k -= 1
-    return k
+    if k < 2:
+        return k
+    same = (np.abs(disp[:-1] - disp[-1]).max(1) <= tol) & (np.abs(quat[:-1] - quat[-1]).max(1) <= 1e-6)
+    moved = np.nonzero(~same)[0]
+    return int(moved[-1]) + 2 if len(moved) else 1
 
 
 def densify(times: np.ndarray, disp: np.ndarray, quat: np.ndarray, max_turn: float = MAX_TURN):

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import chain
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
@@ -324,12 +325,15 @@ def _unsupported(lying, solid, shapes, pos, rot, radius, up, ground, tol):
     tree = cKDTree(pos[other])
     hits = tree.query_ball_point(pos[idx], radius[idx] + radius.max())
     h_up = pos @ up
-    for i, h in zip(idx, hits):
-        j = other[np.asarray(h, np.int64)]
-        j = j[j != i]
-        if len(j) and ((np.linalg.norm(pos[j] - pos[i], axis=1) <= radius[i] + radius[j])
-                       & (h_up[j] <= h_up[i] + 0.25 * radius[i])).any():
-            continue
+    # every (lying, candidate) pair at once (the same numbers as one fragment at a time)
+    count = np.fromiter((len(h) for h in hits), np.int64, len(hits))
+    a = np.repeat(idx, count)
+    b = other[np.fromiter(chain.from_iterable(hits), np.int64, int(count.sum()))]
+    under = (a != b) & (np.linalg.norm(pos[b] - pos[a], axis=1) <= radius[a] + radius[b]) \
+        & (h_up[b] <= h_up[a] + 0.25 * radius[a])
+    held = np.zeros(len(lying), bool)
+    held[a[under]] = True
+    for i in idx[~held[idx]]:
         low = float(((shapes[i] @ rot[i].T) @ up).min() + h_up[i])
         if low > ground[i] + tol:
             out[i] = True

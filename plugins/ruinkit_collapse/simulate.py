@@ -124,9 +124,16 @@ _WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
              mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL, mujoco.mjtWarning.mjWARN_INERTIA)
 
 
+_WARNING_INDEX = np.array([int(w) for w in _WARNINGS])
+
+#: geom types as plain ints: comparing a numpy array with MuJoCo's enum objects compares
+#: element by element in Python (30 ms on a town block's 13,000 geoms, once per fall)
+_PLANE, _HFIELD = int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_HFIELD)
+
+
 def warning_count(data) -> int:
     """MuJoCo warnings raised on ``data`` so far (instability: MuJoCo then resets the state)."""
-    return int(sum(data.warning[w].number for w in _WARNINGS))
+    return int(np.asarray(data.warning.number)[_WARNING_INDEX].sum())
 
 
 def shrink(verts: np.ndarray, skin: float) -> np.ndarray:
@@ -349,7 +356,7 @@ class BlockWorld:
             depth = m.bvh_depth[nodes]
             child = m.bvh_child[nodes]
             leaf = np.nonzero(nodeid >= 0)[0]
-            keep = m.geom_type[nodeid[leaf]] != mujoco.mjtGeom.mjGEOM_PLANE  # the plane's box is infinite
+            keep = m.geom_type[nodeid[leaf]] != _PLANE  # the plane's box is infinite
             levels = []
             for dd in range(int(depth.max()) - 1, -1, -1):
                 inner = np.nonzero((depth == dd) & (nodeid < 0))[0]
@@ -853,7 +860,7 @@ class BlockWorld:
             return {}
         body_slot = {int(self.slot_body[k]): k for k in slots}
         changed = False
-        hfield = m.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD
+        hfield = m.geom_type == _HFIELD
         lift = {}
         for (g1, g2), dist in zip(geoms[deep], c.dist[:d.ncon][deep]):
             b1, b2 = int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])
