@@ -215,6 +215,8 @@ class BlockWorld:
         skin = s.skin / s.meters_per_unit
         self.verts = [np.ascontiguousarray(shrink(np.asarray(q, float), skin) @ self.F.T) for q in shapes]
         self.rest = np.asarray(rest_pos, float).reshape(-1, 3)
+        # half the diagonal of each hull's box: a single body's reach (the rest test's turn speed)
+        self.half_span = np.array([np.linalg.norm(np.ptp(v, axis=0)) / 2 for v in self.verts])
         self.caps = []  # geoms per pool slot
         self.model = None
         self.compiles = 0
@@ -644,7 +646,8 @@ class BlockWorld:
             if k in lifted:  # started inside the ground field: lifted onto it
                 pose_pos[b.frags] += lifted[k] * (F.T @ [0.0, 0.0, 1.0])
         order = moving  # fragment order of the frame arrays
-        slot_of = {int(i): k for k, i in enumerate(order)}
+        slot_of = np.full(self.n, -1, np.int64)
+        slot_of[order] = np.arange(len(order))
         active = list(zip(slots, bodies))
         base_rot = pose_rot[order].copy()
         pos_frames, rot_frames = [pose_pos[order].copy()], [np.repeat(np.eye(3)[None], len(order), axis=0)]
@@ -786,18 +789,17 @@ class BlockWorld:
         d = self.data
         slots = np.array([k for k, _ in active], np.int64)
         frags = np.concatenate([b.frags for _, b in active])
-        bidx = np.concatenate([np.full(len(b.frags), j) for j, (_, b) in enumerate(active)])
+        size = np.array([len(b.frags) for _, b in active])
+        bidx = np.repeat(np.arange(len(active)), size)
         origins, rot0, _, _ = self._states(slots)
         rel = np.einsum("bji,bj->bi", rot0[bidx], pose_pos[frags] - origins[bidx])
-        size = np.array([len(b.frags) for _, b in active])
         ext = np.zeros(len(active))
         np.maximum.at(ext, bidx, np.linalg.norm(pose_pos[frags] - origins[bidx], axis=1))
-        for j, (_, b) in enumerate(active):
-            if len(b.frags) == 1:
-                ext[j] = np.linalg.norm(np.ptp(self.verts[b.frags[0]], axis=0)) / 2
+        one = size == 1
+        ext[one] = self.half_span[frags[np.cumsum(size) - 1][one]]
         start = np.einsum("fji,fjk->fik", rot0[bidx], pose_rot[frags])
         return dict(slots=slots, frags=frags, bidx=bidx, rel=rel, size=size, extent=ext, start=start,
-                    order=np.array([slot_of[int(i)] for i in frags], np.int64))
+                    order=slot_of[frags])
 
     def _states(self, slots):
         """Bodies of ``slots``: origins (b, 3), rotations (b, 3, 3), linear velocities at the
