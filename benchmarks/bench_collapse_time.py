@@ -153,10 +153,9 @@ def main(argv=None) -> int:
         for w in m["worlds"]:
             print(f"  world {w['world']:12s} {w['buildings']} buildings {w['fragments']:6d} fragments "
                   f"{w['fell']:6d} fell: {w['seconds']:6.1f} s wall, {w['cpu']:6.1f} s CPU")
-        big = max(m["worlds"], key=lambda w: w["cpu"])
-        share = max(big["seconds"], sum(w["seconds"] for w in m["worlds"]) / 2)
-        print(f"  with --jobs 2 about {m['clientSide'] + share:.0f} s: client side + max(largest world, "
-              f"half the worlds)")
+        share = max(max(w["cpu"] for w in m["worlds"]), sum(w["cpu"] for w in m["worlds"]) / 2)
+        print(f"  with --jobs 2 on a quiet 2-core box about {m['clientSideCpu'] + share:.0f} s: client side + "
+              f"max(largest world, half the worlds), CPU seconds")
     if len(got) == 2:
         (a, ma), (b, mb) = got.items()
         print(f"ratio {b} / {a}: processor CPU {mb['processorCpu'] / ma['processorCpu']:.2f}x, client side "
