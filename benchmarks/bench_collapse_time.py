@@ -142,7 +142,8 @@ def main(argv=None) -> int:
     got = {}
     for label, root in runs.items():
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root / "plugins"), str(REPO), str(REPO / "plugins")]))
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--json"] + (["--ruin", str(args.ruin)] if args.ruin else [])
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--json"]
+        cmd += ["--ruin", str(args.ruin)] if args.ruin else []
         res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
         got[label] = json.loads(res.stdout.strip().splitlines()[-1])
     for label, m in got.items():

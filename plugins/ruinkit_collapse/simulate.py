@@ -785,8 +785,6 @@ class BlockWorld:
     def _layout(self, active, pose_pos, pose_rot, slot_of):
         """Where each moving fragment sits in its body: slot, offset from the body origin and
         rotation at the body's start (world), and per body its size and reach."""
-        R = self.F
-        d = self.data
         slots = np.array([k for k, _ in active], np.int64)
         frags = np.concatenate([b.frags for _, b in active])
         size = np.array([len(b.frags) for _, b in active])
