@@ -3,7 +3,7 @@
 world's simulation, wall and CPU seconds, falls per pool size; optionally side by side with
 another checkout's collapse plugin (``--against``).
 
-    .venv/bin/python benchmarks/bench_collapse_time.py [--ruin RUIN.usda] [--against /work/main]
+    .venv/bin/python benchmarks/bench_collapse_time.py [--ruin RUIN.usda] [--against /work/main] [--include PAT]
     .venv/bin/python benchmarks/bench_collapse_time.py --step-floor
 
 ``--ruin``: a ruin of the town whose layers folder has a fracture layer (else the town is
@@ -49,7 +49,7 @@ def _fractured(ruin: Path | None, tmp: Path) -> Path:
     return out
 
 
-def measure(ruin: Path | None) -> dict:
+def measure(ruin: Path | None, include=()) -> dict:
     """The town's collapse in this process: the processor's seconds and each world's."""
     import ruinkit
     import ruinkit_collapse
@@ -71,7 +71,7 @@ def measure(ruin: Path | None) -> dict:
         out = _fractured(ruin, Path(tmp))
         ruinkit_collapse.collapse_block = timed
         c0, t0 = time.process_time(), time.perf_counter()
-        res = ruinkit.apply(TOWN, out, only=["collapse"], jobs=1)
+        res = ruinkit.apply(TOWN, out, only=["collapse"], jobs=1, include=include)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         step = [s for s in res.steps if s.processor == "collapse"][0]
         import hashlib
@@ -84,7 +84,7 @@ def measure(ruin: Path | None) -> dict:
     sim_c = sum(w["cpu"] for w in worlds)
     return {"apply": wall, "applyCpu": cpu, "processor": step.seconds, "processorCpu": step.cpu_seconds,
             "clientSide": step.seconds - sim_s, "clientSideCpu": step.cpu_seconds - sim_c,
-            "worlds": worlds, "sha256": digest}
+            "worlds": worlds, "sha256": digest, "load": os.getloadavg()[0]}
 
 
 def step_floor(ruin: Path | None) -> None:
@@ -127,6 +127,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ruin", type=Path, help="a town ruin with a fracture layer (default: fracture first)")
     ap.add_argument("--against", type=Path, help="another checkout: its collapse plugin, measured right after")
+    ap.add_argument("--include", action="append", default=[], metavar="PATTERN",
+                    help="only these buildings (fnmatch on the prim path, as ruinkit apply --include)")
     ap.add_argument("--step-floor", action="store_true")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one measurement as JSON
     args = ap.parse_args(argv)
@@ -134,7 +136,7 @@ def main(argv=None) -> int:
         step_floor(args.ruin)
         return 0
     if args.json:
-        print(json.dumps(measure(args.ruin)))
+        print(json.dumps(measure(args.ruin, args.include)))
         return 0
     runs = {"this checkout": REPO}
     if args.against:
@@ -144,10 +146,11 @@ def main(argv=None) -> int:
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root / "plugins"), str(REPO), str(REPO / "plugins")]))
         cmd = [sys.executable, str(Path(__file__).resolve()), "--json"]
         cmd += ["--ruin", str(args.ruin)] if args.ruin else []
+        cmd += [x for pat in args.include for x in ("--include", pat)]
         res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
         got[label] = json.loads(res.stdout.strip().splitlines()[-1])
     for label, m in got.items():
-        print(f"{label}: town collapse in one process, load {os.getloadavg()[0]:.1f} after it")
+        print(f"{label}: town collapse in one process, load {m['load']:.1f} after it")
         print(f"  processor {m['processor']:.1f} s wall / {m['processorCpu']:.1f} s CPU; client side "
               f"(read, author, heaps, physics layer) {m['clientSide']:.1f} s / {m['clientSideCpu']:.1f} s; "
               f"layers {m['sha256']}")
