@@ -206,7 +206,7 @@ def _reanchor(value, up: str):
     ``moss_textures/x.png`` would otherwise resolve beside the shard, where there is none."""
     def one(a: Sdf.AssetPath) -> Sdf.AssetPath:
         p = a.path
-        if not p or p.startswith("/") or ":" in p.split("/")[0] or posixpath.isabs(p):
+        if not p or posixpath.isabs(p) or ":" in p.split("/")[0]:
             return a
         return Sdf.AssetPath(posixpath.normpath(posixpath.join(up, p)))
 

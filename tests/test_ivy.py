@@ -668,11 +668,11 @@ def test_standing_index_matches_a_bvh_of_what_stands():
     from ruinkit_ivy.geometry import EmbreeIndex, StandingIndex
 
     geo = Geometry.from_standing(standing.read(fragment_scene()))
+    index = StandingIndex(geo)
     rng = np.random.default_rng(0)
     origins = rng.uniform([-1, -2, 0], [7, 2, 3.5], (4000, 3))
     dirs = rng.normal(size=(4000, 3))
     dirs /= np.linalg.norm(dirs, axis=1)[:, None]
-    index = StandingIndex(geo)
     for year in (0.0, 4.0, 7.0):
         t, _, tri = index.at(year).cast(origins, dirs, np.full(4000, 20.0))
         t_ref, _, tri_ref = EmbreeIndex(geo, geo.standing_mask(year)).cast(origins, dirs, np.full(4000, 20.0))

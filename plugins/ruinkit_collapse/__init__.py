@@ -348,10 +348,10 @@ def _ground_tops(stage, ground_paths, bcache, up):
     return out
 
 
-def _to_local(world: np.ndarray, point: np.ndarray, inv: np.ndarray | None = None) -> np.ndarray:
+def _to_local(world: np.ndarray, point: np.ndarray, inv: np.ndarray) -> np.ndarray:
     """A world point in a prim's local space (``world`` row-vector local-to-world; ``inv``
-    the inverse of its linear part, when the caller has it)."""
-    return (point - world[3, :3]) @ (np.linalg.inv(world[:3, :3]) if inv is None else inv)
+    the inverse of its linear part, computed once per fragment by the caller)."""
+    return (point - world[3, :3]) @ inv
 
 
 def _rotation_quats(world: np.ndarray) -> np.ndarray:
