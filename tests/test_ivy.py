@@ -681,6 +681,90 @@ def test_standing_index_matches_a_bvh_of_what_stands():
         assert np.all(geo.break_year[geo.tri_support[tri[tri >= 0]]] > year)
 
 
+def _row_of_fragments(n=16, width=1.5):
+    """A row of ``n`` falling fragments ``width`` m wide: long enough that a region near one
+    end culls most."""
+    stage = _stage()
+    _box(stage, "/World/Ground", (-10, -10, -0.1), (40, 10, 0))
+    UsdGeom.Xform.Define(stage, "/World/House")
+    UsdGeom.Xform.Define(stage, "/World/House/Wall_fragments")
+    for i in range(n):
+        w = 0.5 * width
+        m = _box(stage, f"/World/House/Wall_fragments/frag_{i:04d}", (-w, -0.15, -1.5), (w, 0.15, 1.5))
+        m.GetPrim().AddAppliedSchema("RuinFragmentAPI")
+        m.AddTranslateOp(opSuffix="fracture").Set(Gf.Vec3d(width * i + w, 0.15, 1.5))
+        m.GetPrim().CreateAttribute("ruin:fragment:breakYear", Sdf.ValueTypeNames.Float).Set(float(2 + i % 5))
+    return stage
+
+
+def test_a_region_index_answers_as_the_whole_scene():
+    """Rays that stay in the region get the answers of a BVH over everything standing; a
+    ray that may leave it makes the index fall back to every falling piece (and still answers
+    right); the region's BVH holds only the pieces near the marked points."""
+    from ruinkit_ivy.geometry import EmbreeIndex, Region, StandingIndex
+
+    geo = Geometry.from_standing(standing.read(_row_of_fragments(64, 0.375)))
+    falls = np.isfinite(geo.break_year)[geo.tri_support]
+    pts = geo.triangles[falls].reshape(-1, 3)
+    region = Region(pts.min(axis=0), pts.max(axis=0), 0.5)
+    marked = np.array([[1.0, -0.1, 1.0], [2.5, 0.4, 2.0]])
+    region.mark(marked)
+    region.reach(2.0, 1.0)
+    rng = np.random.default_rng(1)
+    origins = np.repeat(marked, 1000, axis=0) + rng.uniform([-0.9, -0.1, -0.9], [0.9, 0.1, 0.9], (2000, 3))
+    dirs = rng.normal(size=(2000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+    reach = rng.uniform(0.05, 1.0, 2000)
+    index = StandingIndex(geo)
+    for year in (0.0, 2.5, 3.5):  # all stand; every fifth fragment fell; two in five
+        ref = EmbreeIndex(geo, geo.standing_mask(year)).cast(origins, dirs, reach)
+        got = index.at(year, region).cast(origins, dirs, reach)
+        assert index.misses == 0
+        assert len(index.dynamic.tri_index) < 0.4 * int((falls & geo.standing_mask(year)).sum())
+        assert np.array_equal(got[0], ref[0]) and np.array_equal(got[2], ref[2]) and (got[0] < np.inf).sum() > 100
+        far = index.at(year, region).cast(origins + [20.0, 0, 0], dirs, reach)  # the far end of the row
+        assert index.misses == 1
+        assert np.array_equal(far[0], EmbreeIndex(geo, geo.standing_mask(year)).cast(origins + [20.0, 0, 0], dirs,
+                                                                                      reach)[0])
+        index.misses = 0
+    # one ray at a time from near the edge of a finer region, grazing the wall into cells it
+    # culls: held or not, each answers as the whole scene
+    fine = Region(pts.min(axis=0), pts.max(axis=0), 0.25)
+    fine.mark(marked[:1])
+    fine.reach(1.5, 1.0)
+    whole = EmbreeIndex(geo, geo.standing_mask(0.0))
+    n = 200
+    spread = np.stack([np.linspace(0.5, 2.8, n), np.full(n, -0.1), rng.uniform(0.5, 1.5, n)], axis=1)
+    aim = np.tile([1.0, 0.12, 0.0], (n, 1)) / np.hypot(1.0, 0.12)
+    held = 0
+    for k in range(n):
+        sl = slice(k, k + 1)
+        before = index.misses
+        got = index.at(0.0, fine).cast(spread[sl], aim[sl], np.ones(1))
+        held += index.misses == before
+        assert np.array_equal(got[0], whole.cast(spread[sl], aim[sl], np.ones(1))[0]), k
+    assert 20 < held < 180
+    index.misses = 0
+    long = index.at(0.0, region).cast(origins, dirs, np.full(2000, 3.0))  # longer than the region's rays
+    assert index.misses == 1
+    assert np.array_equal(long[0], EmbreeIndex(geo, geo.standing_mask(0.0)).cast(origins, dirs,
+                                                                                 np.full(2000, 3.0))[0])
+
+
+def test_growth_is_the_same_without_the_region(monkeypatch):
+    """Cutting the falling BVH to the plants' reach is exact: the same nodes, bit for bit."""
+    from ruinkit_ivy import growth
+
+    res, _ = run_ivy(_row_of_fragments(), years=8.0, rootsPerBuilding=3)
+    monkeypatch.setattr(growth, "_region", lambda *a: (None, 0.0, 0.0))
+    ref, _ = run_ivy(_row_of_fragments(), years=8.0, rootsPerBuilding=3)
+    a, b = res["growth"], ref["growth"]
+    assert a.count > 500 and a.count == b.count
+    for name in ("pos", "birth", "branch", "cling", "normal", "doom", "support"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.timings["uncovered"] == 0
+
+
 @pytest.mark.slow
 def test_with_real_fracture_and_collapse(tmp_path):
     """The installed fracture and collapse processors, then ivy: at every time sample no
