@@ -111,7 +111,7 @@ def print_metrics(path) -> dict:
     years = ", ".join(f"{y}: {a:.1%}" for y, a in m["airborne"].items() if y % 5 == 0)
     print(f"  in the air (share of all fragments) by year: {years}; worst year {m['airborneMax']:.1%}")
     print(f"  must-shows, {s['early']} buildings with onset < 25: roof >= 50 % moved {s['roofHalfGone']} "
-          f"(target 2 of 3), top floor >= 30 % {s['topFloor30']}, a facade outline std >= 0.5 m "
+          f"(target 2 of 3), top floor >= 30 % {s['topFloor30']} (of those with a floor above the ground), a facade outline std >= 0.5 m "
           f"{s['outline05']}; breakYear but within 5 cm {s['stuckShare']:.1%} (target <= 10 %); "
           f"in the air at worst {s['airborneMax']:.1%} (<= 2 %); inside another building {s['inOther']}, "
           f"> 2 cm under ground {s['underGround']}, > 10 m away {s['far']} (all 0)")

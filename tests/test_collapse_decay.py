@@ -142,6 +142,23 @@ def test_metrics_before_anything_fell(house):
     assert b["outlineStd"] < 0.05  # intact walls: a level top
 
 
+def test_a_one_storey_house_has_no_top_floor_to_measure(tmp_path):
+    """Its only floor is a slab on the ground, which cannot fall: the top-floor metric is
+    None (not 0 %), so the summary counts only buildings with a floor above the ground."""
+    parts = [p for p in _house_parts(storeys=1) if p.role != "floor"]
+    inner = 3.0 - 0.4
+    fc = np.array([[0.2 + (i + 0.5) * inner / 4, 0.2 + (j + 0.5) * inner / 4, 0.1] for j in range(4) for i in range(4)])
+    parts.append(cs.PartSpec("Slab", fc, np.tile([inner / 8, inner / 8, 0.1], (len(fc), 1)), role="floor"))
+    base, frac = cs.write_scene(tmp_path / "scene", parts)
+    out = tmp_path / "out" / "r.usda"
+    cs.apply_prebuilt(base, frac, out, {"onset": 2.0, "durabilityFrom": 0.8, "durabilityTo": 0.8, "sturdyShare": 0.0},
+                      seed=3, timeline=TL50)
+    m = metrics.measure(Usd.Stage.Open(str(out)))
+    b = m["buildings"]["/World/House"]
+    assert b["topFloorMoved"] is None and b["roofMoved"] >= 0.5
+    assert metrics.summary(m)["topFloor30"] == "0/0"
+
+
 def _moved(parts, dx, building):
     for p in parts:
         p.centres = p.centres + np.array([dx, 0.0, 0.0])

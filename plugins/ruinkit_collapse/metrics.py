@@ -8,6 +8,8 @@ scene with the fracture and collapse layers) and returns plain dicts, which
   thickness, so volume share is area share) whose centroid moved more than ``moved`` (0.3 m)
   by ``year``;
 - ``topFloorMoved``: the same for the highest floor part(s) (within 0.3 m of the highest);
+  None for a building without a floor or whose highest floor lies within 1 m of its base (a
+  one-storey house: its slab lies on the ground, a foundation that cannot fall);
 - ``outlineStd``: per facade (wall parts that share a horizontal normal and lie within 0.5 m
   of one plane), the standard deviation of the highest standing point per 0.5 m bin along the
   facade (a bin where nothing stands counts at the facade's base); the largest over the
@@ -211,8 +213,12 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
             for i in np.nonzero(floor)[0]:
                 part_h.setdefault(d["parts"][i], []).append(d["cent0"][i] @ up)
             hmax = max(np.mean(v) for v in part_h.values())
-            top = np.array([floor[i] and np.mean(part_h[d["parts"][i]]) >= hmax - 0.3 / mpu for i in range(n)])
-            rec["topFloorMoved"] = float(d["vol"][top & moved_m].sum() / d["vol"][top].sum())
+            base = min(float((v @ up).min()) for v in d["verts0"])
+            if hmax - base < 1.0 / mpu:  # one storey: its only floor lies on the ground and cannot fall
+                rec["topFloorMoved"] = None
+            else:
+                top = np.array([floor[i] and np.mean(part_h[d["parts"][i]]) >= hmax - 0.3 / mpu for i in range(n)])
+                rec["topFloorMoved"] = float(d["vol"][top & moved_m].sum() / d["vol"][top].sum())
         else:
             rec["topFloorMoved"] = None
         wall = roles == "wall"
