@@ -80,6 +80,64 @@ def test_concrete_lasts_longer_than_masonry_and_rate_zero_never_decays():
     assert np.isinf(y).all()
 
 
+def _gable_house(storeys=1):
+    """A 12 m facade of 0.5 m wall fragments, ``storeys`` x 3 m high, each storey its own part,
+    with a 3 m gable triangle on its middle 4 m (another part), and a timber roof."""
+    rows = []
+    for k in range(storeys):
+        rows += [(x, z, k) for z in np.arange(3.0 * k, 3.0 * (k + 1), 0.5) for x in np.arange(0.25, 12.0, 0.5)]
+    head = 3.0 * storeys
+    rows += [(x, z, storeys) for z in np.arange(head, head + 3.0, 0.5) for x in np.arange(4.25, 8.0, 0.5)
+             if z - head < 3.0 - 1.5 * abs(x - 6.0)]
+    centres = np.array([[x, 0.0, z + 0.25] for x, z, _ in rows] + [[6.0, 3.0, head + 0.5]], float)
+    part = np.array([k for _, _, k in rows] + [storeys + 1])
+    roles = ["wall"] * (storeys + 1) + ["roof"]
+    return centres, centres[:, 2] + 0.25, part, roles, centres[:, 2] < 0.3
+
+
+def test_walls_crumble_from_their_own_heads():
+    """The eaves-high wall beside a gable starts at its own head, not the gable's peak, and a
+    lower storey's wall waits under the storey above it."""
+    centres, tops, part, roles, anchored = _gable_house(storeys=2)
+    y, _ = decay.failure_years(np.random.default_rng(2), 0.0, 1e4, centres, tops, part, roles,
+                               ["masonry"] * 3 + ["timber"], np.ones(4), 1.0, UP, anchored)
+    x = centres[:, 0]
+    eaves_top = (part == 1) & (tops == 6.0) & ((x < 3.0) | (x > 9.0))  # the upper storey's head, beside the gable
+    upper_f0 = (part == 0) & (tops == 3.0)  # the ground storey's top row, under the upper storey
+    peak = (part == 2) & (tops >= tops[part == 2].max() - 0.5)
+    opened = y[-1]  # the roof
+    # head of the eaves wall: gone within the unevenness and corner years of the opening
+    assert np.median(y[eaves_top]) - opened < decay.JAG_YEARS + decay.CORNER_YEARS
+    assert np.median(y[peak]) - opened < decay.JAG_YEARS + decay.CORNER_YEARS
+    # 3 m below the upper storey's head (1.6 m per decade): about 19 years later, not at once
+    assert np.median(y[upper_f0]) - np.median(y[eaves_top]) > 12.0
+
+
+def test_a_small_house_is_not_all_corner(monkeypatch):
+    """The corners of a 6 m house brace only its last 1.5 m (a quarter of its width, not the
+    3 m a large building's do): 2 m from a corner its walls crumble as early as in the middle."""
+    centres = np.array([[x, 0, z + 0.25] for z in np.arange(0, 3, 0.5) for x in np.arange(0.25, 6.0, 0.5)]
+                       + [[x, 6.0, z + 0.25] for z in np.arange(0, 3, 0.5) for x in np.arange(0.25, 6.0, 0.5)]
+                       + [[3.0, 3.0, 3.5]], float)
+    part = np.array([0] * (len(centres) - 1) + [1])
+    anchored = centres[:, 2] < 0.3
+
+    def years():
+        return decay.failure_years(np.random.default_rng(4), 0.0, 1e4, centres, centres[:, 2] + 0.25, part,
+                                   ["wall", "roof"], ["masonry", "timber"], np.ones(2), 1.0, UP, anchored)[0][:-1]
+
+    small = years()
+    monkeypatch.setattr(decay, "CORNER_SHARE", 100.0)  # every building braced 3 m from its corners
+    braced = years()
+    x = centres[:-1, 0]
+    free = ~anchored[:-1]
+    shoulder = free & (np.abs(x - 1.75) < 0.01)  # 1.5 m from the outermost fragments' centres
+    tip = free & (np.abs(x - 0.25) < 0.01)
+    # 3 m of bracing delayed the shoulder by half of CORNER_YEARS; a quarter of the width does not
+    assert np.allclose(braced[shoulder] - small[shoulder], 0.5 * decay.CORNER_YEARS)
+    assert np.allclose(braced[tip], small[tip])  # the corner itself is braced either way
+
+
 def test_material_classes_from_names():
     assert decay.material_class("BrickDark") == "masonry"
     assert decay.material_class("PlasterOchre") == "masonry"

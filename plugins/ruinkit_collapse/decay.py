@@ -45,8 +45,12 @@ CRUMBLE = {"timber": 3.0, "masonry": 1.6, "concrete": 0.6, "metal": 1.0, "glass"
 #: years the corners of a building outlast the middle of its spans (within CORNER_M metres)
 CORNER_YEARS = 8.0
 CORNER_M = 3.0
+#: ... or within this share of the building's width, where that is less
+CORNER_SHARE = 0.25
 #: years of unevenness along a wall top: the stepped, jagged outline
 JAG_YEARS = 7.0
+#: metres of footprint per column of wall whose head the fragments below crumble from
+COLUMN_M = 1.0
 
 
 def structural_class(role: str, material: str, building_walls: str) -> str:
@@ -98,9 +102,6 @@ def failure_years(rng: np.random.Generator, onset: float, years: float, centres:
     t_open = (min(roof_year) - onset) if roof_year else LIFE["roof"]["masonry"][0] * durability
     crumble = np.array([r not in ("roof", "floor") for r in roles])[part] & ~anchored
     if crumble.any():
-        # the wall top: a high percentile, so a chimney or a spire does not push every wall
-        # head down the schedule (it crumbles first itself)
-        top = float(np.percentile(tops[crumble], 98))
         # corners: the extremes of the building's footprint along its principal axes
         flat = centres - np.outer(h, up)
         c = flat[crumble] - flat[crumble].mean(0)
@@ -109,7 +110,9 @@ def failure_years(rng: np.random.Generator, onset: float, years: float, centres:
         coords = (flat - flat[crumble].mean(0)) @ axes.T  # (n, 2)
         lo, hi = coords[crumble].min(0), coords[crumble].max(0)
         to_corner = np.minimum(np.abs(coords - lo), np.abs(coords - hi)) * metres  # (n, 2)
-        corner = np.clip(1.0 - np.sqrt((to_corner ** 2).sum(1)) / CORNER_M, 0.0, 1.0)
+        # a small house is not all corner: the braced reach shrinks to a quarter of its width
+        reach = max(min(CORNER_M, CORNER_SHARE * float((hi - lo).min()) * metres), 1e-6)
+        corner = np.clip(1.0 - np.sqrt((to_corner ** 2).sum(1)) / reach, 0.0, 1.0)
         # a smooth uneven profile along each wall (sum of a few random waves of 1-6 m) plus
         # per-fragment noise: stepped, jagged wall tops
         along = coords @ np.array([1.0, 0.7]) * metres
@@ -119,7 +122,7 @@ def failure_years(rng: np.random.Generator, onset: float, years: float, centres:
             wave += np.sin(2 * np.pi * along / length + rng.uniform(0, 2 * np.pi))
         jag = (wave / 3.0 * 0.5 + 0.5) * JAG_YEARS * 0.7 + rng.uniform(0.0, JAG_YEARS * 0.3, n)
         rate = np.array([CRUMBLE.get(m, CRUMBLE["masonry"]) for m in materials])[part]
-        depth = np.maximum(top - tops, 0.0) * metres  # metres below the wall top
+        depth = np.maximum(_wall_heads(coords, tops, crumble, metres) - tops, 0.0) * metres  # below the wall head
         t = t_open + (depth / rate * 10.0 + jag + CORNER_YEARS * corner) * durability
         with np.errstate(divide="ignore"):
             y = onset + t / rates[part]
@@ -127,3 +130,20 @@ def failure_years(rng: np.random.Generator, onset: float, years: float, centres:
         year[crumble] = y[crumble]
     year[year > years] = np.inf
     return year, whole
+
+
+def _wall_heads(coords: np.ndarray, tops: np.ndarray, crumble: np.ndarray, metres: float) -> np.ndarray:
+    """(n,) the head of the wall above each fragment: the highest top of the crumbling
+    fragments in its column (COLUMN_M squares of the footprint, with their neighbours). A
+    gable end crumbles from its peak and the eaves-high walls beside it from their own heads,
+    while the walls of a lower storey wait under the ones above them."""
+    from scipy.ndimage import maximum_filter
+
+    cell = np.floor(coords * metres / COLUMN_M).astype(np.int64)
+    cell -= cell[crumble].min(0)
+    shape = cell[crumble].max(0) + 1
+    grid = np.full(tuple(shape), -np.inf)
+    np.maximum.at(grid, (cell[crumble, 0], cell[crumble, 1]), tops[crumble])
+    grid = maximum_filter(grid, size=3, mode="nearest")
+    cell = np.clip(cell, 0, shape - 1)
+    return grid[cell[:, 0], cell[:, 1]]
