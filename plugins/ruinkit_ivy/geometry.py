@@ -103,95 +103,13 @@ class EmbreeIndex:
         return t, ng, tri
 
     def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
-        return _nearest(self.cast, points, dirs, reach)
-
-
-class Region:
-    """The part of the scene a growth can reach in one epoch, as cells of a grid: every cell
-    within ``margin`` of a node grown so far (a tip, or a node a branch may sprout from).
-
-    Ivy's rays are short (a step, or ``maxAdhesion``) and start at its tips, so a BVH over
-    the falling triangles near the plants answers them exactly as one over all of them; the
-    town's windows far from any plant need not be rebuilt into it every year. Exactness is
-    checked, not assumed: :meth:`covers` tells whether a ray's whole segment lies in the
-    covered cells, and a triangle a segment can meet has its bounds in a cell the segment's
-    bounds touch.
-    """
-
-    #: most cells of the grid (the cells grow with a scene too large for it)
-    MAX_CELLS = 2_000_000
-
-    def __init__(self, lo: np.ndarray, hi: np.ndarray, cell: float):
-        """A grid over [lo, hi], which must hold every triangle the region may cull."""
-        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        cell = max(float(cell), float(np.prod(np.maximum(hi - lo, 1e-9)) / self.MAX_CELLS) ** (1 / 3), 1e-9)
-        self.lo, self.cell = lo, cell
-        self.shape = tuple(int(n) for n in np.maximum(np.ceil((hi - lo) / cell), 1).astype(np.int64))
-        self.seen = np.zeros(self.shape, bool)  # cells holding a node
-        self._sat = None  # summed covered-cell counts, (shape + 1) per axis
-
-    def mark(self, points: np.ndarray) -> None:
-        """The cells holding these points now hold a node (a point off the grid marks the
-        nearest cell: its reach may still enter the grid)."""
-        if len(points):
-            ijk = np.clip(np.floor((points - self.lo) / self.cell).astype(np.int64), 0, np.array(self.shape) - 1)
-            self.seen[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
-
-    def reach(self, margin: float, ray: float) -> None:
-        """Cover every cell within ``margin`` of a marked cell, and find the cells from which
-        any ray up to ``ray`` long stays in covered cells."""
-        from scipy.ndimage import maximum_filter, minimum_filter
-
-        k = int(np.ceil(margin / self.cell))
-        covered = maximum_filter(self.seen.view(np.uint8), size=2 * k + 1, mode="constant") if k else self.seen
-        sat = np.zeros(tuple(n + 1 for n in self.shape), np.int32)
-        sat[1:, 1:, 1:] = covered.astype(np.int32).cumsum(0).cumsum(1).cumsum(2)
-        self._sat = sat
-        # a ray from a point in cell i ends within ceil(ray / cell) cells of i along each axis;
-        # off the grid there is nothing to cull, so it counts as covered
-        kr = int(np.ceil(ray / self.cell))
-        safe = minimum_filter(covered.view(np.uint8), size=2 * kr + 1, mode="constant", cval=1) if kr else covered
-        self._safe = safe.view(bool)
-        self.ray = float(ray)
-
-    def holds(self, origins: np.ndarray, tmax: np.ndarray) -> bool:
-        """Every ray (from ``origins``, at most ``tmax`` long) stays in covered cells. A point
-        off the grid is judged from the nearest cell: clamping a point to the grid moves it no
-        farther from any cell of the grid than it was."""
-        if not len(origins):
-            return True
-        if not (np.asarray(tmax) <= self.ray).all():  # also False for inf or NaN
-            return False
-        ijk = np.clip(np.floor((origins - self.lo) / self.cell).astype(np.int64), 0, np.array(self.shape) - 1)
-        return bool(self._safe[ijk[:, 0], ijk[:, 1], ijk[:, 2]].all())
-
-    def _count(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Covered cells in each box's cell range, clipped to the grid."""
-        pad = 1e-5 * (1.0 + np.abs(lo) + np.abs(hi))
-        a = np.floor((lo - pad - self.lo) / self.cell).astype(np.int64)
-        b = np.floor((hi + pad - self.lo) / self.cell).astype(np.int64) + 1  # exclusive ends
-        shape = np.array(self.shape)
-        a = np.clip(a, 0, shape)
-        b = np.maximum(np.clip(b, 0, shape), a)
-        s = self._sat
-        return (s[b[:, 0], b[:, 1], b[:, 2]] - s[a[:, 0], b[:, 1], b[:, 2]] - s[b[:, 0], a[:, 1], b[:, 2]]
-                - s[b[:, 0], b[:, 1], a[:, 2]] + s[a[:, 0], a[:, 1], b[:, 2]] + s[a[:, 0], b[:, 1], a[:, 2]]
-                + s[b[:, 0], a[:, 1], a[:, 2]] - s[a[:, 0], a[:, 1], a[:, 2]])
-
-    def touches(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """(n,) bool: the box [lo, hi] overlaps a covered cell."""
-        return self._count(lo, hi) > 0
+        return _nearest(self, points, dirs, reach)
 
 
 class StandingIndex:
     """The triangles standing at a year, as two Embree BVHs: one over what never falls
     (built once) and one over the fragments that break (rebuilt when that set changes).
-    A ray takes the nearer hit of the two.
-
-    With a :class:`Region`, the second BVH holds only the falling pieces whose bounds touch
-    it (rebuilt when that set changes); a batch with a ray outside the region is answered
-    by a BVH over all of them instead, so every answer is the one of the whole scene.
-    """
+    A ray takes the nearer hit of the two."""
 
     def __init__(self, geometry: Geometry):
         self.geometry = geometry
@@ -199,34 +117,15 @@ class StandingIndex:
         self.static = EmbreeIndex(geometry, ~falls)
         self._falls = falls
         self._key = None
-        self._year = 0.0
-        self.region = None
         self.dynamic = None
         self.builds = 1
-        self.misses = 0  # batches a region did not cover
 
-    @cached_property
-    def _support_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        g = self.geometry
-        lo = np.full((len(g.supports), 3), np.inf)
-        hi = np.full((len(g.supports), 3), -np.inf)
-        if len(g.triangles):
-            np.minimum.at(lo, g.tri_support, g.triangles.min(axis=1))
-            np.maximum.at(hi, g.tri_support, g.triangles.max(axis=1))
-        return lo, hi
-
-    def at(self, year: float, region: Region | None = None) -> "StandingIndex":
-        """Point the dynamic part at ``year`` (rebuilt only when the standing set changed),
-        over the falling pieces that touch ``region`` (all of them when None)."""
-        standing = np.isfinite(self.geometry.break_year) & (self.geometry.break_year > year)
-        if region is not None and standing.any():
-            lo, hi = self._support_bounds
-            standing[standing] = region.touches(lo[standing], hi[standing])
-        key = (region is None, np.packbits(standing).tobytes())
-        self._year, self.region = year, region
+    def at(self, year: float) -> "StandingIndex":
+        """Point the dynamic part at ``year`` (rebuilt only when the standing set changed)."""
+        key = self.geometry.standing_key(year)
         if key != self._key:
             self._key = key
-            mask = standing[self.geometry.tri_support] & self._falls
+            mask = self._falls & self.geometry.standing_mask(year)
             self.dynamic = EmbreeIndex(self.geometry, mask) if mask.any() else None
             self.builds += 1
         return self
@@ -236,20 +135,6 @@ class StandingIndex:
         return self.static.empty and (self.dynamic is None or self.dynamic.empty)
 
     def cast(self, origins, dirs, tmax, facing: bool = True):
-        self._cover(origins, tmax)
-        return self._cast(origins, dirs, tmax, facing)
-
-    def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
-        self._cover(points, reach)  # every ray of a point's fan starts there, within its reach
-        return _nearest(self._cast, points, dirs, reach)
-
-    def _cover(self, origins, tmax) -> None:
-        """Fall back to every falling piece standing at the year when a ray may leave the region."""
-        if self.region is not None and not self.region.holds(origins, tmax):
-            self.misses += 1
-            self.at(self._year)
-
-    def _cast(self, origins, dirs, tmax, facing: bool = True):
         t, ng, tri = self.static.cast(origins, dirs, tmax, facing)
         if self.dynamic is None or self.dynamic.empty or not len(origins):
             return t, ng, tri
@@ -260,8 +145,11 @@ class StandingIndex:
         tri = np.where(nearer, tri2, tri)
         return t, ng, tri
 
+    def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
+        return _nearest(self, points, dirs, reach)
 
-def _nearest(cast, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
+
+def _nearest(index, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
     """Nearest surface seen from each point by a fan of rays, within ``reach``.
 
     points : (n, 3); dirs : (k, 3) shared by all points or (n, k, 3) per point (unit rows;
@@ -277,7 +165,7 @@ def _nearest(cast, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
     flat = dirs.reshape(-1, 3)
     valid = np.einsum("ij,ij->i", flat, flat) > 0.25
     origins = np.repeat(points, k, axis=0)[valid]
-    t_v, ng_v, tri_v = cast(origins, flat[valid], np.repeat(reach, k)[valid])
+    t_v, ng_v, tri_v = index.cast(origins, flat[valid], np.repeat(reach, k)[valid])
     t = np.full(n * k, np.inf)
     t[valid] = t_v
     t = t.reshape(n, k)

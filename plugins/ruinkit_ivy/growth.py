@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ruinkit_ivy.geometry import Geometry, Region, StandingIndex, fan_directions, fan_groups
+from ruinkit_ivy.geometry import Geometry, StandingIndex, fan_directions, fan_groups
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -228,18 +228,9 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
     standing = StandingIndex(geometry) if index is None or index.geometry is not geometry else index
     timings["index"] += _time.perf_counter() - t0
 
-    region, margin, ray = _region(geometry, plants, epoch_years)
-    marked = 0  # nodes already marked in the region
-
     def index_at(year: float) -> StandingIndex:
-        """The index at ``year``, its falling part cut to where the plants can reach this epoch."""
-        nonlocal marked
         t0 = _time.perf_counter()
-        if region is not None:
-            region.mark(nodes.view("pos")[marked:])
-            marked = nodes.n
-            region.reach(margin, ray)
-        out = standing.at(year, region)
+        out = standing.at(year)
         timings["index"] += _time.perf_counter() - t0
         return out
 
@@ -264,10 +255,8 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
     # roots: main branch of every plant, node 0 at its start
     alive_plants = plants.start < end_year
     first_year = float(np.min(plants.start[alive_plants])) if alive_plants.any() else end_year
-    pid = np.nonzero(alive_plants)[0].astype(np.int32)
-    if region is not None:
-        region.mark(plants.root[pid])
     idx0 = index_at(max(first_year, 0.0))
+    pid = np.nonzero(alive_plants)[0].astype(np.int32)
     if len(pid):
         d, n, near, cling, support = query(idx0, plants.root[pid], np.zeros((len(pid), 3)), pid)
         bids = np.arange(len(pid), dtype=np.int64)
@@ -341,8 +330,6 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
     order = np.lexsort((nodes.view("k"), nodes.view("branch")))
     sup = nodes.view("support")[order]
     fell = np.where(sup >= 0, geometry.break_year[np.maximum(sup, 0)] if len(geometry.break_year) else np.inf, np.inf)
-    timings["builds"] = standing.builds
-    timings["uncovered"] = standing.misses
     timings["total"] = _time.perf_counter() - t_all
     timings["cpu"] = _time.process_time() - c_all
     return GrowthResult(
@@ -352,24 +339,6 @@ def grow(geometry: Geometry, plants: PlantSpec, *, up: np.ndarray, to_light: np.
         floating=nodes.view("floating")[order], support=nodes.view("support")[order],
         branch_plant=branch_plant.view("plant").copy(), branch_local=branch_plant.view("local").copy(),
         truncated=truncated, timings=timings, epochs=n_epochs, fell=fell)
-
-
-def _region(geometry: Geometry, plants: PlantSpec, epoch_years: float):
-    """A :class:`Region` over the scene and its roots, and the margin an epoch's rays stay
-    within around the nodes grown before it: every step a tip may take in the epoch (a step
-    and its pull of gravity, twice over for a deflection) and then the longest ray. A ray
-    outside it is still answered exactly (:class:`StandingIndex`), only slower. None when
-    nothing falls (the falling BVH is empty anyway) or nothing grows."""
-    if not plants.count or not np.isfinite(geometry.break_year).any():
-        return None, 0.0, 0.0
-    dt = plants.size / plants.speed
-    steps = np.ceil(epoch_years / dt) + 2
-    step = plants.size * (1.0 + plants.gravity) + 0.05 * plants.size
-    ray = float(np.max(np.maximum(plants.max_adhesion, 2.0 * step)))
-    margin = float(np.max(steps * step)) + ray
-    falls = np.isfinite(geometry.break_year)[geometry.tri_support]
-    pts = geometry.triangles[falls].reshape(-1, 3)  # the grid spans what the region culls
-    return Region(pts.min(axis=0), pts.max(axis=0), margin / 2.0), margin, ray
 
 
 def _step(tip, go, iteration, index, geometry, plants, nodes, query, clock, dt, clearance, up,
