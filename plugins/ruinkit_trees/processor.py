@@ -294,7 +294,7 @@ def _scene_surfaces(ctx):
     edges = cat(edge_pts) if edge_pts else np.zeros((0, 2))
     crack2 = cat([S.sample_segments(np.stack([l[:-1], l[1:]], axis=1), 0.03 / mpu, a, b) for l in crack_lines]) \
         if crack_lines else np.zeros((0, 2))
-    return dict(tris=tris, since=since, until=until, kind=kind.astype(np.int64),
+    return dict(tris=tris, since=since, until=until, kind=kind.astype(np.int64), solid=pc * 2 + in_end,
                 mult=mult, site=site, owner=owner, buildings=st.buildings,
                 edges=edges, crack_points=crack2, cracks=crack_lines)
 
@@ -309,10 +309,11 @@ def _plan_vegetation(ctx, years: np.ndarray):
     surf = _scene_surfaces(ctx)
     if surf is None:
         return [], []
-    obs = S.Obstacles(surf["tris"], surf["since"], surf["until"])
-    ground_sel = np.isin(surf["kind"], (S.SOIL, S.HARD))  # what plants keep clear of: all but the ground
-    solid = obs.with_years(np.where(ground_sel, np.inf, surf["since"]), surf["until"])
-    no_rubble = obs.with_years(np.where(surf["kind"] == S.RUBBLE, np.inf, surf["since"]), surf["until"])
+    ground_sel = np.isin(surf["kind"], (S.SOIL, S.HARD))
+    layer = np.where(ground_sel, 1, np.where(surf["kind"] == S.RUBBLE, 2, 0))  # ground, rubble, the rest
+    obs = S.Obstacles(surf["tris"], surf["since"], surf["until"], layer, surf["solid"])
+    solid = obs.without(1)  # what plants keep clear of: all but the ground
+    no_rubble = obs.without(2)
     kind = surf["kind"]
     # the box plants may grow in: the ground and the buildings as they stand at first (rubble
     # that a simulation threw off the map is not a place to look for plants)
@@ -537,17 +538,17 @@ def _clear(obs: S.Obstacles, pts, plants, layer, up, mpu, clearance_m) -> np.nda
     reach = {"meadow": 0.05, "shrub": clearance_m, "tree": clearance_m}[layer]
     a, b = S.horizontal_frame(up)
     dirs = [np.cos(2 * np.pi * k / 8) * a + np.sin(2 * np.pi * k / 8) * b for k in range(8)]
+    # the 16 rays of each plant (8 directions at 2 heights) in one batch
+    ways = np.repeat(np.array(dirs), n, axis=0)
     if reach > 0:
-        for h in (0.1, 0.5):
-            for d in dirs:
-                got, _, _ = obs.first_hit(pts + up * (h / mpu), d, reach / mpu, birth)
-                ok &= ~got
+        side = np.concatenate([np.tile(pts + up * (h / mpu), (8, 1)) for h in (0.1, 0.5)])
+        got, _, _ = obs.first_hit(side, np.tile(ways, (2, 1)), reach / mpu, np.tile(birth, 16))
+        ok &= ~got.reshape(16, n).any(axis=0)
     if layer == "tree":
         crown = 0.3 * plants["width"] * h_final
-        for f in (0.5, 0.85):
-            for d in dirs:
-                got = _hit_within(obs, pts + up * (f * h_final / mpu)[:, None], d, crown / mpu, birth)
-                ok &= ~got
+        side = np.concatenate([np.tile(pts + up * (f * h_final / mpu)[:, None], (8, 1)) for f in (0.5, 0.85)])
+        got = _hit_within(obs, side, np.tile(ways, (2, 1)), np.tile(crown / mpu, 16), np.tile(birth, 16))
+        ok &= ~got.reshape(16, n).any(axis=0)
     return ok
 
 

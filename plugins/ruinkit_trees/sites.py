@@ -33,56 +33,121 @@ SOIL, HARD, RUBBLE, FLOOR, ROOF, OTHER = range(len(KINDS))
 SUBSTRATES = ("soil", "rubble", "floor", "edge")
 
 
+#: corners of a regular tetrahedron: each triangle goes with the corner its normal is nearest.
+#: A normal is at most 70.5° from its corner and the opposite normal at least 109.5° from it,
+#: so two faces lying on each other facing opposite ways (two solids touching) never go with
+#: the same corner, whatever rounding does to their normals.
+_CORNERS = np.array([[0.0, 0.0, 1.0], [np.sqrt(8 / 9), 0.0, -1 / 3],
+                     [-np.sqrt(2 / 9), np.sqrt(2 / 3), -1 / 3], [-np.sqrt(2 / 9), -np.sqrt(2 / 3), -1 / 3]])
+#: how far past an absent triangle a ray goes on, per unit of the coordinates' size: about
+#: three float32 roundings (the origin moves in float32 and the ray does not meet the same
+#: triangle again), far below any feature
+_STEP = 4e-7
+
+
 class Obstacles:
-    """Triangles with the years they are there, in one Embree scene; rays pass through
-    triangles absent at the year asked."""
+    """Triangles with the years they are there (``since`` <= year < ``until``); a ray passes
+    through what is absent at its year and stops at the first triangle there.
 
-    def __init__(self, tris: np.ndarray, since: np.ndarray, until: np.ndarray):
+    Embree cannot leave a triangle out of a cast: a ray that meets an absent triangle goes on
+    from just past it. In one BVH that is wrong where an absent face lies exactly on one that
+    is there (fracture's fragments share their cut faces, a slab lay on a wall top, rubble lies
+    on a floor): Embree reports either of the tie, and the step past the absent one skips both.
+    So the triangles are kept in several BVHs: per ``layer`` (the caller's; :meth:`without`
+    leaves whole layers out), per kind of years (there always, until a year, from a year, or
+    both) and, but for those always there, per corner of :data:`_CORNERS`. Faces lying back
+    to back (two solids touching) and a triangle always there, one that breaks and one that
+    lands are never in one BVH, so no step skips a triangle that is there. Each ray takes the
+    nearest hit over the BVHs that hold anything there at its year. Still possible, and not
+    seen on the sample town: two faces facing the same way in one plane (a decal-like face on
+    a wall), of the same kind of years but breaking (or landing) in different years, may hide
+    one another. Exact for years from 0 on (those always there are there from year 0).
+    """
+
+    def __init__(self, tris: np.ndarray, since: np.ndarray, until: np.ndarray, layer: np.ndarray | None = None,
+                 solid: np.ndarray | None = None):
+        """``layer`` (t,) int: what :meth:`without` leaves out (default all 0). ``solid`` (t,)
+        int: the piece each triangle is a face of; a piece wound inwards (its signed volume
+        below 0: a left-handed mesh) is sorted by its outward normals."""
         self.count = len(tris)
-        self.since, self.until = since, until
-        self.normals = G.triangle_normals(tris) if len(tris) else np.zeros((0, 3))
-        self.bvh = rays.Triangles(tris)
+        self.since, self.until = np.asarray(since, dtype=np.float64), np.asarray(until, dtype=np.float64)
+        tris = np.asarray(tris, dtype=np.float64).reshape(-1, 3, 3)
+        cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        length = np.linalg.norm(cross, axis=1, keepdims=True)
+        self.normals = np.divide(cross, length, out=np.zeros_like(cross), where=length > 0)
+        self.layer = np.zeros(self.count, np.int64) if layer is None else np.asarray(layer, np.int64)
+        kind = np.where(self.since <= 0, 0, 2) + np.isfinite(self.until)  # 0 always, 1 until, 2 since, 3 both
+        outward = self.normals if solid is None else self.normals * _winding(tris, cross, solid)[:, None]
+        corner = np.argmax(outward @ _CORNERS.T, axis=1)
+        corner[kind == 0] = 0
+        kind[np.isinf(self.since)] = -1  # never there: in no BVH
+        layers = np.unique(self.layer)
+        key = np.where(kind >= 0, (kind * len(layers) + np.searchsorted(layers, self.layer)) * 4 + corner, -1)
+        self._groups = []  # (layer, triangle rows, BVH, earliest since, latest until)
+        for k in np.unique(key[key >= 0]):  # those always there first: their hits bound the other casts
+            rows = np.nonzero(key == k)[0]
+            self._groups.append((int(self.layer[rows[0]]), rows, rays.Triangles(tris[rows]),
+                                 float(self.since[rows].min()), float(self.until[rows].max())))
+        self._left_out: frozenset = frozenset()
 
-    def with_years(self, since: np.ndarray, until: np.ndarray) -> "Obstacles":
-        """The same triangles (and Embree scene) with other years: a triangle with
-        ``since`` = inf is never there."""
+    def without(self, *layers: int) -> "Obstacles":
+        """The same triangles (and BVHs) with those of ``layers`` never there."""
         other = object.__new__(Obstacles)
         other.__dict__.update(self.__dict__)
-        other.since, other.until = since, until
+        other._left_out = self._left_out | frozenset(int(x) for x in layers)
+        other.since = np.where(np.isin(self.layer, list(other._left_out)), np.inf, self.since)
         return other
 
     def first_hit(self, origins, dirs, max_dist: float, years) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(hit (r,) bool, distance (r,), triangle (r,)) of the first triangle present at
         each ray's year within ``max_dist``."""
         r = len(origins)
-        hit = np.zeros(r, dtype=bool)
         dist = np.full(r, np.inf)
         tri = np.full(r, -1, dtype=np.int64)
         if not self.count or not r:
-            return hit, dist, tri
+            return np.zeros(r, dtype=bool), dist, tri
         years = np.broadcast_to(np.asarray(years, dtype=np.float64), (r,))
         dirs = np.broadcast_to(np.asarray(dirs, dtype=np.float64), (r, 3))
-        o = np.array(origins, dtype=np.float64)
-        travelled = np.zeros(r)
-        todo = np.arange(r)
-        for _ in range(32):
-            if not len(todo):
-                break
-            prim, tfar, _ = self.bvh.intersect(o[todo], dirs[todo], np.maximum(max_dist - travelled[todo], 0))
-            got = prim >= 0
-            idx, p = todo[got], prim[got]
-            yr = years[idx]
-            present = (self.since[p] <= yr) & (yr < self.until[p])
-            done = idx[present]
-            hit[done] = True
-            dist[done] = travelled[done] + tfar[got][present]
-            tri[done] = p[present]
-            again = idx[~present]  # an absent triangle: go on past it
-            step = tfar[got][~present] + 1e-4
-            o[again] += dirs[again] * step[:, None]
-            travelled[again] += step
-            todo = again
-        return hit, dist, tri
+        origins = np.asarray(origins, dtype=np.float64)
+        for lay, rows, bvh, first, last in self._groups:
+            if lay in self._left_out:
+                continue
+            todo = np.nonzero((years >= first) & (years < last))[0]  # rays with something of it there
+            o = origins[todo]
+            travelled = np.zeros(len(todo))
+            while len(todo):
+                left = np.minimum(dist[todo], max_dist) - travelled
+                go = left > 0
+                todo, o, travelled, left = todo[go], o[go], travelled[go], left[go]
+                if not len(todo):
+                    break
+                prim, t, _ = bvh.intersect(o, dirs[todo], left)
+                got = prim >= 0
+                todo, o, travelled, t, p = todo[got], o[got], travelled[got], t[got], rows[prim[got]]
+                yr = years[todo]
+                there = (self.since[p] <= yr) & (yr < self.until[p])
+                near = todo[there]  # nearer than any hit so far (the cast went no further)
+                dist[near] = travelled[there] + t[there]
+                tri[near] = p[there]
+                # an absent triangle: on from just past it, in this BVH
+                todo, o, travelled, t = todo[~there], o[~there], travelled[~there], t[~there]
+                step = t + _STEP * (np.abs(o).max(axis=1) + t + 1.0)
+                o = o + dirs[todo] * step[:, None]
+                travelled = travelled + step
+        return tri >= 0, dist, tri
+
+
+def _winding(tris: np.ndarray, cross: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """(t,) +1 where the piece a triangle is a face of is wound outwards (its signed volume,
+    taken about the piece's mean first corner, is not below 0), -1 where inwards. ``cross``:
+    each triangle's (v1 - v0) x (v2 - v0)."""
+    ids, solid = np.unique(np.asarray(solid), return_inverse=True)
+    solid = solid.ravel()
+    n = len(ids)
+    count = np.maximum(np.bincount(solid, minlength=n), 1)
+    ref = np.stack([np.bincount(solid, tris[:, 0, k], n) / count for k in range(3)], axis=1)
+    vol = np.bincount(solid, np.einsum("ij,ij->i", tris[:, 0] - ref[solid], cross), n)
+    return np.where(vol[solid] < 0, -1.0, 1.0)
 
 
 @dataclass
