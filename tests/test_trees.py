@@ -650,3 +650,32 @@ def test_cracks_stay_on_the_hard_surface():
     np.testing.assert_allclose(pts[:, 2], 0.051)
     again = S.cracks(tris, up, 0.5, 1.0, np.random.default_rng(4))
     assert all(np.array_equal(x, y) for x, y in zip(lines, again)) and len(lines) == len(again)
+
+
+def test_prototype_normals_are_each_faces_newell_normal_and_smooth_where_asked():
+    """The prototypes' corner normals (vectorised): on a flat face each corner carries the
+    face's Newell normal (checked face by face), on a smooth face the area-weighted mean of
+    the smooth faces' normals around its vertex; every prototype's normals are unit."""
+    from ruinkit_trees.processor import BUILDERS
+    from ruinkit_trees.prototypes import corner_normals, face_normals
+
+    for name, builder in BUILDERS.items():
+        pts, counts, idx, _, _, smooth = builder()
+        flat = face_normals(pts, counts, idx)
+        at = 0
+        for c in counts:
+            ring = pts[idx[at:at + c]]
+            n = np.cross(ring - ring.mean(axis=0), np.roll(ring, -1, axis=0) - ring.mean(axis=0)).sum(axis=0)
+            if np.linalg.norm(n) > 1e-9:
+                np.testing.assert_allclose(flat[at:at + c], np.tile(n / np.linalg.norm(n), (c, 1)), atol=1e-9)
+            at += c
+        normals = corner_normals(pts, counts, idx, smooth)
+        np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-9)
+        corner_smooth = np.repeat(smooth, counts)
+        assert np.array_equal(normals[~corner_smooth], flat[~corner_smooth]), name
+    # a smooth closed box: each corner's normal is the mean of its three faces' (a diagonal)
+    pts, counts, idx = box_faces((0, 0, 0), (1, 1, 1))
+    shared = np.unique(pts, axis=0, return_inverse=True)[1].ravel()
+    normals = corner_normals(pts[np.unique(shared, return_index=True)[1]], counts, shared, np.ones(6, bool))
+    np.testing.assert_allclose(np.abs(normals), 1 / np.sqrt(3), atol=1e-12)
+    assert (np.einsum("ij,ij->i", normals, pts - 0.5) > 0).all()  # outward

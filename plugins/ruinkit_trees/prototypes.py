@@ -34,21 +34,32 @@ def _merge(parts):
             np.concatenate(fixed), np.concatenate(smooth))
 
 
+def _rings(counts: np.ndarray):
+    """(face of each corner, first corner of each face, the next corner round each corner's face)."""
+    counts = np.asarray(counts, dtype=np.int64)
+    face = np.repeat(np.arange(len(counts)), counts)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    k = np.arange(len(face)) - start[face]
+    return face, start, start[face] + (k + 1) % counts[face]
+
+
+def _face_sums(terms: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Per face, the sum of its corners' rows of ``terms``."""
+    return np.add.reduceat(terms, start, axis=0) if len(start) else np.zeros((0, terms.shape[1]))
+
+
 def face_normals(pts: np.ndarray, counts: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """Flat normals, one per face corner (faceVarying), from each face's Newell normal
     (right-handed winding)."""
-    out = np.zeros((len(idx), 3))
-    start = 0
-    for c in counts:
-        ring = pts[idx[start:start + c]]
-        nxt = np.roll(ring, -1, axis=0)
-        n = np.array([np.sum((ring[:, 1] - nxt[:, 1]) * (ring[:, 2] + nxt[:, 2])),
-                      np.sum((ring[:, 2] - nxt[:, 2]) * (ring[:, 0] + nxt[:, 0])),
-                      np.sum((ring[:, 0] - nxt[:, 0]) * (ring[:, 1] + nxt[:, 1]))])
-        length = np.linalg.norm(n)
-        out[start:start + c] = n / length if length > 0 else (0.0, 0.0, 1.0)
-        start += c
-    return out
+    face, start, nxt_corner = _rings(counts)
+    ring, nxt = pts[idx], pts[idx[nxt_corner]]
+    terms = np.stack([(ring[:, 1] - nxt[:, 1]) * (ring[:, 2] + nxt[:, 2]),
+                      (ring[:, 2] - nxt[:, 2]) * (ring[:, 0] + nxt[:, 0]),
+                      (ring[:, 0] - nxt[:, 0]) * (ring[:, 1] + nxt[:, 1])], axis=1)
+    n = _face_sums(terms, start)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    unit = np.where(length > 0, n / np.where(length > 0, length, 1.0), np.array([0.0, 0.0, 1.0]))
+    return unit[face]
 
 
 def corner_normals(pts: np.ndarray, counts: np.ndarray, idx: np.ndarray, smooth: np.ndarray) -> np.ndarray:
@@ -58,12 +69,10 @@ def corner_normals(pts: np.ndarray, counts: np.ndarray, idx: np.ndarray, smooth:
     flat = face_normals(pts, counts, idx)
     if not smooth.any():
         return flat
-    face = np.repeat(np.arange(len(counts)), counts)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    area_n = np.zeros((len(counts), 3))
-    for f in np.nonzero(smooth)[0]:
-        ring = pts[idx[start[f]:start[f] + counts[f]]]
-        area_n[f] = 0.5 * np.cross(ring, np.roll(ring, -1, axis=0)).sum(axis=0)
+    face, start, nxt_corner = _rings(counts)
+    ring, nxt = pts[idx], pts[idx[nxt_corner]]
+    area_n = 0.5 * _face_sums(np.cross(ring, nxt), start)
+    area_n[~smooth] = 0.0
     on = smooth[face]
     acc = np.zeros((len(pts), 3))
     np.add.at(acc, idx[on], area_n[face[on]])
