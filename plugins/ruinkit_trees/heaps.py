@@ -10,6 +10,8 @@ on the mound's surface, each open once the heap has grown over it (and settled).
 
 from __future__ import annotations
 
+import itertools
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -124,11 +126,11 @@ def inside(heaps: Heaps | None, points: np.ndarray, up: np.ndarray) -> np.ndarra
     c2 = np.stack([heaps.centre @ a, heaps.centre @ b], axis=1)
     p2 = np.stack([points @ a, points @ b], axis=1)
     near = cKDTree(c2).query_ball_point(p2, float(heaps.radius.max()))
-    out = np.zeros(len(points), bool)
-    for i, js in enumerate(near):
-        if js:
-            out[i] = bool((np.linalg.norm(c2[js] - p2[i], axis=1) < heaps.radius[js]).any())
-    return out
+    lens = np.fromiter((len(js) for js in near), np.int64, len(near))
+    js = np.fromiter(itertools.chain.from_iterable(near), np.int64, int(lens.sum()))
+    owner = np.repeat(np.arange(len(p2)), lens)  # (point, heap) pairs, all at once
+    within = np.linalg.norm(c2[js] - p2[owner], axis=1) < heaps.radius[js]
+    return np.bincount(owner[within], minlength=len(p2)) > 0
 
 
 def cover(heaps: Heaps, plant_points: np.ndarray, plant_radius: np.ndarray, up: np.ndarray, mpu: float,

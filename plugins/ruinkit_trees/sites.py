@@ -72,21 +72,24 @@ class Obstacles:
         self.count = len(tris)
         self.since, self.until = np.asarray(since, dtype=np.float64), np.asarray(until, dtype=np.float64)
         tris = np.asarray(tris, dtype=np.float64).reshape(-1, 3, 3)
-        cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        cross = _cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
         length = np.linalg.norm(cross, axis=1, keepdims=True)
         self.normals = np.divide(cross, length, out=np.zeros_like(cross), where=length > 0)
         self.layer = np.zeros(self.count, np.int64) if layer is None else np.asarray(layer, np.int64)
         kind = np.where(self.since <= 0, 0, 2) + np.isfinite(self.until)  # 0 always, 1 until, 2 since, 3 both
         outward = self.normals if solid is None else self.normals * _winding(tris, cross, solid)[:, None]
-        corner = np.argmax(outward @ _CORNERS.T, axis=1)
+        x, y, z = (np.ascontiguousarray(outward[:, k]) for k in range(3))
+        corner = np.argmax(np.stack([x * cx + y * cy + z * cz for cx, cy, cz in _CORNERS]), axis=0)
         corner[kind == 0] = 0
         kind[np.isinf(self.since)] = -1  # never there: in no BVH
-        layers = np.unique(self.layer)
-        key = np.where(kind >= 0, (kind * len(layers) + np.searchsorted(layers, self.layer)) * 4 + corner, -1)
+        layers, lay = _dense(self.layer)
+        key = np.where(kind >= 0, (kind * len(layers) + lay) * 4 + corner, -1)
+        tris32 = tris.astype(np.float32)
         self._groups = []  # (layer, triangle rows, BVH, earliest since, latest until)
-        for k in np.unique(key[key >= 0]):  # those always there first: their hits bound the other casts
+        present = np.nonzero(np.bincount(key + 1))[0] - 1
+        for k in present[present >= 0]:  # always there first: their hits bound the other casts
             rows = np.nonzero(key == k)[0]
-            self._groups.append((int(self.layer[rows[0]]), rows, rays.Triangles(tris[rows]),
+            self._groups.append((int(self.layer[rows[0]]), rows, rays.Triangles(tris32[rows]),
                                  float(self.since[rows].min()), float(self.until[rows].max())))
         self._left_out: frozenset = frozenset()
 
@@ -107,22 +110,26 @@ class Obstacles:
         if not self.count or not r:
             return np.zeros(r, dtype=bool), dist, tri
         years = np.broadcast_to(np.asarray(years, dtype=np.float64), (r,))
-        dirs = np.broadcast_to(np.asarray(dirs, dtype=np.float64), (r, 3))
+        dirs = np.asarray(dirs, dtype=np.float64)
+        one_way = dirs.ndim == 1  # one direction for every ray: never copied per ray
+        if not one_way:
+            dirs = np.broadcast_to(dirs, (r, 3))
         origins = np.asarray(origins, dtype=np.float64)
         for lay, rows, bvh, first, last in self._groups:
             if lay in self._left_out:
                 continue
             todo = np.nonzero((years >= first) & (years < last))[0]  # rays with something of it there
-            o = origins[todo]
+            o = origins if len(todo) == r else origins[todo]
             travelled = np.zeros(len(todo))
+            left = np.minimum(dist[todo], max_dist)
             while len(todo):
-                left = np.minimum(dist[todo], max_dist) - travelled
                 go = left > 0
-                todo, o, travelled, left = todo[go], o[go], travelled[go], left[go]
-                if not len(todo):
-                    break
-                prim, t, _ = bvh.intersect(o, dirs[todo], left)
-                got = prim >= 0
+                if not go.all():
+                    todo, o, travelled, left = todo[go], o[go], travelled[go], left[go]
+                    if not len(todo):
+                        break
+                prim, t, _ = bvh.intersect(o, dirs if one_way else dirs[todo], left)
+                got = np.nonzero(prim >= 0)[0]
                 todo, o, travelled, t, p = todo[got], o[got], travelled[got], t[got], rows[prim[got]]
                 yr = years[todo]
                 there = (self.since[p] <= yr) & (yr < self.until[p])
@@ -130,19 +137,36 @@ class Obstacles:
                 dist[near] = travelled[there] + t[there]
                 tri[near] = p[there]
                 # an absent triangle: on from just past it, in this BVH
-                todo, o, travelled, t = todo[~there], o[~there], travelled[~there], t[~there]
+                absent = ~there
+                todo, o, travelled, t = todo[absent], o[absent], travelled[absent], t[absent]
                 step = t + _STEP * (np.abs(o).max(axis=1) + t + 1.0)
-                o = o + dirs[todo] * step[:, None]
+                o = o + (dirs if one_way else dirs[todo]) * step[:, None]
                 travelled = travelled + step
+                left = np.minimum(dist[todo], max_dist) - travelled
         return tri >= 0, dist, tri
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b of (n, 3) arrays (np.cross's bits, without its reshuffling)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+def _dense(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the distinct values, sorted; each entry's index among them) of an int array."""
+    ids = np.asarray(ids, dtype=np.int64)
+    if len(ids) and ids.min() >= 0 and ids.max() < 4 * len(ids) + 1024:  # small ids: no sort
+        seen = np.bincount(ids) > 0
+        return np.nonzero(seen)[0], (np.cumsum(seen) - 1)[ids]
+    values, index = np.unique(ids, return_inverse=True)
+    return values, index.ravel()
 
 
 def _winding(tris: np.ndarray, cross: np.ndarray, solid: np.ndarray) -> np.ndarray:
     """(t,) +1 where the piece a triangle is a face of is wound outwards (its signed volume,
     taken about the piece's mean first corner, is not below 0), -1 where inwards. ``cross``:
     each triangle's (v1 - v0) x (v2 - v0)."""
-    ids, solid = np.unique(np.asarray(solid), return_inverse=True)
-    solid = solid.ravel()
+    ids, solid = _dense(solid)
     n = len(ids)
     count = np.maximum(np.bincount(solid, minlength=n), 1)
     ref = np.stack([np.bincount(solid, tris[:, 0, k], n) / count for k in range(3)], axis=1)
