@@ -193,16 +193,19 @@ class CollapseProcessor(Processor):
         stride = max(1, int(np.floor(1.0 / (SAMPLES_PER_FRAME * step))))
         for t, (info, d), r, landed in zip(tasks, infos, results, sheds):
             shed_of = {ld.frag: (ld.time, ld.shed) for ld in landed}
-            falls = [(i, m) for i in range(len(info.paths)) if r.break_year[i] >= 0 for m in r.motions.get(i, [])]
-            local = iter(author.to_parent_space_many([(info.parent_inv[i], m.pos, m.quat, t.centres[i])
-                                                      for i, m in falls]))
+            # every fall's track in parent space, converted in one batch: (fragment, fall) -> (disp, quat)
+            falls = [(i, f, m) for i in range(len(info.paths)) if r.break_year[i] >= 0
+                     for f, m in enumerate(r.motions.get(i, []))]
+            local = dict(zip([(i, f) for i, f, _ in falls],
+                             author.to_parent_space_many([(info.parent_inv[i], m.pos, m.quat, t.centres[i])
+                                                          for i, _, m in falls])))
             for i, path in enumerate(info.paths):
                 if r.break_year[i] < 0:
                     continue
                 times = disp = quat = None
                 parts = []  # (times, disp, quat) per fall (rubble can fall again)
-                for m in r.motions.get(i, []):
-                    dsp, qt = next(local)
+                for f, m in enumerate(r.motions.get(i, [])):
+                    dsp, qt = local[i, f]
                     k = author.trim(dsp, qt, 1e-6 / mpu)
                     frames = np.unique(np.append(np.arange(0, k, stride), k - 1))
                     tc = tl.timecode(m.year) + frames * step

@@ -207,13 +207,13 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
         rec = {"onset": float(buildings[bpath]["onset"]), "fragments": n}
         roof = roles == "roof"
         rec["roofMoved"] = float(d["vol"][roof & moved_m].sum() / d["vol"][roof].sum()) if roof.any() else None
+        base = min(float((v @ up).min()) for v in d["verts0"])  # the building's lowest point
         floor = roles == "floor"
         if floor.any():
             part_h = {}
             for i in np.nonzero(floor)[0]:
                 part_h.setdefault(d["parts"][i], []).append(d["cent0"][i] @ up)
             hmax = max(np.mean(v) for v in part_h.values())
-            base = min(float((v @ up).min()) for v in d["verts0"])
             if hmax - base < 1.0 / mpu:  # one storey: its only floor lies on the ground and cannot fall
                 rec["topFloorMoved"] = None
             else:
@@ -228,7 +228,6 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
             fpart = np.array([pidx[p] for p in d["parts"]])
             wall_parts = sorted({fpart[i] for i in np.nonzero(wall)[0]})
             standing = vmax < 0.05
-            base = min(float((v @ up).min()) for v in d["verts0"])
             for g in _facades(wall_parts, fpart, d["verts0"], up):
                 sel = np.nonzero(np.isin(fpart, g["parts"]))[0]
                 ax = g["axis"]
