@@ -2,9 +2,11 @@
 triangles, asked in batches that use every core.
 
 Ivy feels for walls, moss looks for shade and trees for open sky, each with millions of
-rays a run. Embree (through embreex) casts a batch without holding Python's lock, so a large
-batch is cut into one slice per core and cast on threads. A ray's answer does not depend on
-the slice it is in, so the results are the same bits on one core or many. Set
+rays a run. Embree is asked directly where it can be (:mod:`ruinkit.embree`: shared buffers,
+16 rays a call) and through embreex's classes otherwise; both give the same bits. Either casts
+without holding Python's lock, so a large batch is cut into one slice per core and cast on
+threads. A ray's answer does not depend on the slice it is in, so the results are the same
+bits on one core or many. Set
 ``RUINKIT_THREADS`` to use fewer cores (1: the calling thread only), for instance where a
 machine is shared by several worker processes.
 """
@@ -16,6 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from ruinkit import embree
+
 try:  # a real ray engine; ships with ruinkit's dependencies
     from embreex import rtcore_scene as rtcs
     from embreex.mesh_construction import TriangleMesh
@@ -24,10 +28,11 @@ except ImportError:  # pragma: no cover - depends on the install
 
 __all__ = ["Triangles", "available", "threads"]
 
-#: below this many rays per thread a batch is cast on the calling thread (threads cost more)
+#: below this many rays per thread a batch is cast on the calling thread (threads cost more:
+#: ivy's batches of ~650 rays cast 20 % slower on two threads, measured on the town)
 MIN_RAYS_PER_THREAD = 16_384
 #: rays per Embree call: bounds the float32 copies of a very large batch
-CHUNK = 1 << 21
+CHUNK = 1 << 19
 
 _pool: tuple | None = None  # (process id, size, executor): a forked child makes its own
 
@@ -54,11 +59,17 @@ def threads() -> int:
 class Triangles:
     """An Embree BVH over (t, 3, 3) world-space triangles; primitive ids are row numbers."""
 
-    def __init__(self, triangles: np.ndarray):
+    def __init__(self, triangles: np.ndarray, direct: bool | None = None):
+        """``direct``: ask Embree through :mod:`ruinkit.embree` (default: where it loads)."""
         if rtcs is None:  # pragma: no cover - depends on the install
             raise ImportError("embreex is missing: pip install embreex")
         tris = np.ascontiguousarray(np.asarray(triangles, dtype=np.float32).reshape(-1, 3, 3))
         self.count = len(tris)
+        if direct is None:
+            direct = embree.library() is not None
+        self.direct = embree.Scene(tris) if direct else None
+        if direct:
+            return
         self.scene = rtcs.EmbreeScene()
         if self.count:
             self._mesh = TriangleMesh(self.scene, tris)  # kept alive with the scene
@@ -76,6 +87,13 @@ class Triangles:
         if not self.count or not n:
             return tri, t, ng
         o, d, far = _inputs(origins, dirs, tmax, n)
+        if self.direct is not None:
+            for lo in range(0, n, CHUNK):
+                hi = min(n, lo + CHUNK)
+                buf = self.direct.pack(o[lo:hi], d[lo:hi], far[lo:hi], embree.HIT_FIELDS)
+                _spread_packets(lambda a, b: self.direct.cast(buf, hi - lo, a, b, occluded=False), len(buf))
+                tri[lo:hi], t[lo:hi], ng[lo:hi] = self.direct.hits(buf, hi - lo)
+            return tri, t, ng
 
         def one(a: int, b: int) -> None:
             res = self.scene.run(o[a:b], d[a:b], dists=far[a:b].copy(), output=1)
@@ -95,6 +113,13 @@ class Triangles:
         if not self.count or not n:
             return out
         o, d, far = _inputs(origins, dirs, tmax, n)
+        if self.direct is not None:
+            for lo in range(0, n, CHUNK):
+                hi = min(n, lo + CHUNK)
+                buf = self.direct.pack(o[lo:hi], d[lo:hi], far[lo:hi], embree.RAY_FIELDS)
+                _spread_packets(lambda a, b: self.direct.cast(buf, hi - lo, a, b, occluded=True), len(buf))
+                out[lo:hi] = self.direct.blocked(buf, hi - lo)
+            return out
 
         def one(a: int, b: int) -> None:
             out[a:b] = self.scene.run(o[a:b], d[a:b], dists=far[a:b].copy(), query="OCCLUDED") >= 0
@@ -110,10 +135,29 @@ def _inputs(origins, dirs, tmax, n):
     return o, d, far
 
 
+def _pool_of(parts: int) -> ThreadPoolExecutor:
+    global _pool
+    if _pool is None or _pool[0] != os.getpid() or _pool[1] < parts:
+        _pool = (os.getpid(), parts, ThreadPoolExecutor(max_workers=parts, thread_name_prefix="ruinkit-rays"))
+    return _pool[2]
+
+
+def _spread_packets(cast, packets: int) -> None:
+    """Call ``cast(a, b)`` over packet ranges covering ``range(packets)``, one per thread
+    when there are enough rays."""
+    parts = min(threads(), packets * embree.PACKET // MIN_RAYS_PER_THREAD)
+    if parts <= 1:
+        cast(0, packets)
+        return
+    cuts = np.linspace(0, packets, parts + 1).astype(int)
+    pool = _pool_of(parts)
+    for f in [pool.submit(cast, int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]:
+        f.result()
+
+
 def _spread(one, n: int) -> None:
     """Call ``one(a, b)`` over slices covering ``range(n)``: in chunks of at most
     :data:`CHUNK`, each cut into one slice per thread when it is large enough."""
-    global _pool
     k = threads()
     for lo in range(0, n, CHUNK):
         hi = min(n, lo + CHUNK)
@@ -121,8 +165,7 @@ def _spread(one, n: int) -> None:
         if parts <= 1:
             one(lo, hi)
             continue
-        if _pool is None or _pool[0] != os.getpid() or _pool[1] < parts:
-            _pool = (os.getpid(), parts, ThreadPoolExecutor(max_workers=parts, thread_name_prefix="ruinkit-rays"))
         cuts = np.linspace(lo, hi, parts + 1).astype(int)
-        for f in [_pool[2].submit(one, int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]:
+        pool = _pool_of(parts)
+        for f in [pool.submit(one, int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]:
             f.result()

@@ -88,3 +88,64 @@ def test_empty_scene_and_bad_thread_setting(monkeypatch):
     monkeypatch.setenv("RUINKIT_THREADS", "many")
     with pytest.raises(ValueError, match="RUINKIT_THREADS"):
         rays.threads()
+
+
+def _ties(rng):
+    """A grid of unit squares split in two triangles (shared edges and corners), and a
+    second copy of some of them on top (coincident faces): rays through edges and onto
+    doubled faces are where two engines could answer differently."""
+    cells = []
+    for x in range(6):
+        for y in range(6):
+            a, b, c, d = (x, y, 0), (x + 1, y, 0), (x + 1, y + 1, 0), (x, y + 1, 0)
+            cells += [[a, b, c], [a, c, d]]
+    tris = np.asarray(cells, float)
+    return np.concatenate([tris, tris[rng.choice(len(tris), 20, replace=False)]])
+
+
+@pytest.mark.skipif(not rays.embree._candidates(), reason="no Embree library beside embreex")
+@pytest.mark.parametrize("scene", ["soup", "ties"])
+def test_direct_binding_answers_as_embreex_does(scene):
+    """ruinkit.embree builds on shared buffers and casts 16 rays a call; it must give the
+    same bits as embreex's classes: triangle, distance and normal, hit or miss. (Where the
+    library is there, its self-check must pass: a silent fallback would hide a broken binding.)"""
+    assert rays.embree.library() is not None
+    rng = np.random.default_rng(11)
+    if scene == "soup":
+        tris = _scene(rng, 2000)
+        o, d = _rays(rng, 4001)  # not a whole number of packets
+    else:
+        tris = _ties(rng)
+        o = np.column_stack([rng.integers(0, 7, 3001) + rng.choice([0, 0.5], 3001),
+                             rng.integers(0, 7, 3001) + rng.choice([0, 0.5], 3001), np.full(3001, 2.0)])
+        d = np.tile([0, 0, -1.0], (3001, 1))
+        d[::3] = [0.3, 0.2, -1.0] / np.linalg.norm([0.3, 0.2, -1.0])
+    tmax = rng.uniform(0.5, 6.0, len(o))
+    direct, embreex = rays.Triangles(tris, direct=True), rays.Triangles(tris, direct=False)
+    assert direct.direct is not None and embreex.direct is None
+    a, b = direct.intersect(o, d, tmax), embreex.intersect(o, d, tmax)
+    for x, y in zip(a, b):
+        assert x.dtype == y.dtype
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(direct.occluded(o, d, tmax), embreex.occluded(o, d, tmax))
+    assert 0.1 < (a[0] >= 0).mean() < 1.0  # hits and misses both
+    for n in (1, 15, 16, 17):  # a lone ray, a part packet, a full one, one over
+        for x, y in zip(direct.intersect(o[:n], d[:n], tmax[:n]), embreex.intersect(o[:n], d[:n], tmax[:n])):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_without_the_library_embreex_answers(monkeypatch, tmp_path):
+    """A library that is not Embree 4 (here the C maths library, or no file) is refused by the
+    self-check, and the rays still come, through embreex."""
+    import ctypes.util
+
+    from ruinkit import embree
+
+    for lib in (ctypes.util.find_library("m") or "libm.so.6", str(tmp_path / "missing.so")):
+        monkeypatch.setattr(embree, "_state", {})
+        monkeypatch.setenv("RUINKIT_EMBREE_LIB", lib)
+        assert embree.library() is None
+        bvh = rays.Triangles(_ties(np.random.default_rng(1)))
+        assert bvh.direct is None
+        tri, t, _ = bvh.intersect(np.array([[0.25, 0.75, 1.0]]), [0, 0, -1.0], 5.0)
+        assert tri[0] >= 0 and t[0] == pytest.approx(1.0)
