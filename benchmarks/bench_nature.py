@@ -10,8 +10,10 @@ it). Each round copies it to a temporary folder and re-runs ``--only ivy,moss,tr
 with ``--baseline DIR`` (another checkout, e.g. ``git archive <commit> | tar -x -C DIR``), once
 with that one, alternately, so both see the same load. Printed per run: each processor's wall
 seconds (the run record's step ``seconds``) and CPU seconds (``cpu_seconds``, where the checkout
-writes it), the child's user + system CPU seconds, and the load average before and after.
-On a shared machine wall clock follows the load; CPU time much less.
+writes it), of those wall seconds the core's shared read of the standing geometry that the
+first of them pays for all three (``shared_seconds``; "own" is the rest), the child's user +
+system CPU seconds, and the load average before and after. On a shared machine wall clock
+follows the load; CPU time much less.
 """
 
 from __future__ import annotations
@@ -66,17 +68,19 @@ def run_once(code: Path, ruin: Path, scene: str, only: str, tmp: Path) -> dict:
         raise SystemExit(f"the run with {code} failed (exit {os.waitstatus_to_exitcode(status)})")
     steps = json.loads(run_record_path(out).read_text())["steps"]
     return {"wall": wall, "cpu": usage.ru_utime + usage.ru_stime, "load": (load0[0], os.getloadavg()[0]),
-            "steps": {s["processor"]: (s["seconds"], s.get("cpu_seconds")) for s in steps if not s["kept"]}}
+            "steps": {s["processor"]: (s["seconds"], s.get("cpu_seconds"), s.get("shared_seconds"))
+                      for s in steps if not s["kept"]}}
 
 
 def line(label: str, r: dict, names: list[str]) -> str:
     parts = []
     for n in names:
-        wall, cpu = r["steps"].get(n, (None, None))
+        wall, cpu, shared = r["steps"].get(n, (None, None, None))
         if wall is None:
             parts.append(f"{n} -")
         else:
-            parts.append(f"{n} {wall:5.1f} s" + (f" ({cpu:5.1f} s CPU)" if cpu is not None else " (CPU n/a)"))
+            parts.append(f"{n} {wall:5.1f} s" + (f" ({cpu:5.1f} s CPU)" if cpu is not None else " (CPU n/a)")
+                         + (f" [own {wall - shared:5.1f} s + shared read {shared:4.1f} s]" if shared else ""))
     return (f"  {label:9s} " + ", ".join(parts) + f" | whole command {r['wall']:5.1f} s wall, {r['cpu']:5.1f} s CPU"
             f" (user+sys) | load {r['load'][0]:.1f} -> {r['load'][1]:.1f}")
 
@@ -110,6 +114,11 @@ def main() -> None:
             a, b = best("this", 0), best("baseline", 0)
             if a is not None and b is not None:
                 print(f"    {n}: {a:.1f} s / {b:.1f} s wall = {a / b:.2f}")
+    if results["this"]:
+        own = [min(r["steps"][n][0] - (r["steps"][n][2] or 0.0) for r in results["this"] if n in r["steps"])
+               for n in names]
+        print("  this checkout, best own seconds (without the shared read): "
+              + ", ".join(f"{n} {o:.1f} s" for n, o in zip(names, own)))
 
 
 if __name__ == "__main__":

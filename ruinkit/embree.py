@@ -211,6 +211,33 @@ class Scene:
             fn(tail.ctypes.data, handle, base + (len(buf) - 1) * stride, None)
 
     @staticmethod
+    def begin_later_cast(buf: np.ndarray) -> tuple:
+        """Ready an intersect buffer already cast on one scene for a cast on another that may
+        only replace a hit by a strictly nearer one: Embree keeps a hit at ``t <= tfar``, so a
+        ray that has a hit ends one float before it. Returns what :meth:`end_later_cast` needs."""
+        bits = buf.view(np.uint32)
+        had = bits[:, PRIM] != INVALID
+        kept = (buf[:, TFAR].copy(), buf[:, NG:NG + 3].copy(), bits[:, PRIM].copy())
+        buf[:, TFAR] = np.where(had, np.nextafter(buf[:, TFAR], np.float32(-np.inf)), buf[:, TFAR])
+        bits[:, PRIM] = INVALID
+        return kept
+
+    @staticmethod
+    def end_later_cast(buf: np.ndarray, kept) -> np.ndarray:
+        """(packets, 16) bool: the rays the last cast gave a new hit; the others get their hit
+        (and end) back."""
+        bits = buf.view(np.uint32)
+        new = bits[:, PRIM] != INVALID
+        if kept is None:
+            return new
+        tfar, ng, prim = kept
+        old = ~new
+        buf[:, TFAR] = np.where(old, tfar, buf[:, TFAR])
+        buf[:, NG:NG + 3] = np.where(old[:, None, :], ng, buf[:, NG:NG + 3])
+        bits[:, PRIM] = np.where(old, prim, bits[:, PRIM])
+        return new
+
+    @staticmethod
     def hits(buf: np.ndarray, n: int):
         """(triangle or -1, distance or inf, geometric normal) of an intersect buffer."""
         prim = buf.view(np.uint32)[:, PRIM].reshape(-1)[:n].astype(np.int64)

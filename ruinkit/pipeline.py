@@ -41,6 +41,7 @@ from ruinkit import params as P
 from ruinkit import blocks as B
 from ruinkit import registry
 from ruinkit import shards as S
+from ruinkit import standing
 from ruinkit.asset_info import mark_new_prims
 from ruinkit.constant_samples import fold_constant_samples
 from ruinkit.errors import RuinkitError
@@ -75,6 +76,9 @@ class StepRecord:
     cpu_seconds: float = 0.0  # CPU time (user + system) of this process during the step (not ctx.map's workers)
     folded: int = 0  # attributes whose never-changing samples became a default
     shards: list[str] = field(default_factory=list)  # shard files (relative to the output's folder)
+    #: of ``seconds``, the core's shared reads this step made first (the standing geometry,
+    #: ruinkit.standing): later processors reuse them, so they are not this processor's own work
+    shared_seconds: float = 0.0
 
 
 @dataclass
@@ -502,6 +506,7 @@ def apply(
             _peak_rss_reset()
             mapper.processor = name
             done_before, map_before = len(mapper.records), mapper.map_seconds
+            shared_before = shared.get(standing.SECONDS_KEY, 0.0)
             t0 = time.perf_counter()
             c0 = time.process_time()
             try:
@@ -516,7 +521,8 @@ def apply(
                 raise RuinkitError(f"processor {name!r} failed: {type(exc).__name__}: {exc}") from exc
             step = StepRecord(name, [], seconds=time.perf_counter() - t0, peak_rss_mb=_peak_rss_mb(),
                               cpu_seconds=time.process_time() - c0,
-                              units=mapper.records[done_before:], map_seconds=mapper.map_seconds - map_before)
+                              units=mapper.records[done_before:], map_seconds=mapper.map_seconds - map_before,
+                              shared_seconds=shared.get(standing.SECONDS_KEY, 0.0) - shared_before)
             with Sdf.ChangeBlock():
                 mark_new_prims(stage, [layer] + [lyr for _, lyr in sorted(extra.items())], name, cls.version)
             for extra_name, lyr, in [(None, layer)] + sorted(extra.items()):
@@ -835,7 +841,8 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
         "steps": [{"processor": s.processor, "files": s.files, "kept": s.kept,
                    "seconds": round(s.seconds, 4), "cpu_seconds": round(s.cpu_seconds, 4),
                    "peak_rss_mb": round(s.peak_rss_mb, 1),
-                   "map_seconds": round(s.map_seconds, 4), "folded": s.folded, "shards": s.shards,
+                   "map_seconds": round(s.map_seconds, 4), "shared_seconds": round(s.shared_seconds, 4),
+                   "folded": s.folded, "shards": s.shards,
                    "units": [u.to_json() for u in s.units]}
                   for s in result.steps],
         "shards": result.shards,

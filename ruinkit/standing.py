@@ -19,6 +19,7 @@ quads and fracture's convex cells). What stands at year Y: pieces whose
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -325,6 +326,9 @@ def _assemble(paths, sources, blds, bidx, years, left, rest, end, pts, cnts, idx
 # ---------------------------------------------------------------------------------- the run cache
 
 _KEY = "ruinkit.standing"
+#: ``ctx.shared`` key of the seconds spent reading (the pipeline books them to the step that
+#: read first, apart from the processor's own work: the later processors reuse the read)
+SECONDS_KEY = "ruinkit.standing.seconds"
 #: properties whose change can move, reshape, hide or show a mesh (or mark it broken)
 _GEOMETRY_PROPS = {"points", "faceVertexCounts", "faceVertexIndices", "orientation", "visibility",
                    "purpose", "xformOpOrder", tokens.FRAGMENT_BREAK_YEAR, tokens.FRAGMENT_SOURCE}
@@ -359,9 +363,11 @@ def of(ctx, roots=None) -> Standing:
         edit = stage.GetEditTarget().GetLayer()
         entry.layers = frozenset(lyr.identifier for lyr in stage.GetLayerStack(False) if lyr is not edit)
         return entry.standing
+    t0 = time.perf_counter()
     standing = read(stage, [b.path for b in ctx.scene.buildings], end_time=float(ctx.timeline.end), roots=roots,
                     time=float(ctx.timeline.timecode(0.0)))
     if cache is not None:
+        cache[SECONDS_KEY] = cache.get(SECONDS_KEY, 0.0) + time.perf_counter() - t0
         edit = stage.GetEditTarget().GetLayer()
         cache[key] = _Entry(standing, frozenset(lyr.identifier for lyr in stage.GetLayerStack(False)
                                                 if lyr is not edit))

@@ -210,3 +210,27 @@ class Wreck(Processor):
                 body.targetPathList.Prepend(Sdf.Path(f"{b.path}/Debris/Piece"))
             site = Sdf.CreatePrimInLayer(layer, "/World/RuinVegetation")
             site.specifier, site.typeName = Sdf.SpecifierDef, "Xform"
+
+
+class Look(Processor):
+    """Reads the standing geometry through the core and writes how many pieces it saw (a
+    stand-in for ivy, moss and trees, which share that read)."""
+
+    name = "look"
+    version = "1"
+
+    def run(self, ctx):
+        from ruinkit import standing
+
+        seen = standing.of(ctx)
+        spec = Sdf.CreatePrimInLayer(ctx.layer, "/World")
+        attr = Sdf.AttributeSpec(spec, f"ruin:test:{self.name}Pieces", Sdf.ValueTypeNames.Int)
+        attr.default = len(seen.paths)
+
+
+class LookAgain(Look):
+    name = "lookagain"
+    after = ("look",)
+
+
+READERS = {"look": Look, "lookagain": LookAgain}

@@ -149,3 +149,43 @@ def test_without_the_library_embreex_answers(monkeypatch, tmp_path):
         assert bvh.direct is None
         tri, t, _ = bvh.intersect(np.array([[0.25, 0.75, 1.0]]), [0, 0, -1.0], 5.0)
         assert tri[0] >= 0 and t[0] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("direct", [True, False])
+def test_first_hits_over_several_bvhs_keep_the_nearest_and_the_first_on_a_tie(direct):
+    """first_hits over BVHs A, B, C equals casting on each in turn with the hit so far as
+    the end and keeping a later hit only when strictly nearer; B repeats some of A's faces
+    exactly, so those rays tie and must stay A's. The direct binding's one-buffer cast and
+    embreex's separate casts give the same bits."""
+    if direct and rays.embree.library() is None:
+        pytest.skip("no Embree library beside embreex")
+    rng = np.random.default_rng(21)
+    a = _ties(rng)[:72]
+    b = np.concatenate([a[rng.choice(len(a), 30, replace=False)], _scene(rng, 300) * 0.6])
+    c = _scene(rng, 500) * 0.6 + [0, 0, 0.2]
+    n = 5003
+    o = np.column_stack([rng.uniform(0, 6, n), rng.uniform(0, 6, n), rng.uniform(1.0, 4.0, n)])
+    d = np.where(rng.random(n)[:, None] < 0.5, [0, 0, -1.0], rng.normal(size=(n, 3)))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    tmax = rng.uniform(0.5, 6.0, n)
+    bvhs = [rays.Triangles(x, direct=direct) for x in (a, b, c)]
+    which, tri, t, ng = rays.first_hits(bvhs, o, d, tmax)
+    # the definition, one BVH at a time
+    ref_w, ref_tri, ref_t, ref_ng = np.full(n, -1), np.full(n, -1), np.full(n, np.inf), np.zeros((n, 3), np.float32)
+    for k, bvh in enumerate(bvhs):
+        tri_k, t_k, ng_k = bvh.intersect(o, d, np.minimum(tmax, ref_t))
+        nearer = t_k < ref_t
+        ref_w[nearer], ref_tri[nearer], ref_t[nearer], ref_ng[nearer] = k, tri_k[nearer], t_k[nearer], ng_k[nearer]
+    for x, y in zip((which, tri, t, ng), (ref_w, ref_tri, ref_t, ref_ng)):
+        np.testing.assert_array_equal(x, y)
+    assert set(np.unique(which)) == {-1, 0, 1, 2}
+    # the doubled faces: straight-down rays onto them tie between A and B; B never takes
+    # them (C, above, may be nearer)
+    down = (d[:, 2] == -1.0) & (which >= 0)
+    on_a = bvhs[0].intersect(o[down], d[down], tmax[down])[1]
+    tie = np.isfinite(on_a) & (on_a == bvhs[1].intersect(o[down], d[down], tmax[down])[1])
+    assert (which[down][tie] == 0).sum() > 20 and not (which[down][tie] == 1).any()
+    # an empty BVH among them changes nothing
+    empty = rays.Triangles(np.zeros((0, 3, 3)), direct=direct)
+    for x, y in zip(rays.first_hits([empty] + bvhs, o, d, tmax)[1:], (tri, t, ng)):
+        np.testing.assert_array_equal(x, y)

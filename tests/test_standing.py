@@ -157,3 +157,26 @@ def test_one_read_per_run_until_a_layer_moves_geometry():
     b = standing.of(_ctx(stage, third, shared))
     assert b is not a
     assert b.triangles("rest", [0])[..., 2].min() == a.triangles("rest", [0])[..., 2].min() - 1.0
+
+
+def test_the_run_record_books_the_shared_read_to_the_step_that_made_it(small_town, tmp_path):
+    """The first processor to read the standing geometry pays for the read; the run record
+    says how much of its seconds that was (``shared_seconds``), and the next reader, which
+    gets the same read, pays nothing."""
+    import json
+
+    import ruinkit
+    from ruin_test_processors import READERS
+    from ruinkit.pipeline import run_record_path
+
+    out = tmp_path / "out" / "ruin.usda"
+    result = ruinkit.apply(small_town, out, processors=READERS)
+    first, again = (s for s in result.steps if s.processor in READERS)
+    assert 0 < first.shared_seconds <= first.seconds
+    assert again.shared_seconds == 0
+    stage = Usd.Stage.Open(str(out))
+    world = stage.GetPrimAtPath("/World")
+    assert world.GetAttribute("ruin:test:lookPieces").Get() == world.GetAttribute("ruin:test:lookagainPieces").Get() > 0
+    record = {s["processor"]: s for s in json.loads(run_record_path(out).read_text())["steps"]}
+    assert record["look"]["shared_seconds"] == round(first.shared_seconds, 4) > 0
+    assert record["lookagain"]["shared_seconds"] == 0

@@ -269,13 +269,14 @@ def _write_stems(layer, path, g, nodes, counts, plant, years, timecodes, mats, s
         all_c = stem_colors(g, nodes, part_years, plant.wither_years)
         all_pts = all_pts.astype(np.float32)
         all_w = all_w.astype(np.float32)
+        half = all_w.max(axis=1, keepdims=True) * np.float32(0.5)  # every sample's bounds at once
+        lows, highs = all_pts.min(axis=1) - half, all_pts.max(axis=1) + half
         for i, (year, tc) in enumerate(part):
             p_samples.add(tc, all_pts[i])
             w_samples.add(tc, all_w[i])
             if dies_back:
                 c_samples.add(tc, all_c[i])
-            half = float(all_w[i].max()) * 0.5 if len(all_w[i]) else 0.0
-            extents[tc] = np.stack([all_pts[i].min(axis=0) - half, all_pts[i].max(axis=0) + half])
+            extents[tc] = np.stack([lows[i], highs[i]])
     ext_times = sorted(set(p_samples.times) | set(w_samples.times))
     for tc in ext_times:
         layer.SetTimeSample(ext_attr.path, tc, vec3f_array(extents[tc]))

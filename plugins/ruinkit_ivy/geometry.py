@@ -15,7 +15,7 @@ from functools import cached_property
 
 import numpy as np
 
-from ruinkit.rays import Triangles
+from ruinkit.rays import Triangles, first_hits
 
 
 @dataclass(frozen=True)
@@ -87,20 +87,15 @@ class EmbreeIndex:
         Returns (t (n,) with inf for a miss, normals (n, 3) unit, facing the ray origin
         (``facing``) or as wound, triangle (n,) global triangle index or -1).
         """
+        return _finish(*self.raw(origins, dirs, tmax), dirs, facing)
+
+    def raw(self, origins, dirs, tmax):
+        """(t, Embree's normal (n, 3) float32, global triangle or -1) of the first hits."""
         n = len(origins)
         if self.empty or n == 0:
-            return np.full(n, np.inf), np.zeros((n, 3)), np.full(n, -1, np.int64)
+            return np.full(n, np.inf), np.zeros((n, 3), np.float32), np.full(n, -1, np.int64)
         prim, t, ng = self.bvh.intersect(origins, dirs, tmax)
-        hit = prim >= 0
-        ng = ng.astype(np.float64)
-        length = np.linalg.norm(ng, axis=1)
-        ng = ng / np.where(length > 0, length, 1.0)[:, None]
-        if facing:
-            flip = np.einsum("ij,ij->i", ng, dirs) > 0
-            ng[flip] *= -1.0
-        ng[~hit] = 0.0
-        tri = np.where(hit, self.tri_index[np.where(hit, prim, 0)], -1)
-        return t, ng, tri
+        return t, ng, np.where(prim >= 0, self.tri_index[np.maximum(prim, 0)], -1)
 
     def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
         return _nearest(self, points, dirs, reach)
@@ -135,18 +130,30 @@ class StandingIndex:
         return self.static.empty and (self.dynamic is None or self.dynamic.empty)
 
     def cast(self, origins, dirs, tmax, facing: bool = True):
-        t, ng, tri = self.static.cast(origins, dirs, tmax, facing)
-        if self.dynamic is None or self.dynamic.empty or not len(origins):
-            return t, ng, tri
-        t2, ng2, tri2 = self.dynamic.cast(origins, dirs, np.minimum(tmax, t), facing)
-        nearer = t2 < t
-        t = np.where(nearer, t2, t)
-        ng = np.where(nearer[:, None], ng2, ng)
-        tri = np.where(nearer, tri2, tri)
-        return t, ng, tri
+        """As :meth:`EmbreeIndex.cast`: the nearer hit of the two BVHs (the static one on a
+        tie), cast together (:func:`ruinkit.rays.first_hits`)."""
+        parts = [self.static] + ([self.dynamic] if self.dynamic is not None else [])
+        which, prim, t, ng = first_hits([p.bvh for p in parts], origins, dirs, tmax)
+        tri = np.full(len(origins), -1, np.int64)
+        for k, part in enumerate(parts):
+            sel = which == k
+            tri[sel] = part.tri_index[prim[sel]]
+        return _finish(t, ng, tri, dirs, facing)
 
     def nearest(self, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):
         return _nearest(self, points, dirs, reach)
+
+
+def _finish(t, ng, tri, dirs, facing: bool):
+    """Embree's normals of the hits made unit (and facing the ray origin); 0 for a miss."""
+    ng = ng.astype(np.float64)
+    length = np.linalg.norm(ng, axis=1)
+    ng = ng / np.where(length > 0, length, 1.0)[:, None]
+    if facing:
+        flip = np.einsum("ij,ij->i", ng, dirs) > 0
+        ng[flip] *= -1.0
+    ng[tri < 0] = 0.0
+    return t, ng, tri
 
 
 def _nearest(index, points: np.ndarray, dirs: np.ndarray, reach: np.ndarray):

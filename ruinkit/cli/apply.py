@@ -127,6 +127,8 @@ def run(args, term) -> int:
         return 0
     for step in result.steps:
         what = "kept" if step.kept else f"{step.seconds:.2f} s, peak {step.peak_rss_mb:.0f} MB"
+        if step.shared_seconds >= 0.005:
+            what += f"; {step.shared_seconds:.2f} s of it the shared read of the standing geometry"
         term.info(f"{step.processor}: {', '.join(step.files)} ({what})")
     term.print(f"wrote {result.out} ({result.seconds:.1f} s; run record {run_record_path(result.out).name})")
     if result.failed:
