@@ -46,6 +46,7 @@ from ruinkit.asset_info import mark_new_prims
 from ruinkit.constant_samples import fold_constant_samples
 from ruinkit.errors import RuinkitError
 from ruinkit.executors import Mapper, UnitRecord, make_executor
+from ruinkit.finite import first_non_finite
 from ruinkit.processor import Context, Processor
 from ruinkit.progress import Progress, ProgressCallback
 from ruinkit.discovery.split import discover_split
@@ -639,41 +640,10 @@ def _dependents(available, selected, kept) -> list[str]:
 
 def _check_finite(layer: Sdf.Layer, processor: str) -> None:
     """No NaN or inf reaches a file: a processor that computed one has a bug or met a case
-    it does not handle, and a viewer would show garbage or nothing."""
-    import numpy as np
-
-    bad: list[str] = []
-
-    def finite(value) -> bool:
-        if isinstance(value, float):
-            return math.isfinite(value)
-        if isinstance(value, (str, bool, int)) or value is None:
-            return True
-        try:
-            arr = np.asarray(value)
-        except Exception:
-            return True
-        if arr.dtype.kind in "fc":
-            return bool(np.all(np.isfinite(arr)))
-        return True
-
-    def visit(path: Sdf.Path) -> None:
-        if bad or not path.IsPropertyPath():
-            return
-        spec = layer.GetAttributeAtPath(path)
-        if spec is None:
-            return
-        if spec.HasDefaultValue() and not finite(spec.default):
-            bad.append(str(path))
-            return
-        for t in layer.ListTimeSamplesForPath(path):
-            if not finite(layer.QueryTimeSample(path, t)):
-                bad.append(f"{path} at time {t:g}")
-                return
-
-    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
-    if bad:
-        raise RuinkitError(f"processor {processor!r} computed a non-finite value (NaN or inf) for {bad[0]}; "
+    it does not handle, and a viewer would show garbage or nothing (ruinkit.finite)."""
+    bad = first_non_finite(layer)
+    if bad is not None:
+        raise RuinkitError(f"processor {processor!r} computed a non-finite value (NaN or inf) for {bad}; "
                            "nothing was written. Please report it with the scene")
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from pxr import Sdf, Vt
+from pxr import Gf, Sdf, Vt
 
 from ruinkit import Param, Processor
 from ruinkit.processor import Vec3
@@ -234,3 +234,17 @@ class LookAgain(Look):
 
 
 READERS = {"look": Look, "lookagain": LookAgain}
+
+
+class NotANumber(Processor):
+    """Writes a quaternion with a NaN in one time sample (a stand-in for a processor bug):
+    the pipeline must refuse to write anything."""
+
+    name = "nan"
+    version = "1"
+
+    def run(self, ctx):
+        spec = Sdf.CreatePrimInLayer(ctx.layer, "/World")
+        attr = Sdf.AttributeSpec(spec, "ruin:test:turn", Sdf.ValueTypeNames.Quatf)
+        ctx.layer.SetTimeSample(attr.path, 0.0, Gf.Quatf(1, 0, 0, 0))
+        ctx.layer.SetTimeSample(attr.path, 12.0, Gf.Quatf(1, 0, float("nan"), 0))
