@@ -135,7 +135,8 @@ def first_hits(bvhs, origins, dirs, tmax):
 
     Returns (which BVH (n,) int64, -1 for a miss; triangle in it; distance; normal), the last
     three as :meth:`Triangles.intersect`. With the direct binding the rays are packed once and
-    cast on each BVH in place (about 40 % less time than separate casts on ivy's batches).
+    cast on each BVH in place: one packing and unpacking per batch, not one per BVH (ivy's
+    two-BVH casts on the town: 2.57 -> 2.24 s, timed by instrumenting them).
     """
     n = len(origins)
     which = np.full(n, -1, np.int64)
