@@ -151,7 +151,8 @@ class Scene:
 
     def __init__(self, triangles: np.ndarray, lib=None):
         self._lib = lib if lib is not None else library()
-        tris = np.ascontiguousarray(triangles, np.float32).reshape(-1, 3, 3)
+        # our own copy: Embree reads it for the scene's life, and a caller may reuse its array
+        tris = np.array(triangles, np.float32, order="C", copy=True).reshape(-1, 3, 3)
         self.count = len(tris)
         self._vertices = tris.reshape(-1, 3)
         self._indices = np.arange(3 * self.count, dtype=np.uint32).reshape(-1, 3)
