@@ -101,20 +101,21 @@ def print_metrics(path) -> dict:
     s = metrics.summary(m)
     print(f"{path} at year {m['year']:g} (fall window {m['window']:g} years; measured in "
           f"{time.perf_counter() - t0:.1f} s):")
-    print(f"  {'building':40s} onset  roof>0.3m topfloor outlineStd  broke stuck inOther under far farthest")
+    print(f"  {'building':40s} onset  roof>0.3m topfloor outlineStd  broke stuck inOther under embedded far farthest")
     for b, v in m["buildings"].items():
         def f(x, fmt="{:5.0%}"):
             return " " * (len(fmt.format(0.5)) - 1) + "-" if x is None else fmt.format(x)
         print(f"  {b:40s} {v['onset']:5.1f}  {f(v['roofMoved'])}    {f(v['topFloorMoved'])}   "
               f"{f(v['outlineStd'], '{:5.2f} m')}  {v['broke']:5d} {v['stuck']:5d} {v['inOther']:7d} "
-              f"{v['underGround']:5d} {v['far']:3d} {v['farthest']:6.1f} m")
+              f"{v['underGround']:5d} {v['embedded']:8d} {v['far']:3d} {v['farthest']:6.1f} m")
     years = ", ".join(f"{y}: {a:.1%}" for y, a in m["airborne"].items() if y % 5 == 0)
     print(f"  in the air (share of all fragments) by year: {years}; worst year {m['airborneMax']:.1%}")
     print(f"  must-shows, {s['early']} buildings with onset < 25: roof >= 50 % moved {s['roofHalfGone']} "
           f"(target 2 of 3), top floor >= 30 % {s['topFloor30']} (of those with a floor above the ground), a facade outline std >= 0.5 m "
           f"{s['outline05']}; breakYear but within 5 cm {s['stuckShare']:.1%} (target <= 10 %); "
           f"in the air at worst {s['airborneMax']:.1%} (<= 2 %); inside another building {s['inOther']}, "
-          f"> 2 cm under ground {s['underGround']}, > 10 m away {s['far']} (all 0)")
+          f"> 2 cm under ground {s['underGround']}, > 10 m away {s['far']} (all 0); standing but under the "
+          f"ground as the scene was built {s['embedded']}")
     return m
 
 

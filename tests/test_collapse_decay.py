@@ -171,6 +171,30 @@ def test_small_house_is_a_roofless_shell_at_year_50(house):
     assert b["underGround"] == 0 and b["far"] == 0
 
 
+def test_fragments_the_scene_built_into_the_ground_are_not_counted_under_it(house):
+    """A kit that sinks its buildings' feet into the ground (Kenney's tiles: 0.4 m) has
+    standing fragments under the ground surface from the start. They are the scene's, not
+    the ruin's: counted as ``embedded``; ``underGround`` counts only fragments that moved."""
+    from pxr import UsdGeom
+
+    out, stage, m = house
+    assert all(b["embedded"] == 0 for b in m["buildings"].values())
+    raised = Usd.Stage.Open(str(out))
+    raised.SetEditTarget(raised.GetSessionLayer())
+    ground = UsdGeom.Mesh(raised.GetPrimAtPath("/World/Ground"))
+    pts = np.asarray(ground.GetPointsAttr().Get(), float)
+    pts[:, 2] = 0.3  # the ground now covers every wall's first 30 cm
+    ground.GetPointsAttr().Set([tuple(p) for p in pts])
+    b = metrics.measure(raised)["buildings"]["/World/House"]
+    paths = cs.fragment_paths(raised)
+    pos = cs.world_points(raised, paths, [0.0, TL50.end])
+    still = [p for p in paths if np.linalg.norm(pos[p][1] - pos[p][0], axis=1).max() < 0.05]
+    sunk = [p for p in still if pos[p][1][:, 2].min() < 0.28]
+    assert b["embedded"] == len(sunk) > 0
+    assert b["underGround"] > 0  # the rubble lying on the old ground, 30 cm under the new one
+    assert b["underGround"] + b["embedded"] <= len(paths)
+
+
 def test_falls_fit_the_timeline_nothing_hangs_in_the_air(house):
     _, _, m = house
     assert m["window"] == pytest.approx(0.2 * 4.0)  # fallYears x maxFallSeconds

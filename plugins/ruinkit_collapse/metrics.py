@@ -18,8 +18,10 @@ scene with the fracture and collapse layers) and returns plain dicts, which
   within 5 cm of its intact place;
 - ``inOther``: fragments whose final centroid lies more than 5 cm inside the convex hull of
   another building's intact fragments;
-- ``underGround``: fragments whose lowest final vertex lies more than 2 cm under the ground
-  surface right below it;
+- ``underGround``: fragments that moved (more than 5 cm) and whose lowest final vertex lies
+  more than 2 cm under the ground surface right below it; ``embedded``: fragments that never
+  moved and lie so, as the scene was built (the Kenney kit sinks its buildings' feet 0.4 m
+  into its ground tiles): the asset's, not the ruin's doing;
 - ``far``: fragments that end more than ``far`` (10 m) outside their building's intact
   footprint (horizontal bounding box).
 
@@ -261,8 +263,11 @@ def measure(stage: Usd.Stage, year: float | None = None, *, moved: float = 0.3, 
         low_pts = np.array([v[np.argmin(v @ up)] for v in d["verts1"]])
         gh = _ground_heights(stage, scene_ground, low_pts, up)
         depth = (gh - low_pts @ up) * mpu
-        rec["underGround"] = int(np.nansum(depth > 0.02))
-        rec["deepest"] = float(np.nanmax(depth)) if np.isfinite(depth).any() else None
+        under = np.nan_to_num(depth, nan=-np.inf) > 0.02
+        rec["underGround"] = int((under & (vmax >= 0.05)).sum())
+        rec["embedded"] = int((under & (vmax < 0.05)).sum())
+        moved_depth = depth[vmax >= 0.05]
+        rec["deepest"] = float(np.nanmax(moved_depth)) if np.isfinite(moved_depth).any() else None
         allv = np.concatenate(d["verts0"])
         flatv = allv - np.outer(allv @ up, up)
         lo, hi = flatv.min(0), flatv.max(0)
@@ -325,6 +330,7 @@ def summary(m: dict) -> dict:
         "airborneMax": m["airborneMax"],
         "inOther": sum(v["inOther"] for v in m["buildings"].values()),
         "underGround": sum(v["underGround"] for v in m["buildings"].values()),
+        "embedded": sum(v.get("embedded", 0) for v in m["buildings"].values()),
         "far": sum(v["far"] for v in m["buildings"].values()),
     }
 
