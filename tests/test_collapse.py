@@ -412,6 +412,33 @@ def _unique_dirs(normals):
     return out
 
 
+def _quads_to_tris(quads):
+    return np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+
+
+def test_the_ground_field_never_lies_under_a_tile_whose_edge_falls_between_samples():
+    """A tile 0.4 m high whose edge lies between two samples of the 0.2 m field: MuJoCo
+    draws the step as a ramp between them, which used to run under the tile's last 10 cm
+    (rubble sank up to 0.2 m under what a viewer sees; the Kenney street: 7 fragments).
+    The ramp now lies off the tile; a gentle slope is drawn exactly as sampled."""
+    from ruinkit_collapse import terrain
+
+    top = np.array([[[-5, -5, 0.4], [1.1, -5, 0.4], [1.1, 5, 0.4], [-5, 5, 0.4]]], float)
+    low = np.array([[[1.1, -5, 0.0], [5, -5, 0.0], [5, 5, 0.0], [1.1, 5, 0.0]]], float)
+    field = terrain.sample(_quads_to_tris(np.concatenate([top, low])), np.eye(3), (-3, -3), (3, 3), 0.2, 0.0)
+    xs = np.linspace(-2.0, 1.1, 311)
+    on_tile = terrain.height_at(field, np.stack([xs, np.zeros_like(xs)], 1))
+    assert on_tile.min() >= 0.4 - 1e-6  # every point of the tile, its edge included
+    far = terrain.height_at(field, np.array([[1.6, 0.0], [2.5, 1.0]]))
+    assert np.allclose(far, 0.0)  # the ramp ends within two cells of the step's foot
+    # a 30 degree slope: the samples are exact and stay so
+    t = np.tan(np.radians(30))
+    slope = np.array([[[-5, -5, -5 * t], [5, -5, 5 * t], [5, 5, 5 * t], [-5, 5, -5 * t]]], float)
+    field = terrain.sample(_quads_to_tris(slope), np.eye(3), (-3, -3), (3, 3), 0.2, -10.0)
+    pts = np.array([[-2.3, 0.7], [0.05, -1.3], [1.9, 2.2]])
+    assert np.allclose(terrain.height_at(field, pts), pts[:, 0] * t, atol=1e-5)
+
+
 def test_island_falls_rigidly_and_breaks_on_a_hard_impact():
     from ruinkit_collapse.simulate import Body, SimSettings, fall
 

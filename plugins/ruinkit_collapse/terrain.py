@@ -87,7 +87,30 @@ def sample(tris_world: np.ndarray, frame: np.ndarray, lo, hi, cell: float, floor
     if not np.isfinite(heights).any():
         return None
     heights = np.where(np.isfinite(heights), np.maximum(heights, floor), floor)
-    return Terrain(float(x0), float(y0), float(cell), heights.reshape(ny, nx))
+    return Terrain(float(x0), float(y0), float(cell), _steps_kept_up(heights.reshape(ny, nx), cell))
+
+
+def _steps_kept_up(h: np.ndarray, cell: float) -> np.ndarray:
+    """Heights where a step steeper than 45 degrees between neighbouring samples (a tile's
+    edge, a kerb, a plinth) gives the lower sample the higher height.
+
+    MuJoCo draws a height field as triangles between the samples, so a vertical step becomes
+    a ramp one cell wide; where the step's edge lies between two samples, part of the ramp
+    lies under the upper surface, and rubble there sank up to the step's height under what a
+    viewer sees (the Kenney street: 7 fragments, 4-39 cm under its tiles). Moving the ramp
+    to the lower side keeps the upper surface whole; rubble within a cell of the step's foot
+    may rest up to the step's height above the lower surface. Slopes under 45 degrees are
+    drawn as sampled (a max filter everywhere would lift every slope by its rise over a cell)."""
+    out = h.copy()
+    ny, nx = h.shape
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)):
+        reach = cell * np.hypot(dy, dx)
+        ys, yd = slice(max(dy, 0), ny + min(dy, 0)), slice(max(-dy, 0), ny + min(-dy, 0))
+        xs, xd = slice(max(dx, 0), nx + min(dx, 0)), slice(max(-dx, 0), nx + min(-dx, 0))
+        nb = h[ys, xs]  # the neighbour (dy, dx) of each sample in out[yd, xd]
+        step = nb - h[yd, xd] > reach
+        out[yd, xd] = np.where(step, np.maximum(out[yd, xd], nb), out[yd, xd])
+    return out
 
 
 def height_at(terrain: Terrain, xy: np.ndarray) -> np.ndarray:
