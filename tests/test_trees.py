@@ -148,6 +148,30 @@ def test_trees_grow_about_their_base_up_to_a_maximum(garden_run):
     assert a > b
 
 
+def test_a_kit_tile_with_trees_on_its_own_lawn_slab_does_not_grow(tmp_path):
+    """Kenney sells trees on an 8 m lawn tile (grass-trees); scaled about its base, the slab
+    grew over the kerb into the street. Such a prim is left as it is, with a warning; the
+    other trees grow."""
+    scene = write_garden(tmp_path / "s" / "g.usda")
+    stage = Usd.Stage.Open(str(scene))
+    tile = UsdGeom.Xform.Define(stage, "/World/Grass_Trees_Tall")
+    tile.AddTranslateOp().Set(Gf.Vec3d(0, -12, 0))
+    _box(stage, "/World/Grass_Trees_Tall/Lawn", (-4, -2, 0), (4, 2, 0.2))
+    _box(stage, "/World/Grass_Trees_Tall/Trunk", (-0.2, -0.2, 0.2), (0.2, 0.2, 3))
+    _box(stage, "/World/Grass_Trees_Tall/Crown", (-1.5, -1.5, 2.5), (1.5, 1.5, 6))
+    stage.Save()
+    out = tmp_path / "o" / "g.ruin.usda"
+    with pytest.warns(UserWarning, match="Grass_Trees_Tall carries its own ground"):
+        run_trees(scene, out, vegetation=False)
+    ruin = Usd.Stage.Open(str(out))
+    assert not ruin.GetPrimAtPath("/World/Grass_Trees_Tall").GetAttribute("xformOp:scale:trees")
+    lo0, hi0 = world_box(ruin, "/World/Grass_Trees_Tall", 0.0)
+    lo1, hi1 = world_box(ruin, "/World/Grass_Trees_Tall", ruin.GetEndTimeCode())
+    np.testing.assert_allclose(np.r_[lo0, hi0], np.r_[lo1, hi1])  # the slab stays behind its kerb
+    for path in ("/World/Tree_A", "/World/Oak_B"):  # a trunk is far narrower than its crown: they grow
+        assert ruin.GetPrimAtPath(path).GetAttribute("xformOp:scale:trees")
+
+
 def test_tree_growth_can_be_turned_off(tmp_path):
     scene = write_garden(tmp_path / "s" / "g.usda")
     out = tmp_path / "o" / "g.ruin.usda"

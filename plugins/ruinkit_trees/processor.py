@@ -131,6 +131,11 @@ def _plan_trees(ctx, years: np.ndarray) -> list[_TreePlan]:
         box = cache.ComputeUntransformedBound(prim).ComputeAlignedRange()
         if box.IsEmpty():
             continue
+        if _stands_on_its_own_ground(prim, up, t0):
+            warnings.warn(f"trees: {path} carries its own ground (its lowest tenth spans at least half its width: a "
+                          "kit tile with trees on a lawn slab); scaling it would grow the slab over the kerb, so "
+                          "it does not grow", stacklevel=2)
+            continue
         lo, hi = np.array(box.GetMin()), np.array(box.GetMax())
         m = world_matrix(prim, t0)
         try:
@@ -145,6 +150,37 @@ def _plan_trees(ctx, years: np.ndarray) -> list[_TreePlan]:
         plans.append(_TreePlan(path, tuple(float(v) for v in pivot), order,
                                G.tree_scale(years, rate, max_scale)))
     return plans
+
+
+#: A tree whose lowest tenth (along up) is at least this share of its widest extent stands on
+#: a slab of its own (:func:`_stands_on_its_own_ground`); a trunk is a tenth of its crown or less.
+OWN_GROUND_SHARE = 0.5
+
+
+def _stands_on_its_own_ground(prim: Usd.Prim, up: np.ndarray, t0) -> bool:
+    """True for a "tree" whose meshes include the ground it stands on: kits sell trees on a
+    lawn tile (Kenney's grass-trees: a 8 m slab with trees on it), and growing that prim
+    about its base grows the slab over the kerbs into the street. Told apart by the width
+    of its lowest tenth against its whole width, across the up axis (the sample town's
+    trees: 0.26-0.36 m of 3.7-4.8 m; Kenney's tiles: 8.0 of 8.0-8.6 m)."""
+    pts = []
+    for p in Usd.PrimRange(prim):
+        if p.IsA(UsdGeom.Mesh):
+            v = np.asarray(UsdGeom.Mesh(p).GetPointsAttr().Get(t0) or [], float).reshape(-1, 3)
+            if len(v):
+                m = world_matrix(p, t0)
+                pts.append(v @ m[:3, :3] + m[3, :3])
+    if not pts:
+        return False
+    v = np.concatenate(pts)
+    v = v[np.isfinite(v).all(1)]
+    if len(v) < 4:
+        return False
+    h = v @ up
+    flat = v - np.outer(h, up)
+    width = float(np.ptp(flat, axis=0).max())
+    base = flat[h <= h.min() + 0.1 * (h.max() - h.min())]
+    return width > 0 and float(np.ptp(base, axis=0).max()) >= OWN_GROUND_SHARE * width
 
 
 def _write_tree(layer, plan: _TreePlan, codes) -> None:
