@@ -439,6 +439,24 @@ def test_the_ground_field_never_lies_under_a_tile_whose_edge_falls_between_sampl
     assert np.allclose(terrain.height_at(field, pts), pts[:, 0] * t, atol=1e-5)
 
 
+def test_the_bake_lifts_a_piece_that_sank_through_the_ground_field_onto_it():
+    """A thin sliver falling fast can pass through MuJoCo's height field in one step and sink
+    to the plane under it (Kenney: 0.39 m under the tiles). The bake lifts every frame whose
+    piece lies under the field onto it, as it always did for the plane; frames above stay."""
+    from ruinkit_collapse.core import _above_ground
+    from ruinkit_collapse.terrain import Terrain
+
+    field = Terrain(-5.0, -5.0, 0.5, np.full((21, 21), 0.4))
+    shape = np.array([[x, y, z] for x in (-0.075, 0.075) for y in (-0.05, 0.05) for z in (-0.01, 0.01)])
+    pos = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 0.3], [0.0, 0.0, 0.01]])
+    quat = np.repeat([[1.0, 0.0, 0.0, 0.0]], 3, axis=0)
+    up = np.array([0.0, 0.0, 1.0])
+    lifted = _above_ground(shape, pos, quat, up, 0.0, field)
+    assert lifted[0] == pytest.approx(pos[0])  # in the air: as it was
+    assert lifted[1:, 2] == pytest.approx([0.41, 0.41])  # its lowest face on the field (0.4)
+    assert _above_ground(shape, pos, quat, up, 0.0)[2, 2] == pytest.approx(0.01)  # no field: the plane only
+
+
 def test_island_falls_rigidly_and_breaks_on_a_hard_impact():
     from ruinkit_collapse.simulate import Body, SimSettings, fall
 

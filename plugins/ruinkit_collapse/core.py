@@ -247,7 +247,7 @@ def collapse_block(tasks: list[BuildingTask]) -> list[BuildingResult]:
                 # the fall's rotations are relative to the start pose: absolute ones from here
                 rots = np.einsum("kij,jl->kil", _quat_matrix_all(f.quat[i]), pose_rot[i])
                 quat = _matrix_quat_all(rots)
-                pos = _above_ground(task.shapes[i], f.pos[i], quat, up, ground[i])
+                pos = _above_ground(task.shapes[i], f.pos[i], quat, up, ground[i], task.terrain)
                 shift = task.shapes[i] @ (rots[-1] - pose_rot[i]).T + (pos[-1] - pose_pos[i])
                 if np.linalg.norm(shift, axis=1).max() * mpu < STUCK_M:
                     if result.break_year[i] < 0:
@@ -576,14 +576,24 @@ def _blast_side(rng, ev, centres, alive, centre, up, size):
     return normal * np.sign(s)
 
 
-def _above_ground(shape, pos, quat, up, ground_h):
+def _above_ground(shape, pos, quat, up, ground_h, terrain=None):
     """Lift the frames where soft contact let the fragment sink into the ground (a few cm on
-    hard impacts): the bake never shows a fragment below the ground plane."""
+    hard impacts): the bake never shows a fragment below the ground plane, nor below the
+    ground field where its world has one (``terrain``, physics frame): a 2 cm sliver falling
+    at 9 m/s passed through the Kenney tiles' field in one step and sank to the plane under
+    them, 0.39 m under what a viewer sees."""
     from scipy.spatial.transform import Rotation
 
     rot = Rotation.from_quat(quat[:, [1, 2, 3, 0]]).as_matrix()  # (k, 3, 3)
-    low = np.min(np.einsum("kij,vj->kvi", rot, shape) @ up, axis=1) + pos @ up
-    deficit = np.maximum(ground_h - low, 0.0)
+    verts = np.einsum("kij,vj->kvi", rot, shape) + pos[:, None, :]  # (k, v, 3) world
+    deficit = np.maximum(ground_h - np.min(verts @ up, axis=1), 0.0)
+    if terrain is not None:
+        from ruinkit_collapse.simulate import frame_zup
+        from ruinkit_collapse.terrain import height_at
+
+        q = verts.reshape(-1, 3) @ frame_zup(up).T  # physics frame: up is +z
+        below = (height_at(terrain, q[:, :2]) - q[:, 2]).reshape(verts.shape[:2])
+        deficit = np.maximum(deficit, below.max(axis=1))
     if not deficit.any():
         return pos
     return pos + deficit[:, None] * up[None]
