@@ -330,7 +330,7 @@ def summary(m: dict) -> dict:
         "airborneMax": m["airborneMax"],
         "inOther": sum(v["inOther"] for v in m["buildings"].values()),
         "underGround": sum(v["underGround"] for v in m["buildings"].values()),
-        "embedded": sum(v.get("embedded", 0) for v in m["buildings"].values()),
+        "embedded": sum(v["embedded"] for v in m["buildings"].values()),
         "far": sum(v["far"] for v in m["buildings"].values()),
     }
 

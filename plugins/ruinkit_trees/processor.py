@@ -10,7 +10,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from ruinkit import Param, Processor, standing
-from ruinkit.arrays import world_matrix
+from ruinkit.arrays import transform_points, world_matrix
 from ruinkit.errors import RuinkitError
 from ruinkit.scene import name_tokens, part_role
 from ruinkit.params import nearest_authored
@@ -168,8 +168,7 @@ def _stands_on_its_own_ground(prim: Usd.Prim, up: np.ndarray, t0) -> bool:
         if p.IsA(UsdGeom.Mesh):
             v = np.asarray(UsdGeom.Mesh(p).GetPointsAttr().Get(t0) or [], float).reshape(-1, 3)
             if len(v):
-                m = world_matrix(p, t0)
-                pts.append(v @ m[:3, :3] + m[3, :3])
+                pts.append(transform_points(v, world_matrix(p, t0)))
     if not pts:
         return False
     v = np.concatenate(pts)
