@@ -80,6 +80,7 @@ class StepRecord:
     #: of ``seconds``, the core's shared reads this step made first (the standing geometry,
     #: ruinkit.standing): later processors reuse them, so they are not this processor's own work
     shared_seconds: float = 0.0
+    in_blocks: bool = False  # run per block on the workers, its shards written by them (ruinkit.block_runs)
 
 
 @dataclass
@@ -95,6 +96,7 @@ class RunResult:
     shards: str = "none"  # "block": per-building content in per-block payload shards
     leaks: list[str] = field(default_factory=list)  # relationships leaving their building, kept local
     shard_seconds: float = 0.0  # the split of the layers into shards
+    block_runs: dict = field(default_factory=dict)  # processors run per block on the workers (ruinkit.block_runs)
 
     @property
     def failed(self) -> list[UnitRecord]:
@@ -350,6 +352,7 @@ def apply(
     progress: ProgressCallback | None = None,
     processors: Mapping[str, type[Processor]] | None = None,
     contain: bool = False,
+    workers_write: bool = False,
 ) -> RunResult:
     """Ruin ``scene`` into ``out`` (a root .usda) plus one layer per processor.
 
@@ -364,7 +367,10 @@ def apply(
     (:mod:`ruinkit.blocks`). Units that keep failing are listed in ``RunResult.failed``.
     ``shards`` (``"block"``, ``"none"``, or ``"auto"``: block above
     :data:`ruinkit.shards.AUTO_MIN_BUILDINGS` buildings) moves each building's content into
-    per-block files composed by payloads (:mod:`ruinkit.shards`).
+    per-block files composed by payloads (:mod:`ruinkit.shards`); with shards, the processors
+    of ``scope = "block"`` at the head of the run run per block on the executor's workers, which
+    send back their shards, or write them into the output's folder themselves with
+    ``workers_write`` (a folder they see at the same path) (:mod:`ruinkit.block_runs`).
     """
     t_start = time.perf_counter()
     timeline = timeline or Timeline()
@@ -453,6 +459,7 @@ def apply(
     result = RunResult(out=out_path, scene=info, notes=notes, blocks=blocks, executor=work.describe(),
                        shards=shard_mode)
     kept_layers: dict[str, list[Sdf.Layer]] = {}
+    block_layers: list[Sdf.Layer] = []  # the client's copies of the block-run layers, composed in its stage
     written: list[tuple[Sdf.Layer, Path]] = []
     if split is not None:
         notes.extend(split.notes)
@@ -472,7 +479,13 @@ def apply(
     try:
         if not dry_run:
             work.start()
+        in_blocks = [] if dry_run or shard_mode != "block" else _block_steps(available, running, kept)
+        if in_blocks:
+            block_layers = _run_in_blocks(in_blocks, available, resolved, seed, timeline, root, split, base_layer, info, blocks,
+                           work, reporter, staging, out_path, layer_format, workers_write, written, result)
         for name in running:
+            if name in in_blocks:
+                continue
             cls = available[name]
             if name in kept:
                 files = kept[name]
@@ -485,9 +498,7 @@ def apply(
                                                       for f in files], kept=True))
                 continue
             proc = cls()
-            record = {"processor": name, "processorVersion": str(cls.version),
-                      "ruinkitVersion": ruinkit.__version__, "seed": seed,
-                      "parameters": resolved[name], "timeline": timeline.to_metadata()}
+            record = _layer_record(name, cls, resolved, seed, timeline)
 
             def make_layer(record=record):
                 return L.new_layer(timeline, record, "." + layer_format)
@@ -524,11 +535,8 @@ def apply(
                               cpu_seconds=time.process_time() - c0,
                               units=mapper.records[done_before:], map_seconds=mapper.map_seconds - map_before,
                               shared_seconds=shared.get(standing.SECONDS_KEY, 0.0) - shared_before)
-            with Sdf.ChangeBlock():
-                mark_new_prims(stage, [layer] + [lyr for _, lyr in sorted(extra.items())], name, cls.version)
+            step.folded = finish_layers(stage, name, cls, layer, extra)
             for extra_name, lyr, in [(None, layer)] + sorted(extra.items()):
-                step.folded += len(fold_constant_samples(lyr))
-                _check_finite(lyr, name)
                 path = _layer_file(out_path, name, extra_name, layer_format)
                 written.append((lyr, path))
                 step.files.append(L.relative_path(path, out_path.parent))
@@ -552,6 +560,98 @@ def apply(
         for lyr in locked:
             lyr.SetPermissionToEdit(True)
     return result
+
+
+def _layer_record(name: str, cls: type[Processor], resolved, seed: int, timeline: Timeline) -> dict:
+    return {"processor": name, "processorVersion": str(cls.version), "ruinkitVersion": ruinkit.__version__,
+            "seed": seed, "parameters": resolved[name], "timeline": timeline.to_metadata()}
+
+
+def _block_steps(available, running: list[str], kept) -> list[str]:
+    """The processors at the head of the run that may run per block: scope "block", not kept."""
+    steps = []
+    for name in running:
+        if name in kept or getattr(available[name], "scope", "scene") != "block":
+            break
+        steps.append(name)
+    return steps
+
+
+def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base_layer, info, blocks, work,
+                   reporter, staging, out_path, fmt, workers_write, written, result) -> list[Sdf.Layer]:
+    """Run ``names`` per block on the executor (ruinkit.block_runs); put their layers (what stays
+    local, and a payload per building to its block's shard) into the run and the client's stage."""
+    from ruinkit import block_runs as BR
+
+    records = {n: _layer_record(n, available[n], resolved, seed, timeline) for n in names}
+    steps = [BR.BlockStep(n, available[n], dict(resolved[n]), records[n]) for n in names]
+    clean = Sdf.Layer.CreateAnonymous("root.usda")
+    clean.TransferContent(root)
+    clean.subLayerPaths = []
+    discovery = split.layer.ExportToString() if split is not None else None
+    layer_dir = layers_dir(out_path)
+    jobs = [BR.BlockJob(blk, blocks.distance, BR.block_info(info, blk), base_layer.realPath, clean.ExportToString(),
+                        discovery, steps, seed, timeline, fmt, str(layer_dir),
+                        str(staging) if workers_write else None) for blk in blocks]
+    done = BR.run_jobs(jobs, work, staging, reporter.child("blocks: "))
+    composed: list[Sdf.Layer] = []
+    result.block_runs = {"processors": list(names), "jobs": len(jobs), "seconds": done.seconds,
+                         "workersWrite": bool(workers_write)}
+    for name in names:
+        cls = available[name]
+        step = StepRecord(name, [], in_blocks=True, map_seconds=done.seconds)
+        main = L.new_layer(timeline, records[name], "." + fmt)
+        extras: dict[str, Sdf.Layer] = {}
+        for job in jobs:  # block order: the same bytes whichever worker finished first
+            blk = job.block
+            out = done.outputs.get(blk.name)
+            if out is None:
+                error = done.errors[blk.name]
+                if BR.job_error_step(error, names) == name:
+                    step.units.append(UnitRecord(name, blk.name, len(blk.buildings), 0.0, "",
+                                                 done.attempts.get(blk.name), error, list(blk.buildings)))
+                continue
+            part = next(s for s in out.steps if s.name == name)
+            step.seconds += part.seconds
+            step.folded += part.folded
+            step.units.append(UnitRecord(name, blk.name, len(blk.buildings), part.seconds, out.worker,
+                                         done.attempts.get(blk.name)))
+            for stem, text in sorted(part.remainders.items()):
+                extra = stem[len(name) + 1:] if stem != name else None
+                if extra is None:
+                    lyr = main
+                else:
+                    lyr = extras.get(extra) or extras.setdefault(extra, L.new_layer(timeline, records[name], "." + fmt))
+                BR.merge_into(lyr, BR.remainder_layer(text), f"{name} ({blk.name})")
+            step.shards.extend(L.relative_path(layer_dir / rel, out_path.parent) for rel in sorted(part.shards))
+            result.leaks.extend(part.leaks)
+        for extra_name, lyr in [(None, main)] + sorted(extras.items()):
+            path = _layer_file(out_path, name, extra_name, fmt)
+            written.append((lyr, path))
+            step.files.append(L.relative_path(path, out_path.parent))
+            # the client's stage composes the block's shards from the staging folder
+            copy = Sdf.Layer.CreateAnonymous(f"{path.stem}.{fmt}")
+            copy.TransferContent(lyr)
+            _anchor_asset_paths(copy, staging)
+            composed.append(copy)  # kept alive while the stage uses it
+            paths = list(root.subLayerPaths)
+            paths.insert(0 if extra_name is None else 1, copy.identifier)  # extras just below their main
+            root.subLayerPaths = paths
+        result.steps.append(step)
+    return composed
+
+
+def finish_layers(stage: Usd.Stage, name: str, cls: type[Processor], layer: Sdf.Layer, extra: dict) -> int:
+    """What the core does to a processor's layers after its run (on the client, or on a worker
+    for a block): mark its new prims, fold never-changing samples, refuse non-finite values.
+    Returns how many attributes were folded."""
+    with Sdf.ChangeBlock():
+        mark_new_prims(stage, [layer] + [lyr for _, lyr in sorted(extra.items())], name, cls.version)
+    folded = 0
+    for lyr in [layer] + [lyr for _, lyr in sorted(extra.items())]:
+        folded += len(fold_constant_samples(lyr))
+        _check_finite(lyr, name)
+    return folded
 
 
 _USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.ENAMETOOLONG, errno.EACCES, errno.EROFS}
@@ -591,6 +691,9 @@ def _shard(written, result: RunResult, stage: Usd.Stage, stage_base: Usd.Stage, 
             continue
         if step.kept:
             held.weaker.extend(reversed(kept_layers.get(step.processor, [])))
+            continue
+        if step.in_blocks:  # cut on the workers already: what stays local is all they hold
+            held.weaker.extend(reversed(step_layers.get(step.processor, [])))
             continue
         for lyr in reversed(step_layers.get(step.processor, [])):  # extras are weaker than the main layer
             path = by_layer[id(lyr)]
@@ -812,11 +915,12 @@ def _write_outputs(out: Path, root: Sdf.Layer, base: Sdf.Layer, written, result:
                    "seconds": round(s.seconds, 4), "cpu_seconds": round(s.cpu_seconds, 4),
                    "peak_rss_mb": round(s.peak_rss_mb, 1),
                    "map_seconds": round(s.map_seconds, 4), "shared_seconds": round(s.shared_seconds, 4),
-                   "folded": s.folded, "shards": s.shards,
+                   "folded": s.folded, "shards": s.shards, "inBlocks": s.in_blocks,
                    "units": [u.to_json() for u in s.units]}
                   for s in result.steps],
         "shards": result.shards,
         "shardSeconds": round(result.shard_seconds, 4),
+        "blockRuns": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in result.block_runs.items()},
         "leaks": result.leaks,
         "notes": result.notes,
         "failed": [u.to_json() for u in result.failed],

@@ -196,6 +196,11 @@ class Processor:
     params: ClassVar[tuple[Param, ...]] = ()
     #: One line shown by ``ruinkit processors``; defaults to the first docstring line.
     summary: ClassVar[str] = ""
+    #: ``"scene"``: ``run`` sees the whole scene at once. ``"block"``: ``run`` authors only under
+    #: ``ctx.scene.buildings`` and reads only them and the ground, so the core may run it once
+    #: per block on a worker that reads just that block and writes its shards
+    #: (:mod:`ruinkit.block_runs`; only with shards, and only for processors at the head of the run).
+    scope: ClassVar[str] = "scene"
 
     def run(self, ctx: "Context") -> None:  # pragma: no cover - abstract
         """Write this processor's contribution into ``ctx.layer``."""

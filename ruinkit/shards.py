@@ -106,18 +106,19 @@ class Held:
         return any(lyr.GetPropertyAtPath(prop_path) for lyr in self.weaker)
 
 
-def split_layer(layer: Sdf.Layer, held: Held, blocks: Blocks, buildings: Sequence[str], stage: Usd.Stage,
+def split_layer(layer: Sdf.Layer, held: Held, blocks: Blocks, buildings: Sequence[str], stage: Usd.Stage | None,
                 new_shard, shard_asset) -> Split:
     """Move ``layer``'s per-building content into shards (in place: ``layer`` keeps the rest
     and gains one payload per building). ``new_shard(block_name)`` makes an empty shard layer;
-    ``shard_asset(block_name)`` is the payload's asset path from ``layer``."""
+    ``shard_asset(block_name)`` is the payload's asset path from ``layer``. Instanced buildings
+    (on ``stage``) stay whole; ``stage=None``: the caller has left them out of ``buildings``."""
     out = Split()
     with Sdf.ChangeBlock():
         for b in buildings:
             path = Sdf.Path(b)
             spec = layer.GetPrimAtPath(path)
             blk = blocks.of(b)
-            if spec is None or blk is None or stage.GetPrimAtPath(path).IsInstance():
+            if spec is None or blk is None or (stage is not None and stage.GetPrimAtPath(path).IsInstance()):
                 continue
             shard = out.shards.get(blk.name)
             if shard is None:

@@ -122,6 +122,13 @@ class Poison(Processor):
                 Sdf.AttributeSpec(spec, "ruin:test:visited", Sdf.ValueTypeNames.Bool).default = True
 
 
+class PoisonBlock(Poison):
+    """Poison that runs per block on the workers (scope "block")."""
+
+    name = "poisonblock"
+    scope = "block"
+
+
 def _die_once_task(task):
     """Per-building work of DieOnce: the first worker to run the ``victim`` building kills
     itself (SIGKILL, as the OOM killer would); every later run of it works."""

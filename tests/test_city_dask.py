@@ -124,7 +124,7 @@ def test_a_worker_killed_mid_run_loses_nothing(city, cluster, local_run, tmp_pat
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not killed:
             for addr, keys in client.processing().items():
-                if any(str(k).startswith("ruinkit-fracture") for k in keys) and addr in pids:
+                if any(str(k).startswith("ruinkit-blocks") for k in keys) and addr in pids:
                     os.kill(pids[addr], signal.SIGKILL)
                     killed.append(addr)
                     return
@@ -139,7 +139,7 @@ def test_a_worker_killed_mid_run_loses_nothing(city, cluster, local_run, tmp_pat
     finally:
         killer.join()
         client.close()
-    assert killed, "no worker was busy with a fracture unit to kill"
+    assert killed, "no worker was busy with a block job to kill"
     assert not result.failed
     mine, local = _layers(out), _layers(local_run)
     assert {f: b for f, b in mine.items() if f.startswith("fracture")} == \
@@ -171,3 +171,49 @@ def test_a_poisoned_block_is_reported_and_the_rest_of_the_city_completes(city, c
     assert visited == {str(p) for p in buildings} - set(failed["buildings"])  # all the others done
     units = next(s for s in record["steps"] if s["processor"] == "poison")["units"]
     assert len(units) == record["blocks"]["count"] and sum(u["tasks"] for u in units) == 12
+
+
+def test_workers_read_their_block_and_write_its_shards(city, cluster, local_run, tmp_path):
+    """fracture and collapse run per block on the workers (scope "block"): each job reads its
+    block, and with workers_write writes its shards into the output's folder itself; the
+    client only merges what stays local, so the layers are the local run's, byte for byte."""
+    out = tmp_path / "r.usda"
+    result = ruinkit.apply(city, out, only=["fracture", "collapse"], settings=SETTINGS, seed=4,
+                           executor="dask", scheduler=cluster.scheduler_address, shards="block",
+                           workers_write=True)
+    assert not result.failed
+    assert _layers(out) == _layers(local_run)
+    record = json.loads(run_record_path(out).read_text())
+    assert record["blockRuns"]["processors"] == ["fracture", "collapse"]
+    assert record["blockRuns"]["jobs"] == len(result.blocks) and record["blockRuns"]["workersWrite"] is True
+    assert all(s["inBlocks"] for s in record["steps"])
+    # the client's own layers hold no fragment: only payloads and what must stay local
+    main = Usd.Stage.Open(str(layers_dir(out) / "fracture.usdc"))
+    assert not [p for p in main.Traverse() if p.GetTypeName() == "Mesh"]
+
+
+def test_a_block_that_keeps_failing_in_a_block_run_is_left_intact(city, cluster, tmp_path, monkeypatch, capsys):
+    eps = [EntryPoint("fracture", "ruinkit_fracture:FractureProcessor", registry.GROUP),
+           EntryPoint("poisonblock", "ruin_test_processors:PoisonBlock", registry.GROUP)]
+    monkeypatch.setattr(registry, "entry_points", lambda group: [e for e in eps if e.group == group])
+    target = "/City/Buildings/Building_0004"
+    out = tmp_path / "r.usda"
+    code = main(["-q", "apply", str(city), "-o", str(out), "--seed", "4", "--executor", "dask",
+                 "--scheduler", cluster.scheduler_address, "--retries", "1", "--shards", "block",
+                 "--set", "fracture.fragmentSize=3", "--set", "fracture.maxFragments=6",
+                 "--set", f'poisonblock.paths=["{target}"]'])
+    err = capsys.readouterr().err
+    assert code == 3
+    record = json.loads(run_record_path(out).read_text())
+    [failed] = record["failed"]
+    assert failed["processor"] == "poisonblock" and target in failed["buildings"]
+    assert f"{target} is poisoned" in failed["error"] and failed["unit"] in err
+    ruin = Usd.Stage.Open(str(out))
+    base = Usd.Stage.Open(str(city))
+    buildings = [str(p.GetPath()) for p in base.GetPrimAtPath("/City/Buildings").GetChildren()]
+    visited = {p for p in buildings if ruin.GetPrimAtPath(p).GetAttribute("ruin:test:visited")}
+    assert visited == set(buildings) - set(failed["buildings"])
+    shards = {Path(f).stem for s in record["steps"] if s["processor"] == "fracture" for f in s["shards"]}
+    assert failed["unit"] not in shards and len(shards) == record["blocks"]["count"] - 1
+    for path in failed["buildings"]:  # its buildings are the intact asset: no part broken
+        assert not [p for p in Usd.PrimRange(ruin.GetPrimAtPath(path)) if p.GetName().endswith("_fragments")]

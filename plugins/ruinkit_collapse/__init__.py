@@ -31,6 +31,7 @@ class CollapseProcessor(Processor):
 
     name = "collapse"
     version = "1.0"
+    scope = "block"  # authors only under its buildings: runs per block on workers with shards
     requires = ("fracture",)
     params = (
         Param("density", float, 2000.0, "Fragment density in kg/m^3 (masonry: about 2000).", check=_positive),

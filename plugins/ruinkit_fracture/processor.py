@@ -38,6 +38,7 @@ class FractureProcessor(Processor):
 
     name = "fracture"
     version = "1.0"
+    scope = "block"  # authors only under its buildings: runs per block on workers with shards
     params = (
         Param("method", str, "auto", "auto (volume for closed pieces, shell otherwise), shell, volume or none.",
               choices=("auto", "shell", "volume", "none"), schema_attr=_D + "method"),

@@ -53,6 +53,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--shards", choices=("auto", "block", "none"),
                    help="each building's content in per-block files composed by payloads, so a viewer can open "
                         "the ruin unloaded: block, none, or auto (default: block above 24 buildings)")
+    p.add_argument("--workers-write", action="store_true", default=None,
+                   help="with shards, workers write their blocks' shards into the output's folder themselves "
+                        "(it must be a folder they see at the same path) instead of sending them back")
     p.add_argument("--layer-format", choices=("usdc", "usda"), default="usdc",
                    help="file format of the processor layers (default usdc)")
     p.add_argument("-n", "--dry-run", action="store_true",
@@ -105,6 +108,7 @@ def run(args, term) -> int:
         retries=int(pick("retries", 2)),
         block_distance=float(pick("block_distance", DEFAULT_DISTANCE_M)),
         shards=pick("shards", "auto"),
+        workers_write=bool(pick("workers_write", False)),
         dry_run=args.dry_run,
         layer_format=args.layer_format,
         progress=term.progress,
