@@ -8,7 +8,8 @@ runs), and for each W ``ruinkit apply --executor dask --local-cluster W`` runs i
 process of its own, which is the client: its peak memory (VmHWM) is the client's alone, the
 workers are separate processes. Printed per run: seconds (the apply call, cluster start
 included), buildings per second, the client's peak memory, the blocks (units of work) and the
-bytes of the processor layers per block and per building; then the ratios the city goal is
+bytes of the processor layers (the client's: payloads and what stays local), per shard file and
+(layers and shards) per building, and the wall time of the block jobs; then the ratios the city goal is
 judged by: seconds per building against the smallest city (linear cost gives 1.0), the
 client's peak memory against the smallest city (flat gives 1.0), and the speed-up of each W
 over the first.
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -57,8 +59,11 @@ def one_run(scene: str, out: str, workers: int, only: str, sets: list[str]) -> d
                            executor="dask", local_cluster=workers)
     seconds = time.perf_counter() - t0
     files = [Path(f) for f in result.layer_files]
+    shards = [Path(out).parent / f for s in result.steps for f in s.shards]
     return {"seconds": seconds, "client_peak_mb": _peak_rss_mb(), "blocks": len(result.blocks),
             "buildings": len(result.scene.buildings), "layer_bytes": sum(f.stat().st_size for f in files),
+            "shards": len(shards), "shard_bytes": sum(f.stat().st_size for f in shards),
+            "block_runs": round(result.block_runs.get("seconds", 0.0), 2),
             "failed": len(result.failed),
             # per step: total, of it waiting on the workers (map), and the workers' own unit seconds
             "steps": {s.processor: [round(s.seconds, 2), round(s.map_seconds, 2),
@@ -85,11 +90,13 @@ def main(argv=None) -> int:
     rows = []
     print(f"processors {args.only}; settings {' '.join(sets)}")
     print(f"{'buildings':>9} {'workers':>7} {'blocks':>6} {'seconds':>8} {'bldg/s':>7} {'client MB':>9} "
-          f"{'KB/block':>8} {'KB/bldg':>8}  steps: [seconds, of them in map, unit seconds on workers]")
+          f"{'layers KB':>9} {'KB/shard':>8} {'KB/bldg':>8} {'in blocks':>9}  "
+          "steps: [seconds, of them in map, unit seconds on workers]")
     for n in _ints(args.buildings):
         scene = make_city(n, cache, args.kit_share)
         for w in _ints(args.workers):
             out = cache / f"ruin_{n}_w{w}" / "r.usda"
+            shutil.rmtree(out.parent, ignore_errors=True)  # an earlier ruin there would make --only keep its layers
             cmd = [sys.executable, __file__, "--only", args.only, "--one", str(scene), str(out), str(w)]
             for s in sets:
                 cmd += ["--set", s]
@@ -101,8 +108,9 @@ def main(argv=None) -> int:
             r.update(n=n, w=w)
             rows.append(r)
             print(f"{n:>9} {w:>7} {r['blocks']:>6} {r['seconds']:>8.1f} {n / r['seconds']:>7.2f} "
-                  f"{r['client_peak_mb']:>9.0f} {r['layer_bytes'] / r['blocks'] / 1024:>8.1f} "
-                  f"{r['layer_bytes'] / n / 1024:>8.1f}  {r['steps']}" + (f"  FAILED {r['failed']}" if r["failed"] else ""),
+                  f"{r['client_peak_mb']:>9.0f} {r['layer_bytes'] / 1024:>9.0f} "
+                  f"{r['shard_bytes'] / max(r['shards'], 1) / 1024:>8.1f} "
+                  f"{(r['layer_bytes'] + r['shard_bytes']) / n / 1024:>8.1f} {r['block_runs']:>9.1f}  {r['steps']}" + (f"  FAILED {r['failed']}" if r["failed"] else ""),
                   flush=True)
     print("\nratios")
     ws = _ints(args.workers)

@@ -105,6 +105,26 @@ def test_dask_cluster_gives_the_local_ruin(city, cluster, local_run, tmp_path):
     assert len({u["worker"] for s in record["steps"] for u in s["units"]}) == 2  # both workers took work
 
 
+def test_block_runs_write_the_shards_a_whole_run_split_afterwards_writes(city, local_run, tmp_path, monkeypatch):
+    """Running fracture and collapse per block changes where they run, not what they write:
+    with their scope set back to "scene" (one run over the city, split by the client after),
+    every shard is the same bytes, and so is the fracture layer."""
+    from ruinkit_collapse import CollapseProcessor
+    from ruinkit_fracture import FractureProcessor
+
+    monkeypatch.setattr(FractureProcessor, "scope", "scene")
+    monkeypatch.setattr(CollapseProcessor, "scope", "scene")
+    out = tmp_path / "r.usda"
+    result = ruinkit.apply(city, out, only=["fracture", "collapse"], settings=SETTINGS, seed=4, shards="block")
+    assert not [s for s in result.steps if s.in_blocks] and not result.block_runs
+    whole, blocks = _layers(out), _layers(local_run)
+    assert whole.keys() == blocks.keys()
+    assert {f: b for f, b in whole.items() if "/" in f} == {f: b for f, b in blocks.items() if "/" in f}
+    assert whole["fracture.usdc"] == blocks["fracture.usdc"]
+    # collapse's layers hold the same opinions; their prims come in block order, not city order
+    assert _values(out) == _values(local_run)
+
+
 def test_the_sharded_city_composes_as_the_unsharded_one(city, local_run, tmp_path):
     flat = tmp_path / "r.usda"
     ruinkit.apply(city, flat, only=["fracture", "collapse"], settings=SETTINGS, seed=4, shards="none")
