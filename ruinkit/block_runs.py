@@ -303,6 +303,9 @@ def run_jobs(jobs: list[BlockJob], executor, staging: Path, progress) -> Finishe
             done.attempts[name] = outcome.attempts
             if outcome.results is None:
                 done.errors[name] = outcome.error or "failed"
+                if jobs[i].write_dir is not None:  # what a worker wrote before it failed goes with it
+                    for stale in sorted(staging.glob(f"*/{name}.{jobs[i].fmt}")):
+                        stale.unlink(missing_ok=True)
             else:
                 [out] = outcome.results
                 out.worker = outcome.worker

@@ -219,7 +219,7 @@ def test_a_block_that_keeps_failing_in_a_block_run_is_left_intact(city, cluster,
     target = "/City/Buildings/Building_0004"
     out = tmp_path / "r.usda"
     code = main(["-q", "apply", str(city), "-o", str(out), "--seed", "4", "--executor", "dask",
-                 "--scheduler", cluster.scheduler_address, "--retries", "1", "--shards", "block",
+                 "--scheduler", cluster.scheduler_address, "--retries", "1", "--shards", "block", "--workers-write",
                  "--set", "fracture.fragmentSize=3", "--set", "fracture.maxFragments=6",
                  "--set", f'poisonblock.paths=["{target}"]'])
     err = capsys.readouterr().err
@@ -235,5 +235,7 @@ def test_a_block_that_keeps_failing_in_a_block_run_is_left_intact(city, cluster,
     assert visited == set(buildings) - set(failed["buildings"])
     shards = {Path(f).stem for s in record["steps"] if s["processor"] == "fracture" for f in s["shards"]}
     assert failed["unit"] not in shards and len(shards) == record["blocks"]["count"] - 1
+    assert record["blockRuns"]["workersWrite"] is True
+    assert not list(layers_dir(out).glob(f"*/{failed['unit']}.usdc"))  # nothing of it on disk
     for path in failed["buildings"]:  # its buildings are the intact asset: no part broken
         assert not [p for p in Usd.PrimRange(ruin.GetPrimAtPath(path)) if p.GetName().endswith("_fragments")]

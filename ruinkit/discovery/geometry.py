@@ -146,17 +146,34 @@ class MeshReader:
             self.read_many([prim])
         return self.cache[path]
 
+    #: Meshes per numpy pass: enough to pay the per-call overhead once per thousands of small
+    #: meshes, few enough that a city's temporaries (triangle frames, the edge graph) stay small.
+    BATCH = 4096
+
     def read_many(self, prims) -> None:
+        batch: list = []
+        for prim in prims:
+            batch.append(prim)
+            if len(batch) == self.BATCH:
+                self._read_batch(batch)
+                batch = []
+        if batch:
+            self._read_batch(batch)
+
+    def _read_batch(self, prims) -> None:
         up = self.up
         todo, pts_l, mats, counts, idx = [], [], [], [], []
         for prim in prims:
             path = prim.GetPath()
             if path in self.cache:
                 continue
-            key = prim.GetPrimInPrototype().GetPath() if prim.IsInstanceProxy() else path
+            proxy = prim.IsInstanceProxy()
+            key = prim.GetPrimInPrototype().GetPath() if proxy else path
             local = self._local.get(key)
             if local is None:
-                local = self._local[key] = self._read_local(prim)
+                local = self._read_local(prim)
+                if proxy:  # the arrays as stored are kept only where other instances will share them
+                    self._local[key] = local
             if local is False:
                 self.cache[path] = None
                 continue
