@@ -291,8 +291,10 @@ class MeshReader:
             g = Geom(lo[j], hi[j], float(a_all[j]), float(a_up[j]), float(a_dn[j]), float(a_vt[j]), sides[j],
                      cap_h[cap_start[j]:cap_start[j + 1]], cap_a[cap_start[j]:cap_start[j + 1]], float(cap_sums[j]))
             c0, c1 = cstart[j], cstart[j + 1]
-            self.cache[path] = MeshData(pts_w[j], tris[tstart[j]:tstart[j + 1]] - pstart[j], g,
-                                        tri_p[tstart[j]:tstart[j + 1]] - c0, clo[c0:c1], chi[c0:c1], carea[c0:c1],
+            # int32 per mesh (a mesh has at most MAX_MESH_FACES faces): a city's meshes are all held at once
+            self.cache[path] = MeshData(pts_w[j], (tris[tstart[j]:tstart[j + 1]] - pstart[j]).astype(np.int32), g,
+                                        (tri_p[tstart[j]:tstart[j + 1]] - c0).astype(np.int32), clo[c0:c1],
+                                        chi[c0:c1], carea[c0:c1],
                                         thin_share[j], thin_bot[j])
 
     @staticmethod
