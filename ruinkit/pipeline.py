@@ -481,8 +481,11 @@ def apply(
             work.start()
         in_blocks = [] if dry_run or shard_mode != "block" else _block_steps(available, running, kept)
         if in_blocks:
-            block_layers = _run_in_blocks(in_blocks, available, resolved, seed, timeline, root, split, base_layer, info, blocks,
-                           work, reporter, staging, out_path, layer_format, workers_write, written, result)
+            # the client composes the city's shards only when a processor after them runs here
+            later = any(n not in in_blocks and n not in kept for n in running)
+            block_layers = _run_in_blocks(in_blocks, available, resolved, seed, timeline, root, split, base_layer,
+                                          info, blocks, work, reporter, staging, out_path, layer_format,
+                                          workers_write, written, result, compose=later)
         for name in running:
             if name in in_blocks:
                 continue
@@ -578,9 +581,12 @@ def _block_steps(available, running: list[str], kept) -> list[str]:
 
 
 def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base_layer, info, blocks, work,
-                   reporter, staging, out_path, fmt, workers_write, written, result) -> list[Sdf.Layer]:
+                   reporter, staging, out_path, fmt, workers_write, written, result,
+                   compose: bool = True) -> list[Sdf.Layer]:
     """Run ``names`` per block on the executor (ruinkit.block_runs); put their layers (what stays
-    local, and a payload per building to its block's shard) into the run and the client's stage."""
+    local, and a payload per building to its block's shard) into the run and, with ``compose``
+    (a processor runs on the client after them), into the client's stage, which then loads
+    the city's shards: without it the client never holds a fragment."""
     from ruinkit import block_runs as BR
 
     records = {n: _layer_record(n, available[n], resolved, seed, timeline) for n in names}
@@ -629,6 +635,8 @@ def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base
             path = _layer_file(out_path, name, extra_name, fmt)
             written.append((lyr, path))
             step.files.append(L.relative_path(path, out_path.parent))
+            if not compose:
+                continue
             # the client's stage composes the block's shards from the staging folder
             copy = Sdf.Layer.CreateAnonymous(f"{path.stem}.{fmt}")
             copy.TransferContent(lyr)
