@@ -316,6 +316,7 @@ def run_jobs(jobs: list[BlockJob], executor, staging: Path, progress) -> Finishe
     finally:
         if bar is not None:
             bar.close()
+        _OPEN_BASES.clear()  # jobs run in this process (--jobs 1) must not keep the scene open after the run
     done.seconds = time.perf_counter() - t0
     return done
 
