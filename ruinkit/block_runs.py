@@ -325,18 +325,8 @@ def _write_files(out: BlockOutput, staging: Path) -> None:
     for step in out.steps:
         for rel, data in step.shards.items():
             if data is not None:
-                _write_bytes(staging / rel, data)
+                L.write_bytes_atomic(staging / rel, data)
                 step.shards[rel] = None
     for rel, data in out.files.items():
-        _write_bytes(staging / rel, data)
+        L.write_bytes_atomic(staging / rel, data)
     out.files = {}
-
-
-def _write_bytes(path: Path, data: bytes) -> None:
-    """Into the staging folder, which no reader uses yet; a rename still keeps half files out."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
-    os.chmod(tmp, L._FILE_MODE)
-    os.replace(tmp, path)

@@ -574,7 +574,7 @@ def _block_steps(available, running: list[str], kept) -> list[str]:
     """The processors at the head of the run that may run per block: scope "block", not kept."""
     steps = []
     for name in running:
-        if name in kept or getattr(available[name], "scope", "scene") != "block":
+        if name in kept or available[name].scope != "block":
             break
         steps.append(name)
     return steps
@@ -604,7 +604,6 @@ def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base
     result.block_runs = {"processors": list(names), "jobs": len(jobs), "seconds": done.seconds,
                          "workersWrite": bool(workers_write)}
     for name in names:
-        cls = available[name]
         step = StepRecord(name, [], in_blocks=True, map_seconds=done.seconds)
         main = L.new_layer(timeline, records[name], "." + fmt)
         extras: dict[str, Sdf.Layer] = {}
@@ -623,11 +622,13 @@ def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base
             step.units.append(UnitRecord(name, blk.name, len(blk.buildings), part.seconds, out.worker,
                                          done.attempts.get(blk.name)))
             for stem, text in sorted(part.remainders.items()):
-                extra = stem[len(name) + 1:] if stem != name else None
-                if extra is None:
+                if stem == name:
                     lyr = main
                 else:
-                    lyr = extras.get(extra) or extras.setdefault(extra, L.new_layer(timeline, records[name], "." + fmt))
+                    extra = stem[len(name) + 1:]
+                    if extra not in extras:
+                        extras[extra] = L.new_layer(timeline, records[name], "." + fmt)
+                    lyr = extras[extra]
                 BR.merge_into(lyr, BR.remainder_layer(text), f"{name} ({blk.name})")
             step.shards.extend(L.relative_path(layer_dir / rel, out_path.parent) for rel in sorted(part.shards))
             result.leaks.extend(part.leaks)

@@ -168,20 +168,30 @@ def test_a_worker_killed_mid_run_loses_nothing(city, cluster, local_run, tmp_pat
     # test does not need it, so it is not waited for)
 
 
-def test_a_poisoned_block_is_reported_and_the_rest_of_the_city_completes(city, cluster, tmp_path, monkeypatch,
-                                                                         capsys):
-    eps = [EntryPoint("poison", "ruin_test_processors:Poison", registry.GROUP)]
+POISONED = "/City/Buildings/Building_0004"
+
+
+def _poisoned_run(city, cluster, out, monkeypatch, capsys, eps, args):
+    """``ruinkit apply`` on the cluster with only the processors ``eps`` installed: its exit
+    code, stderr, run record and the one unit it gave up."""
     monkeypatch.setattr(registry, "entry_points", lambda group: [e for e in eps if e.group == group])
-    stage = Usd.Stage.Open(str(city))
-    target = "/City/Buildings/Building_0004"
-    out = tmp_path / "r.usda"
     code = main(["-q", "apply", str(city), "-o", str(out), "--seed", "4", "--executor", "dask",
-                 "--scheduler", cluster.scheduler_address, "--retries", "1",
-                 "--set", f'poison.paths=["{target}"]'])
+                 "--scheduler", cluster.scheduler_address, "--retries", "1"] + args)
     err = capsys.readouterr().err
-    assert code == 3
     record = json.loads(run_record_path(out).read_text())
     [failed] = record["failed"]
+    return code, err, record, failed
+
+
+def test_a_poisoned_block_is_reported_and_the_rest_of_the_city_completes(city, cluster, tmp_path, monkeypatch,
+                                                                         capsys):
+    stage = Usd.Stage.Open(str(city))
+    out = tmp_path / "r.usda"
+    code, err, record, failed = _poisoned_run(
+        city, cluster, out, monkeypatch, capsys, [EntryPoint("poison", "ruin_test_processors:Poison", registry.GROUP)],
+        ["--set", f'poison.paths=["{POISONED}"]'])
+    target = POISONED
+    assert code == 3
     assert failed["processor"] == "poison" and target in failed["buildings"]
     assert f"{target} is poisoned" in failed["error"] and failed["unit"] in err and target in err
     ruin = Usd.Stage.Open(str(out))
@@ -213,19 +223,15 @@ def test_workers_read_their_block_and_write_its_shards(city, cluster, local_run,
 
 
 def test_a_block_that_keeps_failing_in_a_block_run_is_left_intact(city, cluster, tmp_path, monkeypatch, capsys):
-    eps = [EntryPoint("fracture", "ruinkit_fracture:FractureProcessor", registry.GROUP),
-           EntryPoint("poisonblock", "ruin_test_processors:PoisonBlock", registry.GROUP)]
-    monkeypatch.setattr(registry, "entry_points", lambda group: [e for e in eps if e.group == group])
-    target = "/City/Buildings/Building_0004"
     out = tmp_path / "r.usda"
-    code = main(["-q", "apply", str(city), "-o", str(out), "--seed", "4", "--executor", "dask",
-                 "--scheduler", cluster.scheduler_address, "--retries", "1", "--shards", "block", "--workers-write",
-                 "--set", "fracture.fragmentSize=3", "--set", "fracture.maxFragments=6",
-                 "--set", f'poisonblock.paths=["{target}"]'])
-    err = capsys.readouterr().err
+    code, err, record, failed = _poisoned_run(
+        city, cluster, out, monkeypatch, capsys,
+        [EntryPoint("fracture", "ruinkit_fracture:FractureProcessor", registry.GROUP),
+         EntryPoint("poisonblock", "ruin_test_processors:PoisonBlock", registry.GROUP)],
+        ["--shards", "block", "--workers-write", "--set", "fracture.fragmentSize=3",
+         "--set", "fracture.maxFragments=6", "--set", f'poisonblock.paths=["{POISONED}"]'])
+    target = POISONED
     assert code == 3
-    record = json.loads(run_record_path(out).read_text())
-    [failed] = record["failed"]
     assert failed["processor"] == "poisonblock" and target in failed["buildings"]
     assert f"{target} is poisoned" in failed["error"] and failed["unit"] in err
     ruin = Usd.Stage.Open(str(out))
