@@ -23,10 +23,12 @@ buildings intact (no shard, no payload) and is reported like any unit of work.
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+import numpy as np
 from pxr import Sdf, Usd
 
 from ruinkit import layers as L
@@ -62,6 +64,9 @@ class BlockJob:
     fmt: str  # "usdc" or "usda"
     layer_dir: str  # where the processor layers will lie (for paths to the base's files)
     write_dir: str | None = None  # workers write the shards here themselves (a shared folder)
+    site_footprints: "np.ndarray | None" = None  # every block's footprint, for ctx.owns_site
+    site_row: int = 0  # this block's row in it
+    foreign: tuple[str, ...] = ()  # buildings of the blocks whose footprints overlap this one's
 
 
 @dataclass
@@ -88,11 +93,13 @@ class BlockStepError(RuntimeError):
     """A processor failed on a block (the text names the processor first: ``NAME: ...``)."""
 
 
-def block_info(info: SceneInfo, block: Block) -> SceneInfo:
-    """The discovery of one block: its buildings, the site's ground; no trees or props (block
-    processors do not touch them) and no splits (they are in the discovery layer already)."""
-    mine = set(block.buildings)
-    return replace(info, buildings=[b for b in info.buildings if b.path in mine], trees=[], vegetation=[],
+def block_info(info: SceneInfo, block: Block, plants=()) -> SceneInfo:
+    """The discovery of one block: its buildings, the site's ground, the trees and vegetation
+    among ``plants`` (those near the block: moss grows more by them; read, never written); no
+    props and no splits (they are in the discovery layer already)."""
+    mine, near = set(block.buildings), set(plants)
+    return replace(info, buildings=[b for b in info.buildings if b.path in mine],
+                   trees=[t for t in info.trees if t in near], vegetation=[v for v in info.vegetation if v in near],
                    props=[], splits=[], skipped=[], warnings=[], notes=[], reasons={})
 
 
@@ -127,7 +134,7 @@ def run_block(job: BlockJob) -> BlockOutput:
         discovery = Sdf.Layer.CreateAnonymous("discovery.usda")
         discovery.ImportFromString(job.discovery_text)
     root.subLayerPaths = ([discovery.identifier] if discovery is not None else []) + [base.identifier]
-    load = set(job.block.buildings) | set(job.info.ground)
+    load = set(job.block.buildings) | set(job.info.ground) | set(job.info.trees) | set(job.info.vegetation)
     stage = Usd.Stage.Open(root, load=Usd.Stage.LoadNone)
     stage.LoadAndUnload(load, set())
     stage_base = Usd.Stage.Open(base, load=Usd.Stage.LoadNone)
@@ -148,7 +155,9 @@ def run_block(job: BlockJob) -> BlockOutput:
             ctx = _ProcessorContext(step.cls(), stage, layer, dict(step.params), job.seed, job.timeline, job.info,
                                     Progress(None), None, extra_layers=extra, make_layer=make_layer,
                                     output_dir=Path(staging), layer_dir=Path(job.layer_dir), blocks=blocks,
-                                    shared=shared)
+                                    shared=shared, world=tuple(job.block.buildings) + tuple(job.info.ground),
+                                    site_footprints=job.site_footprints, site_row=job.site_row,
+                                    foreign=job.foreign)
             t0 = time.perf_counter()
             try:
                 ctx.processor.run(ctx)
@@ -162,8 +171,6 @@ def run_block(job: BlockJob) -> BlockOutput:
         files = {} if job.write_dir is not None else _side_files(Path(staging))
     finally:
         if job.write_dir is None:
-            import shutil
-
             shutil.rmtree(staging, ignore_errors=True)
     return BlockOutput(job.block.name, outputs, files, worker_name())
 
@@ -306,6 +313,8 @@ def run_jobs(jobs: list[BlockJob], executor, staging: Path, progress) -> Finishe
                 if jobs[i].write_dir is not None:  # what a worker wrote before it failed goes with it
                     for stale in sorted(staging.glob(f"*/{name}.{jobs[i].fmt}")):
                         stale.unlink(missing_ok=True)
+                    for stale in sorted(p for p in staging.rglob(name) if p.is_dir()):  # its side files
+                        shutil.rmtree(stale, ignore_errors=True)
             else:
                 [out] = outcome.results
                 out.worker = outcome.worker

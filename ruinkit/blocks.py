@@ -49,6 +49,23 @@ class Blocks:
     def __len__(self) -> int:
         return len(self.blocks)
 
+    def footprints(self) -> np.ndarray:
+        """``(n, 4)`` ``[a0, b0, a1, b1]`` of every block, in block order (what
+        :func:`nearest` takes)."""
+        return np.array([[*b.lo, *b.hi] for b in self.blocks], np.float64).reshape(-1, 4)
+
+    def overlapping(self) -> list[list[int]]:
+        """For each block, the other blocks whose footprint rectangles overlap its own (an
+        L-shaped row round another's corner): a point inside two rectangles is not told apart
+        by :func:`nearest`, so block jobs are told these neighbours' buildings by path."""
+        fp = self.footprints()
+        out = []
+        for i in range(len(fp)):
+            hit = ((fp[:, 0] <= fp[i, 2]) & (fp[i, 0] <= fp[:, 2]) & (fp[:, 1] <= fp[i, 3]) & (fp[i, 1] <= fp[:, 3]))
+            hit[i] = False
+            out.append([int(j) for j in np.nonzero(hit)[0]])
+        return out
+
     def of(self, path: str) -> Block | None:
         """The block of the building that holds ``path`` (the building itself or a prim under
         it); None for prims outside every building."""
@@ -67,16 +84,52 @@ class Blocks:
 def footprints(stage: Usd.Stage, info: SceneInfo) -> np.ndarray:
     """``(n, 4)`` horizontal world bounds ``[a0, b0, a1, b1]`` of each building (scene units),
     the two axes other than up; NaN rows for buildings with empty bounds."""
+    return footprints_of(stage, [b.path for b in info.buildings], info.up_index)
+
+
+def footprints_of(stage: Usd.Stage, paths, up_index: int) -> np.ndarray:
+    """``(n, 4)`` horizontal world bounds of the prims at ``paths`` (NaN rows: empty, missing)."""
     cache = UsdGeom.BBoxCache(Usd.TimeCode.Default(), [UsdGeom.Tokens.default_, UsdGeom.Tokens.render])
-    axes = [k for k in range(3) if k != info.up_index]
-    out = np.full((len(info.buildings), 4), np.nan)
-    for i, b in enumerate(info.buildings):
-        r = cache.ComputeWorldBound(stage.GetPrimAtPath(b.path)).ComputeAlignedRange()
+    axes = [k for k in range(3) if k != up_index]
+    out = np.full((len(paths), 4), np.nan)
+    for i, path in enumerate(paths):
+        prim = stage.GetPrimAtPath(path)
+        if not prim:
+            continue
+        r = cache.ComputeWorldBound(prim).ComputeAlignedRange()
         if r.IsEmpty():
             continue
         lo, hi = np.array(r.GetMin()), np.array(r.GetMax())
         out[i] = [lo[axes[0]], lo[axes[1]], hi[axes[0]], hi[axes[1]]]
     return out
+
+
+def near_blocks(blocks: Blocks, bounds: np.ndarray) -> list[list[int]]:
+    """For each block, the rows of ``bounds`` (footprints of trees, say) closer to its footprint
+    than the block distance: what a block job sees of the site around it."""
+    fp = blocks.footprints()
+    ok = np.isfinite(bounds).all(axis=1) if len(bounds) else np.zeros(0, bool)
+    out = []
+    for row in fp:
+        gap = np.maximum(0.0, np.maximum(bounds[:, :2] - row[2:], row[:2] - bounds[:, 2:])) if len(bounds) \
+            else np.zeros((0, 2))
+        close = ok & (np.hypot(gap[:, 0], gap[:, 1]) < blocks.distance) if len(bounds) else ok
+        out.append([int(i) for i in np.nonzero(close)[0]])
+    return out
+
+
+def nearest(footprints: np.ndarray, points: np.ndarray, up_index: int) -> np.ndarray:
+    """``(m,)`` row of the block footprint nearest to each world point (horizontal distance to
+    the rectangle; ties: the first row). Site-level content (a plant rooted in a square, say)
+    belongs to one block this way, so in block runs exactly one block job authors it."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if not len(footprints) or not len(pts):
+        return np.zeros(len(pts), np.int64)
+    axes = [k for k in range(3) if k != up_index]
+    xy = pts[:, axes]
+    lo, hi = footprints[None, :, :2], footprints[None, :, 2:]
+    gap = np.maximum(0.0, np.maximum(lo - xy[:, None, :], xy[:, None, :] - hi))
+    return np.argmin(np.hypot(gap[..., 0], gap[..., 1]), axis=1)
 
 
 def group(bounds: np.ndarray, distance: float) -> np.ndarray:

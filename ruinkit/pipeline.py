@@ -479,12 +479,12 @@ def apply(
     try:
         if not dry_run:
             work.start()
-        in_blocks = [] if dry_run or shard_mode != "block" else _block_steps(available, running, kept)
+        in_blocks = [] if dry_run or shard_mode != "block" else _block_steps(available, running, kept, resolved)
         if in_blocks:
             # the client composes the city's shards only when a processor after them runs here
             later = any(n not in in_blocks and n not in kept for n in running)
             block_layers = _run_in_blocks(in_blocks, available, resolved, seed, timeline, root, split, base_layer,
-                                          info, blocks, work, reporter, staging, out_path, layer_format,
+                                          stage_base, info, blocks, work, reporter, staging, out_path, layer_format,
                                           workers_write, written, result, compose=later)
         for name in running:
             if name in in_blocks:
@@ -570,18 +570,19 @@ def _layer_record(name: str, cls: type[Processor], resolved, seed: int, timeline
             "seed": seed, "parameters": resolved[name], "timeline": timeline.to_metadata()}
 
 
-def _block_steps(available, running: list[str], kept) -> list[str]:
-    """The processors at the head of the run that may run per block: scope "block", not kept."""
+def _block_steps(available, running: list[str], kept, resolved) -> list[str]:
+    """The processors at the head of the run that may run per block: scope "block" with their
+    settings, not kept."""
     steps = []
     for name in running:
-        if name in kept or available[name].scope != "block":
+        if name in kept or available[name].scope_for(resolved[name]) != "block":
             break
         steps.append(name)
     return steps
 
 
-def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base_layer, info, blocks, work,
-                   reporter, staging, out_path, fmt, workers_write, written, result,
+def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base_layer, stage_base, info, blocks,
+                   work, reporter, staging, out_path, fmt, workers_write, written, result,
                    compose: bool = True) -> list[Sdf.Layer]:
     """Run ``names`` per block on the executor (ruinkit.block_runs); put their layers (what stays
     local, and a payload per building to its block's shard) into the run and, with ``compose``
@@ -596,9 +597,15 @@ def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base
     clean.subLayerPaths = []
     discovery = split.layer.ExportToString() if split is not None else None
     layer_dir = layers_dir(out_path)
-    jobs = [BR.BlockJob(blk, blocks.distance, BR.block_info(info, blk), base_layer.realPath, clean.ExportToString(),
+    site, overlaps = blocks.footprints(), blocks.overlapping()
+    near = B.near_blocks(blocks, B.footprints_of(stage_base, list(info.trees) + list(info.vegetation), info.up_index))
+    plants = list(info.trees) + list(info.vegetation)
+    jobs = [BR.BlockJob(blk, blocks.distance, BR.block_info(info, blk, [plants[i] for i in near[row]]),
+                        base_layer.realPath, clean.ExportToString(),
                         discovery, steps, seed, timeline, fmt, str(layer_dir),
-                        str(staging) if workers_write else None) for blk in blocks]
+                        str(staging) if workers_write else None, site, row,
+                        tuple(b for j in overlaps[row] for b in blocks.blocks[j].buildings))
+            for row, blk in enumerate(blocks)]
     done = BR.run_jobs(jobs, work, staging, reporter.child("blocks: "))
     composed: list[Sdf.Layer] = []
     result.block_runs = {"processors": list(names), "jobs": len(jobs), "seconds": done.seconds,

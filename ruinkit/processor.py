@@ -202,6 +202,12 @@ class Processor:
     #: (:mod:`ruinkit.block_runs`; only with shards, and only for processors at the head of the run).
     scope: ClassVar[str] = "scene"
 
+    @classmethod
+    def scope_for(cls, params: Mapping[str, Any]) -> str:
+        """The scope of a run with these (resolved) parameters: ``scope`` unless some setting
+        reaches past the block (moss on the site-wide ground, say)."""
+        return cls.scope
+
     def run(self, ctx: "Context") -> None:  # pragma: no cover - abstract
         """Write this processor's contribution into ``ctx.layer``."""
         raise NotImplementedError
@@ -252,6 +258,16 @@ class Context:
     #: One dict for the whole run, shared by every processor's context: caches of reads that
     #: several processors need (:func:`ruinkit.standing.of` keeps the standing geometry here).
     shared: dict = dataclasses.field(default_factory=dict, repr=False)
+    #: In a block job (:mod:`ruinkit.block_runs`): the prims its stage holds for it, the block's
+    #: buildings and the ground (what :func:`ruinkit.standing.of` reads). None: the whole scene.
+    world: "tuple[str, ...] | None" = None
+    #: In a block job: every block's footprint (:meth:`ruinkit.blocks.Blocks.footprints`) and
+    #: this block's row in it, for :meth:`owns_site`. None: a whole run, which owns the site.
+    site_footprints: "np.ndarray | None" = dataclasses.field(default=None, repr=False)
+    site_row: int = 0
+    #: In a block job: the buildings of the blocks whose footprints overlap this one's; what
+    #: lies under them is theirs, wherever it stands.
+    foreign: "tuple[str, ...]" = ()
 
     def seed_for(self, key: str) -> int:
         """A 63-bit seed from the global seed, this processor's name and ``key`` (a prim path):
@@ -263,6 +279,23 @@ class Context:
     def rng(self, key: str) -> np.random.Generator:
         """A deterministic random generator for ``key`` (see :meth:`seed_for`)."""
         return np.random.default_rng(self.seed_for(key))
+
+    @property
+    def block(self) -> "Block | None":
+        """In a block job, its block (name its side files after it: every block job writes into
+        the same folder); None in a whole run."""
+        return self.blocks.blocks[0] if self.world is not None and self.blocks is not None else None
+
+    def owns_site(self, points) -> np.ndarray:
+        """``(m,)`` bool: site-level content at each world point (outside every building: a
+        plant rooted in a square, say) is this run's to author. Always in a whole run; in a block
+        job only where this block is the nearest one, so that exactly one block writes it."""
+        from ruinkit.blocks import nearest
+
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        if self.site_footprints is None:
+            return np.ones(len(pts), bool)
+        return nearest(self.site_footprints, pts, self.scene.up_index) == self.site_row
 
     def param_for(self, prim: "Usd.Prim", name: str) -> Any:
         """Parameter ``name`` for ``prim``: the nearest authored schema attribute on the prim

@@ -60,3 +60,37 @@ def test_a_failed_job_is_reported_under_the_processor_that_raised():
     names = ["fracture", "collapse"]
     assert BR.job_error_step("BlockStepError: collapse: ValueError: bad", names) == "collapse"
     assert BR.job_error_step("KilledWorker: ('ruinkit-blocks-1', <worker>)", names) == "fracture"
+
+
+def test_site_content_belongs_to_the_nearest_block_and_overlapping_blocks_know_each_other():
+    import numpy as np
+
+    from ruinkit.blocks import Blocks, nearest
+
+    blocks = Blocks([Block("block_0000", ("/C/A",), (0, 0), (10, 10)),
+                     Block("block_0001", ("/C/B",), (20, 0), (30, 10)),
+                     Block("block_0002", ("/C/L",), (8, 8), (14, 14))], 3.0)
+    fp = blocks.footprints()
+    assert fp.tolist() == [[0, 0, 10, 10], [20, 0, 30, 10], [8, 8, 14, 14]]
+    # (x, y, z), Z up: west of A, between A and B (nearer B), inside A and L both (the first wins)
+    points = np.array([[-50.0, 5, 0], [17.0, 5, 0], [9.0, 9, 0]])
+    assert nearest(fp, points, up_index=2).tolist() == [0, 1, 0]
+    assert nearest(fp, points[:, [0, 2, 1]], up_index=1).tolist() == [0, 1, 0]  # Y up
+    assert blocks.overlapping() == [[2], [], [0]]
+
+
+def test_a_block_job_owns_the_site_content_nearest_to_it_and_a_whole_run_owns_it_all():
+    import numpy as np
+
+    from ruinkit.processor import Context, Processor
+
+    info = SceneInfo(up_axis="Z", buildings=[])
+    points = np.array([[-5.0, 0, 0], [25.0, 0, 0]])
+    fp = np.array([[0.0, 0, 10, 10], [20.0, 0, 30, 10]])
+
+    def ctx(**kw):
+        return Context(Processor(), None, None, {}, 0, None, info, None, **kw)
+
+    assert ctx().owns_site(points).tolist() == [True, True]
+    assert ctx(site_footprints=fp, site_row=0).owns_site(points).tolist() == [True, False]
+    assert ctx(site_footprints=fp, site_row=1).owns_site(points).tolist() == [False, True]

@@ -51,6 +51,7 @@ class IvyProcessor(Processor):
     name = "ivy"
     version = "1.0"
     after = ("fracture", "collapse")
+    scope = "block"  # climbs its block's buildings and the ground: runs per block on workers with shards
     params = (
         Param("size", float, 0.04, "Ivy size (m): the step of the growth; everything scales with it.",
               min=1e-4, max=10.0, schema_attr=_A + "size"),
@@ -168,8 +169,13 @@ def grow_stage(ctx) -> dict:
     used: set = set()
     building_of: dict[str, str] = {}  # automatic plant -> the building it is rooted at
     ours = (ivy_path,) + tuple(f"{b.path}/RuinIvy" for b in ctx.scene.buildings)  # plants of an earlier run
-    for prim, pos in scene_io.user_roots(stage, skip_prefixes=ours):
-        plants_in.append((_unique_name(prim.GetName(), used), prim, pos))
+    user = scene_io.user_roots(stage, skip_prefixes=ours)
+    if ctx.world is not None:  # a block job: its buildings' roots, and the site's it owns
+        user = _block_share(ctx, user)
+    else:
+        user = [(prim, pos, prim.GetName()) for prim, pos in user]
+    for prim, pos, name in user:
+        plants_in.append((_unique_name(name, used), prim, pos))
     if ctx.params["autoRoots"] and (ctx.params["rootsPerBuilding"] > 0 or ctx.params["rootDensity"] > 0):
         standing0 = geometry.standing_mask(0.0)
         for b in ctx.scene.buildings:
@@ -286,6 +292,35 @@ def grow_stage(ctx) -> dict:
             "seconds": {"read": t_read - t0, "grow": t_grow - t_read, "write": t_write - t_grow,
                         "total": t_write - t0, "cpu": _time.process_time() - c0,
                         **{f"grow.{k}": v for k, v in g.timings.items()}}}
+
+
+def _block_share(ctx, user: list) -> list[tuple[Usd.Prim, np.ndarray, str]]:
+    """A block job's share of the user's roots, each with its plant name: those under its own
+    buildings, and the site-level ones (outside every building) nearest to its block. A site
+    plant shares the site's ``Ivy`` prim with those of other blocks, so where two site roots
+    have the same prim name each takes a digest of its path (every block job sees every site
+    root, so they all name them alike)."""
+    import hashlib
+
+    def under(path: str, buildings) -> bool:
+        return any(path == b or path.startswith(b + "/") for b in buildings)
+
+    own, site = [], []
+    for prim, pos in user:
+        path = str(prim.GetPath())
+        if ctx.scene.building_of(path) is not None:
+            own.append((prim, pos, prim.GetName()))
+        elif not under(path, ctx.foreign):
+            site.append((prim, pos))
+    names = [prim.GetName() for prim, _ in site]
+    mine = ctx.owns_site(np.array([pos for _, pos in site]).reshape(-1, 3))
+    for (prim, pos), name, keep in zip(site, names, mine):
+        if not keep:
+            continue
+        if names.count(name) > 1:
+            name = f"{name}_{hashlib.sha1(str(prim.GetPath()).encode()).hexdigest()[:8]}"
+        own.append((prim, pos, name))
+    return own
 
 
 def _homes(stage: Usd.Stage, root: Usd.Prim, outs: list) -> dict:

@@ -75,6 +75,12 @@ class MossProcessor(Processor):
     name = "moss"
     version = "1"
     after = ("fracture", "collapse")
+    scope = "block"  # weathers its block's buildings: runs per block on workers with shards
+
+    @classmethod
+    def scope_for(cls, params) -> str:
+        """Moss on the ground or the props (one site-wide mesh, most often) is a whole-scene run."""
+        return "scene" if params.get("ground") or params.get("props") else cls.scope
     params = (
         Param("enabled", bool, True, "Whether moss grows (per prim: ruin:moss:enabled).",
               schema_attr="ruin:moss:enabled"),
@@ -854,15 +860,17 @@ def _author(ctx, targets: list[_Target]) -> None:
             raise RuinkitError(f"moss.texture {params['texture']!r} is missing or not an image OpenImageIO reads")
         tile = tile[..., :3] if tile.shape[2] >= 3 else np.repeat(tile[..., :1], 3, axis=2)
     if out_dir is not None and T.have_oiio():
-        tex_dir = Path(out_dir) / TEXTURE_DIR
+        # a block job's textures in a folder of its own: every job writes into the same one
+        tex_sub = TEXTURE_DIR if ctx.block is None else f"{TEXTURE_DIR}/{ctx.block.name}"
+        tex_dir = Path(out_dir) / tex_sub
         if tile is None:
             colors = sorted({tuple(np.round(t.color, 6)) for t in targets})
             tile = T.moss_tile(params["tileSize"], colors[0], ctx.rng("moss_tile"))
         tile_path = tex_dir / "moss_tile.png"
         T.write_image(tile_path, tile)
-        tile_rel = f"./{TEXTURE_DIR}/moss_tile.png"
+        tile_rel = f"./{tex_sub}/moss_tile.png"
         if params["bake"]:
-            _bake(ctx, targets, mats, look_image, tile, tex_dir)
+            _bake(ctx, targets, mats, look_image, tile, tex_dir, tex_sub)
     for mm in mats.values():
         if mm.look.texture:
             mm.base_rel = (_rel_to(mm.look.texture, ctx.layer_dir) if out_dir is not None
@@ -948,7 +956,7 @@ def _faces_of(stage, t: _Target, subset: str | None) -> np.ndarray:
     return ~faces if subset is None else faces
 
 
-def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path) -> None:
+def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path, tex_sub: str = TEXTURE_DIR) -> None:
     """Moss-blended copies of each textured look's texture at a few epochs.
 
     Coverage is rasterised over the UV triangles of every mesh of the look into a grid of at
@@ -1002,7 +1010,7 @@ def _bake(ctx, targets, mats, look_image, tile, tex_dir: Path) -> None:
         for k in range(n):
             out = T.blend(img, moss, T.upsample(cov[..., k], h, w))
             T.write_image(tex_dir / f"{name}_e{k}.png", out)
-            mm.baked.append((shown_from[k], f"./{TEXTURE_DIR}/{name}_e{k}.png"))
+            mm.baked.append((shown_from[k], f"./{tex_sub}/{name}_e{k}.png"))
     task.close()
 
 
