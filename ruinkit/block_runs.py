@@ -185,12 +185,10 @@ def _cut(job: BlockJob, made, buildings, stage_base: Usd.Stage, discovery, root)
         out = StepOutput(step.name, {}, {}, seconds=seconds, folded=folded)
         # extras are weaker than their main layer
         for stem, lyr in [(f"{step.name}.{n}", x) for n, x in sorted(extra.items(), reverse=True)] + [(step.name, layer)]:
-            def new_shard(block: str, record=L.layer_record(lyr), stem=stem) -> Sdf.Layer:
-                return L.new_layer(job.timeline, {**record, "shardOf": stem, "block": block}, "." + job.fmt)
-
-            split = S.split_layer(lyr, held, Blocks([job.block], job.distance), buildings, None, new_shard,
-                                  lambda block, stem=stem: f"./{stem}/{block}.{job.fmt}")
-            for block, shard in sorted(split.shards.items()):
+            block = job.block.name
+            record = L.plain_value({**L.layer_record(lyr), "shardOf": stem, "block": block})
+            stay, shard, leaks = S.split_block_layer(lyr, held, buildings, record, f"./{stem}/{block}.{job.fmt}")
+            if shard is not None:
                 L.copy_stage_metadata(root, shard)
                 rel = f"{stem}/{block}.{job.fmt}"
                 if job.write_dir is not None:
@@ -200,9 +198,9 @@ def _cut(job: BlockJob, made, buildings, stage_base: Usd.Stage, discovery, root)
                     out.shards[rel] = None
                 else:
                     out.shards[rel] = _layer_bytes(shard, job.fmt)
-            out.leaks.extend(split.leaks)
-            out.remainders[stem] = lyr.ExportToString()
-            held.weaker.append(lyr)
+            out.leaks.extend(leaks)
+            out.remainders[stem] = stay.ExportToString()
+            held.weaker.append(stay)
         outputs.append(out)
     return outputs
 

@@ -43,6 +43,7 @@ from typing import Sequence
 from pxr import Sdf, Usd
 
 from ruinkit.blocks import Blocks
+from ruinkit.tokens import LAYER_DATA_KEY
 
 SHARD_MODES = ("auto", "block", "none")
 #: ``auto`` shards scenes with more buildings than this; smaller ones keep one file per layer.
@@ -205,6 +206,9 @@ def _reanchor(value, up: str):
     """An asset path (or array of them) relative to the processor layer, made relative to its
     shard, which lies in the folder ``up`` leads back from (``..``): a shard's
     ``moss_textures/x.png`` would otherwise resolve beside the shard, where there is none."""
+    if up == ".":
+        return value
+
     def one(a: Sdf.AssetPath) -> Sdf.AssetPath:
         p = a.path
         if not p or posixpath.isabs(p) or ":" in p.split("/")[0]:
@@ -248,3 +252,152 @@ def _copy_property(src: Sdf.PropertySpec, prim: Sdf.PrimSpec, src_layer: Sdf.Lay
     if isinstance(src, Sdf.AttributeSpec):
         for t in src_layer.ListTimeSamplesForPath(src.path):
             dst_layer.SetTimeSample(dst.path, t, _reanchor(src_layer.QueryTimeSample(src.path, t), up))
+
+
+def split_block_layer(layer: Sdf.Layer, held: Held, buildings: Sequence[str], shard_record: dict,
+                      shard_asset: str) -> tuple[Sdf.Layer, Sdf.Layer | None, list[str]]:
+    """A block job's layer cut the other way round: ``(what stays, the block's shard or None,
+    leaks)``, by the rules of :func:`split_layer`.
+
+    A block job's layer holds its block's buildings and little else. Copying nearly all of it
+    field by field into a new shard was a third of a fracture job; here the layer itself becomes
+    the shard (its record becomes ``shard_record``) and only what must stay is copied out of it:
+    site-level prims, composition arcs, opinions the base or a weaker layer holds, properties
+    whose targets leave their building. ``shard_asset``: the payload's path from the layer."""
+    stay = Sdf.Layer.CreateAnonymous("stay" + (posixpath.splitext(layer.identifier)[1] or ".usdc"))
+    for key in layer.pseudoRoot.ListInfoKeys():
+        stay.pseudoRoot.SetInfo(key, layer.pseudoRoot.GetInfo(key))
+    mine = {Sdf.Path(b) for b in buildings}
+    above = {p for b in mine for p in b.GetAncestorsRange() if p != b}
+    up = posixpath.relpath(".", posixpath.dirname(shard_asset) or ".")
+    leaks: list[str] = []
+    kept: list[Sdf.Path] = []
+    with Sdf.ChangeBlock():
+        for spec in list(layer.rootPrims):
+            _cut_block(layer, spec, stay, mine, above, held, leaks, up, kept)
+        for path in kept:  # in the layer's order: the same bytes every run
+            Sdf.CreatePrimInLayer(stay, path).payloadList.Prepend(Sdf.Payload(shard_asset, path))
+        for key in layer.pseudoRoot.ListInfoKeys():
+            if key not in _SHARD_LAYER_KEYS:
+                layer.pseudoRoot.ClearInfo(key)
+        data = dict(layer.customLayerData)
+        data[LAYER_DATA_KEY] = shard_record
+        layer.customLayerData = data
+    return stay, (layer if kept else None), leaks
+
+
+#: the layer metadata a shard keeps (:func:`ruinkit.layers.new_layer` writes these)
+_SHARD_LAYER_KEYS = {"customLayerData", "timeCodesPerSecond", "framesPerSecond", "startTimeCode", "endTimeCode"}
+
+
+def _cut_block(layer, spec, stay, mine, above, held, leaks, up, kept) -> None:
+    path = spec.path
+    if path in mine:
+        _stay_out(layer, spec, stay, path, held, leaks, up)
+        if _empty(spec):
+            _remove(layer, spec)
+        else:
+            kept.append(path)
+        return
+    if path not in above:  # outside every building of the block: all of it stays
+        _copy_subtree(layer, spec, stay)
+        _remove(layer, spec)
+        return
+    # above a building: its own opinions stay, its children are sorted the same way
+    _stay_fields(layer, spec, stay, set(spec.ListInfoKeys()) - {"specifier"}, spec.specifier)
+    for prop in list(spec.properties):
+        _copy_property(prop, _stay_spec(stay, path), layer, stay, ".")
+        spec.RemoveProperty(prop)
+    for child in list(spec.nameChildren):
+        _cut_block(layer, child, stay, mine, above, held, leaks, up, kept)
+    spec.specifier = Sdf.SpecifierOver
+    if _empty(spec):
+        _remove(layer, spec)
+
+
+def _stay_spec(stay: Sdf.Layer, path: Sdf.Path) -> Sdf.PrimSpec:
+    return stay.GetPrimAtPath(path) or Sdf.CreatePrimInLayer(stay, path)
+
+
+def _stay_fields(layer, spec, stay, keys, specifier) -> None:
+    """Move the prim fields ``keys`` (and a specifier other than over) into ``stay``."""
+    if not keys and specifier == Sdf.SpecifierOver:
+        return
+    dst = _stay_spec(stay, spec.path)
+    if specifier != Sdf.SpecifierOver:
+        dst.specifier = specifier
+    for key in sorted(keys):
+        dst.SetInfo(key, spec.GetInfo(key))
+        spec.ClearInfo(key)
+
+
+def _stay_out(layer, spec, stay, root, held, leaks, up) -> None:
+    """Within a building: move what may not go into the payload out of ``spec``'s subtree."""
+    path = spec.path
+    if spec.HasInfo("variantSetNames") or len(spec.variantSets):
+        _copy_subtree(layer, spec, stay)  # variants stay whole where they are
+        for key in [k for k in spec.ListInfoKeys() if k != "specifier"]:
+            spec.ClearInfo(key)
+        spec.specifier = Sdf.SpecifierOver
+        for prop in list(spec.properties):
+            spec.RemoveProperty(prop)
+        for child in list(spec.nameChildren):
+            del spec.nameChildren[child.name]
+        return
+    new = not held.prim(path)
+    keys = {k for k in spec.ListInfoKeys() if k != "specifier"
+            and (k in _ARC_FIELDS or (not new and k == "typeName") or (k != "typeName" and held.field(path, k)))}
+    _stay_fields(layer, spec, stay, keys, spec.specifier if not new else Sdf.SpecifierOver)
+    if not new:
+        spec.specifier = Sdf.SpecifierOver
+    ops_stay = "xformOpOrder" in spec.properties and held.prop(path, "xformOpOrder")
+    for prop in list(spec.properties):
+        outside = []
+        if not (held.prop(path, prop.name) or (ops_stay and prop.name.startswith("xformOp:"))):
+            outside = _targets_outside(prop, root)
+            if not outside:
+                _reanchor_in_place(layer, prop, up)
+                continue
+            leaks.extend(f"{prop.path} -> {t}" for t in outside)
+        _copy_property(prop, _stay_spec(stay, path), layer, stay, ".")
+        spec.RemoveProperty(prop)
+    for child in list(spec.nameChildren):
+        _stay_out(layer, child, stay, root, held, leaks, up)
+        if _empty(child):
+            del spec.nameChildren[child.name]
+
+
+def _reanchor_in_place(layer: Sdf.Layer, prop: Sdf.PropertySpec, up: str) -> None:
+    """An asset-valued attribute left in the layer that becomes a shard one folder down."""
+    if not isinstance(prop, Sdf.AttributeSpec) or prop.typeName not in (Sdf.ValueTypeNames.Asset,
+                                                                         Sdf.ValueTypeNames.AssetArray):
+        return
+    if prop.HasInfo("default"):
+        prop.default = _reanchor(prop.default, up)
+    for t in layer.ListTimeSamplesForPath(prop.path):
+        layer.SetTimeSample(prop.path, t, _reanchor(layer.QueryTimeSample(prop.path, t), up))
+
+
+def _copy_subtree(src: Sdf.Layer, spec: Sdf.PrimSpec, dst: Sdf.Layer) -> None:
+    """``spec`` and everything under it into ``dst``, field by field in sorted order."""
+    out = _stay_spec(dst, spec.path)
+    if spec.specifier != Sdf.SpecifierOver:
+        out.specifier = spec.specifier
+    for key in sorted(spec.ListInfoKeys()):
+        if key != "specifier":
+            out.SetInfo(key, spec.GetInfo(key))
+    for prop in spec.properties:
+        _copy_property(prop, out, src, dst, ".")
+    for variant_set in spec.variantSets:
+        for variant in variant_set.variants:
+            Sdf.CopySpec(src, variant.primSpec.path, dst, variant.primSpec.path)  # rare: variants of our own
+    for child in spec.nameChildren:
+        _copy_subtree(src, child, dst)
+
+
+def _remove(layer: Sdf.Layer, spec: Sdf.PrimSpec) -> None:
+    parent = spec.nameParent
+    if parent is not None and parent != layer.pseudoRoot:
+        del parent.nameChildren[spec.name]
+    else:
+        del layer.rootPrims[spec.name]

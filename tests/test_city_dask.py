@@ -17,7 +17,7 @@ from importlib.metadata import EntryPoint
 from pathlib import Path
 
 import pytest
-from pxr import Usd
+from pxr import Sdf, Usd
 
 import ruinkit
 from ruinkit import registry
@@ -105,10 +105,31 @@ def test_dask_cluster_gives_the_local_ruin(city, cluster, local_run, tmp_path):
     assert len({u["worker"] for s in record["steps"] for u in s["units"]}) == 2  # both workers took work
 
 
+def _opinions(path: Path) -> dict:
+    """Every spec of a layer file with its fields and time samples (not the order they are
+    stored in): what a layer says, not how its bytes are laid out."""
+    layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    out = {"/": {k: layer.pseudoRoot.GetInfo(k) for k in layer.pseudoRoot.ListInfoKeys()}}
+
+    def visit(p):
+        spec = layer.GetObjectAtPath(p)
+        if spec is None:  # a target or connection path: listed with its property
+            return
+        out[str(p)] = {k: spec.GetInfo(k) for k in spec.ListInfoKeys()}
+        if p.IsPropertyPath():
+            out[str(p)]["@samples"] = {t: layer.QueryTimeSample(p, t) for t in layer.ListTimeSamplesForPath(p)}
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    out.pop(str(Sdf.Path.absoluteRootPath), None)
+    return out
+
+
 def test_block_runs_write_the_shards_a_whole_run_split_afterwards_writes(city, local_run, tmp_path, monkeypatch):
     """Running fracture and collapse per block changes where they run, not what they write:
     with their scope set back to "scene" (one run over the city, split by the client after),
-    every shard is the same bytes, and so is the fracture layer."""
+    every shard and the fracture layer hold the same opinions. (Not the same bytes: a block job
+    cuts its layer the other way round, ruinkit.shards.split_block_layer, and the fields of a
+    spec keep the order they were authored in.)"""
     from ruinkit_collapse import CollapseProcessor
     from ruinkit_fracture import FractureProcessor
 
@@ -119,8 +140,8 @@ def test_block_runs_write_the_shards_a_whole_run_split_afterwards_writes(city, l
     assert not [s for s in result.steps if s.in_blocks] and not result.block_runs
     whole, blocks = _layers(out), _layers(local_run)
     assert whole.keys() == blocks.keys()
-    assert {f: b for f, b in whole.items() if "/" in f} == {f: b for f, b in blocks.items() if "/" in f}
-    assert whole["fracture.usdc"] == blocks["fracture.usdc"]
+    for name in [f for f in whole if "/" in f] + ["fracture.usdc"]:
+        assert _opinions(layers_dir(out) / name) == _opinions(layers_dir(local_run) / name), name
     # collapse's layers hold the same opinions; their prims come in block order, not city order
     assert _values(out) == _values(local_run)
 
