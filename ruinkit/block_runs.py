@@ -33,7 +33,7 @@ from pxr import Sdf, Usd
 
 from ruinkit import layers as L
 from ruinkit import shards as S
-from ruinkit.blocks import Block, Blocks
+from ruinkit.blocks import Block, Blocks, SiteShare
 from ruinkit.scene import SceneInfo
 from ruinkit.timeline import Timeline
 
@@ -64,8 +64,7 @@ class BlockJob:
     fmt: str  # "usdc" or "usda"
     layer_dir: str  # where the processor layers will lie (for paths to the base's files)
     write_dir: str | None = None  # workers write the shards here themselves (a shared folder)
-    site_footprints: "np.ndarray | None" = None  # every block's footprint, for ctx.owns_site
-    site_row: int = 0  # this block's row in it
+    site: "SiteShare | None" = None  # the part of the site this block owns, for ctx.owns_site
     foreign: tuple[str, ...] = ()  # buildings of the blocks whose footprints overlap this one's
 
 
@@ -93,14 +92,16 @@ class BlockStepError(RuntimeError):
     """A processor failed on a block (the text names the processor first: ``NAME: ...``)."""
 
 
-def block_info(info: SceneInfo, block: Block, plants=()) -> SceneInfo:
-    """The discovery of one block: its buildings, the site's ground, the trees and vegetation
-    among ``plants`` (those near the block: moss grows more by them; read, never written); no
-    props and no splits (they are in the discovery layer already)."""
-    mine, near = set(block.buildings), set(plants)
+def block_info(info: SceneInfo, block: Block, around=()) -> SceneInfo:
+    """The discovery of one block: its buildings, the site's ground, and the trees, vegetation
+    and props among ``around`` (those near the block, and the trees on its share of the site:
+    read, and only the trees processor writes the trees it owns); no splits (they are in the
+    discovery layer already)."""
+    mine, near = set(block.buildings), set(around)
     return replace(info, buildings=[b for b in info.buildings if b.path in mine],
                    trees=[t for t in info.trees if t in near], vegetation=[v for v in info.vegetation if v in near],
-                   props=[], splits=[], skipped=[], warnings=[], notes=[], reasons={})
+                   props=[p for p in info.props if p in near], splits=[], skipped=[], warnings=[], notes=[],
+                   reasons={})
 
 
 #: The base scene's layer, kept open between the jobs a worker runs (a city's root can be tens
@@ -134,7 +135,8 @@ def run_block(job: BlockJob) -> BlockOutput:
         discovery = Sdf.Layer.CreateAnonymous("discovery.usda")
         discovery.ImportFromString(job.discovery_text)
     root.subLayerPaths = ([discovery.identifier] if discovery is not None else []) + [base.identifier]
-    load = set(job.block.buildings) | set(job.info.ground) | set(job.info.trees) | set(job.info.vegetation)
+    around = tuple(job.info.trees) + tuple(job.info.vegetation) + tuple(job.info.props)
+    load = set(job.block.buildings) | set(job.info.ground) | set(around)
     stage = Usd.Stage.Open(root, load=Usd.Stage.LoadNone)
     stage.LoadAndUnload(load, set())
     stage_base = Usd.Stage.Open(base, load=Usd.Stage.LoadNone)
@@ -155,9 +157,8 @@ def run_block(job: BlockJob) -> BlockOutput:
             ctx = _ProcessorContext(step.cls(), stage, layer, dict(step.params), job.seed, job.timeline, job.info,
                                     Progress(None), None, extra_layers=extra, make_layer=make_layer,
                                     output_dir=Path(staging), layer_dir=Path(job.layer_dir), blocks=blocks,
-                                    shared=shared, world=tuple(job.block.buildings) + tuple(job.info.ground),
-                                    site_footprints=job.site_footprints, site_row=job.site_row,
-                                    foreign=job.foreign)
+                                    shared=shared, world=tuple(job.block.buildings) + tuple(job.info.ground) + around,
+                                    site=job.site, foreign=job.foreign)
             t0 = time.perf_counter()
             try:
                 ctx.processor.run(ctx)

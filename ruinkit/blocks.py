@@ -132,6 +132,76 @@ def nearest(footprints: np.ndarray, points: np.ndarray, up_index: int) -> np.nda
     return np.argmin(np.hypot(gap[..., 0], gap[..., 1]), axis=1)
 
 
+@dataclass(frozen=True, eq=False)
+class SiteShare:
+    """The part of the site one block job owns: the tiles of a grid over the whole site whose
+    centre is nearest to its block (:func:`nearest`). Every point of the plane lies in exactly
+    one tile (points off the grid count in its border tiles), so the tiles of all blocks
+    partition the site: the ground between blocks (streets, squares, parks) is sown once.
+
+    Only the job's own crop of the grid is kept (``mask``, its tiles' bounding box)."""
+
+    origin: tuple[float, float]  # the whole grid's low corner (horizontal axes, scene units)
+    tile: float
+    shape: tuple[int, int]  # the whole grid, in tiles
+    offset: tuple[int, int]  # the crop's first tile
+    mask: np.ndarray  # (n0, n1) bool: the crop's tiles this block owns
+    up_index: int
+
+    def _cells(self, points) -> tuple[np.ndarray, np.ndarray]:
+        axes = [k for k in range(3) if k != self.up_index]
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        i = np.clip(np.floor((pts[:, axes[0]] - self.origin[0]) / self.tile), 0, self.shape[0] - 1).astype(np.int64)
+        j = np.clip(np.floor((pts[:, axes[1]] - self.origin[1]) / self.tile), 0, self.shape[1] - 1).astype(np.int64)
+        return i - self.offset[0], j - self.offset[1]
+
+    def contains(self, points) -> np.ndarray:
+        """``(m,)`` bool: the point lies in a tile of this block."""
+        i, j = self._cells(points)
+        inside = (i >= 0) & (j >= 0) & (i < self.mask.shape[0]) & (j < self.mask.shape[1])
+        out = np.zeros(len(i), bool)
+        out[inside] = self.mask[i[inside], j[inside]]
+        return out
+
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The horizontal ``(lo, hi)`` of the crop: where to look for the block's share."""
+        lo = np.array(self.origin) + np.array(self.offset) * self.tile
+        return lo, lo + np.array(self.mask.shape) * self.tile
+
+
+def site_shares(blocks: Blocks, bounds: np.ndarray, up_index: int, tile: float) -> list[SiteShare]:
+    """Each block's :class:`SiteShare` of a grid of ``tile``-sized tiles over ``bounds`` (the
+    horizontal footprints of the site: ground, buildings) and the blocks' own footprints."""
+    fp = blocks.footprints()
+    rows = [b for b in (bounds, fp) if len(b)]
+    allb = np.concatenate(rows) if rows else np.zeros((0, 4))
+    allb = allb[np.isfinite(allb).all(axis=1)]
+    if not len(allb) or not len(fp):
+        return [SiteShare((0.0, 0.0), float(tile), (1, 1), (0, 0), np.ones((1, 1), bool), up_index)
+                for _ in blocks]
+    lo, hi = allb[:, :2].min(axis=0), allb[:, 2:].max(axis=0)
+    shape = tuple(int(v) for v in np.maximum(1, np.ceil((hi - lo) / tile)))
+    owner = np.empty(shape, np.int64)
+    ca = lo[0] + (np.arange(shape[0]) + 0.5) * tile
+    axes = [k for k in range(3) if k != up_index]
+    for start in range(0, shape[0], max(1, 4_000_000 // max(1, shape[1] * len(fp)))):  # bounded memory
+        stop = min(shape[0], start + max(1, 4_000_000 // max(1, shape[1] * len(fp))))
+        a, b = np.meshgrid(ca[start:stop], lo[1] + (np.arange(shape[1]) + 0.5) * tile, indexing="ij")
+        pts = np.zeros((a.size, 3))
+        pts[:, axes[0]], pts[:, axes[1]] = a.ravel(), b.ravel()
+        owner[start:stop] = nearest(fp, pts, up_index).reshape(a.shape)
+    out = []
+    for row in range(len(fp)):
+        ii, jj = np.nonzero(owner == row)
+        if not len(ii):  # a block no tile centre is nearest to (inside another's footprint)
+            out.append(SiteShare(tuple(map(float, lo)), float(tile), shape, (0, 0), np.zeros((1, 1), bool), up_index))
+            continue
+        i0, j0 = int(ii.min()), int(jj.min())
+        crop = owner[i0:int(ii.max()) + 1, j0:int(jj.max()) + 1] == row
+        out.append(SiteShare(tuple(map(float, lo)), float(tile), shape, (i0, j0), crop, up_index))
+    return out
+
+
 def group(bounds: np.ndarray, distance: float) -> np.ndarray:
     """Block label of each footprint: connected components of "gap < distance".
 

@@ -57,7 +57,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
     from pxr import Sdf, Usd
 
-    from ruinkit.blocks import Blocks
+    from ruinkit.blocks import Block, Blocks, SiteShare
     from ruinkit.progress import Progress
     from ruinkit.scene import SceneInfo
     from ruinkit.timeline import Timeline
@@ -261,10 +261,9 @@ class Context:
     #: In a block job (:mod:`ruinkit.block_runs`): the prims its stage holds for it, the block's
     #: buildings and the ground (what :func:`ruinkit.standing.of` reads). None: the whole scene.
     world: "tuple[str, ...] | None" = None
-    #: In a block job: every block's footprint (:meth:`ruinkit.blocks.Blocks.footprints`) and
-    #: this block's row in it, for :meth:`owns_site`. None: a whole run, which owns the site.
-    site_footprints: "np.ndarray | None" = dataclasses.field(default=None, repr=False)
-    site_row: int = 0
+    #: In a block job: the part of the site it owns (:class:`ruinkit.blocks.SiteShare`), for
+    #: :meth:`owns_site`. None: a whole run, which owns the whole site.
+    site: "SiteShare | None" = dataclasses.field(default=None, repr=False)
     #: In a block job: the buildings of the blocks whose footprints overlap this one's; what
     #: lies under them is theirs, wherever it stands.
     foreign: "tuple[str, ...]" = ()
@@ -288,14 +287,13 @@ class Context:
 
     def owns_site(self, points) -> np.ndarray:
         """``(m,)`` bool: site-level content at each world point (outside every building: a
-        plant rooted in a square, say) is this run's to author. Always in a whole run; in a block
-        job only where this block is the nearest one, so that exactly one block writes it."""
-        from ruinkit.blocks import nearest
-
+        plant rooted in a square, new vegetation on a street) is this run's to author. Always in
+        a whole run; in a block job only in the tiles of the site nearest to its block, so that
+        exactly one block writes it (:class:`ruinkit.blocks.SiteShare`)."""
         pts = np.asarray(points, np.float64).reshape(-1, 3)
-        if self.site_footprints is None:
+        if self.site is None:
             return np.ones(len(pts), bool)
-        return nearest(self.site_footprints, pts, self.scene.up_index) == self.site_row
+        return self.site.contains(pts)
 
     def param_for(self, prim: "Usd.Prim", name: str) -> Any:
         """Parameter ``name`` for ``prim``: the nearest authored schema attribute on the prim

@@ -79,18 +79,36 @@ def test_site_content_belongs_to_the_nearest_block_and_overlapping_blocks_know_e
     assert blocks.overlapping() == [[2], [], [0]]
 
 
-def test_a_block_job_owns_the_site_content_nearest_to_it_and_a_whole_run_owns_it_all():
+def test_the_blocks_share_the_site_out_tile_by_tile_and_a_whole_run_owns_it_all():
     import numpy as np
 
+    from ruinkit.blocks import Blocks, site_shares
     from ruinkit.processor import Context, Processor
 
     info = SceneInfo(up_axis="Z", buildings=[])
-    points = np.array([[-5.0, 0, 0], [25.0, 0, 0]])
-    fp = np.array([[0.0, 0, 10, 10], [20.0, 0, 30, 10]])
+    blocks = Blocks([Block("block_0000", ("/C/A",), (0, 0), (10, 10)),
+                     Block("block_0001", ("/C/B",), (20, 0), (30, 10))], 4.0)
+    ground = np.array([[-40.0, -20, 70, 30]])  # a wide site round the two blocks
+    shares = site_shares(blocks, ground, 2, 4.0)
+    # a grid over the whole site: every point (off the grid too) is in exactly one block's share
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-60, 90, 5000), rng.uniform(-40, 50, 5000), np.zeros(5000)])
+    owned = np.stack([s.contains(pts) for s in shares])
+    assert (owned.sum(axis=0) == 1).all()
+    # the nearer block owns a point: far west is A's, far east B's, the street between split
+    assert owned[:, pts[:, 0] < -5].all(axis=1).tolist() == [True, False]
+    assert owned[:, pts[:, 0] > 35].all(axis=1).tolist() == [False, True]
+    on_grid = (pts[:, 0] > -40) & (pts[:, 0] < 70) & (pts[:, 1] > -20) & (pts[:, 1] < 30)
+    for s in shares:  # a job keeps only its crop of the grid, and its points on the grid lie in it
+        lo, hi = s.box()
+        mine = pts[s.contains(pts) & on_grid][:, :2]
+        assert len(mine) and (mine >= lo).all() and (mine <= hi).all()
+    assert shares[0].mask.size < 28 * 13
 
     def ctx(**kw):
         return Context(Processor(), None, None, {}, 0, None, info, None, **kw)
 
-    assert ctx().owns_site(points).tolist() == [True, True]
-    assert ctx(site_footprints=fp, site_row=0).owns_site(points).tolist() == [True, False]
-    assert ctx(site_footprints=fp, site_row=1).owns_site(points).tolist() == [False, True]
+    two = np.array([[-5.0, 0, 0], [35.0, 0, 0]])
+    assert ctx().owns_site(two).tolist() == [True, True]
+    assert ctx(site=shares[0]).owns_site(two).tolist() == [True, False]
+    assert ctx(site=shares[1]).owns_site(two).tolist() == [False, True]

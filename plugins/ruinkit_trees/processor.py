@@ -40,6 +40,9 @@ class TreesProcessor(Processor):
     name = "trees"
     version = "1"
     after = ("fracture", "collapse", "ivy")
+    #: per block on workers with shards: each job grows the trees and sows the ground of its
+    #: share of the site (ctx.owns_site) and the rubble of its buildings
+    scope = "block"
     params = (
         Param("growTrees", bool, True, "Grow the scene's trees (off keeps them as they are)."),
         Param("enabled", bool, True, "Whether a tree grows (per prim: ruin:growth:enabled).",
@@ -87,7 +90,8 @@ class TreesProcessor(Processor):
                 _write_tree(ctx.layer, plan, codes)
             if root:
                 _write_vegetation(ctx.layer, root, to_home, ctx.scene.up_index, ctx.scene.meters_per_unit or 1.0,
-                                  veg, crack_lines, years, codes)
+                                  veg, crack_lines, years, codes,
+                                  site_group="" if ctx.block is None else ctx.block.name)
 
 
 # ----------------------------------------------------------------------------- trees
@@ -110,7 +114,7 @@ def _plan_trees(ctx, years: np.ndarray) -> list[_TreePlan]:
     t0 = Usd.TimeCode(0.0)
     cache = UsdGeom.BBoxCache(t0, [UsdGeom.Tokens.default_, UsdGeom.Tokens.render])
     plans = []
-    for path in ctx.scene.trees:
+    for path in _owned(ctx, ctx.scene.trees):
         prim = stage.GetPrimAtPath(path)
         if not prim or not prim.IsActive() or not ctx.param_for(prim, "enabled"):
             continue
@@ -155,6 +159,39 @@ def _plan_trees(ctx, years: np.ndarray) -> list[_TreePlan]:
 #: A tree whose lowest tenth (along up) is at least this share of its widest extent stands on
 #: a slab of its own (:func:`_stands_on_its_own_ground`); a trunk is a tenth of its crown or less.
 OWN_GROUND_SHARE = 0.5
+
+
+def _owned(ctx, paths) -> list[str]:
+    """The trees this run grows: all in a whole run; in a block job those whose footprint's
+    centre is in its share of the site (the client gives it those, and the trees near it)."""
+    if ctx.site is None or not paths:
+        return list(paths)
+    from ruinkit.blocks import footprints_of
+
+    fp = footprints_of(ctx.stage, list(paths), ctx.scene.up_index)
+    centres = np.zeros((len(paths), 3))
+    axes = [k for k in range(3) if k != ctx.scene.up_index]
+    centres[:, axes[0]], centres[:, axes[1]] = (fp[:, 0] + fp[:, 2]) / 2, (fp[:, 1] + fp[:, 3]) / 2
+    mine = ctx.owns_site(centres) & np.isfinite(centres).all(axis=1)
+    return [p for p, m in zip(paths, mine) if m]
+
+
+def _key(ctx, key: str) -> str:
+    """A random stream's key; a block job's own (the streams of two blocks must differ)."""
+    return key if ctx.block is None else f"{key}:{ctx.block.name}"
+
+
+def _clip_to_share(ctx, lo, hi):
+    """The box plants are looked for in, cut to the block job's share of the site (None, None
+    when they do not meet)."""
+    axes = [k for k in range(3) if k != ctx.scene.up_index]
+    s_lo, s_hi = ctx.site.box()
+    lo, hi = lo.copy(), hi.copy()
+    for k, ax in enumerate(axes):
+        lo[ax], hi[ax] = max(lo[ax], s_lo[k]), min(hi[ax], s_hi[k])
+        if lo[ax] >= hi[ax]:
+            return None, None
+    return lo, hi
 
 
 def _stands_on_its_own_ground(prim: Usd.Prim, up: np.ndarray, t0) -> bool:
@@ -262,7 +299,11 @@ def _scene_surfaces(ctx):
                 segs = S.hard_edges(cls, counts, indices, world)
                 edge_pts.append(S.sample_segments(segs, 0.1 / mpu, a, b))
                 hard = st.triangles("rest", [i])[tri_cls >= 0]
-                crack_lines += S.cracks(hard, up, ctx.params["crackDensity"], mpu, ctx.rng("cracks:" + st.paths[i]))
+                lines = S.cracks(hard, up, ctx.params["crackDensity"], mpu, ctx.rng("cracks:" + st.paths[i]))
+                if ctx.block is not None and lines:  # each crack once, in the block whose share it starts in
+                    lines = [ln for ln, mine in zip(lines, ctx.owns_site(np.array([ln[0] for ln in lines])))
+                             if mine]
+                crack_lines += lines
     site_p = np.zeros(n, bool)
     site_p[taken] = True
     bldg_p = np.zeros(n, bool)
@@ -356,6 +397,10 @@ def _plan_vegetation(ctx, years: np.ndarray):
     if not len(box_pts):
         return [], surf["cracks"]
     lo, hi = box_pts.min(axis=0), box_pts.max(axis=0)
+    if ctx.site is not None:  # a block job sows its share of the site only
+        lo, hi = _clip_to_share(ctx, lo, hi)
+        if lo is None:
+            return [], surf["cracks"]
     ground = np.isin(kind, (S.SOIL, S.HARD))
     ground_level = float((surf["tris"][ground].reshape(-1, 3) @ up).min()) if ground.any() else float((lo @ up))
     a, b = S.horizontal_frame(up)
@@ -374,16 +419,18 @@ def _plan_vegetation(ctx, years: np.ndarray):
         dens = G.LAYER_DENSITY[layer]
         top = max(dens.values()) * max(1.0, float(params["density"]),
                                        float(params["rubbleDensity"]) if rubble_here else 1.0)
-        rng = ctx.rng("vegetation:" + layer)
+        rng = ctx.rng(_key(ctx, "vegetation:" + layer))
         # at most a few candidates per instance kept (a guard for vast scenes)
         n = int(min(rng.poisson(top * area_m2), 8 * params["maxInstances"]))
         sites = S.drop_sites(obs, kind, lo, hi, up, n, end, rng, mpu, edge_tree, crack_tree,
                              params["edgeWidth"], CRACK_M, ground_level)
+        if ctx.site is not None:
+            sites = sites.take(ctx.owns_site(sites.points))
         if heaps is not None:
             # on a heap, plants grow on the mound (where it has grown over the spot), not under it
             # (a drop that lands on a fallen fragment lying in the heap is a rubble site on its top)
             sites = sites.take(~H.inside(heaps, sites.points, up) | (sites.substrate == S.SUBSTRATES.index("rubble")))
-            pts, opens, home = H.sites(heaps, top, ctx.rng("vegetation:heaps:" + layer), up, mpu, H.SETTLE_YEARS)
+            pts, opens, home = H.sites(heaps, top, ctx.rng(_key(ctx, "vegetation:heaps:" + layer)), up, mpu, H.SETTLE_YEARS)
             # a mound sunk into a floor slab or around its fragments: its plants stand on their top
             pts = S.out_of_solids(obs, kind, pts, up, opens, mpu)
             opens = S.open_sky_year(obs, pts, up, opens, mpu)  # a heap under a standing roof waits for it
@@ -426,7 +473,7 @@ def _plan_vegetation(ctx, years: np.ndarray):
             ok = _spaced(sites.points, plants["birth"], 2.5 / mpu)
             sites, plants = sites.take(ok), {k: v[ok] for k, v in plants.items()}
         if len(sites.points) > params["maxInstances"]:
-            sel = np.sort(ctx.rng(layer + ":cap").choice(len(sites.points), params["maxInstances"], replace=False))
+            sel = np.sort(ctx.rng(_key(ctx, layer + ":cap")).choice(len(sites.points), params["maxInstances"], replace=False))
             sites, plants = sites.take(sel), {k: v[sel] for k, v in plants.items()}
         if not len(sites.points):
             continue
@@ -442,7 +489,7 @@ def _plan_vegetation(ctx, years: np.ndarray):
         proto_names = [f"{nm}_{v}" for nm in names for v in range(G.VARIANTS)]
         local = {G.SPECIES_INDEX[nm]: j for j, nm in enumerate(names)}
         proto = np.array([local[s_] * G.VARIANTS for s_ in sp], dtype=np.int32) + plants["variant"].astype(np.int32)
-        color = _instance_colors(proto, proto_names, layer, ctx.rng("vegetation:colour:" + layer))
+        color = _instance_colors(proto, proto_names, layer, ctx.rng(_key(ctx, "vegetation:colour:" + layer)))
         # a plant in a building's rubble, heaps or rooms belongs to that building (written under it)
         _, _, under = obs.first_hit(sites.points + up * (0.01 / mpu), -up, 0.05 / mpu, sites.opens)
         inside = np.isin(sites.substrate, (S.SUBSTRATES.index("rubble"), S.SUBSTRATES.index("floor")))
@@ -648,11 +695,12 @@ _PER_YEAR = ("height", "width")
 
 
 def _write_vegetation(layer, root: str, to_home: dict, up_i: int, mpu: float, groups: list[dict],
-                      cracks: list, years, codes) -> None:
+                      cracks: list, years, codes, site_group: str = "") -> None:
     """Sdf only (called inside the change block). Plants of a building's rubble and rooms
     under ``<Building>/RuinVegetation`` (with their own prototypes and a copy of the
     materials under ``<Building>/RuinMaterials``), the others under
-    ``/<defaultPrim>/RuinVegetation``. to_home : home -> (4, 4) world -> home space."""
+    ``/<defaultPrim>/RuinVegetation`` (a block job's under ``.../RuinVegetation/<block>``:
+    every block sows its own share of the site). to_home : home -> (4, 4) world -> home space."""
     homes = [root] + sorted(h for h in to_home if h != root)
     for home in homes:
         subs = []
@@ -664,14 +712,15 @@ def _write_vegetation(layer, root: str, to_home: dict, up_i: int, mpu: float, gr
                 sub.update({k: g[k][:, sel] for k in _PER_YEAR})
                 subs.append(sub)
         if subs or (home == root and cracks):
-            _write_home(layer, home, to_home[home], up_i, subs, codes)
+            _write_home(layer, home, to_home[home], up_i, subs, codes, site_group if home == root else "")
     if cracks:
-        _write_cracks(layer, f"{root}/RuinVegetation/Cracks", cracks, to_home[root], mpu, years, codes)
+        where = f"{root}/RuinVegetation/{site_group}" if site_group else f"{root}/RuinVegetation"
+        _write_cracks(layer, f"{where}/Cracks", cracks, to_home[root], mpu, years, codes)
 
 
-def _write_home(layer, home: str, inv: np.ndarray, up_i: int, groups: list[dict], codes) -> None:
+def _write_home(layer, home: str, inv: np.ndarray, up_i: int, groups: list[dict], codes, group: str = "") -> None:
     """One RuinVegetation holder (cancelling ``inv``'s home transform), its materials and
-    instancers."""
+    instancers (in the Scope ``group`` under the holder, when given)."""
     V = Sdf.ValueTypeNames
     holder = Sdf.CreatePrimInLayer(layer, f"{home}/RuinVegetation")
     holder.specifier = Sdf.SpecifierDef
@@ -683,8 +732,14 @@ def _write_home(layer, home: str, inv: np.ndarray, up_i: int, groups: list[dict]
             Vt.TokenArray(["xformOp:transform"])
     mat_path = f"{home}/RuinMaterials/Trees_Vegetation"
     _vegetation_material(layer, f"{home}/RuinMaterials", mat_path)
+    where = f"{home}/RuinVegetation"
+    if group:
+        where += "/" + group
+        scope = Sdf.CreatePrimInLayer(layer, where)
+        scope.specifier = Sdf.SpecifierDef
+        scope.typeName = "Scope"
     for g in groups:
-        path = f"{home}/RuinVegetation/{g['name']}"
+        path = f"{where}/{g['name']}"
         spec = Sdf.CreatePrimInLayer(layer, path)
         spec.specifier = Sdf.SpecifierDef
         spec.typeName = "PointInstancer"
