@@ -126,3 +126,38 @@ def test_moss_bakes_each_blocks_textures_into_a_folder_of_its_own(tmp_path):
                           settings={"moss": {"bakeResolution": 16, "ground": True}}, seed=1, shards="block",
                           block_distance=1.0)
     assert not whole.block_runs
+
+
+def test_trees_sow_each_blocks_share_of_the_site_once(tmp_path):
+    """The ground round two houses (two blocks) is sown by two block jobs, each its own share
+    (the tiles nearest to its house): together as densely as one whole run, nowhere twice."""
+    scene = write_small_town(tmp_path / "scene" / "town.usda")
+    settings = {"trees": {"sampleYears": 10.0}}
+    blocks_out, whole_out = tmp_path / "blocks" / "r.usda", tmp_path / "whole" / "r.usda"
+    result = ruinkit.apply(scene, blocks_out, only=["trees"], settings=settings, seed=1, shards="block",
+                           block_distance=1.0)
+    ruinkit.apply(scene, whole_out, only=["trees"], settings=settings, seed=1, shards="none", block_distance=1.0)
+    assert result.block_runs["processors"] == ["trees"] and result.block_runs["jobs"] == 2
+
+    def meadow(out):
+        stage = Usd.Stage.Open(str(out))
+        return {str(p.GetPath()): np.array(UsdGeom.PointInstancer(p).GetPositionsAttr().Get())
+                for p in stage.Traverse() if p.IsA(UsdGeom.PointInstancer) and p.GetName() == "Meadow"}
+
+    per_block, whole = meadow(blocks_out), meadow(whole_out)
+    assert sorted(per_block) == ["/World/RuinVegetation/block_0000/Meadow", "/World/RuinVegetation/block_0001/Meadow"]
+    assert list(whole) == ["/World/RuinVegetation/Meadow"]
+    n_blocks, n_whole = sum(len(v) for v in per_block.values()), len(whole["/World/RuinVegetation/Meadow"])
+    assert n_whole > 200 and abs(n_blocks - n_whole) < 0.15 * n_whole
+
+    def gap(pts, lo, hi):  # horizontal distance to a house's footprint
+        d = np.maximum(0.0, np.maximum(np.array(lo) - pts[:, :2], pts[:, :2] - np.array(hi)))
+        return np.hypot(d[:, 0], d[:, 1])
+
+    houses = [((0.0, 0.0), (5.0, 5.0)), ((8.0, -0.05), (13.0, 5.0))]
+    tile_diag = 0.25 * 2 ** 0.5  # tiles of a quarter of the block distance
+    for k, (path, pts) in enumerate(sorted(per_block.items())):
+        mine, other = gap(pts, *houses[k]), gap(pts, *houses[1 - k])
+        assert (mine <= other + tile_diag).all()  # each block sows the ground nearest to it
+    both = np.concatenate(list(per_block.values()))
+    assert len(np.unique(np.round(both, 4), axis=0)) == len(both)  # no plant twice
