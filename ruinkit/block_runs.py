@@ -104,6 +104,38 @@ def block_info(info: SceneInfo, block: Block, around=()) -> SceneInfo:
                    reasons={})
 
 
+@dataclass
+class SiteView:
+    """What one block job sees of the site beyond its buildings and what of it is its own."""
+
+    around: list[str]  # trees, vegetation, props near the block, and the trees on its share
+    share: SiteShare  # its tiles of the site (ctx.owns_site)
+    foreign: tuple[str, ...]  # buildings of the blocks whose footprints overlap its own
+
+
+def site_views(stage: Usd.Stage, info: SceneInfo, blocks: Blocks) -> list[SiteView]:
+    """One :class:`SiteView` per block: the site (ground, trees, props) shared out in tiles of a
+    quarter of the block distance, each to the block nearest to it; the plants and props within
+    the block distance of each block; a tree goes to the block whose share holds its centre."""
+    from ruinkit import blocks as B
+
+    around = list(info.trees) + list(info.vegetation) + list(info.props)
+    around_fp = B.footprints_of(stage, around, info.up_index)
+    near = B.near_blocks(blocks, around_fp)
+    ground_fp = B.footprints_of(stage, info.ground, info.up_index)
+    shares = B.site_shares(blocks, np.concatenate([ground_fp, around_fp]), info.up_index, blocks.distance / 4)
+    centres = B.footprint_centres(around_fp, info.up_index)
+    placed = np.isfinite(centres).all(axis=1)
+    overlaps = blocks.overlapping()
+    views = []
+    for row, share in enumerate(shares):
+        owned = np.nonzero(share.contains(centres) & placed)[0]
+        seen = sorted(set(near[row]) | {int(i) for i in owned})
+        views.append(SiteView([around[i] for i in seen], share,
+                              tuple(b for j in overlaps[row] for b in blocks.blocks[j].buildings)))
+    return views
+
+
 #: The base scene's layer, kept open between the jobs a worker runs (a city's root can be tens
 #: of megabytes of streets and props: parsed once per worker process, not once per block).
 _OPEN_BASES: dict[tuple[str, int], Sdf.Layer] = {}

@@ -104,6 +104,16 @@ def footprints_of(stage: Usd.Stage, paths, up_index: int) -> np.ndarray:
     return out
 
 
+def footprint_centres(bounds: np.ndarray, up_index: int) -> np.ndarray:
+    """``(n, 3)`` world points at the centres of horizontal footprints (0 along up; NaN rows
+    stay NaN): where a tree or a prop stands, for :meth:`SiteShare.contains`."""
+    out = np.zeros((len(bounds), 3))
+    axes = [k for k in range(3) if k != up_index]
+    out[:, axes[0]] = (bounds[:, 0] + bounds[:, 2]) / 2
+    out[:, axes[1]] = (bounds[:, 1] + bounds[:, 3]) / 2
+    return out
+
+
 def near_blocks(blocks: Blocks, bounds: np.ndarray) -> list[list[int]]:
     """For each block, the rows of ``bounds`` (footprints of trees, say) closer to its footprint
     than the block distance: what a block job sees of the site around it."""

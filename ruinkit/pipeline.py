@@ -33,7 +33,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
-import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom
 
 import ruinkit
@@ -598,25 +597,10 @@ def _run_in_blocks(names, available, resolved, seed, timeline, root, split, base
     clean.subLayerPaths = []
     discovery = split.layer.ExportToString() if split is not None else None
     layer_dir = layers_dir(out_path)
-    overlaps = blocks.overlapping()
-    # what a block job sees of the site around it (trees, vegetation, props within the block
-    # distance), the part of the site it owns (tiles of the block distance), the trees it grows
-    around = list(info.trees) + list(info.vegetation) + list(info.props)
-    around_fp = B.footprints_of(stage_base, around, info.up_index)
-    near = B.near_blocks(blocks, around_fp)
-    shares = B.site_shares(blocks, np.concatenate([B.footprints_of(stage_base, info.ground, info.up_index),
-                                                   around_fp]), info.up_index, blocks.distance / 4)
-    centres = np.zeros((len(around), 3))
-    axes = [k for k in range(3) if k != info.up_index]
-    centres[:, axes[0]], centres[:, axes[1]] = (around_fp[:, 0] + around_fp[:, 2]) / 2, (around_fp[:, 1] + around_fp[:, 3]) / 2
-    jobs = []
-    for row, blk in enumerate(blocks):
-        owned = np.nonzero(shares[row].contains(centres) & np.isfinite(centres).all(axis=1))[0]
-        seen = sorted(set(near[row]) | {int(i) for i in owned})
-        jobs.append(BR.BlockJob(blk, blocks.distance, BR.block_info(info, blk, [around[i] for i in seen]),
-                                base_layer.realPath, clean.ExportToString(), discovery, steps, seed, timeline, fmt,
-                                str(layer_dir), str(staging) if workers_write else None, shares[row],
-                                tuple(b for j in overlaps[row] for b in blocks.blocks[j].buildings)))
+    jobs = [BR.BlockJob(blk, blocks.distance, BR.block_info(info, blk, view.around), base_layer.realPath,
+                        clean.ExportToString(), discovery, steps, seed, timeline, fmt, str(layer_dir),
+                        str(staging) if workers_write else None, view.share, view.foreign)
+            for blk, view in zip(blocks, BR.site_views(stage_base, info, blocks))]
     done = BR.run_jobs(jobs, work, staging, reporter.child("blocks: "))
     composed: list[Sdf.Layer] = []
     result.block_runs = {"processors": list(names), "jobs": len(jobs), "seconds": done.seconds,

@@ -197,9 +197,10 @@ class Processor:
     #: One line shown by ``ruinkit processors``; defaults to the first docstring line.
     summary: ClassVar[str] = ""
     #: ``"scene"``: ``run`` sees the whole scene at once. ``"block"``: ``run`` authors only under
-    #: ``ctx.scene.buildings`` and reads only them and the ground, so the core may run it once
-    #: per block on a worker that reads just that block and writes its shards
-    #: (:mod:`ruinkit.block_runs`; only with shards, and only for processors at the head of the run).
+    #: ``ctx.scene.buildings`` and on its share of the site (:meth:`Context.owns_site`), and reads
+    #: only them, the ground and what is near them, so the core may run it once per block on a
+    #: worker that reads just that block and writes its shards (:mod:`ruinkit.block_runs`; only
+    #: with shards, and only for processors at the head of the run).
     scope: ClassVar[str] = "scene"
 
     @classmethod

@@ -166,12 +166,9 @@ def _owned(ctx, paths) -> list[str]:
     centre is in its share of the site (the client gives it those, and the trees near it)."""
     if ctx.site is None or not paths:
         return list(paths)
-    from ruinkit.blocks import footprints_of
+    from ruinkit.blocks import footprint_centres, footprints_of
 
-    fp = footprints_of(ctx.stage, list(paths), ctx.scene.up_index)
-    centres = np.zeros((len(paths), 3))
-    axes = [k for k in range(3) if k != ctx.scene.up_index]
-    centres[:, axes[0]], centres[:, axes[1]] = (fp[:, 0] + fp[:, 2]) / 2, (fp[:, 1] + fp[:, 3]) / 2
+    centres = footprint_centres(footprints_of(ctx.stage, list(paths), ctx.scene.up_index), ctx.scene.up_index)
     mine = ctx.owns_site(centres) & np.isfinite(centres).all(axis=1)
     return [p for p, m in zip(paths, mine) if m]
 
