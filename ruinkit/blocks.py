@@ -179,6 +179,41 @@ class SiteShare:
         return lo, lo + np.array(self.mask.shape) * self.tile
 
 
+def _nearest_2d(fp: np.ndarray, xy: np.ndarray, k: int = 16) -> np.ndarray:
+    """:func:`nearest` for horizontal points, through a k-d tree of the footprints' centres:
+    the exact distances to the ``k`` nearest centres first, the whole list only where those
+    cannot decide (a footprint farther than the k-th centre may still be nearer by at most the
+    largest half-diagonal). The same rows as :func:`nearest`, ties to the first."""
+    from scipy.spatial import cKDTree
+
+    n = len(fp)
+    if n <= k:
+        return _rect_argmin(fp, xy, np.broadcast_to(np.arange(n), (len(xy), n)))
+    centres = (fp[:, :2] + fp[:, 2:]) / 2
+    half = float(np.hypot(*((fp[:, 2:] - fp[:, :2]) / 2).T).max())
+    cd, ci = cKDTree(centres).query(xy, k=k)
+    out, best = _rect_argmin(fp, xy, np.sort(ci, axis=1), with_distance=True)
+    unsure = np.nonzero(best >= cd[:, -1] - half)[0]
+    if len(unsure):
+        out[unsure] = _rect_argmin(fp, xy[unsure], np.broadcast_to(np.arange(n), (len(unsure), n)))
+    return out
+
+
+def _rect_argmin(fp: np.ndarray, xy: np.ndarray, rows: np.ndarray, with_distance: bool = False):
+    """Per point, the row among its candidate ``rows`` (ascending) of the nearest footprint."""
+    out = np.empty(len(xy), np.int64)
+    dist = np.empty(len(xy))
+    step = max(1, 4_000_000 // max(1, rows.shape[1]))
+    for s in range(0, len(xy), step):
+        r, p = rows[s:s + step], xy[s:s + step]
+        gap = np.maximum(0.0, np.maximum(fp[r, :2] - p[:, None, :], p[:, None, :] - fp[r, 2:]))
+        d = np.hypot(gap[..., 0], gap[..., 1])
+        j = np.argmin(d, axis=1)
+        out[s:s + step] = r[np.arange(len(r)), j]
+        dist[s:s + step] = d[np.arange(len(r)), j]
+    return (out, dist) if with_distance else out
+
+
 def site_shares(blocks: Blocks, bounds: np.ndarray, up_index: int, tile: float) -> list[SiteShare]:
     """Each block's :class:`SiteShare` of a grid of ``tile``-sized tiles over ``bounds`` (the
     horizontal footprints of the site: ground, buildings) and the blocks' own footprints."""
@@ -193,13 +228,11 @@ def site_shares(blocks: Blocks, bounds: np.ndarray, up_index: int, tile: float) 
     shape = tuple(int(v) for v in np.maximum(1, np.ceil((hi - lo) / tile)))
     owner = np.empty(shape, np.int64)
     ca = lo[0] + (np.arange(shape[0]) + 0.5) * tile
-    axes = [k for k in range(3) if k != up_index]
-    for start in range(0, shape[0], max(1, 4_000_000 // max(1, shape[1] * len(fp)))):  # bounded memory
-        stop = min(shape[0], start + max(1, 4_000_000 // max(1, shape[1] * len(fp))))
-        a, b = np.meshgrid(ca[start:stop], lo[1] + (np.arange(shape[1]) + 0.5) * tile, indexing="ij")
-        pts = np.zeros((a.size, 3))
-        pts[:, axes[0]], pts[:, axes[1]] = a.ravel(), b.ravel()
-        owner[start:stop] = nearest(fp, pts, up_index).reshape(a.shape)
+    cb = lo[1] + (np.arange(shape[1]) + 0.5) * tile
+    rows = max(1, 200_000 // shape[1])  # tiles per pass: bounded memory
+    for start in range(0, shape[0], rows):
+        a, b = np.meshgrid(ca[start:start + rows], cb, indexing="ij")
+        owner[start:start + rows] = _nearest_2d(fp, np.column_stack([a.ravel(), b.ravel()])).reshape(a.shape)
     out = []
     for row in range(len(fp)):
         ii, jj = np.nonzero(owner == row)

@@ -112,3 +112,17 @@ def test_the_blocks_share_the_site_out_tile_by_tile_and_a_whole_run_owns_it_all(
     assert ctx().owns_site(two).tolist() == [True, True]
     assert ctx(site=shares[0]).owns_site(two).tolist() == [True, False]
     assert ctx(site=shares[1]).owns_site(two).tolist() == [False, True]
+
+
+def test_the_site_grid_asks_a_kd_tree_and_gets_the_rows_the_whole_list_gives():
+    import numpy as np
+
+    from ruinkit.blocks import _nearest_2d, nearest
+
+    rng = np.random.default_rng(7)
+    for n, size in ((3, 20.0), (40, 5.0), (300, 60.0), (300, 150.0)):
+        lo = rng.uniform(0, 300, (n, 2))
+        fp = np.column_stack([lo, lo + rng.uniform(0.5, size, (n, 2))])
+        fp = np.concatenate([fp, fp[: n // 3]])  # equal footprints: ties go to the first row
+        pts = np.concatenate([rng.uniform(-50, 350, (5000, 2)), np.round(rng.uniform(0, 300, (500, 2)))])
+        assert (_nearest_2d(fp, pts) == nearest(fp, np.column_stack([pts, np.zeros(len(pts))]), 2)).all()
