@@ -117,29 +117,26 @@ def footprint_centres(bounds: np.ndarray, up_index: int) -> np.ndarray:
 def near_blocks(blocks: Blocks, bounds: np.ndarray) -> list[list[int]]:
     """For each block, the rows of ``bounds`` (footprints of trees, say) closer to its footprint
     than the block distance: what a block job sees of the site around it."""
-    fp = blocks.footprints()
-    ok = np.isfinite(bounds).all(axis=1) if len(bounds) else np.zeros(0, bool)
-    out = []
-    for row in fp:
-        gap = np.maximum(0.0, np.maximum(bounds[:, :2] - row[2:], row[:2] - bounds[:, 2:])) if len(bounds) \
-            else np.zeros((0, 2))
-        close = ok & (np.hypot(gap[:, 0], gap[:, 1]) < blocks.distance) if len(bounds) else ok
-        out.append([int(i) for i in np.nonzero(close)[0]])
-    return out
+    bounds = np.asarray(bounds, np.float64).reshape(-1, 4)
+    ok = np.isfinite(bounds).all(axis=1)
+    return [[int(i) for i in np.nonzero(ok & (_gap(bounds[:, :2], bounds[:, 2:], row[:2], row[2:])
+                                              < blocks.distance))[0]]
+            for row in blocks.footprints()]
 
 
 def nearest(footprints: np.ndarray, points: np.ndarray, up_index: int) -> np.ndarray:
     """``(m,)`` row of the block footprint nearest to each world point (horizontal distance to
-    the rectangle; ties: the first row). Site-level content (a plant rooted in a square, say)
-    belongs to one block this way, so in block runs exactly one block job authors it."""
+    the rectangle; ties: the first row): how :func:`site_shares` gives each tile its block."""
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     if not len(footprints) or not len(pts):
         return np.zeros(len(pts), np.int64)
-    axes = [k for k in range(3) if k != up_index]
-    xy = pts[:, axes]
-    lo, hi = footprints[None, :, :2], footprints[None, :, 2:]
-    gap = np.maximum(0.0, np.maximum(lo - xy[:, None, :], xy[:, None, :] - hi))
-    return np.argmin(np.hypot(gap[..., 0], gap[..., 1]), axis=1)
+    return _nearest_2d(footprints, pts[:, [k for k in range(3) if k != up_index]])
+
+
+def _gap(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
+    """Horizontal distance between rectangles (a point is one with ``lo == hi``), broadcast."""
+    g = np.maximum(0.0, np.maximum(lo_a - hi_b, lo_b - hi_a))
+    return np.hypot(g[..., 0], g[..., 1])
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,8 +203,7 @@ def _rect_argmin(fp: np.ndarray, xy: np.ndarray, rows: np.ndarray, with_distance
     step = max(1, 4_000_000 // max(1, rows.shape[1]))
     for s in range(0, len(xy), step):
         r, p = rows[s:s + step], xy[s:s + step]
-        gap = np.maximum(0.0, np.maximum(fp[r, :2] - p[:, None, :], p[:, None, :] - fp[r, 2:]))
-        d = np.hypot(gap[..., 0], gap[..., 1])
+        d = _gap(fp[r, :2], fp[r, 2:], p[:, None, :], p[:, None, :])
         j = np.argmin(d, axis=1)
         out[s:s + step] = r[np.arange(len(r)), j]
         dist[s:s + step] = d[np.arange(len(r)), j]
@@ -269,8 +265,7 @@ def group(bounds: np.ndarray, distance: float) -> np.ndarray:
         cand = cKDTree(centres).query_pairs(reach, output_type="ndarray")
         if len(cand):
             p, q = b[cand[:, 0]], b[cand[:, 1]]
-            gap = np.maximum(0.0, np.maximum(p[:, :2] - q[:, 2:], q[:, :2] - p[:, 2:]))
-            close = np.hypot(gap[:, 0], gap[:, 1]) < distance
+            close = _gap(p[:, :2], p[:, 2:], q[:, :2], q[:, 2:]) < distance
             pairs = idx[cand[close]]
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     _, labels = connected_components(graph, directed=False)

@@ -304,7 +304,7 @@ def _cut_block(layer, spec, stay, mine, above, held, leaks, up, kept) -> None:
         _remove(layer, spec)
         return
     # above a building: its own opinions stay, its children are sorted the same way
-    _stay_fields(layer, spec, stay, set(spec.ListInfoKeys()) - {"specifier"}, spec.specifier)
+    _stay_fields(spec, stay, set(spec.ListInfoKeys()) - {"specifier"}, spec.specifier)
     for prop in list(spec.properties):
         _copy_property(prop, _stay_spec(stay, path), layer, stay, ".")
         spec.RemoveProperty(prop)
@@ -319,7 +319,7 @@ def _stay_spec(stay: Sdf.Layer, path: Sdf.Path) -> Sdf.PrimSpec:
     return stay.GetPrimAtPath(path) or Sdf.CreatePrimInLayer(stay, path)
 
 
-def _stay_fields(layer, spec, stay, keys, specifier) -> None:
+def _stay_fields(spec, stay, keys, specifier) -> None:
     """Move the prim fields ``keys`` (and a specifier other than over) into ``stay``."""
     if not keys and specifier == Sdf.SpecifierOver:
         return
@@ -347,7 +347,7 @@ def _stay_out(layer, spec, stay, root, held, leaks, up) -> None:
     new = not held.prim(path)
     keys = {k for k in spec.ListInfoKeys() if k != "specifier"
             and (k in _ARC_FIELDS or (not new and k == "typeName") or (k != "typeName" and held.field(path, k)))}
-    _stay_fields(layer, spec, stay, keys, spec.specifier if not new else Sdf.SpecifierOver)
+    _stay_fields(spec, stay, keys, spec.specifier if not new else Sdf.SpecifierOver)
     if not new:
         spec.specifier = Sdf.SpecifierOver
     ops_stay = "xformOpOrder" in spec.properties and held.prop(path, "xformOpOrder")

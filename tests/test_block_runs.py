@@ -117,7 +117,7 @@ def test_the_blocks_share_the_site_out_tile_by_tile_and_a_whole_run_owns_it_all(
 def test_the_site_grid_asks_a_kd_tree_and_gets_the_rows_the_whole_list_gives():
     import numpy as np
 
-    from ruinkit.blocks import _nearest_2d, nearest
+    from ruinkit.blocks import _nearest_2d, _rect_argmin
 
     rng = np.random.default_rng(7)
     for n, size in ((3, 20.0), (40, 5.0), (300, 60.0), (300, 150.0)):
@@ -125,4 +125,5 @@ def test_the_site_grid_asks_a_kd_tree_and_gets_the_rows_the_whole_list_gives():
         fp = np.column_stack([lo, lo + rng.uniform(0.5, size, (n, 2))])
         fp = np.concatenate([fp, fp[: n // 3]])  # equal footprints: ties go to the first row
         pts = np.concatenate([rng.uniform(-50, 350, (5000, 2)), np.round(rng.uniform(0, 300, (500, 2)))])
-        assert (_nearest_2d(fp, pts) == nearest(fp, np.column_stack([pts, np.zeros(len(pts))]), 2)).all()
+        every = np.broadcast_to(np.arange(len(fp)), (len(pts), len(fp)))  # the whole list
+        assert (_nearest_2d(fp, pts) == _rect_argmin(fp, pts, every)).all()
