@@ -260,7 +260,8 @@ class Context:
     #: several processors need (:func:`ruinkit.standing.of` keeps the standing geometry here).
     shared: dict = dataclasses.field(default_factory=dict, repr=False)
     #: In a block job (:mod:`ruinkit.block_runs`): the prims its stage holds for it, the block's
-    #: buildings and the ground (what :func:`ruinkit.standing.of` reads). None: the whole scene.
+    #: buildings, the ground and the trees, vegetation and props near it (what
+    #: :func:`ruinkit.standing.of` reads). None: the whole scene.
     world: "tuple[str, ...] | None" = None
     #: In a block job: the part of the site it owns (:class:`ruinkit.blocks.SiteShare`), for
     #: :meth:`owns_site`. None: a whole run, which owns the whole site.
